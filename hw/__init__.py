@@ -1,0 +1,1 @@
+"""Hardware layer: projector and camera backends and the acquisition runner (impure)."""

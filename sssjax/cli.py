@@ -1,0 +1,72 @@
+"""The ``sssjax`` command line: one verb per job (DESIGN.md, CLI)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+
+def _add_simulate(sub) -> None:
+    from sssjax.jobs import simulate as sim_job
+
+    p = sub.add_parser("simulate", help="acquire a session on the virtual rig (with ground truth in gt/)")
+    p.add_argument("--object", required=True, help="object preset: soap, soap2, orange, leaf, marble, printed")
+    p.add_argument("--view", default="front", help="front or back")
+    p.add_argument("--out", required=True, help="session folder to create or resume")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", default="default", help=f"one of {sorted(sim_job.SIZES)}")
+    p.add_argument("--smoke", action="store_true", help="same as --size smoke (seconds)")
+    p.add_argument("--rgb", action="store_true", help="capture demosaiced RGB frames instead of raw RGGB mosaics")
+    p.add_argument("--no-dots", action="store_true", help="leave out the dot grid (an inference-only view)")
+    p.add_argument("--noiseless", action="store_true", help="switch the sensor noise off")
+    p.add_argument("--relight", nargs="*", default=list(sim_job.DEFAULT_RELIGHT), help="relight patterns to capture")
+
+    def run(a):
+        out = sim_job.simulate(a.out, preset=a.object, view=a.view, seed=a.seed,
+                               size="smoke" if a.smoke else a.size, cfa=None if a.rgb else "RGGB",
+                               dots=not a.no_dots, relight=a.relight, noise=not a.noiseless)
+        print(f"simulated {a.object}/{a.view} -> {out} (ground truth in {out / 'gt'})")
+
+    p.set_defaults(func=run)
+
+
+def _add_decode(sub) -> None:
+    p = sub.add_parser("decode", help="decode a session's PSP frames into correspondence, mask, direct/global")
+    p.add_argument("session")
+    p.add_argument("--out", required=True)
+    p.add_argument("--min-modulation", type=float, default=0.01)
+    p.add_argument("--median", type=int, default=3, help="raw sessions: median size per Bayer plane (0 = off)")
+    p.add_argument("--demosaic", default="malvar2004", help="raw sessions: bilinear, malvar2004 or menon2007")
+
+    def run(a):
+        from sssjax.io.session import RawPipeline
+        from sssjax.jobs.decode import DecodeConfig, run_decode
+
+        run_decode(a.session, a.out, config=DecodeConfig(min_modulation=a.min_modulation),
+                   pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic))
+
+    p.set_defaults(func=run)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sssjax", description=__doc__)
+    sub = parser.add_subparsers(dest="verb", required=True)
+    for add in (_add_simulate, _add_decode):
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"sssjax {args.verb}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

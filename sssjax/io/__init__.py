@@ -1,0 +1,1 @@
+"""File I/O: capture sessions, images, datasets, reports (the impure layer of sssjax)."""

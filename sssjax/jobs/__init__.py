@@ -1,0 +1,1 @@
+"""Jobs: one orchestration place per CLI verb (read files, call pure functions, write files)."""

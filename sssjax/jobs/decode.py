@@ -1,0 +1,139 @@
+"""``sssjax decode``: a session's PSP frames -> correspondence, mask, direct and global maps.
+
+Writes into ``OUT``::
+
+    correspondence.exr   float32, channels x_p then y_p (projector px), NaN where invalid
+    mask.png             uint8, 255 where valid
+    direct.exr           float32 RGB, 2B of the high-frequency fringes (Nayar et al. 2006)
+    global.exr           float32 RGB, 2(A - B)
+    correspondence.png   preview: x_p in red, y_p in green (scaled to the projector), invalid black
+    decode.json          summary: sizes, schedule, thresholds, valid fraction, raw pipeline
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from sssjax import psp
+from sssjax.io import images
+from sssjax.io.session import RawPipeline, Session, SessionError
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeConfig:
+    """Thresholds of the decoder (camera values are in [0, 1] of the sensor range)."""
+
+    min_modulation: float = 0.01
+    saturation: float = 0.98
+    order_tolerance: float = 0.3
+    max_ratio: float = 8.0
+
+
+@dataclasses.dataclass
+class DecodeResult:
+    correspondence: np.ndarray  # (H, W, 2)
+    mask: np.ndarray            # (H, W) bool
+    direct: np.ndarray          # (H, W, 3)
+    global_: np.ndarray         # (H, W, 3)
+    modulation: np.ndarray      # (H, W)
+    order_error: np.ndarray     # (H, W) bool
+    summary: dict[str, Any]
+
+
+def decode_session(session: Session, config: DecodeConfig = DecodeConfig()) -> DecodeResult:
+    """Decode a session's PSP frames (luminance for the phase, per channel for direct/global)."""
+    hp, wp = session.projector_shape
+    stacks, levels, hf = {}, {}, []
+    saturated = None
+    for direction, extent in (("x", wp), ("y", hp)):
+        periods, stack = session.psp_stack(direction)  # (P, N, H, W, 3)
+        levels[direction] = psp.plan_unwrapping(
+            periods, extent=extent, max_ratio=config.max_ratio,
+            name=f"{session.root / 'frames.jsonl'}: PSP direction {direction}")
+        sat = np.any(stack >= config.saturation, axis=(0, 1, 4))
+        saturated = sat if saturated is None else saturated | sat
+        stacks[direction] = np.asarray(psp.luminance(jnp.asarray(stack)))
+        hf.append(stack[levels[direction][-1].index])  # (N, H, W, 3) at p0
+    dec = psp.decode_psp(stacks["x"], stacks["y"], levels_x=levels["x"], levels_y=levels["y"],
+                         projector_shape=(hp, wp), min_modulation=config.min_modulation,
+                         order_tolerance=config.order_tolerance, saturated=jnp.asarray(saturated))
+    direct, glob = zip(*(psp.direct_global_from_psp(jnp.asarray(f)) for f in hf))
+    direct = np.asarray(0.5 * (direct[0] + direct[1]))
+    glob = np.asarray(0.5 * (glob[0] + glob[1]))
+    mask = np.asarray(dec.mask)
+    h, w = session.camera_shape
+    summary = {
+        "session": str(session.root),
+        "camera": {"height": h, "width": w, "cfa": session.cfa},
+        "projector": {"height": hp, "width": wp},
+        "levels": {d: [dataclasses.asdict(lv) for lv in levels[d]] for d in levels},
+        "config": dataclasses.asdict(config),
+        "valid_fraction": float(mask.mean()),
+        "order_errors": int(np.asarray(dec.order_error).sum()),
+        "saturated": int(saturated.sum()),
+    }
+    if session.cfa is not None:
+        summary["raw_pipeline"] = session.pipeline.to_dict()
+    return DecodeResult(np.asarray(dec.correspondence), mask, direct, glob,
+                        np.asarray(dec.modulation), np.asarray(dec.order_error), summary)
+
+
+def correspondence_preview(corr: np.ndarray, projector_shape: tuple[int, int]) -> np.ndarray:
+    """uint8 RGB preview ``(H, W, 3)``: x_p / W_p in red, y_p / H_p in green, invalid black."""
+    hp, wp = projector_shape
+    rgb = np.zeros(corr.shape[:2] + (3,), np.float32)
+    rgb[..., 0] = corr[..., 0] / max(wp - 1, 1)
+    rgb[..., 1] = corr[..., 1] / max(hp - 1, 1)
+    rgb = np.nan_to_num(np.clip(rgb, 0, 1), nan=0.0)
+    return (rgb * 255 + 0.5).astype(np.uint8)
+
+
+def write_decode(result: DecodeResult, out: str | os.PathLike) -> Path:
+    """Write a :class:`DecodeResult` into ``out`` (see the module docstring)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    images.write_image(out / "correspondence.exr", result.correspondence.astype(np.float32),
+                       channel_names=("x_p", "y_p"))
+    images.write_image(out / "mask.png", (result.mask * 255).astype(np.uint8))
+    images.write_image(out / "direct.exr", result.direct.astype(np.float32))
+    images.write_image(out / "global.exr", result.global_.astype(np.float32))
+    proj = (result.summary["projector"]["height"], result.summary["projector"]["width"])
+    images.write_image(out / "correspondence.png", correspondence_preview(result.correspondence, proj))
+    images.write_image(out / "direct.png", images.to_uint8_preview(result.direct))
+    images.write_image(out / "global.png", images.to_uint8_preview(result.global_))
+    (out / "decode.json").write_text(json.dumps(result.summary, indent=2) + "\n")
+    return out
+
+
+def read_decode(out: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a decode folder back: correspondence ``(H, W, 2)``, mask, direct, global."""
+    out = Path(out)
+    for name in ("correspondence.exr", "mask.png", "direct.exr", "global.exr"):
+        if not (out / name).is_file():
+            raise SessionError(f"{out / name}: missing; run `sssjax decode SESSION --out {out}` first")
+    return {
+        "correspondence": images.read_image(out / "correspondence.exr").astype(np.float32),
+        "mask": images.read_image(out / "mask.png") > 127,
+        "direct": images.read_image(out / "direct.exr").astype(np.float32),
+        "global": images.read_image(out / "global.exr").astype(np.float32),
+    }
+
+
+def run_decode(session_dir: str, out: str, *, config: DecodeConfig = DecodeConfig(),
+               pipeline: RawPipeline = RawPipeline()) -> DecodeResult:
+    """The decode verb: read, decode, write, print a one-line summary."""
+    session = Session(session_dir, pipeline=pipeline)
+    result = decode_session(session, config)
+    write_decode(result, out)
+    s = result.summary
+    print(f"decoded {session_dir}: camera {s['camera']['height']}x{s['camera']['width']}, projector "
+          f"{s['projector']['height']}x{s['projector']['width']}, valid {100 * s['valid_fraction']:.1f}%, "
+          f"order errors {s['order_errors']}, saturated {s['saturated']} -> {out}")
+    return result

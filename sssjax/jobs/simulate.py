@@ -1,0 +1,154 @@
+"""``sssjax simulate``: acquire a session on the virtual rig and write its ground truth.
+
+The session is captured through the same runner a real rig uses (:mod:`hw.runner`) with the
+virtual backends (:mod:`hw.virtual`), so it is an ordinary ``sssjax-session/1`` folder. Beside
+the frames, ``gt/`` holds what only a simulator knows::
+
+    gt/gt.json             what is here, sizes, K, the simulation config, the seed
+    gt/correspondence.exr  float32 (x_p, y_p), NaN where the projector does not reach
+    gt/lit.png             uint8 255 where the projector reaches the pixel
+    gt/mask.png            uint8 255 on the object (lit, not the table): the ideal object mask
+    gt/jacobian.exr        float32 |det d pi / d x| (projector px per camera px)
+    gt/albedo.exr          float32 RGB
+    gt/footprints.npy      float32 (H, W, K, K, 3): each pixel's footprint per unit projector
+                           light, before colour cross-talk (DESIGN.md's F_x)
+    gt/relit/NAME.exr      float32 RGB: splat(F, P(pi(x))) of each relight pattern: what ideal
+                           relighting from footprints must reproduce (no ambient, no cross-talk)
+    gt/expected/NAME.exr   float32 RGB: the noiseless expected capture of each relight pattern
+                           (projector LUT and response, ambient, cross-talk; normalised camera units)
+
+Sizes: ``SIZES`` maps a name to a :class:`sssjax.sim.SimConfig`; ``smoke`` runs in seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import jax
+import numpy as np
+
+from hw.runner import Rig, acquire
+from hw.virtual import VirtualCamera, VirtualProjector
+from sssjax import patterns, plan as plans, sim
+from sssjax.io import images
+from sssjax.io.session import SessionWriter
+from sssjax.sim.scene import SimConfig
+
+SIZES: dict[str, dict[str, Any]] = {
+    # name: SimConfig overrides and the dot spacing (projector px) that keeps dots >= K camera px apart
+    "smoke": dict(config=dict(camera_shape=(64, 64), projector_shape=(64, 64), k=16, grid=128), dot_spacing=12),
+    "default": dict(config=dict(camera_shape=(128, 128), projector_shape=(128, 128), k=16, grid=256), dot_spacing=12),
+    "large": dict(config=dict(camera_shape=(256, 256), projector_shape=(256, 256), k=32, grid=384), dot_spacing=24),
+}
+
+DEFAULT_RELIGHT = ("red_white", "green_white", "gradient")
+
+
+def sim_config(size: str = "default", *, cfa: str | None = "RGGB", **overrides: Any) -> tuple[SimConfig, int]:
+    """The :class:`SimConfig` and dot spacing of a named size."""
+    if size not in SIZES:
+        raise ValueError(f"unknown simulation size {size!r}; choose one of {sorted(SIZES)}")
+    spec = SIZES[size]
+    cfg = SimConfig(**{**spec["config"], **overrides})
+    cfg = dataclasses.replace(cfg, sensor=dataclasses.replace(cfg.sensor, cfa=cfa))
+    return cfg, int(spec["dot_spacing"])
+
+
+def relight_pattern_images(names: Iterable[str], projector_shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    """The named relighting patterns (:func:`sssjax.patterns.relight_test_patterns` and more)."""
+    hp, wp = projector_shape
+    available = patterns.relight_test_patterns(hp, wp)
+    out = {}
+    for n in names:
+        if n not in available:
+            raise ValueError(f"unknown relight pattern {n!r}; choose from {sorted(available)}")
+        out[n] = available[n]
+    return out
+
+
+def write_ground_truth(out: Path, scene: sim.Scene, config: SimConfig, pattern_images: dict[str, np.ndarray],
+                       info: dict[str, Any]) -> None:
+    """Write ``gt/`` (see the module docstring)."""
+    gt = out / "gt"
+    (gt / "relit").mkdir(parents=True, exist_ok=True)
+    (gt / "expected").mkdir(parents=True, exist_ok=True)
+    images.write_image(gt / "correspondence.exr", np.asarray(scene.correspondence), channel_names=("x_p", "y_p"))
+    images.write_image(gt / "lit.png", (np.asarray(scene.lit) * 255).astype(np.uint8))
+    images.write_image(gt / "mask.png", (np.asarray(scene.object_mask) * 255).astype(np.uint8))
+    images.write_image(gt / "jacobian.exr", np.asarray(scene.jacobian))
+    images.write_image(gt / "albedo.exr", np.asarray(scene.albedo))
+    np.save(gt / "footprints.npy", np.asarray(sim.footprints.to_tiles(scene.footprints)))
+    if pattern_images:
+        names = list(pattern_images)
+        stack = np.stack([pattern_images[n] for n in names])
+        relit = np.asarray(sim.render_relit(scene, stack))
+        proj = VirtualProjector(config)
+        for n, r in zip(names, relit):
+            images.write_image(gt / "relit" / f"{n}.exr", r)
+            proj.show(pattern_images[n])
+            expected = np.asarray(sim.render(scene, proj.emitted[None], ambient=config.ambient))[0]
+            images.write_image(gt / "expected" / f"{n}.exr", expected)
+    (gt / "gt.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+
+
+def read_ground_truth(session_dir: str | Path) -> dict[str, Any]:
+    """Read a simulated session's ``gt/`` back (footprints memory-mapped)."""
+    gt = Path(session_dir) / "gt"
+    if not (gt / "gt.json").is_file():
+        raise FileNotFoundError(f"{gt / 'gt.json'}: missing; this session has no simulator ground truth")
+    out: dict[str, Any] = {"info": json.loads((gt / "gt.json").read_text())}
+    out["correspondence"] = images.read_image(gt / "correspondence.exr").astype(np.float32)
+    out["mask"] = images.read_image(gt / "mask.png") > 127
+    out["lit"] = images.read_image(gt / "lit.png") > 127
+    out["jacobian"] = images.read_image(gt / "jacobian.exr").astype(np.float32)
+    out["albedo"] = images.read_image(gt / "albedo.exr").astype(np.float32)
+    out["footprints"] = np.load(gt / "footprints.npy", mmap_mode="r")
+    out["relit"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "relit").glob("*.exr"))}
+    out["expected"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "expected").glob("*.exr"))}
+    return out
+
+
+def simulate(out: str | Path, *, preset: str, view: str = "front", seed: int = 0, size: str = "default",
+             cfa: str | None = "RGGB", dots: bool = True, dot_shifts: Sequence[Sequence[int]] | None = None,
+             relight: Iterable[str] = DEFAULT_RELIGHT, noise: bool = True, progress: bool = True,
+             fail_after: int | None = None, config: SimConfig | None = None,
+             dot_spacing: int | None = None) -> Path:
+    """Acquire a virtual-rig session of ``preset``/``view`` into ``out`` (resumable) plus ``gt/``."""
+    if preset not in sim.PRESETS:
+        raise ValueError(f"unknown object preset {preset!r}; choose one of {sorted(sim.PRESETS)}")
+    if view not in sim.VIEWS:
+        raise ValueError(f"unknown view {view!r}; choose one of {list(sim.VIEWS)}")
+    cfg, spacing = sim_config(size, cfa=cfa)
+    if config is not None:
+        cfg = config
+    spacing = dot_spacing or spacing
+    out = Path(out)
+    key = jax.random.fold_in(jax.random.key(seed), sum(map(ord, preset + "/" + view)))
+    k_scene, k_noise = jax.random.split(key)
+    scene = sim.build_scene(k_scene, preset, view, cfg)
+    relight = list(relight)
+    pattern_images = relight_pattern_images(relight, cfg.projector_shape)
+    s = cfg.sensor
+    meta = {
+        "format": "sssjax-session/1",
+        "camera": {"height": cfg.camera_shape[0], "width": cfg.camera_shape[1], "cfa": s.cfa,
+                   "black_level": s.black_level, "white_level": s.white_level},
+        "projector": {"height": cfg.projector_shape[0], "width": cfg.projector_shape[1]},
+        "rig": {"backend": "virtual", "object": preset, "view": view, "seed": seed, "size": size,
+                "noise": noise, "sssjax": __import__("sssjax").__version__},
+    }
+    writer = SessionWriter(out, meta)
+    info = {"object": preset, "view": view, "seed": seed, "size": size, "k": cfg.k, "dot_spacing": spacing,
+            "config": json.loads(json.dumps(dataclasses.asdict(cfg))),
+            "footprint_units": "camera irradiance per unit projector light, before cross-talk"}
+    if not (out / "gt" / "gt.json").is_file():
+        write_ground_truth(out, scene, cfg, pattern_images, info)
+    plan = plans.paper_plan(cfg.projector_shape, dot_spacing=spacing if dots else None,
+                            dot_shifts=dot_shifts, relight=relight)
+    projector = VirtualProjector(cfg)
+    camera = VirtualCamera(scene, projector, cfg, key=k_noise, noise=noise, fail_after=fail_after)
+    acquire(Rig(projector, camera), plan, writer, pattern_images=pattern_images, progress=progress)
+    return out

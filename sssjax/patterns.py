@@ -1,0 +1,224 @@
+"""Projector patterns: PSP fringes, fringe schedules, dot grids, flat colours, test patterns.
+
+All patterns are linear projector values in [0, 1], float32, channels last, indexed
+``[y_p, x_p]`` with pixel centres at integer coordinates (DESIGN.md, Conventions).
+
+PSP (paper, Background, eq. 1 with a^p = b^p = 1/2): direction ``"x"`` encodes x_p
+(vertical stripes),
+
+    I_n(x_p, y_p) = 0.5 + 0.5 * cos(2 pi x_p / p - 2 pi n / N).
+
+Schedules
+---------
+*Heterodyne* (the paper's, DESIGN.md "Default schedule"): the high-frequency period p0 and
+periods ``p_k = p0 L_k / (L_k - p0)`` whose beat with p0 has synthetic period
+``L_k = p0 * 2**k`` for ``k = 2 .. ceil(log2(extent / p0))``. With p0 = 4 and a 1920 px wide
+projector that is L = 16, 32, ..., 2048: 8 periods plus p0 = 9 per direction, 54 frames with
+3 steps and 2 directions, and every projected fringe has a period between 4 and 5.34 px.
+(DESIGN.md lists "L_k = 8, 16, ..., 2048", nine values for eight periods; we start at
+L = 4 p0 so that the count is the paper's 9 periods per direction. The first beat step,
+from L = 16 down to p0 = 4, has ratio 4; all others ratio 2.)
+
+*Classic* multi-frequency temporal unwrapping: the periods ``p0 * 2**k`` for
+``k = 0 .. ceil(log2(extent / p0))``, i.e. 4, 8, ..., 2048: low frequencies are projected
+directly (and are the ones subsurface scattering corrupts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import numpy as np
+
+DIRECTIONS = ("x", "y")
+
+
+@dataclasses.dataclass(frozen=True)
+class FringeFrame:
+    """One PSP frame of a schedule: its direction, period (projector px) and step n of N."""
+
+    direction: str
+    period: float
+    step: int
+    steps: int
+
+
+def _check_direction(direction: str) -> str:
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    return direction
+
+
+def _check_size(height: int, width: int) -> None:
+    if int(height) < 1 or int(width) < 1:
+        raise ValueError(f"pattern size must be positive, got height={height}, width={width}")
+
+
+def psp_fringe(height: int, width: int, *, period: float, step: int, steps: int,
+               direction: str = "x") -> np.ndarray:
+    """PSP fringe ``0.5 + 0.5 cos(2 pi u / period - 2 pi step / steps)``, u = x_p or y_p.
+
+    Returns a ``(height, width)`` float32 image (paper, Background, eq. 1).
+    """
+    _check_size(height, width)
+    _check_direction(direction)
+    if not period > 0:
+        raise ValueError(f"period must be > 0 projector px, got {period}")
+    if steps < 3:
+        raise ValueError(f"steps must be >= 3 (three unknowns A, B, phi), got {steps}")
+    if not 0 <= step < steps:
+        raise ValueError(f"step must be in [0, {steps}), got {step}")
+    u = np.arange(width if direction == "x" else height, dtype=np.float64)
+    line = 0.5 + 0.5 * np.cos(2 * np.pi * u / period - 2 * np.pi * step / steps)
+    line = line.astype(np.float32)
+    if direction == "x":
+        return np.broadcast_to(line[None, :], (height, width)).copy()
+    return np.broadcast_to(line[:, None], (height, width)).copy()
+
+
+def heterodyne_periods(p0: float, extent: int, *, first_ratio: int = 4) -> tuple[float, ...]:
+    """The paper's heterodyne schedule for one direction: ``(p0, p_1, ..., p_K)``.
+
+    ``p_k = p0 L_k / (L_k - p0)`` with synthetic periods ``L_k = p0 * 2**k`` from
+    ``L = first_ratio * p0`` up to the first ``L >= extent`` (the longest synthetic period
+    must cover the projector so that the top level is unambiguous).
+
+    Args:
+      p0: the high-frequency period in projector px (the paper: 4).
+      extent: projector size along the direction (width for "x", height for "y").
+      first_ratio: L_1 / p0, a power of two >= 2.
+    """
+    if not p0 > 1:
+        raise ValueError(f"p0 must be > 1 projector px, got {p0}")
+    if extent < 1:
+        raise ValueError(f"extent must be >= 1 projector px, got {extent}")
+    if first_ratio < 2 or first_ratio & (first_ratio - 1):
+        raise ValueError(f"first_ratio must be a power of two >= 2, got {first_ratio}")
+    k_min = int(math.log2(first_ratio))
+    k_max = max(k_min, math.ceil(math.log2(extent / p0)))
+    beats = [p0 * 2.0 ** k for k in range(k_min, k_max + 1)]
+    return (float(p0),) + tuple(float(p0 * L / (L - p0)) for L in beats)
+
+
+def classic_periods(p0: float, extent: int) -> tuple[float, ...]:
+    """Classic power-of-two multi-frequency schedule ``(p0, 2 p0, 4 p0, ..., >= extent)``."""
+    if not p0 > 1:
+        raise ValueError(f"p0 must be > 1 projector px, got {p0}")
+    if extent < 1:
+        raise ValueError(f"extent must be >= 1 projector px, got {extent}")
+    k_max = max(1, math.ceil(math.log2(extent / p0)))
+    return tuple(float(p0 * 2.0 ** k) for k in range(0, k_max + 1))
+
+
+def psp_schedule(projector_shape: tuple[int, int], *, p0: float = 4.0, steps: int = 3,
+                 kind: str = "heterodyne") -> list[FringeFrame]:
+    """The full PSP frame list: for each direction ("x" then "y"), each period, each step.
+
+    ``projector_shape`` is ``(height, width)``. With the defaults and a 1080x1920 projector
+    this is the paper's 54 frames (9 periods x 3 steps x 2 directions).
+    """
+    height, width = projector_shape
+    if kind == "heterodyne":
+        make = heterodyne_periods
+    elif kind == "classic":
+        make = classic_periods
+    else:
+        raise ValueError(f"schedule kind must be 'heterodyne' or 'classic', got {kind!r}")
+    frames = []
+    for direction, extent in (("x", width), ("y", height)):
+        for period in make(p0, extent):
+            frames.extend(FringeFrame(direction, period, n, steps) for n in range(steps))
+    return frames
+
+
+def dot_grid(height: int, width: int, *, spacing: int, shift: Sequence[int] = (0, 0)) -> np.ndarray:
+    """Dot-grid frame: pixel (y_p, x_p) is 1 iff ``(y_p - s_y) % m == 0 and (x_p - s_x) % m == 0``.
+
+    Returns ``(height, width)`` float32 (DESIGN.md, Conventions; paper, Method, the (m, m) grid).
+    """
+    _check_size(height, width)
+    if int(spacing) < 1:
+        raise ValueError(f"dot spacing must be >= 1, got {spacing}")
+    s_y, s_x = (int(s) for s in shift)
+    if not (0 <= s_y < spacing and 0 <= s_x < spacing):
+        raise ValueError(f"dot shift must lie in [0, {spacing})^2, got {tuple(shift)}")
+    rows = (np.arange(height) - s_y) % spacing == 0
+    cols = (np.arange(width) - s_x) % spacing == 0
+    return (rows[:, None] & cols[None, :]).astype(np.float32)
+
+
+def dot_shifts(spacing: int) -> list[tuple[int, int]]:
+    """All ``spacing**2`` shifts ``(s_y, s_x)`` of a full dot sequence, row-major."""
+    return [(sy, sx) for sy in range(spacing) for sx in range(spacing)]
+
+
+def flat(height: int, width: int, color: Sequence[float]) -> np.ndarray:
+    """Full-field colour ``(height, width, 3)`` (calibration R/G/B/W frames)."""
+    _check_size(height, width)
+    c = np.asarray(color, dtype=np.float32)
+    if c.shape != (3,) or np.any(c < 0) or np.any(c > 1):
+        raise ValueError(f"color must be 3 values in [0, 1], got {color!r}")
+    return np.broadcast_to(c, (height, width, 3)).copy()
+
+
+def stripes(height: int, width: int, *, period: int, color_a: Sequence[float] = (1, 1, 1),
+            color_b: Sequence[float] = (0, 0, 0), direction: str = "x") -> np.ndarray:
+    """Square-wave stripes of ``period`` projector px alternating two colours ``(H, W, 3)``.
+
+    ``color_a`` fills the first half of each period. The paper's red-white and green-white
+    test patterns are stripes of (1, 0, 0) / (0, 1, 0) against white.
+    """
+    _check_size(height, width)
+    _check_direction(direction)
+    if int(period) < 2:
+        raise ValueError(f"stripe period must be >= 2 projector px, got {period}")
+    u = np.arange(width if direction == "x" else height)
+    first = ((u % period) < (period / 2))
+    first = first[None, :] if direction == "x" else first[:, None]
+    first = np.broadcast_to(first, (height, width))[..., None]
+    a = np.asarray(color_a, np.float32)
+    b = np.asarray(color_b, np.float32)
+    return np.where(first, a, b).astype(np.float32)
+
+
+def checker(height: int, width: int, *, period: int) -> np.ndarray:
+    """White/black checkerboard with squares of ``period / 2`` projector px ``(H, W, 3)``."""
+    _check_size(height, width)
+    if int(period) < 2:
+        raise ValueError(f"checker period must be >= 2 projector px, got {period}")
+    y = (np.arange(height) % period) < period / 2
+    x = (np.arange(width) % period) < period / 2
+    on = (y[:, None] ^ x[None, :]).astype(np.float32)
+    return np.repeat(on[..., None], 3, axis=-1)
+
+
+def gradient(height: int, width: int) -> np.ndarray:
+    """Smooth colour gradient ``(H, W, 3)``: red ramps along x, green along y, blue the opposite
+    diagonal. The paper's "gradient" test pattern (smooth: it tests footprint energy)."""
+    _check_size(height, width)
+    gx = np.linspace(0.0, 1.0, width, dtype=np.float32)[None, :]
+    gy = np.linspace(0.0, 1.0, height, dtype=np.float32)[:, None]
+    r = np.broadcast_to(gx, (height, width))
+    g = np.broadcast_to(gy, (height, width))
+    b = 1.0 - 0.5 * (r + g)
+    return np.stack([r, g, b], axis=-1).astype(np.float32)
+
+
+def relight_test_patterns(height: int, width: int, *, stripe_period: int = 16) -> dict[str, np.ndarray]:
+    """The paper's relighting test patterns at any size: red-white, green-white, gradient."""
+    return {
+        "red_white": stripes(height, width, period=stripe_period, color_a=(1, 0, 0), color_b=(1, 1, 1)),
+        "green_white": stripes(height, width, period=stripe_period, color_a=(0, 1, 0), color_b=(1, 1, 1),
+                               direction="y"),
+        "gradient": gradient(height, width),
+    }
+
+
+CALIBRATION_COLORS = {
+    "red": (1.0, 0.0, 0.0),
+    "green": (0.0, 1.0, 0.0),
+    "blue": (0.0, 0.0, 1.0),
+    "white": (1.0, 1.0, 1.0),
+}

@@ -1,0 +1,69 @@
+"""Ground-truth scattering footprints of the virtual rig (pure JAX).
+
+Each camera pixel x gets a ``(K, K, 3)`` footprint (DESIGN.md, "Light transport and
+footprints"), built in the offset-major layout ``(K, K, H, W, 3)`` that :mod:`sssjax.splat`
+reads fastest:
+
+    F_x,c(d) = E_x a_x,c [ (1 - s_x) psf(d) + s_x k_x,c(d) ]
+
+- ``E_x = |det d pi / d x|``: projector pixels per camera pixel, i.e. the light entering x's
+  surface patch per unit projector radiance (0 where the projector does not reach x).
+- ``a`` the albedo, ``s`` the subsurface fraction.
+- ``psf`` a sharp isotropic Gaussian (sigma ``psf_sigma`` px): the direct reflection.
+- ``k_c`` the subsurface kernel, anisotropic and colour dependent: ``exp(-rho)`` with
+  ``rho = sqrt((u / l_u)^2 + (v / l_v)^2)``, ``(u, v)`` the offset rotated by theta,
+  ``l_u = l_c sqrt(aspect)``, ``l_v = l_c / sqrt(aspect)``; an exponential (dipole-like) falloff
+  with a long tail.
+
+Both kernels are normalised over the tile, so a footprint's per-channel sum is ``E a`` exactly:
+the light that enters leaves inside the tile (energy is conserved by construction).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def offsets(k: int) -> tuple[jax.Array, jax.Array]:
+    """Tile offsets ``(dy, dx)`` each ``(K, K)``, centre ``K // 2`` at 0."""
+    d = jnp.arange(k, dtype=jnp.float32) - (k // 2)
+    return jnp.meshgrid(d, d, indexing="ij")
+
+
+def footprints_offset_major(energy: jax.Array, albedo: jax.Array, scatter: jax.Array,
+                            length: jax.Array, theta: jax.Array, aspect: jax.Array, *, k: int,
+                            psf_sigma: float = 0.6) -> jax.Array:
+    """Footprints ``(K, K, H, W, 3)`` from per-pixel parameters.
+
+    Args:
+      energy: ``(H, W)`` entering light E (0 = unlit).
+      albedo: ``(H, W, 3)``.
+      scatter: ``(H, W)`` subsurface fraction in [0, 1].
+      length: ``(H, W, 3)`` scattering length per channel in camera px (> 0).
+      theta: ``(H, W)`` orientation (radians) of the kernel's long axis, from the +x axis.
+      aspect: ``(H, W)`` long/short axis ratio >= 1.
+      k: tile size K.
+    """
+    dy, dx = offsets(k)
+    dy = dy[:, :, None, None, None]
+    dx = dx[:, :, None, None, None]
+    c = jnp.cos(theta)[None, None, :, :, None]
+    s = jnp.sin(theta)[None, None, :, :, None]
+    u = c * dx + s * dy
+    v = -s * dx + c * dy
+    root = jnp.sqrt(jnp.maximum(aspect, 1.0))[None, None, :, :, None]
+    lc = jnp.maximum(length, 1e-3)[None, None]
+    rho = jnp.sqrt((u / (lc * root)) ** 2 + (v * root / lc) ** 2)
+    kern = jnp.exp(-rho)
+    kern = kern / jnp.sum(kern, axis=(0, 1), keepdims=True)
+    psf = jnp.exp(-(dx ** 2 + dy ** 2) / (2 * psf_sigma ** 2))
+    psf = psf / jnp.sum(psf, axis=(0, 1), keepdims=True)
+    frac = scatter[None, None, :, :, None]
+    weight = (energy[..., None] * albedo)[None, None]
+    return (weight * ((1 - frac) * psf + frac * kern)).astype(jnp.float32)
+
+
+def to_tiles(footprints_om: jax.Array) -> jax.Array:
+    """Offset-major ``(K, K, H, W, C)`` -> the public layout ``(H, W, K, K, C)``."""
+    return jnp.transpose(footprints_om, (2, 3, 0, 1, 4))

@@ -1,0 +1,125 @@
+"""Virtual-rig scenes: geometry + material -> ground truth, and rendering of any projector image.
+
+A :class:`Scene` holds everything the simulator knows (the ground truth): the correspondence,
+which pixels the projector lights, the per-pixel footprints (offset-major), the albedo (for
+ambient light) and the global colour cross-talk. :func:`render` is DESIGN.md's light-transport
+operator plus the global effects a real rig adds::
+
+    C = M_xtalk @ ( splat(F, P(pi(x))) + ambient * albedo )
+
+with ``P`` the linear light the projector emits. The sensor model (noise, quantisation, mosaic)
+is applied by the virtual camera (:mod:`sssjax.sim.sensor`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from sssjax import splat
+from sssjax.sim import footprints, geometry, objects
+from sssjax.sim.sensor import ProjectorResponse, SensorModel
+
+TABLE_ALBEDO = (0.06, 0.06, 0.07)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Virtual-rig configuration (sizes in pixels; world units are camera px at the table)."""
+
+    camera_shape: tuple[int, int] = (64, 64)
+    projector_shape: tuple[int, int] = (64, 64)
+    k: int = 16
+    # Projector pixels per camera pixel at the table (|det d pi/dx|): < 1, the camera is finer,
+    # as on the paper's rig (3000x3200 camera, 1080x1920 projector).
+    projector_density: float = 0.5
+    baseline: float = 0.2        # as a fraction of the table depth
+    table_depth: float = 600.0
+    object_size: float = 64.0    # object scale (height units) in world units
+    object_fill: float = 1.0     # object grid covers this fraction of the camera's field
+    grid: int = 256              # material grid resolution
+    ambient: float = 0.01
+    crosstalk: tuple[tuple[float, float, float], ...] = ((0.92, 0.06, 0.02),
+                                                         (0.05, 0.90, 0.05),
+                                                         (0.02, 0.08, 0.90))
+    projector: ProjectorResponse = ProjectorResponse()
+    sensor: SensorModel = SensorModel()
+    psf_sigma: float = 0.6
+    exposure_gain: float = 0.9   # irradiance of a white, fully lit, albedo-1 pixel
+
+    def geometry(self) -> geometry.RigGeometry:
+        h, w = self.camera_shape
+        hp, wp = self.projector_shape
+        f = self.table_depth  # 1 world unit = 1 camera px at the table
+        fp = f * math.sqrt(self.projector_density)
+        baseline = self.baseline * self.table_depth
+        return geometry.RigGeometry(
+            camera=geometry.Pinhole(h, w, f),
+            projector=geometry.Pinhole(hp, wp, fp),
+            baseline=baseline, yaw=math.atan2(baseline, self.table_depth), table_depth=self.table_depth)
+
+
+class Scene(NamedTuple):
+    """Ground truth of one object view on the virtual rig."""
+
+    footprints: jax.Array      # (K, K, H, W, 3) offset-major, per unit projector light
+    correspondence: jax.Array  # (H, W, 2) x_p, y_p; NaN where the projector does not reach
+    lit: jax.Array             # (H, W) bool: the projector reaches the pixel
+    object_mask: jax.Array     # (H, W) bool: lit and on the object (not the table)
+    jacobian: jax.Array        # (H, W) |det d pi / d x|
+    albedo: jax.Array          # (H, W, 3)
+    crosstalk: jax.Array       # (3, 3) camera = M @ scene radiance
+
+
+def _sample_map(m: jax.Array, extent, x: jax.Array, y: jax.Array) -> jax.Array:
+    if m.ndim == 3:
+        return jnp.stack([geometry.sample_height(m[..., c], extent, x, y) for c in range(m.shape[-1])], -1)
+    return geometry.sample_height(m, extent, x, y)
+
+
+def build_scene(key: jax.Array, preset: str, view: str, config: SimConfig) -> Scene:
+    """Simulate one object view: geometry, correspondence, footprints (the ground truth)."""
+    geo = config.geometry()
+    h, w = config.camera_shape
+    half_x = 0.5 * w * config.object_fill
+    half_y = 0.5 * h * config.object_fill
+    extent = (-half_x, half_x, -half_y, half_y)
+    gshape = (config.grid, max(8, int(round(config.grid * w / h))))
+    mat = objects.make_material(key, preset, gshape, view=view, size=config.object_size * min(h, w) / 64.0)
+    hit = geometry.surface_hit(mat.height, extent, geo)
+    jac = geometry.projector_jacobian_det(mat.height, extent, geo)
+    px, py = hit.point[..., 0], hit.point[..., 1]
+    obj = hit.on_object
+    albedo = jnp.where(obj[..., None], _sample_map(mat.albedo, extent, px, py), jnp.asarray(TABLE_ALBEDO))
+    scatter = jnp.where(obj, _sample_map(mat.scatter, extent, px, py), 0.0)
+    length = jnp.where(obj[..., None], _sample_map(mat.length, extent, px, py), 1.0)
+    # Orientation is an angle: interpolate its doubled-angle vector, not the angle itself.
+    c2 = _sample_map(jnp.cos(2 * mat.theta), extent, px, py)
+    s2 = _sample_map(jnp.sin(2 * mat.theta), extent, px, py)
+    theta = 0.5 * jnp.arctan2(s2, c2)
+    aspect = jnp.where(obj, _sample_map(mat.aspect, extent, px, py), 1.0)
+    energy = jnp.where(hit.lit, jac, 0.0) * config.exposure_gain / config.projector_density
+    fp = footprints.footprints_offset_major(energy, albedo, scatter, length, theta, aspect,
+                                            k=config.k, psf_sigma=config.psf_sigma)
+    corr = jnp.where(hit.lit[..., None], hit.correspondence, jnp.nan)
+    return Scene(fp, corr, hit.lit, hit.lit & obj, jac, albedo, jnp.asarray(config.crosstalk, jnp.float32))
+
+
+def render(scene: Scene, emitted: jax.Array, *, ambient: float) -> jax.Array:
+    """Noiseless camera irradiance ``(P, H, W, 3)`` for emitted projector light ``(P, Hp, Wp, 3)``."""
+    weights = splat.sample_projector(emitted, scene.correspondence, fill=0.0)
+    img = splat.splat_offset_major(scene.footprints, weights)
+    img = img + ambient * scene.albedo
+    return img @ scene.crosstalk.T
+
+
+def render_relit(scene: Scene, patterns: jax.Array) -> jax.Array:
+    """The ideal relit image ``(P, H, W, 3)`` of linear patterns ``(P, Hp, Wp, 3)`` from the true
+    footprints: ``splat(F, P(pi(x)))`` with no ambient, cross-talk or projector response. This is
+    what relighting with perfect footprints must reproduce (before colour correction)."""
+    weights = splat.sample_projector(patterns, scene.correspondence, fill=0.0)
+    return splat.splat_offset_major(scene.footprints, weights)
