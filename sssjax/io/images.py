@@ -150,6 +150,9 @@ def write_image(path: str | os.PathLike, image: np.ndarray, *,
         spec.channelnames = tuple(channel_names)
     if suffix == ".exr":
         spec.attribute("compression", "zip")
+        # OpenImageIO stamps EXRs with the current time; an empty DateTime keeps files a pure
+        # function of their pixels (simulated sessions must be byte-identical for one seed).
+        spec.attribute("DateTime", "")
     out = oiio.ImageOutput.create(str(path))
     if out is None:
         raise ValueError(f"{path}: OpenImageIO cannot write this format ({oiio.geterror()})")
