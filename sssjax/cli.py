@@ -36,7 +36,7 @@ def _add_decode(sub) -> None:
     p.add_argument("session")
     p.add_argument("--out", required=True)
     p.add_argument("--min-modulation", type=float, default=0.01)
-    p.add_argument("--median", type=int, default=3, help="raw sessions: median size per Bayer plane (0 = off)")
+    p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
     p.add_argument("--demosaic", default="malvar2004", help="raw sessions: bilinear, malvar2004 or menon2007")
 
     def run(a):
@@ -49,10 +49,53 @@ def _add_decode(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _add_extract(sub) -> None:
+    p = sub.add_parser("extract", help="sessions with dot captures -> a footprint dataset")
+    p.add_argument("--session", action="append", required=True, help="a session folder (repeatable)")
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--k", type=int, default=16, help="footprint tile size K")
+    p.add_argument("--dtype", default="float16", help="float16 or float32 tiles")
+    p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
+    p.add_argument("--demosaic", default="malvar2004")
+
+    def run(a):
+        from sssjax.io.session import RawPipeline
+        from sssjax.jobs.extract import run_extract
+
+        run_extract(a.session, a.out, k=a.k, dtype=a.dtype,
+                    pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic))
+
+    p.set_defaults(func=run)
+
+
+def _add_train(sub) -> None:
+    p = sub.add_parser("train", help="train a footprint model (resumes from the workdir)")
+    p.add_argument("--config", required=True, help="experiments/NAME.py[:ARG]")
+    p.add_argument("--workdir", required=True)
+    p.add_argument("--dataset", help="dataset folder (overrides config.data.dataset)")
+
+    def run(a):
+        from sssjax.config import load_config
+        from sssjax.train import train_and_evaluate
+
+        config = load_config(a.config)
+        if a.dataset:
+            config.data.dataset = a.dataset
+        if not config.data.dataset:
+            raise ValueError("no dataset: pass --dataset DIR (from `sssjax extract`) or set config.data.dataset")
+        res = train_and_evaluate(config, a.workdir)
+        for split, m in res.items():
+            if isinstance(m, dict) and m:
+                print(f"{split}: " + ", ".join(f"{k} {v:.4g}" for k, v in m.items()))
+        print(f"run folder: {a.workdir}")
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sssjax", description=__doc__)
     sub = parser.add_subparsers(dest="verb", required=True)
-    for add in (_add_simulate, _add_decode):
+    for add in (_add_simulate, _add_decode, _add_extract, _add_train):
         add(sub)
     return parser
 

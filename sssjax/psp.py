@@ -167,7 +167,7 @@ def unwrap_hierarchical(phases: jax.Array, periods: Sequence[float], *,
     """Hierarchical temporal unwrapping of level phases, coarse to fine (paper eq. 4).
 
     Args:
-      phases: ``(L, ...)`` wrapped phases in [0, 2 pi) of levels with ``periods`` (longest first,
+      phases: ``(L, ...)`` (or a length-L sequence of arrays) wrapped phases in [0, 2 pi) of levels with ``periods`` (longest first,
         the first covering the whole projector).
       periods: ``L`` static level periods in projector px.
       order_tolerance: largest accepted disagreement between a coarse estimate and the finer
@@ -178,7 +178,7 @@ def unwrap_hierarchical(phases: jax.Array, periods: Sequence[float], *,
       and a boolean map that is False where any level's fringe order was ambiguous.
     """
     position = phases[0] * (periods[0] / TWO_PI)
-    consistent = jnp.ones(phases.shape[1:], dtype=bool)
+    consistent = jnp.ones(jnp.shape(phases[0]), dtype=bool)
     for k in range(1, len(periods)):
         period = periods[k]
         frac = phases[k] * (period / TWO_PI)
@@ -204,13 +204,27 @@ def decode_direction(frames: jax.Array, levels: Sequence[UnwrapLevel], *,
     """Unwrapped coordinate of one direction from ``(P, N, H, W)`` frames (period, step, ...).
 
     Returns ``(position, consistent, min_modulation, a_hf, b_hf)``, each ``(H, W)``.
+    Written as a Python loop over periods (no vmap/stack) so that XLA fuses the whole direction
+    into one elementwise pass over the frames: decoding is memory-bound.
     """
-    phi, a, b = jax.vmap(wrapped_phase)(frames)
-    phases = level_phases(phi, levels)
+    phi, b = {}, {}
+    a_hf = None
+    i0 = levels[-1].index
+    used = sorted({lv.index for lv in levels} | {lv.beat_with for lv in levels if lv.beat_with is not None})
+    for i in used:
+        phi[i], a_i, b[i] = wrapped_phase(frames[i])
+        if i == i0:
+            a_hf = a_i
+    phases = []
+    for lv in levels:
+        p = phi[lv.index]
+        if lv.beat_with is not None:
+            p = jnp.mod(p - phi[lv.beat_with], TWO_PI)
+        phases.append(p)
     position, consistent = unwrap_hierarchical(phases, [lv.period for lv in levels],
                                                order_tolerance=order_tolerance)
-    i0 = levels[-1].index
-    return position, consistent, jnp.min(b, axis=0), a[i0], b[i0]
+    b_min = functools.reduce(jnp.minimum, [b[i] for i in used])
+    return position, consistent, b_min, a_hf, b[i0]
 
 
 @functools.partial(jax.jit, static_argnames=("levels_x", "levels_y", "projector_shape",

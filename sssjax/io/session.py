@@ -52,11 +52,14 @@ class SessionError(ValueError):
 class RawPipeline:
     """How mosaiced (``cfa`` set) frames become linear RGB: each stage configurable.
 
-    ``median_size`` 0 switches the per-plane median filter off (paper, Method, step i);
-    ``demosaic`` is one of sssjax.raw's methods (step ii).
+    ``median_size`` 3 or 5 is the paper's per-plane median filter (Method, step i); 0 (the
+    default) switches it off: at the virtual rig's sampling (~2 camera px per projector px, so
+    the 4 px fringes span ~8 camera px) a 3x3 median per Bayer plane (6 camera px) erodes the
+    fringes' modulation; the raw-pipeline benchmark reports what it costs. ``demosaic`` is one
+    of sssjax.raw's methods (step ii).
     """
 
-    median_size: int = 3
+    median_size: int = 0
     demosaic: str = "malvar2004"
 
     def to_dict(self) -> dict[str, Any]:

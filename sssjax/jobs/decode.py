@@ -3,7 +3,8 @@
 Writes into ``OUT``::
 
     correspondence.exr   float32, channels x_p then y_p (projector px), NaN where invalid
-    mask.png             uint8, 255 where valid
+    mask.png             uint8, 255 where the correspondence is valid
+    object_mask.png      uint8, 255 on the object: valid and lit enough (sssjax.mask)
     direct.exr           float32 RGB, 2B of the high-frequency fringes (Nayar et al. 2006)
     global.exr           float32 RGB, 2(A - B)
     correspondence.png   preview: x_p in red, y_p in green (scaled to the projector), invalid black
@@ -21,7 +22,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from sssjax import psp
+from sssjax import mask as masks, psp
 from sssjax.io import images
 from sssjax.io.session import RawPipeline, Session, SessionError
 
@@ -34,12 +35,14 @@ class DecodeConfig:
     saturation: float = 0.98
     order_tolerance: float = 0.3
     max_ratio: float = 8.0
+    mask: masks.MaskConfig = masks.MaskConfig()
 
 
 @dataclasses.dataclass
 class DecodeResult:
     correspondence: np.ndarray  # (H, W, 2)
-    mask: np.ndarray            # (H, W) bool
+    mask: np.ndarray            # (H, W) bool, valid correspondence
+    object_mask: np.ndarray     # (H, W) bool, valid and on the object
     direct: np.ndarray          # (H, W, 3)
     global_: np.ndarray         # (H, W, 3)
     modulation: np.ndarray      # (H, W)
@@ -68,6 +71,9 @@ def decode_session(session: Session, config: DecodeConfig = DecodeConfig()) -> D
     direct = np.asarray(0.5 * (direct[0] + direct[1]))
     glob = np.asarray(0.5 * (glob[0] + glob[1]))
     mask = np.asarray(dec.mask)
+    blacks = session.select("black")
+    black = np.mean([session.read(r) for r in blacks], axis=0) if blacks else None
+    obj = masks.object_mask(0.5 * (direct + glob), 0.5 * direct, black=black, valid=mask, config=config.mask)
     h, w = session.camera_shape
     summary = {
         "session": str(session.root),
@@ -76,12 +82,13 @@ def decode_session(session: Session, config: DecodeConfig = DecodeConfig()) -> D
         "levels": {d: [dataclasses.asdict(lv) for lv in levels[d]] for d in levels},
         "config": dataclasses.asdict(config),
         "valid_fraction": float(mask.mean()),
+        "object_fraction": float(obj.mean()),
         "order_errors": int(np.asarray(dec.order_error).sum()),
         "saturated": int(saturated.sum()),
     }
     if session.cfa is not None:
         summary["raw_pipeline"] = session.pipeline.to_dict()
-    return DecodeResult(np.asarray(dec.correspondence), mask, direct, glob,
+    return DecodeResult(np.asarray(dec.correspondence), mask, obj, direct, glob,
                         np.asarray(dec.modulation), np.asarray(dec.order_error), summary)
 
 
@@ -102,6 +109,7 @@ def write_decode(result: DecodeResult, out: str | os.PathLike) -> Path:
     images.write_image(out / "correspondence.exr", result.correspondence.astype(np.float32),
                        channel_names=("x_p", "y_p"))
     images.write_image(out / "mask.png", (result.mask * 255).astype(np.uint8))
+    images.write_image(out / "object_mask.png", (result.object_mask * 255).astype(np.uint8))
     images.write_image(out / "direct.exr", result.direct.astype(np.float32))
     images.write_image(out / "global.exr", result.global_.astype(np.float32))
     proj = (result.summary["projector"]["height"], result.summary["projector"]["width"])
@@ -115,12 +123,13 @@ def write_decode(result: DecodeResult, out: str | os.PathLike) -> Path:
 def read_decode(out: str | os.PathLike) -> dict[str, np.ndarray]:
     """Read a decode folder back: correspondence ``(H, W, 2)``, mask, direct, global."""
     out = Path(out)
-    for name in ("correspondence.exr", "mask.png", "direct.exr", "global.exr"):
+    for name in ("correspondence.exr", "mask.png", "object_mask.png", "direct.exr", "global.exr"):
         if not (out / name).is_file():
             raise SessionError(f"{out / name}: missing; run `sssjax decode SESSION --out {out}` first")
     return {
         "correspondence": images.read_image(out / "correspondence.exr").astype(np.float32),
         "mask": images.read_image(out / "mask.png") > 127,
+        "object_mask": images.read_image(out / "object_mask.png") > 127,
         "direct": images.read_image(out / "direct.exr").astype(np.float32),
         "global": images.read_image(out / "global.exr").astype(np.float32),
     }
@@ -135,5 +144,6 @@ def run_decode(session_dir: str, out: str, *, config: DecodeConfig = DecodeConfi
     s = result.summary
     print(f"decoded {session_dir}: camera {s['camera']['height']}x{s['camera']['width']}, projector "
           f"{s['projector']['height']}x{s['projector']['width']}, valid {100 * s['valid_fraction']:.1f}%, "
+          f"object {100 * s['object_fraction']:.1f}%, "
           f"order errors {s['order_errors']}, saturated {s['saturated']} -> {out}")
     return result

@@ -36,7 +36,7 @@ class SimConfig:
     k: int = 16
     # Projector pixels per camera pixel at the table (|det d pi/dx|): < 1, the camera is finer,
     # as on the paper's rig (3000x3200 camera, 1080x1920 projector).
-    projector_density: float = 0.5
+    projector_density: float = 0.25
     baseline: float = 0.2        # as a fraction of the table depth
     table_depth: float = 600.0
     object_size: float = 64.0    # object scale (height units) in world units

@@ -1,0 +1,24 @@
+"""The paper's setup on the virtual rig: train on soap, orange and leaf views; test on a held-out
+view and the unseen soap2.
+
+    sssjax demo --config experiments/paper.py            # the full job, < 15 min on 2 CPU cores
+    sssjax demo --config experiments/paper.py:smoke      # seconds
+
+At full scale the paper trains 150 epochs on ~29k tiles (Adam, lr 1e-4); on 2 CPU cores the
+default here is a fixed step budget at lr 1e-3 (see the closing notes for reached numbers).
+Pass ``epochs=150`` for the paper's schedule (hours on a CPU).
+"""
+
+import common
+from sssjax.config import parse_arg
+
+
+def get_config(arg=None):
+    a = parse_arg(arg)
+    c = common.get_base_config(smoke=bool(a.get("smoke", False)))
+    c.loss.name = a.get("loss", "mse")
+    if "steps" in a:
+        c.train.steps = int(a["steps"])
+    if "epochs" in a:
+        c.train.epochs = int(a["epochs"])
+    return c

@@ -1,0 +1,189 @@
+"""Footprint datasets on disk (DESIGN.md, "Footprint dataset and runs").
+
+A dataset folder::
+
+    dataset.json    K, channels, target_scale, views (name, object, view, session), dtype, count
+    inputs.npy      (N, K, K, Cin)  float16/float32, the HF PSP tiles (camera units)
+    targets.npy     (N, K, K, 3)    float16/float32, footprint tiles * target_scale
+    coords.npy      (N, 2) int32    [y, x] camera pixel
+    view_id.npy     (N,) int16      index into dataset.json "views"
+    object_id.npy   (N,) int16      index into dataset.json "objects"
+    light.npy       (N, 3) float32  2A at the pixel (light measured in the HF frames)
+    jacobian.npy    (N,) float32    |det d pi / d x|
+
+Arrays are memory-mapped for training; :meth:`FootprintDataset.batches` yields shuffled batches
+read row-sorted from the maps, so memory is bounded by the batch. Splits
+(:func:`make_split`) are computed from the config at load time: the paper's random 85:15, or
+spatially blocked (neighbouring pixels share most of their tiles, so a random split leaks), plus
+held-out views and objects.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+FORMAT = "sssjax-footprints/1"
+ARRAYS = ("inputs", "targets", "coords", "view_id", "object_id", "light", "jacobian")
+TRAIN, TEST, HELDOUT_VIEW, HELDOUT_OBJECT = 0, 1, 2, 3
+SPLIT_NAMES = {"train": TRAIN, "test": TEST, "heldout_view": HELDOUT_VIEW, "heldout_object": HELDOUT_OBJECT}
+
+
+class DatasetError(ValueError):
+    """A dataset folder is missing or inconsistent; the message names the file."""
+
+
+def write_dataset(out: str | os.PathLike, parts: Sequence[dict[str, np.ndarray]], views: Sequence[dict[str, Any]],
+                  *, k: int, target_scale: float, dtype: str = "float16", extra: dict[str, Any] | None = None) -> Path:
+    """Write views' extracted arrays (see :func:`sssjax.footprints.extract_view`) as one dataset.
+
+    ``views[i]`` describes ``parts[i]`` (name, object, view, session). Arrays are streamed into
+    ``.npy`` memory maps view by view; ``dataset.json`` is written last (atomically), so a
+    folder without it is an unfinished extraction.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "dataset.json").exists():
+        (out / "dataset.json").unlink()  # rewriting: the old arrays are about to be replaced
+    n = sum(len(p["coords"]) for p in parts)
+    if n == 0:
+        raise DatasetError(f"{out}: no pixel has both a valid correspondence and a dot capture; nothing to write")
+    objects = sorted({v["object"] for v in views})
+    cin = parts[0]["inputs"].shape[-1]
+    c = parts[0]["targets"].shape[-1]
+    shapes = {"inputs": ((n, k, k, cin), dtype), "targets": ((n, k, k, c), dtype), "coords": ((n, 2), "int32"),
+              "view_id": ((n,), "int16"), "object_id": ((n,), "int16"), "light": ((n, c), "float32"),
+              "jacobian": ((n,), "float32")}
+    maps = {name: np.lib.format.open_memmap(out / f"{name}.npy", mode="w+", dtype=dt, shape=shape)
+            for name, (shape, dt) in shapes.items()}
+    start = 0
+    for i, (p, v) in enumerate(zip(parts, views)):
+        m = len(p["coords"])
+        sl = slice(start, start + m)
+        maps["inputs"][sl] = p["inputs"]
+        maps["targets"][sl] = p["targets"] * target_scale
+        maps["coords"][sl] = p["coords"]
+        maps["view_id"][sl] = i
+        maps["object_id"][sl] = objects.index(v["object"])
+        maps["light"][sl] = p["light"]
+        maps["jacobian"][sl] = p["jacobian"]
+        start += m
+    for m in maps.values():
+        m.flush()
+    del maps
+    meta = {"format": FORMAT, "k": k, "count": n, "in_channels": cin, "channels": c, "dtype": dtype,
+            "target_scale": target_scale,
+            "target_units": "target_scale x camera irradiance (normalised sensor units) per unit projector light",
+            "views": [dict(v, count=len(p["coords"])) for p, v in zip(parts, views)], "objects": objects}
+    meta.update(extra or {})
+    tmp = out / "dataset.partial.json"
+    tmp.write_text(json.dumps(meta, indent=2) + "\n")
+    tmp.replace(out / "dataset.json")
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class SplitConfig:
+    """How pixels are split (see the module docstring). Views are named "object/view"."""
+
+    kind: str = "blocked"          # "random" (the paper's 85:15) or "blocked"
+    test_fraction: float = 0.15
+    block: int = 0                 # blocked: block size in camera px (0 = 2 K)
+    seed: int = 0
+    heldout_views: tuple[str, ...] = ()
+    heldout_objects: tuple[str, ...] = ()
+
+
+def make_split(meta: dict[str, Any], coords: np.ndarray, view_id: np.ndarray, object_id: np.ndarray,
+               config: SplitConfig) -> np.ndarray:
+    """Split label per sample ``(N,)`` int8: TRAIN, TEST, HELDOUT_VIEW or HELDOUT_OBJECT."""
+    if config.kind not in ("random", "blocked"):
+        raise DatasetError(f"split kind must be 'random' or 'blocked', got {config.kind!r}")
+    names = [v["name"] for v in meta["views"]]
+    for v in config.heldout_views:
+        if v not in names:
+            raise DatasetError(f"held-out view {v!r} is not in the dataset (views: {names})")
+    for o in config.heldout_objects:
+        if o not in meta["objects"]:
+            raise DatasetError(f"held-out object {o!r} is not in the dataset (objects: {meta['objects']})")
+    rng = np.random.default_rng(config.seed)
+    n = len(coords)
+    label = np.zeros(n, np.int8)
+    if config.kind == "random":
+        label[rng.random(n) < config.test_fraction] = TEST
+    else:
+        block = config.block or 2 * int(meta["k"])
+        by, bx = coords[:, 0] // block, coords[:, 1] // block
+        key = (view_id.astype(np.int64) * 100003 + by) * 100003 + bx
+        uniq, inv = np.unique(key, return_inverse=True)
+        label[(rng.random(len(uniq)) < config.test_fraction)[inv]] = TEST
+    held_v = np.isin(view_id, [names.index(v) for v in config.heldout_views])
+    held_o = np.isin(object_id, [meta["objects"].index(o) for o in config.heldout_objects])
+    label[held_v] = HELDOUT_VIEW
+    label[held_o] = HELDOUT_OBJECT
+    return label
+
+
+class FootprintDataset:
+    """A memory-mapped footprint dataset folder."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        meta_path = self.root / "dataset.json"
+        if not meta_path.is_file():
+            raise DatasetError(f"{meta_path}: missing (run `sssjax extract` first, or it was interrupted)")
+        self.meta = json.loads(meta_path.read_text())
+        if self.meta.get("format") != FORMAT:
+            raise DatasetError(f"{meta_path}: unknown format {self.meta.get('format')!r}, expected {FORMAT!r}")
+        self.arrays: dict[str, np.ndarray] = {}
+        for name in ARRAYS:
+            path = self.root / f"{name}.npy"
+            if not path.is_file():
+                raise DatasetError(f"{path}: missing array of the dataset")
+            try:
+                arr = np.load(path, mmap_mode="r")
+            except ValueError as e:
+                raise DatasetError(f"{path}: unreadable ({e})") from e
+            if len(arr) != self.meta["count"]:
+                raise DatasetError(f"{path}: {len(arr)} rows, dataset.json says {self.meta['count']}")
+            self.arrays[name] = arr
+
+    def __len__(self) -> int:
+        return int(self.meta["count"])
+
+    @property
+    def k(self) -> int:
+        return int(self.meta["k"])
+
+    def split(self, config: SplitConfig) -> np.ndarray:
+        return make_split(self.meta, np.asarray(self.arrays["coords"]), np.asarray(self.arrays["view_id"]),
+                          np.asarray(self.arrays["object_id"]), config)
+
+    def take(self, indices: np.ndarray, names: Sequence[str] = ("inputs", "targets")) -> dict[str, np.ndarray]:
+        """Rows ``indices`` of the named arrays as float32 (read in sorted order from the maps)."""
+        idx = np.asarray(indices)
+        order = np.argsort(idx, kind="stable")
+        inv = np.empty_like(order)
+        inv[order] = np.arange(len(order))
+        out = {}
+        for n in names:
+            rows = self.arrays[n][idx[order]]
+            out[n] = np.asarray(rows[inv], np.float32 if rows.dtype.kind == "f" else rows.dtype)
+        return out
+
+    def batches(self, indices: np.ndarray, batch_size: int, *, seed: int, epoch: int,
+                names: Sequence[str] = ("inputs", "targets"), drop_last: bool = True) -> Iterator[dict[str, np.ndarray]]:
+        """Shuffled batches of ``indices``; the order is a pure function of ``(seed, epoch)`` so a
+        resumed run sees the same batches."""
+        rng = np.random.default_rng([seed, epoch])
+        perm = np.asarray(indices)[rng.permutation(len(indices))]
+        stop = len(perm) - (len(perm) % batch_size if drop_last else 0)
+        for s in range(0, stop, batch_size):
+            chunk = perm[s:s + batch_size]
+            if len(chunk):
+                yield self.take(chunk, names)

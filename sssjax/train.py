@@ -1,0 +1,330 @@
+"""Training of footprint models (paper, Method "Learning Footprint Prediction").
+
+``train_and_evaluate(config, workdir)`` trains the configured model on a footprint dataset:
+optax (Adam, lr 1e-4 by default), a pure jitted ``train_step(state, batch, key) -> (state,
+metrics)`` with the state donated, data parallel over all local devices (a ``jax.sharding.Mesh``
+with one ``batch`` axis: batches are sharded, the state replicated), orbax checkpoints with
+automatic resume from the newest one in ``workdir``, TensorBoard (tensorboardX) plus a JSONL
+copy of every logged metric, a progress bar, periodic evaluation on the test split (footprint
+MSE, PSNR, SSIM), and a loud stop on a non-finite loss.
+
+Losses are a dict of weighted terms (``config.loss.weights``); a term is computed only when its
+weight is > 0 (STYLE.md). ``footprint`` is the configured footprint loss; extra terms (the
+relit-image loss) are passed in as ``extra_terms``.
+
+Batches are a pure function of ``(config.train.seed, epoch)`` and the step key is
+``fold_in(key, step)``, so a resumed run continues the same loss curve as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping
+
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax.training import train_state
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from sssjax import losses, metrics
+from sssjax.io.dataset import TEST, TRAIN, FootprintDataset, SplitConfig
+from sssjax.models import footprint as fp_param, get_model
+
+BATCH_KEYS = ("inputs", "targets", "light")
+
+
+class TrainState(train_state.TrainState):
+    """Flax TrainState (step, params, opt_state); the model is applied through ``apply_fn``."""
+
+
+class NonFiniteLoss(FloatingPointError):
+    """The loss became NaN or infinite; training stops instead of writing garbage."""
+
+
+def build_model(model_cfg: Mapping[str, Any]):
+    """The network of ``config.model`` and its parameterisation."""
+    cfg = dict(model_cfg)
+    name = cfg.pop("name", "attention_unet")
+    param = fp_param.check(cfg.pop("parameterisation", "raw"))
+    cfg.pop("max_log2", None)
+    channels = cfg.pop("channels", 3)
+    cfg["out_channels"] = fp_param.network_channels(param, channels)
+    cfg["output_activation"] = fp_param.network_activation(param, cfg.get("output_activation", "softplus"))
+    if "features" in cfg:
+        cfg["features"] = tuple(cfg["features"])
+    return get_model(name, **cfg), param
+
+
+def make_predict(model, parameterisation: str, *, max_log2: float = 1.0) -> Callable:
+    """``predict(params, inputs (B,K,K,Cin), energy (B,C)) -> footprints (B,K,K,C)`` in target units."""
+    def predict(params, inputs, energy):
+        out = model.apply({"params": params}, inputs)
+        return fp_param.to_footprint(out, energy, parameterisation=parameterisation, max_log2=max_log2)
+    return predict
+
+
+def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation:
+    """optax optimiser by name (``adam``, ``adamw``, ``sgd``) with an optional grad-norm clip."""
+    name = optim_cfg.get("name", "adam")
+    lr = float(optim_cfg.get("lr", 1e-4))
+    if not hasattr(optax, name):
+        raise ValueError(f"optim.name {name!r} is not an optax optimiser")
+    opt = getattr(optax, name)(lr)
+    clip = optim_cfg.get("clip_norm", 0.0)
+    return optax.chain(optax.clip_by_global_norm(clip), opt) if clip else opt
+
+
+def create_state(key: jax.Array, model, optimizer, *, k: int, in_channels: int) -> TrainState:
+    params = model.init(key, jnp.zeros((1, k, k, in_channels), jnp.float32))["params"]
+    return TrainState.create(apply_fn=model.apply, params=params, tx=optimizer)
+
+
+def make_train_step(predict: Callable, loss_cfg: Mapping[str, Any],
+                    extra_terms: Mapping[str, Callable] | None = None) -> Callable:
+    """Pure ``train_step(state, batch, key) -> (state, metrics)``.
+
+    ``extra_terms[name](params, predict, batch, key) -> scalar`` adds named loss terms (e.g. the
+    relit-image loss); each is computed only when its weight is > 0.
+    """
+    weights = dict(loss_cfg.get("weights", {"footprint": 1.0}))
+    name = loss_cfg.get("name", "mse")
+    kwargs = dict(loss_cfg.get("kwargs", {}))
+    extra_terms = dict(extra_terms or {})
+    for term, w in weights.items():
+        if w > 0 and term != "footprint" and term not in extra_terms:
+            raise ValueError(f"loss.weights names term {term!r} with weight {w}, but no such term is available "
+                             f"(available: {['footprint', *extra_terms]})")
+
+    def loss_fn(params, batch, key):
+        terms = {}
+        if weights.get("footprint", 0) > 0:
+            pred = predict(params, batch["inputs"], batch["energy"])
+            terms["footprint"] = losses.footprint_loss(pred, batch["targets"], name=name, **kwargs)
+        for i, (term, fn) in enumerate(extra_terms.items()):
+            if weights.get(term, 0) > 0:
+                terms[term] = fn(params, predict, batch, jax.random.fold_in(key, i))
+        total, logged = losses.combine(terms, {t: weights[t] for t in terms})
+        return total, logged
+
+    def train_step(state: TrainState, batch: Mapping[str, jax.Array], key: jax.Array):
+        step_key = jax.random.fold_in(key, state.step)
+        (total, logged), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, step_key)
+        new_state = state.apply_gradients(grads=grads)
+        updates = jax.tree.map(lambda a, b: a - b, new_state.params, state.params)
+        out = dict(logged)
+        out["loss"] = total
+        out["grad_norm"] = optax.global_norm(grads)
+        out["update_norm"] = optax.global_norm(updates)
+        return new_state, out
+
+    return train_step
+
+
+def make_eval_step(predict: Callable) -> Callable:
+    def eval_step(params, batch):
+        pred = predict(params, batch["inputs"], batch["energy"])
+        t = batch["targets"]
+        return {"mse": metrics.mse(pred, t), "psnr": metrics.psnr(pred, t), "ssim": metrics.ssim(pred, t),
+                "tail_error": metrics.tail_error(pred, t), "energy_error": jnp.mean(metrics.energy_error(pred, t), -1)}
+    return eval_step
+
+
+def device_mesh() -> Mesh:
+    """A 1-D mesh over all local devices, axis ``batch`` (data parallel)."""
+    return Mesh(np.array(jax.local_devices()), ("batch",))
+
+
+def prepare_batch(batch: Mapping[str, np.ndarray], scale: float, sharding: NamedSharding | None) -> dict:
+    """Host batch -> device arrays; ``energy`` is the measured light in target units."""
+    out = {"inputs": batch["inputs"], "targets": batch["targets"],
+           "energy": np.asarray(batch["light"], np.float32) * np.float32(scale)}
+    out = {k: np.asarray(v, np.float32) for k, v in out.items()}
+    return jax.device_put(out, sharding) if sharding is not None else out
+
+
+def evaluate_split(eval_step, params, ds: FootprintDataset, indices: np.ndarray, *, batch_size: int,
+                   sharding, max_samples: int = 0) -> dict[str, float]:
+    """Mean footprint metrics over (a deterministic subset of) ``indices``."""
+    idx = np.sort(indices)
+    if max_samples and len(idx) > max_samples:
+        idx = idx[np.linspace(0, len(idx) - 1, max_samples).astype(int)]
+    n_dev = sharding.mesh.size if sharding is not None else 1
+    bs = max(n_dev, (batch_size // n_dev) * n_dev)
+    sums: dict[str, float] = {}
+    count = 0
+    for s in range(0, len(idx) - len(idx) % bs, bs):
+        batch = prepare_batch(ds.take(idx[s:s + bs], BATCH_KEYS), ds.meta["target_scale"], sharding)
+        m = jax.device_get(eval_step(params, batch))
+        for key, v in m.items():
+            sums[key] = sums.get(key, 0.0) + float(np.sum(v))
+        count += bs
+    return {k: v / count for k, v in sums.items()} if count else {}
+
+
+class MetricLog:
+    """TensorBoard (tensorboardX) and a JSONL copy of every logged scalar."""
+
+    def __init__(self, workdir: Path):
+        from tensorboardX import SummaryWriter
+
+        self.tb = SummaryWriter(str(workdir / "tb"))
+        self.path = workdir / "metrics.jsonl"
+
+    def write(self, step: int, prefix: str, values: Mapping[str, float]) -> None:
+        rec = {"step": int(step), "split": prefix}
+        for k, v in values.items():
+            self.tb.add_scalar(f"{prefix}/{k}", float(v), int(step))
+            rec[k] = float(v)
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def close(self) -> None:
+        self.tb.flush()
+        self.tb.close()
+
+
+def read_metrics(workdir: str | os.PathLike) -> list[dict[str, Any]]:
+    path = Path(workdir) / "metrics.jsonl"
+    return [json.loads(l) for l in path.read_text().splitlines() if l.strip()] if path.exists() else []
+
+
+def _train_batches(ds: FootprintDataset, idx: np.ndarray, bs: int, seed: int, start_step: int) -> Iterator:
+    spe = len(idx) // bs
+    if spe == 0:
+        raise ValueError(f"the training split has {len(idx)} samples, fewer than one batch of {bs}")
+    step = start_step
+    while True:
+        epoch, skip = divmod(step, spe)
+        it = ds.batches(idx, bs, seed=seed, epoch=epoch, names=BATCH_KEYS)
+        for i, b in enumerate(it):
+            if i < skip:
+                continue
+            yield b
+            step += 1
+
+
+def checkpoint_manager(workdir: Path, every: int):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, save_interval_steps=max(1, every), create=True)
+    return ocp.CheckpointManager((workdir / "checkpoints").absolute(), options=options)
+
+
+def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict, *, k: int, in_channels: int):
+    """The newest checkpoint's params of a run folder (for relighting and evaluation)."""
+    import orbax.checkpoint as ocp
+
+    workdir = Path(workdir)
+    mngr = checkpoint_manager(workdir, 1)
+    step = mngr.latest_step()
+    if step is None:
+        raise FileNotFoundError(f"{workdir / 'checkpoints'}: no checkpoint; train the run first "
+                                f"(`sssjax train --config ... --workdir {workdir}`)")
+    model, param = build_model(config.model)
+    state = create_state(jax.random.key(0), model, make_optimizer(config.optim), k=k, in_channels=in_channels)
+    state = mngr.restore(step, args=ocp.args.StandardRestore(state))
+    return state.params, model, param, step
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
+                       extra_terms: Mapping[str, Callable] | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train per ``config`` into ``workdir`` (resuming if it holds checkpoints); returns the final
+    evaluation metrics per split."""
+    import orbax.checkpoint as ocp
+    from tqdm import tqdm
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
+    ds = FootprintDataset(config.data.dataset)
+    split_cfg = SplitConfig(**{k: (tuple(v) if isinstance(v, (list, tuple)) else v)
+                               for k, v in config.data.split.to_dict().items()})
+    labels = ds.split(split_cfg)
+    train_idx = np.flatnonzero(labels == TRAIN)
+    eval_splits = {name: np.flatnonzero(labels == code) for name, code in
+                   (("test", TEST), ("heldout_view", 2), ("heldout_object", 3))}
+    eval_splits = {k: v for k, v in eval_splits.items() if len(v)}
+
+    mesh = device_mesh()
+    n_dev = mesh.size
+    bs = int(config.data.batch_size)
+    if bs % n_dev:
+        raise ValueError(f"data.batch_size={bs} must be divisible by the {n_dev} local devices")
+    batch_sharding = NamedSharding(mesh, P("batch"))
+    replicated = NamedSharding(mesh, P())
+
+    model, param = build_model(config.model)
+    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
+    optimizer = make_optimizer(config.optim)
+    key = jax.random.key(int(config.train.seed))
+    init_key, train_key = jax.random.split(key)
+    state = create_state(init_key, model, optimizer, k=ds.k, in_channels=int(ds.meta["in_channels"]))
+    mngr = checkpoint_manager(workdir, int(config.train.ckpt_every))
+    start = mngr.latest_step()
+    if start is not None:
+        state = mngr.restore(start, args=ocp.args.StandardRestore(state))
+    state = jax.device_put(state, replicated)
+    start_step = int(state.step)
+
+    train_step = jax.jit(make_train_step(predict, config.loss, extra_terms), donate_argnums=0)
+    eval_step = jax.jit(make_eval_step(predict))
+    steps = int(config.train.steps)
+    if config.train.get("epochs"):
+        steps = int(config.train.epochs) * max(1, len(train_idx) // bs)
+    log = MetricLog(workdir)
+    scale = float(ds.meta["target_scale"])
+    batches = _train_batches(ds, train_idx, bs, int(config.train.seed), start_step)
+    bar = tqdm(total=steps, initial=start_step, desc=f"train {workdir.name}", unit="step", disable=not progress)
+    results: dict[str, Any] = {}
+    try:
+        for step in range(start_step, steps):
+            batch = prepare_batch(next(batches), scale, batch_sharding)
+            state, m = train_step(state, batch, train_key)
+            done = step + 1
+            if done % int(config.train.log_every) == 0 or done == steps:
+                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                if not all(math.isfinite(v) for v in m.values()):
+                    raise NonFiniteLoss(f"non-finite training metrics at step {done}: {m}; stopping "
+                                        f"(last good checkpoint in {workdir / 'checkpoints'})")
+                log.write(done, "train", m)
+                bar.set_postfix(loss=f"{m['loss']:.3g}")
+            if done % int(config.train.eval_every) == 0 or done == steps:
+                for name, idx in eval_splits.items():
+                    res = evaluate_split(eval_step, state.params, ds, idx, batch_size=bs, sharding=batch_sharding,
+                                         max_samples=int(config.eval.max_samples))
+                    if res:
+                        log.write(done, name, res)
+                        results[name] = res
+            mngr.save(done, args=ocp.args.StandardSave(state))
+            bar.update(1)
+        if start_step >= steps:  # nothing to train: still report the evaluation
+            for name, idx in eval_splits.items():
+                results[name] = evaluate_split(eval_step, state.params, ds, idx, batch_size=bs,
+                                               sharding=batch_sharding, max_samples=int(config.eval.max_samples))
+    finally:
+        bar.close()
+        mngr.wait_until_finished()
+        log.close()
+    results["train_samples"] = int(len(train_idx))
+    (workdir / "final_metrics.json").write_text(json.dumps(results, indent=2) + "\n")
+    return results
+
+
+def mean_footprint_baseline(ds: FootprintDataset, train_idx: np.ndarray, test_idx: np.ndarray) -> dict[str, float]:
+    """Footprint metrics of predicting the training mean tile everywhere (a baseline)."""
+    mean = np.zeros((ds.k, ds.k, ds.meta["channels"]), np.float64)
+    for s in range(0, len(train_idx), 4096):
+        mean += ds.take(train_idx[s:s + 4096], ("targets",))["targets"].sum(0)
+    mean = (mean / max(len(train_idx), 1)).astype(np.float32)
+    t = ds.take(test_idx, ("targets",))["targets"]
+    pred = np.broadcast_to(mean, t.shape)
+    return {"mse": float(np.mean((pred - t) ** 2)), "psnr": float(np.mean(metrics.psnr(pred, t))),
+            "loss_mse": float(np.mean((pred - t) ** 2))}
