@@ -27,14 +27,14 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.data.k = 16
     c.data.dtype = "float16"
     c.data.batch_size = 32 if smoke else 64
-    c.data.split = ml_collections.ConfigDict(dict(kind="blocked", test_fraction=0.15, block=0, seed=0,
+    c.data.split = ml_collections.ConfigDict(dict(kind="blocked", test_fraction=0.15, block=8 if smoke else 0, seed=0,
                                                   heldout_views=[], heldout_objects=[]))
     c.data.median_size = 0     # raw pipeline: median per Bayer plane (paper step i: 3); 0 = off
     c.data.demosaic = "malvar2004"
 
     c.model = ml_collections.ConfigDict()
     c.model.name = "attention_unet"
-    c.model.features = (8, 16) if smoke else (16, 32, 64)
+    c.model.features = (16, 32) if smoke else (16, 32, 64)
     c.model.norm = "group"
     c.model.output_activation = "softplus"
     c.model.conv_impl = "auto"
@@ -46,7 +46,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.loss.kwargs = ml_collections.ConfigDict()
     c.loss.weights = ml_collections.ConfigDict(dict(footprint=1.0, relit=0.0))
 
-    c.optim = ml_collections.ConfigDict(dict(name="adam", lr=1e-3 if smoke else 1e-3, clip_norm=0.0))
+    c.optim = ml_collections.ConfigDict(dict(name="adam", lr=2e-3 if smoke else 1e-3, clip_norm=0.0))
 
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0

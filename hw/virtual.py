@@ -60,7 +60,7 @@ class VirtualCamera:
         irr = _render_one(self.scene, self.projector.emitted, self.config.ambient)
         raw = self._expose(jax.random.fold_in(self.key, index), irr)
         s = self.config.sensor
-        return Frame(np.asarray(raw), {"frame_id": index, "exposure": s.exposure, "gain": 1.0,
+        return Frame(np.asarray(raw), {"frame_id": self.count, "index": index, "exposure": s.exposure, "gain": 1.0,
                                        "bit_depth": s.bits, "backend": "virtual"})
 
     def close(self) -> None:

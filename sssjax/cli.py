@@ -8,7 +8,7 @@ from typing import Sequence
 
 
 def _add_simulate(sub) -> None:
-    from sssjax.jobs import simulate as sim_job
+    from hw import simulate as sim_job
 
     p = sub.add_parser("simulate", help="acquire a session on the virtual rig (with ground truth in gt/)")
     p.add_argument("--object", required=True, help="object preset: soap, soap2, orange, leaf, marble, printed")
@@ -92,10 +92,16 @@ def _add_train(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _add_acquire(sub) -> None:
+    from hw.acquire import add_acquire_parser  # the hardware layer, imported only for this verb
+
+    add_acquire_parser(sub)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sssjax", description=__doc__)
     sub = parser.add_subparsers(dest="verb", required=True)
-    for add in (_add_simulate, _add_decode, _add_extract, _add_train):
+    for add in (_add_simulate, _add_acquire, _add_decode, _add_extract, _add_train):
         add(sub)
     return parser
 

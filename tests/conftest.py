@@ -15,7 +15,7 @@ SMOKE_SHIFTS = [(0, 0), (0, 6), (6, 0), (6, 6)]
 @pytest.fixture(scope="session")
 def rgb_session(tmp_path_factory):
     """A noiseless RGB smoke session of the soap (front) with four dot shifts."""
-    from sssjax.jobs.simulate import simulate
+    from hw.simulate import simulate
 
     out = tmp_path_factory.mktemp("sessions") / "soap-front-rgb"
     return simulate(out, preset="soap", view="front", size="smoke", cfa=None, noise=False,
@@ -25,7 +25,28 @@ def rgb_session(tmp_path_factory):
 @pytest.fixture(scope="session")
 def full_dots_session(tmp_path_factory):
     """A noisy raw (RGGB) smoke session of the soap (front) with the full dot grid."""
-    from sssjax.jobs.simulate import simulate
+    from hw.simulate import simulate
 
     out = tmp_path_factory.mktemp("sessions") / "soap-front-raw"
     return simulate(out, preset="soap", view="front", size="smoke", cfa="RGGB", noise=True, progress=False)
+
+
+@pytest.fixture(scope="session")
+def smoke_dataset(tmp_path_factory, full_dots_session):
+    """The footprint dataset of the full-dot raw smoke session (float32)."""
+    from sssjax.jobs.extract import run_extract
+
+    out = tmp_path_factory.mktemp("datasets") / "soap"
+    return run_extract([str(full_dots_session)], str(out), k=16, dtype="float32", progress=False)
+
+
+def smoke_train_config(dataset, **overrides):
+    """The paper experiment's smoke config on a dataset, with overrides like train__steps=20."""
+    from sssjax.config import load_config
+
+    c = load_config("experiments/paper.py:smoke")
+    c.data.dataset = str(dataset)
+    for key, value in overrides.items():
+        section, name = key.split("__")
+        c[section][name] = value
+    return c

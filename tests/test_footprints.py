@@ -10,7 +10,7 @@ from sssjax.io.dataset import (HELDOUT_OBJECT, HELDOUT_VIEW, TEST, TRAIN, Datase
                                SplitConfig, make_split)
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.extract import extract_session, run_extract
-from sssjax.jobs.simulate import read_ground_truth, sim_config
+from hw.simulate import read_ground_truth, sim_config
 
 
 def test_crop_tiles_matches_loop():
@@ -139,7 +139,7 @@ def test_dataset_roundtrip_batches_and_splits(tmp_path, rgb_session):
 def test_extract_errors(tmp_path, rgb_session):
     """A session without dots, a folder without dataset.json, and a truncated array are clear
     errors naming the file."""
-    from sssjax.jobs.simulate import simulate
+    from hw.simulate import simulate
     nodots = simulate(tmp_path / "nodots", preset="soap", size="smoke", cfa=None, dots=False, relight=(),
                       progress=False)
     with pytest.raises(SessionError, match="no dot captures"):

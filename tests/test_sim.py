@@ -12,7 +12,7 @@ from hw.runner import AcquisitionAborted
 from sssjax import patterns, sim, splat
 from sssjax.io.session import Session
 from sssjax.jobs.decode import decode_session
-from sssjax.jobs.simulate import read_ground_truth, sim_config, simulate
+from hw.simulate import read_ground_truth, sim_config, simulate
 
 from conftest import SMOKE_SHIFTS
 

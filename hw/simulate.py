@@ -1,5 +1,8 @@
 """``sssjax simulate``: acquire a session on the virtual rig and write its ground truth.
 
+It lives in ``hw`` because it acquires through the same runner as a real rig; the library
+(``sssjax``) never imports ``hw``, only the CLI front-end does, lazily, for this verb and ``acquire``.
+
 The session is captured through the same runner a real rig uses (:mod:`hw.runner`) with the
 virtual backends (:mod:`hw.virtual`), so it is an ordinary ``sssjax-session/1`` folder. Beside
 the frames, ``gt/`` holds what only a simulator knows::

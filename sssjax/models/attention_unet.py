@@ -1,0 +1,439 @@
+"""Attention U-Net that maps a tile of high-frequency PSP frames to a footprint.
+
+Paper, Method "Learning Footprint Prediction": an Attention U-Net (Ronneberger et al. 2015;
+Oktay et al. 2018, "Attention U-Net: Learning Where to Look for the Pancreas") maps the
+``K x K`` crop of the six highest-frequency PSP frames around camera pixel ``x``
+(``Cin = 18`` for RGB: 2 directions x 3 steps x RGB) to that pixel's ``K x K x 3`` footprint
+``F_x`` (DESIGN.md, "Light transport and footprints"). ``K`` is a power of two (16, 32, 64).
+
+Architecture (depth ``D = len(features)``):
+
+- encoder level ``l < D - 1``: double 3x3 conv block with ``features[l]`` channels, then a
+  2x2 max-pool; the bottleneck (level ``D - 1``) is a double conv block without pooling;
+- decoder level ``l = D - 2 .. 0``: the coarser decoder feature ``g`` gates the skip ``x_l``
+  through an :class:`AttentionGate` (``attention=True``; identity for the vanilla U-Net
+  ablation), ``g`` is upsampled by a 2x2 stride-2 transposed conv to ``features[l]``
+  channels, concatenated with the gated skip, and passed through a double conv block;
+- a 1x1 conv to ``out_channels`` and a non-negative output activation (footprints are light
+  energies).
+
+A conv block is ``conv3x3 -> norm -> relu`` twice. The 3x3 conv has a bias only when
+``norm == "none"`` (a bias before a normalisation is cancelled by it).
+
+``conv_impl`` picks how the 3x3 conv and the 2x2 transposed conv are computed; every choice
+has the same parameter tree (``kernel (3, 3, Cin, Cout)`` as ``nn.Conv``, ``(2, 2, Cin, Cout)``
+as ``nn.ConvTranspose``), so checkpoints move freely between them:
+
+- ``"xla"``: ``lax.conv_general_dilated`` / ``nn.ConvTranspose`` (fastest on GPU);
+- ``"im2col"``: the nine shifted copies of the zero-padded input concatenated on the channel
+  axis and one matmul with the kernel reshaped to ``(9 Cin, Cout)``; the transposed conv as
+  one matmul to ``(2, 2, Cout)`` and a depth-to-space reshape. XLA CPU runs small-spatial
+  convolutions far below its matmul speed (FINDINGS.md: 9.4 ms vs 1.0 ms at 2x2x128), so
+  this is faster for training on CPU (experiments/benchmarks/bench_unet.py);
+- ``"auto"`` (default): ``"im2col"`` on the CPU backend, ``"xla"`` elsewhere, decided when
+  the model is traced.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+Array = jax.Array
+Dtype = Any
+
+NORMS = ("batch", "group", "layer", "none")
+OUTPUT_ACTIVATIONS = ("softplus", "relu", "exp", "none")
+CONV_IMPLS = ("auto", "xla", "im2col")
+
+_default_kernel_init = nn.initializers.lecun_normal()
+
+
+def _check_choice(value: str, choices: Sequence[str], what: str) -> None:
+    if value not in choices:
+        raise ValueError(f"{what} must be one of {tuple(choices)}, got {value!r}")
+
+
+# On XLA CPU the 3x3 conv is faster than im2col from 8x8 up and far slower below
+# (bench_unet.py / FINDINGS.md: 16 ms vs 0.6 ms at 2x2x128, batch 64).
+_IM2COL_MAX_PIXELS = 16
+
+
+def resolve_conv_impl(conv_impl: str, *, pixels: int | None = None) -> str:
+    """Resolve ``"auto"`` to a concrete implementation for one layer.
+
+    ``"auto"`` is ``"xla"`` off CPU; on the CPU backend it is ``"im2col"`` for layers of at
+    most ``4 x 4`` pixels (and for the 2x2 transposed conv, ``pixels=None``) and ``"xla"``
+    for larger 3x3 convs, the faster of the two at each size on XLA CPU.
+
+    Args:
+      conv_impl: one of ``"auto"``, ``"xla"``, ``"im2col"``.
+      pixels: ``H * W`` of the layer's input; ``None`` for the transposed conv.
+
+    Returns:
+      ``"xla"`` or ``"im2col"``.
+    """
+    _check_choice(conv_impl, CONV_IMPLS, "conv_impl")
+    if conv_impl != "auto":
+        return conv_impl
+    if jax.default_backend() != "cpu":
+        return "xla"
+    return "im2col" if pixels is None or pixels <= _IM2COL_MAX_PIXELS else "xla"
+
+
+def im2col_conv3x3(x: Array, kernel: Array) -> Array:
+    """3x3 'SAME' cross-correlation (as ``nn.Conv``) computed as patch extraction + matmul.
+
+    ``y[b, i, j] = sum_{u, v} xpad[b, i + u, j + v] @ kernel[u, v]`` with ``xpad`` the input
+    zero-padded by one pixel: the nine shifted views are concatenated on the channel axis in
+    ``(u, v)`` row-major order, which matches ``kernel.reshape(9 * Cin, Cout)``.
+
+    Args:
+      x: ``(B, H, W, Cin)``.
+      kernel: ``(3, 3, Cin, Cout)``.
+
+    Returns:
+      ``(B, H, W, Cout)``, without bias.
+    """
+    if kernel.shape[:2] != (3, 3) or kernel.shape[2] != x.shape[-1]:
+        raise ValueError(
+            f"kernel must be (3, 3, {x.shape[-1]}, Cout) for x of shape {x.shape}, got {kernel.shape}"
+        )
+    _, h, w, cin = x.shape
+    xpad = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    patches = jnp.concatenate(
+        [xpad[:, u : u + h, v : v + w, :] for u in range(3) for v in range(3)], axis=-1
+    )
+    return jnp.dot(patches, kernel.reshape(9 * cin, kernel.shape[-1]))
+
+
+class Conv3x3(nn.Module):
+    """3x3 'SAME' convolution with ``nn.Conv``'s parameter tree and two implementations.
+
+    Attributes:
+      features: output channels ``Cout``.
+      use_bias: add a learned bias.
+      conv_impl: ``"xla"``, ``"im2col"`` or ``"auto"`` (module docstring).
+      dtype: computation dtype (``None``: from the inputs and parameters).
+      param_dtype: parameter dtype.
+    """
+
+    features: int
+    use_bias: bool = True
+    conv_impl: str = "auto"
+    dtype: Dtype | None = None
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        """Convolve ``(B, H, W, Cin)`` to ``(B, H, W, features)``."""
+        impl = resolve_conv_impl(self.conv_impl, pixels=x.shape[-3] * x.shape[-2])
+        kernel = self.param(
+            "kernel", _default_kernel_init, (3, 3, x.shape[-1], self.features), self.param_dtype
+        )
+        bias = (
+            self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+            if self.use_bias
+            else None
+        )
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        if impl == "im2col":
+            y = im2col_conv3x3(x, kernel)
+        else:
+            y = lax.conv_general_dilated(
+                x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+            )
+        if bias is not None:
+            y = y + bias
+        return y
+
+
+class UpConv2x2(nn.Module):
+    """2x2 stride-2 transposed convolution with ``nn.ConvTranspose``'s parameter tree.
+
+    ``nn.ConvTranspose(features, (2, 2), strides=(2, 2))`` writes
+    ``y[b, 2i + a, 2j + c] = x[b, i, j] @ kernel[1 - a, 1 - c] + bias`` (no overlap between
+    input pixels), so ``"im2col"`` computes it as one matmul and a depth-to-space reshape.
+
+    Attributes:
+      features: output channels ``Cout``.
+      conv_impl: ``"xla"``, ``"im2col"`` or ``"auto"``.
+      dtype: computation dtype.
+      param_dtype: parameter dtype.
+    """
+
+    features: int
+    conv_impl: str = "auto"
+    dtype: Dtype | None = None
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        """Upsample ``(B, h, w, Cin)`` to ``(B, 2h, 2w, features)``."""
+        impl = resolve_conv_impl(self.conv_impl)
+        if impl == "xla":
+            return nn.ConvTranspose(
+                self.features,
+                (2, 2),
+                strides=(2, 2),
+                padding="SAME",
+                dtype=self.dtype,
+                param_dtype=self.param_dtype,
+                name="ConvTranspose_0",
+            )(x)
+        # Same submodule name and param shapes as the "xla" branch: checkpoints interchange.
+        return _UpConvMatmul(
+            self.features, dtype=self.dtype, param_dtype=self.param_dtype, name="ConvTranspose_0"
+        )(x)
+
+
+class _UpConvMatmul(nn.Module):
+    features: int
+    dtype: Dtype | None = None
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        b, h, w, cin = x.shape
+        kernel = self.param(
+            "kernel", _default_kernel_init, (2, 2, cin, self.features), self.param_dtype
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        # Flip: ConvTranspose without transpose_kernel applies kernel[1 - a, 1 - c] at (a, c).
+        k = jnp.transpose(kernel[::-1, ::-1], (2, 0, 1, 3)).reshape(cin, 4 * self.features)
+        y = jnp.dot(x, k).reshape(b, h, w, 2, 2, self.features)
+        y = jnp.transpose(y, (0, 1, 3, 2, 4, 5)).reshape(b, 2 * h, 2 * w, self.features)
+        return y + bias
+
+
+def _group_count(channels: int, *, max_groups: int = 8) -> int:
+    """Largest divisor of ``channels`` that is at most ``max_groups`` (Wu & He 2018 use 32
+    groups for wide nets; footprint nets start at 8-16 channels)."""
+    return max(g for g in range(1, min(max_groups, channels) + 1) if channels % g == 0)
+
+
+def _max_pool_2x2(x: Array) -> Array:
+    # A reshape + max instead of nn.max_pool: same values, and its gradient avoids XLA CPU's
+    # slow select-and-scatter. Ties share the gradient (they are ReLU zeros, whose gradient
+    # is zero anyway).
+    b, h, w, c = x.shape
+    return jnp.max(x.reshape(b, h // 2, 2, w // 2, 2, c), axis=(2, 4))
+
+
+class ConvBlock(nn.Module):
+    """Two ``conv3x3 -> norm -> relu`` layers (Ronneberger et al. 2015, Fig. 1).
+
+    Attributes:
+      features: output channels.
+      norm: ``"batch"``, ``"group"`` (``_group_count`` groups), ``"layer"`` (over the channel
+        axis at each pixel) or ``"none"``.
+      conv_impl: ``"xla"``, ``"im2col"`` or ``"auto"``.
+      dtype: computation dtype.
+    """
+
+    features: int
+    norm: str = "group"
+    conv_impl: str = "auto"
+    dtype: Dtype | None = None
+
+    @nn.compact
+    def __call__(self, x: Array, *, train: bool = False) -> Array:
+        """Map ``(B, H, W, Cin)`` to ``(B, H, W, features)``."""
+        for _ in range(2):
+            x = Conv3x3(
+                self.features,
+                use_bias=self.norm == "none",
+                conv_impl=self.conv_impl,
+                dtype=self.dtype,
+            )(x)
+            x = _normalize(x, self.norm, train=train, dtype=self.dtype)
+            x = nn.relu(x)
+        return x
+
+
+def _normalize(x: Array, norm: str, *, train: bool, dtype: Dtype | None) -> Array:
+    if norm == "group":
+        return nn.GroupNorm(num_groups=_group_count(x.shape[-1]), dtype=dtype)(x)
+    if norm == "layer":
+        return nn.LayerNorm(dtype=dtype)(x)
+    if norm == "batch":
+        return nn.BatchNorm(use_running_average=not train, momentum=0.9, dtype=dtype)(x)
+    return x
+
+
+def _upsample2x_bilinear(x: Array, axis: int) -> Array:
+    # Half-pixel bilinear 2x upsampling with clamped edges, equal to jax.image.resize's
+    # "bilinear" for an exact factor of 2: out[2i] = 3/4 x[i] + 1/4 x[i-1],
+    # out[2i+1] = 3/4 x[i] + 1/4 x[i+1]. Slices instead of resize's dense interpolation
+    # matrices, which XLA CPU runs as slow small dots.
+    n = x.shape[axis]
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (1, 1)
+    xp = jnp.pad(x, pad, mode="edge")
+    prev = lax.slice_in_dim(xp, 0, n, axis=axis)
+    cur = lax.slice_in_dim(xp, 1, n + 1, axis=axis)
+    nxt = lax.slice_in_dim(xp, 2, n + 2, axis=axis)
+    out = jnp.stack([0.75 * cur + 0.25 * prev, 0.75 * cur + 0.25 * nxt], axis=axis + 1)
+    shape = list(x.shape)
+    shape[axis] = 2 * n
+    return out.reshape(shape)
+
+
+def _resample_to(x: Array, size: tuple[int, int], *, method: str) -> Array:
+    """Resize ``(B, h, w, C)`` to ``(B, *size, C)``: ``"bilinear"`` (half-pixel centres, as
+    ``jax.image.resize``) or ``"nearest"``."""
+    _check_choice(method, ("bilinear", "nearest"), "resample")
+    b, h, w, c = x.shape
+    if size == (2 * h, 2 * w):
+        if method == "nearest":
+            return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+        return _upsample2x_bilinear(_upsample2x_bilinear(x, 1), 2)
+    return jax.image.resize(x, (b, *size, c), method=method)
+
+
+class AttentionGate(nn.Module):
+    """Additive attention gate on a skip connection (Oktay et al. 2018, eq. 1-2).
+
+    ``q = psi^T relu(W_x^T x + W_g^T g + b_g) + b_psi``, ``alpha = sigmoid(q)``, output
+    ``x * alpha``: one coefficient per pixel, shared by the skip's channels. ``W_x``, ``W_g``
+    and ``psi`` are 1x1 convolutions (``nn.Dense`` on the channel axis).
+
+    Alignment: Oktay et al. downsample ``x`` to ``g``'s grid with a strided ``W_x`` and
+    upsample ``alpha``; here ``g`` is resampled to ``x``'s size instead, so ``alpha`` has the
+    skip's full resolution. ``W_g g + b_g`` is computed on ``g``'s coarse grid and then
+    resized bilinearly (``jax.image.resize``, half-pixel centres); a 1x1 conv commutes with a
+    bilinear resize (its weights sum to one), so this equals ``W_g resize(g) + b_g`` at a
+    quarter of the cost.
+
+    The coefficients ``alpha (B, H, W, 1)`` are sown as ``('intermediates', 'attention')``;
+    read them with ``apply(..., mutable=['intermediates'])``.
+
+    Attributes:
+      inter_channels: channels of the intermediate ``relu(...)`` map (``F_int``).
+      dtype: computation dtype.
+    """
+
+    inter_channels: int
+    resample: str = "bilinear"
+    dtype: Dtype | None = None
+
+    @nn.compact
+    def __call__(self, x: Array, g: Array) -> Array:
+        """Gate the skip ``x (B, H, W, Cx)`` with the gating signal ``g (B, h, w, Cg)``.
+
+        Returns:
+          ``x * alpha``, ``(B, H, W, Cx)``.
+        """
+        if x.ndim != 4 or g.ndim != 4 or x.shape[0] != g.shape[0]:
+            raise ValueError(
+                f"x and g must be (B, H, W, C) with the same B, got {x.shape} and {g.shape}"
+            )
+        theta_x = nn.Dense(self.inter_channels, use_bias=False, dtype=self.dtype, name="W_x")(x)
+        phi_g = nn.Dense(self.inter_channels, use_bias=True, dtype=self.dtype, name="W_g")(g)
+        if phi_g.shape[1:3] != x.shape[1:3]:
+            phi_g = _resample_to(phi_g, x.shape[1:3], method=self.resample)
+        f = nn.relu(theta_x + phi_g)
+        q = nn.Dense(1, use_bias=True, dtype=self.dtype, name="psi")(f)
+        alpha = nn.sigmoid(q)
+        self.sow("intermediates", "attention", alpha)
+        return x * alpha
+
+
+_OUTPUT_FNS: dict[str, Callable[[Array], Array]] = {
+    "softplus": nn.softplus,
+    "relu": nn.relu,
+    "exp": jnp.exp,
+    "none": lambda y: y,
+}
+
+# Initial head bias per output activation: footprints are mostly dark (targets near 0 with a few
+# bright pixels), so softplus/exp start near exp(-5) ~ 0.007 instead of softplus(0) = 0.69, which
+# would put every tile's energy ~100x too high and cost the first hundreds of steps.
+_HEAD_BIAS = {"softplus": -5.0, "exp": -5.0, "relu": 0.0, "none": 0.0}
+
+
+class UNet(nn.Module):
+    """(Attention) U-Net from an input tile to a footprint tile (paper, "Learning Footprint
+    Prediction"; Oktay et al. 2018).
+
+    Attributes:
+      out_channels: footprint channels (3 for RGB).
+      features: channels per level, finest first; the depth is ``len(features)`` and the
+        tile size ``K`` must be divisible by ``2 ** (len(features) - 1)``.
+      attention: gate every skip connection (``False``: the vanilla U-Net ablation).
+      norm: ``"group"`` (default; no mutable state keeps ``train_step`` pure and simple),
+        ``"batch"`` (needs ``train`` and ``mutable=['batch_stats']`` when training),
+        ``"layer"`` or ``"none"``.
+      output_activation: ``"softplus"`` (default), ``"relu"``, ``"exp"`` or ``"none"``;
+        the first three make footprints non-negative.
+      conv_impl: ``"auto"`` (default), ``"xla"`` or ``"im2col"`` (module docstring).
+      dtype: computation dtype (parameters stay float32).
+    """
+
+    out_channels: int = 3
+    features: Sequence[int] = (16, 32, 64, 128)
+    attention: bool = True
+    norm: str = "group"
+    output_activation: str = "softplus"
+    conv_impl: str = "auto"
+    dtype: Dtype | None = None
+
+    @nn.compact
+    def __call__(self, x: Array, *, train: bool = False) -> Array:
+        """Predict footprints.
+
+        Args:
+          x: input tiles ``(B, K, K, Cin)`` (``Cin = 18`` for six RGB PSP frames).
+          train: use batch statistics (only ``norm="batch"`` depends on it).
+
+        Returns:
+          footprints ``(B, K, K, out_channels)``.
+        """
+        _check_choice(self.norm, NORMS, "norm")
+        _check_choice(self.output_activation, OUTPUT_ACTIVATIONS, "output_activation")
+        _check_choice(self.conv_impl, CONV_IMPLS, "conv_impl")
+        features = tuple(self.features)
+        if not features or any(int(f) < 1 for f in features):
+            raise ValueError(f"features must be a non-empty sequence of positive ints, got {features}")
+        if self.out_channels < 1:
+            raise ValueError(f"out_channels must be positive, got {self.out_channels}")
+        if x.ndim != 4:
+            raise ValueError(f"x must be (B, K, K, Cin), got shape {x.shape}")
+        factor = 2 ** (len(features) - 1)
+        if x.shape[1] % factor or x.shape[2] % factor:
+            raise ValueError(
+                f"x's spatial size {x.shape[1:3]} must be divisible by 2**(len(features)-1) = {factor}"
+            )
+
+        skips = []
+        h = x
+        for level, f in enumerate(features):
+            h = ConvBlock(f, self.norm, self.conv_impl, self.dtype, name=f"down_{level}")(
+                h, train=train
+            )
+            if level < len(features) - 1:
+                skips.append(h)
+                h = _max_pool_2x2(h)
+
+        for level in range(len(features) - 2, -1, -1):
+            f = features[level]
+            skip = skips[level]
+            if self.attention:
+                skip = AttentionGate(max(f // 2, 1), dtype=self.dtype, name=f"gate_{level}")(
+                    skip, h
+                )
+            up = UpConv2x2(f, self.conv_impl, self.dtype, name=f"up_{level}")(h)
+            h = jnp.concatenate([skip, up], axis=-1)
+            h = ConvBlock(f, self.norm, self.conv_impl, self.dtype, name=f"dec_{level}")(
+                h, train=train
+            )
+
+        y = nn.Dense(self.out_channels, dtype=self.dtype, name="head",
+                     bias_init=nn.initializers.constant(_HEAD_BIAS[self.output_activation]))(h)
+        return _OUTPUT_FNS[self.output_activation](y)
