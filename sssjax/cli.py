@@ -92,6 +92,22 @@ def _add_train(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _add_relight(sub) -> None:
+    p = sub.add_parser("relight", help="relight a session's object with pattern images from a trained run")
+    p.add_argument("--run", required=True, help="training run folder")
+    p.add_argument("--session", required=True)
+    p.add_argument("--pattern", action="append", required=True, help="pattern image (projector size), repeatable")
+    p.add_argument("--out", required=True)
+    p.add_argument("--band-rows", type=int, help="rows per streamed band (memory bound)")
+
+    def run(a):
+        from sssjax.jobs.relight import run_relight
+
+        run_relight(a.run, a.session, a.pattern, a.out, band_rows=a.band_rows)
+
+    p.set_defaults(func=run)
+
+
 def _add_acquire(sub) -> None:
     from hw.acquire import add_acquire_parser  # the hardware layer, imported only for this verb
 
@@ -101,7 +117,7 @@ def _add_acquire(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sssjax", description=__doc__)
     sub = parser.add_subparsers(dest="verb", required=True)
-    for add in (_add_simulate, _add_acquire, _add_decode, _add_extract, _add_train):
+    for add in (_add_simulate, _add_acquire, _add_decode, _add_extract, _add_train, _add_relight):
         add(sub)
     return parser
 

@@ -1,0 +1,160 @@
+"""``sssjax relight``: a trained run + a session's HF frames + pattern images -> relit images.
+
+Writes into ``OUT``: ``NAME.exr`` (linear, camera units, colour corrected), ``NAME.png``
+(preview), ``color_matrix.json`` (the 3x3 matrix fitted from the session's R/G/B/W captures),
+and where the session holds a capture of a pattern of the same name, ``NAME_compare.png``
+(target / output / error) and ``relight.json`` with PSNR/SSIM inside the object mask. The colour
+matrix is also stored with the run (``RUN/color/<session name>.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import jax
+import ml_collections
+import numpy as np
+
+from sssjax import color, footprints as fp_extract, metrics
+from sssjax.io import images
+from sssjax.io.dataset import FootprintDataset
+from sssjax.io.session import Session, SessionError
+from sssjax.jobs.decode import DecodeConfig, decode_session
+from sssjax.relight import make_model_predict, relight_streamed
+
+
+def load_run(run_dir: str | os.PathLike):
+    """A run folder's config, dataset metadata, params and predict function."""
+    from sssjax.train import make_predict, restore_params
+
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"{cfg_path}: missing; {run_dir} is not a training run folder")
+    config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
+    meta = FootprintDataset(config.data.dataset).meta
+    params, model, param, step = restore_params(run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"]))
+    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
+    return config, meta, params, predict, step
+
+
+def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> dict[str, np.ndarray]:
+    """What relighting needs of a view: HF input image, measured light, correspondence, mask,
+    the black frame."""
+    dec = decode_session(session, decode_cfg)
+    hf = session.high_frequency_frames()
+    blacks = session.select("black")
+    black = np.mean([session.read(r) for r in blacks], axis=0) if blacks else np.zeros_like(hf[0])
+    return {"inputs": fp_extract.hf_input_image(hf), "light": 2.0 * hf.mean(0) - black,
+            "correspondence": dec.correspondence, "mask": dec.object_mask, "black": black,
+            "direct": dec.direct, "global": dec.global_}
+
+
+def relight_view(predict_model: Callable, view: dict[str, np.ndarray], patterns: np.ndarray, *, k: int,
+                 target_scale: float, band_rows: int = 16, batch: int = 512) -> np.ndarray:
+    """Relit images ``(P, H, W, 3)`` in camera units (before colour correction)."""
+    out = relight_streamed(predict_model, inputs=view["inputs"], energy=view["light"] * target_scale,
+                           correspondence=view["correspondence"], mask=view["mask"], patterns=patterns, k=k,
+                           band_rows=band_rows, batch=batch)
+    return out / target_scale
+
+
+def fit_session_color(session: Session, view: dict[str, np.ndarray], relight_fn: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """The 3x3 colour matrix from the session's calibration captures (R/G/B and W if present)."""
+    calib = session.select("calib")
+    if not calib:
+        raise SessionError(f"{session.root}: no calibration (R/G/B) captures to fit the colour matrix on")
+    pats = np.stack([session.projected_pattern(r) for r in calib])
+    relit = relight_fn(pats)
+    captured = np.stack([session.read(r) - view["black"] for r in calib])
+    m = view["mask"]
+    return color.fit_color_matrix(relit[:, m].reshape(-1, 3), captured[:, m].reshape(-1, 3))
+
+
+def read_pattern(path: str | os.PathLike, projector_shape: tuple[int, int]) -> np.ndarray:
+    """A pattern image file as linear projector values ``(Hp, Wp, 3)``: integer images are scaled
+    by their type's maximum; the size must be the projector's."""
+    img = images.read_image(path)
+    if np.issubdtype(img.dtype, np.integer):
+        img = img.astype(np.float32) / np.iinfo(img.dtype).max
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, -1)
+    if img.shape != tuple(projector_shape) + (3,):
+        raise ValueError(f"{path}: pattern must be {tuple(projector_shape) + (3,)} (the projector), got {img.shape}")
+    return img.astype(np.float32)
+
+
+def compare_figure(path: Path, target: np.ndarray, output: np.ndarray, mask: np.ndarray, title: str) -> None:
+    """Target / output / |error| side by side (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scale = float(np.percentile(target[mask], 99.5)) if mask.any() else 1.0
+    err = np.abs(output - target).mean(-1) * mask
+    fig, ax = plt.subplots(1, 3, figsize=(10, 3.6))
+    for a, img, t in ((ax[0], target, "captured"), (ax[1], output, "relit")):
+        a.imshow(images.to_uint8_preview(img, scale=scale))
+        a.set_title(t)
+    im = ax[2].imshow(err, cmap="magma", vmin=0, vmax=max(float(err.max()), 1e-6))
+    ax[2].set_title("|error|")
+    fig.colorbar(im, ax=ax[2], fraction=0.046)
+    for a in ax:
+        a.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def masked_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """PSNR/MSE inside the mask and SSIM map averaged inside it; data range = target's 99.9th pct."""
+    rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
+    a, b = output / rng, target / rng
+    return {"mse": float(metrics.mse(a, b, mask=mask)), "psnr": float(metrics.psnr(a, b, mask=mask)),
+            "ssim": float(metrics.ssim(a, b, mask=mask)), "data_range": rng}
+
+
+def run_relight(run_dir: str, session_dir: str, pattern_files: Sequence[str], out: str, *,
+                band_rows: int | None = None, batch: int | None = None) -> dict[str, Any]:
+    """The relight verb."""
+    config, meta, params, predict, step = load_run(run_dir)
+    session = Session(session_dir)
+    k, scale = int(meta["k"]), float(meta["target_scale"])
+    band_rows = band_rows or int(config.relight.get("band_rows", 16))
+    batch = batch or int(config.relight.get("batch", 512))
+    view = view_inputs(session)
+    model_fn = make_model_predict(predict, params)
+
+    def relight_fn(pats):
+        return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
+
+    x = fit_session_color(session, view, relight_fn)
+    names = [Path(p).stem for p in pattern_files]
+    pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
+    relit = color.apply_color_matrix(relight_fn(pats), x)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "color_matrix.json").write_text(json.dumps({"X": x.tolist(), "session": str(session_dir)}, indent=2))
+    color_dir = Path(run_dir) / "color"
+    color_dir.mkdir(exist_ok=True)
+    (color_dir / f"{session.root.name}.json").write_text(json.dumps({"X": x.tolist()}, indent=2))
+    captures = {Path(r["pattern"]).stem: r for r in session.select("relight")}
+    report: dict[str, Any] = {"run": str(run_dir), "step": step, "session": str(session_dir), "patterns": {}}
+    for name, img in zip(names, relit):
+        images.write_image(out_dir / f"{name}.exr", img)
+        images.write_image(out_dir / f"{name}.png", images.to_uint8_preview(img))
+        if name in captures:
+            target = session.read(captures[name]) - view["black"]
+            m = masked_metrics(img, target, view["mask"])
+            report["patterns"][name] = m
+            compare_figure(out_dir / f"{name}_compare.png", target, img, view["mask"],
+                           f"{name}: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}")
+    (out_dir / "relight.json").write_text(json.dumps(report, indent=2) + "\n")
+    parts = [f"{n} {m['psnr']:.2f} dB" for n, m in report["patterns"].items()]
+    print(f"relit {len(names)} patterns -> {out_dir}" + (f" (vs captures: {', '.join(parts)})" if parts else ""))
+    return report

@@ -1,0 +1,123 @@
+"""Relighting from predicted footprints, streamed in bands of rows (paper, "Inference and
+Relighting").
+
+For every masked camera pixel the model predicts a footprint from its input tile (the six HF
+PSP frames around it); each footprint, weighted by the projector colour sampled bilinearly at
+the pixel's correspondence, is splatted into the framebuffer. Batches of P patterns are relit at
+once (the footprints are computed once for all of them).
+
+Memory is bounded by the band, never the image: the footprints of one band of ``band_rows`` rows
+exist at a time. Peak memory is about
+
+    band_rows * W * K^2 * 3 * 4 B          (the band's footprints)
+  + P * (band_rows + K - 1) * (W + K - 1) * 3 * 4 B   (the band's output strip)
+  + batch * K^2 * Cin * 4 B + the network's activations for one batch
+  + P * H * W * 3 * 4 B                    (the framebuffer)
+
+e.g. a 3000 x 3200 camera with K = 64, band_rows = 4, P = 8, batch = 256: 630 MB + 440 MB +
+75 MB + activations + 920 MB. ``experiments/benchmarks/bench_relight.py`` measures it.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from sssjax import footprints as fp_extract
+from sssjax import splat as splat_lib
+
+
+@jax.jit
+def splat_band(tiles: jax.Array, weights: jax.Array) -> jax.Array:
+    """Splat a band of footprints into its output strip.
+
+    Args:
+      tiles: ``(B, W, K, K, C)`` footprints of ``B`` consecutive rows (zero where unmasked).
+      weights: ``(P, B, W, C)`` projector colour per pattern.
+
+    Returns:
+      ``(P, B + K - 1, W, C)``: row ``i`` is image row ``r0 + i - K // 2`` (``r0`` the band's first
+      row); light leaving the image's columns is dropped, rows are left to the caller.
+    """
+    b, w, k, _, c = tiles.shape
+    p = weights.shape[0]
+    out = jnp.zeros((p, b + k - 1, w + k - 1, c), tiles.dtype)
+
+    def body(i, out):
+        dy, dx = i // k, i % k
+        f = lax.dynamic_index_in_dim(lax.dynamic_index_in_dim(tiles, dy, axis=2, keepdims=False),
+                                     dx, axis=2, keepdims=False)  # (B, W, C)
+        cur = lax.dynamic_slice(out, (0, dy, dx, 0), (p, b, w, c))
+        return lax.dynamic_update_slice(out, cur + f[None] * weights, (0, dy, dx, 0))
+
+    out = lax.fori_loop(0, k * k, body, out)
+    return out[:, :, k // 2: k // 2 + w]
+
+
+def relight_streamed(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], *, inputs: np.ndarray,
+                     energy: np.ndarray | None, correspondence: np.ndarray, mask: np.ndarray,
+                     patterns: np.ndarray, k: int, band_rows: int = 16, batch: int = 512,
+                     progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """Relight a view with ``P`` patterns, streaming footprints band by band.
+
+    Args:
+      predict: ``(inputs (N, K, K, Cin), energy (N, C)) -> footprints (N, K, K, C)`` (a jitted model
+        call; N is always ``batch``: the last chunk is zero-padded so shapes never change).
+      inputs: ``(H, W, Cin)`` the HF input image (:func:`sssjax.footprints.hf_input_image`).
+      energy: ``(H, W, C)`` measured energy per pixel in model units, or None (raw models).
+      correspondence: ``(H, W, 2)``; mask: ``(H, W)`` the pixels to relight.
+      patterns: ``(P, Hp, Wp, C)`` linear projector images.
+
+    Returns ``(P, H, W, C)`` float32 relit images (in the model's units).
+    """
+    h, w, cin = inputs.shape
+    if correspondence.shape != (h, w, 2) or mask.shape != (h, w):
+        raise ValueError(f"correspondence {correspondence.shape} / mask {mask.shape} do not match inputs {inputs.shape}")
+    patterns = jnp.asarray(patterns, jnp.float32)
+    if patterns.ndim != 4:
+        raise ValueError(f"patterns must be (P, Hp, Wp, C), got {patterns.shape}")
+    p, c = patterns.shape[0], patterns.shape[-1]
+    frame = np.zeros((p, h + k - 1, w, c), np.float32)  # rows offset by K // 2
+    corr = jnp.asarray(np.where(mask[..., None], correspondence, np.nan), jnp.float32)
+    for r0 in range(0, h, band_rows):
+        rows = min(band_rows, h - r0)
+        band_mask = np.zeros((band_rows, w), bool)
+        band_mask[:rows] = mask[r0:r0 + rows]
+        yx = np.argwhere(band_mask)
+        tiles = np.zeros((band_rows * w, k, k, c), np.float32)
+        for s in range(0, len(yx), batch):
+            chunk = yx[s:s + batch]
+            centres = chunk + [r0, 0]
+            x_in = np.zeros((batch, k, k, cin), np.float32)
+            x_in[:len(chunk)] = fp_extract.crop_tiles(inputs, centres, k)
+            e_in = np.zeros((batch, c), np.float32)
+            if energy is not None:
+                e_in[:len(chunk)] = energy[centres[:, 0], centres[:, 1]]
+            out = np.asarray(predict(x_in, e_in))[:len(chunk)]
+            tiles[chunk[:, 0] * w + chunk[:, 1]] = out
+        band_corr = jnp.full((band_rows, w, 2), jnp.nan).at[:rows].set(corr[r0:r0 + rows])
+        weights = splat_lib.sample_projector(patterns, band_corr, fill=0.0)
+        strip = splat_band(jnp.asarray(tiles.reshape(band_rows, w, k, k, c)), weights)
+        frame[:, r0:r0 + band_rows + k - 1] += np.asarray(strip)[:, : min(band_rows + k - 1, h + k - 1 - r0)]
+        if progress is not None:
+            progress(r0 + rows, h)
+    return frame[:, k // 2: k // 2 + h]
+
+
+def relight_unstreamed(footprints: jax.Array, correspondence: jax.Array, mask: jax.Array,
+                       patterns: jax.Array) -> jax.Array:
+    """Reference: all footprints ``(H, W, K, K, C)`` at once through the public splat."""
+    corr = jnp.where(mask[..., None], correspondence, jnp.nan)
+    weights = splat_lib.sample_projector(patterns, corr, fill=0.0)
+    return splat_lib.splat(jnp.where(mask[:, :, None, None, None], footprints, 0.0), weights)
+
+
+def make_model_predict(predict_fn: Callable, params) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """Wrap ``sssjax.train.make_predict``'s ``predict(params, inputs, energy)`` for streaming."""
+    jitted = jax.jit(predict_fn)
+    return lambda x, e: jitted(params, jnp.asarray(x), jnp.asarray(e))

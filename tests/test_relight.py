@@ -1,0 +1,98 @@
+"""Relighting (sssjax.relight, sssjax.color, sssjax relight)."""
+
+import numpy as np
+import jax.numpy as jnp
+import pytest
+
+from hw.simulate import read_ground_truth
+from sssjax import color, metrics, relight
+
+
+def lookup_predict(table):
+    """A 'model' that returns the footprint stored for the pixel whose (y, x) index the input
+    tile's centre encodes: relighting with known footprints through the streamed path."""
+    def predict(x_in, e_in):
+        k = x_in.shape[1]
+        yx = np.rint(x_in[:, k // 2, k // 2, :2]).astype(int)
+        return table[yx[:, 0], yx[:, 1]]
+    return predict
+
+
+def index_image(h, w):
+    yy, xx = np.mgrid[0:h, 0:w]
+    return np.stack([yy, xx], -1).astype(np.float32)
+
+
+def test_streamed_equals_unstreamed():
+    """Relighting in bands (band height not dividing H, partial last batch) equals splatting all
+    footprints at once through the public splat, to float tolerance."""
+    rng = np.random.default_rng(0)
+    h, w, k = 13, 11, 5
+    table = rng.random((h, w, k, k, 3)).astype(np.float32)
+    corr = np.stack(np.meshgrid(np.linspace(0, 9, w), np.linspace(0, 7, h)), -1).astype(np.float32)
+    mask = rng.random((h, w)) > 0.3
+    pats = rng.random((2, 8, 10, 3)).astype(np.float32)
+    got = relight.relight_streamed(lookup_predict(table), inputs=index_image(h, w), energy=None,
+                                   correspondence=corr, mask=mask, patterns=pats, k=k, band_rows=4, batch=7)
+    want = relight.relight_unstreamed(jnp.asarray(table), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
+    np.testing.assert_allclose(got, np.asarray(want), atol=1e-5)
+
+
+def test_ground_truth_footprints_reproduce_simulator(rgb_session):
+    """Relighting with the simulator's ground-truth footprints (streamed) reproduces its noiseless
+    relit images of the test patterns: PSNR > 60 dB inside the lit area (measured ~ float32 exact)."""
+    gt = read_ground_truth(rgb_session)
+    from sssjax.io.session import Session
+    s = Session(rgb_session)
+    table = np.asarray(gt["footprints"])
+    h, w = table.shape[:2]
+    names = sorted(gt["relit"])
+    pats = np.stack([s.projected_pattern({"sequence": "relight", "pattern": f"patterns/{n}.exr"}) for n in names])
+    got = relight.relight_streamed(lookup_predict(table), inputs=index_image(h, w), energy=None,
+                                   correspondence=np.nan_to_num(gt["correspondence"], nan=-10.0), mask=gt["lit"],
+                                   patterns=pats, k=table.shape[2], band_rows=8, batch=256)
+    for n, img in zip(names, got):
+        want = gt["relit"][n]
+        psnr = float(metrics.psnr(img / want.max(), want / want.max()))
+        print(n, f"{psnr:.1f} dB")
+        assert psnr > 60
+
+
+def test_color_matrix_recovers_known_crosstalk():
+    """fit_color_matrix recovers a known 3x3 cross-talk matrix from noisy synthetic R/G/B/W
+    pixels, and applying it removes the colour error."""
+    rng = np.random.default_rng(0)
+    x_true = np.array([[0.9, 0.05, 0.02], [0.07, 0.88, 0.1], [0.03, 0.07, 0.93]], np.float32)
+    relit = rng.random((4000, 3)).astype(np.float32)
+    captured = relit @ x_true + rng.normal(0, 1e-3, (4000, 3)).astype(np.float32)
+    x = color.fit_color_matrix(relit, captured)
+    np.testing.assert_allclose(x, x_true, atol=2e-3)
+    assert np.abs(color.apply_color_matrix(relit, x) - captured).max() < 6e-3
+    with pytest.raises(ValueError, match="must both be"):
+        color.fit_color_matrix(relit[:, :2], captured)
+
+
+def test_color_matrix_improves_relit_psnr_on_virtual_rig(rgb_session):
+    """On a virtual-rig session, relighting the ground-truth (pre-cross-talk) footprints and
+    fitting the colour matrix from the R/G/B/W captures raises relit PSNR against the noiseless
+    expected captures of the test patterns."""
+    from sssjax.io.session import Session
+    gt = read_ground_truth(rgb_session)
+    s = Session(rgb_session)
+    table = jnp.asarray(np.asarray(gt["footprints"]))
+    corr, lit = jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"])
+    calib = s.select("calib")
+    black = np.mean([s.read(r) for r in s.select("black")], 0)
+    relit_cal = np.asarray(relight.relight_unstreamed(table, corr, lit, jnp.asarray(np.stack([s.projected_pattern(r) for r in calib]))))
+    cap_cal = np.stack([s.read(r) - black for r in calib])
+    m = gt["mask"]
+    x = color.fit_color_matrix(relit_cal[:, m].reshape(-1, 3), cap_cal[:, m].reshape(-1, 3))
+    names = sorted(gt["relit"])
+    for n in names:
+        pat = s.projected_pattern({"sequence": "relight", "pattern": f"patterns/{n}.exr"})
+        rel = np.asarray(relight.relight_unstreamed(table, corr, lit, jnp.asarray(pat[None])))[0]
+        target = gt["expected"][n] - black
+        before = float(metrics.psnr(rel, target, mask=m))
+        after = float(metrics.psnr(color.apply_color_matrix(rel, x), target, mask=m))
+        print(n, f"{before:.2f} -> {after:.2f} dB")
+        assert after > before + 1.0
