@@ -20,7 +20,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.sim.train_views = ["soap/front", "orange/front", "leaf/front"]
     c.sim.test_views = ["soap/back"]
     c.sim.unseen_views = ["soap2/front"]
-    c.sim.relight = ["red_white", "green_white", "gradient"]
+    c.sim.relight = ["red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural"]
 
     c.data = ml_collections.ConfigDict()
     c.data.dataset = ""        # filled by the pipeline (runs/NAME/dataset) or given by --dataset

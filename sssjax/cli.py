@@ -108,6 +108,33 @@ def _add_relight(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="the paper's tables, baselines and a report for a trained run")
+    p.add_argument("--run", required=True)
+    p.add_argument("--out", required=True)
+
+    def run(a):
+        from sssjax.jobs.evaluate import run_evaluate
+
+        run_evaluate(a.run, a.out)
+
+    p.set_defaults(func=run)
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="the main job on the virtual rig: simulate, decode, extract, train, relight, evaluate")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--config", default="experiments/paper.py")
+    p.add_argument("--smoke", action="store_true", help="tiny sizes: under a minute")
+
+    def run(a):
+        from hw.demo import run_demo  # drives the virtual rig
+
+        run_demo(a.out, config_spec=a.config, smoke=a.smoke)
+
+    p.set_defaults(func=run)
+
+
 def _add_acquire(sub) -> None:
     from hw.acquire import add_acquire_parser  # the hardware layer, imported only for this verb
 
@@ -117,7 +144,8 @@ def _add_acquire(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sssjax", description=__doc__)
     sub = parser.add_subparsers(dest="verb", required=True)
-    for add in (_add_simulate, _add_acquire, _add_decode, _add_extract, _add_train, _add_relight):
+    for add in (_add_simulate, _add_acquire, _add_decode, _add_extract, _add_train, _add_relight, _add_evaluate,
+                _add_demo):
         add(sub)
     return parser
 

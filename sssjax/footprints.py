@@ -44,6 +44,14 @@ def local_jacobian_det(correspondence: np.ndarray, valid: np.ndarray, *, radius:
     """``|det d pi / d x|`` ``(H, W)`` from a least-squares plane fit of ``x_p`` and ``y_p`` over the
     valid pixels of a ``(2r+1)^2`` window: robust to the decoder's per-pixel noise where central
     differences are not. NaN where fewer than 4 valid neighbours."""
+    jac = local_jacobian(correspondence, valid, radius=radius)
+    det = np.abs(jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0])
+    return det.astype(np.float32)
+
+
+def local_jacobian(correspondence: np.ndarray, valid: np.ndarray, *, radius: int = 2) -> np.ndarray:
+    """``d pi / d x`` ``(H, W, 2, 2)``: ``[..., i, j] = d(x_p, y_p)_i / d(x, y)_j`` by the plane fit of
+    :func:`local_jacobian_det`; NaN where fewer than 4 valid neighbours."""
     import cv2
 
     valid = np.asarray(valid, bool) & np.isfinite(correspondence).all(-1)
@@ -73,8 +81,8 @@ def local_jacobian_det(correspondence: np.ndarray, valid: np.ndarray, *, radius:
         gy = (cxx * cyv - cxy * cxv) / np.where(det_c > 1e-9, det_c, np.nan)
         grads.append((gx, gy))
     (xpx, xpy), (ypx, ypy) = grads
-    det = np.abs(xpx * ypy - xpy * ypx)
-    return np.where((s >= 4) & valid, det, np.nan).astype(np.float32)
+    jac = np.stack([np.stack([xpx, xpy], -1), np.stack([ypx, ypy], -1)], -2)
+    return np.where(((s >= 4) & valid)[..., None, None], jac, np.nan).astype(np.float32)
 
 
 def check_spacing(spacing: int, k: int, jacobian_det: np.ndarray) -> float:

@@ -206,14 +206,43 @@ def gradient(height: int, width: int) -> np.ndarray:
     return np.stack([r, g, b], axis=-1).astype(np.float32)
 
 
+def natural(height: int, width: int, *, seed: int = 0) -> np.ndarray:
+    """A natural-image-like colour texture ``(H, W, 3)``: 1/f amplitude spectrum with random phases
+    (the power law of natural images), contrast-stretched to [0, 1]; deterministic for a seed."""
+    _check_size(height, width)
+    rng = np.random.default_rng(seed)
+    fy = np.fft.fftfreq(height)[:, None]
+    fx = np.fft.rfftfreq(width)[None, :]
+    amp = 1.0 / np.maximum(np.hypot(fy, fx), 1.0 / max(height, width))
+    out = []
+    for _ in range(3):
+        phase = rng.uniform(0, 2 * np.pi, amp.shape)
+        img = np.fft.irfft2(amp * np.exp(1j * phase), s=(height, width))
+        lo, hi = np.percentile(img, [1, 99])
+        out.append(np.clip((img - lo) / (hi - lo), 0, 1))
+    mix = np.array([[0.7, 0.2, 0.1], [0.2, 0.6, 0.2], [0.1, 0.2, 0.7]])
+    return (np.stack(out, -1) @ mix.T).astype(np.float32)
+
+
 def relight_test_patterns(height: int, width: int, *, stripe_period: int = 16) -> dict[str, np.ndarray]:
-    """The paper's relighting test patterns at any size: red-white, green-white, gradient."""
+    """Relighting test patterns at any size: the paper's red-white, green-white and gradient, plus
+    fine stripes and checkers of 4 and 8 projector px and a natural-image-like texture."""
     return {
         "red_white": stripes(height, width, period=stripe_period, color_a=(1, 0, 0), color_b=(1, 1, 1)),
         "green_white": stripes(height, width, period=stripe_period, color_a=(0, 1, 0), color_b=(1, 1, 1),
                                direction="y"),
         "gradient": gradient(height, width),
+        "stripes_4": stripes(height, width, period=4),
+        "stripes_8": stripes(height, width, period=8, direction="y"),
+        "checker_8": checker(height, width, period=8),
+        "natural": natural(height, width),
     }
+
+
+# Smooth patterns test a footprint's energy, fine ones its shape (FINDINGS.md).
+PATTERN_KINDS = {"red_white": "fine", "green_white": "fine", "gradient": "smooth", "stripes_4": "fine",
+                 "stripes_8": "fine", "checker_8": "fine", "natural": "fine",
+                 "red": "smooth", "green": "smooth", "blue": "smooth", "white": "smooth"}
 
 
 CALIBRATION_COLORS = {

@@ -59,15 +59,16 @@ def splat_band(tiles: jax.Array, weights: jax.Array) -> jax.Array:
     return out[:, :, k // 2: k // 2 + w]
 
 
-def relight_streamed(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], *, inputs: np.ndarray,
+def relight_streamed(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], *, inputs: np.ndarray,
                      energy: np.ndarray | None, correspondence: np.ndarray, mask: np.ndarray,
                      patterns: np.ndarray, k: int, band_rows: int = 16, batch: int = 512,
                      progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """Relight a view with ``P`` patterns, streaming footprints band by band.
 
     Args:
-      predict: ``(inputs (N, K, K, Cin), energy (N, C)) -> footprints (N, K, K, C)`` (a jitted model
-        call; N is always ``batch``: the last chunk is zero-padded so shapes never change).
+      predict: ``(inputs (N, K, K, Cin), energy (N, C), centres (N, 2)) -> footprints (N, K, K, C)``
+        (a jitted model call, or a baseline that uses the pixel coordinates ``[y, x]``; N is always
+        ``batch``: the last chunk is zero-padded, centres with -1, so shapes never change).
       inputs: ``(H, W, Cin)`` the HF input image (:func:`sssjax.footprints.hf_input_image`).
       energy: ``(H, W, C)`` measured energy per pixel in model units, or None (raw models).
       correspondence: ``(H, W, 2)``; mask: ``(H, W)`` the pixels to relight.
@@ -98,7 +99,9 @@ def relight_streamed(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], *,
             e_in = np.zeros((batch, c), np.float32)
             if energy is not None:
                 e_in[:len(chunk)] = energy[centres[:, 0], centres[:, 1]]
-            out = np.asarray(predict(x_in, e_in))[:len(chunk)]
+            c_in = np.full((batch, 2), -1, np.int64)
+            c_in[:len(chunk)] = centres
+            out = np.asarray(predict(x_in, e_in, c_in))[:len(chunk)]
             tiles[chunk[:, 0] * w + chunk[:, 1]] = out
         band_corr = jnp.full((band_rows, w, 2), jnp.nan).at[:rows].set(corr[r0:r0 + rows])
         weights = splat_lib.sample_projector(patterns, band_corr, fill=0.0)
@@ -120,4 +123,4 @@ def relight_unstreamed(footprints: jax.Array, correspondence: jax.Array, mask: j
 def make_model_predict(predict_fn: Callable, params) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """Wrap ``sssjax.train.make_predict``'s ``predict(params, inputs, energy)`` for streaming."""
     jitted = jax.jit(predict_fn)
-    return lambda x, e: jitted(params, jnp.asarray(x), jnp.asarray(e))
+    return lambda x, e, centres: jitted(params, jnp.asarray(x), jnp.asarray(e))

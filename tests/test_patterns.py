@@ -56,7 +56,7 @@ def test_relight_patterns_sizes_and_range():
     """The test patterns exist at any size, are RGB and within [0, 1]; red-white has pure red and
     white stripes."""
     pats = patterns.relight_test_patterns(30, 50)
-    assert set(pats) == {"red_white", "green_white", "gradient"}
+    assert {"red_white", "green_white", "gradient"} <= set(pats)
     for p in pats.values():
         assert p.shape == (30, 50, 3) and p.min() >= 0 and p.max() <= 1
     colours = {tuple(c) for c in pats["red_white"].reshape(-1, 3)}

@@ -11,9 +11,11 @@ from sssjax import color, metrics, relight
 def lookup_predict(table):
     """A 'model' that returns the footprint stored for the pixel whose (y, x) index the input
     tile's centre encodes: relighting with known footprints through the streamed path."""
-    def predict(x_in, e_in):
+    def predict(x_in, e_in, centres):
         k = x_in.shape[1]
         yx = np.rint(x_in[:, k // 2, k // 2, :2]).astype(int)
+        valid = centres[:, 0] >= 0
+        assert np.array_equal(yx[valid], centres[valid])  # the tiles are cut around their centres
         return table[yx[:, 0], yx[:, 1]]
     return predict
 

@@ -1,0 +1,344 @@
+"""``sssjax evaluate``: a trained run -> the paper's tables, baselines, figures and a report.
+
+For every view of the run's dataset (training views, held-out views, the unseen object) it
+computes
+
+1. footprint metrics of the U-Net and the baselines (:mod:`sssjax.baselines`) against the
+   dot-grid targets, per split (paper table 1: object+view, train/test, MSE, PSNR, SSIM, LPIPS;
+   plus tail error outside the central 3x3 and per-channel energy error);
+2. relit metrics per pattern (paper tables 2 and 3): every method relights the view's captured
+   patterns (relight captures and the R/G/B/W calibration frames), colour-corrected with its own
+   3x3 matrix fitted on the calibration frames, against the black-subtracted captures inside the
+   object mask; patterns are split into smooth (energy) and fine (shape) kinds;
+
+and writes ``report.md`` (+ ``report.json``) with target/output/error figures, footprint
+galleries, correspondence and direct/global maps and training curves.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sssjax import baselines, color, metrics, patterns as pattern_lib
+from sssjax.io import images
+from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
+from sssjax.io.session import Session, SessionError
+from sssjax.jobs.decode import correspondence_preview
+from sssjax.jobs.relight import compare_figure, load_run, view_inputs
+from sssjax.relight import make_model_predict, relight_streamed
+
+METHODS = ("unet", "measured", "direct_only", "energy_delta", "constant", "analytic")
+SPLIT_LABEL = {v: k for k, v in SPLIT_NAMES.items()}
+
+
+def tile_mosaic(tiles: np.ndarray, per_side: int = 8) -> np.ndarray:
+    """``(N, K, K, C)`` tiles -> ``(M, per*K, per*K, C)`` mosaics (zero-padded) for LPIPS."""
+    n, k = tiles.shape[:2]
+    per = per_side * per_side
+    m = max(1, -(-n // per))
+    pad = np.zeros((m * per,) + tiles.shape[1:], np.float32)
+    pad[:n] = tiles
+    pad = pad.reshape(m, per_side, per_side, k, k, -1).transpose(0, 1, 3, 2, 4, 5)
+    return pad.reshape(m, per_side * k, per_side * k, -1)
+
+
+def footprint_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    """MSE, PSNR, SSIM (per tile, peak 1), LPIPS (on 8x8 tile mosaics), tail and energy error."""
+    if len(pred) == 0:
+        return {}
+    p, t = jnp.asarray(pred), jnp.asarray(target)
+    out = {"mse": float(jnp.mean(metrics.mse(p, t))), "psnr": float(jnp.mean(metrics.psnr(p, t))),
+           "ssim": float(jnp.mean(metrics.ssim(p, t))),
+           "tail_error": float(jnp.mean(metrics.tail_error(p, t))),
+           "energy_error": float(jnp.mean(metrics.energy_error(p, t)))}
+    if p.shape[1] * 8 >= 32:
+        mp, mt = tile_mosaic(np.clip(pred, 0, 1)), tile_mosaic(np.clip(target, 0, 1))
+        out["lpips"] = float(np.mean(metrics.lpips(mp, mt)))
+    return out
+
+
+def relit_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """Relit-image metrics inside the object mask, data range = the target's 99.9th percentile."""
+    rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
+    rng = rng if rng > 0 else 1.0
+    a, b = output / rng, target / rng
+    out = {"mse": float(metrics.mse(a, b, mask=mask)), "psnr": float(metrics.psnr(a, b, mask=mask)),
+           "ssim": float(metrics.ssim(a, b, mask=mask))}
+    if min(a.shape[:2]) >= 31:
+        m = mask[..., None]
+        out["lpips"] = float(metrics.lpips(np.clip(a * m, 0, 1), np.clip(b * m, 0, 1)))
+    return out
+
+
+def _predict_tiles(fn, inputs: np.ndarray, energy: np.ndarray, centres: np.ndarray, batch: int = 512) -> np.ndarray:
+    out = []
+    for s in range(0, len(inputs), batch):
+        x, e, c = inputs[s:s + batch], energy[s:s + batch], centres[s:s + batch]
+        n = len(x)
+        if n < batch:  # keep one shape for the jitted model
+            x = np.concatenate([x, np.zeros((batch - n,) + x.shape[1:], x.dtype)])
+            e = np.concatenate([e, np.zeros((batch - n,) + e.shape[1:], e.dtype)])
+            c = np.concatenate([c, -np.ones((batch - n, 2), c.dtype)])
+        out.append(np.asarray(fn(x, e, c))[:n])
+    return np.concatenate(out) if out else np.zeros((0,))
+
+
+def view_predictors(view: dict[str, np.ndarray], session: Session, *, model_fn, k: int, scale: float,
+                    mean_tile: np.ndarray, coords: np.ndarray, targets: np.ndarray) -> dict[str, Callable]:
+    """The U-Net and every baseline as per-pixel predictors for one view."""
+    periods, _ = session.psp_periods("x")
+    hf = session.high_frequency_frames()
+    cov = baselines.analytic_covariance(hf, view["correspondence"], view["mask"], p0=min(periods),
+                                        black=view["black"], k=k)
+    preds = {"unet": model_fn,
+             "direct_only": baselines.direct_only(view["direct"], k=k, scale=scale),
+             "energy_delta": baselines.energy_delta(k=k),
+             "constant": baselines.constant(mean_tile),
+             "analytic": baselines.analytic(cov, k=k)}
+    if len(coords):
+        preds["measured"] = baselines.measured(coords, targets, view["mask"].shape)
+    return preds
+
+
+def _mean_tile(ds: FootprintDataset, idx: np.ndarray) -> np.ndarray:
+    acc = np.zeros((ds.k, ds.k, int(ds.meta["channels"])), np.float64)
+    for s in range(0, len(idx), 4096):
+        acc += ds.take(idx[s:s + 4096], ("targets",))["targets"].sum(0)
+    return (acc / max(len(idx), 1)).astype(np.float32)
+
+
+def evaluate_view(name: str, session: Session, *, predictors: dict[str, Callable], view: dict[str, np.ndarray],
+                  k: int, scale: float, band_rows: int, batch: int, fig_dir: Path | None) -> dict[str, Any]:
+    """Relit metrics per method and pattern for one view (captured relight + calibration frames)."""
+    recs = session.select("relight") + session.select("calib")
+    if not recs:
+        raise SessionError(f"{session.root}: no relight or calibration captures to evaluate relighting against")
+    pat_names = [Path(r["pattern"]).stem if r["sequence"] == "relight" else Path(r["file"]).stem for r in recs]
+    pats = np.stack([session.projected_pattern(r) for r in recs])
+    captured = np.stack([session.read(r) - view["black"] for r in recs])
+    calib_idx = [i for i, r in enumerate(recs) if r["sequence"] == "calib"]
+    mask = view["mask"]
+    res: dict[str, Any] = {}
+    for method, fn in predictors.items():
+        relit = relight_streamed(fn, inputs=view["inputs"], energy=view["light"] * scale,
+                                 correspondence=view["correspondence"], mask=mask, patterns=pats, k=k,
+                                 band_rows=band_rows, batch=batch) / scale
+        x = color.fit_color_matrix(relit[calib_idx][:, mask].reshape(-1, 3), captured[calib_idx][:, mask].reshape(-1, 3))
+        relit = color.apply_color_matrix(relit, x)
+        res[method] = {}
+        for pn, out, tgt in zip(pat_names, relit, captured):
+            m = relit_metrics(out, tgt, mask)
+            m["kind"] = pattern_lib.PATTERN_KINDS.get(pn, "fine")
+            res[method][pn] = m
+            if fig_dir is not None and method == "unet":
+                compare_figure(fig_dir / f"relit_{name.replace('/', '_')}_{pn}.png", tgt, out, mask,
+                               f"{name} {pn}: U-Net PSNR {m['psnr']:.2f} dB")
+    return res
+
+
+def footprint_gallery(path: Path, rows: list[tuple[str, np.ndarray]], title: str) -> None:
+    """A grid of footprint tiles: one row per method, a few pixels as columns."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = rows[0][1].shape[0]
+    fig, ax = plt.subplots(len(rows), n, figsize=(1.3 * n, 1.4 * len(rows)), squeeze=False)
+    scale = max(float(np.percentile(rows[0][1], 99.5)), 1e-6)
+    for i, (label, tiles) in enumerate(rows):
+        for j in range(n):
+            ax[i, j].imshow(images.to_uint8_preview(tiles[j], scale=scale, gamma=3.0))
+            ax[i, j].set_xticks([])
+            ax[i, j].set_yticks([])
+        ax[i, 0].set_ylabel(label, fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def training_curves(path: Path, run_dir: Path) -> bool:
+    from sssjax.train import read_metrics
+
+    rows = read_metrics(run_dir)
+    if not rows:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+    for split in sorted({r["split"] for r in rows}):
+        rs = [r for r in rows if r["split"] == split]
+        key = "loss" if split == "train" else "mse"
+        ax[0].semilogy([r["step"] for r in rs], [r[key] for r in rs], label=f"{split} {key}")
+        if "psnr" in rs[0]:
+            ax[1].plot([r["step"] for r in rs], [r["psnr"] for r in rs], label=split)
+    ax[0].set_xlabel("step")
+    ax[0].legend(fontsize=7)
+    ax[1].set_xlabel("step")
+    ax[1].set_ylabel("footprint PSNR (dB)")
+    ax[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def _fmt(m: dict[str, float], keys=("mse", "psnr", "ssim", "lpips")) -> str:
+    return " | ".join(f"{m[k]:.4g}" if k in m else "-" for k in keys)
+
+
+def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]]) -> Path:
+    """``report.md``: the paper's three tables, the baselines, pattern kinds, figures."""
+    lines = [f"# sssjax evaluation: {result['run']}", "",
+             f"Checkpoint step {result['step']}. Footprints in target units (peak ~1); relit images "
+             "colour-corrected per method, inside the object mask, data range = the capture's 99.9th percentile.", ""]
+    lines += ["## Table 1: footprints (U-Net vs dot-grid targets)", "",
+              "| object/view | split | MSE | PSNR | SSIM | LPIPS | tail err | energy err |", "|---|---|---|---|---|---|---|---|"]
+    for view, splits in result["footprints"].items():
+        for split, methods in splits.items():
+            m = methods.get("unet", {})
+            if m:
+                lines.append(f"| {view} | {split} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |")
+    for title, roles in (("Table 2: relit images per pattern (training and held-out views)", ("train", "heldout_view", "test")),
+                         ("Table 3: unseen object", ("heldout_object",))):
+        lines += ["", f"## {title}", "", "| object/view | pattern | kind | MSE | PSNR | SSIM | LPIPS |", "|---|---|---|---|---|---|---|"]
+        for view, info in result["relit"].items():
+            if result["roles"].get(view) not in roles:
+                continue
+            for pn, m in info.get("unet", {}).items():
+                lines.append(f"| {view} | {pn} | {m['kind']} | {_fmt(m)} |")
+    lines += ["", "## Baselines: relit PSNR (dB) per view, mean over smooth / fine patterns", "",
+              "| object/view | " + " | ".join(f"{m} smooth | {m} fine" for m in METHODS) + " |",
+              "|---|" + "---|" * (2 * len(METHODS))]
+    for view, info in result["relit"].items():
+        cells = []
+        for m in METHODS:
+            for kind in ("smooth", "fine"):
+                vals = [v["psnr"] for v in info.get(m, {}).values() if v["kind"] == kind]
+                cells.append(f"{np.mean(vals):.2f}" if vals else "-")
+        lines.append(f"| {view} | " + " | ".join(cells) + " |")
+    lines += ["", "## Baselines: footprint metrics on held-out pixels", "",
+              "| object/view | split | method | MSE | PSNR | SSIM | LPIPS | tail err | energy err |", "|---|---|---|---|---|---|---|---|---|"]
+    for view, splits in result["footprints"].items():
+        for split, methods in splits.items():
+            if split == "train":
+                continue
+            for meth, m in methods.items():
+                if m:
+                    lines.append(f"| {view} | {split} | {meth} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |")
+    lines += ["", "## Headline", ""]
+    for k, v in result["headline"].items():
+        lines.append(f"- {k}: {v}")
+    lines += ["", "## Figures", ""]
+    for section, files in figures.items():
+        lines += [f"### {section}", ""] + [f"![{Path(f).stem}]({f})" for f in files] + [""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tiles: int = 4096,
+                 progress: bool = True) -> dict[str, Any]:
+    """The evaluate verb: see the module docstring."""
+    from tqdm import tqdm
+
+    run_dir, out = Path(run_dir), Path(out)
+    config, meta, params, predict, step = load_run(run_dir)
+    ds = FootprintDataset(config.data.dataset)
+    k, scale = ds.k, float(meta["target_scale"])
+    split_cfg = SplitConfig(**{kk: (tuple(v) if isinstance(v, (list, tuple)) else v)
+                               for kk, v in config.data.split.to_dict().items()})
+    labels = ds.split(split_cfg)
+    mean_tile = _mean_tile(ds, np.flatnonzero(labels == TRAIN))
+    model_fn = make_model_predict(predict, params)
+    band_rows = int(config.relight.get("band_rows", 16))
+    batch = int(config.relight.get("batch", 512))
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
+    result: dict[str, Any] = {"run": str(run_dir), "step": step, "footprints": {}, "relit": {}, "roles": {}}
+    view_ids = np.asarray(ds.arrays["view_id"])
+    for vi, v in enumerate(tqdm(ds.meta["views"], desc="evaluate", unit="view", disable=not progress)):
+        name = v["name"]
+        session = Session(v["session"])
+        view = view_inputs(session)
+        idx_v = np.flatnonzero(view_ids == vi)
+        role_codes = np.unique(labels[idx_v])
+        result["roles"][name] = SPLIT_LABEL[int(role_codes.max())] if len(role_codes) else "train"
+        if result["roles"][name] == "test":
+            result["roles"][name] = "train"
+        rows = ds.take(idx_v, ("targets", "coords"))
+        preds = view_predictors(view, session, model_fn=model_fn, k=k, scale=scale, mean_tile=mean_tile,
+                                coords=np.asarray(rows["coords"], np.int64), targets=rows["targets"])
+        # Footprint metrics per split on (a deterministic subset of) this view's tiles.
+        result["footprints"][name] = {}
+        for code in np.unique(labels[idx_v]):
+            idx = idx_v[labels[idx_v] == code]
+            if len(idx) > max_tiles:
+                idx = idx[np.linspace(0, len(idx) - 1, max_tiles).astype(int)]
+            d = ds.take(idx, ("inputs", "targets", "light", "coords"))
+            centres = np.asarray(d["coords"], np.int64)
+            energy = d["light"] * scale
+            split = SPLIT_LABEL[int(code)]
+            result["footprints"][name][split] = {}
+            for meth, fn in preds.items():
+                if meth == "measured":
+                    continue
+                p = _predict_tiles(fn, d["inputs"], energy, centres, batch=batch)
+                result["footprints"][name][split][meth] = footprint_metrics(p, d["targets"])
+            if split != "train":
+                pick = np.linspace(0, len(idx) - 1, min(8, len(idx))).astype(int)
+                gallery = [("target", d["targets"][pick])]
+                for meth in ("unet", "analytic", "constant"):
+                    gallery.append((meth, _predict_tiles(preds[meth], d["inputs"][pick], energy[pick], centres[pick], batch=batch)))
+                f = fig_dir / f"footprints_{name.replace('/', '_')}_{split}.png"
+                footprint_gallery(f, gallery, f"{name} ({split}): footprints at {len(pick)} pixels")
+                figures["footprints"].append(f"figures/{f.name}")
+        result["relit"][name] = evaluate_view(name, session, predictors=preds, view=view, k=k, scale=scale,
+                                              band_rows=band_rows, batch=batch, fig_dir=fig_dir)
+        figures["relit"] += [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in result["relit"][name]["unet"]]
+        base = name.replace("/", "_")
+        images.write_image(fig_dir / f"corr_{base}.png", correspondence_preview(view["correspondence"], session.projector_shape))
+        images.write_image(fig_dir / f"direct_{base}.png", images.to_uint8_preview(view["direct"]))
+        images.write_image(fig_dir / f"global_{base}.png", images.to_uint8_preview(view["global"]))
+        images.write_image(fig_dir / f"mask_{base}.png", (view["mask"] * 255).astype(np.uint8))
+        figures["decoding"] += [f"figures/{p}_{base}.png" for p in ("corr", "direct", "global", "mask")]
+    if training_curves(fig_dir / "training_curves.png", run_dir):
+        figures["training"].append("figures/training_curves.png")
+    result["headline"] = headline(result)
+    (out / "report.json").write_text(json.dumps(result, indent=2) + "\n")
+    report = write_report(out, result, figures)
+    print(f"report: {report}")
+    for key, val in result["headline"].items():
+        print(f"  {key}: {val}")
+    return result
+
+
+def headline(result: dict[str, Any]) -> dict[str, str]:
+    """Unseen-object relit PSNR per pattern, and whether the U-Net beats every baseline but the
+    measured footprints (mean relit PSNR over the held-out views' patterns)."""
+    out = {}
+    held = [v for v, r in result["roles"].items() if r in ("heldout_object", "heldout_view")] or list(result["relit"])
+    for v in held:
+        if result["roles"].get(v) == "heldout_object":
+            pats = result["relit"][v]["unet"]
+            out[f"unseen {v} relit PSNR"] = ", ".join(f"{p} {m['psnr']:.2f} dB" for p, m in pats.items()
+                                                       if p in ("red_white", "green_white", "gradient"))
+    means = {m: np.mean([np.mean([x["psnr"] for x in result["relit"][v][m].values()]) for v in held
+                         if m in result["relit"][v]]) for m in METHODS if any(m in result["relit"][v] for v in held)}
+    out["mean relit PSNR on held-out views"] = ", ".join(f"{m} {p:.2f} dB" for m, p in means.items())
+    others = [m for m in means if m not in ("unet", "measured")]
+    beaten = [m for m in others if means["unet"] > means[m]]
+    out["U-Net beats"] = f"{len(beaten)}/{len(others)} non-measured baselines ({', '.join(beaten) or 'none'})"
+    return out
