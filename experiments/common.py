@@ -17,10 +17,11 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.sim.seed = 0
     c.sim.cfa = "RGGB"  # raw captures, like the paper's camera
     # Training views (with dots), test views (held out, with dots for ground truth), unseen object.
-    c.sim.train_views = ["soap/front", "orange/front", "leaf/front"]
+    c.sim.train_views = ["soap/front", "leaf/front"] if smoke else ["soap/front", "orange/front", "leaf/front"]
     c.sim.test_views = ["soap/back"]
     c.sim.unseen_views = ["soap2/front"]
-    c.sim.relight = ["red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural"]
+    c.sim.relight = (["red_white", "gradient", "stripes_4"] if smoke else
+                     ["red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural"])
 
     c.data = ml_collections.ConfigDict()
     c.data.dataset = ""        # filled by the pipeline (runs/NAME/dataset) or given by --dataset
@@ -59,3 +60,83 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
 
     c.relight = ml_collections.ConfigDict(dict(band_rows=16 if smoke else 32, batch=256 if smoke else 1024))
     return c
+
+
+def run_sweep(config_file: str, args: list, *, name: str, size: str = "default", steps: int | None = None,
+              methods: tuple = ("unet",), extra_terms_fn=None) -> str:
+    """Run one experiment file over a list of arg strings on the same virtual-rig data.
+
+    Data: the base config's training, held-out and unseen views simulated at ``size`` into
+    ``runs/NAME/sessions`` (reused when present) and extracted once. Each variant trains into
+    ``runs/NAME/<arg>`` with the same data and steps and is evaluated (footprint metrics per split
+    and relit PSNR per pattern, ``methods``). Writes and returns ``runs/NAME/table.md``.
+    ``extra_terms_fn(config, dataset_meta) -> dict`` supplies extra loss terms (the relit loss).
+    """
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from hw.simulate import simulate
+    from sssjax.config import load_config
+    from sssjax.io.dataset import FootprintDataset
+    from sssjax.io.session import RawPipeline
+    from sssjax.jobs.evaluate import run_evaluate
+    from sssjax.jobs.extract import run_extract
+    from sssjax.train import train_and_evaluate
+
+    root = Path("runs") / name
+    smoke = size == "smoke"
+    base = get_base_config(smoke=smoke)
+    base.sim.size = size
+    views = list(base.sim.train_views) + list(base.sim.test_views) + list(base.sim.unseen_views)
+    sessions = []
+    for v in views:
+        obj, view = v.split("/")
+        p = root / "sessions" / f"{obj}-{view}"
+        simulate(p, preset=obj, view=view, seed=base.sim.seed, size=size, cfa=base.sim.cfa,
+                 relight=list(base.sim.relight), progress=False)
+        sessions.append(str(p))
+    ds_dir = root / "dataset"
+    if not (ds_dir / "dataset.json").exists():
+        run_extract(sessions, str(ds_dir), k=base.data.k, dtype=base.data.dtype,
+                    pipeline=RawPipeline(median_size=base.data.median_size, demosaic=base.data.demosaic), progress=False)
+    meta = FootprintDataset(ds_dir).meta
+    rows = []
+    for arg in args:
+        spec = f"{config_file}:{arg}" + (",smoke" if smoke else "")
+        c = load_config(spec)
+        c.data.dataset = str(ds_dir)
+        c.data.split.heldout_views = list(base.sim.test_views)
+        c.data.split.heldout_objects = sorted({v.split("/")[0] for v in base.sim.unseen_views})
+        if steps:
+            c.train.steps = steps
+        extra = extra_terms_fn(c, meta) if extra_terms_fn else None
+        work = root / arg.replace("=", "-").replace(",", "_")
+        res = train_and_evaluate(c, work, extra_terms=extra, progress=False)
+        ev = run_evaluate(work, work / "eval", methods=methods, progress=False)
+        relit = {}
+        for view, info in ev["relit"].items():
+            for pn, m in info["unet"].items():
+                relit.setdefault((ev["roles"][view], m["kind"]), []).append(m["psnr"])
+        fp = {split: res.get(split, {}) for split in ("test", "heldout_view", "heldout_object")}
+        rows.append((arg, fp, {k: float(np.mean(v)) for k, v in relit.items()}))
+        print(f"{arg}: " + json.dumps({s: round(m.get("psnr", float("nan")), 2) for s, m in fp.items()}))
+    lines = [f"# {name} ({size}, {c.train.steps} steps, same data for every variant)", "",
+             "| variant | fp PSNR test | fp PSNR held-out view | fp PSNR unseen | tail err unseen | energy err unseen | "
+             "relit PSNR held-out view smooth | fine | relit PSNR unseen smooth | fine |", "|---|" + "---|" * 9]
+    for arg, fp, relit in rows:
+        def g(split, key):
+            v = fp.get(split, {}).get(key)
+            return f"{v:.3g}" if v is not None else "-"
+        def r(role, kind):
+            v = relit.get((role, kind))
+            return f"{v:.2f}" if v is not None else "-"
+        lines.append(f"| {arg} | {g('test', 'psnr')} | {g('heldout_view', 'psnr')} | {g('heldout_object', 'psnr')} | "
+                     f"{g('heldout_object', 'tail_error')} | {g('heldout_object', 'energy_error')} | "
+                     f"{r('heldout_view', 'smooth')} | {r('heldout_view', 'fine')} | "
+                     f"{r('heldout_object', 'smooth')} | {r('heldout_object', 'fine')} |")
+    table = "\n".join(lines) + "\n"
+    (root / "table.md").write_text(table)
+    print(table)
+    return table

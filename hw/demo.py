@@ -43,19 +43,24 @@ def run_demo(out: str | Path, *, config_spec: str = "experiments/paper.py", smok
         simulate(path, preset=obj, view=view, seed=int(config.sim.seed), size=str(config.sim.size),
                  cfa=config.sim.cfa, relight=list(config.sim.relight), progress=progress)
         sessions.append(str(path))
+    print(f"  ({time.time() - t0:.0f} s)")
     print(f"[2/5] decoding -> {out / 'decoded'}")
     for s in sessions:
         run_decode(s, str(out / "decoded" / Path(s).name), pipeline=pipeline)
+    print(f"  ({time.time() - t0:.0f} s)")
     print(f"[3/5] extracting footprints -> {out / 'dataset'}")
     run_extract(sessions, str(out / "dataset"), k=int(config.data.k), dtype=str(config.data.dtype),
                 pipeline=pipeline, progress=progress)
     config.data.dataset = str(out / "dataset")
     config.data.split.heldout_views = list(config.sim.test_views)
     config.data.split.heldout_objects = sorted({v.split("/")[0] for v in config.sim.unseen_views})
+    print(f"  ({time.time() - t0:.0f} s)")
     print(f"[4/5] training {config.model.name} ({config.model.parameterisation}, loss {config.loss.name}) "
           f"-> {out / 'run'}")
     train_and_evaluate(config, out / "run", progress=progress)
+    print(f"  ({time.time() - t0:.0f} s)")
     print(f"[5/5] evaluating -> {out / 'report'}")
     result = run_evaluate(out / "run", out / "report", progress=progress)
     print(f"demo finished in {time.time() - t0:.0f} s; report: {out / 'report' / 'report.md'}")
+    result["seconds"] = time.time() - t0
     return result

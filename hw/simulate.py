@@ -44,7 +44,7 @@ SIZES: dict[str, dict[str, Any]] = {
     # name: SimConfig overrides and the dot spacing (projector px) that keeps dots >= K camera px
     # apart. The camera sees ~2 px per projector px (projector_density 0.25), like the paper's rig.
     "smoke": dict(config=dict(camera_shape=(64, 64), projector_shape=(48, 48), k=16, grid=128), dot_spacing=10),
-    "default": dict(config=dict(camera_shape=(128, 128), projector_shape=(80, 80), k=16, grid=256), dot_spacing=10),
+    "default": dict(config=dict(camera_shape=(128, 128), projector_shape=(80, 80), k=16, grid=256), dot_spacing=12),
     "large": dict(config=dict(camera_shape=(256, 256), projector_shape=(160, 160), k=32, grid=384), dot_spacing=20),
 }
 

@@ -85,13 +85,6 @@ def _time(fn) -> float:
     return time.perf_counter() - t0
 
 
-def bench_jax(fn, args, repeat: int) -> tuple[float, float]:
-    """(first call incl. compile, best of ``repeat``) seconds."""
-    first = _time(lambda: jax.block_until_ready(fn(*args)))
-    best = min(_time(lambda: jax.block_until_ready(fn(*args))) for _ in range(repeat))
-    return first, best
-
-
 def make_footprints(h: int, w: int, k: int, c: int, sharding, *, offset_major: bool) -> jax.Array:
     """Deterministic pseudo-random footprints, a hash of the logical index (y, x, dy, dx, c), so
     both layouts hold the same values; one fused pass (threefry would dominate the run), created
@@ -178,28 +171,36 @@ def main() -> None:
     err = float(np.max(np.abs(check - ref)) / np.max(np.abs(ref)))
     del f_sub, subset_out
 
+    # Per layout, the 1- and n-device variants are timed round-robin, so a burst of load from
+    # other processes hits them alike (this machine's cores are shared).
     results = {}
     for layout, om, fn_s, fn_g, shard in (
             ("splat (H,W,K,K,C)", False, sp.splat, sp.gather, sp.pixel_major_sharding),
             ("splat_offset_major", True, sp.splat_offset_major, sp.gather_offset_major,
              sp.offset_major_sharding)):
         gname = "gather" + layout[len("splat"):]
+        tasks = []  # (name, P, fn, args, reference bandwidth)
+        arrays = []
         for m in (None, mesh) if mesh is not None else (None,):
             nd = 1 if m is None else n_dev
             where = f"{nd} device" + ("s" if nd > 1 else "")
             f = make_footprints(h, w, k, c, one if m is None else shard(m), offset_major=om)
-            if m is None and layout.startswith("splat ("):
-                rows.append(("to_offset_major (transpose)", 0,
-                             *bench_jax(jax.jit(sp.to_offset_major), (f,), args.repeat), ref_bw1))
+            arrays.append(f)
+            ref_b = ref_bw if nd > 1 else ref_bw1
+            if m is None and not om:
+                tasks.append(("to_offset_major (transpose)", 0, jax.jit(sp.to_offset_major), (f,), ref_b))
             s_fn = jax.jit(lambda f_, w_, fn=fn_s, m=m: fn(f_, w_, mesh=m))
             g_fn = jax.jit(lambda f_, w_, fn=fn_g, m=m: fn(f_, w_, mesh=m))
-            for p, ww in ((1, w1), (8, w8)):
-                rows.append((f"{layout}, {where}", p, *bench_jax(s_fn, (f, ww), args.repeat),
-                             ref_bw if nd > 1 else ref_bw1))
-            rows.append((f"{gname}, {where}", 1, *bench_jax(g_fn, (f, w1), args.repeat),
-                         ref_bw if nd > 1 else ref_bw1))
+            tasks += [(f"{layout}, {where}", 1, s_fn, (f, w1), ref_b), (f"{layout}, {where}", 8, s_fn, (f, w8), ref_b),
+                      (f"{gname}, {where}", 1, g_fn, (f, w1), ref_b)]
             results[(layout, nd)] = np.asarray(s_fn(f, w8))
-            del f
+        firsts = [_time(lambda t=t: jax.block_until_ready(t[2](*t[3]))) for t in tasks]
+        bests = [float("inf")] * len(tasks)
+        for _ in range(args.repeat):
+            for i, t in enumerate(tasks):
+                bests[i] = min(bests[i], _time(lambda t=t: jax.block_until_ready(t[2](*t[3]))))
+        rows += [(t[0], t[1], firsts[i], bests[i], t[4]) for i, t in enumerate(tasks)]
+        del tasks, arrays, f
     base = results[("splat_offset_major", 1)]
     agree = max(float(np.max(np.abs(v - base)) / np.max(np.abs(base))) for v in results.values())
     del results

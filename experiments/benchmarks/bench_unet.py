@@ -3,18 +3,23 @@
 One training step is forward + backward + Adam update of the footprint net (paper, "Learning
 Footprint Prediction") on a fixed batch: 64 tiles of 32 x 32 x 18 (six RGB PSP frames) ->
 32 x 32 x 3 footprints, features (16, 32, 64, 128), GroupNorm, softplus output, MSE loss.
-Rows, each in its own subprocess so that XLA flags can differ:
+Each row runs in its own subprocess (XLA flags must be set before jax is imported):
 
-- sssjax, jitted ``train_step``, ``conv_impl="im2col"`` and ``"xla"``, default XLA flags;
-- sssjax with the XLA CPU flag sets in ``FLAG_SETS`` (``--flags``);
-- PyTorch, the same architecture (written below, inside this script), NCHW and
-  channels_last, in a separate venv ``.venv-torch`` so that torch never becomes a project
-  dependency. If the venv is missing it is created with
+- sssjax, jitted ``train_step``, ``conv_impl="auto"`` (the CPU default), ``"im2col"``, ``"xla"``;
+- with ``--flags``: ``"auto"`` under each XLA CPU flag set in ``JAX_VARIANTS``, including
+  data parallelism over two XLA host devices (``jax.sharding.Mesh`` on the batch axis);
+- PyTorch, the same architecture (``torch_worker`` below), NCHW and channels_last, on all
+  cores and on one thread, in a separate venv ``.venv-torch`` so that torch never becomes a
+  project dependency. If the venv is missing it is created with
   ``python3 -m venv .venv-torch && .venv-torch/bin/pip install torch==2.13.0 numpy``.
 
+The machine may be shared: rows are interleaved over ``--rounds`` and each keeps its best
+round; the table also gives process CPU milliseconds per step, which contention inflates
+less than wall time (busy-waiting thread pools inflate it too).
+
 Run: ``.venv/bin/python experiments/benchmarks/bench_unet.py`` (``--quick``: tiny sizes,
-seconds; ``--no-torch``: sssjax rows only; ``--flags``: also sweep XLA flags).
-Prints samples/s per row and the ratio sssjax / best PyTorch.
+seconds; ``--no-torch``: sssjax rows only; ``--flags``: the XLA flag sweep).
+Prints samples/s per row and the ratio to the best PyTorch row.
 """
 
 from __future__ import annotations
@@ -31,15 +36,23 @@ ROOT = Path(__file__).resolve().parents[2]
 TORCH_VENV = ROOT / ".venv-torch"
 TORCH_REQUIREMENT = "torch==2.13.0"
 
-# XLA CPU flag sets tried with --flags (they must be set before jax is imported, hence the
-# subprocess per row). Names are the flags this jaxlib's libjax_common.so knows.
-FLAG_SETS: dict[str, str] = {
-    "default": "",
-    "no-thunk-runtime": "--xla_cpu_use_thunk_runtime=false",
-    "multi-thread-eigen=false": "--xla_cpu_multi_thread_eigen=false",
-    "onednn": "--xla_cpu_use_onednn=true",
-    "xnnpack": "--xla_cpu_use_xnnpack=true",
-    "fast-math": "--xla_cpu_enable_fast_math=true",
+# XLA CPU variants of the "auto" row tried with --flags: (XLA_FLAGS, host devices). The flag
+# names are ones this jaxlib knows (strings in libjax_common.so).
+JAX_VARIANTS: dict[str, tuple[str, int]] = {
+    "ynnpack off": ("--xla_cpu_experimental_ynn_fusion_type=", 1),
+    "xnnpack on": ("--xla_cpu_use_xnnpack=true", 1),
+    "onednn on": ("--xla_cpu_use_onednn=true", 1),
+    "eigen single-thread": ("--xla_cpu_multi_thread_eigen=false", 1),
+    "fast math": ("--xla_cpu_enable_fast_math=true", 1),
+    "2 host devices": ("--xla_force_host_platform_device_count=2", 2),
+    "2 host devices, eigen single-thread": (
+        "--xla_force_host_platform_device_count=2 --xla_cpu_multi_thread_eigen=false",
+        2,
+    ),
+    "2 host devices, ynnpack off": (
+        "--xla_force_host_platform_device_count=2 --xla_cpu_experimental_ynn_fusion_type=",
+        2,
+    ),
 }
 
 
@@ -69,6 +82,15 @@ def jax_worker(cfg: dict) -> dict:
     params = model.init(jax.random.key(0), x[:1])["params"]
     tx = optax.adam(1e-3)
     opt_state = tx.init(params)
+    devices = jax.devices()[: cfg.get("devices", 1)]
+    if len(devices) != cfg.get("devices", 1):
+        raise RuntimeError(f"asked for {cfg['devices']} devices, jax has {len(jax.devices())}")
+    # Data parallel on the batch axis (DESIGN.md: Mesh + shardings); one device: plain jit.
+    mesh = jax.sharding.Mesh(np.array(devices), ("data",))
+    batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    x, y = jax.device_put(x, batch_sharding), jax.device_put(y, batch_sharding)
+    params, opt_state = jax.device_put((params, opt_state), replicated)
 
     def train_step(params, opt_state, x, y):
         def loss_fn(p):
@@ -78,7 +100,7 @@ def jax_worker(cfg: dict) -> dict:
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
-    step = jax.jit(train_step, donate_argnums=(0, 1))
+    step = jax.jit(train_step, donate_argnums=(0, 1), out_shardings=replicated)
     t0 = time.perf_counter()
     params, opt_state, loss = step(params, opt_state, x, y)
     loss.block_until_ready()
@@ -116,7 +138,7 @@ def torch_worker(cfg: dict) -> dict:
     from torch import nn
 
     torch.manual_seed(0)
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(cfg.get("threads") or os.cpu_count() or 1)
 
     def groups(c: int, max_groups: int = 8) -> int:
         return max(g for g in range(1, min(max_groups, c) + 1) if c % g == 0)
@@ -271,14 +293,17 @@ def main() -> None:
     for impl in ("auto", "im2col", "xla"):
         jobs.append((f"sssjax conv_impl={impl}", "jax", {**cfg, "conv_impl": impl}, ""))
     if args.flags:
-        for flag_name, flags in FLAG_SETS.items():
-            if flags:
-                jobs.append((f"sssjax auto [{flag_name}]", "jax", {**cfg, "conv_impl": "auto"}, flags))
+        for name, (flags, devices) in JAX_VARIANTS.items():
+            job_cfg = {**cfg, "conv_impl": "auto", "devices": devices}
+            jobs.append((f"sssjax auto [{name}]", "jax", job_cfg, flags))
     if not args.no_torch:
         python = str(ensure_torch_venv())
-        for channels_last in (False, True):
-            label = "pytorch " + ("channels_last" if channels_last else "NCHW")
-            jobs.append((label, "torch", {**cfg, "channels_last": channels_last}, ""))
+        for threads in (None, 1):
+            for channels_last in (False, True):
+                label = "pytorch " + ("channels_last" if channels_last else "NCHW")
+                label += f" [{threads} thread]" if threads else ""
+                job_cfg = {**cfg, "channels_last": channels_last, "threads": threads}
+                jobs.append((label, "torch", job_cfg, ""))
 
     # The machine is shared: rows are interleaved over rounds and each keeps its best round.
     best: dict[str, dict] = {}
@@ -295,13 +320,15 @@ def main() -> None:
     ok = {label: r for label, r in rows if "samples_per_s" in r}
     torch_best = max((r["samples_per_s"] for l, r in ok.items() if l.startswith("pytorch")), default=None)
     print()
-    print(f"{'row':<46} {'samples/s':>10} {'step ms':>9} {'vs torch':>9}")
+    print(f"{'row':<50} {'samples/s':>10} {'step ms':>9} {'CPU ms':>8} {'vs torch':>9}")
     for label, r in rows:
         if "samples_per_s" not in r:
-            print(f"{label:<46} {'error: ' + r['error'][:60]}")
+            print(f"{label:<50} {'error: ' + r['error'][:60]}")
             continue
         ratio = f"{r['samples_per_s'] / torch_best:.2f}x" if torch_best else "-"
-        print(f"{label:<46} {r['samples_per_s']:>10.1f} {r['step_ms']:>9.1f} {ratio:>9}")
+        print(
+            f"{label:<50} {r['samples_per_s']:>10.1f} {r['step_ms']:>9.1f} {r['cpu_ms']:>8.0f} {ratio:>9}"
+        )
     if torch_best:
         print(f"ratio = samples/s / best PyTorch row ({torch_best:.1f} samples/s)")
 

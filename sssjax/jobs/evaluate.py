@@ -249,7 +249,7 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
 
 
 def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tiles: int = 4096,
-                 progress: bool = True) -> dict[str, Any]:
+                 methods: tuple[str, ...] = METHODS, progress: bool = True) -> dict[str, Any]:
     """The evaluate verb: see the module docstring."""
     from tqdm import tqdm
 
@@ -281,6 +281,7 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
         rows = ds.take(idx_v, ("targets", "coords"))
         preds = view_predictors(view, session, model_fn=model_fn, k=k, scale=scale, mean_tile=mean_tile,
                                 coords=np.asarray(rows["coords"], np.int64), targets=rows["targets"])
+        preds = {m: f for m, f in preds.items() if m in methods}
         # Footprint metrics per split on (a deterministic subset of) this view's tiles.
         result["footprints"][name] = {}
         for code in np.unique(labels[idx_v]):
@@ -300,7 +301,7 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
             if split != "train":
                 pick = np.linspace(0, len(idx) - 1, min(8, len(idx))).astype(int)
                 gallery = [("target", d["targets"][pick])]
-                for meth in ("unet", "analytic", "constant"):
+                for meth in [m for m in ("unet", "analytic", "constant") if m in preds]:
                     gallery.append((meth, _predict_tiles(preds[meth], d["inputs"][pick], energy[pick], centres[pick], batch=batch)))
                 f = fig_dir / f"footprints_{name.replace('/', '_')}_{split}.png"
                 footprint_gallery(f, gallery, f"{name} ({split}): footprints at {len(pick)} pixels")
@@ -338,6 +339,8 @@ def headline(result: dict[str, Any]) -> dict[str, str]:
     means = {m: np.mean([np.mean([x["psnr"] for x in result["relit"][v][m].values()]) for v in held
                          if m in result["relit"][v]]) for m in METHODS if any(m in result["relit"][v] for v in held)}
     out["mean relit PSNR on held-out views"] = ", ".join(f"{m} {p:.2f} dB" for m, p in means.items())
+    if "unet" not in means:
+        return out
     others = [m for m in means if m not in ("unet", "measured")]
     beaten = [m for m in others if means["unet"] > means[m]]
     out["U-Net beats"] = f"{len(beaten)}/{len(others)} non-measured baselines ({', '.join(beaten) or 'none'})"
