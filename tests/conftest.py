@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-import os
-
 import pytest
-
-# Tests run on the CPU; keep XLA from grabbing both cores' worth of threads per process.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
 SMOKE_SHIFTS = [(0, 0), (0, 6), (6, 0), (6, 6)]
 

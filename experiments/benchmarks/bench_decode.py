@@ -16,7 +16,12 @@ Targets (2 cores): wrapped phase >= 10x OpenCV (aim 30x); full decode < 0.5 s.
 from __future__ import annotations
 
 import argparse
+import os
 import time
+
+# XLA:CPU runs one fused elementwise loop on one thread per device (FINDINGS.md): expose both
+# cores as host devices so the decode can be split by rows. Must be set before jax is imported.
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
 
 import cv2
 import jax
@@ -127,14 +132,33 @@ def main() -> None:
         return psp.decode_psp(fx_j, fy_j, levels_x=lx, levels_y=ly, projector_shape=(hp, wp))
 
     jax.block_until_ready(full())
-    t_full = best_of(lambda: jax.block_until_ready(full()), repeats)
+    t_full1 = best_of(lambda: jax.block_until_ready(full()), repeats)
+    # Rows split over the host devices: decoding is elementwise, so GSPMD parallelises it.
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    n_dev = len(jax.devices())
+    t_full = t_full1
+    if n_dev > 1 and h % n_dev == 0:
+        mesh = Mesh(np.array(jax.devices()), ("rows",))
+        shard = NamedSharding(mesh, P(None, None, "rows"))
+        fx_s, fy_s = jax.device_put(fx, shard), jax.device_put(fy, shard)
+        hf_s = jax.device_put(hf, NamedSharding(mesh, P(None, "rows")))
+        jax.block_until_ready(wrapped(hf_s))
+        t_jax_s = best_of(lambda: jax.block_until_ready(wrapped(hf_s)), repeats)
+        print(f"wrapped phase over {n_dev} host devices: {1e3 * t_jax_s:.1f} ms, {t_cv / t_jax_s:.1f}x OpenCV")
+
+        def full_s():
+            return psp.decode_psp(fx_s, fy_s, levels_x=lx, levels_y=ly, projector_shape=(hp, wp))
+
+        jax.block_until_ready(full_s())
+        t_full = best_of(lambda: jax.block_until_ready(full_s()), repeats)
     t_full_np = best_of(lambda: numpy_decode(fx, fy, lx, ly, hp, wp), max(1, repeats // 2))
     dec = full()
     corr_np, mask_np = numpy_decode(fx, fy, lx, ly, hp, wp)
     agree = np.mean(np.asarray(dec.mask) == mask_np)
     print("\nfull decode (54 frames: 18 wrapped phases, unwrapping, correspondence, mask)")
     print(f"{'impl':<22}{'s/set':>10}")
-    print(f"{'sssjax (jit)':<22}{t_full:>10.3f}")
+    print(f"{'sssjax (jit, 1 device)':<22}{t_full1:>10.3f}")
+    print(f"{'sssjax (jit, rows/dev)':<22}{t_full:>10.3f}")
     print(f"{'NumPy':<22}{t_full_np:>10.3f}")
     print(f"ratio sssjax/NumPy {t_full_np / t_full:.1f}x; target < 0.5 s per set: "
           f"{'met' if t_full < 0.5 else 'NOT met'}; masks agree on {100 * agree:.2f}% of pixels; "
