@@ -3,7 +3,8 @@ predicted unit-sum shape) vs energy_correction (measured energy x a bounded pred
 correction x shape), each with the footprint loss only and with footprint + relit-image loss;
 same data and budget, evaluated on the held-out view and the unseen object by pattern kind.
 
-    python experiments/ablate_parameterisation.py [size=smoke|default] [steps=N]
+    python experiments/ablate_parameterisation.py [size=smoke|default] [steps=N] [only=norelit|relit]
+        [data_from=runs/demo]   # reuse the demo's sessions and dataset
 
 Writes runs/ablate_parameterisation/table.md.
 """
@@ -40,5 +41,7 @@ def relit_terms(config, meta):
 
 if __name__ == "__main__":
     opts = parse_arg(",".join(sys.argv[1:]))
-    common.run_sweep(__file__, SWEEP, name="ablate_parameterisation", size=opts.get("size", "default"),
-                     steps=opts.get("steps"), extra_terms_fn=relit_terms)
+    only = opts.get("only")
+    sweep = [a for a in SWEEP if only is None or (("relit=" in a) == (only == "relit"))]
+    common.run_sweep(__file__, sweep, name="ablate_parameterisation" + (f"_{only}" if only else ""), size=opts.get("size", "default"),
+                     steps=opts.get("steps"), data_from=opts.get("data_from"), extra_terms_fn=relit_terms)

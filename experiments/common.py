@@ -51,7 +51,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
 
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0
-    c.train.steps = 60 if smoke else 3000
+    c.train.steps = 60 if smoke else 2000
     c.train.log_every = 10 if smoke else 50
     c.train.eval_every = 30 if smoke else 500
     c.train.ckpt_every = 30 if smoke else 500
@@ -63,7 +63,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
 
 
 def run_sweep(config_file: str, args: list, *, name: str, size: str = "default", steps: int | None = None,
-              methods: tuple = ("unet",), extra_terms_fn=None) -> str:
+              methods: tuple = ("unet",), extra_terms_fn=None, data_from: str | None = None) -> str:
     """Run one experiment file over a list of arg strings on the same virtual-rig data.
 
     Data: the base config's training, held-out and unseen views simulated at ``size`` into
@@ -91,6 +91,11 @@ def run_sweep(config_file: str, args: list, *, name: str, size: str = "default",
     base.sim.size = size
     views = list(base.sim.train_views) + list(base.sim.test_views) + list(base.sim.unseen_views)
     sessions = []
+    if data_from:  # reuse another job's sessions (e.g. the demo's runs/demo/sessions) and dataset
+        root.mkdir(parents=True, exist_ok=True)
+        for sub in ("sessions", "dataset"):
+            if not (root / sub).exists() and (Path(data_from) / sub).exists():
+                (root / sub).symlink_to((Path(data_from) / sub).resolve())
     for v in views:
         obj, view = v.split("/")
         p = root / "sessions" / f"{obj}-{view}"
@@ -122,7 +127,14 @@ def run_sweep(config_file: str, args: list, *, name: str, size: str = "default",
         fp = {split: res.get(split, {}) for split in ("test", "heldout_view", "heldout_object")}
         rows.append((arg, fp, {k: float(np.mean(v)) for k, v in relit.items()}))
         print(f"{arg}: " + json.dumps({s: round(m.get("psnr", float("nan")), 2) for s, m in fp.items()}))
-    lines = [f"# {name} ({size}, {c.train.steps} steps, same data for every variant)", "",
+        table = _sweep_table(name, size, c.train.steps, rows)
+        (root / "table.md").write_text(table)  # after every variant: a crash keeps what finished
+    print(table)
+    return table
+
+
+def _sweep_table(name, size, steps, rows):
+    lines = [f"# {name} ({size}, {steps} steps, same data for every variant)", "",
              "| variant | fp PSNR test | fp PSNR held-out view | fp PSNR unseen | tail err unseen | energy err unseen | "
              "relit PSNR held-out view smooth | fine | relit PSNR unseen smooth | fine |", "|---|" + "---|" * 9]
     for arg, fp, relit in rows:
@@ -136,7 +148,4 @@ def run_sweep(config_file: str, args: list, *, name: str, size: str = "default",
                      f"{g('heldout_object', 'tail_error')} | {g('heldout_object', 'energy_error')} | "
                      f"{r('heldout_view', 'smooth')} | {r('heldout_view', 'fine')} | "
                      f"{r('heldout_object', 'smooth')} | {r('heldout_object', 'fine')} |")
-    table = "\n".join(lines) + "\n"
-    (root / "table.md").write_text(table)
-    print(table)
-    return table
+    return "\n".join(lines) + "\n"

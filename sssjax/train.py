@@ -83,7 +83,8 @@ def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation
 
 
 def create_state(key: jax.Array, model, optimizer, *, k: int, in_channels: int) -> TrainState:
-    params = model.init(key, jnp.zeros((1, k, k, in_channels), jnp.float32))["params"]
+    # One compiled init instead of hundreds of op-by-op dispatches (seconds under load).
+    params = jax.jit(model.init)(key, jnp.zeros((1, k, k, in_channels), jnp.float32))["params"]
     return TrainState.create(apply_fn=model.apply, params=params, tx=optimizer)
 
 

@@ -173,7 +173,7 @@ def main() -> None:
 
     # Per layout, the 1- and n-device variants are timed round-robin, so a burst of load from
     # other processes hits them alike (this machine's cores are shared).
-    results = {}
+    results = {}  # (name, devices) -> the P = 8 image, to check that every variant agrees
     for layout, om, fn_s, fn_g, shard in (
             ("splat (H,W,K,K,C)", False, sp.splat, sp.gather, sp.pixel_major_sharding),
             ("splat_offset_major", True, sp.splat_offset_major, sp.gather_offset_major,
@@ -193,15 +193,17 @@ def main() -> None:
             g_fn = jax.jit(lambda f_, w_, fn=fn_g, m=m: fn(f_, w_, mesh=m))
             tasks += [(f"{layout}, {where}", 1, s_fn, (f, w1), ref_b), (f"{layout}, {where}", 8, s_fn, (f, w8), ref_b),
                       (f"{gname}, {where}", 1, g_fn, (f, w1), ref_b)]
-            results[(layout, nd)] = np.asarray(s_fn(f, w8))
         firsts = [_time(lambda t=t: jax.block_until_ready(t[2](*t[3]))) for t in tasks]
         bests = [float("inf")] * len(tasks)
         for _ in range(args.repeat):
             for i, t in enumerate(tasks):
                 bests[i] = min(bests[i], _time(lambda t=t: jax.block_until_ready(t[2](*t[3]))))
         rows += [(t[0], t[1], firsts[i], bests[i], t[4]) for i, t in enumerate(tasks)]
+        for t in tasks:
+            if t[1] == 8:
+                results[(t[0], t[3][0].sharding.num_devices)] = np.asarray(t[2](*t[3]))
         del tasks, arrays, f
-    base = results[("splat_offset_major", 1)]
+    base = results[("splat_offset_major, 1 device", 1)]
     agree = max(float(np.max(np.abs(v - base)) / np.max(np.abs(base))) for v in results.values())
     del results
 

@@ -38,21 +38,21 @@ TORCH_REQUIREMENT = "torch==2.13.0"
 
 # XLA CPU variants of the "auto" row tried with --flags: (XLA_FLAGS, host devices). The flag
 # names are ones this jaxlib knows (strings in libjax_common.so).
-JAX_VARIANTS: dict[str, tuple[str, int]] = {
-    "ynnpack off": ("--xla_cpu_experimental_ynn_fusion_type=", 1),
-    "xnnpack on": ("--xla_cpu_use_xnnpack=true", 1),
-    "onednn on": ("--xla_cpu_use_onednn=true", 1),
-    "eigen single-thread": ("--xla_cpu_multi_thread_eigen=false", 1),
-    "fast math": ("--xla_cpu_enable_fast_math=true", 1),
-    "2 host devices": ("--xla_force_host_platform_device_count=2", 2),
-    "2 host devices, eigen single-thread": (
-        "--xla_force_host_platform_device_count=2 --xla_cpu_multi_thread_eigen=false",
-        2,
-    ),
+JAX_VARIANTS: dict[str, tuple[str, int, int | None]] = {
+    "ynnpack off": ("--xla_cpu_experimental_ynn_fusion_type=", 1, None),
+    "xnnpack on": ("--xla_cpu_use_xnnpack=true", 1, None),
+    "onednn on": ("--xla_cpu_use_onednn=true", 1, None),
+    "eigen single-thread": ("--xla_cpu_multi_thread_eigen=false", 1, None),
+    "fast math": ("--xla_cpu_enable_fast_math=true", 1, None),
+    "2 host devices": ("--xla_force_host_platform_device_count=2", 2, None),
     "2 host devices, ynnpack off": (
         "--xla_force_host_platform_device_count=2 --xla_cpu_experimental_ynn_fusion_type=",
         2,
+        None,
     ),
+    # Pinned to one core, beside PyTorch's one-thread rows: less exposed to other load.
+    "1 core": ("", 1, 1),
+    "1 core, ynnpack off": ("--xla_cpu_experimental_ynn_fusion_type=", 1, 1),
 }
 
 
@@ -67,6 +67,9 @@ def _median(xs: list[float]) -> float:
 
 def jax_worker(cfg: dict) -> dict:
     """Time the jitted sssjax train step; returns {"samples_per_s", "step_ms", "loss"}."""
+    if cfg.get("cores"):
+        # Before jax starts its thread pools, which size themselves to the allowed CPUs.
+        os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[: cfg["cores"]])
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -280,6 +283,8 @@ def main() -> None:
         cfg = dict(batch=64, k=32, cin=18, cout=3, features=[16, 32, 64, 128], warmup=3, steps=15)
     if args.steps:
         cfg["steps"] = args.steps
+    if args.quick:
+        args.rounds = 1
     print(
         f"train step (fwd+bwd+Adam): batch {cfg['batch']}, K={cfg['k']}, "
         f"{cfg['cin']}->{cfg['cout']} channels, features {tuple(cfg['features'])}, "
@@ -293,13 +298,14 @@ def main() -> None:
     for impl in ("auto", "im2col", "xla"):
         jobs.append((f"sssjax conv_impl={impl}", "jax", {**cfg, "conv_impl": impl}, ""))
     if args.flags:
-        for name, (flags, devices) in JAX_VARIANTS.items():
-            job_cfg = {**cfg, "conv_impl": "auto", "devices": devices}
+        for name, (flags, devices, cores) in JAX_VARIANTS.items():
+            job_cfg = {**cfg, "conv_impl": "auto", "devices": devices, "cores": cores}
             jobs.append((f"sssjax auto [{name}]", "jax", job_cfg, flags))
     if not args.no_torch:
         python = str(ensure_torch_venv())
-        for threads in (None, 1):
-            for channels_last in (False, True):
+        # --quick: one PyTorch row, so the whole run takes seconds of compute.
+        for threads in (None,) if args.quick else (None, 1):
+            for channels_last in (False,) if args.quick else (False, True):
                 label = "pytorch " + ("channels_last" if channels_last else "NCHW")
                 label += f" [{threads} thread]" if threads else ""
                 job_cfg = {**cfg, "channels_last": channels_last, "threads": threads}

@@ -49,18 +49,49 @@ def tile_mosaic(tiles: np.ndarray, per_side: int = 8) -> np.ndarray:
     return pad.reshape(m, per_side * k, per_side * k, -1)
 
 
-def footprint_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
-    """MSE, PSNR, SSIM (per tile, peak 1), LPIPS (on 8x8 tile mosaics), tail and energy error."""
-    if len(pred) == 0:
+@jax.jit
+def _tile_metrics(p: jax.Array, t: jax.Array) -> dict[str, jax.Array]:
+    return {"mse": metrics.mse(p, t), "psnr": metrics.psnr(p, t), "ssim": metrics.ssim(p, t),
+            "tail_error": metrics.tail_error(p, t), "energy_error": jnp.mean(metrics.energy_error(p, t), -1)}
+
+
+@jax.jit
+def _mosaic_lpips(p: jax.Array, t: jax.Array) -> jax.Array:
+    return metrics.lpips(p, t)
+
+
+def footprint_metrics(pred: np.ndarray, target: np.ndarray, *, chunk: int = 256) -> dict[str, float]:
+    """MSE, PSNR, SSIM (per tile, peak 1), LPIPS (on 8x8 tile mosaics), tail and energy error.
+
+    Computed on fixed-size chunks (zero-padded, padding dropped) so one compilation serves every
+    view and split."""
+    n = len(pred)
+    if n == 0:
         return {}
-    p, t = jnp.asarray(pred), jnp.asarray(target)
-    out = {"mse": float(jnp.mean(metrics.mse(p, t))), "psnr": float(jnp.mean(metrics.psnr(p, t))),
-           "ssim": float(jnp.mean(metrics.ssim(p, t))),
-           "tail_error": float(jnp.mean(metrics.tail_error(p, t))),
-           "energy_error": float(jnp.mean(metrics.energy_error(p, t)))}
-    if p.shape[1] * 8 >= 32:
+    sums: dict[str, float] = {}
+    for s in range(0, n, chunk):
+        p, t = pred[s:s + chunk], target[s:s + chunk]
+        m = len(p)
+        if m < chunk:
+            pad = ((0, chunk - m),) + ((0, 0),) * (p.ndim - 1)
+            p, t = np.pad(p, pad), np.pad(t, pad, constant_values=1.0)  # padding: finite metrics
+        res = jax.device_get(_tile_metrics(jnp.asarray(p), jnp.asarray(t)))
+        for key, v in res.items():
+            sums[key] = sums.get(key, 0.0) + float(np.sum(np.asarray(v)[:m]))
+    out = {k: v / n for k, v in sums.items()}
+    if pred.shape[1] * 8 >= 32:
         mp, mt = tile_mosaic(np.clip(pred, 0, 1)), tile_mosaic(np.clip(target, 0, 1))
-        out["lpips"] = float(np.mean(metrics.lpips(mp, mt)))
+        vals = []
+        for s in range(0, len(mp), 4):
+            a, b = mp[s:s + 4], mt[s:s + 4]
+            m = len(a)
+            if m < 4:
+                a, b = np.concatenate([a, mp[:4 - m]]), np.concatenate([b, mt[:4 - m]])
+                a, b = a[:4], b[:4]
+                if len(a) < 4:  # fewer than 4 mosaics in all: repeat to the fixed batch
+                    a, b = np.resize(a, (4,) + a.shape[1:]), np.resize(b, (4,) + b.shape[1:])
+            vals += list(np.asarray(_mosaic_lpips(jnp.asarray(a), jnp.asarray(b)))[:m])
+        out["lpips"] = float(np.mean(vals))
     return out
 
 
