@@ -33,6 +33,11 @@ rows into a local output with a ``K-1`` row halo and the halos are exchanged wit
 neighbouring devices (``ppermute``). Results equal the single-device ones up to float rounding
 (the halo rows are summed in another order).
 
+Memory. Outputs are ``P x H x W x C``, small next to the footprints, and the accumulators are
+in-place loop carries, so no call writes a large fresh buffer (FINDINGS.md: page faults made a
+fresh 1 GiB output 5x slower than a donated one). Only :func:`to_offset_major` and the footprint
+cotangent are footprint-sized, by nature.
+
 Gradients. splat and gather are linear in both arguments and carry custom VJPs: the weight
 cotangent of a splat is a gather (and vice versa), and the footprint cotangent is the outer
 product ``ct[x + d - K//2] * w[x]``, built offset by offset (in the footprints' own layout),
@@ -509,9 +514,9 @@ def splat(footprints: jax.Array, weights: jax.Array, *, mesh: Mesh | None = None
     Returns:
       ``(H, W, C)`` or ``(P, H, W, C)``. Differentiable in both arguments (reverse mode).
 
-    Reads the per-pixel layout directly (one fused pass per tile row ``dy``); about 2-3x slower
-    than :func:`splat_offset_major` but cheaper than transposing first (see
-    ``experiments/benchmarks/bench_splat.py``).
+    Reads the per-pixel layout in place (one fused pass per tile row ``dy``): roughly half the
+    speed of :func:`splat_offset_major`, and far cheaper than :func:`to_offset_major` first
+    (``experiments/benchmarks/bench_splat.py``).
     """
     k, h, w, c = _check_footprints(footprints, "footprints", offset_major=False)
     _check_image(weights, "weights", h, w, c)

@@ -256,33 +256,35 @@ _SHARDED_CHECK = textwrap.dedent("""
     h, w, c, p = 16, 10, 3, 2
     line = Mesh(np.array(jax.devices()), ("rows",))
     grid = Mesh(np.array(jax.devices()).reshape(2, 2), ("a", "b"))
-    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+    def everything(fo, f_hw, wb, img, mesh):
+        # Forward ops in both layouts, and the gradients of a splat and a gather loss.
+        out = [sp.splat_offset_major(fo, wb, mesh=mesh), sp.splat_offset_major(fo, wb[0], mesh=mesh),
+               sp.gather_offset_major(fo, img, mesh=mesh), sp.splat(f_hw, wb, mesh=mesh),
+               sp.gather(f_hw, img, mesh=mesh)]
+        out += jax.grad(lambda f_, w_: jnp.vdot(sp.splat_offset_major(f_, w_, mesh=mesh), img[None] * wb),
+                        argnums=(0, 1))(fo, wb)
+        out += jax.grad(lambda f_, c_: jnp.vdot(sp.gather(f_, c_, mesh=mesh), wb), argnums=(0, 1))(f_hw, img + wb)
+        return out
+
     for k in (5, 4):
         fo = jnp.asarray(rng.random((k, k, h, w, c), dtype=np.float32))
+        f_hw = jnp.transpose(fo, (2, 3, 0, 1, 4))
         wb = jnp.asarray(rng.random((p, h, w, c), dtype=np.float32))
         img = jnp.asarray(rng.standard_normal((h, w, c)).astype(np.float32))
-        ref_s, ref_g = sp.splat_offset_major(fo, wb), sp.gather_offset_major(fo, img)
+        ref = jax.jit(everything, static_argnums=4)(fo, f_hw, wb, img, None)
         fs = jax.device_put(fo, sp.offset_major_sharding(line))
-        close(sp.splat_offset_major(fs, wb, mesh=line), ref_s)
-        close(sp.splat_offset_major(fs, wb[0], mesh=line), ref_s[0])
-        if k == 4:
-            continue
-        close(sp.gather_offset_major(fs, img, mesh=line), ref_g)
-        # Eager calls with arrays committed to one device are moved onto the mesh.
-        close(sp.splat_offset_major(jax.device_put(fo, jax.devices()[1]), jax.device_put(wb, jax.devices()[0]),
-                                    mesh=line), ref_s)
-        close(sp.splat_offset_major(jax.device_put(fo, sp.offset_major_sharding(grid)), wb, mesh=grid), ref_s)
-        f_hw = jax.device_put(jnp.transpose(fo, (2, 3, 0, 1, 4)), sp.pixel_major_sharding(line))
-        close(sp.splat(f_hw, wb, mesh=line), ref_s)
-        close(sp.gather(f_hw, img, mesh=line), ref_g)
-        loss = lambda f_, w_, m: jnp.vdot(sp.splat_offset_major(f_, w_, mesh=m), img[None] * wb)
-        for a, b in zip(jax.grad(loss, argnums=(0, 1))(fo, wb, None),
-                        jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)(fs, wb, line)):
-            close(b, a)
-        loss_hw = lambda f_, c_, m: jnp.vdot(sp.gather(f_, c_, mesh=m), wb)
-        for a, b in zip(jax.grad(loss_hw, argnums=(0, 1))(f_hw, img[None] + wb, None),
-                        jax.jit(jax.grad(loss_hw, argnums=(0, 1)), static_argnums=2)(f_hw, img[None] + wb, line)):
-            close(b, a)
+        fs_hw = jax.device_put(f_hw, sp.pixel_major_sharding(line))
+        got = jax.jit(everything, static_argnums=4)(fs, fs_hw, wb, img, line)
+        for i, (a, b) in enumerate(zip(ref, got)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-5, err_msg=f"k={k} #{i}")
+    # A 2x2 mesh splits the rows over both axes; eager calls move committed arrays onto the mesh.
+    fg = jax.device_put(fo, sp.offset_major_sharding(grid))
+    np.testing.assert_allclose(np.asarray(sp.splat_offset_major(fg, wb, mesh=grid)), np.asarray(ref[0]),
+                               rtol=1e-5, atol=1e-5)
+    eager = sp.splat_offset_major(jax.device_put(fo, jax.devices()[1]), jax.device_put(wb, jax.devices()[0]),
+                                  mesh=line)
+    np.testing.assert_allclose(np.asarray(eager), np.asarray(ref[0]), rtol=1e-5, atol=1e-5)
     try:
         sp.splat_offset_major(fo[:, :, :8], wb[:, :8], mesh=line)
     except ValueError as e:
