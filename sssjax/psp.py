@@ -151,15 +151,16 @@ def plan_unwrapping(periods: Sequence[float], *, extent: int, max_ratio: float =
     return tuple(levels)
 
 
-def level_phases(phi: jax.Array, levels: Sequence[UnwrapLevel]) -> jax.Array:
-    """Phases of each level ``(L, ...)`` from per-period wrapped phases ``phi`` ``(P, ...)``."""
+def level_phases(phi, levels: Sequence[UnwrapLevel]) -> list[jax.Array]:
+    """Phases of each level (a list of ``L`` arrays) from per-period wrapped phases ``phi``,
+    anything indexable by period index (a ``(P, ...)`` array or a dict)."""
     out = []
     for lv in levels:
         p = phi[lv.index]
         if lv.beat_with is not None:
             p = jnp.mod(p - phi[lv.beat_with], TWO_PI)
         out.append(p)
-    return jnp.stack(out)
+    return out
 
 
 def unwrap_hierarchical(phases: jax.Array, periods: Sequence[float], *,
@@ -215,13 +216,7 @@ def decode_direction(frames: jax.Array, levels: Sequence[UnwrapLevel], *,
         phi[i], a_i, b[i] = wrapped_phase(frames[i])
         if i == i0:
             a_hf = a_i
-    phases = []
-    for lv in levels:
-        p = phi[lv.index]
-        if lv.beat_with is not None:
-            p = jnp.mod(p - phi[lv.beat_with], TWO_PI)
-        phases.append(p)
-    position, consistent = unwrap_hierarchical(phases, [lv.period for lv in levels],
+    position, consistent = unwrap_hierarchical(level_phases(phi, levels), [lv.period for lv in levels],
                                                order_tolerance=order_tolerance)
     b_min = functools.reduce(jnp.minimum, [b[i] for i in used])
     return position, consistent, b_min, a_hf, b[i0]

@@ -293,22 +293,25 @@ class Session:
                 out[periods.index(float(r["period"])), int(r["step"])] = self.read(r)
         return periods, out
 
+    def high_frequency_records(self) -> list[dict[str, Any]]:
+        """The frame lines of the highest-frequency (p0) PSP frames: x steps then y steps."""
+        out = []
+        for direction in patterns.DIRECTIONS:
+            periods, _ = self.psp_periods(direction)
+            if not periods:
+                raise SessionError(f"{self.root}: no PSP frames of direction {direction!r}")
+            p0 = min(periods)
+            out += sorted((r for r in self.select("psp") if r["direction"] == direction
+                           and float(r["period"]) == p0), key=lambda r: int(r["step"]))
+        return out
+
     def high_frequency_frames(self) -> np.ndarray:
         """The six highest-frequency PSP frames ``(6, H, W, 3)``: x steps then y steps (p0 level).
 
         With N = 3 these are the paper's network input (Inference and Relighting); other N give
         ``2 N`` frames.
         """
-        out = []
-        for direction in patterns.DIRECTIONS:
-            periods, steps = self.psp_periods(direction)
-            if not periods:
-                raise SessionError(f"{self.root}: no PSP frames of direction {direction!r}")
-            p0 = min(periods)
-            recs = sorted((r for r in self.select("psp") if r["direction"] == direction
-                           and float(r["period"]) == p0), key=lambda r: int(r["step"]))
-            out.extend(self.read(r) for r in recs)
-        return np.stack(out)
+        return np.stack([self.read(r) for r in self.high_frequency_records()])
 
     def projected_pattern(self, record: Mapping[str, Any]) -> np.ndarray:
         """The projector image ``(Hp, Wp, 3)`` a frame line describes (DESIGN.md: every frame's
