@@ -20,6 +20,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.sim.train_views = ["soap/front", "leaf/front"] if smoke else ["soap/front", "orange/front", "leaf/front"]
     c.sim.test_views = ["soap/back"]
     c.sim.unseen_views = ["soap2/front"]
+    c.sim.dot_stride = 2 if smoke else 1  # capture every n-th dot shift per axis (1 = the full m x m grid)
     c.sim.relight = (["red_white", "gradient", "stripes_4"] if smoke else
                      ["red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural"])
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from hw.simulate import simulate
+from hw.simulate import SIZES, simulate
 from sssjax.config import load_config
 from sssjax.io.session import RawPipeline
 from sssjax.jobs.decode import run_decode
@@ -36,12 +36,15 @@ def run_demo(out: str | Path, *, config_spec: str = "experiments/paper.py", smok
     pipeline = RawPipeline(median_size=int(config.data.median_size), demosaic=str(config.data.demosaic))
     views = list(config.sim.train_views) + list(config.sim.test_views) + list(config.sim.unseen_views)
     sessions = []
+    stride = int(config.sim.get("dot_stride", 1))
+    m = int(SIZES[str(config.sim.size)]["dot_spacing"])
+    shifts = None if stride == 1 else [(y, x) for y in range(0, m, stride) for x in range(0, m, stride)]
     print(f"[1/5] simulating {len(views)} sessions ({config.sim.size}, cfa {config.sim.cfa}) in {out / 'sessions'}")
     for v in views:
         obj, view = v.split("/")
         path = out / "sessions" / f"{obj}-{view}"
         simulate(path, preset=obj, view=view, seed=int(config.sim.seed), size=str(config.sim.size),
-                 cfa=config.sim.cfa, relight=list(config.sim.relight), progress=progress)
+                 cfa=config.sim.cfa, relight=list(config.sim.relight), dot_shifts=shifts, progress=progress)
         sessions.append(str(path))
     print(f"  ({time.time() - t0:.0f} s)")
     print(f"[2/5] decoding -> {out / 'decoded'}")

@@ -24,14 +24,17 @@ A conv block is ``conv3x3 -> norm -> relu`` twice. The 3x3 conv has a bias only 
 has the same parameter tree (``kernel (3, 3, Cin, Cout)`` as ``nn.Conv``, ``(2, 2, Cin, Cout)``
 as ``nn.ConvTranspose``), so checkpoints move freely between them:
 
-- ``"xla"``: ``lax.conv_general_dilated`` / ``nn.ConvTranspose`` (fastest on GPU);
-- ``"im2col"``: the nine shifted copies of the zero-padded input concatenated on the channel
-  axis and one matmul with the kernel reshaped to ``(9 Cin, Cout)``; the transposed conv as
-  one matmul to ``(2, 2, Cout)`` and a depth-to-space reshape. XLA CPU runs small-spatial
-  convolutions far below its matmul speed (FINDINGS.md: 9.4 ms vs 1.0 ms at 2x2x128), so
-  this is faster for training on CPU (experiments/benchmarks/bench_unet.py);
-- ``"auto"`` (default): ``"im2col"`` on the CPU backend, ``"xla"`` elsewhere, decided when
-  the model is traced.
+- ``"xla"``: ``lax.conv_general_dilated`` and ``nn.ConvTranspose`` (for GPU);
+- ``"im2col"``: the 3x3 conv as the nine shifted copies of the zero-padded input concatenated
+  on the channel axis and one matmul with the kernel reshaped to ``(9 Cin, Cout)``; the
+  transposed conv as one matmul to ``(2, 2, Cout)`` and a depth-to-space reshape;
+- ``"auto"`` (default): ``"xla"`` off CPU. On CPU, per layer, whichever was faster in
+  training on XLA CPU (jaxlib 0.10, 2 cores; experiments/benchmarks/bench_unet.py): im2col
+  for 3x3 convs of at most 4 x 4 pixels (XLA's conv at 2x2x128, batch 64: 16 ms forward
+  against 0.6 ms, as FINDINGS.md reports), XLA's conv from 8 x 8 up (there im2col's patch
+  copies and transposed matmuls cost 2-6x more), and the matmul transposed conv (XLA's
+  dilated-conv kernel gradient was 3-5x slower). Pure ``"im2col"`` trains about 2x slower
+  than ``"xla"`` on CPU at K = 32, and ``"auto"`` about 1.5x faster than ``"xla"``.
 """
 
 from __future__ import annotations
@@ -307,15 +310,17 @@ class AttentionGate(nn.Module):
     Alignment: Oktay et al. downsample ``x`` to ``g``'s grid with a strided ``W_x`` and
     upsample ``alpha``; here ``g`` is resampled to ``x``'s size instead, so ``alpha`` has the
     skip's full resolution. ``W_g g + b_g`` is computed on ``g``'s coarse grid and then
-    resized bilinearly (``jax.image.resize``, half-pixel centres); a 1x1 conv commutes with a
-    bilinear resize (its weights sum to one), so this equals ``W_g resize(g) + b_g`` at a
-    quarter of the cost.
+    resized (``resample="bilinear"``: half-pixel centres, clamped edges, as
+    ``jax.image.resize``; ``"nearest"``: pixel repetition). A 1x1 conv commutes with either
+    resize (the interpolation weights sum to one), so this equals ``W_g resize(g) + b_g`` at
+    a quarter of the cost.
 
     The coefficients ``alpha (B, H, W, 1)`` are sown as ``('intermediates', 'attention')``;
     read them with ``apply(..., mutable=['intermediates'])``.
 
     Attributes:
       inter_channels: channels of the intermediate ``relu(...)`` map (``F_int``).
+      resample: how ``g`` is brought to ``x``'s size, ``"bilinear"`` or ``"nearest"``.
       dtype: computation dtype.
     """
 
