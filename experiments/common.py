@@ -40,7 +40,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.model.norm = "group"
     c.model.output_activation = "softplus"
     c.model.conv_impl = "auto"
-    c.model.parameterisation = "raw"
+    c.model.parameterisation = "energy_correction"  # won the ablation (experiments/ablate_parameterisation.py)
     c.model.max_log2 = 1.0
 
     c.loss = ml_collections.ConfigDict()
