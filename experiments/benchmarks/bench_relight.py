@@ -93,12 +93,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--bands", type=int, default=3)
+    ap.add_argument("--memory-only", action="store_true", help="skip the throughput part")
     ap.add_argument("--memory-worker", nargs=7, type=int, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.memory_worker:
         memory_worker(*a.memory_worker)
         return
-    if a.quick:
+    if a.memory_only:
+        pass
+    elif a.quick:
         throughput(64, 64, 16, 256, 16)
     else:
         throughput(256, 256, 32, 512, 16)
