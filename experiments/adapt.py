@@ -14,6 +14,12 @@ picks them: the held-out view of the same object and the unseen soap2). Reports 
 
 Arguments: ``size=smoke|default``, ``steps=``, ``lr=``, ``holdout=gradient`` (``+``-separated),
 ``views=`` (``+``-separated), ``crop=``.
+
+Measured (source: the 100-step default footprint run; 150 steps, lr 1e-4, crop 8; held-out
+relit PSNR before -> after): soap/back gradient 27.47 -> 29.28, soap2/front gradient
+25.34 -> 26.79; holding out the fine checker_8 instead: 26.45 -> 26.53. Smoke (60 steps):
+soap/back gradient 29.13 -> 30.61. The gain is in energy (smooth patterns, held out or not,
++1.4-1.9 dB) far more than in shape (8 px checker, +0.1-0.6 dB).
 """
 
 import argparse

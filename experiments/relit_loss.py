@@ -3,10 +3,12 @@
 Train on soap/front (dots: footprint targets; its PSP HF frames and relight captures: relit
 images), test on soap/back (held-out view). Every variant sees the same data and steps.
 
-    sssjax train --config experiments/relit_loss.py:weights=both        # one variant (needs the
-                                                                        # relit term: use the sweep)
-    .venv/bin/python experiments/relit_loss.py --size smoke             # the sweep, ~5 min on 2 cores
-    .venv/bin/python experiments/relit_loss.py --size default           # the sweep, ~10 min
+    .venv/bin/python experiments/relit_loss.py --size smoke     # the sweep: ~2.5 CPU-min, 7 min wall on a busy box
+    .venv/bin/python experiments/relit_loss.py --size default   # ~7 CPU-min (2 cores), 12-14 min wall on a busy box
+
+(``sssjax train --config experiments/relit_loss.py:weights=footprint`` trains the footprint-only
+variant; the CLI passes no extra loss terms, so the relit variants run through this sweep,
+which builds the term with :func:`relit_term`.)
 
 The sweep simulates (or resumes) the two sessions on the virtual rig, extracts one dataset
 (soap/back held out as a view), trains the three variants into ``runs/relit_loss/SIZE/VARIANT``
@@ -18,7 +20,13 @@ matrix fitted on the relit R/G/B calibration frames, inside the object mask, cam
 
 Arguments (``get_config`` / ``--config experiments/relit_loss.py:ARG``): ``weights=footprint|relit|both``,
 ``size=smoke|default`` (or ``smoke``), ``relit_weight=`` (the relit term's weight in ``both``),
-``crop=``, ``steps=``. Results measured are in the closing notes of the report that added it.
+``crop=``, ``steps=``.
+
+Measured (relit PSNR dB on soap/back, mean of its relight patterns; footprint PSNR on the
+held-out view): smoke, 60 steps: footprint 26.8 (fp 30.4), relit 24.7 (fp 23.2), both 26.1
+(fp 26.1); default, 100 steps: footprint 25.9 (fp 31.8), relit 23.7 (fp 17.7), both 25.7
+(fp 29.1). At these CPU budgets the relit term does not beat the footprint loss on relit
+PSNR and costs footprint PSNR; relit-only (no dot targets at all) gets within ~2 dB.
 """
 
 import argparse
@@ -58,11 +66,13 @@ def get_config(arg=None):
         {"footprint": {"footprint": 1.0, "relit": 0.0, "both": 1.0}[weights],
          "relit": {"footprint": 0.0, "relit": 1.0, "both": rw}[weights]})
     c.loss.relit = ml_collections.ConfigDict(dict(
-        crop=int(a.get("crop", 8 if smoke else 16)),
+        crop=int(a.get("crop", 8)),
         patterns_per_step=0,                 # 0: every pattern each step
         sequences=["psp_hf", "relight"],     # relit images of the training views
         views=list(c.sim.train_views)))
-    c.train.steps = int(a.get("steps", 150 if smoke else 400))
+    # Same steps for every variant; a relit step costs ~(crop + K - 1)^2 / batch footprint steps
+    # (every pixel reaching the crop is predicted), so budgets are small on 2 CPU cores.
+    c.train.steps = int(a.get("steps", 60 if smoke else 100))
     c.train.log_every = 10 if smoke else 25
     c.train.eval_every = c.train.steps
     c.train.ckpt_every = c.train.steps

@@ -1,0 +1,353 @@
+"""The relit-image loss (sssjax.relit_loss) and self-supervised adaptation (sssjax.jobs.adapt)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import smoke_train_config
+from sssjax import relit_loss as rl
+from sssjax.footprints import crop_tiles
+from sssjax.splat import splat
+from sssjax.train import build_model, make_predict
+
+K, H, W, P, CIN, CROP = 8, 24, 24, 3, 18, 8
+
+
+def cheap_params(model, k: int, cin: int, seed: int = 0):
+    """Parameters shaped like ``model.init``'s (kernels N(0, 1/fan_in), norm scales 1, biases
+    small): tracing the shapes with eval_shape avoids compiling the initialisers (seconds each
+    on XLA CPU)."""
+    shapes = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, k, k, cin)))["params"]
+    rng = np.random.default_rng(seed)
+
+    def init(path, leaf):
+        name = str(path[-1].key)
+        if name == "kernel":
+            fan_in = int(np.prod(leaf.shape[:-1]))
+            return jnp.asarray(rng.normal(0, 1 / math.sqrt(fan_in), leaf.shape), jnp.float32)
+        if name == "scale":
+            return jnp.ones(leaf.shape, jnp.float32)
+        return jnp.asarray(rng.normal(0, 0.05, leaf.shape), jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(init, shapes)
+
+
+def synthetic_view(seed: int = 0) -> rl.RelitView:
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W]
+    mask = (yy - 11) ** 2 + (xx - 14) ** 2 < 9.5 ** 2  # touches the top, left and right borders
+    return rl.RelitView(inputs=jnp.asarray(rng.random((H, W, CIN), np.float32)),
+                        energy=jnp.asarray(rng.random((H, W, 3), np.float32)), mask=jnp.asarray(mask),
+                        weights=jnp.asarray(rng.random((P, H, W, 3), np.float32)),
+                        captured=jnp.asarray(rng.random((P, H, W, 3), np.float32)))
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    model, param = build_model({"name": "attention_unet", "features": (4, 8)})
+    return make_predict(model, param), cheap_params(model, K, CIN), model
+
+
+@pytest.fixture(scope="module")
+def view():
+    return synthetic_view()
+
+
+def brute_force_loss(params, predict, view, origin, crop):
+    """Predict every pixel (tiles cut with NumPy), splat the whole image, crop, and sum the
+    squared errors of the crop's object pixels over crop^2 x patterns x channels."""
+    coords = np.argwhere(np.ones((H, W), bool))
+    tiles = crop_tiles(np.asarray(view.inputs), coords, K)
+    fp = np.asarray(jax.jit(predict)(params, jnp.asarray(tiles), view.energy.reshape(-1, 3))).reshape(H, W, K, K, 3)
+    fp = fp * np.asarray(view.mask)[..., None, None, None]
+    full = np.asarray(splat(jnp.asarray(fp), view.weights), np.float64)
+    y0, x0 = origin
+    m = np.asarray(view.mask)[y0:y0 + crop, x0:x0 + crop]
+    captured = np.asarray(view.captured, np.float64)
+    d = (full[:, y0:y0 + crop, x0:x0 + crop] - captured[:, y0:y0 + crop, x0:x0 + crop]) ** 2
+    return (d * m[None, :, :, None]).sum() / (crop * crop * d.shape[0] * 3), full
+
+
+def test_crop_loss_equals_brute_force(tiny, view):
+    """For fixed crops (inside the image and at each border, where the region is zero padded),
+    the crop loss equals predicting all pixels, splatting the full image with the public splat,
+    cropping and taking the object-masked squared error; relight_full equals that full splat; a pattern subset
+    gives the brute-force loss of those patterns."""
+    predict, params, _ = tiny
+    f = jax.jit(lambda p, o: rl.crop_relit_loss(p, predict, view, o, k=K, crop=CROP))
+    for origin in [(0, 0), (16, 16), (5, 9), (16, 0), (0, 16)]:
+        want, full = brute_force_loss(params, predict, view, origin, CROP)
+        np.testing.assert_allclose(float(f(params, jnp.array(origin))), want, rtol=2e-5)
+    np.testing.assert_allclose(np.asarray(rl.relight_full(params, predict, view, k=K, chunk=100)), full,
+                               rtol=1e-5, atol=1e-6)
+    sub = rl.take_patterns(view, [2, 0])
+    want, _ = brute_force_loss(params, predict, sub, (5, 9), CROP)
+    got = jax.jit(lambda p: rl.crop_relit_loss(p, predict, view, jnp.array([5, 9]), k=K, crop=CROP,
+                                               patterns=jnp.array([2, 0])))(params)
+    np.testing.assert_allclose(float(got), want, rtol=2e-5)
+
+
+def test_sampled_crops_overlap_the_object(view):
+    """Sampled crops always lie inside the image and contain object pixels, and they vary."""
+    keys = jax.random.split(jax.random.key(0), 200)
+    origins = np.asarray(jax.vmap(lambda kk: rl.sample_crop(kk, view.mask, crop=CROP))(keys))
+    assert origins.min() >= 0 and origins[:, 0].max() <= H - CROP and origins[:, 1].max() <= W - CROP
+    mask = np.asarray(view.mask)
+    assert all(mask[y:y + CROP, x:x + CROP].any() for y, x in origins)
+    assert len({tuple(o) for o in origins}) > 50
+
+
+def test_ground_truth_footprints_give_zero_loss(view):
+    """With a predict that returns the true footprint of each pixel (identified by its input
+    tile's centre), captures rendered from those footprints give a relit loss ~0 on any crop and
+    pattern subset, and a perturbed footprint field gives a clearly positive one."""
+    rng = np.random.default_rng(1)
+    gt = jnp.asarray(rng.random((H, W, K, K, 3), np.float32))
+    yy, xx = np.mgrid[0:H, 0:W]
+    ids = np.zeros((H, W, CIN), np.float32)
+    ids[..., 0], ids[..., 1] = yy, xx
+
+    def predict_gt(table):
+        def predict(params, tiles, energy):
+            yx = jnp.round(tiles[:, K // 2, K // 2, :2]).astype(jnp.int32)
+            return table[yx[:, 0], yx[:, 1]]
+        return predict
+
+    captured = splat(gt * view.mask[..., None, None, None], view.weights)
+    v = view._replace(inputs=jnp.asarray(ids), captured=captured)
+    scale = float(jnp.mean(captured ** 2))
+    loss = jax.jit(lambda table, kk, n: rl.relit_loss(None, predict_gt(table), v, kk, k=K, crop=CROP,
+                                                      patterns_per_step=n), static_argnums=2)
+    for i in range(6):
+        assert float(loss(gt, jax.random.key(i), 2 if i % 2 else None)) < 1e-10 * scale
+    wrong = gt * (1 + 0.1 * jnp.asarray(rng.standard_normal(gt.shape), jnp.float32))
+    assert float(loss(wrong, jax.random.key(0), None)) > 1e-5 * scale
+
+
+def test_gradient_matches_finite_differences(tiny, view, tmp_path):
+    """In float64, the relit loss's gradient (through the U-Net and splat's custom VJP) matches
+    central finite differences for a random direction in parameter space and for single
+    parameters of the first and last layers (relative error < 1e-4)."""
+    import flax.serialization
+
+    _, params, _ = tiny
+    (tmp_path / "params.msgpack").write_bytes(flax.serialization.to_bytes(params))
+    np.savez(tmp_path / "view.npz", **view._asdict())
+    script = textwrap.dedent(f"""
+        import json, sys
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import flax.serialization, jax.numpy as jnp, numpy as np
+        from sssjax import relit_loss as rl
+        from sssjax.train import build_model, make_predict
+        model, param = build_model({{"name": "attention_unet", "features": (4, 8)}})
+        predict = make_predict(model, param)
+        params = flax.serialization.msgpack_restore(open(sys.argv[1] + "/params.msgpack", "rb").read())
+        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
+        z = np.load(sys.argv[1] + "/view.npz")
+        view = rl.RelitView(**{{k: jnp.asarray(z[k], jnp.float64 if z[k].dtype != bool else bool) for k in z.files}})
+        loss = jax.jit(lambda p: rl.relit_loss(p, predict, view, jax.random.key(3), k={K}, crop={CROP},
+                                               patterns_per_step=2))
+        grad = jax.grad(loss)(params)
+        leaves, tree = jax.tree.flatten(params)
+        rng = np.random.default_rng(0)
+        dirs = [[rng.standard_normal(l.shape) for l in leaves]]
+        for name in ("down_0", "head"):
+            i = [j for j, (path, _) in enumerate(jax.tree_util.tree_flatten_with_path(params)[0])
+                 if path[0].key == name and path[-1].key == "kernel"][0]
+            d = [np.zeros(l.shape) for l in leaves]
+            d[i].reshape(-1)[3] = 1.0
+            dirs.append(d)
+        out, eps = [], 1e-6
+        for d in dirs:
+            n = np.sqrt(sum((x ** 2).sum() for x in d))
+            v = jax.tree.unflatten(tree, [jnp.asarray(x / n) for x in d])
+            analytic = sum(float(jnp.sum(g * x)) for g, x in zip(jax.tree.leaves(grad), jax.tree.leaves(v)))
+            lp = float(loss(jax.tree.map(lambda a, b: a + eps * b, params, v)))
+            lm = float(loss(jax.tree.map(lambda a, b: a - eps * b, params, v)))
+            out.append([analytic, (lp - lm) / (2 * eps)])
+        print(json.dumps(out))
+    """)
+    r = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    pairs = json.loads(r.stdout.strip().splitlines()[-1])
+    for analytic, numeric in pairs:
+        assert abs(analytic) > 1e-8
+        assert abs(analytic - numeric) <= 1e-4 * abs(analytic), pairs
+
+
+def test_relit_term_over_views(tiny, view):
+    """make_relit_term picks one view per call: with two identical views it equals relit_loss
+    on the view; with views of different shapes (lax.switch) it equals relit_loss on the view
+    it picked, and both views get picked."""
+    predict, params, _ = tiny
+    small = rl.RelitView(*(a[..., :20, :20, :] if a.ndim >= 3 and a.shape[-1] in (3, CIN) else a[:20, :20]
+                           for a in view))
+    assert small.weights.shape == (P, 20, 20, 3) and small.mask.shape == (20, 20)
+    same = jax.jit(lambda p, kk: rl.make_relit_term([view, view], k=K, crop=CROP)(p, predict, None, kk))
+    mixed = jax.jit(lambda p, kk: rl.make_relit_term([view, small], k=K, crop=CROP)(p, predict, None, kk))
+    ref = jax.jit(lambda p, v, kk: rl.relit_loss(p, predict, v, kk, k=K, crop=CROP))
+    picked = set()
+    for i in range(4):
+        key = jax.random.key(i)
+        k_view, k_loss = jax.random.split(key)
+        np.testing.assert_allclose(float(same(params, key)), float(ref(params, view, k_loss)), rtol=1e-5)
+        j = int(jax.random.randint(k_view, (), 0, 2))
+        picked.add(j)
+        want = ref(params, [view, small][j], k_loss)
+        np.testing.assert_allclose(float(mixed(params, key)), float(want), rtol=1e-5)
+    assert picked == {0, 1}
+
+
+def filtered_session(src: Path, dst: Path, drop: tuple[str, ...]) -> Path:
+    """A copy of a session (frames linked, not copied) without the frame lines of ``drop``."""
+    dst.mkdir(parents=True)
+    shutil.copy(src / "session.json", dst / "session.json")
+    lines = [l for l in (src / "frames.jsonl").read_text().splitlines() if json.loads(l)["sequence"] not in drop]
+    (dst / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    for sub in src.iterdir():
+        if sub.is_dir() and sub.name != "gt":
+            (dst / sub.name).symlink_to(sub.resolve(), target_is_directory=True)
+    return dst
+
+
+def test_loaded_view_units(full_dots_session, smoke_dataset):
+    """A loaded view's captures are (frame - mean black) * target_scale, its weights the session's
+    patterns at the decoded correspondence, its inputs the six HF frames; relight patterns named
+    in exclude are left out."""
+    from sssjax.io.session import Session
+
+    scale = json.loads((Path(smoke_dataset) / "dataset.json").read_text())["target_scale"]
+    s = Session(full_dots_session)
+    v = rl.load_relit_view(s, target_scale=scale, exclude=("gradient",))
+    names = [n for n, _ in rl.relit_records(s, exclude=("gradient",))]
+    assert names[:6] == [f"psp_{d}_p4_s{i}" for d in "xy" for i in range(3)]
+    assert names[6:] == ["red_white", "green_white"]
+    assert v.weights.shape == (8, 64, 64, 3) and v.inputs.shape == (64, 64, 18)
+    black = np.mean([s.read(r) for r in s.select("black")], axis=0)
+    rec = s.select("relight")[1]
+    np.testing.assert_allclose(np.asarray(v.captured[7]), (s.read(rec) - black) * scale, rtol=1e-5, atol=1e-6)
+    hf = s.high_frequency_frames()
+    np.testing.assert_allclose(np.asarray(v.inputs[..., 3:6]), hf[1], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(v.energy), (2 * hf.mean(0) - black) * scale, rtol=1e-4, atol=1e-5)
+    # Weights: the pattern bilinearly sampled at the decoded correspondence (OpenCV's remap as peer).
+    import cv2
+    from sssjax.jobs.decode import decode_session
+
+    corr = decode_session(s).correspondence
+    pat = s.projected_pattern(s.select("relight")[0])
+    want = cv2.remap(pat, corr[..., 0], corr[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    m = np.asarray(v.mask)
+    np.testing.assert_allclose(np.asarray(v.weights[6])[m], want[m], atol=0.02)
+
+
+def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session, smoke_dataset):
+    """train_and_evaluate with extra_terms={"relit": make_relit_term(...)} and only the relit
+    weight > 0 trains through splat: it logs loss/relit, and the relit loss on fixed crops of
+    the session (mean of 8) ends below 0.7x its value for the initial parameters."""
+    from sssjax.train import create_state, make_optimizer, read_metrics, restore_params, train_and_evaluate
+
+    scale = json.loads((Path(smoke_dataset) / "dataset.json").read_text())["target_scale"]
+    view = rl.load_relit_view(full_dots_session, target_scale=scale)
+    config = smoke_train_config(smoke_dataset, train__steps=25, train__eval_every=1000, train__ckpt_every=25)
+    config.loss.weights.footprint = 0.0
+    config.loss.weights.relit = 1.0
+    train_and_evaluate(config, tmp_path / "run", progress=False,
+                       extra_terms={"relit": rl.make_relit_term([view], k=16, crop=8, patterns_per_step=4)})
+    logged = [m for m in read_metrics(tmp_path / "run") if m["split"] == "train"]
+    assert "loss/relit" in logged[0] and "loss/footprint" not in logged[0]
+    params, model, param, _ = restore_params(tmp_path / "run", config, k=16, in_channels=18)
+    predict = make_predict(model, param)
+    init_key = jax.random.split(jax.random.key(int(config.train.seed)))[0]
+    init = create_state(init_key, model, make_optimizer(config.optim), k=16, in_channels=18).params
+    origins = jnp.stack([rl.sample_crop(jax.random.key(i), view.mask, crop=8) for i in range(8)])
+    crops = jax.jit(lambda p: jnp.mean(jax.vmap(
+        lambda o: rl.crop_relit_loss(p, predict, view, o, k=16, crop=8))(origins)))
+    before, after = float(crops(init)), float(crops(params))
+    print("relit loss on fixed crops: init", before, "trained", after)
+    assert after < 0.7 * before
+
+
+def test_adaptation_writes_a_complete_report(tmp_path, full_dots_session, smoke_dataset):
+    """run_adapt restores a trained run, fine-tunes it on a session without dot captures using
+    the relit loss (PSP HF frames and the non-held-out relight captures), and writes adapt.json
+    with finite before/after relit PSNR for every relight pattern (the held-out one marked) and
+    the adapted parameters. An unknown held-out pattern is an error naming the session."""
+    from sssjax.jobs.adapt import run_adapt
+    from sssjax.train import train_and_evaluate
+
+    config = smoke_train_config(smoke_dataset, train__steps=5, train__eval_every=1000, train__ckpt_every=5)
+    train_and_evaluate(config, tmp_path / "run", progress=False)
+    nodots = filtered_session(Path(full_dots_session), tmp_path / "nodots", drop=("dots",))
+    with pytest.raises(ValueError, match="nodots.*holdout names \\['checker'\\]"):
+        run_adapt(tmp_path / "run", nodots, tmp_path / "bad", steps=1, lr=1e-4, holdout=("checker",))
+    rep = run_adapt(tmp_path / "run", nodots, tmp_path / "adapt", steps=3, lr=1e-4, crop=8, progress=False)
+    saved = json.loads((tmp_path / "adapt" / "adapt.json").read_text())
+    assert saved["heldout_psnr_before"] == rep["heldout_psnr_before"]
+    assert not saved["session_has_dots"] and saved["holdout"] == ["gradient"]
+    assert "gradient" not in saved["train_patterns"] and len(saved["train_patterns"]) == 8
+    for when in ("before", "after"):
+        assert set(saved[when]["patterns"]) == {"red_white", "green_white", "gradient"}
+        for m in saved[when]["patterns"].values():
+            assert math.isfinite(m["psnr"]) and math.isfinite(m["mse"]) and m["mse"] > 0
+    for key in ("heldout_psnr_before", "heldout_psnr_after", "seen_psnr_before", "seen_psnr_after"):
+        assert math.isfinite(saved[key])
+    assert [e["step"] for e in saved["loss"]][-1] == 3 and all(math.isfinite(e["loss"]) for e in saved["loss"])
+    assert (tmp_path / "adapt" / "params.msgpack").stat().st_size > 0
+
+
+def test_bad_input(tiny, view, tmp_path, full_dots_session):
+    """Clear ValueErrors: a crop larger than the image (loss and term), a pattern subset larger
+    than the view's patterns, inconsistent view arrays, relight captures asked of a session that
+    has none (naming the session), and excluding a pattern the session does not have."""
+    predict, params, _ = tiny
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match="crop: a 25 x 25 crop is larger than view's 24 x 24"):
+        rl.relit_loss(params, predict, view, key, k=K, crop=25)
+    with pytest.raises(ValueError, match=r"crop: a 30 x 30 crop is larger than views\[0\]'s 24 x 24"):
+        rl.make_relit_term([view], k=K, crop=30)
+    with pytest.raises(ValueError, match="patterns_per_step: expected 1..3"):
+        rl.relit_loss(params, predict, view, key, k=K, crop=CROP, patterns_per_step=4)
+    with pytest.raises(ValueError, match="view.captured: expected shape"):
+        rl.relit_loss(params, predict, view._replace(captured=view.captured[:2]), key, k=K, crop=CROP)
+    with pytest.raises(ValueError, match="views: expected at least one"):
+        rl.make_relit_term([], k=K, crop=CROP)
+    norelight = filtered_session(Path(full_dots_session), tmp_path / "norelight", drop=("relight",))
+    with pytest.raises(ValueError, match="norelight: no relight captures"):
+        rl.load_relit_view(norelight, target_scale=1.0)
+    with pytest.raises(ValueError, match="exclude names \\['checker'\\]"):
+        rl.relit_records(full_dots_session, exclude=("checker",))
+    with pytest.raises(ValueError, match="sequences: unknown \\['dots'\\]"):
+        rl.relit_records(full_dots_session, sequences=("dots",))
+    with pytest.raises(ValueError, match="target_scale"):
+        rl.load_relit_view(full_dots_session, target_scale=0.0)
+
+
+def test_experiment_configs():
+    """experiments/relit_loss.py's arg picks the loss weights of each variant (footprint only,
+    relit only, both) at a size; experiments/adapt.py builds on its footprint variant; an unknown
+    variant is an error."""
+    from sssjax.config import load_config
+
+    want = {"footprint": (1.0, 0.0), "relit": (0.0, 1.0), "both": (1.0, 1e-3)}
+    for variant, (wf, wr) in want.items():
+        c = load_config(f"experiments/relit_loss.py:weights={variant},size=smoke")
+        assert (c.loss.weights.footprint, c.loss.weights.relit) == (wf, wr)
+        assert c.sim.size == "smoke" and c.data.split.heldout_views == ["soap/back"]
+    c = load_config("experiments/adapt.py:size=smoke,holdout=gradient+stripes_4,steps=7")
+    assert c.loss.weights.relit == 0.0 and list(c.adapt.holdout) == ["gradient", "stripes_4"] and c.adapt.steps == 7
+    with pytest.raises(ValueError, match="weights must be one of"):
+        load_config("experiments/relit_loss.py:weights=bogus")
