@@ -83,7 +83,17 @@ def _add_train(sub) -> None:
             config.data.dataset = a.dataset
         if not config.data.dataset:
             raise ValueError("no dataset: pass --dataset DIR (from `sssjax extract`) or set config.data.dataset")
-        res = train_and_evaluate(config, a.workdir)
+        extra = None
+        if config.loss.weights.get("relit", 0.0) > 0:  # the relit-image loss on the dataset's training views
+            from sssjax import relit_loss
+            from sssjax.io.dataset import FootprintDataset
+
+            meta = FootprintDataset(config.data.dataset).meta
+            held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
+            views = [relit_loss.load_relit_view(v["session"], target_scale=meta["target_scale"])
+                     for v in meta["views"] if v["name"] not in held and v["object"] not in held]
+            extra = {"relit": relit_loss.make_relit_term(views, k=int(meta["k"]))}
+        res = train_and_evaluate(config, a.workdir, extra_terms=extra)
         for split, m in res.items():
             if isinstance(m, dict) and m:
                 print(f"{split}: " + ", ".join(f"{k} {v:.4g}" for k, v in m.items()))
