@@ -364,17 +364,7 @@ def _session(session_dir):
 
 def _hf_records(session) -> list[dict[str, Any]]:
     """The HF PSP frame lines in :meth:`Session.high_frequency_frames` order (x then y steps at p0)."""
-    from sssjax import patterns
-
-    out = []
-    for direction in patterns.DIRECTIONS:
-        periods, _ = session.psp_periods(direction)
-        if not periods:
-            raise ValueError(f"{session.root}: no PSP frames of direction {direction!r}")
-        p0 = min(periods)
-        out += sorted((r for r in session.select("psp") if r["direction"] == direction and float(r["period"]) == p0),
-                      key=lambda r: int(r["step"]))
-    return out
+    return session.high_frequency_records()
 
 
 def relit_records(session_dir: str | os.PathLike | Any, *, sequences: Sequence[str] = ("psp_hf", "relight"),
