@@ -79,7 +79,9 @@ def wrapped_phase(frames: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     c = sum(frames[k] * math.cos(d) for k, d in enumerate(delta))
     phi = atan2(s, c)
     phi = jnp.where(phi < 0, phi + TWO_PI, phi)
-    a = jnp.mean(frames, axis=0)
+    # The mean as a sum of slices, not jnp.mean(axis=0): XLA:CPU lowers the axis-0 reduction as a
+    # separate strided loop that cost 10x the whole phase computation (40 ms vs 3 ms at 1080p).
+    a = sum(frames[k] for k in range(n)) * (1.0 / n)
     b = (2.0 / n) * jnp.sqrt(s * s + c * c)
     return phi, a, b
 
