@@ -227,7 +227,32 @@ def gentl_producers(cti: Sequence[str | os.PathLike] | None = None) -> list[Path
     return paths
 
 
-class HarvestersCamera:
+class _PixelFormatProperties:
+    """Frame shape, CFA, bit depth and white level derived from ``self.format``
+    (:class:`PixelFormatInfo`), ``self.height`` and ``self.width``: shared by the GenICam backends."""
+
+    format: "PixelFormatInfo"
+    height: int
+    width: int
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (self.height, self.width) if self.format.channels == 1 else (self.height, self.width, 3)
+
+    @property
+    def cfa(self) -> str | None:
+        return self.format.cfa
+
+    @property
+    def bit_depth(self) -> int:
+        return self.format.bit_depth
+
+    @property
+    def white_level(self) -> int:
+        return self.format.white_level
+
+
+class HarvestersCamera(_PixelFormatProperties):
     """A GenICam camera driven through harvesters, stop-and-go: each :meth:`capture` drains
     stale buffers, fires the software trigger and fetches that one frame.
 
@@ -402,22 +427,6 @@ class HarvestersCamera:
                 self.settings.setdefault(n, v)
 
     @property
-    def shape(self) -> tuple[int, ...]:
-        return (self.height, self.width) if self.format.channels == 1 else (self.height, self.width, 3)
-
-    @property
-    def cfa(self) -> str | None:
-        return self.format.cfa
-
-    @property
-    def bit_depth(self) -> int:
-        return self.format.bit_depth
-
-    @property
-    def white_level(self) -> int:
-        return self.format.white_level
-
-    @property
     def exposure_us(self) -> float | None:
         v = self.settings.get("ExposureTime", self.settings.get("ExposureTimeAbs"))
         return None if v is None else float(v)
@@ -534,7 +543,7 @@ def _info(d: Any, key: str) -> Any:
 
 # -- FLIR Spinnaker through PySpin ----------------------------------------------------------
 
-class PySpinCamera:
+class PySpinCamera(_PixelFormatProperties):
     """A FLIR camera through PySpin (Spinnaker's Python bindings, not on PyPI), stop-and-go with
     the software trigger. Needs an unpacked pixel format (``BayerRG8``, ``BayerRG16``): PySpin
     hands packed ``...12p`` buffers over as bytes; use :class:`HarvestersCamera` with
@@ -595,18 +604,6 @@ class PySpinCamera:
         except BaseException:
             self.close()
             raise
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        return (self.height, self.width) if self.format.channels == 1 else (self.height, self.width, 3)
-
-    @property
-    def cfa(self) -> str | None:
-        return self.format.cfa
-
-    @property
-    def white_level(self) -> int:
-        return self.format.white_level
 
     @property
     def exposure_us(self) -> float | None:
