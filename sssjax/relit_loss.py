@@ -437,8 +437,8 @@ def load_relit_view(session_dir: str | os.PathLike | Any, *, target_scale: float
     records = relit_records(session, sequences=sequences, exclude=exclude)
     dec = decoded if decoded is not None else decode_session(session)
     h, w = session.camera_shape
-    blacks = session.select("black")
-    black = np.mean([session.read(r) for r in blacks], axis=0) if blacks else np.zeros((h, w, 3), np.float32)
+    black = session.black_frame()
+    black = np.zeros((h, w, 3), np.float32) if black is None else black
     hf = session.high_frequency_frames()
     scale = np.float32(target_scale)
     energy = (2.0 * hf.mean(axis=0) - black) * scale

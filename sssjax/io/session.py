@@ -270,6 +270,14 @@ class Session:
                                     method=self.pipeline.demosaic)
         return np.asarray(out, np.float32)
 
+    def black_frame(self) -> np.ndarray | None:
+        """The mean of the session's black frames ``(H, W, 3)`` (ambient light), or None when it has
+        none. Computed once per Session: decode, extraction and relighting all subtract it."""
+        if not hasattr(self, "_black"):
+            blacks = self.select("black")
+            self._black = np.mean([self.read(r) for r in blacks], axis=0) if blacks else None
+        return self._black
+
     def read(self, record: Mapping[str, Any]) -> np.ndarray:
         """The frame of one frames.jsonl line as linear RGB ``(H, W, 3)``."""
         return self.read_file(record["file"])

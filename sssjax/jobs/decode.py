@@ -71,8 +71,7 @@ def decode_session(session: Session, config: DecodeConfig = DecodeConfig()) -> D
     direct = np.asarray(0.5 * (direct[0] + direct[1]))
     glob = np.asarray(0.5 * (glob[0] + glob[1]))
     mask = np.asarray(dec.mask)
-    blacks = session.select("black")
-    black = np.mean([session.read(r) for r in blacks], axis=0) if blacks else None
+    black = session.black_frame()
     obj = masks.object_mask(0.5 * (direct + glob), 0.5 * direct, black=black, valid=mask, config=config.mask)
     h, w = session.camera_shape
     summary = {

@@ -38,8 +38,7 @@ def extract_session(session: Session, *, k: int, decode: DecodeConfig = DecodeCo
     if len(spacings) != 1:
         raise SessionError(f"{session.root}: dot frames mix spacings {sorted(spacings)}")
     dec = decode_session(session, decode)
-    blacks = session.select("black")
-    black = np.mean([session.read(r) for r in blacks], axis=0) if blacks else None
+    black = session.black_frame()
     dot_frames = np.stack([session.read(r) for r in dots])
     shifts = np.array([r["shift"] for r in dots], np.int64)
     return footprints.extract_view(correspondence=dec.correspondence, valid=dec.object_mask,

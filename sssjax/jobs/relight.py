@@ -46,8 +46,8 @@ def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> 
     the black frame."""
     dec = decode_session(session, decode_cfg)
     hf = session.high_frequency_frames()
-    blacks = session.select("black")
-    black = np.mean([session.read(r) for r in blacks], axis=0) if blacks else np.zeros_like(hf[0])
+    black = session.black_frame()
+    black = np.zeros_like(hf[0]) if black is None else black
     return {"inputs": fp_extract.hf_input_image(hf), "light": 2.0 * hf.mean(0) - black,
             "correspondence": dec.correspondence, "mask": dec.object_mask, "black": black,
             "direct": dec.direct, "global": dec.global_}
