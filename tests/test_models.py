@@ -10,7 +10,7 @@ import optax
 import pytest
 
 from sssjax.models import AttentionGate, get_model
-from sssjax.models.attention_unet import Conv3x3, UNet, UpConv2x2, _group_count
+from sssjax.models.attention_unet import Conv3x3, GroupNorm, UNet, UpConv2x2, _group_count
 
 FEATURES = (8, 16)
 CIN = 18
@@ -260,6 +260,24 @@ def test_bfloat16_dtype_keeps_float32_params() -> None:
 def test_group_count() -> None:
     """GroupNorm uses the largest divisor of the channel count that is <= 8."""
     assert [_group_count(c) for c in (1, 3, 6, 8, 12, 16, 128)] == [1, 3, 6, 8, 6, 8, 8]
+
+
+@pytest.mark.parametrize("groups", [1, 4, 16])
+def test_group_norm_equals_flax_group_norm(groups: int) -> None:
+    """sssjax's GroupNorm (statistics from per-channel sums) has nn.GroupNorm's parameter
+    tree, values (to 2e-6) and gradients wrt input and parameters (to 1e-5 relative), for
+    1, 4 and 16 groups of a 16-channel input with a non-zero mean."""
+    x = 3.0 * jax.random.normal(jax.random.key(0), (3, 8, 8, 16)) + 1.0
+    ours, ref = GroupNorm(num_groups=groups), nn.GroupNorm(num_groups=groups)
+    p = ref.init(jax.random.key(1), x)
+    assert jax.tree.map(jnp.shape, ours.init(jax.random.key(1), x)) == jax.tree.map(jnp.shape, p)
+    p = {"params": {"scale": jnp.linspace(0.5, 2.0, 16), "bias": jnp.linspace(-1.0, 1.0, 16)}}
+    np.testing.assert_allclose(ours.apply(p, x), ref.apply(p, x), atol=2e-6)
+    loss = lambda m: jax.grad(lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))), argnums=(0, 1))(p, x)
+    for a, b in zip(jax.tree_util.tree_leaves(loss(ours)), jax.tree_util.tree_leaves(loss(ref))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+    with pytest.raises(ValueError, match="not divisible"):
+        GroupNorm(num_groups=3).init(jax.random.key(1), x)
 
 
 def test_bad_input_errors() -> None:

@@ -260,9 +260,57 @@ class ConvBlock(nn.Module):
         return x
 
 
+class GroupNorm(nn.Module):
+    """Group normalisation (Wu & He 2018) with ``nn.GroupNorm``'s parameters and numerics.
+
+    For ``x (B, H, W, C)`` in ``G`` groups of ``C / G`` channels:
+    ``mu[b, g] = mean over (h, w, c in g) of x``, ``var = mean(x^2) - mu^2`` (clamped at 0,
+    as ``nn.GroupNorm``'s fast variance), ``y = (x - mu) / sqrt(var + eps) * scale + bias``.
+
+    Same values and parameter tree (``scale (C,)``, ``bias (C,)``) as ``nn.GroupNorm``, but the
+    statistics are computed as per-channel sums over ``(H, W)`` first and then summed within
+    each group on the tiny ``(B, C)`` array: XLA CPU runs that reduction about 10x faster than
+    ``nn.GroupNorm``'s single reduction over ``(H, W, C / G)`` of a reshaped array, and so do
+    the gradient's reductions (bench_unet.py: GroupNorm was 15% of a training step).
+
+    Attributes:
+      num_groups: ``G``, a divisor of ``C``.
+      epsilon: added to the variance.
+      dtype: computation dtype (statistics are always float32).
+    """
+
+    num_groups: int
+    epsilon: float = 1e-6
+    dtype: Dtype | None = None
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        """Normalise ``(B, H, W, C)`` (any ``(B, ..., C)``) to the same shape."""
+        c = x.shape[-1]
+        if c % self.num_groups:
+            raise ValueError(f"GroupNorm: {c} channels are not divisible into {self.num_groups} groups")
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        axes = tuple(range(1, x.ndim - 1))
+        xf = x.astype(jnp.float32)
+        n = (xf.size // (x.shape[0] * c)) * (c // self.num_groups)
+        s1 = jnp.sum(xf, axis=axes)  # (B, C)
+        s2 = jnp.sum(jnp.square(xf), axis=axes)
+        g = (x.shape[0], self.num_groups, c // self.num_groups)
+        mean = jnp.sum(s1.reshape(g), axis=-1, keepdims=True) / n  # (B, G, 1)
+        mean2 = jnp.sum(s2.reshape(g), axis=-1, keepdims=True) / n
+        var = jnp.maximum(mean2 - jnp.square(mean), 0.0)
+        # y = x * a + b per (sample, channel): a = scale / sigma, b = bias - mu * a.
+        a = (lax.rsqrt(var + self.epsilon) * scale.reshape(g[1:])).reshape(x.shape[0], c)
+        b = bias - jnp.broadcast_to(mean, g).reshape(x.shape[0], c) * a
+        shape = (x.shape[0],) + (1,) * len(axes) + (c,)
+        dtype = self.dtype or x.dtype
+        return (xf * a.reshape(shape) + b.reshape(shape)).astype(dtype)
+
+
 def _normalize(x: Array, norm: str, *, train: bool, dtype: Dtype | None) -> Array:
     if norm == "group":
-        return nn.GroupNorm(num_groups=_group_count(x.shape[-1]), dtype=dtype)(x)
+        return GroupNorm(num_groups=_group_count(x.shape[-1]), dtype=dtype)(x)
     if norm == "layer":
         return nn.LayerNorm(dtype=dtype)(x)
     if norm == "batch":
