@@ -74,7 +74,13 @@ def run_sweep(config_file: str, args: list, *, name: str, size: str = "default",
     ``extra_terms_fn(config, dataset_meta) -> dict`` supplies extra loss terms (the relit loss).
     """
     import json
+    import sys
     from pathlib import Path
+
+    if "jax" not in sys.modules:  # a script run: split batches over the CPU cores (sssjax/hostdevices.py)
+        from sssjax.hostdevices import configure_host_devices
+
+        configure_host_devices()
 
     import numpy as np
 

@@ -161,6 +161,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from sssjax.hostdevices import configure_host_devices
+
+    try:
+        configure_host_devices()  # before any verb imports JAX (sssjax.hostdevices)
+    except ValueError as e:
+        print(f"sssjax: error: {e}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

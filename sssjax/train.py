@@ -22,6 +22,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
@@ -138,9 +139,20 @@ def make_eval_step(predict: Callable) -> Callable:
     return eval_step
 
 
-def device_mesh() -> Mesh:
-    """A 1-D mesh over all local devices, axis ``batch`` (data parallel)."""
-    return Mesh(np.array(jax.local_devices()), ("batch",))
+def data_parallel_count(n_devices: int, batch_size: int) -> int:
+    """The most of ``n_devices`` that split ``batch_size`` evenly: the largest divisor of the
+    batch that is at most the device count (e.g. 4 of 6 devices for a batch of 64)."""
+    if n_devices < 1 or batch_size < 1:
+        raise ValueError(f"need at least one device and one sample, got {n_devices} devices, batch {batch_size}")
+    return max(d for d in range(1, min(n_devices, batch_size) + 1) if batch_size % d == 0)
+
+
+def device_mesh(batch_size: int | None = None) -> Mesh:
+    """A 1-D mesh over the local devices, axis ``batch`` (data parallel): all of them, or with
+    ``batch_size`` the most that divide it evenly (:func:`data_parallel_count`)."""
+    devices = jax.local_devices()
+    n = len(devices) if batch_size is None else data_parallel_count(len(devices), batch_size)
+    return Mesh(np.array(devices[:n]), ("batch",))
 
 
 def prepare_batch(batch: Mapping[str, np.ndarray], scale: float, sharding: NamedSharding | None) -> dict:
@@ -254,11 +266,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                    (("test", TEST), ("heldout_view", 2), ("heldout_object", 3))}
     eval_splits = {k: v for k, v in eval_splits.items() if len(v)}
 
-    mesh = device_mesh()
-    n_dev = mesh.size
     bs = int(config.data.batch_size)
-    if bs % n_dev:
-        raise ValueError(f"data.batch_size={bs} must be divisible by the {n_dev} local devices")
+    if bs < 1:
+        raise ValueError(f"data.batch_size={bs}: expected a positive batch size")
+    mesh = device_mesh(bs)
+    n_dev = mesh.size
+    if n_dev < jax.local_device_count():
+        print(f"sssjax train: data.batch_size={bs} splits evenly over {n_dev} of the "
+              f"{jax.local_device_count()} local devices; training on {n_dev}", file=sys.stderr)
     batch_sharding = NamedSharding(mesh, P("batch"))
     replicated = NamedSharding(mesh, P())
 

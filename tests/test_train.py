@@ -105,3 +105,30 @@ def test_bad_training_config(tmp_path, smoke_dataset):
     c = smoke_train_config(tmp_path / "nowhere")
     with pytest.raises(ValueError, match="dataset.json: missing"):
         train_and_evaluate(c, tmp_path / "b", progress=False)
+
+
+def test_data_parallel_count_divides_the_batch() -> None:
+    """Training uses the most local devices that split the batch evenly (all of them when the
+    device count divides it), and rejects empty batches or device lists by name."""
+    from sssjax.train import data_parallel_count
+    assert [data_parallel_count(n, 64) for n in (1, 2, 3, 4, 6, 8, 128)] == [1, 2, 2, 4, 4, 8, 64]
+    assert data_parallel_count(4, 6) == 3
+    with pytest.raises(ValueError, match="batch"):
+        data_parallel_count(2, 0)
+
+
+def test_configure_host_devices_respects_the_user() -> None:
+    """The CLI's XLA CPU device count: the core count by default (capped), SSSJAX_CPU_DEVICES when
+    set, never overriding a count already in XLA_FLAGS (other flags kept), and a clear error
+    naming SSSJAX_CPU_DEVICES for a value that is not a positive integer."""
+    from sssjax.hostdevices import FLAG, MAX_DEFAULT_DEVICES, configure_host_devices, default_count
+    env = {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"}
+    assert configure_host_devices(env) == default_count() <= MAX_DEFAULT_DEVICES
+    assert env["XLA_FLAGS"] == f"--xla_cpu_enable_fast_math=false {FLAG}={default_count()}"
+    env = {"SSSJAX_CPU_DEVICES": "3"}
+    assert configure_host_devices(env) == 3 and env["XLA_FLAGS"] == f"{FLAG}=3"
+    env = {"XLA_FLAGS": f"{FLAG}=5", "SSSJAX_CPU_DEVICES": "3"}
+    assert configure_host_devices(env) is None and env["XLA_FLAGS"] == f"{FLAG}=5"
+    for bad in ("0", "two", "-1"):
+        with pytest.raises(ValueError, match="SSSJAX_CPU_DEVICES"):
+            configure_host_devices({"SSSJAX_CPU_DEVICES": bad})

@@ -1,0 +1,56 @@
+"""How many XLA CPU devices a process gets (imported before JAX starts; no JAX import here).
+
+XLA CPU runs each fused elementwise loop on one thread per device (``../shared/FINDINGS.md``), so
+on a CPU-only machine training and relighting gain from splitting the batch (or the image rows)
+over several *host* devices: the U-Net's training step ran 1.7x faster over two host devices
+than on one on this project's 2-core machine (``experiments/benchmarks/bench_unet.py``, rows
+``sssjax auto`` and ``[2 host devices]``), with results equal up to reduction order.
+
+:func:`configure_host_devices` adds ``--xla_force_host_platform_device_count=N`` to
+``XLA_FLAGS`` unless it is there already; ``N`` is ``SSSJAX_CPU_DEVICES`` if set, else the
+number of CPU cores this process may use, at most :data:`MAX_DEFAULT_DEVICES`. It only affects
+the CPU platform (GPU runs keep using their accelerators) and must run before JAX creates its
+backends; the ``sssjax`` CLI and ``experiments/common.py`` call it first thing.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import MutableMapping
+
+FLAG = "--xla_force_host_platform_device_count"
+ENV = "SSSJAX_CPU_DEVICES"
+MAX_DEFAULT_DEVICES = 8
+
+
+def default_count() -> int:
+    """CPU cores available to this process, capped at :data:`MAX_DEFAULT_DEVICES`."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(n, MAX_DEFAULT_DEVICES))
+
+
+def configure_host_devices(environ: MutableMapping[str, str] | None = None) -> int | None:
+    """Set the XLA CPU host-device count in ``environ`` (default ``os.environ``).
+
+    Returns the count set, or ``None`` when ``XLA_FLAGS`` already names it (the user's choice
+    wins). Raises ``ValueError`` naming ``SSSJAX_CPU_DEVICES`` if it is not a positive integer.
+    """
+    env = os.environ if environ is None else environ
+    flags = env.get("XLA_FLAGS", "")
+    if FLAG.lstrip("-") in flags:
+        return None
+    raw = env.get(ENV)
+    if raw is None or raw == "":
+        n = default_count()
+    else:
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"{ENV}={raw!r}: expected a positive integer number of XLA CPU devices")
+    env["XLA_FLAGS"] = f"{flags} {FLAG}={n}".strip()
+    return n
