@@ -6,8 +6,10 @@ Footprint Prediction") on a fixed batch: 64 tiles of 32 x 32 x 18 (six RGB PSP f
 Each row runs in its own subprocess (XLA flags must be set before jax is imported):
 
 - sssjax, jitted ``train_step``, ``conv_impl="auto"`` (the CPU default), ``"im2col"``, ``"xla"``;
-- with ``--flags``: ``"auto"`` under each XLA CPU flag set in ``JAX_VARIANTS``, including
-  data parallelism over two XLA host devices (``jax.sharding.Mesh`` on the batch axis);
+  and ``"auto"`` data parallel over one XLA host device per core (``jax.sharding.Mesh`` on the
+  batch axis), which is what the ``sssjax`` CLI and experiment scripts run on a CPU machine
+  (``sssjax/hostdevices.py``);
+- with ``--flags``: ``"auto"`` under each XLA CPU flag set in ``JAX_VARIANTS``;
 - PyTorch, the same architecture (``torch_worker`` below), NCHW and channels_last, on all
   cores and on one thread, in a separate venv ``.venv-torch`` so that torch never becomes a
   project dependency. If the venv is missing it is created with
@@ -19,7 +21,7 @@ less than wall time (busy-waiting thread pools inflate it too).
 
 Run: ``.venv/bin/python experiments/benchmarks/bench_unet.py`` (``--quick``: tiny sizes,
 seconds; ``--no-torch``: sssjax rows only; ``--flags``: the XLA flag sweep).
-Prints samples/s per row and the ratio to the best PyTorch row.
+Prints samples/s per row, the ratio to the best PyTorch row, and best sssjax / best PyTorch.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+from sssjax.hostdevices import default_count  # noqa: E402  (no JAX import)
 TORCH_VENV = ROOT / ".venv-torch"
 TORCH_REQUIREMENT = "torch==2.13.0"
 
@@ -297,6 +301,13 @@ def main() -> None:
     jobs: list[tuple[str, str, dict, str]] = []  # (label, kind, cfg, xla_flags)
     for impl in ("auto", "im2col", "xla"):
         jobs.append((f"sssjax conv_impl={impl}", "jax", {**cfg, "conv_impl": impl}, ""))
+    # What the sssjax CLI and experiment scripts run on a CPU machine (sssjax/hostdevices.py):
+    # the batch split over one XLA host device per core.
+    n_host = default_count()
+    if n_host > 1 and cfg["batch"] % n_host == 0:
+        jobs.insert(1, (f"sssjax auto [{n_host} host devices: CLI default]", "jax",
+                        {**cfg, "conv_impl": "auto", "devices": n_host},
+                        f"--xla_force_host_platform_device_count={n_host}"))
     if args.flags:
         for name, (flags, devices, cores) in JAX_VARIANTS.items():
             job_cfg = {**cfg, "conv_impl": "auto", "devices": devices, "cores": cores}
@@ -325,6 +336,7 @@ def main() -> None:
 
     ok = {label: r for label, r in rows if "samples_per_s" in r}
     torch_best = max((r["samples_per_s"] for l, r in ok.items() if l.startswith("pytorch")), default=None)
+    jax_best = max(((r["samples_per_s"], l) for l, r in ok.items() if l.startswith("sssjax")), default=None)
     print()
     print(f"{'row':<50} {'samples/s':>10} {'step ms':>9} {'CPU ms':>8} {'vs torch':>9}")
     for label, r in rows:
@@ -337,6 +349,8 @@ def main() -> None:
         )
     if torch_best:
         print(f"ratio = samples/s / best PyTorch row ({torch_best:.1f} samples/s)")
+        if jax_best:
+            print(f"best sssjax row / best PyTorch row: {jax_best[0] / torch_best:.2f}x ({jax_best[1]})")
 
 
 def _fmt(res: dict) -> str:
