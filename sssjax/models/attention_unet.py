@@ -276,7 +276,7 @@ class GroupNorm(nn.Module):
     Attributes:
       num_groups: ``G``, a divisor of ``C``.
       epsilon: added to the variance.
-      dtype: computation dtype (statistics are always float32).
+      dtype: output dtype (statistics and normalisation in at least float32).
     """
 
     num_groups: int
@@ -292,7 +292,7 @@ class GroupNorm(nn.Module):
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         axes = tuple(range(1, x.ndim - 1))
-        xf = x.astype(jnp.float32)
+        xf = x.astype(jnp.promote_types(jnp.float32, x.dtype))  # float32 at least, as nn.GroupNorm
         n = (xf.size // (x.shape[0] * c)) * (c // self.num_groups)
         s1 = jnp.sum(xf, axis=axes)  # (B, C)
         s2 = jnp.sum(jnp.square(xf), axis=axes)
