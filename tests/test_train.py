@@ -60,7 +60,7 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
         import jax
         from conftest import smoke_train_config
         from sssjax.train import train_and_evaluate, read_metrics
-        c = smoke_train_config({str(smoke_dataset)!r}, train__steps=20, train__eval_every=1000)
+        c = smoke_train_config({str(smoke_dataset)!r}, train__steps=20, train__eval_every=1000, train__log_every=1)
         train_and_evaluate(c, sys.argv[1], progress=False)
         print(json.dumps({{"devices": jax.local_device_count(),
                           "loss": [m["loss"] for m in read_metrics(sys.argv[1]) if m["split"] == "train"]}}))
@@ -73,9 +73,11 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
         assert r.returncode == 0, r.stderr[-2000:]
         out[n] = json.loads(r.stdout.strip().splitlines()[-1])
     assert out[4]["devices"] == 4 and out[1]["devices"] == 1
-    # Sharded gradients are summed in another order; Adam's normalisation amplifies that rounding
-    # over steps (measured: equal to 1e-6 at step 10, 0.2% apart at step 20).
-    np.testing.assert_allclose(out[4]["loss"][0], out[1]["loss"][0], rtol=1e-4)
+    # The first step's loss is the same forward pass on the same parameters: equal to float32
+    # rounding. Sharded gradients are then summed in another order, and Adam's normalisation
+    # amplifies that rounding over the steps (measured: 2e-4 apart at step 10, 0.2% at step 20).
+    assert len(out[1]["loss"]) == 20
+    np.testing.assert_allclose(out[4]["loss"][0], out[1]["loss"][0], rtol=1e-5)
     np.testing.assert_allclose(out[4]["loss"], out[1]["loss"], rtol=1e-2)
 
 
