@@ -10,7 +10,7 @@ than on one on this project's 2-core machine (``experiments/benchmarks/bench_une
 ``XLA_FLAGS`` unless it is there already; ``N`` is ``SSSJAX_CPU_DEVICES`` if set, else the
 number of CPU cores this process may use, at most :data:`MAX_DEFAULT_DEVICES`. It only affects
 the CPU platform (GPU runs keep using their accelerators) and must run before JAX creates its
-backends; the ``sssjax`` CLI and ``experiments/common.py`` call it first thing.
+backends; the ``sssjax`` CLI, ``experiments/common.py`` and the benchmarks call it first thing.
 """
 
 from __future__ import annotations
@@ -32,18 +32,27 @@ def default_count() -> int:
     return max(1, min(n, MAX_DEFAULT_DEVICES))
 
 
-def configure_host_devices(environ: MutableMapping[str, str] | None = None) -> int | None:
+def configure_host_devices(environ: MutableMapping[str, str] | None = None, *,
+                           count: int | None = None) -> int | None:
     """Set the XLA CPU host-device count in ``environ`` (default ``os.environ``).
 
+    ``count`` asks for a fixed number of devices (benchmarks that time a given split);
+    otherwise it is ``SSSJAX_CPU_DEVICES`` or :func:`default_count`.
+
     Returns the count set, or ``None`` when ``XLA_FLAGS`` already names it (the user's choice
-    wins). Raises ``ValueError`` naming ``SSSJAX_CPU_DEVICES`` if it is not a positive integer.
+    wins). Raises ``ValueError`` naming ``SSSJAX_CPU_DEVICES`` (or ``count``) if it is not a
+    positive integer.
     """
     env = os.environ if environ is None else environ
     flags = env.get("XLA_FLAGS", "")
     if FLAG.lstrip("-") in flags:
         return None
     raw = env.get(ENV)
-    if raw is None or raw == "":
+    if count is not None:
+        if count < 1:
+            raise ValueError(f"count={count!r}: expected a positive integer number of XLA CPU devices")
+        n = count
+    elif raw is None or raw == "":
         n = default_count()
     else:
         try:

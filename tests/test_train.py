@@ -121,8 +121,9 @@ def test_data_parallel_count_divides_the_batch() -> None:
 
 def test_configure_host_devices_respects_the_user() -> None:
     """The CLI's XLA CPU device count: the core count by default (capped), SSSJAX_CPU_DEVICES when
-    set, never overriding a count already in XLA_FLAGS (other flags kept), and a clear error
-    naming SSSJAX_CPU_DEVICES for a value that is not a positive integer."""
+    set, a benchmark's fixed count over both, never overriding a count already in XLA_FLAGS (other
+    flags kept), and a clear error naming SSSJAX_CPU_DEVICES or count for a value that is not a
+    positive integer."""
     from sssjax.hostdevices import FLAG, MAX_DEFAULT_DEVICES, configure_host_devices, default_count
     env = {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"}
     assert configure_host_devices(env) == default_count() <= MAX_DEFAULT_DEVICES
@@ -134,3 +135,7 @@ def test_configure_host_devices_respects_the_user() -> None:
     for bad in ("0", "two", "-1"):
         with pytest.raises(ValueError, match="SSSJAX_CPU_DEVICES"):
             configure_host_devices({"SSSJAX_CPU_DEVICES": bad})
+    env = {"SSSJAX_CPU_DEVICES": "3"}
+    assert configure_host_devices(env, count=2) == 2 and env["XLA_FLAGS"] == f"{FLAG}=2"
+    with pytest.raises(ValueError, match="count=0"):
+        configure_host_devices({}, count=0)

@@ -21,7 +21,9 @@ import time
 
 # XLA:CPU runs one fused elementwise loop on one thread per device (FINDINGS.md): expose both
 # cores as host devices so the decode can be split by rows. Must be set before jax is imported.
-os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+from sssjax.hostdevices import configure_host_devices  # no JAX import
+
+configure_host_devices(count=os.cpu_count() or 1)
 
 import cv2
 import jax

@@ -26,10 +26,10 @@ import os
 import threading
 import time
 
+from sssjax.hostdevices import configure_host_devices
+
 _DEVICES = 2
-_flags = os.environ.get("XLA_FLAGS", "")
-if "xla_force_host_platform_device_count" not in _flags:
-    os.environ["XLA_FLAGS"] = f"{_flags} --xla_force_host_platform_device_count={_DEVICES}".strip()
+configure_host_devices(count=_DEVICES)  # unless XLA_FLAGS already sets a count
 
 import jax  # noqa: E402  (XLA_FLAGS must be set first)
 import jax.numpy as jnp  # noqa: E402

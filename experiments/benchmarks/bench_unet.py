@@ -66,6 +66,20 @@ def _median(xs: list[float]) -> float:
     return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
 
 
+def _time_steps(step, *, steps: int, batch: int) -> tuple[dict, object]:
+    """Run ``step()`` (one blocking training step; returns the loss) ``steps`` times: the median
+    wall time as samples/s and ms, process CPU ms per step, and the last loss."""
+    times = []
+    cpu0 = time.process_time()
+    for _ in range(steps):
+        t = time.perf_counter()
+        loss = step()
+        times.append(time.perf_counter() - t)
+    med = _median(times)
+    cpu_ms = 1e3 * (time.process_time() - cpu0) / steps
+    return {"samples_per_s": batch / med, "step_ms": 1e3 * med, "cpu_ms": cpu_ms}, loss
+
+
 # --------------------------------------------------------------------------- sssjax worker
 
 
@@ -112,26 +126,16 @@ def jax_worker(cfg: dict) -> dict:
     params, opt_state, loss = step(params, opt_state, x, y)
     loss.block_until_ready()
     compile_s = time.perf_counter() - t0
+    state = [params, opt_state]
+
+    def blocking_step():
+        state[0], state[1], loss = step(state[0], state[1], x, y)
+        return loss.block_until_ready()
+
     for _ in range(cfg["warmup"]):
-        params, opt_state, loss = step(params, opt_state, x, y)
-    loss.block_until_ready()
-    times = []
-    cpu0 = time.process_time()
-    for _ in range(cfg["steps"]):
-        t = time.perf_counter()
-        params, opt_state, loss = step(params, opt_state, x, y)
-        loss.block_until_ready()
-        times.append(time.perf_counter() - t)
-    cpu_ms = 1e3 * (time.process_time() - cpu0) / cfg["steps"]
-    med = _median(times)
-    return {
-        "samples_per_s": b / med,
-        "step_ms": 1e3 * med,
-        "cpu_ms": cpu_ms,
-        "loss": float(loss),
-        "compile_s": compile_s,
-        "backend": jax.default_backend(),
-    }
+        blocking_step()
+    res, loss = _time_steps(blocking_step, steps=cfg["steps"], batch=b)
+    return {**res, "loss": float(loss), "compile_s": compile_s, "backend": jax.default_backend()}
 
 
 # --------------------------------------------------------------------------- torch worker
@@ -223,23 +227,9 @@ def torch_worker(cfg: dict) -> dict:
         return float(loss.detach())
 
     for _ in range(cfg["warmup"] + 1):
-        loss = step()
-    times = []
-    cpu0 = time.process_time()
-    for _ in range(cfg["steps"]):
-        t = time.perf_counter()
-        loss = step()
-        times.append(time.perf_counter() - t)
-    cpu_ms = 1e3 * (time.process_time() - cpu0) / cfg["steps"]
-    med = _median(times)
-    return {
-        "samples_per_s": b / med,
-        "step_ms": 1e3 * med,
-        "cpu_ms": cpu_ms,
-        "loss": loss,
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-    }
+        step()
+    res, loss = _time_steps(step, steps=cfg["steps"], batch=b)
+    return {**res, "loss": loss, "torch": torch.__version__, "threads": torch.get_num_threads()}
 
 
 # --------------------------------------------------------------------------- driver

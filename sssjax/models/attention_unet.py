@@ -39,6 +39,7 @@ as ``nn.ConvTranspose``), so checkpoints move freely between them:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any, Callable
 
@@ -293,7 +294,7 @@ class GroupNorm(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         axes = tuple(range(1, x.ndim - 1))
         xf = x.astype(jnp.promote_types(jnp.float32, x.dtype))  # float32 at least, as nn.GroupNorm
-        n = (xf.size // (x.shape[0] * c)) * (c // self.num_groups)
+        n = math.prod(x.shape[1:-1]) * (c // self.num_groups)  # values per (sample, group)
         s1 = jnp.sum(xf, axis=axes)  # (B, C)
         s2 = jnp.sum(jnp.square(xf), axis=axes)
         g = (x.shape[0], self.num_groups, c // self.num_groups)
