@@ -11,6 +11,7 @@ import pytest
 
 from sssjax.models import AttentionGate, get_model
 from sssjax.models.attention_unet import Conv3x3, GroupNorm, UNet, UpConv2x2, _group_count
+from sssjax.kernels import ops as native_ops
 
 FEATURES = (8, 16)
 CIN = 18
@@ -132,15 +133,18 @@ def test_vanilla_and_attention_param_trees(attn) -> None:
     assert y.shape == (2, 16, 16, 3)
 
 
+_IMPLS = ("im2col", "xla") + (("native",) if native_ops.available() else ())
+
+
 @pytest.mark.parametrize("size", [2, 4, 9])
 def test_im2col_conv_equals_nn_conv(size: int) -> None:
-    """Conv3x3(conv_impl='im2col') and ('xla') have nn.Conv's parameter tree and, with the
-    same parameters, equal nn.Conv(3x3, 'SAME') within 1e-5 (borders included)."""
+    """Conv3x3(conv_impl='im2col'), ('xla') and ('native') have nn.Conv's parameter tree and,
+    with the same parameters, equal nn.Conv(3x3, 'SAME') within 1e-5 (borders included)."""
     x = jax.random.normal(jax.random.key(4), (3, size, size + 1, 5))
     ref = nn.Conv(7, (3, 3), padding="SAME")
     p = ref.init(jax.random.key(5), x)
     want = np.asarray(ref.apply(p, x))
-    for impl in ("im2col", "xla"):
+    for impl in _IMPLS:
         mine = Conv3x3(7, conv_impl=impl)
         assert jax.tree_util.tree_map(jnp.shape, mine.init(jax.random.key(5), x)) == (
             jax.tree_util.tree_map(jnp.shape, p)
@@ -155,7 +159,7 @@ def test_matmul_upconv_equals_nn_conv_transpose() -> None:
     ref = nn.ConvTranspose(5, (2, 2), strides=(2, 2), padding="SAME")
     p = ref.init(jax.random.key(7), x)
     want = np.asarray(ref.apply(p, x))
-    for impl in ("im2col", "xla"):
+    for impl in _IMPLS:
         mine = UpConv2x2(5, conv_impl=impl)
         p_mine = {"params": {"ConvTranspose_0": p["params"]}}
         assert jax.tree_util.tree_map(jnp.shape, mine.init(jax.random.key(7), x)) == (
@@ -165,17 +169,31 @@ def test_matmul_upconv_equals_nn_conv_transpose() -> None:
 
 
 def test_conv_impls_share_checkpoints(attn, apply_jit) -> None:
-    """The whole net has one parameter tree for conv_impl 'xla', 'im2col' and 'auto', and the
-    same parameters give the same footprints (checkpoints are interchangeable)."""
+    """The whole net has one parameter tree for conv_impl 'xla', 'im2col', 'native' and 'auto',
+    and the same parameters give the same footprints (checkpoints are interchangeable)."""
     _, params = attn
     x = _tiles(16, seed=8)
     want = np.asarray(apply_jit(params, x))
-    for impl in ("xla", "im2col"):
+    for impl in _IMPLS:
         model = get_model("attention_unet", features=FEATURES, conv_impl=impl)
         p = jax.eval_shape(model.init, jax.random.key(9), x)["params"]
         assert jax.tree_util.tree_map(jnp.shape, p) == jax.tree_util.tree_map(jnp.shape, params)
         got = np.asarray(model.apply({"params": params}, x))
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.skipif(not native_ops.available(), reason="native kernels unavailable")
+def test_native_conv_rejects_float64() -> None:
+    """conv_impl='native' on float64 input is a clear error naming the dtype and the choices that
+    handle it, and 'auto' quietly uses XLA's conv for it (the relit loss's float64 checks)."""
+    with jax.enable_x64(True):
+        x = jnp.ones((1, 4, 4, 2), jnp.float64)
+        mine = Conv3x3(16, conv_impl="native", param_dtype=jnp.float64)
+        with pytest.raises(ValueError, match="float32, got float64.*'auto' or 'xla'"):
+            mine.init(jax.random.key(0), x)
+        auto = Conv3x3(16, conv_impl="auto", param_dtype=jnp.float64)
+        y = auto.apply(auto.init(jax.random.key(0), x), x)
+        assert y.dtype == jnp.float64
 
 
 def test_jit_equals_eager(attn, apply_jit) -> None:

@@ -74,11 +74,14 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
         out[n] = json.loads(r.stdout.strip().splitlines()[-1])
     assert out[4]["devices"] == 4 and out[1]["devices"] == 1
     # The first step's loss is the same forward pass on the same parameters: equal to float32
-    # rounding. Sharded gradients are then summed in another order, and Adam's normalisation
-    # amplifies that rounding over the steps (measured: 2e-4 apart at step 10, 0.2% at step 20).
+    # rounding. Sharded gradients are then summed in another order (per-device partial sums,
+    # then an all-reduce), and Adam's normalisation amplifies that rounding over the steps
+    # (measured with the native CPU kernels: 0.04% apart at step 10, 0.2-1.7% over steps 12-20;
+    # the sharded gradients themselves match to 1e-5, test_kernels.py).
     assert len(out[1]["loss"]) == 20
     np.testing.assert_allclose(out[4]["loss"][0], out[1]["loss"][0], rtol=1e-5)
-    np.testing.assert_allclose(out[4]["loss"], out[1]["loss"], rtol=1e-2)
+    np.testing.assert_allclose(out[4]["loss"][:10], out[1]["loss"][:10], rtol=5e-3)
+    np.testing.assert_allclose(out[4]["loss"], out[1]["loss"], rtol=5e-2)
 
 
 def test_non_finite_loss_stops_loudly(tmp_path):

@@ -72,12 +72,16 @@ def main() -> None:
 
     ops = {}  # HLO instruction name -> (shape, opcode, op_name)
     for line in compiled.as_text().splitlines():
-        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (\S+) (\w+)\(", line)
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (\S+) ([\w\-]+)\(", line)
         if m:
             meta = re.search(r'op_name="([^"]+)"', line)
-            ops[m.group(1)] = (m.group(2), m.group(3), meta.group(1) if meta else "")
+            target = re.search(r'custom_call_target="([^"]+)"', line)
+            opcode = target.group(1) if target else m.group(3)
+            ops[m.group(1)] = (m.group(2), opcode, meta.group(1) if meta else "")
 
     def category(op: str, opcode: str) -> str:
+        if opcode.startswith("sssjax_"):  # native kernels (sssjax.kernels): no layer metadata
+            return "native " + opcode.removeprefix("sssjax_")
         if "Conv3x3" in op or opcode == "convolution":
             return "conv3x3"
         for key, cat in (("GroupNorm", "groupnorm"), ("gate", "gate"), ("ConvTranspose", "upconv"), ("head", "head")):
@@ -90,7 +94,8 @@ def main() -> None:
     for name, t in ms.items():
         if name in ops:
             shape, opcode, op = ops[name]
-            direction = "backward" if "transpose(" in op else "forward" if op else "either pass"
+            direction = ("backward" if "transpose(" in op or opcode.endswith(("wgrad", "_tn")) else
+                         "forward" if op else "either pass")
             cats[(category(op, opcode), direction)] += t
             total += t
     print(f"XLA ops: {total:.1f} ms per training step (batch {args.batch}, K={args.k}, {args.steps} traced steps)")

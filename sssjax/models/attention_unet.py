@@ -28,13 +28,16 @@ as ``nn.ConvTranspose``), so checkpoints move freely between them:
 - ``"im2col"``: the 3x3 conv as the nine shifted copies of the zero-padded input concatenated
   on the channel axis and one matmul with the kernel reshaped to ``(9 Cin, Cout)``; the
   transposed conv as one matmul to ``(2, 2, Cout)`` and a depth-to-space reshape;
-- ``"auto"`` (default): ``"xla"`` off CPU. On CPU, per layer, whichever was faster in
-  training on XLA CPU (jaxlib 0.10, 2 cores; experiments/benchmarks/bench_unet.py): im2col
-  for 3x3 convs of at most 4 x 4 pixels (XLA's conv at 2x2x128, batch 64: 16 ms forward
-  against 0.6 ms, as FINDINGS.md reports), XLA's conv from 8 x 8 up (there im2col's patch
-  copies and transposed matmuls cost 2-6x more), and the matmul transposed conv (XLA's
-  dilated-conv kernel gradient was 3-5x slower). Pure ``"im2col"`` trains about 2x slower
-  than ``"xla"`` on CPU at K = 32, and ``"auto"`` about 1.5x faster than ``"xla"``.
+- ``"native"``: the 3x3 conv (forward, input and kernel gradients) in sssjax's C++ CPU kernels
+  through the XLA FFI (:mod:`sssjax.kernels.conv3x3`, float32, CPU backend); the transposed
+  conv as in ``"im2col"``;
+- ``"auto"`` (default): ``"xla"`` off CPU. On CPU, ``"native"`` for float32 when the kernels
+  are built (``SSSJAX_NATIVE_KERNELS=0`` turns them off); otherwise, per layer, whichever XLA
+  formulation was faster in training (jaxlib 0.10, 2 cores; bench_unet.py): im2col for 3x3
+  convs of at most 4 x 4 pixels (XLA's conv at 2x2x128, batch 64: 16 ms forward against
+  0.6 ms, as FINDINGS.md reports), XLA's conv from 8 x 8 up, and the matmul transposed conv
+  (XLA's dilated-conv kernel gradient was 3-5x slower). On XLA CPU the kernel gradients of
+  XLA's 3x3 conv run at 25-50 GFLOP/s at 16-32 channels against 90-120 for the native kernels.
 """
 
 from __future__ import annotations
@@ -48,12 +51,14 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from sssjax.kernels import ops as native_ops
+
 Array = jax.Array
 Dtype = Any
 
 NORMS = ("batch", "group", "layer", "none")
 OUTPUT_ACTIVATIONS = ("softplus", "relu", "exp", "none")
-CONV_IMPLS = ("auto", "xla", "im2col")
+CONV_IMPLS = ("auto", "xla", "im2col", "native")
 
 _default_kernel_init = nn.initializers.lecun_normal()
 
@@ -68,26 +73,40 @@ def _check_choice(value: str, choices: Sequence[str], what: str) -> None:
 _IM2COL_MAX_PIXELS = 16
 
 
-def resolve_conv_impl(conv_impl: str, *, pixels: int | None = None) -> str:
+def resolve_conv_impl(conv_impl: str, *, pixels: int | None = None, dtype: Dtype = jnp.float32) -> str:
     """Resolve ``"auto"`` to a concrete implementation for one layer.
 
-    ``"auto"`` is ``"xla"`` off CPU; on the CPU backend it is ``"im2col"`` for layers of at
-    most ``4 x 4`` pixels (and for the 2x2 transposed conv, ``pixels=None``) and ``"xla"``
-    for larger 3x3 convs, the faster of the two at each size on XLA CPU.
+    ``"auto"`` is ``"xla"`` off CPU; on the CPU backend it is ``"native"`` for float32 3x3
+    convs when the native kernels are available, else ``"im2col"`` for layers of at most
+    ``4 x 4`` pixels and ``"xla"`` for larger ones; the 2x2 transposed conv (``pixels=None``)
+    is ``"im2col"`` on CPU.
 
     Args:
-      conv_impl: one of ``"auto"``, ``"xla"``, ``"im2col"``.
+      conv_impl: one of ``"auto"``, ``"xla"``, ``"im2col"``, ``"native"``.
       pixels: ``H * W`` of the layer's input; ``None`` for the transposed conv.
+      dtype: the layer's computation dtype.
 
     Returns:
-      ``"xla"`` or ``"im2col"``.
+      ``"xla"``, ``"im2col"`` or ``"native"``.
     """
     _check_choice(conv_impl, CONV_IMPLS, "conv_impl")
     if conv_impl != "auto":
         return conv_impl
     if jax.default_backend() != "cpu":
         return "xla"
-    return "im2col" if pixels is None or pixels <= _IM2COL_MAX_PIXELS else "xla"
+    if pixels is None:
+        return "im2col"
+    if jnp.dtype(dtype) == jnp.float32 and native_ops.available():
+        return "native"
+    return "im2col" if pixels <= _IM2COL_MAX_PIXELS else "xla"
+
+
+def dense_dot_general(conv_impl: str, dtype: Dtype = jnp.float32) -> Callable | None:
+    """The ``dot_general`` for the net's dense layers (1x1 convs, gates, head, transposed convs):
+    the native kernel gradient where ``conv_impl`` resolves to ``"native"``, else ``None``
+    (``lax.dot_general``)."""
+    native = resolve_conv_impl(conv_impl, pixels=1 << 30, dtype=dtype) == "native"
+    return native_ops.dense_dot_general if native else None
 
 
 def im2col_conv3x3(x: Array, kernel: Array) -> Array:
@@ -136,7 +155,6 @@ class Conv3x3(nn.Module):
     @nn.compact
     def __call__(self, x: Array) -> Array:
         """Convolve ``(B, H, W, Cin)`` to ``(B, H, W, features)``."""
-        impl = resolve_conv_impl(self.conv_impl, pixels=x.shape[-3] * x.shape[-2])
         kernel = self.param(
             "kernel", _default_kernel_init, (3, 3, x.shape[-1], self.features), self.param_dtype
         )
@@ -146,7 +164,16 @@ class Conv3x3(nn.Module):
             else None
         )
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        if impl == "im2col":
+        impl = resolve_conv_impl(self.conv_impl, pixels=x.shape[-3] * x.shape[-2], dtype=x.dtype)
+        if impl == "native":
+            if not native_ops.available():
+                raise ValueError("conv_impl='native' needs the CPU backend and the native kernels "
+                                 "(python -m sssjax.kernels builds them; SSSJAX_NATIVE_KERNELS=0 turns them off)")
+            if not native_ops.supported(x, kernel):
+                raise ValueError(f"conv_impl='native' computes in float32, got {x.dtype} "
+                                 f"(use conv_impl='auto' or 'xla' for other dtypes)")
+            y = native_ops.conv3x3(x, kernel)
+        elif impl == "im2col":
             y = im2col_conv3x3(x, kernel)
         else:
             y = lax.conv_general_dilated(
@@ -192,7 +219,9 @@ class UpConv2x2(nn.Module):
             )(x)
         # Same submodule name and param shapes as the "xla" branch: checkpoints interchange.
         return _UpConvMatmul(
-            self.features, dtype=self.dtype, param_dtype=self.param_dtype, name="ConvTranspose_0"
+            self.features, dtype=self.dtype, param_dtype=self.param_dtype,
+            dot_general=dense_dot_general(self.conv_impl, jnp.result_type(x, self.param_dtype)),
+            name="ConvTranspose_0",
         )(x)
 
 
@@ -200,6 +229,7 @@ class _UpConvMatmul(nn.Module):
     features: int
     dtype: Dtype | None = None
     param_dtype: Dtype = jnp.float32
+    dot_general: Callable | None = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -210,10 +240,16 @@ class _UpConvMatmul(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         # Flip: ConvTranspose without transpose_kernel applies kernel[1 - a, 1 - c] at (a, c).
-        k = jnp.transpose(kernel[::-1, ::-1], (2, 0, 1, 3)).reshape(cin, 4 * self.features)
-        y = jnp.dot(x, k).reshape(b, h, w, 2, 2, self.features)
-        y = jnp.transpose(y, (0, 1, 3, 2, 4, 5)).reshape(b, 2 * h, 2 * w, self.features)
-        return y + bias
+        # One matmul per output row parity a: (B, h, w, Cin) @ (Cin, 2 Cout) gives the
+        # (2j + c, o) entries of output row 2i + a contiguously, so the depth-to-space is a
+        # stack of two row-sized blocks (and its gradient two slices) instead of XLA CPU's slow
+        # 6-D transpose (7 ms of a training step at 32 x 32 x 16, batch 64).
+        kf = kernel[::-1, ::-1]
+        dot = self.dot_general or lax.dot_general
+        rows = [dot(x, jnp.transpose(kf[a], (1, 0, 2)).reshape(cin, 2 * self.features),
+                    (((x.ndim - 1,), (0,)), ((), ()))) for a in range(2)]
+        y = jnp.concatenate([r.reshape(b, h, 1, 2 * w * self.features) for r in rows], axis=2)
+        return y.reshape(b, 2 * h, 2 * w, self.features) + bias
 
 
 def _group_count(channels: int, *, max_groups: int = 8) -> int:
@@ -371,11 +407,14 @@ class AttentionGate(nn.Module):
       inter_channels: channels of the intermediate ``relu(...)`` map (``F_int``).
       resample: how ``g`` is brought to ``x``'s size, ``"bilinear"`` or ``"nearest"``.
       dtype: computation dtype.
+      conv_impl: as :class:`UNet`'s; ``"native"`` (or ``"auto"`` on CPU) computes the 1x1 convs'
+        kernel gradients in the native kernel (:func:`dense_dot_general`).
     """
 
     inter_channels: int
     resample: str = "bilinear"
     dtype: Dtype | None = None
+    conv_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: Array, g: Array) -> Array:
@@ -388,12 +427,13 @@ class AttentionGate(nn.Module):
             raise ValueError(
                 f"x and g must be (B, H, W, C) with the same B, got {x.shape} and {g.shape}"
             )
-        theta_x = nn.Dense(self.inter_channels, use_bias=False, dtype=self.dtype, name="W_x")(x)
-        phi_g = nn.Dense(self.inter_channels, use_bias=True, dtype=self.dtype, name="W_g")(g)
+        dot = dense_dot_general(self.conv_impl, jnp.result_type(x, jnp.float32) if self.dtype is None else self.dtype)
+        theta_x = nn.Dense(self.inter_channels, use_bias=False, dtype=self.dtype, dot_general=dot, name="W_x")(x)
+        phi_g = nn.Dense(self.inter_channels, use_bias=True, dtype=self.dtype, dot_general=dot, name="W_g")(g)
         if phi_g.shape[1:3] != x.shape[1:3]:
             phi_g = _resample_to(phi_g, x.shape[1:3], method=self.resample)
         f = nn.relu(theta_x + phi_g)
-        q = nn.Dense(1, use_bias=True, dtype=self.dtype, name="psi")(f)
+        q = nn.Dense(1, use_bias=True, dtype=self.dtype, dot_general=dot, name="psi")(f)
         alpha = nn.sigmoid(q)
         self.sow("intermediates", "attention", alpha)
         return x * alpha
@@ -479,7 +519,8 @@ class UNet(nn.Module):
             f = features[level]
             skip = skips[level]
             if self.attention:
-                skip = AttentionGate(max(f // 2, 1), dtype=self.dtype, name=f"gate_{level}")(
+                skip = AttentionGate(max(f // 2, 1), dtype=self.dtype, conv_impl=self.conv_impl,
+                                     name=f"gate_{level}")(
                     skip, h
                 )
             up = UpConv2x2(f, self.conv_impl, self.dtype, name=f"up_{level}")(h)
@@ -488,6 +529,7 @@ class UNet(nn.Module):
                 h, train=train
             )
 
-        y = nn.Dense(self.out_channels, dtype=self.dtype, name="head",
+        dot = dense_dot_general(self.conv_impl, h.dtype)
+        y = nn.Dense(self.out_channels, dtype=self.dtype, name="head", dot_general=dot,
                      bias_init=nn.initializers.constant(_HEAD_BIAS[self.output_activation]))(h)
         return _OUTPUT_FNS[self.output_activation](y)

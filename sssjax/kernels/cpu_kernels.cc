@@ -1,0 +1,295 @@
+// Native CPU kernels for the U-Net (3x3 conv, conv and dense kernel gradients), called through the XLA FFI.
+//
+// Layouts are JAX's defaults for the U-Net: activations NHWC (B, H, W, C) row-major, kernels
+// HWIO (3, 3, Cin, Cout).  Two entry points:
+//
+//   sssjax_conv3x3_fwd   y[b,i,j,o]  = sum_{u,v,c} xp[b,i+u,j+v,c] * w[u,v,c,o]
+//   sssjax_conv3x3_wgrad dw[u,v,c,o] = sum_{b,i,j} xp[b,i+u,j+v,c] * dy[b,i,j,o]
+//
+//   sssjax_matmul_tn     out[k,m]    = sum_n x[n,k] * dy[n,m]       (X^T DY: dense-layer kernel gradient)
+//
+// with xp the input zero-padded by one pixel on each side.  The input gradient is the forward
+// conv of dy with the flipped, transposed kernel (done by the caller), so two kernels give the
+// whole VJP.  Cout (M) must be a multiple of 16 (the caller pads); Cin (K) is arbitrary.
+//
+// Each kernel is a register-blocked outer-product loop written with GCC vector extensions
+// (one 16-float vector = one AVX-512 register; the compiler splits it on narrower ISAs), the
+// accumulators held in registers across the reduction: the forward conv keeps a block of
+// output pixels x output channels, the kernel gradient keeps a block of (Cin x Cout) kernel
+// entries for one tap and streams pixels, a few rows at a time so that they stay in cache.
+// Runs on the calling thread: XLA CPU gives each host device its own thread.
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+typedef float v16 __attribute__((vector_size(64), aligned(4)));
+
+// Unaligned vector load/store (the type is declared 4-byte aligned).
+inline v16 load(const float* p) { return *reinterpret_cast<const v16*>(p); }
+inline void store(float* p, v16 v) { *reinterpret_cast<v16*>(p) = v; }
+
+// Zero-padded copy: (B, H, W, C) -> (B, H + 2, W + 2, C).
+void pad1(const float* x, int64_t B, int64_t H, int64_t W, int64_t C, float* xp) {
+  const int64_t Wp = W + 2, Hp = H + 2;
+  std::memset(xp, 0, sizeof(float) * B * Hp * Wp * C);
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = 0; i < H; ++i)
+      std::memcpy(xp + ((b * Hp + i + 1) * Wp + 1) * C, x + (b * H + i) * W * C,
+                  sizeof(float) * W * C);
+}
+
+// One row block of the forward conv: output pixels (b, i, j0 .. j0 + JB), channels
+// o0 .. o0 + 16 CB.  For each kernel row u and input channel c, the JB + 2 padded inputs of
+// the block are broadcast once and each feeds the (up to) three outputs it touches through the
+// three taps v: 3 CB kernel vectors + JB + 2 broadcasts per 3 JB CB multiply-adds.
+template <int JB, int CB>
+inline void fwd_block(const float* xp, const float* w, float* y, int64_t Wp, int64_t C,
+                      int64_t O, int64_t row0, int64_t j0, int64_t o0, int64_t yrow) {
+  v16 acc[JB][CB];
+#pragma GCC unroll 16
+  for (int jj = 0; jj < JB; ++jj)
+#pragma GCC unroll 8
+    for (int cb = 0; cb < CB; ++cb) acc[jj][cb] = v16{};
+  for (int u = 0; u < 3; ++u) {
+    const float* xrow = xp + ((row0 + u) * Wp + j0) * C;
+    for (int64_t c = 0; c < C; ++c) {
+      v16 wv[3][CB];
+#pragma GCC unroll 3
+      for (int v = 0; v < 3; ++v)
+#pragma GCC unroll 8
+        for (int cb = 0; cb < CB; ++cb) wv[v][cb] = load(w + ((u * 3 + v) * C + c) * O + o0 + 16 * cb);
+#pragma GCC unroll 18
+      for (int q = 0; q < JB + 2; ++q) {
+        const float s = xrow[q * C + c];
+#pragma GCC unroll 3
+        for (int v = 0; v < 3; ++v) {
+          const int jj = q - v;
+          if (jj < 0 || jj >= JB) continue;
+#pragma GCC unroll 8
+          for (int cb = 0; cb < CB; ++cb) acc[jj][cb] += s * wv[v][cb];
+        }
+      }
+    }
+  }
+#pragma GCC unroll 16
+  for (int jj = 0; jj < JB; ++jj)
+#pragma GCC unroll 8
+    for (int cb = 0; cb < CB; ++cb) store(y + (yrow + j0 + jj) * O + o0 + 16 * cb, acc[jj][cb]);
+}
+
+// Pixel blocks of JB along each row; a remainder (W not a multiple of JB) in blocks of 8, 4,
+// 2 and 1 pixels.
+template <int JB, int CB>
+void fwd_rows(const float* xp, const float* w, float* y, int64_t B, int64_t H, int64_t W,
+              int64_t C, int64_t O, int64_t j_begin, int64_t j_end) {
+  const int64_t Wp = W + 2, Hp = H + 2;
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = 0; i < H; ++i)
+      for (int64_t o0 = 0; o0 < O; o0 += 16 * CB)
+        for (int64_t j0 = j_begin; j0 + JB <= j_end; j0 += JB)
+          fwd_block<JB, CB>(xp, w, y, Wp, C, O, b * Hp + i, j0, o0, (b * H + i) * W);
+}
+
+template <int JB, int CB>
+void fwd(const float* xp, const float* w, float* y, int64_t B, int64_t H, int64_t W, int64_t C,
+         int64_t O) {
+  int64_t j = (W / JB) * JB;
+  fwd_rows<JB, CB>(xp, w, y, B, H, W, C, O, 0, j);
+  if constexpr (JB > 8) {
+    if (W - j >= 8) { fwd_rows<8, CB>(xp, w, y, B, H, W, C, O, j, j + 8); j += 8; }
+  }
+  if constexpr (JB > 4) {
+    if (W - j >= 4) { fwd_rows<4, CB>(xp, w, y, B, H, W, C, O, j, j + 4); j += 4; }
+  }
+  if constexpr (JB > 2) {
+    if (W - j >= 2) { fwd_rows<2, CB>(xp, w, y, B, H, W, C, O, j, j + 2); j += 2; }
+  }
+  if constexpr (JB > 1) {
+    if (W - j >= 1) { fwd_rows<1, CB>(xp, w, y, B, H, W, C, O, j, j + 1); j += 1; }
+  }
+}
+
+// acc[ci][cb] += sum_{p < n} x[p * ldx + ci] * dy[p * ldd + 16 cb .. + 16]: the rank-n update
+// of a CIB x 16 CB block of X^T DY, accumulators in registers, one pass over the n rows.
+template <int CIB, int CB>
+inline void tn_rows(v16 (&acc)[CIB][CB], const float* x, int64_t ldx, const float* dy,
+                    int64_t ldd, int64_t n) {
+  for (int64_t p = 0; p < n; ++p) {
+    v16 d[CB];
+#pragma GCC unroll 8
+    for (int cb = 0; cb < CB; ++cb) d[cb] = load(dy + p * ldd + 16 * cb);
+#pragma GCC unroll 16
+    for (int ci = 0; ci < CIB; ++ci) {
+      const float s = x[p * ldx + ci];
+#pragma GCC unroll 8
+      for (int cb = 0; cb < CB; ++cb) acc[ci][cb] += s * d[cb];
+    }
+  }
+}
+
+template <int CIB, int CB>
+inline void acc_load(v16 (&acc)[CIB][CB], const float* out, int64_t ldo) {
+#pragma GCC unroll 16
+  for (int ci = 0; ci < CIB; ++ci)
+#pragma GCC unroll 8
+    for (int cb = 0; cb < CB; ++cb) acc[ci][cb] = load(out + ci * ldo + 16 * cb);
+}
+
+template <int CIB, int CB>
+inline void acc_store(const v16 (&acc)[CIB][CB], float* out, int64_t ldo) {
+#pragma GCC unroll 16
+  for (int ci = 0; ci < CIB; ++ci)
+#pragma GCC unroll 8
+    for (int cb = 0; cb < CB; ++cb) store(out + ci * ldo + 16 * cb, acc[ci][cb]);
+}
+
+// Kernel gradient for one tap (u, v), input channels c0 .. c0 + CIB, output channels
+// o0 .. o0 + 16 CB, over the pixels of rows [r0, r1) of image b.
+template <int CIB, int CB>
+inline void wgrad_block(const float* xp, const float* dy, float* dw, int64_t H, int64_t W,
+                        int64_t C, int64_t O, int64_t b, int64_t r0, int64_t r1, int u, int v,
+                        int64_t c0, int64_t o0) {
+  const int64_t Wp = W + 2, Hp = H + 2;
+  float* out = dw + ((u * 3 + v) * C + c0) * O + o0;
+  v16 acc[CIB][CB];
+  acc_load(acc, out, O);
+  for (int64_t i = r0; i < r1; ++i)
+    tn_rows(acc, xp + ((b * Hp + i + u) * Wp + v) * C + c0, C, dy + ((b * H + i) * W) * O + o0, O, W);
+  acc_store(acc, out, O);
+}
+
+template <int CB>
+void wgrad(const float* xp, const float* dy, float* dw, int64_t B, int64_t H, int64_t W,
+           int64_t C, int64_t O) {
+  std::memset(dw, 0, sizeof(float) * 9 * C * O);
+  // Rows per chunk: ~256 pixels, so a chunk of xp and dy stays in L1/L2 across the taps.
+  const int64_t rows = std::max<int64_t>(1, std::min<int64_t>(H, 256 / W));
+  constexpr int CIB = 16 / CB > 4 ? 16 / CB : 4;  // 16 x 1, 8 x 2, 4 x 4 accumulators
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t r0 = 0; r0 < H; r0 += rows) {
+      const int64_t r1 = std::min(H, r0 + rows);
+      for (int u = 0; u < 3; ++u)
+        for (int v = 0; v < 3; ++v)
+          for (int64_t o0 = 0; o0 < O; o0 += 16 * CB) {
+            int64_t c0 = 0;
+            for (; c0 + CIB <= C; c0 += CIB)
+              wgrad_block<CIB, CB>(xp, dy, dw, H, W, C, O, b, r0, r1, u, v, c0, o0);
+            for (; c0 + 1 <= C; c0 += 1)
+              wgrad_block<1, CB>(xp, dy, dw, H, W, C, O, b, r0, r1, u, v, c0, o0);
+          }
+    }
+}
+
+template <int CB>
+void matmul_tn(const float* x, const float* dy, float* out, int64_t N, int64_t K, int64_t M) {
+  std::memset(out, 0, sizeof(float) * K * M);
+  constexpr int CIB = 16 / CB > 4 ? 16 / CB : 4;
+  constexpr int64_t chunk = 256;  // rows per pass: a chunk of x and dy stays in L1/L2
+  for (int64_t p0 = 0; p0 < N; p0 += chunk) {
+    const int64_t n = std::min(chunk, N - p0);
+    for (int64_t o0 = 0; o0 < M; o0 += 16 * CB) {
+      int64_t k0 = 0;
+      for (; k0 + CIB <= K; k0 += CIB) {
+        v16 acc[CIB][CB];
+        acc_load(acc, out + k0 * M + o0, M);
+        tn_rows(acc, x + p0 * K + k0, K, dy + p0 * M + o0, M, n);
+        acc_store(acc, out + k0 * M + o0, M);
+      }
+      for (; k0 < K; ++k0) {
+        v16 acc[1][CB];
+        acc_load(acc, out + k0 * M + o0, M);
+        tn_rows(acc, x + p0 * K + k0, K, dy + p0 * M + o0, M, n);
+        acc_store(acc, out + k0 * M + o0, M);
+      }
+    }
+  }
+}
+
+ffi::Error check(ffi::Buffer<ffi::F32>& x, int64_t O, const char* what) {
+  if (x.dimensions().size() != 4) return ffi::Error::InvalidArgument(std::string(what) + ": expected a rank-4 NHWC array");
+  if (O % 16 != 0) return ffi::Error::InvalidArgument(std::string(what) + ": Cout must be a multiple of 16");
+  return ffi::Error::Success();
+}
+
+ffi::Error Conv3x3FwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                          ffi::ResultBuffer<ffi::F32> y) {
+  auto xd = x.dimensions();
+  auto wd = w.dimensions();
+  if (wd.size() != 4 || wd[0] != 3 || wd[1] != 3)
+    return ffi::Error::InvalidArgument("sssjax_conv3x3_fwd: kernel must be (3, 3, Cin, Cout)");
+  const int64_t O = wd[3];
+  if (auto e = check(x, O, "sssjax_conv3x3_fwd"); e.failure()) return e;
+  const int64_t B = xd[0], H = xd[1], W = xd[2], C = xd[3];
+  if (wd[2] != C) return ffi::Error::InvalidArgument("sssjax_conv3x3_fwd: kernel Cin != input channels");
+  std::vector<float> xp(B * (H + 2) * (W + 2) * C);
+  pad1(x.typed_data(), B, H, W, C, xp.data());
+  const float* wp = w.typed_data();
+  float* yp = y->typed_data();
+  // Output channel blocks of 1, 2 or 4 vectors; pixel blocks of 16 / CB (16 accumulators).
+  if (O % 64 == 0) fwd<4, 4>(xp.data(), wp, yp, B, H, W, C, O);
+  else if (O % 32 == 0) fwd<8, 2>(xp.data(), wp, yp, B, H, W, C, O);
+  else fwd<16, 1>(xp.data(), wp, yp, B, H, W, C, O);
+  return ffi::Error::Success();
+}
+
+ffi::Error Conv3x3WgradImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
+                            ffi::ResultBuffer<ffi::F32> dw) {
+  auto xd = x.dimensions();
+  auto dd = dy.dimensions();
+  if (dd.size() != 4) return ffi::Error::InvalidArgument("sssjax_conv3x3_wgrad: dy must be rank 4");
+  const int64_t O = dd[3];
+  if (auto e = check(x, O, "sssjax_conv3x3_wgrad"); e.failure()) return e;
+  const int64_t B = xd[0], H = xd[1], W = xd[2], C = xd[3];
+  if (dd[0] != B || dd[1] != H || dd[2] != W)
+    return ffi::Error::InvalidArgument("sssjax_conv3x3_wgrad: x and dy differ in (B, H, W)");
+  std::vector<float> xp(B * (H + 2) * (W + 2) * C);
+  pad1(x.typed_data(), B, H, W, C, xp.data());
+  const float* dyp = dy.typed_data();
+  float* dwp = dw->typed_data();
+  if (O % 64 == 0) wgrad<4>(xp.data(), dyp, dwp, B, H, W, C, O);
+  else if (O % 32 == 0) wgrad<2>(xp.data(), dyp, dwp, B, H, W, C, O);
+  else wgrad<1>(xp.data(), dyp, dwp, B, H, W, C, O);
+  return ffi::Error::Success();
+}
+
+ffi::Error MatmulTnImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
+                        ffi::ResultBuffer<ffi::F32> out) {
+  auto xd = x.dimensions();
+  auto dd = dy.dimensions();
+  if (xd.size() != 2 || dd.size() != 2 || xd[0] != dd[0])
+    return ffi::Error::InvalidArgument("sssjax_matmul_tn: expected x (N, K) and dy (N, M)");
+  const int64_t N = xd[0], K = xd[1], M = dd[1];
+  if (M % 16 != 0) return ffi::Error::InvalidArgument("sssjax_matmul_tn: M must be a multiple of 16");
+  if (M % 64 == 0) matmul_tn<4>(x.typed_data(), dy.typed_data(), out->typed_data(), N, K, M);
+  else if (M % 32 == 0) matmul_tn<2>(x.typed_data(), dy.typed_data(), out->typed_data(), N, K, M);
+  else matmul_tn<1>(x.typed_data(), dy.typed_data(), out->typed_data(), N, K, M);
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMatmulTn, MatmulTnImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Fwd, Conv3x3FwdImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Wgrad, Conv3x3WgradImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());

@@ -1,0 +1,169 @@
+"""Native CPU kernels (sssjax.kernels): values and gradients against XLA, sharding, build errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from sssjax.kernels import build, ops
+
+pytestmark = pytest.mark.skipif(not ops.available(), reason="native kernels unavailable (no C++ compiler)")
+
+
+def _xla_conv(x, w):
+    return lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _rel(a, b) -> float:
+    return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+
+
+@pytest.mark.parametrize("shape", [
+    (2, 5, 10, 18, 16),   # odd height, width not a multiple of the pixel block, Cin 18
+    (3, 4, 3, 5, 7),      # Cout padded to 16 lanes, tiny width
+    (2, 8, 8, 16, 32),
+    (1, 2, 2, 24, 64),    # bottleneck-like
+    (2, 6, 12, 33, 48),   # Cin remainder in the kernel gradient, Cout 3 x 16
+])
+def test_conv3x3_matches_xla_values_and_vjp(shape) -> None:
+    """conv3x3 equals lax.conv_general_dilated (NHWC/HWIO, 'SAME') and its VJP (dx, dw) equals
+    XLA's within 1e-5 relative, for odd sizes, padded channel counts and every block width."""
+    b, h, w, cin, cout = shape
+    kx, kw, kd = jax.random.split(jax.random.key(sum(shape)), 3)
+    x = jax.random.normal(kx, (b, h, w, cin))
+    k = jax.random.normal(kw, (3, 3, cin, cout)) * 0.2
+    dy = jax.random.normal(kd, (b, h, w, cout))
+    y_ref, vjp_ref = jax.vjp(_xla_conv, x, k)
+    y, vjp = jax.vjp(ops.conv3x3, x, k)
+    assert y.shape == y_ref.shape and y.dtype == jnp.float32
+    assert _rel(y, y_ref) < 1e-5
+    for got, want in zip(vjp(dy), vjp_ref(dy)):
+        assert got.shape == want.shape
+        assert _rel(got, want) < 1e-5
+
+
+def test_conv3x3_brute_force_border() -> None:
+    """At the image border conv3x3 sums only the taps inside the image (zero padding): checked
+    against an explicit loop over taps on a 3 x 4 image."""
+    x = np.arange(1 * 3 * 4 * 2, dtype=np.float32).reshape(1, 3, 4, 2) / 10
+    w = np.linspace(-1, 1, 3 * 3 * 2 * 16, dtype=np.float32).reshape(3, 3, 2, 16)
+    want = np.zeros((1, 3, 4, 16), np.float32)
+    for i in range(3):
+        for j in range(4):
+            for u in range(3):
+                for v in range(3):
+                    ii, jj = i + u - 1, j + v - 1
+                    if 0 <= ii < 3 and 0 <= jj < 4:
+                        want[0, i, j] += x[0, ii, jj] @ w[u, v]
+    np.testing.assert_allclose(np.asarray(ops.conv3x3(jnp.asarray(x), jnp.asarray(w))), want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("k,m", [(8, 1), (16, 3), (18, 16), (32, 40)])
+def test_dense_matches_dot_and_grads(k: int, m: int) -> None:
+    """dense(x, w) equals x @ w, and its gradients equal jnp.dot's (the kernel gradient in the
+    native X^T DY kernel, with M padded or the operands swapped when M is not 16-aligned)."""
+    kx, kw = jax.random.split(jax.random.key(k * 100 + m))
+    x = jax.random.normal(kx, (3, 5, 7, k))
+    w = jax.random.normal(kw, (k, m))
+
+    def loss(f):
+        return lambda x, w: jnp.sum(jnp.sin(f(x, w)))
+
+    np.testing.assert_allclose(np.asarray(ops.dense(x, w)), np.asarray(jnp.dot(x, w)), rtol=1e-6)
+    got = jax.grad(loss(ops.dense), argnums=(0, 1))(x, w)
+    want = jax.grad(loss(jnp.dot), argnums=(0, 1))(x, w)
+    for g, r in zip(got, want):
+        assert _rel(g, r) < 1e-5
+
+
+def test_dense_dot_general_falls_back() -> None:
+    """dense_dot_general uses lax.dot_general unchanged for contractions it does not handle
+    (batch dimensions, float64), so nn.Dense stays correct for any input."""
+    x = jnp.ones((2, 3, 4))
+    w = jnp.ones((2, 4, 5))
+    y = ops.dense_dot_general(x, w, (((2,), (1,)), ((0,), (0,))))
+    np.testing.assert_allclose(np.asarray(y), 4.0)
+    with jax.enable_x64(True):
+        y64 = ops.dense_dot_general(jnp.ones((3, 4), jnp.float64), jnp.ones((4, 2), jnp.float64),
+                                    (((1,), (0,)), ((), ())))
+        assert y64.dtype == jnp.float64
+
+
+_SHARDED = textwrap.dedent("""
+    import jax, jax.numpy as jnp, numpy as np
+    from jax import lax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    from sssjax.kernels import ops
+    assert len(jax.devices()) == 4
+    x = jax.random.normal(jax.random.key(0), (8, 8, 8, 5))
+    w = jax.random.normal(jax.random.key(1), (3, 3, 5, 16))
+    v = jax.random.normal(jax.random.key(2), (16, 3))
+    def loss(conv, dot):
+        return lambda x, w, v: jnp.sum(jnp.sin(dot(conv(x, w), v)))
+    ref = jax.jit(jax.grad(loss(lambda x, w: lax.conv_general_dilated(x, w, (1, 1), "SAME",
+        dimension_numbers=("NHWC", "HWIO", "NHWC")), jnp.dot), argnums=(0, 1, 2)))(x, w, v)
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    xs = jax.device_put(x, NamedSharding(mesh, P("batch")))
+    f = jax.jit(jax.grad(loss(ops.conv3x3, ops.dense), argnums=(0, 1, 2)))
+    got = f(xs, w, v)
+    for g, r in zip(got, ref):
+        assert float(jnp.max(jnp.abs(g - r)) / jnp.max(jnp.abs(r))) < 1e-5, (g, r)
+    assert got[0].sharding.spec == P("batch"), got[0].sharding
+    hlo = f.lower(xs, w, v).compile().as_text()
+    assert "all-gather" not in hlo, "an operand was gathered: the op ran unpartitioned"
+    assert hlo.count("sssjax_conv3x3") >= 3 and "all-reduce" in hlo
+    print("OK")
+""")
+
+
+def test_sharded_over_four_host_devices() -> None:
+    """Under jit with the batch sharded over 4 XLA host devices, the native conv and dense ops
+    give XLA's gradients, keep the batch sharding, gather no operand (each device convolves its
+    own shard) and all-reduce the kernel gradients."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
+
+
+def test_switch_values() -> None:
+    """SSSJAX_NATIVE_KERNELS accepts on/off spellings and names itself when it gets anything else."""
+    assert build.enabled({}) and build.enabled({"SSSJAX_NATIVE_KERNELS": "1"})
+    assert not build.enabled({"SSSJAX_NATIVE_KERNELS": "0"}) and not build.enabled({"SSSJAX_NATIVE_KERNELS": "off"})
+    with pytest.raises(ValueError, match="SSSJAX_NATIVE_KERNELS='maybe'"):
+        build.enabled({"SSSJAX_NATIVE_KERNELS": "maybe"})
+
+
+def test_missing_compiler_is_a_clear_error(tmp_path) -> None:
+    """CXX naming no executable is a KernelBuildError that names CXX; nothing is written to the cache."""
+    env = {"CXX": "no-such-compiler-xyz", "SSSJAX_KERNEL_CACHE": str(tmp_path / "cache")}
+    with pytest.raises(build.KernelBuildError, match="CXX='no-such-compiler-xyz'"):
+        build.build(env)
+    assert not (tmp_path / "cache").exists()
+
+
+def test_failed_compile_keeps_cache_clean(tmp_path) -> None:
+    """A compiler that fails ('false') gives a KernelBuildError naming the source file, and
+    leaves no partial library in the cache (builds are written to a temp file and renamed)."""
+    cache = tmp_path / "cache"
+    with pytest.raises(build.KernelBuildError, match="cpu_kernels.cc failed"):
+        build.build({"CXX": "false", "SSSJAX_KERNEL_CACHE": str(cache)})
+    assert list(cache.iterdir()) == []
+
+
+def test_cache_key_changes_with_cpu_and_jaxlib(tmp_path, monkeypatch) -> None:
+    """The cached library's name depends on the CPU's feature flags (a shared cache never hands
+    one CPU another's -march=native build)."""
+    env = {"SSSJAX_KERNEL_CACHE": str(tmp_path)}
+    cxx = build.find_compiler({})
+    a = build.library_path(cxx, env)
+    monkeypatch.setattr(build, "_cpu_flags", lambda: "sse2")
+    assert build.library_path(cxx, env) != a
+    assert a.parent == tmp_path
