@@ -66,6 +66,41 @@ def test_conv3x3_brute_force_border() -> None:
     np.testing.assert_allclose(np.asarray(ops.conv3x3(jnp.asarray(x), jnp.asarray(w))), want, rtol=1e-5, atol=1e-5)
 
 
+def test_conv3x3_cat_equals_conv_of_concatenation() -> None:
+    """conv3x3_cat(x1, x2, w) equals XLA's conv of concatenate([x1, x2], -1), and its VJP gives
+    the concatenation's gradient split back into (dx1, dx2) and the same dw, within 1e-5."""
+    k1, k2, kw, kd = jax.random.split(jax.random.key(7), 4)
+    x1 = jax.random.normal(k1, (2, 6, 10, 16))
+    x2 = jax.random.normal(k2, (2, 6, 10, 5))
+    w = jax.random.normal(kw, (3, 3, 21, 32)) * 0.2
+    dy = jax.random.normal(kd, (2, 6, 10, 32))
+    y_ref, vjp_ref = jax.vjp(lambda a, b, w: _xla_conv(jnp.concatenate([a, b], -1), w), x1, x2, w)
+    y, vjp = jax.vjp(ops.conv3x3_cat, x1, x2, w)
+    assert _rel(y, y_ref) < 1e-5
+    for got, want in zip(vjp(dy), vjp_ref(dy)):
+        assert got.shape == want.shape and _rel(got, want) < 1e-5
+
+
+@pytest.mark.parametrize("shape", [(2, 4, 6, 16), (3, 2, 8, 5)])
+def test_max_pool_matches_jnp_max_with_ties(shape) -> None:
+    """max_pool_2x2 equals the 2x2 max of a reshape, and its gradient equals jnp.max's exactly,
+    ties (ReLU zeros) sharing the gradient equally; checked on rectified data full of ties."""
+    b, h, w, c = shape
+    x = jnp.maximum(jax.random.normal(jax.random.key(3), shape), 0.0)
+    # A tie between non-zero values too: window (0, 0) holds 0.5, 0, 0, 0.5.
+    x = x.at[0, 0, 0, :].set(0.5).at[0, 1, 1, :].set(0.5).at[0, 0, 1, :].set(0.0).at[0, 1, 0, :].set(0.0)
+
+    def ref(x):
+        return jnp.max(x.reshape(b, h // 2, 2, w // 2, 2, c), axis=(2, 4))
+
+    weights = jnp.arange(1.0, c + 1.0)
+    np.testing.assert_array_equal(np.asarray(ops.max_pool_2x2(x)), np.asarray(ref(x)))
+    got = jax.grad(lambda x: jnp.sum(ops.max_pool_2x2(x) * weights))(x)
+    want = jax.grad(lambda x: jnp.sum(ref(x) * weights))(x)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)
+    assert float(got[0, 0, 0, 0]) == pytest.approx(0.5)  # the tie split in two
+
+
 @pytest.mark.parametrize("k,m", [(8, 1), (16, 3), (18, 16), (32, 40)])
 def test_dense_matches_dot_and_grads(k: int, m: int) -> None:
     """dense(x, w) equals x @ w, and its gradients equal jnp.dot's (the kernel gradient in the
@@ -104,18 +139,27 @@ _SHARDED = textwrap.dedent("""
     from sssjax.kernels import ops
     assert len(jax.devices()) == 4
     x = jax.random.normal(jax.random.key(0), (8, 8, 8, 5))
-    w = jax.random.normal(jax.random.key(1), (3, 3, 5, 16))
-    v = jax.random.normal(jax.random.key(2), (16, 3))
-    def loss(conv, dot):
-        return lambda x, w, v: jnp.sum(jnp.sin(dot(conv(x, w), v)))
-    ref = jax.jit(jax.grad(loss(lambda x, w: lax.conv_general_dilated(x, w, (1, 1), "SAME",
-        dimension_numbers=("NHWC", "HWIO", "NHWC")), jnp.dot), argnums=(0, 1, 2)))(x, w, v)
+    w = jax.random.normal(jax.random.key(1), (3, 3, 5, 16)) * 0.3
+    v = jax.random.normal(jax.random.key(2), (16, 3)) * 0.3
+    w2 = jax.random.normal(jax.random.key(3), (3, 3, 21, 16)) * 0.1
+    xla_conv = lambda x, w: lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    xla_cat = lambda a, b, w: xla_conv(jnp.concatenate([a, b], -1), w)
+    xla_pool = lambda x: jnp.max(x.reshape(8, 4, 2, 4, 2, 16), axis=(2, 4))
+    def loss(conv, cat, pool, dot):
+        def f(x, w, v):
+            h = jnp.maximum(conv(x, w), 0)
+            h = cat(h, x, w2)
+            return jnp.sum(jnp.sin(dot(pool(h), v)))
+        return f
+    ref = jax.jit(jax.grad(loss(xla_conv, xla_cat, xla_pool, jnp.dot), argnums=(0, 1, 2)))(x, w, v)
     mesh = Mesh(np.array(jax.devices()), ("batch",))
     xs = jax.device_put(x, NamedSharding(mesh, P("batch")))
-    f = jax.jit(jax.grad(loss(ops.conv3x3, ops.dense), argnums=(0, 1, 2)))
+    f = jax.jit(jax.grad(loss(ops.conv3x3, ops.conv3x3_cat, ops.max_pool_2x2, ops.dense), argnums=(0, 1, 2)))
     got = f(xs, w, v)
-    for g, r in zip(got, ref):
-        assert float(jnp.max(jnp.abs(g - r)) / jnp.max(jnp.abs(r))) < 1e-5, (g, r)
+    one = f(x, w, v)  # the same native ops, unsharded
+    for g, r, o in zip(got, ref, one):
+        assert float(jnp.max(jnp.abs(g - o)) / jnp.max(jnp.abs(o))) < 1e-5, (g, o)
+        assert float(jnp.max(jnp.abs(g - r)) / jnp.max(jnp.abs(r))) < 1e-4, (g, r)
     assert got[0].sharding.spec == P("batch"), got[0].sharding
     hlo = f.lower(xs, w, v).compile().as_text()
     assert "all-gather" not in hlo, "an operand was gathered: the op ran unpartitioned"
@@ -125,8 +169,8 @@ _SHARDED = textwrap.dedent("""
 
 
 def test_sharded_over_four_host_devices() -> None:
-    """Under jit with the batch sharded over 4 XLA host devices, the native conv and dense ops
-    give XLA's gradients, keep the batch sharding, gather no operand (each device convolves its
+    """Under jit with the batch sharded over 4 XLA host devices, the native conv, concatenating
+    conv, max-pool and dense ops give their unsharded gradients (1e-5) and XLA's (1e-4), keep the batch sharding, gather no operand (each device convolves its
     own shard) and all-reduce the kernel gradients."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=300)

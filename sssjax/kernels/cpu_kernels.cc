@@ -6,7 +6,11 @@
 //   sssjax_conv3x3_fwd   y[b,i,j,o]  = sum_{u,v,c} xp[b,i+u,j+v,c] * w[u,v,c,o]
 //   sssjax_conv3x3_wgrad dw[u,v,c,o] = sum_{b,i,j} xp[b,i+u,j+v,c] * dy[b,i,j,o]
 //
+//   sssjax_conv3x3_fwd2, sssjax_conv3x3_wgrad2: the same for x = concat([x1, x2], channel axis),
+//                        the concatenation done inside the kernels' padded copy
 //   sssjax_matmul_tn     out[k,m]    = sum_n x[n,k] * dy[n,m]       (X^T DY: dense-layer kernel gradient)
+//   sssjax_maxpool2      y[b,i,j,c]  = max_{a,e in {0,1}} x[b,2i+a,2j+e,c]
+//   sssjax_maxpool2_bwd  dx[b,2i+a,2j+e,c] = dy[b,i,j,c] [x == y] / #ties  (jnp.max's gradient)
 //
 // with xp the input zero-padded by one pixel on each side.  The input gradient is the forward
 // conv of dy with the flipped, transposed kernel (done by the caller), so two kernels give the
@@ -44,6 +48,22 @@ void pad1(const float* x, int64_t B, int64_t H, int64_t W, int64_t C, float* xp)
     for (int64_t i = 0; i < H; ++i)
       std::memcpy(xp + ((b * Hp + i + 1) * Wp + 1) * C, x + (b * H + i) * W * C,
                   sizeof(float) * W * C);
+}
+
+// Zero-padded channel concatenation: (B, H, W, C1), (B, H, W, C2) -> (B, H + 2, W + 2, C1 + C2),
+// the decoder's [skip, up] input built while padding (no separate concatenation pass).
+void pad_cat(const float* x1, int64_t C1, const float* x2, int64_t C2, int64_t B, int64_t H,
+             int64_t W, float* xp) {
+  const int64_t Wp = W + 2, Hp = H + 2, C = C1 + C2;
+  std::memset(xp, 0, sizeof(float) * B * Hp * Wp * C);
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = 0; i < H; ++i)
+      for (int64_t j = 0; j < W; ++j) {
+        float* out = xp + ((b * Hp + i + 1) * Wp + j + 1) * C;
+        const int64_t p = (b * H + i) * W + j;
+        std::memcpy(out, x1 + p * C1, sizeof(float) * C1);
+        std::memcpy(out + C1, x2 + p * C2, sizeof(float) * C2);
+      }
 }
 
 // One row block of the forward conv: output pixels (b, i, j0 .. j0 + JB), channels
@@ -213,24 +233,48 @@ void matmul_tn(const float* x, const float* dy, float* out, int64_t N, int64_t K
   }
 }
 
-ffi::Error check(ffi::Buffer<ffi::F32>& x, int64_t O, const char* what) {
-  if (x.dimensions().size() != 4) return ffi::Error::InvalidArgument(std::string(what) + ": expected a rank-4 NHWC array");
-  if (O % 16 != 0) return ffi::Error::InvalidArgument(std::string(what) + ": Cout must be a multiple of 16");
+// The input(s) of a conv: one NHWC array, or two concatenated on the channel axis.
+struct Inputs {
+  const float* x1;
+  int64_t C1;
+  const float* x2;
+  int64_t C2;
+};
+
+// Validates shapes and pads the inputs; on success fills B, H, W, C and xp.
+ffi::Error prepare(const char* what, ffi::Buffer<ffi::F32>* a, ffi::Buffer<ffi::F32>* b,
+                   Inputs& in, int64_t& B, int64_t& H, int64_t& W, int64_t& C,
+                   std::vector<float>& xp) {
+  auto ad = a->dimensions();
+  if (ad.size() != 4) return ffi::Error::InvalidArgument(std::string(what) + ": expected NHWC input");
+  B = ad[0], H = ad[1], W = ad[2];
+  in = {a->typed_data(), ad[3], nullptr, 0};
+  if (b != nullptr) {
+    auto bd = b->dimensions();
+    if (bd.size() != 4 || bd[0] != B || bd[1] != H || bd[2] != W)
+      return ffi::Error::InvalidArgument(std::string(what) + ": the two inputs differ in (B, H, W)");
+    in.x2 = b->typed_data();
+    in.C2 = bd[3];
+  }
+  C = in.C1 + in.C2;
+  xp.resize(B * (H + 2) * (W + 2) * C);
+  if (in.x2 == nullptr) pad1(in.x1, B, H, W, C, xp.data());
+  else pad_cat(in.x1, in.C1, in.x2, in.C2, B, H, W, xp.data());
   return ffi::Error::Success();
 }
 
-ffi::Error Conv3x3FwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
-                          ffi::ResultBuffer<ffi::F32> y) {
-  auto xd = x.dimensions();
+ffi::Error conv_fwd(const char* what, ffi::Buffer<ffi::F32>* x1, ffi::Buffer<ffi::F32>* x2,
+                    ffi::Buffer<ffi::F32>& w, ffi::ResultBuffer<ffi::F32>& y) {
   auto wd = w.dimensions();
   if (wd.size() != 4 || wd[0] != 3 || wd[1] != 3)
-    return ffi::Error::InvalidArgument("sssjax_conv3x3_fwd: kernel must be (3, 3, Cin, Cout)");
+    return ffi::Error::InvalidArgument(std::string(what) + ": kernel must be (3, 3, Cin, Cout)");
   const int64_t O = wd[3];
-  if (auto e = check(x, O, "sssjax_conv3x3_fwd"); e.failure()) return e;
-  const int64_t B = xd[0], H = xd[1], W = xd[2], C = xd[3];
-  if (wd[2] != C) return ffi::Error::InvalidArgument("sssjax_conv3x3_fwd: kernel Cin != input channels");
-  std::vector<float> xp(B * (H + 2) * (W + 2) * C);
-  pad1(x.typed_data(), B, H, W, C, xp.data());
+  if (O % 16 != 0) return ffi::Error::InvalidArgument(std::string(what) + ": Cout must be a multiple of 16");
+  Inputs in;
+  int64_t B, H, W, C;
+  std::vector<float> xp;
+  if (auto e = prepare(what, x1, x2, in, B, H, W, C, xp); e.failure()) return e;
+  if (wd[2] != C) return ffi::Error::InvalidArgument(std::string(what) + ": kernel Cin != input channels");
   const float* wp = w.typed_data();
   float* yp = y->typed_data();
   // Output channel blocks of 1, 2 or 4 vectors; pixel blocks of 16 / CB (16 accumulators).
@@ -240,24 +284,42 @@ ffi::Error Conv3x3FwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
   return ffi::Error::Success();
 }
 
-ffi::Error Conv3x3WgradImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
-                            ffi::ResultBuffer<ffi::F32> dw) {
-  auto xd = x.dimensions();
+ffi::Error conv_wgrad(const char* what, ffi::Buffer<ffi::F32>* x1, ffi::Buffer<ffi::F32>* x2,
+                      ffi::Buffer<ffi::F32>& dy, ffi::ResultBuffer<ffi::F32>& dw) {
   auto dd = dy.dimensions();
-  if (dd.size() != 4) return ffi::Error::InvalidArgument("sssjax_conv3x3_wgrad: dy must be rank 4");
+  if (dd.size() != 4) return ffi::Error::InvalidArgument(std::string(what) + ": dy must be rank 4");
   const int64_t O = dd[3];
-  if (auto e = check(x, O, "sssjax_conv3x3_wgrad"); e.failure()) return e;
-  const int64_t B = xd[0], H = xd[1], W = xd[2], C = xd[3];
+  if (O % 16 != 0) return ffi::Error::InvalidArgument(std::string(what) + ": Cout must be a multiple of 16");
+  Inputs in;
+  int64_t B, H, W, C;
+  std::vector<float> xp;
+  if (auto e = prepare(what, x1, x2, in, B, H, W, C, xp); e.failure()) return e;
   if (dd[0] != B || dd[1] != H || dd[2] != W)
-    return ffi::Error::InvalidArgument("sssjax_conv3x3_wgrad: x and dy differ in (B, H, W)");
-  std::vector<float> xp(B * (H + 2) * (W + 2) * C);
-  pad1(x.typed_data(), B, H, W, C, xp.data());
+    return ffi::Error::InvalidArgument(std::string(what) + ": x and dy differ in (B, H, W)");
   const float* dyp = dy.typed_data();
   float* dwp = dw->typed_data();
   if (O % 64 == 0) wgrad<4>(xp.data(), dyp, dwp, B, H, W, C, O);
   else if (O % 32 == 0) wgrad<2>(xp.data(), dyp, dwp, B, H, W, C, O);
   else wgrad<1>(xp.data(), dyp, dwp, B, H, W, C, O);
   return ffi::Error::Success();
+}
+
+ffi::Error Conv3x3FwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> y) {
+  return conv_fwd("sssjax_conv3x3_fwd", &x, nullptr, w, y);
+}
+
+ffi::Error Conv3x3Fwd2Impl(ffi::Buffer<ffi::F32> x1, ffi::Buffer<ffi::F32> x2, ffi::Buffer<ffi::F32> w,
+                           ffi::ResultBuffer<ffi::F32> y) {
+  return conv_fwd("sssjax_conv3x3_fwd2", &x1, &x2, w, y);
+}
+
+ffi::Error Conv3x3WgradImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dw) {
+  return conv_wgrad("sssjax_conv3x3_wgrad", &x, nullptr, dy, dw);
+}
+
+ffi::Error Conv3x3Wgrad2Impl(ffi::Buffer<ffi::F32> x1, ffi::Buffer<ffi::F32> x2, ffi::Buffer<ffi::F32> dy,
+                             ffi::ResultBuffer<ffi::F32> dw) {
+  return conv_wgrad("sssjax_conv3x3_wgrad2", &x1, &x2, dy, dw);
 }
 
 ffi::Error MatmulTnImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
@@ -274,7 +336,83 @@ ffi::Error MatmulTnImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
   return ffi::Error::Success();
 }
 
+// 2x2 stride-2 max-pool on NHWC (H and W even); plain loops over the contiguous channel axis,
+// which the compiler vectorises.
+ffi::Error MaxPool2Impl(ffi::Buffer<ffi::F32> x, ffi::ResultBuffer<ffi::F32> y) {
+  auto d = x.dimensions();
+  if (d.size() != 4 || d[1] % 2 || d[2] % 2)
+    return ffi::Error::InvalidArgument("sssjax_maxpool2: expected (B, H, W, C) with H and W even");
+  const int64_t B = d[0], H = d[1], W = d[2], C = d[3], h = H / 2, w = W / 2;
+  const float* __restrict__ xp = x.typed_data();
+  float* __restrict__ yp = y->typed_data();
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = 0; i < h; ++i)
+      for (int64_t j = 0; j < w; ++j) {
+        const float* __restrict__ x00 = xp + ((b * H + 2 * i) * W + 2 * j) * C;
+        const float* x01 = x00 + C;
+        const float* x10 = x00 + W * C;
+        const float* x11 = x10 + C;
+        float* out = yp + ((b * h + i) * w + j) * C;
+        for (int64_t c = 0; c < C; ++c)
+          out[c] = std::max(std::max(x00[c], x01[c]), std::max(x10[c], x11[c]));
+      }
+  return ffi::Error::Success();
+}
+
+ffi::Error MaxPool2BwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> y,
+                           ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dx) {
+  auto d = x.dimensions();
+  if (d.size() != 4 || d[1] % 2 || d[2] % 2)
+    return ffi::Error::InvalidArgument("sssjax_maxpool2_bwd: expected (B, H, W, C) with H and W even");
+  const int64_t B = d[0], H = d[1], W = d[2], C = d[3], h = H / 2, w = W / 2;
+  const float* __restrict__ xp = x.typed_data();
+  const float* __restrict__ yp = y.typed_data();
+  const float* __restrict__ dyp = dy.typed_data();
+  float* __restrict__ dxp = dx->typed_data();
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = 0; i < h; ++i)
+      for (int64_t j = 0; j < w; ++j) {
+        const int64_t o00 = ((b * H + 2 * i) * W + 2 * j) * C, o01 = o00 + C, o10 = o00 + W * C,
+                      o11 = o10 + C;
+        const int64_t q = ((b * h + i) * w + j) * C;
+        int64_t c = 0;
+        for (; c + 16 <= C; c += 16) {
+          const v16 m = load(yp + q + c), one = v16{} + 1.0f, zero = v16{};
+          const v16 e00 = load(xp + o00 + c) == m ? one : zero;
+          const v16 e01 = load(xp + o01 + c) == m ? one : zero;
+          const v16 e10 = load(xp + o10 + c) == m ? one : zero;
+          const v16 e11 = load(xp + o11 + c) == m ? one : zero;
+          const v16 g = load(dyp + q + c) / (e00 + e01 + e10 + e11);
+          store(dxp + o00 + c, e00 * g);
+          store(dxp + o01 + c, e01 * g);
+          store(dxp + o10 + c, e10 * g);
+          store(dxp + o11 + c, e11 * g);
+        }
+        for (; c < C; ++c) {
+          const float m = yp[q + c];
+          const float e00 = xp[o00 + c] == m, e01 = xp[o01 + c] == m, e10 = xp[o10 + c] == m,
+                      e11 = xp[o11 + c] == m;
+          const float g = dyp[q + c] / (e00 + e01 + e10 + e11);
+          dxp[o00 + c] = e00 * g;
+          dxp[o01 + c] = e01 * g;
+          dxp[o10 + c] = e10 * g;
+          dxp[o11 + c] = e11 * g;
+        }
+      }
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMaxPool2, MaxPool2Impl,
+                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMaxPool2Bwd, MaxPool2BwdImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMatmulTn, MatmulTnImpl,
                               ffi::Ffi::Bind()
@@ -284,6 +422,20 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMatmulTn, MatmulTnImpl,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Fwd, Conv3x3FwdImpl,
                               ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Fwd2, Conv3x3Fwd2Impl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Wgrad2, Conv3x3Wgrad2Impl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());

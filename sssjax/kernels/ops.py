@@ -15,6 +15,11 @@ layout transposes around it; at the U-Net's 32 x 32 and 16 x 16 layers that ran 
 GFLOP/s against 90-120 for these kernels on one core (``bench_unet.py``, issue 5), and XLA's
 forward conv is slow for 16 input channels (60 GFLOP/s) and at 2 x 2 (5 GFLOP/s).
 
+:func:`conv3x3_cat` is the same conv of the channel concatenation of two inputs, which the kernels
+build while zero-padding (the decoder's ``[gated skip, upsampled]``: no concatenation pass).
+:func:`max_pool_2x2` is the 2x2 max-pool with ``jnp.max``'s gradient (ties share it): XLA fused
+the pool's reshape into the GroupNorm + ReLU before it as a 6-D loop (8 ms per step at 32 x 32).
+
 :func:`dense_dot_general` is ``lax.dot_general`` for a dense layer (``x (..., K) @ w (K, M)``,
 the U-Net's 1x1 convs, attention gates, transposed convs and head) whose kernel gradient
 ``x^T dy`` runs in the native kernel: XLA CPU transposes both operands before that matmul
@@ -27,6 +32,8 @@ float32 only; callers fall back to XLA for other dtypes and off CPU (``supported
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -64,23 +71,49 @@ def _pad_channels(a: Array, multiple: int) -> Array:
     return a if extra == 0 else jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, extra)])
 
 
-# --- the two FFI calls, on whatever (local) shapes they are given -------------------------------
+# --- the FFI calls, on whatever (local) shapes they are given ------------------------------------
 
-def _fwd_call(x: Array, w: Array) -> Array:
+def _ffi(target: str, shape: tuple, *args: Array) -> Array:
     _require()
+    return jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(shape, args[0].dtype))(*args)
+
+
+def _fwd_call(*xs_and_w: Array) -> Array:
+    """3x3 conv of one input, or of two concatenated on the channel axis (``_fwd2``)."""
+    *xs, w = xs_and_w
     o = w.shape[-1]
     wp = _pad_channels(w, _LANES)
-    y = jax.ffi.ffi_call("sssjax_conv3x3_fwd", jax.ShapeDtypeStruct(x.shape[:3] + (wp.shape[-1],), x.dtype))(x, wp)
+    target = "sssjax_conv3x3_fwd" if len(xs) == 1 else "sssjax_conv3x3_fwd2"
+    y = _ffi(target, xs[0].shape[:3] + (wp.shape[-1],), *xs, wp)
     return y if wp.shape[-1] == o else y[..., :o]
 
 
-def _wgrad_call(x: Array, dy: Array) -> Array:
-    _require()
+def _wgrad_call(*xs_and_dy: Array) -> Array:
+    *xs, dy = xs_and_dy
     o = dy.shape[-1]
     dyp = _pad_channels(dy, _LANES)
-    dw = jax.ffi.ffi_call("sssjax_conv3x3_wgrad",
-                          jax.ShapeDtypeStruct((3, 3, x.shape[-1], dyp.shape[-1]), x.dtype))(x, dyp)
+    target = "sssjax_conv3x3_wgrad" if len(xs) == 1 else "sssjax_conv3x3_wgrad2"
+    dw = _ffi(target, (3, 3, sum(x.shape[-1] for x in xs), dyp.shape[-1]), *xs, dyp)
     return dw if dyp.shape[-1] == o else dw[..., :o]
+
+
+def _tn_call(x: Array, dy: Array) -> Array:
+    """``x (N, K)^T dy (N, M) -> (K, M)``; the narrower side is padded to 16 lanes (or swapped)."""
+    k, m = x.shape[1], dy.shape[1]
+    if m % _LANES and k % _LANES == 0:  # e.g. the head (M = 3): compute (dy^T x)^T instead
+        return _tn_call(dy, x).T
+    dyp = _pad_channels(dy, _LANES)
+    out = _ffi("sssjax_matmul_tn", (k, dyp.shape[1]), x, dyp)
+    return out if dyp.shape[1] == m else out[:, :m]
+
+
+def _pool_call(x: Array) -> Array:
+    b, h, w, c = x.shape
+    return _ffi("sssjax_maxpool2", (b, h // 2, w // 2, c), x)
+
+
+def _pool_bwd_call(x: Array, y: Array, dy: Array) -> Array:
+    return _ffi("sssjax_maxpool2_bwd", x.shape, x, y, dy)
 
 
 # --- batch partitioning ----------------------------------------------------------------------------
@@ -100,92 +133,54 @@ def _spec(axes: tuple, rank: int) -> P:
     return P(lead, *([None] * (rank - 1)))
 
 
-@custom_partitioning
-def _fwd(x: Array, w: Array) -> Array:
-    return _fwd_call(x, w)
+def _batch_partitioned(call: Callable, rule: str) -> Callable:
+    """``call`` as a ``custom_partitioning`` that shards only the batch factor (the first factor of
+    the first operand in the einsum-like ``rule``): operands that carry it are split over the
+    batch's mesh axes, the others replicated, and every device runs ``call`` on its shard. When
+    the result does not carry the batch factor (a kernel gradient: a sum over the batch), the
+    per-device results are summed with ``psum``."""
+    operands, result = (part.strip() for part in rule.split("->"))
+    operand_factors = [op.split() for op in operands.split(",")]
+    batch = operand_factors[0][0]
+    batched = [f[0] == batch for f in operand_factors]
+    reduce = batch not in result.split()
+    order = [f for op in operand_factors for f in op] + result.split()
+    others = tuple(dict.fromkeys(f for f in order if f != batch))  # in order of appearance (Shardy)
+    op = custom_partitioning(call)
+
+    def shardings(mesh, arg_shapes):
+        axes = _batch_axes(arg_shapes[0].sharding)
+        args = tuple(NamedSharding(mesh, _spec(axes, len(a.shape)) if on else P())
+                     for a, on in zip(arg_shapes, batched))
+        return axes, args
+
+    def infer(mesh, arg_shapes, result_shape):
+        axes, _ = shardings(mesh, arg_shapes)
+        return NamedSharding(mesh, P() if reduce else _spec(axes, len(result_shape.shape)))
+
+    def partition(mesh, arg_shapes, result_shape):
+        axes, args = shardings(mesh, arg_shapes)
+        out = NamedSharding(mesh, P() if reduce else _spec(axes, len(result_shape.shape)))
+
+        def lower(*xs):
+            y = call(*xs)
+            return jax.lax.psum(y, axes) if reduce and axes else y
+
+        return mesh, lower, out, args
+
+    op.def_partition(infer_sharding_from_operands=infer, partition=partition, sharding_rule=rule,
+                     **({"reduction_factors": (batch,)} if reduce else {}),
+                     need_replication_factors=others)
+    return op
 
 
-def _fwd_infer(mesh, arg_shapes, result_shape):
-    return NamedSharding(mesh, _spec(_batch_axes(arg_shapes[0].sharding), 4))
-
-
-def _fwd_partition(mesh, arg_shapes, result_shape):
-    axes = _batch_axes(arg_shapes[0].sharding)
-    act = NamedSharding(mesh, _spec(axes, 4))
-    return mesh, _fwd_call, act, (act, NamedSharding(mesh, P()))
-
-
-_fwd.def_partition(
-    infer_sharding_from_operands=_fwd_infer,
-    partition=_fwd_partition,
-    sharding_rule="b h w c, u v c o -> b h w o",
-    need_replication_factors=("h", "w", "c", "u", "v", "o"),
-)
-
-
-@custom_partitioning
-def _wgrad(x: Array, dy: Array) -> Array:
-    return _wgrad_call(x, dy)
-
-
-def _wgrad_infer(mesh, arg_shapes, result_shape):
-    return NamedSharding(mesh, P())
-
-
-def _wgrad_partition(mesh, arg_shapes, result_shape):
-    axes = _batch_axes(arg_shapes[0].sharding)
-    act = NamedSharding(mesh, _spec(axes, 4))
-
-    def lower(x, dy):
-        dw = _wgrad_call(x, dy)
-        return jax.lax.psum(dw, axes) if axes else dw
-
-    return mesh, lower, NamedSharding(mesh, P()), (act, act)
-
-
-_wgrad.def_partition(
-    infer_sharding_from_operands=_wgrad_infer,
-    partition=_wgrad_partition,
-    sharding_rule="b h w c, b h w o -> u v c o",
-    reduction_factors=("b",),
-    need_replication_factors=("h", "w", "c", "o", "u", "v"),
-)
-
-
-def _tn_call(x: Array, dy: Array) -> Array:
-    """``x (N, K)^T dy (N, M) -> (K, M)``; the narrower side is padded to 16 lanes (or swapped)."""
-    _require()
-    k, m = x.shape[1], dy.shape[1]
-    if m % _LANES and k % _LANES == 0:  # e.g. the head (M = 3): compute (dy^T x)^T instead
-        return _tn_call(dy, x).T
-    dyp = _pad_channels(dy, _LANES)
-    out = jax.ffi.ffi_call("sssjax_matmul_tn", jax.ShapeDtypeStruct((k, dyp.shape[1]), x.dtype))(x, dyp)
-    return out if dyp.shape[1] == m else out[:, :m]
-
-
-@custom_partitioning
-def _tn(x: Array, dy: Array) -> Array:
-    return _tn_call(x, dy)
-
-
-def _tn_partition(mesh, arg_shapes, result_shape):
-    axes = _batch_axes(arg_shapes[0].sharding)
-    rows = NamedSharding(mesh, _spec(axes, 2))
-
-    def lower(x, dy):
-        out = _tn_call(x, dy)
-        return jax.lax.psum(out, axes) if axes else out
-
-    return mesh, lower, NamedSharding(mesh, P()), (rows, rows)
-
-
-_tn.def_partition(
-    infer_sharding_from_operands=_wgrad_infer,
-    partition=_tn_partition,
-    sharding_rule="n k, n m -> k m",
-    reduction_factors=("n",),
-    need_replication_factors=("k", "m"),
-)
+_fwd = _batch_partitioned(_fwd_call, "b h w c, u v c o -> b h w o")
+_fwd2 = _batch_partitioned(_fwd_call, "b h w c, b h w d, u v e o -> b h w o")
+_wgrad = _batch_partitioned(_wgrad_call, "b h w c, b h w o -> u v c o")
+_wgrad2 = _batch_partitioned(_wgrad_call, "b h w c, b h w d, b h w o -> u v e o")
+_tn = _batch_partitioned(_tn_call, "n k, n m -> k m")
+_pool = _batch_partitioned(_pool_call, "b h w c -> b i j c")
+_pool_bwd = _batch_partitioned(_pool_bwd_call, "b h w c, b i j c, b i j c -> b h w c")
 
 
 # --- the differentiable ops ---------------------------------------------------------------------------
@@ -211,6 +206,28 @@ def _conv3x3_bwd(res, dy):
 
 
 conv3x3.defvjp(_conv3x3_fwd, _conv3x3_bwd)
+
+
+@jax.custom_vjp
+def conv3x3_cat(x1: Array, x2: Array, w: Array) -> Array:
+    """``conv3x3(concatenate([x1, x2], -1), w)`` without materialising the concatenation (the
+    decoder's ``[gated skip, upsampled]`` input): the kernels concatenate while zero-padding."""
+    return _fwd2(x1, x2, w)
+
+
+def _conv3x3_cat_fwd(x1, x2, w):
+    return _fwd2(x1, x2, w), (x1, x2, w)
+
+
+def _conv3x3_cat_bwd(res, dy):
+    x1, x2, w = res
+    c1 = x1.shape[-1]
+    w_t = jnp.swapaxes(w[::-1, ::-1], 2, 3)  # (3, 3, Cout, C1 + C2)
+    dx = _fwd(dy, w_t)  # one conv to C1 + C2 channels: wider output blocks than two halves
+    return dx[..., :c1], dx[..., c1:], _wgrad2(x1, x2, dy)
+
+
+conv3x3_cat.defvjp(_conv3x3_cat_fwd, _conv3x3_cat_bwd)
 
 
 
@@ -245,3 +262,24 @@ def dense_dot_general(lhs: Array, rhs: Array, dimension_numbers, precision=None,
         return dense(lhs, rhs)
     return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
                                preferred_element_type=preferred_element_type)
+
+
+@jax.custom_vjp
+def max_pool_2x2(x: Array) -> Array:
+    """2x2 stride-2 max-pool of ``(B, H, W, C)`` (``H``, ``W`` even) to ``(B, H/2, W/2, C)``;
+    the gradient is ``jnp.max``'s (ties share it equally)."""
+    return _pool(x)
+
+
+def _max_pool_fwd(x):
+    y = _pool(x)
+    return y, (x, y)
+
+
+def _max_pool_bwd(res, dy):
+    x, y = res
+    return (_pool_bwd(x, y, dy),)
+
+
+max_pool_2x2.defvjp(_max_pool_fwd, _max_pool_bwd)
+

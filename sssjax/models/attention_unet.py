@@ -28,9 +28,11 @@ as ``nn.ConvTranspose``), so checkpoints move freely between them:
 - ``"im2col"``: the 3x3 conv as the nine shifted copies of the zero-padded input concatenated
   on the channel axis and one matmul with the kernel reshaped to ``(9 Cin, Cout)``; the
   transposed conv as one matmul to ``(2, 2, Cout)`` and a depth-to-space reshape;
-- ``"native"``: the 3x3 conv (forward, input and kernel gradients) in sssjax's C++ CPU kernels
-  through the XLA FFI (:mod:`sssjax.kernels.conv3x3`, float32, CPU backend); the transposed
-  conv as in ``"im2col"``;
+- ``"native"``: sssjax's C++ CPU kernels through the XLA FFI (:mod:`sssjax.kernels.ops`,
+  float32, CPU backend): the 3x3 conv with its input and kernel gradients (the decoder's
+  ``[gated skip, upsampled]`` concatenation built inside the conv's padded copy), the kernel
+  gradients of every dense layer (1x1 convs of the gates, head, transposed convs, which are
+  matmuls as in ``"im2col"``), and the 2x2 max-pool;
 - ``"auto"`` (default): ``"xla"`` off CPU. On CPU, ``"native"`` for float32 when the kernels
   are built (``SSSJAX_NATIVE_KERNELS=0`` turns them off); otherwise, per layer, whichever XLA
   formulation was faster in training (jaxlib 0.10, 2 cores; bench_unet.py): im2col for 3x3
@@ -153,10 +155,15 @@ class Conv3x3(nn.Module):
     param_dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: Array) -> Array:
-        """Convolve ``(B, H, W, Cin)`` to ``(B, H, W, features)``."""
+    def __call__(self, x: Array | tuple[Array, Array]) -> Array:
+        """Convolve ``(B, H, W, Cin)`` to ``(B, H, W, features)``; a pair ``(x1, x2)`` is their
+        channel concatenation (``"native"`` never materialises it)."""
+        pair = x if isinstance(x, tuple) else None
+        if pair is not None:
+            x = pair[0]
+        cin = x.shape[-1] + (pair[1].shape[-1] if pair is not None else 0)
         kernel = self.param(
-            "kernel", _default_kernel_init, (3, 3, x.shape[-1], self.features), self.param_dtype
+            "kernel", _default_kernel_init, (3, 3, cin, self.features), self.param_dtype
         )
         bias = (
             self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
@@ -165,13 +172,15 @@ class Conv3x3(nn.Module):
         )
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         impl = resolve_conv_impl(self.conv_impl, pixels=x.shape[-3] * x.shape[-2], dtype=x.dtype)
+        if pair is not None:
+            x2 = pair[1].astype(x.dtype)
+            if impl == "native":
+                self._check_native(x, kernel[:, :, : x.shape[-1]])
+                y = native_ops.conv3x3_cat(x, x2, kernel)
+                return y if bias is None else y + bias
+            x = jnp.concatenate([x, x2], axis=-1)
         if impl == "native":
-            if not native_ops.available():
-                raise ValueError("conv_impl='native' needs the CPU backend and the native kernels "
-                                 "(python -m sssjax.kernels builds them; SSSJAX_NATIVE_KERNELS=0 turns them off)")
-            if not native_ops.supported(x, kernel):
-                raise ValueError(f"conv_impl='native' computes in float32, got {x.dtype} "
-                                 f"(use conv_impl='auto' or 'xla' for other dtypes)")
+            self._check_native(x, kernel)
             y = native_ops.conv3x3(x, kernel)
         elif impl == "im2col":
             y = im2col_conv3x3(x, kernel)
@@ -182,6 +191,15 @@ class Conv3x3(nn.Module):
         if bias is not None:
             y = y + bias
         return y
+
+    @staticmethod
+    def _check_native(x: Array, kernel: Array) -> None:
+        if not native_ops.available():
+            raise ValueError("conv_impl='native' needs the CPU backend and the native kernels "
+                             "(python -m sssjax.kernels builds them; SSSJAX_NATIVE_KERNELS=0 turns them off)")
+        if not native_ops.supported(x, kernel):
+            raise ValueError(f"conv_impl='native' computes in float32, got {x.dtype} "
+                             f"(use conv_impl='auto' or 'xla' for other dtypes)")
 
 
 class UpConv2x2(nn.Module):
@@ -258,10 +276,13 @@ def _group_count(channels: int, *, max_groups: int = 8) -> int:
     return max(g for g in range(1, min(max_groups, channels) + 1) if channels % g == 0)
 
 
-def _max_pool_2x2(x: Array) -> Array:
+def _max_pool_2x2(x: Array, conv_impl: str = "auto") -> Array:
     # A reshape + max instead of nn.max_pool: same values, and its gradient avoids XLA CPU's
     # slow select-and-scatter. Ties share the gradient (they are ReLU zeros, whose gradient
-    # is zero anyway).
+    # is zero anyway). With the native kernels, the same op in C++: XLA fused the reshape into
+    # the GroupNorm + ReLU before it as a 6-D loop that took 8 ms per step at 32 x 32 x 16.
+    if dense_dot_general(conv_impl, x.dtype) is not None:
+        return native_ops.max_pool_2x2(x)
     b, h, w, c = x.shape
     return jnp.max(x.reshape(b, h // 2, 2, w // 2, 2, c), axis=(2, 4))
 
@@ -273,7 +294,7 @@ class ConvBlock(nn.Module):
       features: output channels.
       norm: ``"batch"``, ``"group"`` (``_group_count`` groups), ``"layer"`` (over the channel
         axis at each pixel) or ``"none"``.
-      conv_impl: ``"xla"``, ``"im2col"`` or ``"auto"``.
+      conv_impl: ``"xla"``, ``"im2col"``, ``"native"`` or ``"auto"``.
       dtype: computation dtype.
     """
 
@@ -283,8 +304,9 @@ class ConvBlock(nn.Module):
     dtype: Dtype | None = None
 
     @nn.compact
-    def __call__(self, x: Array, *, train: bool = False) -> Array:
-        """Map ``(B, H, W, Cin)`` to ``(B, H, W, features)``."""
+    def __call__(self, x: Array | tuple[Array, Array], *, train: bool = False) -> Array:
+        """Map ``(B, H, W, Cin)`` (or a pair, concatenated on the channel axis) to
+        ``(B, H, W, features)``."""
         for _ in range(2):
             x = Conv3x3(
                 self.features,
@@ -513,7 +535,7 @@ class UNet(nn.Module):
             )
             if level < len(features) - 1:
                 skips.append(h)
-                h = _max_pool_2x2(h)
+                h = _max_pool_2x2(h, self.conv_impl)
 
         for level in range(len(features) - 2, -1, -1):
             f = features[level]
@@ -524,9 +546,8 @@ class UNet(nn.Module):
                     skip, h
                 )
             up = UpConv2x2(f, self.conv_impl, self.dtype, name=f"up_{level}")(h)
-            h = jnp.concatenate([skip, up], axis=-1)
             h = ConvBlock(f, self.norm, self.conv_impl, self.dtype, name=f"dec_{level}")(
-                h, train=train
+                (skip, up), train=train
             )
 
         dot = dense_dot_general(self.conv_impl, h.dtype)
