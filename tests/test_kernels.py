@@ -101,6 +101,26 @@ def test_max_pool_matches_jnp_max_with_ties(shape) -> None:
     assert float(got[0, 0, 0, 0]) == pytest.approx(0.5)  # the tie split in two
 
 
+@pytest.mark.parametrize("c", [32, 20])  # vector path (C a multiple of 16) and scalar path
+def test_scale_shift_relu_matches_xla_and_grads(c: int) -> None:
+    """scale_shift_relu(x, a, s) equals max(x a + s, 0) with per-sample, per-channel a and s,
+    and its gradients in x, a and s equal XLA's (a and s: sums over the masked pixels)."""
+    k1, k2, k3, k4 = jax.random.split(jax.random.key(c), 4)
+    x = jax.random.normal(k1, (3, 5, 6, c))
+    a = jax.random.normal(k2, (3, c))
+    s = jax.random.normal(k3, (3, c))
+    w = jax.random.normal(k4, (3, 5, 6, c))
+
+    def ref(x, a, s):
+        return jnp.maximum(x * a[:, None, None] + s[:, None, None], 0)
+
+    np.testing.assert_allclose(np.asarray(ops.scale_shift_relu(x, a, s)), np.asarray(ref(x, a, s)), atol=1e-6)
+    got = jax.grad(lambda *z: jnp.sum(ops.scale_shift_relu(*z) * w), (0, 1, 2))(x, a, s)
+    want = jax.grad(lambda *z: jnp.sum(ref(*z) * w), (0, 1, 2))(x, a, s)
+    for g, r in zip(got, want):
+        assert _rel(g, r) < 1e-5
+
+
 @pytest.mark.parametrize("k,m", [(8, 1), (16, 3), (18, 16), (32, 40)])
 def test_dense_matches_dot_and_grads(k: int, m: int) -> None:
     """dense(x, w) equals x @ w, and its gradients equal jnp.dot's (the kernel gradient in the
@@ -145,16 +165,18 @@ _SHARDED = textwrap.dedent("""
     xla_conv = lambda x, w: lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
     xla_cat = lambda a, b, w: xla_conv(jnp.concatenate([a, b], -1), w)
     xla_pool = lambda x: jnp.max(x.reshape(8, 4, 2, 4, 2, 16), axis=(2, 4))
-    def loss(conv, cat, pool, dot):
+    xla_ssr = lambda x, a, s: jnp.maximum(x * a[:, None, None] + s[:, None, None], 0)
+    def loss(conv, cat, pool, dot, ssr):
         def f(x, w, v):
-            h = jnp.maximum(conv(x, w), 0)
+            h = ssr(conv(x, w), 1.0 + 0.1 * x[:, 0, 0, :1] * jnp.ones(16), jnp.full((8, 16), 0.1))
             h = cat(h, x, w2)
             return jnp.sum(jnp.sin(dot(pool(h), v)))
         return f
-    ref = jax.jit(jax.grad(loss(xla_conv, xla_cat, xla_pool, jnp.dot), argnums=(0, 1, 2)))(x, w, v)
+    ref = jax.jit(jax.grad(loss(xla_conv, xla_cat, xla_pool, jnp.dot, xla_ssr), argnums=(0, 1, 2)))(x, w, v)
     mesh = Mesh(np.array(jax.devices()), ("batch",))
     xs = jax.device_put(x, NamedSharding(mesh, P("batch")))
-    f = jax.jit(jax.grad(loss(ops.conv3x3, ops.conv3x3_cat, ops.max_pool_2x2, ops.dense), argnums=(0, 1, 2)))
+    f = jax.jit(jax.grad(loss(ops.conv3x3, ops.conv3x3_cat, ops.max_pool_2x2, ops.dense, ops.scale_shift_relu),
+                         argnums=(0, 1, 2)))
     got = f(xs, w, v)
     one = f(x, w, v)  # the same native ops, unsharded
     for g, r, o in zip(got, ref, one):
@@ -170,7 +192,7 @@ _SHARDED = textwrap.dedent("""
 
 def test_sharded_over_four_host_devices() -> None:
     """Under jit with the batch sharded over 4 XLA host devices, the native conv, concatenating
-    conv, max-pool and dense ops give their unsharded gradients (1e-5) and XLA's (1e-4), keep the batch sharding, gather no operand (each device convolves its
+    conv, max-pool, scale-shift-ReLU and dense ops give their unsharded gradients (1e-5) and XLA's (1e-4), keep the batch sharding, gather no operand (each device convolves its
     own shard) and all-reduce the kernel gradients."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=300)

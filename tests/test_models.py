@@ -298,6 +298,22 @@ def test_group_norm_equals_flax_group_norm(groups: int) -> None:
         GroupNorm(num_groups=3).init(jax.random.key(1), x)
 
 
+@pytest.mark.parametrize("impl", ["xla"] + (["native"] if native_ops.available() else []))
+def test_group_norm_relu_equals_relu_of_flax_group_norm(impl: str) -> None:
+    """GroupNorm(relu=True) (the conv block's fused norm + ReLU; one native kernel with
+    conv_impl='native') equals relu(nn.GroupNorm) in values and in gradients wrt input and
+    parameters."""
+    x = 3.0 * jax.random.normal(jax.random.key(2), (3, 8, 8, 16)) + 1.0
+    ours, ref = GroupNorm(num_groups=4, relu=True, conv_impl=impl), nn.GroupNorm(num_groups=4)
+    p = {"params": {"scale": jnp.linspace(0.5, 2.0, 16), "bias": jnp.linspace(-1.0, 1.0, 16)}}
+    np.testing.assert_allclose(ours.apply(p, x), jax.nn.relu(ref.apply(p, x)), atol=2e-6)
+    w = jax.random.normal(jax.random.key(3), x.shape)
+    got = jax.grad(lambda p, x: jnp.sum(ours.apply(p, x) * w), argnums=(0, 1))(p, x)
+    want = jax.grad(lambda p, x: jnp.sum(jax.nn.relu(ref.apply(p, x)) * w), argnums=(0, 1))(p, x)
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+
+
 def test_bad_input_errors() -> None:
     """Bad model options and inputs raise ValueError naming the argument: unknown norm,
     output_activation, conv_impl, model name (listing valid names), an 'attention' kwarg to

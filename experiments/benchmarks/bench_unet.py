@@ -5,10 +5,11 @@ Footprint Prediction") on a fixed batch: 64 tiles of 32 x 32 x 18 (six RGB PSP f
 32 x 32 x 3 footprints, features (16, 32, 64, 128), GroupNorm, softplus output, MSE loss.
 Each row runs in its own subprocess (XLA flags must be set before jax is imported):
 
-- sssjax, jitted ``train_step``, ``conv_impl="auto"`` (the CPU default), ``"im2col"``, ``"xla"``;
-  and ``"auto"`` data parallel over one XLA host device per core (``jax.sharding.Mesh`` on the
-  batch axis), which is what the ``sssjax`` CLI and experiment scripts run on a CPU machine
-  (``sssjax/hostdevices.py``);
+- sssjax, jitted ``train_step``, ``conv_impl="auto"`` (the CPU default: the native C++ kernels of
+  ``sssjax.kernels``), ``"im2col"``, ``"xla"``; and ``"auto"`` data parallel over one XLA host
+  device per core (``jax.sharding.Mesh`` on the batch axis), which is what the ``sssjax`` CLI and
+  experiment scripts run on a CPU machine (``sssjax/hostdevices.py``), with the native kernels
+  and without them (``SSSJAX_NATIVE_KERNELS=0``: XLA's own convolutions, the previous default);
 - with ``--flags``: ``"auto"`` under each XLA CPU flag set in ``JAX_VARIANTS``;
 - PyTorch, the same architecture (``torch_worker`` below), NCHW and channels_last, on all
   cores and on one thread, in a separate venv ``.venv-torch`` so that torch never becomes a
@@ -88,6 +89,8 @@ def jax_worker(cfg: dict) -> dict:
     if cfg.get("cores"):
         # Before jax starts its thread pools, which size themselves to the allowed CPUs.
         os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[: cfg["cores"]])
+    if cfg.get("native") is False:  # the XLA formulations only (before sssjax is imported)
+        os.environ["SSSJAX_NATIVE_KERNELS"] = "0"
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -297,6 +300,9 @@ def main() -> None:
     if n_host > 1 and cfg["batch"] % n_host == 0:
         jobs.insert(1, (f"sssjax auto [{n_host} host devices: CLI default]", "jax",
                         {**cfg, "conv_impl": "auto", "devices": n_host},
+                        f"--xla_force_host_platform_device_count={n_host}"))
+        jobs.insert(2, (f"sssjax auto, XLA only [{n_host} host devices]", "jax",
+                        {**cfg, "conv_impl": "auto", "devices": n_host, "native": False},
                         f"--xla_force_host_platform_device_count={n_host}"))
     if args.flags:
         for name, (flags, devices, cores) in JAX_VARIANTS.items():

@@ -72,7 +72,7 @@ def main() -> None:
 
     ops = {}  # HLO instruction name -> (shape, opcode, op_name)
     for line in compiled.as_text().splitlines():
-        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (\S+) ([\w\-]+)\(", line)
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (\(.*?\)|\S+) ([\w\-]+)\(", line)
         if m:
             meta = re.search(r'op_name="([^"]+)"', line)
             target = re.search(r'custom_call_target="([^"]+)"', line)
@@ -94,7 +94,7 @@ def main() -> None:
     for name, t in ms.items():
         if name in ops:
             shape, opcode, op = ops[name]
-            direction = ("backward" if "transpose(" in op or opcode.endswith(("wgrad", "_tn")) else
+            direction = ("backward" if "transpose(" in op or opcode.endswith(("wgrad", "wgrad2", "_tn", "_bwd")) else
                          "forward" if op else "either pass")
             cats[(category(op, opcode), direction)] += t
             total += t

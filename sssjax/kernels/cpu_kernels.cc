@@ -9,6 +9,8 @@
 //   sssjax_conv3x3_fwd2, sssjax_conv3x3_wgrad2: the same for x = concat([x1, x2], channel axis),
 //                        the concatenation done inside the kernels' padded copy
 //   sssjax_matmul_tn     out[k,m]    = sum_n x[n,k] * dy[n,m]       (X^T DY: dense-layer kernel gradient)
+//   sssjax_scale_shift_relu  y[b,h,w,c] = max(x[b,h,w,c] a[b,c] + s[b,c], 0)  (GroupNorm's affine + ReLU)
+//   sssjax_scale_shift_relu_bwd  g = dy [y > 0]: dx = g a, da[b,c] = sum_hw g x, ds[b,c] = sum_hw g
 //   sssjax_maxpool2      y[b,i,j,c]  = max_{a,e in {0,1}} x[b,2i+a,2j+e,c]
 //   sssjax_maxpool2_bwd  dx[b,2i+a,2j+e,c] = dy[b,i,j,c] [x == y] / #ties  (jnp.max's gradient)
 //
@@ -402,7 +404,106 @@ ffi::Error MaxPool2BwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> y,
   return ffi::Error::Success();
 }
 
+ffi::Error ScaleShiftReluImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> a,
+                              ffi::Buffer<ffi::F32> sh, ffi::ResultBuffer<ffi::F32> y) {
+  auto d = x.dimensions();
+  if (d.size() != 4 || a.element_count() != static_cast<size_t>(d[0] * d[3]) ||
+      sh.element_count() != a.element_count())
+    return ffi::Error::InvalidArgument("sssjax_scale_shift_relu: expected x (B, H, W, C), a and s (B, C)");
+  const int64_t B = d[0], P = d[1] * d[2], C = d[3];
+  const float* __restrict__ xp = x.typed_data();
+  float* __restrict__ yp = y->typed_data();
+  for (int64_t b = 0; b < B; ++b) {
+    const float* __restrict__ ab = a.typed_data() + b * C;
+    const float* __restrict__ sb = sh.typed_data() + b * C;
+    for (int64_t p = 0; p < P; ++p) {
+      const float* __restrict__ xr = xp + (b * P + p) * C;
+      float* __restrict__ yr = yp + (b * P + p) * C;
+      for (int64_t c = 0; c < C; ++c) yr[c] = std::max(xr[c] * ab[c] + sb[c], 0.0f);
+    }
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error ScaleShiftReluBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> y,
+                                 ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> a,
+                                 ffi::ResultBuffer<ffi::F32> dx, ffi::ResultBuffer<ffi::F32> da,
+                                 ffi::ResultBuffer<ffi::F32> ds) {
+  auto d = x.dimensions();
+  if (d.size() != 4 || a.element_count() != static_cast<size_t>(d[0] * d[3]))
+    return ffi::Error::InvalidArgument("sssjax_scale_shift_relu_bwd: expected x (B, H, W, C) and a (B, C)");
+  const int64_t B = d[0], P = d[1] * d[2], C = d[3];
+  const float* __restrict__ xp = x.typed_data();
+  const float* __restrict__ yp = y.typed_data();
+  const float* __restrict__ gp = dy.typed_data();
+  float* __restrict__ dxp = dx->typed_data();
+  if (C % 16 == 0 && C <= 128) {  // vector path: per-channel sums held in registers
+    const int64_t nv = C / 16;
+    const v16 zero = v16{};
+    for (int64_t b = 0; b < B; ++b) {
+      v16 sa[8], ss[8], av[8];
+      for (int64_t k = 0; k < nv; ++k) {
+        sa[k] = zero;
+        ss[k] = zero;
+        av[k] = load(a.typed_data() + b * C + 16 * k);
+      }
+      for (int64_t p = 0; p < P; ++p) {
+        const int64_t o = (b * P + p) * C;
+        for (int64_t k = 0; k < nv; ++k) {
+          const v16 yv = load(yp + o + 16 * k);
+          const v16 g = yv > zero ? load(gp + o + 16 * k) : zero;
+          store(dxp + o + 16 * k, g * av[k]);
+          sa[k] += g * load(xp + o + 16 * k);
+          ss[k] += g;
+        }
+      }
+      for (int64_t k = 0; k < nv; ++k) {
+        store(da->typed_data() + b * C + 16 * k, sa[k]);
+        store(ds->typed_data() + b * C + 16 * k, ss[k]);
+      }
+    }
+    return ffi::Error::Success();
+  }
+  std::vector<float> sa(C), ss(C);
+  for (int64_t b = 0; b < B; ++b) {
+    const float* __restrict__ ab = a.typed_data() + b * C;
+    float* __restrict__ sap = sa.data();
+    float* __restrict__ ssp = ss.data();
+    std::fill(sa.begin(), sa.end(), 0.0f);
+    std::fill(ss.begin(), ss.end(), 0.0f);
+    for (int64_t p = 0; p < P; ++p) {
+      const int64_t o = (b * P + p) * C;
+      for (int64_t c = 0; c < C; ++c) {
+        const float g = yp[o + c] > 0.0f ? gp[o + c] : 0.0f;
+        dxp[o + c] = g * ab[c];
+        sap[c] += g * xp[o + c];
+        ssp[c] += g;
+      }
+    }
+    std::memcpy(da->typed_data() + b * C, sa.data(), sizeof(float) * C);
+    std::memcpy(ds->typed_data() + b * C, ss.data(), sizeof(float) * C);
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxScaleShiftRelu, ScaleShiftReluImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxScaleShiftReluBwd, ScaleShiftReluBwdImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMaxPool2, MaxPool2Impl,
                               ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());

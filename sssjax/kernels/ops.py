@@ -116,6 +116,17 @@ def _pool_bwd_call(x: Array, y: Array, dy: Array) -> Array:
     return _ffi("sssjax_maxpool2_bwd", x.shape, x, y, dy)
 
 
+def _ssr_call(x: Array, a: Array, s: Array) -> Array:
+    return _ffi("sssjax_scale_shift_relu", x.shape, x, a, s)
+
+
+def _ssr_bwd_call(x: Array, y: Array, dy: Array, a: Array) -> tuple[Array, Array, Array]:
+    _require()
+    bc = jax.ShapeDtypeStruct(a.shape, a.dtype)
+    return jax.ffi.ffi_call("sssjax_scale_shift_relu_bwd", (jax.ShapeDtypeStruct(x.shape, x.dtype), bc, bc))(
+        x, y, dy, a)
+
+
 # --- batch partitioning ----------------------------------------------------------------------------
 
 def _batch_axes(sharding) -> tuple:
@@ -135,42 +146,46 @@ def _spec(axes: tuple, rank: int) -> P:
 
 def _batch_partitioned(call: Callable, rule: str) -> Callable:
     """``call`` as a ``custom_partitioning`` that shards only the batch factor (the first factor of
-    the first operand in the einsum-like ``rule``): operands that carry it are split over the
-    batch's mesh axes, the others replicated, and every device runs ``call`` on its shard. When
-    the result does not carry the batch factor (a kernel gradient: a sum over the batch), the
-    per-device results are summed with ``psum``."""
-    operands, result = (part.strip() for part in rule.split("->"))
+    the first operand in the einsum-like ``rule``): operands and results that carry it are split
+    over the batch's mesh axes, the others replicated, and every device runs ``call`` on its
+    shard. A result without the batch factor (a kernel gradient: a sum over the batch) is summed
+    over the devices with ``psum``."""
+    operands, results = (part.strip() for part in rule.split("->"))
     operand_factors = [op.split() for op in operands.split(",")]
+    result_factors = [r.split() for r in results.split(",")]
     batch = operand_factors[0][0]
     batched = [f[0] == batch for f in operand_factors]
-    reduce = batch not in result.split()
-    order = [f for op in operand_factors for f in op] + result.split()
+    reduced = [batch not in r for r in result_factors]
+    order = [f for op in operand_factors + result_factors for f in op]
     others = tuple(dict.fromkeys(f for f in order if f != batch))  # in order of appearance (Shardy)
+    multi = len(result_factors) > 1
     op = custom_partitioning(call)
 
-    def shardings(mesh, arg_shapes):
+    def result_shardings(mesh, axes, result_shape):
+        shapes = result_shape if multi else (result_shape,)
+        out = tuple(NamedSharding(mesh, P() if red else _spec(axes, len(r.shape)))
+                    for r, red in zip(shapes, reduced))
+        return out if multi else out[0]
+
+    def infer(mesh, arg_shapes, result_shape):
+        return result_shardings(mesh, _batch_axes(arg_shapes[0].sharding), result_shape)
+
+    def partition(mesh, arg_shapes, result_shape):
         axes = _batch_axes(arg_shapes[0].sharding)
         args = tuple(NamedSharding(mesh, _spec(axes, len(a.shape)) if on else P())
                      for a, on in zip(arg_shapes, batched))
-        return axes, args
-
-    def infer(mesh, arg_shapes, result_shape):
-        axes, _ = shardings(mesh, arg_shapes)
-        return NamedSharding(mesh, P() if reduce else _spec(axes, len(result_shape.shape)))
-
-    def partition(mesh, arg_shapes, result_shape):
-        axes, args = shardings(mesh, arg_shapes)
-        out = NamedSharding(mesh, P() if reduce else _spec(axes, len(result_shape.shape)))
 
         def lower(*xs):
-            y = call(*xs)
-            return jax.lax.psum(y, axes) if reduce and axes else y
+            ys = call(*xs)
+            ys = ys if multi else (ys,)
+            ys = tuple(jax.lax.psum(y, axes) if red and axes else y for y, red in zip(ys, reduced))
+            return ys if multi else ys[0]
 
-        return mesh, lower, out, args
+        return mesh, lower, result_shardings(mesh, axes, result_shape), args
 
+    reduction = {"reduction_factors": (batch,)} if any(reduced) else {}
     op.def_partition(infer_sharding_from_operands=infer, partition=partition, sharding_rule=rule,
-                     **({"reduction_factors": (batch,)} if reduce else {}),
-                     need_replication_factors=others)
+                     need_replication_factors=others, **reduction)
     return op
 
 
@@ -179,6 +194,8 @@ _fwd2 = _batch_partitioned(_fwd_call, "b h w c, b h w d, u v e o -> b h w o")
 _wgrad = _batch_partitioned(_wgrad_call, "b h w c, b h w o -> u v c o")
 _wgrad2 = _batch_partitioned(_wgrad_call, "b h w c, b h w d, b h w o -> u v e o")
 _tn = _batch_partitioned(_tn_call, "n k, n m -> k m")
+_ssr = _batch_partitioned(_ssr_call, "b h w c, b c, b c -> b h w c")
+_ssr_bwd_p = _batch_partitioned(_ssr_bwd_call, "b h w c, b h w c, b h w c, b c -> b h w c, b c, b c")
 _pool = _batch_partitioned(_pool_call, "b h w c -> b i j c")
 _pool_bwd = _batch_partitioned(_pool_bwd_call, "b h w c, b i j c, b i j c -> b h w c")
 
@@ -283,3 +300,25 @@ def _max_pool_bwd(res, dy):
 
 max_pool_2x2.defvjp(_max_pool_fwd, _max_pool_bwd)
 
+
+
+@jax.custom_vjp
+def scale_shift_relu(x: Array, a: Array, s: Array) -> Array:
+    """``max(x * a[:, None, None] + s[:, None, None], 0)`` for ``x (B, H, W, C)``, ``a, s (B, C)``:
+    GroupNorm's per-sample affine map fused with the ReLU after it. XLA fused the statistics'
+    ``rsqrt`` and the coefficient algebra into every element of that loop (1.4-2.3 ms per
+    32 x 32 x 16 layer, batch 64) and re-ran it for each consumer."""
+    return _ssr(x, a, s)
+
+
+def _ssr_fwd(x, a, s):
+    y = _ssr(x, a, s)
+    return y, (x, a, y)
+
+
+def _ssr_bwd(res, dy):
+    x, a, y = res
+    return _ssr_bwd_p(x, y, dy, a)
+
+
+scale_shift_relu.defvjp(_ssr_fwd, _ssr_bwd)

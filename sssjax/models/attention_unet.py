@@ -314,8 +314,7 @@ class ConvBlock(nn.Module):
                 conv_impl=self.conv_impl,
                 dtype=self.dtype,
             )(x)
-            x = _normalize(x, self.norm, train=train, dtype=self.dtype)
-            x = nn.relu(x)
+            x = _normalize_relu(x, self.norm, train=train, dtype=self.dtype, conv_impl=self.conv_impl)
         return x
 
 
@@ -336,11 +335,16 @@ class GroupNorm(nn.Module):
       num_groups: ``G``, a divisor of ``C``.
       epsilon: added to the variance.
       dtype: output dtype (statistics and normalisation in at least float32).
+      relu: apply a ReLU to the output (the conv block's; fused into one native kernel with the
+        affine map where ``conv_impl`` resolves to ``"native"``).
+      conv_impl: as :class:`UNet`'s.
     """
 
     num_groups: int
     epsilon: float = 1e-6
     dtype: Dtype | None = None
+    relu: bool = False
+    conv_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -362,19 +366,24 @@ class GroupNorm(nn.Module):
         # y = x * a + b per (sample, channel): a = scale / sigma, b = bias - mu * a.
         a = (lax.rsqrt(var + self.epsilon) * scale.reshape(g[1:])).reshape(x.shape[0], c)
         b = bias - jnp.broadcast_to(mean, g).reshape(x.shape[0], c) * a
-        shape = (x.shape[0],) + (1,) * len(axes) + (c,)
         dtype = self.dtype or x.dtype
-        return (xf * a.reshape(shape) + b.reshape(shape)).astype(dtype)
+        if (self.relu and x.ndim == 4 and xf.dtype == jnp.float32 and jnp.dtype(dtype) == jnp.float32
+                and dense_dot_general(self.conv_impl, xf.dtype) is not None):
+            return native_ops.scale_shift_relu(xf, a, b)
+        shape = (x.shape[0],) + (1,) * len(axes) + (c,)
+        y = xf * a.reshape(shape) + b.reshape(shape)
+        return (nn.relu(y) if self.relu else y).astype(dtype)
 
 
-def _normalize(x: Array, norm: str, *, train: bool, dtype: Dtype | None) -> Array:
+def _normalize_relu(x: Array, norm: str, *, train: bool, dtype: Dtype | None, conv_impl: str) -> Array:
+    """``relu(norm(x))``; GroupNorm fuses the two (:class:`GroupNorm`'s ``relu``)."""
     if norm == "group":
-        return GroupNorm(num_groups=_group_count(x.shape[-1]), dtype=dtype)(x)
+        return GroupNorm(num_groups=_group_count(x.shape[-1]), dtype=dtype, relu=True, conv_impl=conv_impl)(x)
     if norm == "layer":
-        return nn.LayerNorm(dtype=dtype)(x)
-    if norm == "batch":
-        return nn.BatchNorm(use_running_average=not train, momentum=0.9, dtype=dtype)(x)
-    return x
+        x = nn.LayerNorm(dtype=dtype)(x)
+    elif norm == "batch":
+        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, dtype=dtype)(x)
+    return nn.relu(x)
 
 
 def _upsample2x_bilinear(x: Array, axis: int) -> Array:
