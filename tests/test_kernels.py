@@ -139,6 +139,29 @@ def test_dense_matches_dot_and_grads(k: int, m: int) -> None:
         assert _rel(g, r) < 1e-5
 
 
+def test_ops_under_vmap() -> None:
+    """Under jax.vmap the native ops equal XLA's: a mapped input with a shared kernel (folded
+    into the batch axis), mapped kernels and per-example kernel gradients (one call per mapped
+    element), and the max-pool's gradient."""
+    x = jax.random.normal(jax.random.key(0), (3, 2, 8, 8, 16))
+    w = jax.random.normal(jax.random.key(1), (3, 3, 16, 16)) * 0.2
+    ws = jnp.stack([w, 2 * w, -w])
+    assert _rel(jax.vmap(ops.conv3x3, (0, None))(x, w), jax.vmap(_xla_conv, (0, None))(x, w)) < 1e-5
+    assert _rel(jax.vmap(ops.conv3x3)(x, ws), jax.vmap(_xla_conv)(x, ws)) < 1e-5
+
+    def per_example(conv):
+        return jax.vmap(jax.grad(lambda x, w: jnp.sum(jnp.sin(conv(x, w))), 1), (0, None))(x, w)
+
+    assert _rel(per_example(ops.conv3x3), per_example(_xla_conv)) < 1e-5
+
+    def pool_grad(pool):
+        return jax.vmap(jax.grad(lambda x: jnp.sum(jnp.sin(pool(x)))))(x)
+
+    ref_pool = lambda x: jnp.max(x.reshape(2, 4, 2, 4, 2, 16), axis=(2, 4))
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda x: pool_grad(ops.max_pool_2x2))(x)),
+                               np.asarray(pool_grad(ref_pool)), rtol=1e-6)
+
+
 def test_dense_dot_general_falls_back() -> None:
     """dense_dot_general uses lax.dot_general unchanged for contractions it does not handle
     (batch dimensions, float64), so nn.Dense stays correct for any input."""

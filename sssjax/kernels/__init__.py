@@ -1,6 +1,11 @@
-"""Native CPU kernels behind XLA FFI custom calls (``build`` compiles and registers them).
+"""Native CPU kernels behind XLA FFI custom calls, for U-Net training on XLA CPU.
 
-- :func:`sssjax.kernels.conv3x3.conv3x3`: the U-Net's 3x3 convolution with its VJP, for XLA CPU.
+- :mod:`sssjax.kernels.ops`: differentiable, batch-shardable JAX ops over the kernels:
+  ``conv3x3`` and ``conv3x3_cat`` (3x3 'SAME' conv, of one input or of a channel concatenation),
+  ``dense`` / ``dense_dot_general`` (x @ w with the kernel gradient in C++), ``max_pool_2x2``,
+  ``scale_shift_relu`` (GroupNorm's affine map + ReLU).
+- :mod:`sssjax.kernels.build`: compiles ``cpu_kernels.cc`` once into a per-CPU cache and
+  registers the FFI targets; ``SSSJAX_NATIVE_KERNELS=0`` turns everything off.
 
-``python -m sssjax.kernels`` builds the library into the cache and checks it against XLA.
+``python -m sssjax.kernels`` builds the library and checks it against XLA.
 """

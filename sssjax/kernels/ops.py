@@ -37,6 +37,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 from jax.experimental.custom_partitioning import custom_partitioning
 from jax.sharding import NamedSharding, PartitionSpec as P
 
@@ -186,7 +187,37 @@ def _batch_partitioned(call: Callable, rule: str) -> Callable:
     reduction = {"reduction_factors": (batch,)} if any(reduced) else {}
     op.def_partition(infer_sharding_from_operands=infer, partition=partition, sharding_rule=rule,
                      need_replication_factors=others, **reduction)
-    return op
+    return _vmappable(op, batched, reduced, multi)
+
+
+def _vmappable(op: Callable, batched: list[bool], reduced: list[bool], multi: bool) -> Callable:
+    """``op`` under ``jax.vmap``: the mapped axis is folded into the batch axis (one call) when
+    only batch-major operands are mapped and no result sums over the batch; otherwise (mapped
+    kernels, kernel gradients) one call per mapped element (``lax.map``)."""
+    @custom_vmap
+    def f(*xs):
+        return op(*xs)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, *xs):
+        out_batched = (True,) * len(reduced) if multi else True
+        if all(on or not mapped for on, mapped in zip(batched, in_batched)) and not any(reduced):
+            full = [x if mapped else jnp.broadcast_to(x, (axis_size,) + x.shape) if on else x
+                    for x, on, mapped in zip(xs, batched, in_batched)]
+            merged = [x.reshape((-1,) + x.shape[2:]) if on else x for x, on in zip(full, batched)]
+            ys = op(*merged)
+            ys = ys if multi else (ys,)
+            ys = tuple(y.reshape((axis_size, -1) + y.shape[1:]) for y in ys)
+            return (ys if multi else ys[0]), out_batched
+        mapped_args = tuple(x for x, m in zip(xs, in_batched) if m)
+
+        def one(args):
+            it = iter(args)
+            return op(*[next(it) if m else x for x, m in zip(xs, in_batched)])
+
+        return jax.lax.map(one, mapped_args), out_batched
+
+    return f
 
 
 _fwd = _batch_partitioned(_fwd_call, "b h w c, u v c o -> b h w o")
