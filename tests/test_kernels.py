@@ -101,6 +101,24 @@ def test_max_pool_matches_jnp_max_with_ties(shape) -> None:
     assert float(got[0, 0, 0, 0]) == pytest.approx(0.5)  # the tie split in two
 
 
+@pytest.mark.parametrize("shape", [(2, 3, 5, 8), (3, 1, 2, 17), (2, 16, 16, 32)])
+def test_upsample_matches_jax_image_resize(shape) -> None:
+    """upsample_2x_bilinear equals jax.image.resize(..., 'bilinear') at exactly twice the size
+    (half-pixel centres, clamped edges; a 1-pixel-high image included), and its gradient equals
+    resize's (the adjoint kernel)."""
+    x = jax.random.normal(jax.random.key(shape[1]), shape)
+    b, h, w, c = shape
+
+    def ref(x):
+        return jax.image.resize(x, (b, 2 * h, 2 * w, c), "bilinear")
+
+    weights = jax.random.normal(jax.random.key(9), (b, 2 * h, 2 * w, c))
+    assert _rel(ops.upsample_2x_bilinear(x), ref(x)) < 1e-6
+    got = jax.grad(lambda x: jnp.sum(ops.upsample_2x_bilinear(x) * weights))(x)
+    want = jax.grad(lambda x: jnp.sum(ref(x) * weights))(x)
+    assert _rel(got, want) < 1e-5
+
+
 @pytest.mark.parametrize("c", [32, 20])  # vector path (C a multiple of 16) and scalar path
 def test_scale_shift_relu_matches_xla_and_grads(c: int) -> None:
     """scale_shift_relu(x, a, s) equals max(x a + s, 0) with per-sample, per-channel a and s,

@@ -31,7 +31,8 @@ TARGETS = {"sssjax_conv3x3_fwd": "SssjaxConv3x3Fwd", "sssjax_conv3x3_wgrad": "Ss
            "sssjax_conv3x3_fwd2": "SssjaxConv3x3Fwd2", "sssjax_conv3x3_wgrad2": "SssjaxConv3x3Wgrad2",
            "sssjax_matmul_tn": "SssjaxMatmulTn", "sssjax_maxpool2": "SssjaxMaxPool2",
            "sssjax_maxpool2_bwd": "SssjaxMaxPool2Bwd", "sssjax_scale_shift_relu": "SssjaxScaleShiftRelu",
-           "sssjax_scale_shift_relu_bwd": "SssjaxScaleShiftReluBwd"}
+           "sssjax_scale_shift_relu_bwd": "SssjaxScaleShiftReluBwd", "sssjax_upsample2": "SssjaxUpsample2",
+           "sssjax_upsample2_bwd": "SssjaxUpsample2Bwd"}
 CXXFLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
 ENV_SWITCH = "SSSJAX_NATIVE_KERNELS"
 ENV_CACHE = "SSSJAX_KERNEL_CACHE"

@@ -11,6 +11,9 @@
 //   sssjax_matmul_tn     out[k,m]    = sum_n x[n,k] * dy[n,m]       (X^T DY: dense-layer kernel gradient)
 //   sssjax_scale_shift_relu  y[b,h,w,c] = max(x[b,h,w,c] a[b,c] + s[b,c], 0)  (GroupNorm's affine + ReLU)
 //   sssjax_scale_shift_relu_bwd  g = dy [y > 0]: dx = g a, da[b,c] = sum_hw g x, ds[b,c] = sum_hw g
+//   sssjax_upsample2     2x bilinear upsampling, half-pixel centres, clamped edges:
+//                        y[2i+a, 2j+e] = 9/16 x[i,j] + 3/16 x[i',j] + 3/16 x[i,j'] + 1/16 x[i',j'],
+//                        i' = clamp(i - 1 + 2a), j' = clamp(j - 1 + 2e); sssjax_upsample2_bwd: its adjoint
 //   sssjax_maxpool2      y[b,i,j,c]  = max_{a,e in {0,1}} x[b,2i+a,2j+e,c]
 //   sssjax_maxpool2_bwd  dx[b,2i+a,2j+e,c] = dy[b,i,j,c] [x == y] / #ties  (jnp.max's gradient)
 //
@@ -486,7 +489,75 @@ ffi::Error ScaleShiftReluBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> 
   return ffi::Error::Success();
 }
 
+// For output index I of a 2x upsampling of n samples: the nearer source i and the other one.
+inline void up_src(int64_t I, int64_t n, int64_t& i, int64_t& i2) {
+  i = I / 2;
+  i2 = std::min<int64_t>(std::max<int64_t>(i + ((I & 1) ? 1 : -1), 0), n - 1);
+}
+
+ffi::Error Upsample2Impl(ffi::Buffer<ffi::F32> x, ffi::ResultBuffer<ffi::F32> y) {
+  auto d = x.dimensions();
+  if (d.size() != 4) return ffi::Error::InvalidArgument("sssjax_upsample2: expected (B, h, w, C)");
+  const int64_t B = d[0], h = d[1], w = d[2], C = d[3], H = 2 * h, W = 2 * w;
+  const float* __restrict__ xp = x.typed_data();
+  float* __restrict__ yp = y->typed_data();
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t I = 0; I < H; ++I) {
+      int64_t i, i2;
+      up_src(I, h, i, i2);
+      for (int64_t J = 0; J < W; ++J) {
+        int64_t j, j2;
+        up_src(J, w, j, j2);
+        const float* __restrict__ p00 = xp + ((b * h + i) * w + j) * C;
+        const float* __restrict__ p10 = xp + ((b * h + i2) * w + j) * C;
+        const float* __restrict__ p01 = xp + ((b * h + i) * w + j2) * C;
+        const float* __restrict__ p11 = xp + ((b * h + i2) * w + j2) * C;
+        float* __restrict__ out = yp + ((b * H + I) * W + J) * C;
+        for (int64_t c = 0; c < C; ++c)
+          out[c] = 0.5625f * p00[c] + 0.1875f * p10[c] + 0.1875f * p01[c] + 0.0625f * p11[c];
+      }
+    }
+  return ffi::Error::Success();
+}
+
+ffi::Error Upsample2BwdImpl(ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dx) {
+  auto d = dx->dimensions();
+  auto e = dy.dimensions();
+  if (d.size() != 4 || e.size() != 4 || e[1] != 2 * d[1] || e[2] != 2 * d[2])
+    return ffi::Error::InvalidArgument("sssjax_upsample2_bwd: expected dy (B, 2h, 2w, C) for dx (B, h, w, C)");
+  const int64_t B = d[0], h = d[1], w = d[2], C = d[3], H = 2 * h, W = 2 * w;
+  const float* __restrict__ gp = dy.typed_data();
+  float* xp = dx->typed_data();
+  std::memset(xp, 0, sizeof(float) * B * h * w * C);
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t I = 0; I < H; ++I) {
+      int64_t i, i2;
+      up_src(I, h, i, i2);
+      for (int64_t J = 0; J < W; ++J) {
+        int64_t j, j2;
+        up_src(J, w, j, j2);
+        const float* __restrict__ g = gp + ((b * H + I) * W + J) * C;
+        // The four targets coincide at clamped edges: one loop per target keeps the sums right.
+        float* p = xp + ((b * h + i) * w + j) * C;
+        for (int64_t c = 0; c < C; ++c) p[c] += 0.5625f * g[c];
+        p = xp + ((b * h + i2) * w + j) * C;
+        for (int64_t c = 0; c < C; ++c) p[c] += 0.1875f * g[c];
+        p = xp + ((b * h + i) * w + j2) * C;
+        for (int64_t c = 0; c < C; ++c) p[c] += 0.1875f * g[c];
+        p = xp + ((b * h + i2) * w + j2) * C;
+        for (int64_t c = 0; c < C; ++c) p[c] += 0.0625f * g[c];
+      }
+    }
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxUpsample2, Upsample2Impl,
+                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxUpsample2Bwd, Upsample2BwdImpl,
+                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxScaleShiftRelu, ScaleShiftReluImpl,
                               ffi::Ffi::Bind()

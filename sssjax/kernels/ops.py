@@ -117,6 +117,16 @@ def _pool_bwd_call(x: Array, y: Array, dy: Array) -> Array:
     return _ffi("sssjax_maxpool2_bwd", x.shape, x, y, dy)
 
 
+def _up_call(x: Array) -> Array:
+    b, h, w, c = x.shape
+    return _ffi("sssjax_upsample2", (b, 2 * h, 2 * w, c), x)
+
+
+def _up_bwd_call(dy: Array) -> Array:
+    b, h, w, c = dy.shape
+    return _ffi("sssjax_upsample2_bwd", (b, h // 2, w // 2, c), dy)
+
+
 def _ssr_call(x: Array, a: Array, s: Array) -> Array:
     return _ffi("sssjax_scale_shift_relu", x.shape, x, a, s)
 
@@ -227,6 +237,8 @@ _wgrad2 = _batch_partitioned(_wgrad_call, "b h w c, b h w d, b h w o -> u v e o"
 _tn = _batch_partitioned(_tn_call, "n k, n m -> k m")
 _ssr = _batch_partitioned(_ssr_call, "b h w c, b c, b c -> b h w c")
 _ssr_bwd_p = _batch_partitioned(_ssr_bwd_call, "b h w c, b h w c, b h w c, b c -> b h w c, b c, b c")
+_up = _batch_partitioned(_up_call, "b h w c -> b i j c")
+_up_bwd = _batch_partitioned(_up_bwd_call, "b i j c -> b h w c")
 _pool = _batch_partitioned(_pool_call, "b h w c -> b i j c")
 _pool_bwd = _batch_partitioned(_pool_bwd_call, "b h w c, b i j c, b i j c -> b h w c")
 
@@ -353,3 +365,15 @@ def _ssr_bwd(res, dy):
 
 
 scale_shift_relu.defvjp(_ssr_fwd, _ssr_bwd)
+
+
+@jax.custom_vjp
+def upsample_2x_bilinear(x: Array) -> Array:
+    """``(B, h, w, C) -> (B, 2h, 2w, C)`` bilinear with half-pixel centres and clamped edges
+    (``jax.image.resize(..., "bilinear")`` for an exact factor 2: the attention gates'
+    resampling of ``W_g g``); linear, so its VJP is the adjoint kernel. XLA ran the gradient of
+    the slice-and-stack form as a dozen small pads (~14 ms of a 210 ms training step)."""
+    return _up(x)
+
+
+upsample_2x_bilinear.defvjp(lambda x: (_up(x), None), lambda _, dy: (_up_bwd(dy),))

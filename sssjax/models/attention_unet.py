@@ -32,7 +32,8 @@ as ``nn.ConvTranspose``), so checkpoints move freely between them:
   float32, CPU backend): the 3x3 conv with its input and kernel gradients (the decoder's
   ``[gated skip, upsampled]`` concatenation built inside the conv's padded copy), the kernel
   gradients of every dense layer (1x1 convs of the gates, head, transposed convs, which are
-  matmuls as in ``"im2col"``), and the 2x2 max-pool;
+  matmuls as in ``"im2col"``), the 2x2 max-pool, GroupNorm's affine map + ReLU and the gates'
+  2x bilinear upsampling;
 - ``"auto"`` (default): ``"xla"`` off CPU. On CPU, ``"native"`` for float32 when the kernels
   are built (``SSSJAX_NATIVE_KERNELS=0`` turns them off); otherwise, per layer, whichever XLA
   formulation was faster in training (jaxlib 0.10, 2 cores; bench_unet.py): im2col for 3x3
@@ -404,14 +405,17 @@ def _upsample2x_bilinear(x: Array, axis: int) -> Array:
     return out.reshape(shape)
 
 
-def _resample_to(x: Array, size: tuple[int, int], *, method: str) -> Array:
+def _resample_to(x: Array, size: tuple[int, int], *, method: str, native: bool = False) -> Array:
     """Resize ``(B, h, w, C)`` to ``(B, *size, C)``: ``"bilinear"`` (half-pixel centres, as
-    ``jax.image.resize``) or ``"nearest"``."""
+    ``jax.image.resize``) or ``"nearest"``; ``native``: the exact-2x bilinear case in the native
+    CPU kernel."""
     _check_choice(method, ("bilinear", "nearest"), "resample")
     b, h, w, c = x.shape
     if size == (2 * h, 2 * w):
         if method == "nearest":
             return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+        if native and x.dtype == jnp.float32:
+            return native_ops.upsample_2x_bilinear(x)
         return _upsample2x_bilinear(_upsample2x_bilinear(x, 1), 2)
     return jax.image.resize(x, (b, *size, c), method=method)
 
@@ -462,7 +466,7 @@ class AttentionGate(nn.Module):
         theta_x = nn.Dense(self.inter_channels, use_bias=False, dtype=self.dtype, dot_general=dot, name="W_x")(x)
         phi_g = nn.Dense(self.inter_channels, use_bias=True, dtype=self.dtype, dot_general=dot, name="W_g")(g)
         if phi_g.shape[1:3] != x.shape[1:3]:
-            phi_g = _resample_to(phi_g, x.shape[1:3], method=self.resample)
+            phi_g = _resample_to(phi_g, x.shape[1:3], method=self.resample, native=dot is not None)
         f = nn.relu(theta_x + phi_g)
         q = nn.Dense(1, use_bias=True, dtype=self.dtype, dot_general=dot, name="psi")(f)
         alpha = nn.sigmoid(q)
