@@ -45,10 +45,25 @@ typedef float v16 __attribute__((vector_size(64), aligned(4)));
 inline v16 load(const float* p) { return *reinterpret_cast<const v16*>(p); }
 inline void store(float* p, v16 v) { *reinterpret_cast<v16*>(p) = v; }
 
+// Zero the one-pixel border of a padded (B, H + 2, W + 2, C) buffer (the interior is written
+// by the copy).
+void zero_border(float* xp, int64_t B, int64_t H, int64_t W, int64_t C) {
+  const int64_t Wp = W + 2, Hp = H + 2, row = Wp * C;
+  for (int64_t b = 0; b < B; ++b) {
+    float* img = xp + b * Hp * row;
+    std::memset(img, 0, sizeof(float) * row);                  // top row
+    std::memset(img + (Hp - 1) * row, 0, sizeof(float) * row); // bottom row
+    for (int64_t i = 1; i <= H; ++i) {
+      std::memset(img + i * row, 0, sizeof(float) * C);                 // left pixel
+      std::memset(img + i * row + (Wp - 1) * C, 0, sizeof(float) * C);  // right pixel
+    }
+  }
+}
+
 // Zero-padded copy: (B, H, W, C) -> (B, H + 2, W + 2, C).
 void pad1(const float* x, int64_t B, int64_t H, int64_t W, int64_t C, float* xp) {
   const int64_t Wp = W + 2, Hp = H + 2;
-  std::memset(xp, 0, sizeof(float) * B * Hp * Wp * C);
+  zero_border(xp, B, H, W, C);
   for (int64_t b = 0; b < B; ++b)
     for (int64_t i = 0; i < H; ++i)
       std::memcpy(xp + ((b * Hp + i + 1) * Wp + 1) * C, x + (b * H + i) * W * C,
@@ -57,18 +72,27 @@ void pad1(const float* x, int64_t B, int64_t H, int64_t W, int64_t C, float* xp)
 
 // Zero-padded channel concatenation: (B, H, W, C1), (B, H, W, C2) -> (B, H + 2, W + 2, C1 + C2),
 // the decoder's [skip, up] input built while padding (no separate concatenation pass).
-void pad_cat(const float* x1, int64_t C1, const float* x2, int64_t C2, int64_t B, int64_t H,
-             int64_t W, float* xp) {
+void pad_cat(const float* __restrict__ x1, int64_t C1, const float* __restrict__ x2, int64_t C2,
+             int64_t B, int64_t H, int64_t W, float* __restrict__ xp) {
   const int64_t Wp = W + 2, Hp = H + 2, C = C1 + C2;
-  std::memset(xp, 0, sizeof(float) * B * Hp * Wp * C);
+  zero_border(xp, B, H, W, C);
   for (int64_t b = 0; b < B; ++b)
     for (int64_t i = 0; i < H; ++i)
       for (int64_t j = 0; j < W; ++j) {
-        float* out = xp + ((b * Hp + i + 1) * Wp + j + 1) * C;
+        float* __restrict__ out = xp + ((b * Hp + i + 1) * Wp + j + 1) * C;
         const int64_t p = (b * H + i) * W + j;
-        std::memcpy(out, x1 + p * C1, sizeof(float) * C1);
-        std::memcpy(out + C1, x2 + p * C2, sizeof(float) * C2);
+        for (int64_t c = 0; c < C1; ++c) out[c] = x1[p * C1 + c];
+        for (int64_t c = 0; c < C2; ++c) out[C1 + c] = x2[p * C2 + c];
       }
+}
+
+// Per-thread scratch for the padded input, reused across calls: a fresh multi-megabyte buffer
+// per call is an mmap whose pages fault in (and are zeroed by the kernel) every time. XLA CPU
+// runs each host device's thunks on its own thread, so calls never share one.
+float* scratch(size_t n) {
+  thread_local std::vector<float> buf;
+  if (buf.size() < n) buf.resize(n);
+  return buf.data();
 }
 
 // One row block of the forward conv: output pixels (b, i, j0 .. j0 + JB), channels
@@ -249,7 +273,7 @@ struct Inputs {
 // Validates shapes and pads the inputs; on success fills B, H, W, C and xp.
 ffi::Error prepare(const char* what, ffi::Buffer<ffi::F32>* a, ffi::Buffer<ffi::F32>* b,
                    Inputs& in, int64_t& B, int64_t& H, int64_t& W, int64_t& C,
-                   std::vector<float>& xp) {
+                   float*& xp) {
   auto ad = a->dimensions();
   if (ad.size() != 4) return ffi::Error::InvalidArgument(std::string(what) + ": expected NHWC input");
   B = ad[0], H = ad[1], W = ad[2];
@@ -262,9 +286,9 @@ ffi::Error prepare(const char* what, ffi::Buffer<ffi::F32>* a, ffi::Buffer<ffi::
     in.C2 = bd[3];
   }
   C = in.C1 + in.C2;
-  xp.resize(B * (H + 2) * (W + 2) * C);
-  if (in.x2 == nullptr) pad1(in.x1, B, H, W, C, xp.data());
-  else pad_cat(in.x1, in.C1, in.x2, in.C2, B, H, W, xp.data());
+  xp = scratch(static_cast<size_t>(B * (H + 2) * (W + 2) * C));
+  if (in.x2 == nullptr) pad1(in.x1, B, H, W, C, xp);
+  else pad_cat(in.x1, in.C1, in.x2, in.C2, B, H, W, xp);
   return ffi::Error::Success();
 }
 
@@ -277,15 +301,15 @@ ffi::Error conv_fwd(const char* what, ffi::Buffer<ffi::F32>* x1, ffi::Buffer<ffi
   if (O % 16 != 0) return ffi::Error::InvalidArgument(std::string(what) + ": Cout must be a multiple of 16");
   Inputs in;
   int64_t B, H, W, C;
-  std::vector<float> xp;
+  float* xp = nullptr;
   if (auto e = prepare(what, x1, x2, in, B, H, W, C, xp); e.failure()) return e;
   if (wd[2] != C) return ffi::Error::InvalidArgument(std::string(what) + ": kernel Cin != input channels");
   const float* wp = w.typed_data();
   float* yp = y->typed_data();
   // Output channel blocks of 1, 2 or 4 vectors; pixel blocks of 16 / CB (16 accumulators).
-  if (O % 64 == 0) fwd<4, 4>(xp.data(), wp, yp, B, H, W, C, O);
-  else if (O % 32 == 0) fwd<8, 2>(xp.data(), wp, yp, B, H, W, C, O);
-  else fwd<16, 1>(xp.data(), wp, yp, B, H, W, C, O);
+  if (O % 64 == 0) fwd<4, 4>(xp, wp, yp, B, H, W, C, O);
+  else if (O % 32 == 0) fwd<8, 2>(xp, wp, yp, B, H, W, C, O);
+  else fwd<16, 1>(xp, wp, yp, B, H, W, C, O);
   return ffi::Error::Success();
 }
 
@@ -297,15 +321,15 @@ ffi::Error conv_wgrad(const char* what, ffi::Buffer<ffi::F32>* x1, ffi::Buffer<f
   if (O % 16 != 0) return ffi::Error::InvalidArgument(std::string(what) + ": Cout must be a multiple of 16");
   Inputs in;
   int64_t B, H, W, C;
-  std::vector<float> xp;
+  float* xp = nullptr;
   if (auto e = prepare(what, x1, x2, in, B, H, W, C, xp); e.failure()) return e;
   if (dd[0] != B || dd[1] != H || dd[2] != W)
     return ffi::Error::InvalidArgument(std::string(what) + ": x and dy differ in (B, H, W)");
   const float* dyp = dy.typed_data();
   float* dwp = dw->typed_data();
-  if (O % 64 == 0) wgrad<4>(xp.data(), dyp, dwp, B, H, W, C, O);
-  else if (O % 32 == 0) wgrad<2>(xp.data(), dyp, dwp, B, H, W, C, O);
-  else wgrad<1>(xp.data(), dyp, dwp, B, H, W, C, O);
+  if (O % 64 == 0) wgrad<4>(xp, dyp, dwp, B, H, W, C, O);
+  else if (O % 32 == 0) wgrad<2>(xp, dyp, dwp, B, H, W, C, O);
+  else wgrad<1>(xp, dyp, dwp, B, H, W, C, O);
   return ffi::Error::Success();
 }
 
@@ -416,6 +440,25 @@ ffi::Error ScaleShiftReluImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> a,
   const int64_t B = d[0], P = d[1] * d[2], C = d[3];
   const float* __restrict__ xp = x.typed_data();
   float* __restrict__ yp = y->typed_data();
+  if (C % 16 == 0 && C <= 128) {  // vector path: coefficients held in registers
+    const int64_t nv = C / 16;
+    const v16 zero = v16{};
+    for (int64_t b = 0; b < B; ++b) {
+      v16 av[8], sv[8];
+      for (int64_t k = 0; k < nv; ++k) {
+        av[k] = load(a.typed_data() + b * C + 16 * k);
+        sv[k] = load(sh.typed_data() + b * C + 16 * k);
+      }
+      for (int64_t p = 0; p < P; ++p) {
+        const int64_t o = (b * P + p) * C;
+        for (int64_t k = 0; k < nv; ++k) {
+          const v16 v = load(xp + o + 16 * k) * av[k] + sv[k];
+          store(yp + o + 16 * k, v > zero ? v : zero);
+        }
+      }
+    }
+    return ffi::Error::Success();
+  }
   for (int64_t b = 0; b < B; ++b) {
     const float* __restrict__ ab = a.typed_data() + b * C;
     const float* __restrict__ sb = sh.typed_data() + b * C;
