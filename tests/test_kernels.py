@@ -274,3 +274,32 @@ def test_cache_key_changes_with_cpu_and_jaxlib(tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(build, "_cpu_flags", lambda: "sse2")
     assert build.library_path(cxx, env) != a
     assert a.parent == tmp_path
+
+
+def test_switched_off_models_use_xla() -> None:
+    """With SSSJAX_NATIVE_KERNELS=0 (or no compiler) conv_impl='auto' resolves to XLA's conv on
+    the CPU, the net still trains a step with finite gradients, and a direct native op says why
+    it cannot run."""
+    script = textwrap.dedent("""
+        import jax, jax.numpy as jnp
+        from sssjax.models import get_model
+        from sssjax.models.attention_unet import resolve_conv_impl
+        from sssjax.kernels import ops
+        assert not ops.available()
+        assert resolve_conv_impl("auto", pixels=64) == "xla"
+        m = get_model("attention_unet", features=(8, 16))
+        x = jnp.ones((2, 8, 8, 18))
+        p = m.init(jax.random.key(0), x)["params"]
+        g = jax.grad(lambda p: jnp.mean(m.apply({"params": p}, x) ** 2))(p)
+        assert all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(g))
+        try:
+            ops.conv3x3(x, jnp.ones((3, 3, 18, 16)))
+        except RuntimeError as e:
+            assert "SSSJAX_NATIVE_KERNELS" in str(e), e
+        else:
+            raise AssertionError("native op ran while switched off")
+        print("OK")
+    """)
+    env = dict(os.environ, SSSJAX_NATIVE_KERNELS="0", JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
