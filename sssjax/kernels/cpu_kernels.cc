@@ -1,11 +1,10 @@
-// Native CPU kernels for the U-Net (3x3 conv, conv and dense kernel gradients), called through the XLA FFI.
+// Native CPU kernels for the U-Net's training step, called through the XLA FFI.
 //
 // Layouts are JAX's defaults for the U-Net: activations NHWC (B, H, W, C) row-major, kernels
-// HWIO (3, 3, Cin, Cout).  Two entry points:
+// HWIO (3, 3, Cin, Cout).  Entry points:
 //
 //   sssjax_conv3x3_fwd   y[b,i,j,o]  = sum_{u,v,c} xp[b,i+u,j+v,c] * w[u,v,c,o]
 //   sssjax_conv3x3_wgrad dw[u,v,c,o] = sum_{b,i,j} xp[b,i+u,j+v,c] * dy[b,i,j,o]
-//
 //   sssjax_conv3x3_fwd2, sssjax_conv3x3_wgrad2: the same for x = concat([x1, x2], channel axis),
 //                        the concatenation done inside the kernels' padded copy
 //   sssjax_matmul_tn     out[k,m]    = sum_n x[n,k] * dy[n,m]       (X^T DY: dense-layer kernel gradient)
@@ -17,20 +16,21 @@
 //   sssjax_maxpool2      y[b,i,j,c]  = max_{a,e in {0,1}} x[b,2i+a,2j+e,c]
 //   sssjax_maxpool2_bwd  dx[b,2i+a,2j+e,c] = dy[b,i,j,c] [x == y] / #ties  (jnp.max's gradient)
 //
-// with xp the input zero-padded by one pixel on each side.  The input gradient is the forward
-// conv of dy with the flipped, transposed kernel (done by the caller), so two kernels give the
-// whole VJP.  Cout (M) must be a multiple of 16 (the caller pads); Cin (K) is arbitrary.
+// with xp the input zero-padded by one pixel on each side.  The conv's input gradient is the
+// forward conv of dy with the flipped, transposed kernel (done by the caller), so fwd and wgrad
+// give its whole VJP.  Cout (M) must be a multiple of 16 (the caller pads); Cin (K) is arbitrary.
 //
-// Each kernel is a register-blocked outer-product loop written with GCC vector extensions
-// (one 16-float vector = one AVX-512 register; the compiler splits it on narrower ISAs), the
-// accumulators held in registers across the reduction: the forward conv keeps a block of
-// output pixels x output channels, the kernel gradient keeps a block of (Cin x Cout) kernel
-// entries for one tap and streams pixels, a few rows at a time so that they stay in cache.
-// Runs on the calling thread: XLA CPU gives each host device its own thread.
+// The conv and matmul kernels are register-blocked outer-product loops written with GCC vector
+// extensions (one 16-float vector = one AVX-512 register; the compiler splits it on narrower
+// ISAs), the accumulators held in registers across the reduction: the forward conv keeps a
+// block of output pixels x output channels, the kernel gradient keeps a block of (Cin x Cout)
+// kernel entries for one tap and streams pixels, a few rows at a time so that they stay in
+// cache.  Runs on the calling thread: XLA CPU gives each host device its own thread.
 
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -38,6 +38,9 @@
 namespace ffi = xla::ffi;
 
 namespace {
+
+using Buf = ffi::Buffer<ffi::F32>;
+using Out = ffi::ResultBuffer<ffi::F32>;  // (not `Ret`: that would hide Bind().Ret<...>)
 
 typedef float v16 __attribute__((vector_size(64), aligned(4)));
 
@@ -262,112 +265,107 @@ void matmul_tn(const float* x, const float* dy, float* out, int64_t N, int64_t K
   }
 }
 
-// The input(s) of a conv: one NHWC array, or two concatenated on the channel axis.
-struct Inputs {
-  const float* x1;
-  int64_t C1;
-  const float* x2;
-  int64_t C2;
-};
+// Calls f(std::integral_constant<int, CB>{}) with CB = 4, 2 or 1 output vectors per block: the
+// widest that divides the M (Cout) output channels, M a multiple of 16.
+template <class F>
+void with_vector_block(int64_t M, F f) {
+  if (M % 64 == 0) f(std::integral_constant<int, 4>{});
+  else if (M % 32 == 0) f(std::integral_constant<int, 2>{});
+  else f(std::integral_constant<int, 1>{});
+}
 
-// Validates shapes and pads the inputs; on success fills B, H, W, C and xp.
-ffi::Error prepare(const char* what, ffi::Buffer<ffi::F32>* a, ffi::Buffer<ffi::F32>* b,
-                   Inputs& in, int64_t& B, int64_t& H, int64_t& W, int64_t& C,
+// Validates the conv input(s) (one NHWC array, or b != nullptr: two concatenated on the channel
+// axis) and pads them into the scratch buffer; on success fills B, H, W, C and xp.
+ffi::Error prepare(const char* what, Buf* a, Buf* b, int64_t& B, int64_t& H, int64_t& W, int64_t& C,
                    float*& xp) {
   auto ad = a->dimensions();
   if (ad.size() != 4) return ffi::Error::InvalidArgument(std::string(what) + ": expected NHWC input");
   B = ad[0], H = ad[1], W = ad[2];
-  in = {a->typed_data(), ad[3], nullptr, 0};
+  const int64_t C1 = ad[3];
+  int64_t C2 = 0;
   if (b != nullptr) {
     auto bd = b->dimensions();
     if (bd.size() != 4 || bd[0] != B || bd[1] != H || bd[2] != W)
       return ffi::Error::InvalidArgument(std::string(what) + ": the two inputs differ in (B, H, W)");
-    in.x2 = b->typed_data();
-    in.C2 = bd[3];
+    C2 = bd[3];
   }
-  C = in.C1 + in.C2;
+  C = C1 + C2;
   xp = scratch(static_cast<size_t>(B * (H + 2) * (W + 2) * C));
-  if (in.x2 == nullptr) pad1(in.x1, B, H, W, C, xp);
-  else pad_cat(in.x1, in.C1, in.x2, in.C2, B, H, W, xp);
+  if (b == nullptr) pad1(a->typed_data(), B, H, W, C, xp);
+  else pad_cat(a->typed_data(), C1, b->typed_data(), C2, B, H, W, xp);
   return ffi::Error::Success();
 }
 
-ffi::Error conv_fwd(const char* what, ffi::Buffer<ffi::F32>* x1, ffi::Buffer<ffi::F32>* x2,
-                    ffi::Buffer<ffi::F32>& w, ffi::ResultBuffer<ffi::F32>& y) {
+ffi::Error conv_fwd(const char* what, Buf* x1, Buf* x2,
+                    Buf& w, Out& y) {
   auto wd = w.dimensions();
   if (wd.size() != 4 || wd[0] != 3 || wd[1] != 3)
     return ffi::Error::InvalidArgument(std::string(what) + ": kernel must be (3, 3, Cin, Cout)");
   const int64_t O = wd[3];
   if (O % 16 != 0) return ffi::Error::InvalidArgument(std::string(what) + ": Cout must be a multiple of 16");
-  Inputs in;
   int64_t B, H, W, C;
   float* xp = nullptr;
-  if (auto e = prepare(what, x1, x2, in, B, H, W, C, xp); e.failure()) return e;
+  if (auto e = prepare(what, x1, x2, B, H, W, C, xp); e.failure()) return e;
   if (wd[2] != C) return ffi::Error::InvalidArgument(std::string(what) + ": kernel Cin != input channels");
   const float* wp = w.typed_data();
   float* yp = y->typed_data();
-  // Output channel blocks of 1, 2 or 4 vectors; pixel blocks of 16 / CB (16 accumulators).
-  if (O % 64 == 0) fwd<4, 4>(xp, wp, yp, B, H, W, C, O);
-  else if (O % 32 == 0) fwd<8, 2>(xp, wp, yp, B, H, W, C, O);
-  else fwd<16, 1>(xp, wp, yp, B, H, W, C, O);
+  // Output channel blocks of CB vectors, pixel blocks of 16 / CB (16 accumulators).
+  with_vector_block(O, [&](auto cb) { fwd<16 / cb.value, cb.value>(xp, wp, yp, B, H, W, C, O); });
   return ffi::Error::Success();
 }
 
-ffi::Error conv_wgrad(const char* what, ffi::Buffer<ffi::F32>* x1, ffi::Buffer<ffi::F32>* x2,
-                      ffi::Buffer<ffi::F32>& dy, ffi::ResultBuffer<ffi::F32>& dw) {
+ffi::Error conv_wgrad(const char* what, Buf* x1, Buf* x2,
+                      Buf& dy, Out& dw) {
   auto dd = dy.dimensions();
   if (dd.size() != 4) return ffi::Error::InvalidArgument(std::string(what) + ": dy must be rank 4");
   const int64_t O = dd[3];
   if (O % 16 != 0) return ffi::Error::InvalidArgument(std::string(what) + ": Cout must be a multiple of 16");
-  Inputs in;
   int64_t B, H, W, C;
   float* xp = nullptr;
-  if (auto e = prepare(what, x1, x2, in, B, H, W, C, xp); e.failure()) return e;
+  if (auto e = prepare(what, x1, x2, B, H, W, C, xp); e.failure()) return e;
   if (dd[0] != B || dd[1] != H || dd[2] != W)
     return ffi::Error::InvalidArgument(std::string(what) + ": x and dy differ in (B, H, W)");
   const float* dyp = dy.typed_data();
   float* dwp = dw->typed_data();
-  if (O % 64 == 0) wgrad<4>(xp, dyp, dwp, B, H, W, C, O);
-  else if (O % 32 == 0) wgrad<2>(xp, dyp, dwp, B, H, W, C, O);
-  else wgrad<1>(xp, dyp, dwp, B, H, W, C, O);
+  with_vector_block(O, [&](auto cb) { wgrad<cb.value>(xp, dyp, dwp, B, H, W, C, O); });
   return ffi::Error::Success();
 }
 
-ffi::Error Conv3x3FwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> y) {
+ffi::Error Conv3x3FwdImpl(Buf x, Buf w, Out y) {
   return conv_fwd("sssjax_conv3x3_fwd", &x, nullptr, w, y);
 }
 
-ffi::Error Conv3x3Fwd2Impl(ffi::Buffer<ffi::F32> x1, ffi::Buffer<ffi::F32> x2, ffi::Buffer<ffi::F32> w,
-                           ffi::ResultBuffer<ffi::F32> y) {
+ffi::Error Conv3x3Fwd2Impl(Buf x1, Buf x2, Buf w,
+                           Out y) {
   return conv_fwd("sssjax_conv3x3_fwd2", &x1, &x2, w, y);
 }
 
-ffi::Error Conv3x3WgradImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dw) {
+ffi::Error Conv3x3WgradImpl(Buf x, Buf dy, Out dw) {
   return conv_wgrad("sssjax_conv3x3_wgrad", &x, nullptr, dy, dw);
 }
 
-ffi::Error Conv3x3Wgrad2Impl(ffi::Buffer<ffi::F32> x1, ffi::Buffer<ffi::F32> x2, ffi::Buffer<ffi::F32> dy,
-                             ffi::ResultBuffer<ffi::F32> dw) {
+ffi::Error Conv3x3Wgrad2Impl(Buf x1, Buf x2, Buf dy,
+                             Out dw) {
   return conv_wgrad("sssjax_conv3x3_wgrad2", &x1, &x2, dy, dw);
 }
 
-ffi::Error MatmulTnImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
-                        ffi::ResultBuffer<ffi::F32> out) {
+ffi::Error MatmulTnImpl(Buf x, Buf dy,
+                        Out out) {
   auto xd = x.dimensions();
   auto dd = dy.dimensions();
   if (xd.size() != 2 || dd.size() != 2 || xd[0] != dd[0])
     return ffi::Error::InvalidArgument("sssjax_matmul_tn: expected x (N, K) and dy (N, M)");
   const int64_t N = xd[0], K = xd[1], M = dd[1];
   if (M % 16 != 0) return ffi::Error::InvalidArgument("sssjax_matmul_tn: M must be a multiple of 16");
-  if (M % 64 == 0) matmul_tn<4>(x.typed_data(), dy.typed_data(), out->typed_data(), N, K, M);
-  else if (M % 32 == 0) matmul_tn<2>(x.typed_data(), dy.typed_data(), out->typed_data(), N, K, M);
-  else matmul_tn<1>(x.typed_data(), dy.typed_data(), out->typed_data(), N, K, M);
+  with_vector_block(M, [&](auto cb) {
+    matmul_tn<cb.value>(x.typed_data(), dy.typed_data(), out->typed_data(), N, K, M);
+  });
   return ffi::Error::Success();
 }
 
 // 2x2 stride-2 max-pool on NHWC (H and W even); plain loops over the contiguous channel axis,
 // which the compiler vectorises.
-ffi::Error MaxPool2Impl(ffi::Buffer<ffi::F32> x, ffi::ResultBuffer<ffi::F32> y) {
+ffi::Error MaxPool2Impl(Buf x, Out y) {
   auto d = x.dimensions();
   if (d.size() != 4 || d[1] % 2 || d[2] % 2)
     return ffi::Error::InvalidArgument("sssjax_maxpool2: expected (B, H, W, C) with H and W even");
@@ -388,8 +386,8 @@ ffi::Error MaxPool2Impl(ffi::Buffer<ffi::F32> x, ffi::ResultBuffer<ffi::F32> y) 
   return ffi::Error::Success();
 }
 
-ffi::Error MaxPool2BwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> y,
-                           ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dx) {
+ffi::Error MaxPool2BwdImpl(Buf x, Buf y,
+                           Buf dy, Out dx) {
   auto d = x.dimensions();
   if (d.size() != 4 || d[1] % 2 || d[2] % 2)
     return ffi::Error::InvalidArgument("sssjax_maxpool2_bwd: expected (B, H, W, C) with H and W even");
@@ -431,8 +429,8 @@ ffi::Error MaxPool2BwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> y,
   return ffi::Error::Success();
 }
 
-ffi::Error ScaleShiftReluImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> a,
-                              ffi::Buffer<ffi::F32> sh, ffi::ResultBuffer<ffi::F32> y) {
+ffi::Error ScaleShiftReluImpl(Buf x, Buf a,
+                              Buf sh, Out y) {
   auto d = x.dimensions();
   if (d.size() != 4 || a.element_count() != static_cast<size_t>(d[0] * d[3]) ||
       sh.element_count() != a.element_count())
@@ -471,10 +469,10 @@ ffi::Error ScaleShiftReluImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> a,
   return ffi::Error::Success();
 }
 
-ffi::Error ScaleShiftReluBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> y,
-                                 ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> a,
-                                 ffi::ResultBuffer<ffi::F32> dx, ffi::ResultBuffer<ffi::F32> da,
-                                 ffi::ResultBuffer<ffi::F32> ds) {
+ffi::Error ScaleShiftReluBwdImpl(Buf x, Buf y,
+                                 Buf dy, Buf a,
+                                 Out dx, Out da,
+                                 Out ds) {
   auto d = x.dimensions();
   if (d.size() != 4 || a.element_count() != static_cast<size_t>(d[0] * d[3]))
     return ffi::Error::InvalidArgument("sssjax_scale_shift_relu_bwd: expected x (B, H, W, C) and a (B, C)");
@@ -538,7 +536,7 @@ inline void up_src(int64_t I, int64_t n, int64_t& i, int64_t& i2) {
   i2 = std::min<int64_t>(std::max<int64_t>(i + ((I & 1) ? 1 : -1), 0), n - 1);
 }
 
-ffi::Error Upsample2Impl(ffi::Buffer<ffi::F32> x, ffi::ResultBuffer<ffi::F32> y) {
+ffi::Error Upsample2Impl(Buf x, Out y) {
   auto d = x.dimensions();
   if (d.size() != 4) return ffi::Error::InvalidArgument("sssjax_upsample2: expected (B, h, w, C)");
   const int64_t B = d[0], h = d[1], w = d[2], C = d[3], H = 2 * h, W = 2 * w;
@@ -563,7 +561,7 @@ ffi::Error Upsample2Impl(ffi::Buffer<ffi::F32> x, ffi::ResultBuffer<ffi::F32> y)
   return ffi::Error::Success();
 }
 
-ffi::Error Upsample2BwdImpl(ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dx) {
+ffi::Error Upsample2BwdImpl(Buf dy, Out dx) {
   auto d = dx->dimensions();
   auto e = dy.dimensions();
   if (d.size() != 4 || e.size() != 4 || e[1] != 2 * d[1] || e[2] != 2 * d[2])
@@ -597,66 +595,35 @@ ffi::Error Upsample2BwdImpl(ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxUpsample2, Upsample2Impl,
-                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxUpsample2Bwd, Upsample2BwdImpl,
-                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxScaleShiftRelu, ScaleShiftReluImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxScaleShiftReluBwd, ScaleShiftReluBwdImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Arg<Buf>().Arg<Buf>()
+                                  .Ret<Buf>().Ret<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMaxPool2, MaxPool2Impl,
-                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMaxPool2Bwd, MaxPool2BwdImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxMatmulTn, MatmulTnImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Fwd, Conv3x3FwdImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Fwd2, Conv3x3Fwd2Impl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Wgrad2, Conv3x3Wgrad2Impl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Arg<Buf>().Ret<Buf>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Wgrad, Conv3x3WgradImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Ret<Buf>());
