@@ -66,8 +66,9 @@ def find_compiler(environ: dict | None = None) -> str | None:
             raise KernelBuildError(f"CXX={env['CXX']!r} is not an executable on PATH")
         return cxx
     for name in ("c++", "g++", "clang++"):
-        if shutil.which(name):
-            return shutil.which(name)
+        path = shutil.which(name)
+        if path:
+            return path
     return None
 
 

@@ -74,9 +74,14 @@ def _pad_channels(a: Array, multiple: int) -> Array:
 
 # --- the FFI calls, on whatever (local) shapes they are given ------------------------------------
 
-def _ffi(target: str, shape: tuple, *args: Array) -> Array:
+def _ffi(target: str, shape: tuple | list[tuple], *args: Array):
+    """Call FFI ``target`` on ``args``; ``shape`` of the result (a list: of each of several results),
+    all in the dtype of the first argument."""
     _require()
-    return jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(shape, args[0].dtype))(*args)
+    dtype = args[0].dtype
+    out = ([jax.ShapeDtypeStruct(s, dtype) for s in shape] if isinstance(shape, list)
+           else jax.ShapeDtypeStruct(shape, dtype))
+    return jax.ffi.ffi_call(target, out)(*args)
 
 
 def _fwd_call(*xs_and_w: Array) -> Array:
@@ -132,10 +137,7 @@ def _ssr_call(x: Array, a: Array, s: Array) -> Array:
 
 
 def _ssr_bwd_call(x: Array, y: Array, dy: Array, a: Array) -> tuple[Array, Array, Array]:
-    _require()
-    bc = jax.ShapeDtypeStruct(a.shape, a.dtype)
-    return jax.ffi.ffi_call("sssjax_scale_shift_relu_bwd", (jax.ShapeDtypeStruct(x.shape, x.dtype), bc, bc))(
-        x, y, dy, a)
+    return tuple(_ffi("sssjax_scale_shift_relu_bwd", [x.shape, a.shape, a.shape], x, y, dy, a))
 
 
 # --- batch partitioning ----------------------------------------------------------------------------
@@ -290,7 +292,6 @@ def _conv3x3_cat_bwd(res, dy):
 conv3x3_cat.defvjp(_conv3x3_cat_fwd, _conv3x3_cat_bwd)
 
 
-
 @jax.custom_vjp
 def dense(x: Array, w: Array) -> Array:
     """``x (..., K) @ w (K, M) -> (..., M)`` (XLA's matmul) with the kernel gradient in the native kernel."""
@@ -342,7 +343,6 @@ def _max_pool_bwd(res, dy):
 
 
 max_pool_2x2.defvjp(_max_pool_fwd, _max_pool_bwd)
-
 
 
 @jax.custom_vjp

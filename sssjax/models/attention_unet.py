@@ -99,17 +99,27 @@ def resolve_conv_impl(conv_impl: str, *, pixels: int | None = None, dtype: Dtype
         return "xla"
     if pixels is None:
         return "im2col"
-    if jnp.dtype(dtype) == jnp.float32 and native_ops.available():
+    if use_native(conv_impl, dtype):
         return "native"
     return "im2col" if pixels <= _IM2COL_MAX_PIXELS else "xla"
 
 
+def use_native(conv_impl: str, dtype: Dtype = jnp.float32) -> bool:
+    """Whether a layer's ops run in the native CPU kernels: ``conv_impl="native"``, or ``"auto"``
+    on the CPU backend for float32 with the kernels available. Decides the 3x3 convs (via
+    :func:`resolve_conv_impl`), the dense layers, the max-pool, GroupNorm + ReLU and the gates'
+    upsampling alike."""
+    _check_choice(conv_impl, CONV_IMPLS, "conv_impl")
+    if conv_impl != "auto":
+        return conv_impl == "native"
+    return (jax.default_backend() == "cpu" and jnp.dtype(dtype) == jnp.float32
+            and native_ops.available())
+
+
 def dense_dot_general(conv_impl: str, dtype: Dtype = jnp.float32) -> Callable | None:
     """The ``dot_general`` for the net's dense layers (1x1 convs, gates, head, transposed convs):
-    the native kernel gradient where ``conv_impl`` resolves to ``"native"``, else ``None``
-    (``lax.dot_general``)."""
-    native = resolve_conv_impl(conv_impl, pixels=1 << 30, dtype=dtype) == "native"
-    return native_ops.dense_dot_general if native else None
+    the native kernel gradient where :func:`use_native`, else ``None`` (``lax.dot_general``)."""
+    return native_ops.dense_dot_general if use_native(conv_impl, dtype) else None
 
 
 def im2col_conv3x3(x: Array, kernel: Array) -> Array:
@@ -282,7 +292,7 @@ def _max_pool_2x2(x: Array, conv_impl: str = "auto") -> Array:
     # slow select-and-scatter. Ties share the gradient (they are ReLU zeros, whose gradient
     # is zero anyway). With the native kernels, the same op in C++: XLA fused the reshape into
     # the GroupNorm + ReLU before it as a 6-D loop that took 8 ms per step at 32 x 32 x 16.
-    if dense_dot_general(conv_impl, x.dtype) is not None:
+    if use_native(conv_impl, x.dtype):
         return native_ops.max_pool_2x2(x)
     b, h, w, c = x.shape
     return jnp.max(x.reshape(b, h // 2, 2, w // 2, 2, c), axis=(2, 4))
@@ -369,7 +379,7 @@ class GroupNorm(nn.Module):
         b = bias - jnp.broadcast_to(mean, g).reshape(x.shape[0], c) * a
         dtype = self.dtype or x.dtype
         if (self.relu and x.ndim == 4 and xf.dtype == jnp.float32 and jnp.dtype(dtype) == jnp.float32
-                and dense_dot_general(self.conv_impl, xf.dtype) is not None):
+                and use_native(self.conv_impl, xf.dtype)):
             return native_ops.scale_shift_relu(xf, a, b)
         shape = (x.shape[0],) + (1,) * len(axes) + (c,)
         y = xf * a.reshape(shape) + b.reshape(shape)
@@ -462,11 +472,12 @@ class AttentionGate(nn.Module):
             raise ValueError(
                 f"x and g must be (B, H, W, C) with the same B, got {x.shape} and {g.shape}"
             )
-        dot = dense_dot_general(self.conv_impl, jnp.result_type(x, jnp.float32) if self.dtype is None else self.dtype)
+        native = use_native(self.conv_impl, jnp.result_type(x, jnp.float32) if self.dtype is None else self.dtype)
+        dot = native_ops.dense_dot_general if native else None
         theta_x = nn.Dense(self.inter_channels, use_bias=False, dtype=self.dtype, dot_general=dot, name="W_x")(x)
         phi_g = nn.Dense(self.inter_channels, use_bias=True, dtype=self.dtype, dot_general=dot, name="W_g")(g)
         if phi_g.shape[1:3] != x.shape[1:3]:
-            phi_g = _resample_to(phi_g, x.shape[1:3], method=self.resample, native=dot is not None)
+            phi_g = _resample_to(phi_g, x.shape[1:3], method=self.resample, native=native)
         f = nn.relu(theta_x + phi_g)
         q = nn.Dense(1, use_bias=True, dtype=self.dtype, dot_general=dot, name="psi")(f)
         alpha = nn.sigmoid(q)
