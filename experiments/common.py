@@ -28,6 +28,9 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.data.dataset = ""        # filled by the pipeline (runs/NAME/dataset) or given by --dataset
     c.data.k = 16
     c.data.dtype = "float16"
+    # Training targets: "consistent" (footprints whose splat reproduces every dot frame,
+    # docs/fidelity.md) or "crop" (the paper's dot-frame crops x |det J|, the ablation).
+    c.data.targets = "consistent"
     c.data.batch_size = 32 if smoke else 64
     c.data.split = ml_collections.ConfigDict(dict(kind="blocked", test_fraction=0.15, block=8 if smoke else 0, seed=0,
                                                   heldout_views=[], heldout_objects=[]))

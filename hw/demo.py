@@ -53,6 +53,7 @@ def run_demo(out: str | Path, *, config_spec: str = "experiments/paper.py", smok
     print(f"  ({time.time() - t0:.0f} s)")
     print(f"[3/5] extracting footprints -> {out / 'dataset'}")
     run_extract(sessions, str(out / "dataset"), k=int(config.data.k), dtype=str(config.data.dtype),
+                targets=str(config.data.get("targets", "consistent")),
                 pipeline=pipeline, progress=progress)
     config.data.dataset = str(out / "dataset")
     config.data.split.heldout_views = list(config.sim.test_views)

@@ -109,7 +109,7 @@ class AcquisitionConfig:
 
     settle_s: float | None = None
     retries: int = 2
-    black_frames: int = 2
+    black_frames: int = 32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -377,7 +377,7 @@ def _virtual(sec: _Section) -> VirtualConfig:
 def _acquisition(sec: _Section) -> AcquisitionConfig:
     cfg = AcquisitionConfig(settle_s=sec.float_("settle_s", None, minimum=0.0),
                             retries=sec.int_("retries", 2, minimum=0),
-                            black_frames=sec.int_("black_frames", 2, minimum=0))
+                            black_frames=sec.int_("black_frames", 32, minimum=0))
     sec.done()
     return cfg
 

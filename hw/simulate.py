@@ -18,7 +18,10 @@ the frames, ``gt/`` holds what only a simulator knows::
     gt/relit/NAME.exr      float32 RGB: splat(F, P(pi(x))) of each relight pattern: what ideal
                            relighting from footprints must reproduce (no ambient, no cross-talk)
     gt/expected/NAME.exr   float32 RGB: the noiseless expected capture of each relight pattern
-                           (projector LUT and response, ambient, cross-talk; normalised camera units)
+                           and of the flat calibration frames (``red``, ``green``, ``blue``,
+                           ``white``) and the black frame (``black``): projector LUT and response,
+                           ambient, cross-talk; normalised camera units, before quantisation. A
+                           capture minus the black frame is scored against ``NAME - black``.
 
 Sizes: ``SIZES`` maps a name to a :class:`sssjax.sim.SimConfig`; ``smoke`` runs in seconds.
 """
@@ -85,16 +88,20 @@ def write_ground_truth(out: Path, scene: sim.Scene, config: SimConfig, pattern_i
     images.write_image(gt / "jacobian.exr", np.asarray(scene.jacobian))
     images.write_image(gt / "albedo.exr", np.asarray(scene.albedo))
     np.save(gt / "footprints.npy", np.asarray(sim.footprints.to_tiles(scene.footprints)))
+    proj = VirtualProjector(config)
     if pattern_images:
         names = list(pattern_images)
         stack = np.stack([pattern_images[n] for n in names])
         relit = np.asarray(sim.render_relit(scene, stack))
-        proj = VirtualProjector(config)
         for n, r in zip(names, relit):
             images.write_image(gt / "relit" / f"{n}.exr", r)
-            proj.show(pattern_images[n])
-            expected = np.asarray(sim.render(scene, proj.emitted[None], ambient=config.ambient))[0]
-            images.write_image(gt / "expected" / f"{n}.exr", expected)
+    flat = {name: np.broadcast_to(np.asarray(col, np.float32), tuple(config.projector_shape) + (3,))
+            for name, col in patterns.CALIBRATION_COLORS.items()}
+    flat["black"] = np.zeros(tuple(config.projector_shape) + (3,), np.float32)
+    for n, pat in {**pattern_images, **flat}.items():
+        proj.show(np.ascontiguousarray(pat))
+        expected = np.asarray(sim.render(scene, proj.emitted[None], ambient=config.ambient))[0]
+        images.write_image(gt / "expected" / f"{n}.exr", expected)
     (gt / "gt.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
 
 

@@ -10,6 +10,9 @@ Each baseline is a per-pixel predictor with the streamed relighting signature
 - ``energy_delta``: a delta carrying all the measured light ``2A - black`` (all light leaves where
   it entered: energy-correct, no spread).
 - ``constant``: the training set's mean footprint everywhere (spatially constant).
+- ``light_transport`` (:func:`light_transport_relight`, an image method, not a footprint):
+  relight by the linear combination of the captured dot frames, ``sum_j P(j) D_j``
+  (dual photography); needs all ``m^2`` dot frames of the view.
 - ``analytic``: per pixel an axis-aligned Gaussian whose modulation transfer matches the measured
   HF fringe modulation in x and y: a fringe of camera-space wave vector ``k`` keeps the fraction
   ``exp(-k^T S k / 2)`` of its modulation under a Gaussian of covariance ``S``, so
@@ -111,3 +114,24 @@ def analytic(cov: np.ndarray, *, k: int) -> Predict:
         g = g / g.sum(axis=(1, 2), keepdims=True)
         return (g[..., None] * np.maximum(e_in, 0.0)[:, None, None, :]).astype(np.float32)
     return predict
+
+
+def light_transport_relight(dot_frames: np.ndarray, shifts: np.ndarray, spacing: int, correspondence: np.ndarray,
+                            patterns: np.ndarray) -> np.ndarray:
+    """Relit images ``(P, H, W, C)`` as ``sum_j P(j) D_j``: each black-subtracted dot frame
+    ``dot_frames (S, H, W, C)`` (shift ``shifts[s]``) weighted, at camera pixel y, by the pattern
+    ``(P, Hp, Wp, C)`` at the dot of that frame nearest to ``pi(y)`` (the dot whose light reaches
+    y: dots are farther apart than a footprint). Pixels with invalid correspondence stay 0.
+    """
+    p, hp, wp, _ = patterns.shape
+    xp, yp = correspondence[..., 0], correspondence[..., 1]
+    ok = np.isfinite(xp) & np.isfinite(yp)
+    xp, yp = np.where(ok, xp, 0.0), np.where(ok, yp, 0.0)
+    out = np.zeros((p,) + dot_frames.shape[1:], np.float32)
+    for frame, (sy, sx) in zip(dot_frames, np.asarray(shifts).reshape(-1, 2)):
+        jx = (sx + spacing * np.round((xp - sx) / spacing)).astype(np.int64)
+        jy = (sy + spacing * np.round((yp - sy) / spacing)).astype(np.int64)
+        inside = ok & (jx >= 0) & (jx < wp) & (jy >= 0) & (jy < hp)
+        val = patterns[:, np.clip(jy, 0, hp - 1), np.clip(jx, 0, wp - 1)] * inside[None, ..., None]
+        out += val * frame[None]
+    return out

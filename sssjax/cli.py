@@ -55,6 +55,8 @@ def _add_extract(sub) -> None:
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--k", type=int, default=16, help="footprint tile size K")
     p.add_argument("--dtype", default="float16", help="float16 or float32 tiles")
+    p.add_argument("--targets", default="consistent", choices=("consistent", "crop"),
+                   help="footprints fitted to reproduce the dot frames (default) or the paper's crop targets")
     p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
     p.add_argument("--demosaic", default="malvar2004")
 
@@ -62,7 +64,7 @@ def _add_extract(sub) -> None:
         from sssjax.io.session import RawPipeline
         from sssjax.jobs.extract import run_extract
 
-        run_extract(a.session, a.out, k=a.k, dtype=a.dtype,
+        run_extract(a.session, a.out, k=a.k, dtype=a.dtype, targets=a.targets,
                     pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic))
 
     p.set_defaults(func=run)

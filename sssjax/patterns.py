@@ -239,10 +239,12 @@ def relight_test_patterns(height: int, width: int, *, stripe_period: int = 16) -
     }
 
 
-# Smooth patterns test a footprint's energy, fine ones its shape (FINDINGS.md).
-PATTERN_KINDS = {"red_white": "fine", "green_white": "fine", "gradient": "smooth", "stripes_4": "fine",
+# Smooth patterns test a footprint's energy, fine ones its shape (docs/fidelity.md). The flat
+# R/G/B/W frames fit the colour matrix and are never scored.
+PATTERN_KINDS = {"red_white": "smooth", "green_white": "smooth", "gradient": "smooth", "stripes_4": "fine",
                  "stripes_8": "fine", "checker_8": "fine", "natural": "fine",
                  "red": "smooth", "green": "smooth", "blue": "smooth", "white": "smooth"}
+TEST_PATTERNS = ("red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural")
 
 
 CALIBRATION_COLORS = {

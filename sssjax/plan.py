@@ -51,9 +51,13 @@ def relight_records(names: Iterable[str], *, ext: str = "png") -> list[dict[str,
 
 def paper_plan(projector_shape: tuple[int, int], *, dot_spacing: int | None = 55,
                dot_shifts: Iterable[Sequence[int]] | None = None, relight: Iterable[str] = (),
-               p0: float = 4.0, steps: int = 3, kind: str = "heterodyne", black: int = 2,
+               p0: float = 4.0, steps: int = 3, kind: str = "heterodyne", black: int = 32,
                ext: str = "png") -> list[dict[str, Any]]:
     """The paper's acquisition: black, calibration, PSP (54), dot grid (m x m), relight captures.
+
+    ``black`` frames: 32 by default. Every dot frame has the mean black frame subtracted and every
+    relit pixel sums about ``K^2 |det J|`` dot-frame pixels, so the black frame's noise adds up
+    coherently; with 2 frames it cost ~3 dB of relit PSNR on the virtual rig (docs/fidelity.md).
 
     ``dot_spacing=None`` leaves the dots out (a view for inference only).
     """

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from hw.demo import run_demo
+from sssjax.patterns import TEST_PATTERNS
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +24,14 @@ def test_demo_smoke_writes_the_report_with_filled_tables(demo):
     assert "soap2/front" in report and "soap/back" in report
     data = json.loads((out / "report" / "report.json").read_text())
     for view, info in data["relit"].items():
-        for method in ("unet", "measured", "direct_only", "energy_delta", "constant", "analytic"):
+        for method in ("unet", "consistent", "crop", "direct_only", "energy_delta", "constant", "analytic",
+                       "ceiling_truth", "ceiling_pipeline"):
             assert all(abs(m["psnr"]) < 1e3 for m in info[method].values()), (view, method)
+            # scored on test patterns only, against the capture and the noiseless image
+            assert set(info[method]) <= set(TEST_PATTERNS), (view, method, sorted(info[method]))
+            assert all(abs(m["noiseless"]["psnr"]) < 1e3 for m in info[method].values()), (view, method)
+        assert set(info["noise_floor"]) == set(info["unet"])
+    assert "against the noiseless expected capture" in report
     for line in report.splitlines():
         if line.startswith("![") and "](" in line:
             assert (out / "report" / line.split("](")[1].rstrip(")")).exists(), line

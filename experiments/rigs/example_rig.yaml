@@ -50,7 +50,7 @@ camera:
 acquisition:
   # settle_s: 0.15          # wait after each pattern change; default: calibration.settle_s, else 0.1
   retries: 2                # retries of a timed-out, stale, dropped or incomplete frame
-  black_frames: 2           # black frames in the paper plan
+  black_frames: 32          # black frames in the paper plan (>= 32: see docs/fidelity.md)
 
 plan:
   dot_spacing: 55           # the paper's dot grid (55 x 55 = 3025 shifts)

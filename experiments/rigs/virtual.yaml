@@ -19,7 +19,7 @@ virtual:
   noise: true
 acquisition:
   retries: 2
-  black_frames: 2
+  black_frames: 32
 plan:
   # dot_spacing defaults to the simulated size's spacing (sssjax.jobs.simulate.SIZES)
   relight: [red_white, green_white, gradient]

@@ -6,10 +6,13 @@ computes
 1. footprint metrics of the U-Net and the baselines (:mod:`sssjax.baselines`) against the
    dot-grid targets, per split (paper table 1: object+view, train/test, MSE, PSNR, SSIM, LPIPS;
    plus tail error outside the central 3x3 and per-channel energy error);
-2. relit metrics per pattern (paper tables 2 and 3): every method relights the view's captured
-   patterns (relight captures and the R/G/B/W calibration frames), colour-corrected with its own
-   3x3 matrix fitted on the calibration frames, against the black-subtracted captures inside the
-   object mask; patterns are split into smooth (energy) and fine (shape) kinds;
+2. relit metrics per test pattern (paper tables 2 and 3): every method relights the view's relight
+   captures and its R/G/B/W calibration frames; the calibration frames only fit the method's 3x3
+   colour matrix and are never scored. Test patterns are scored inside the object mask against
+   the black-subtracted capture and, on the virtual rig, the noiseless expected capture, beside
+   the capture-noise floor and two ceilings (true footprints through the true geometry, and
+   through the decoded geometry: the pipeline ceiling) (:func:`evaluate_view`); patterns are
+   split into smooth (energy) and fine (shape) kinds;
 
 and writes ``report.md`` (+ ``report.json``) with target/output/error figures, footprint
 galleries, correspondence and direct/global maps and training curves.
@@ -32,9 +35,11 @@ from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.decode import correspondence_preview
 from sssjax.jobs.relight import compare_figure, load_run, view_inputs
-from sssjax.relight import make_model_predict, relight_streamed
+from sssjax.relight import make_model_predict, relight_streamed, relight_unstreamed
 
-METHODS = ("unet", "measured", "direct_only", "energy_delta", "constant", "analytic")
+METHODS = ("unet", "consistent", "crop", "light_transport", "energy_delta", "analytic", "constant", "direct_only")
+REFERENCES = ("noise_floor", "ceiling_truth", "ceiling_pipeline")
+TARGET_METHODS = ("consistent", "crop")  # the dataset's targets (and the crop targets beside consistent ones)
 SPLIT_LABEL = {v: k for k, v in SPLIT_NAMES.items()}
 
 
@@ -95,14 +100,14 @@ def footprint_metrics(pred: np.ndarray, target: np.ndarray, *, chunk: int = 256)
     return out
 
 
-def relit_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+def relit_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray, *, lpips: bool = True) -> dict[str, float]:
     """Relit-image metrics inside the object mask, data range = the target's 99.9th percentile."""
     rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
     rng = rng if rng > 0 else 1.0
     a, b = output / rng, target / rng
     out = {"mse": float(metrics.mse(a, b, mask=mask)), "psnr": float(metrics.psnr(a, b, mask=mask)),
            "ssim": float(metrics.ssim(a, b, mask=mask))}
-    if min(a.shape[:2]) >= 31:
+    if lpips and min(a.shape[:2]) >= 31:
         m = mask[..., None]
         out["lpips"] = float(metrics.lpips(np.clip(a * m, 0, 1), np.clip(b * m, 0, 1)))
     return out
@@ -122,8 +127,11 @@ def _predict_tiles(fn, inputs: np.ndarray, energy: np.ndarray, centres: np.ndarr
 
 
 def view_predictors(view: dict[str, np.ndarray], session: Session, *, model_fn, k: int, scale: float,
-                    mean_tile: np.ndarray, coords: np.ndarray, targets: np.ndarray) -> dict[str, Callable]:
-    """The U-Net and every baseline as per-pixel predictors for one view."""
+                    mean_tile: np.ndarray, coords: np.ndarray, targets: np.ndarray,
+                    target_kind: str = "crop") -> dict[str, Callable]:
+    """The U-Net and every baseline as per-pixel predictors for one view; ``targets`` (model units)
+    at ``coords`` are the dataset's, of kind ``target_kind``; beside consistent targets the view's
+    crop targets are cut too (the paper's ablation)."""
     periods, _ = session.psp_periods("x")
     hf = session.high_frequency_frames()
     cov = baselines.analytic_covariance(hf, view["correspondence"], view["mask"], p0=min(periods),
@@ -134,8 +142,29 @@ def view_predictors(view: dict[str, np.ndarray], session: Session, *, model_fn, 
              "constant": baselines.constant(mean_tile),
              "analytic": baselines.analytic(cov, k=k)}
     if len(coords):
-        preds["measured"] = baselines.measured(coords, targets, view["mask"].shape)
+        preds[target_kind] = baselines.measured(coords, targets, view["mask"].shape)
+    if target_kind != "crop" and session.select("dots"):
+        from sssjax.jobs.extract import extract_session
+
+        part = extract_session(session, k=k)
+        if len(part["coords"]):
+            preds["crop"] = baselines.measured(part["coords"], part["targets"] * scale, view["mask"].shape)
     return preds
+
+
+def view_image_methods(session: Session, view: dict[str, np.ndarray]) -> dict[str, Callable]:
+    """Methods that relight without footprints: the light-transport baseline where the view has
+    every dot shift of its grid."""
+    dots = session.select("dots")
+    if not dots:
+        return {}
+    m = int(dots[0]["spacing"])
+    shifts = np.array([r["shift"] for r in dots], np.int64)
+    if len({tuple(v) for v in shifts.tolist()}) != m * m:
+        return {}
+    frames = np.stack([session.read(r) for r in dots]) - view["black"]
+    corr = np.where(view["mask"][..., None], view["correspondence"], np.nan)
+    return {"light_transport": lambda pats: baselines.light_transport_relight(frames, shifts, m, corr, pats)}
 
 
 def _mean_tile(ds: FootprintDataset, idx: np.ndarray) -> np.ndarray:
@@ -145,32 +174,87 @@ def _mean_tile(ds: FootprintDataset, idx: np.ndarray) -> np.ndarray:
     return (acc / max(len(idx), 1)).astype(np.float32)
 
 
+def _ground_truth(session: Session) -> dict[str, Any] | None:
+    """``gt/`` of a simulated session (footprints memory-mapped), or None on a real rig's."""
+    gt = session.root / "gt"
+    if not (gt / "gt.json").is_file():
+        return None
+    out: dict[str, Any] = {"info": json.loads((gt / "gt.json").read_text())}
+    out["correspondence"] = images.read_image(gt / "correspondence.exr").astype(np.float32)
+    out["lit"] = images.read_image(gt / "lit.png") > 127
+    fp = gt / "footprints.npy"
+    out["footprints"] = np.load(fp, mmap_mode="r") if fp.is_file() else None
+    out["expected"] = {q.stem: q for q in sorted((gt / "expected").glob("*.exr"))}
+    return out
+
+
 def evaluate_view(name: str, session: Session, *, predictors: dict[str, Callable], view: dict[str, np.ndarray],
-                  k: int, scale: float, band_rows: int, batch: int, fig_dir: Path | None) -> dict[str, Any]:
-    """Relit metrics per method and pattern for one view (captured relight + calibration frames)."""
-    recs = session.select("relight") + session.select("calib")
-    if not recs:
+                  k: int, scale: float, band_rows: int, batch: int, fig_dir: Path | None,
+                  image_methods: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None) -> dict[str, Any]:
+    """Relit metrics per method and test pattern for one view.
+
+    Every method relights the view's relight captures (the test patterns) and its R/G/B/W
+    calibration frames; the calibration frames only fit that method's 3x3 colour matrix. Each
+    test pattern is scored inside the decoded object mask against the black-subtracted capture
+    and, on the virtual rig, against the noiseless expected capture (``gt/expected``); the
+    ``noise_floor`` entry is the capture itself scored against the noiseless image, and the
+    ``ceiling_truth`` / ``ceiling_pipeline`` entries relight the true footprints through the true
+    and the decoded geometry (:func:`relit_ceilings`).
+
+    ``image_methods`` adds methods that relight patterns ``(P, Hp, Wp, 3)`` into images
+    ``(P, H, W, 3)`` directly (camera units), e.g. the light-transport baseline.
+    """
+    tests = session.select("relight")
+    calib = session.select("calib")
+    if not tests and not calib:
         raise SessionError(f"{session.root}: no relight or calibration captures to evaluate relighting against")
-    pat_names = [Path(r["pattern"]).stem if r["sequence"] == "relight" else Path(r["file"]).stem for r in recs]
+    if not calib:
+        raise SessionError(f"{session.root}: no calibration (R/G/B/W) captures to fit the colour matrix on")
+    if not tests:
+        raise SessionError(f"{session.root}: no relight captures (test patterns) to evaluate relighting against")
+    recs = tests + calib
+    pat_names = [Path(r["pattern"]).stem for r in tests]
     pats = np.stack([session.projected_pattern(r) for r in recs])
     captured = np.stack([session.read(r) - view["black"] for r in recs])
-    calib_idx = [i for i, r in enumerate(recs) if r["sequence"] == "calib"]
+    nt = len(tests)
     mask = view["mask"]
-    res: dict[str, Any] = {}
+    gt = _ground_truth(session)
+    noiseless = None
+    if gt is not None and "black" in gt["expected"] and all(n in gt["expected"] for n in pat_names):
+        black_nl = images.read_image(gt["expected"]["black"]).astype(np.float32)
+        noiseless = np.stack([images.read_image(gt["expected"][n]).astype(np.float32) - black_nl for n in pat_names])
+    relit_all: dict[str, np.ndarray] = {m: np.asarray(fn(pats), np.float32) for m, fn in (image_methods or {}).items()}
     for method, fn in predictors.items():
-        relit = relight_streamed(fn, inputs=view["inputs"], energy=view["light"] * scale,
-                                 correspondence=view["correspondence"], mask=mask, patterns=pats, k=k,
-                                 band_rows=band_rows, batch=batch) / scale
-        x = color.fit_color_matrix(relit[calib_idx][:, mask].reshape(-1, 3), captured[calib_idx][:, mask].reshape(-1, 3))
-        relit = color.apply_color_matrix(relit, x)
+        relit_all[method] = relight_streamed(fn, inputs=view["inputs"], energy=view["light"] * scale,
+                                             correspondence=view["correspondence"], mask=mask, patterns=pats, k=k,
+                                             band_rows=band_rows, batch=batch) / scale
+    if gt is not None and gt["footprints"] is not None and gt["footprints"].shape[2] == k:
+        fp = jnp.asarray(np.asarray(gt["footprints"], np.float32))
+        relit_all["ceiling_truth"] = np.asarray(relight_unstreamed(
+            fp, jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"]), jnp.asarray(pats)))
+        relit_all["ceiling_pipeline"] = np.asarray(relight_unstreamed(
+            fp, jnp.asarray(view["correspondence"]), jnp.asarray(mask), jnp.asarray(pats)))
+    res: dict[str, Any] = {}
+    if noiseless is not None:
+        res["noise_floor"] = {}
+        for pn, cap, nl in zip(pat_names, captured[:nt], noiseless):
+            m = {"kind": pattern_lib.PATTERN_KINDS.get(pn, "fine"), "noiseless": relit_metrics(cap, nl, mask, lpips=False)}
+            res["noise_floor"][pn] = m
+    for method, relit in relit_all.items():
+        x = color.fit_color_matrix(relit[nt:][:, mask].reshape(-1, 3), captured[nt:][:, mask].reshape(-1, 3))
+        relit = color.apply_color_matrix(relit[:nt], x)
         res[method] = {}
-        for pn, out, tgt in zip(pat_names, relit, captured):
-            m = relit_metrics(out, tgt, mask)
+        for i, (pn, out, tgt) in enumerate(zip(pat_names, relit, captured[:nt])):
+            m = relit_metrics(out, tgt, mask, lpips=method == "unet")
             m["kind"] = pattern_lib.PATTERN_KINDS.get(pn, "fine")
+            if noiseless is not None:
+                m["noiseless"] = relit_metrics(out, noiseless[i], mask, lpips=False)
             res[method][pn] = m
             if fig_dir is not None and method == "unet":
-                compare_figure(fig_dir / f"relit_{name.replace('/', '_')}_{pn}.png", tgt, out, mask,
-                               f"{name} {pn}: U-Net PSNR {m['psnr']:.2f} dB")
+                ref = tgt if noiseless is None else noiseless[i]
+                compare_figure(fig_dir / f"relit_{name.replace('/', '_')}_{pn}.png", ref, out, mask,
+                               f"{name} {pn}: U-Net PSNR {m['psnr']:.2f} dB vs capture"
+                               + ("" if noiseless is None else f", {m['noiseless']['psnr']:.2f} dB vs noiseless"))
     return res
 
 
@@ -233,7 +317,8 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
     """``report.md``: the paper's three tables, the baselines, pattern kinds, figures."""
     lines = [f"# sssjax evaluation: {result['run']}", "",
              f"Checkpoint step {result['step']}. Footprints in target units (peak ~1); relit images "
-             "colour-corrected per method, inside the object mask, data range = the capture's 99.9th percentile.", ""]
+             "colour-corrected per method (3x3 matrix fitted on the R/G/B/W captures, which are not scored), inside the "
+             "object mask, data range = the reference's 99.9th percentile.", ""]
     lines += ["## Table 1: footprints (U-Net vs dot-grid targets)", "",
               "| object/view | split | MSE | PSNR | SSIM | LPIPS | tail err | energy err |", "|---|---|---|---|---|---|---|---|"]
     for view, splits in result["footprints"].items():
@@ -243,13 +328,38 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
                 lines.append(f"| {view} | {split} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |")
     for title, roles in (("Table 2: relit images per pattern (training and held-out views)", ("train", "heldout_view", "test")),
                          ("Table 3: unseen object", ("heldout_object",))):
-        lines += ["", f"## {title}", "", "| object/view | pattern | kind | MSE | PSNR | SSIM | LPIPS |", "|---|---|---|---|---|---|---|"]
+        lines += ["", f"## {title}", "", "U-Net, colour-corrected, inside the object mask; PSNR against the capture and "
+                  "against the noiseless expected capture (nl), and the distance to the pipeline ceiling (nl).", "",
+                  "| object/view | pattern | kind | MSE | PSNR | SSIM | LPIPS | PSNR nl | SSIM nl | ceiling - U-Net (dB, nl) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for view, info in result["relit"].items():
             if result["roles"].get(view) not in roles:
                 continue
             for pn, m in info.get("unet", {}).items():
-                lines.append(f"| {view} | {pn} | {m['kind']} | {_fmt(m)} |")
-    lines += ["", "## Baselines: relit PSNR (dB) per view, mean over smooth / fine patterns", "",
+                nl = m.get("noiseless", {})
+                ceil = info.get("ceiling_pipeline", {}).get(pn, {}).get("noiseless", {})
+                gap = f"{ceil['psnr'] - nl['psnr']:.2f}" if nl and ceil else "-"
+                nlc = f"{nl['psnr']:.2f} | {nl['ssim']:.4f}" if nl else "- | -"
+                lines.append(f"| {view} | {pn} | {m['kind']} | {_fmt(m)} | {nlc} | {gap} |")
+    cols = [c for c in (*REFERENCES, *METHODS) if any(c in info for info in result["relit"].values())]
+    for against, title in (("noiseless", "against the noiseless expected capture"), ("capture", "against the capture")):
+        lines += ["", f"## Relit PSNR (dB) per test pattern, {title}", "",
+                  "noise_floor: the capture itself; ceiling_truth: true footprints, true geometry; ceiling_pipeline: "
+                  "true footprints through the decoded correspondence and object mask; consistent / crop: the "
+                  "dot-consistent and the paper's crop targets; light_transport: sum_j P(j) D_j of the dot frames.", "",
+                  "| object/view | pattern | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+        for view, info in result["relit"].items():
+            pats = list(info.get("unet", next(iter(info.values()), {})))
+            for pn in pats:
+                cells = []
+                for c in cols:
+                    m = info.get(c, {}).get(pn)
+                    v = None if m is None else (m.get("noiseless", {}).get("psnr") if against == "noiseless"
+                                                else (None if c == "noise_floor" else m.get("psnr")))
+                    cells.append("-" if v is None else f"{v:.2f}")
+                if any(cc != "-" for cc in cells):
+                    lines.append(f"| {view} | {pn} | " + " | ".join(cells) + " |")
+    lines += ["", "## Baselines: relit PSNR (dB) per view, mean over smooth / fine test patterns, vs capture", "",
               "| object/view | " + " | ".join(f"{m} smooth | {m} fine" for m in METHODS) + " |",
               "|---|" + "---|" * (2 * len(METHODS))]
     for view, info in result["relit"].items():
@@ -311,8 +421,10 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
             result["roles"][name] = "train"
         rows = ds.take(idx_v, ("targets", "coords"))
         preds = view_predictors(view, session, model_fn=model_fn, k=k, scale=scale, mean_tile=mean_tile,
-                                coords=np.asarray(rows["coords"], np.int64), targets=rows["targets"])
+                                coords=np.asarray(rows["coords"], np.int64), targets=rows["targets"],
+                                target_kind=str(ds.meta.get("targets", "crop")))
         preds = {m: f for m, f in preds.items() if m in methods}
+        image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}
         # Footprint metrics per split on (a deterministic subset of) this view's tiles.
         result["footprints"][name] = {}
         for code in np.unique(labels[idx_v]):
@@ -325,7 +437,7 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
             split = SPLIT_LABEL[int(code)]
             result["footprints"][name][split] = {}
             for meth, fn in preds.items():
-                if meth == "measured":
+                if meth in TARGET_METHODS:
                     continue
                 p = _predict_tiles(fn, d["inputs"], energy, centres, batch=batch)
                 result["footprints"][name][split][meth] = footprint_metrics(p, d["targets"])
@@ -338,7 +450,8 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
                 footprint_gallery(f, gallery, f"{name} ({split}): footprints at {len(pick)} pixels")
                 figures["footprints"].append(f"figures/{f.name}")
         result["relit"][name] = evaluate_view(name, session, predictors=preds, view=view, k=k, scale=scale,
-                                              band_rows=band_rows, batch=batch, fig_dir=fig_dir)
+                                              band_rows=band_rows, batch=batch, fig_dir=fig_dir,
+                                              image_methods=image_methods)
         figures["relit"] += [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in result["relit"][name]["unet"]]
         base = name.replace("/", "_")
         images.write_image(fig_dir / f"corr_{base}.png", correspondence_preview(view["correspondence"], session.projector_shape))
@@ -357,22 +470,35 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
     return result
 
 
+def _psnr(info: dict[str, Any], method: str, pattern: str, against: str) -> float | None:
+    m = info.get(method, {}).get(pattern)
+    if m is None:
+        return None
+    return m.get("noiseless", {}).get("psnr") if against == "noiseless" else m.get("psnr")
+
+
 def headline(result: dict[str, Any]) -> dict[str, str]:
-    """Unseen-object relit PSNR per pattern, and whether the U-Net beats every baseline but the
-    measured footprints (mean relit PSNR over the held-out views' patterns)."""
+    """Per held-out view: the U-Net's relit PSNR per test pattern against the noiseless image (or
+    the capture on a real rig) beside the pipeline ceiling; and whether the U-Net beats every
+    footprint-free baseline in mean relit PSNR over the held-out views."""
     out = {}
     held = [v for v, r in result["roles"].items() if r in ("heldout_object", "heldout_view")] or list(result["relit"])
     for v in held:
-        if result["roles"].get(v) == "heldout_object":
-            pats = result["relit"][v]["unet"]
-            out[f"unseen {v} relit PSNR"] = ", ".join(f"{p} {m['psnr']:.2f} dB" for p, m in pats.items()
-                                                       if p in ("red_white", "green_white", "gradient"))
+        info = result["relit"][v]
+        if "unet" not in info:
+            continue
+        against = "noiseless" if any("noiseless" in m for m in info["unet"].values()) else "capture"
+        parts = []
+        for p in info["unet"]:
+            u, c = _psnr(info, "unet", p, against), _psnr(info, "ceiling_pipeline", p, against)
+            parts.append(f"{p} {u:.2f}" + (f" (ceiling {c:.2f})" if c is not None else ""))
+        out[f"{result['roles'][v]} {v} U-Net relit PSNR vs {against} (dB)"] = ", ".join(parts)
     means = {m: np.mean([np.mean([x["psnr"] for x in result["relit"][v][m].values()]) for v in held
                          if m in result["relit"][v]]) for m in METHODS if any(m in result["relit"][v] for v in held)}
-    out["mean relit PSNR on held-out views"] = ", ".join(f"{m} {p:.2f} dB" for m, p in means.items())
+    out["mean relit PSNR vs capture on held-out views"] = ", ".join(f"{m} {p:.2f} dB" for m, p in means.items())
     if "unet" not in means:
         return out
-    others = [m for m in means if m not in ("unet", "measured")]
+    others = [m for m in means if m not in ("unet", *TARGET_METHODS, "light_transport")]
     beaten = [m for m in others if means["unet"] > means[m]]
-    out["U-Net beats"] = f"{len(beaten)}/{len(others)} non-measured baselines ({', '.join(beaten) or 'none'})"
+    out["U-Net beats"] = f"{len(beaten)}/{len(others)} footprint baselines ({', '.join(beaten) or 'none'})"
     return out

@@ -2,9 +2,15 @@
 
 Each session is decoded (:mod:`sssjax.jobs.decode`), its object mask and valid correspondence
 select the pixels, and :func:`sssjax.footprints.extract_view` cuts the input tiles (six HF PSP
-frames) and target tiles (dot frames minus the black frame, times |det J|). One global
-``target_scale`` (:func:`sssjax.footprints.target_scale`) over all sessions puts the targets
-near [0, 1]; it is stored in ``dataset.json``.
+frames) and the paper's crop targets (dot frames minus the black frame, times |det J|).
+
+``targets="consistent"`` (the default, docs/fidelity.md) then replaces the crop targets by
+footprints whose splat reproduces every dot frame (:mod:`sssjax.dotfit`): a low-rank basis is
+fitted by PCA of all views' crop targets (stored as ``basis.npy``), and each view's footprints
+are solved in it, with the white frame and the HF PSP frames as further constraints.
+``targets="crop"`` keeps the paper's targets (the ablation). One global ``target_scale``
+(:func:`sssjax.footprints.target_scale`) over all sessions puts the targets near [0, 1]; it is
+stored in ``dataset.json``.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
-from sssjax import footprints
+from sssjax import basis as basis_lib, dotfit, footprints
 from sssjax.io.dataset import write_dataset
 from sssjax.io.session import RawPipeline, Session, SessionError
 from sssjax.jobs.decode import DecodeConfig, decode_session
@@ -29,41 +35,99 @@ def view_name(session: Session) -> tuple[str, str]:
     return str(obj), str(view)
 
 
-def extract_session(session: Session, *, k: int, decode: DecodeConfig = DecodeConfig()) -> dict[str, np.ndarray]:
-    """Extract one session's tiles (unscaled); errors name the session if it has no dots."""
+TARGET_KINDS = ("consistent", "crop")
+
+
+def dot_captures(session: Session) -> tuple[list, int, np.ndarray]:
+    """The session's dot records, their spacing and shifts ``(S, 2)``; errors name the session."""
     dots = session.select("dots")
     if not dots:
         raise SessionError(f"{session.root}: no dot captures; extraction needs the dot grid (sequence 'dots')")
     spacings = {int(r["spacing"]) for r in dots}
     if len(spacings) != 1:
         raise SessionError(f"{session.root}: dot frames mix spacings {sorted(spacings)}")
+    return dots, spacings.pop(), np.array([r["shift"] for r in dots], np.int64)
+
+
+def fit_consistent(session: Session, part: dict[str, np.ndarray], basis: np.ndarray, *, k: int,
+                   decode: DecodeConfig = DecodeConfig(),
+                   config: dotfit.TargetFitConfig = dotfit.TargetFitConfig()) -> tuple[np.ndarray, dict]:
+    """Dot-consistent targets at ``part["coords"]`` (:func:`sssjax.dotfit.view_targets`)."""
+    dots, spacing, shifts = dot_captures(session)
+    dec = decode_session(session, decode)
+    black = session.black_frame()
+    black = 0.0 if black is None else black
+    dot_frames = np.stack([session.read(r) for r in dots]) - black
+    names = {(1.0, 0.0, 0.0): "red", (0.0, 1.0, 0.0): "green", (0.0, 0.0, 1.0): "blue", (1.0, 1.0, 1.0): "white"}
+    flats = {}
+    for r in session.select("calib"):
+        colour = tuple(float(v) for v in r.get("color", ()))
+        if colour in names:
+            flats[names[colour]] = session.read(r) - black
+    crosstalk = None
+    if config.unmix and all(n in flats for n in ("red", "green", "blue")):
+        crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], dec.object_mask)
+    hf_recs = session.high_frequency_records()
+    extra = [session.read(r) - black for r in hf_recs]
+    extra_pats = [session.projected_pattern(r) for r in hf_recs]
+    if "white" in flats:
+        extra.append(flats["white"])
+        extra_pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
+    targets, info = dotfit.view_targets(
+        dot_frames=dot_frames, dot_shifts=shifts, spacing=spacing, correspondence=dec.correspondence,
+        fit_mask=dec.mask, coords=part["coords"], basis=basis, projector_shape=tuple(session.projector_shape), k=k,
+        extra_frames=np.stack(extra), extra_patterns=np.stack(extra_pats), crosstalk=crosstalk, config=config)
+    info["crosstalk"] = None if crosstalk is None else np.asarray(crosstalk).round(5).tolist()
+    return targets, info
+
+
+def extract_session(session: Session, *, k: int, decode: DecodeConfig = DecodeConfig()) -> dict[str, np.ndarray]:
+    """Extract one session's tiles with the paper's crop targets (unscaled); errors name the
+    session if it has no dots."""
+    dots, spacing, shifts = dot_captures(session)
     dec = decode_session(session, decode)
     black = session.black_frame()
     dot_frames = np.stack([session.read(r) for r in dots])
-    shifts = np.array([r["shift"] for r in dots], np.int64)
     return footprints.extract_view(correspondence=dec.correspondence, valid=dec.object_mask,
                                    hf_frames=session.high_frequency_frames(), dot_frames=dot_frames,
-                                   dot_shifts=shifts, spacing=spacings.pop(), k=k, black=black)
+                                   dot_shifts=shifts, spacing=spacing, k=k, black=black)
 
 
 def run_extract(sessions: Sequence[str], out: str, *, k: int = 16, dtype: str = "float16",
-                pipeline: RawPipeline = RawPipeline(), progress: bool = True) -> Path:
-    """The extract verb: every session -> one dataset folder ``out``."""
+                pipeline: RawPipeline = RawPipeline(), progress: bool = True, targets: str = "consistent",
+                fit: dotfit.TargetFitConfig = dotfit.TargetFitConfig()) -> Path:
+    """The extract verb: every session -> one dataset folder ``out`` (see the module docstring)."""
     if not sessions:
         raise ValueError("extract needs at least one --session")
-    parts, views = [], []
-    for path in tqdm(sessions, desc="extract", unit="session", disable=not progress):
+    if targets not in TARGET_KINDS:
+        raise ValueError(f"targets must be one of {TARGET_KINDS}, got {targets!r}")
+    parts, views, opened = [], [], []
+    for path in tqdm(sessions, desc="extract (crop)", unit="session", disable=not progress):
         s = Session(path, pipeline=pipeline)
         obj, view = view_name(s)
         part = extract_session(s, k=k)
         parts.append(part)
-        views.append({"name": f"{obj}/{view}", "object": obj, "view": view, "session": str(path)})
+        opened.append(s)
+        views.append({"name": f"{obj}/{view}", "object": obj, "view": view, "session": str(Path(path).resolve())})
     names = [v["name"] for v in views]
     if len(set(names)) != len(names):
         raise ValueError(f"two sessions have the same object/view name: {names}")
+    extra = {"raw_pipeline": pipeline.to_dict(), "targets": targets}
+    basis = None
+    if targets == "consistent":
+        crops = np.concatenate([p["targets"] for p in parts])
+        basis = basis_lib.fit_basis(crops, fit.rank, deltas=fit.deltas)
+        extra["target_fit"] = dict(fit._asdict(), views={})
+        for s, part, v in tqdm(list(zip(opened, parts, views)), desc="extract (fit)", unit="session",
+                               disable=not progress):
+            part["targets"], info = fit_consistent(s, part, basis, k=k, config=fit)
+            extra["target_fit"]["views"][v["name"]] = info
     scale = footprints.target_scale(np.concatenate([p["targets"] for p in parts]))
-    extra = {"raw_pipeline": pipeline.to_dict()}
+    if basis is not None:  # before dataset.json, which marks a finished dataset
+        Path(out).mkdir(parents=True, exist_ok=True)
+        np.save(Path(out) / "basis.npy", basis)
     write_dataset(out, parts, views, k=k, target_scale=scale, dtype=dtype, extra=extra)
     n = sum(len(p["coords"]) for p in parts)
-    print(f"extracted {n} tiles (K={k}) from {len(parts)} sessions -> {out} (target_scale {scale:.4g})")
+    print(f"extracted {n} tiles (K={k}, {targets} targets) from {len(parts)} sessions -> {out} "
+          f"(target_scale {scale:.4g})")
     return Path(out)

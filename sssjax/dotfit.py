@@ -1,0 +1,416 @@
+"""Footprints that reproduce the dot frames (docs/fidelity.md; DESIGN "Light transport and footprints").
+
+With bilinear projector sampling, the frame of the dot grid with shift ``s`` is
+
+    D_s[y] = sum_x w_s(x) F_x[y - x + K//2],     w_s(x) = P_s(pi(x))          (splat, DESIGN eq.)
+
+and any footprints that reproduce every dot frame relight every projector pattern exactly (the
+weights are linear in P). This module finds such footprints per view: in a low-rank basis
+(:mod:`sssjax.basis`), by damped CGLS over the exact forward model and its adjoint,
+
+    min_a  sum_s || D_s - black - A_s(a) ||^2 + lam ||a||^2,    F_x = sum_r a_{x,r} B_r,
+
+then clipped at zero (footprints are light: non-negative). The damping and the low rank keep
+noise from being fitted: a view of pure noise gives footprints near zero.
+
+The operator. Each camera pixel ``x`` has at most four bilinear corners ``j`` (projector
+pixels) with weights ``beta``; corner ``j`` is lit only in the frame of its shift
+``(j_y % m, j_x % m)``. So ``A`` is sparse: for every captured dot ``j`` the pixels whose
+corners include it deposit ``beta F_x`` into an ``L x L`` patch around the dot's camera
+position (``L = K + 2M``, ``M`` the pixels' spread around it), and the patches are added into
+their frames. That is the dense ``splat`` of every dot pattern, computed in about ``4 K^2``
+operations per pixel instead of ``m^2 K^2`` (the test checks it against :func:`sssjax.splat.splat`).
+The adjoint comes from ``jax.linear_transpose``. The geometry (which pixel reaches which dot,
+with what weight) is bookkeeping done once on the host (:func:`dot_system`).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from sssjax import basis as basis_lib
+
+
+class DotSystem(NamedTuple):
+    """Host-side geometry of one view's dot captures (NumPy arrays; see the module docstring).
+
+    pixels: ``(N, 2)`` int ``[y, x]`` of the fitted camera pixels.
+    frame: ``(D,)`` int, the captured frame that lit dot ``d``.
+    origin: ``(D, 2)`` int, camera ``[y, x]`` of patch ``d``'s top-left element.
+    index: ``(Q, 2)`` int, the (patch, pixel row) of every pair "pixel reaches the patch's dot",
+      sorted by the pixel's offset ``o`` from the patch anchor (``counts[o]`` pairs each).
+    weight: ``(Q,)`` float32 bilinear weight of each pair.
+    radius: ``M``; offsets ``o`` run over ``[-M, M]^2`` around the patch's anchor pixel.
+    counts: pairs per offset, ``(2M + 1)^2`` Python ints (static shapes).
+    k: footprint size; shape: ``(H, W)`` of the camera; frames: number of dot frames.
+    """
+
+    pixels: np.ndarray
+    frame: np.ndarray
+    origin: np.ndarray
+    index: np.ndarray
+    weight: np.ndarray
+    radius: int
+    k: int
+    shape: tuple[int, int]
+    frames: int
+    counts: tuple[int, ...]
+
+
+def bilinear_corners(correspondence: np.ndarray, projector_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The four projector pixels and weights :func:`sssjax.splat.sample_projector` uses.
+
+    Returns ``jy, jx (..., 4)`` int and ``beta (..., 4)`` float (0 where the coordinate is
+    outside the projector or NaN), in the order (y0x0, y0x1, y1x0, y1x1).
+    """
+    hp, wp = projector_shape
+    xp = correspondence[..., 0].astype(np.float32)
+    yp = correspondence[..., 1].astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        inside = (xp >= -0.5) & (xp < wp - 0.5) & (yp >= -0.5) & (yp < hp - 0.5)
+    xc = np.clip(np.where(inside, xp, 0.0), 0.0, wp - 1.0)
+    yc = np.clip(np.where(inside, yp, 0.0), 0.0, hp - 1.0)
+    x0, y0 = np.floor(xc), np.floor(yc)
+    fx, fy = xc - x0, yc - y0
+    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+    x1, y1 = np.minimum(x0 + 1, wp - 1), np.minimum(y0 + 1, hp - 1)
+    jy = np.stack([y0, y0, y1, y1], -1)
+    jx = np.stack([x0, x1, x0, x1], -1)
+    beta = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    return jy, jx, np.where(inside[..., None], beta, 0.0).astype(np.float32)
+
+
+def dot_system(correspondence: np.ndarray, pixel_mask: np.ndarray, *, projector_shape: tuple[int, int],
+               spacing: int, shifts: np.ndarray, k: int, max_radius: int = 4) -> DotSystem:
+    """Which fitted pixel reaches which captured dot, and with what bilinear weight.
+
+    Args:
+      correspondence: ``(H, W, 2)`` decoded ``(x_p, y_p)``, NaN where invalid.
+      pixel_mask: ``(H, W)`` bool, the pixels whose footprints are fitted.
+      projector_shape: ``(Hp, Wp)``; spacing: dot spacing ``m``.
+      shifts: ``(S, 2)`` the captured frames' ``(s_y, s_x)`` (frame ``i`` has shift ``shifts[i]``).
+      k: footprint size K.
+      max_radius: largest spread ``M`` (camera px) of a patch's pixels around its anchor; a dot's
+        pixels beyond it are given further patches.
+    """
+    h, w = pixel_mask.shape
+    shifts = np.asarray(shifts, np.int64).reshape(-1, 2)
+    frame_of = -np.ones((spacing, spacing), np.int64)
+    for i, (sy, sx) in enumerate(shifts):
+        if frame_of[sy, sx] >= 0:
+            raise ValueError(f"dot shift {(int(sy), int(sx))} appears twice among the dot frames")
+        frame_of[sy, sx] = i
+    sel = pixel_mask & np.isfinite(correspondence).all(-1)
+    pixels = np.argwhere(sel)
+    jy, jx, beta = bilinear_corners(correspondence[sel], projector_shape)  # (N, 4)
+    fr = frame_of[jy % spacing, jx % spacing]
+    keep = (beta > 0) & (fr >= 0)
+    pix = np.broadcast_to(np.arange(len(pixels))[:, None], beta.shape)[keep]
+    dot_id = (jy * projector_shape[1] + jx)[keep]
+    b, fr = beta[keep], fr[keep]
+    if len(pix) == 0:
+        return DotSystem(pixels, np.zeros(0, np.int64), np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64),
+                         np.zeros((0,), np.float32), 0, k, (h, w), len(shifts), (0,))
+    # Duplicate (pixel, dot) pairs happen at the projector's border (clamped corners): merge them.
+    pair = pix * (projector_shape[0] * projector_shape[1]) + dot_id
+    upair, inv = np.unique(pair, return_inverse=True)
+    b = np.bincount(inv, weights=b).astype(np.float32)
+    pix = upair // (projector_shape[0] * projector_shape[1])
+    dot_id = upair % (projector_shape[0] * projector_shape[1])
+    fr = frame_of[(dot_id // projector_shape[1]) % spacing, (dot_id % projector_shape[1]) % spacing]
+    # One patch per dot around the weighted mean position of its pixels; pixels farther than
+    # ``max_radius`` from it (decoding outliers, surfaces that see the same projector pixel)
+    # form further patches of the same dot, so the operator stays exact.
+    group = np.unique(dot_id, return_inverse=True)[1]
+    py, px = pixels[pix, 0], pixels[pix, 1]
+    for _ in range(16):
+        _, ginv = np.unique(group, return_inverse=True)
+        wsum = np.bincount(ginv, weights=b)
+        ay = np.rint(np.bincount(ginv, weights=b * py) / wsum).astype(np.int64)
+        ax = np.rint(np.bincount(ginv, weights=b * px) / wsum).astype(np.int64)
+        far = np.maximum(np.abs(py - ay[ginv]), np.abs(px - ax[ginv])) > max_radius
+        if not far.any():
+            break
+        group = np.where(far, ginv + (ginv.max() + 1) * (1 + (py - ay[ginv] > 0) + 2 * (px - ax[ginv] > 0)), ginv)
+    else:
+        raise ValueError(f"the pixels of some dot spread more than max_radius={max_radius} camera px around "
+                         "every grouping tried: the correspondence is too noisy")
+    dinv = ginv
+    oy, ox = py - ay[dinv], px - ax[dinv]
+    radius = int(max(np.abs(oy).max(), np.abs(ox).max()))
+    dots = np.arange(len(ay))
+    side = 2 * radius + 1
+    slot = (oy + radius) * side + (ox + radius)
+    order = np.lexsort((dinv, slot))  # pairs grouped by patch offset
+    counts = np.bincount(slot, minlength=side * side)
+    frame = np.zeros(len(dots), np.int64)
+    frame[dinv] = fr
+    origin = np.stack([ay - k // 2 - radius, ax - k // 2 - radius], -1)
+    index = np.stack([dinv[order], pix[order]], -1)
+    weight = b[order].astype(np.float32)
+    return DotSystem(pixels, frame, origin, index, weight, radius, k, (h, w), len(shifts), tuple(int(c) for c in counts))
+
+
+@functools.partial(jax.jit, static_argnames=("radius", "shape", "frames", "counts", "patches"))
+def render_dots(footprints: jax.Array, index: jax.Array, weight: jax.Array, frame: jax.Array, origin: jax.Array,
+                *, radius: int, shape: tuple[int, int], frames: int, counts: tuple[int, ...], patches: int) -> jax.Array:
+    """The dot frames ``(S, H, W, C)`` that footprints ``(N, K, K, C)`` of the system's pixels render
+    (the splat of every dot pattern; see the module docstring). Linear in ``footprints``."""
+    n, k, _, c = footprints.shape
+    side = 2 * radius + 1
+    ell = k + 2 * radius
+    out_p = jnp.zeros((patches, ell, ell, c), footprints.dtype)
+    start = 0
+    for o, cnt in enumerate(counts):  # static offsets: rows of whole tiles, gathered and added
+        if cnt == 0:
+            continue
+        oy, ox = divmod(o, side)
+        sl = slice(start, start + cnt)
+        tile = footprints[index[sl, 1]] * weight[sl, None, None, None]
+        out_p = out_p.at[index[sl, 0], oy:oy + k, ox:ox + k].add(tile)
+        start += cnt
+    h, w = shape
+    pad = ell
+    out = jnp.zeros((frames, h + 2 * pad, w + 2 * pad, c), footprints.dtype)
+    rows = origin[:, 0, None] + pad + jnp.arange(ell)
+    cols = origin[:, 1, None] + pad + jnp.arange(ell)
+    out = out.at[frame[:, None, None], rows[:, :, None], cols[:, None, :]].add(out_p)
+    return out[:, pad:pad + h, pad:pad + w]
+
+
+def system_arrays(system: DotSystem) -> dict:
+    """The system's device arrays and static arguments for :func:`render_dots`."""
+    return dict(index=jnp.asarray(system.index, jnp.int32), weight=jnp.asarray(system.weight),
+                frame=jnp.asarray(system.frame, jnp.int32), origin=jnp.asarray(system.origin, jnp.int32),
+                radius=system.radius, shape=tuple(system.shape), frames=system.frames, counts=system.counts,
+                patches=len(system.frame))
+
+
+class FitResult(NamedTuple):
+    coeffs: jax.Array      # (N, R + 1, C)
+    footprints: jax.Array  # (N, K, K, C), clipped at 0
+    residual: jax.Array    # (iterations + 1,) relative data residual ||D - A a|| / ||D|| per iteration
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def splat_basis(coeffs: jax.Array, pixels: jax.Array, weights: jax.Array, basis: jax.Array, *,
+                shape: tuple[int, int]) -> jax.Array:
+    """``splat`` of low-rank footprints by FFT (DESIGN: relighting as ``R + 1`` convolutions).
+
+    ``C[y] = sum_r (B_r conv (a_r w))[y]`` with ``F_x = sum_r a_{x,r} B_r`` centred at ``K//2``,
+    equal to :func:`sssjax.splat.splat` of the reconstructed footprints.
+
+    Args:
+      coeffs: ``(N, R + 1, C)`` of the pixels ``pixels (N, 2)`` ``[y, x]``.
+      weights: ``(P, H, W, C)`` projector colour at each pixel (``P(pi(x))``).
+      basis: ``(R + 1, K, K, C)``; shape: ``(H, W)``.
+
+    Returns ``(P, H, W, C)``.
+    """
+    h, w = shape
+    r1, k, _, c = basis.shape
+    hp, wp = h + k, w + k
+    img = jnp.zeros((h, w, r1, c), coeffs.dtype).at[pixels[:, 0], pixels[:, 1]].add(coeffs)  # pixels are distinct
+    v = img[None] * weights[:, :, :, None, :]                     # (P, H, W, R+1, C)
+    vf = jnp.fft.rfft2(v, s=(hp, wp), axes=(1, 2))
+    # Kernel g[t] = B[t + K//2] at circular index t (mod the padded size).
+    g = jnp.roll(jnp.pad(basis, ((0, 0), (0, hp - k), (0, wp - k), (0, 0))), (-(k // 2), -(k // 2)), axis=(1, 2))
+    gf = jnp.fft.rfft2(g, axes=(1, 2))                              # (R+1, Hp, Wp//2+1, C)
+    out = jnp.fft.irfft2(jnp.einsum("pyxrc,ryxc->pyxc", vf, gf), s=(hp, wp), axes=(1, 2))
+    return out[:, :h, :w].astype(coeffs.dtype)
+
+
+def neighbour_pairs(pixels: np.ndarray) -> np.ndarray:
+    """``(E, 2)`` row pairs of 4-neighbouring pixels (right and down) among ``pixels (N, 2)``."""
+    if len(pixels) == 0:
+        return np.zeros((0, 2), np.int64)
+    h, w = pixels.max(0) + 2
+    lookup = -np.ones((h, w), np.int64)
+    lookup[pixels[:, 0], pixels[:, 1]] = np.arange(len(pixels))
+    right = lookup[pixels[:, 0], pixels[:, 1] + 1]
+    down = lookup[pixels[:, 0] + 1, pixels[:, 1]]
+    rows = np.arange(len(pixels))
+    pairs = np.concatenate([np.stack([rows, right], -1)[right >= 0], np.stack([rows, down], -1)[down >= 0]])
+    return pairs
+
+
+@functools.partial(jax.jit, static_argnames=("radius", "shape", "frames", "counts", "patches", "iterations"))
+def _cgls(data, basis, a0, damping, smooth, pairs, dense, dense_w, dense_scale, pixels, index, weight, frame, origin,
+          *, radius, shape, frames, counts, patches, iterations):
+    """Damped CGLS on ``|| [A; sqrt(mu) L; s A_dense] a - [D; 0; s E] ||^2 + lam ||a||^2`` (L: neighbour
+    differences; ``A_dense``: the splat of the extra frames' patterns)."""
+    def fwd(a):
+        frames_ = render_dots(basis_lib.reconstruct(a, basis), index, weight, frame, origin, radius=radius,
+                              shape=shape, frames=frames, counts=counts, patches=patches)
+        out = (frames_, jnp.sqrt(smooth) * (a[pairs[:, 0]] - a[pairs[:, 1]]))
+        if dense is not None:
+            out = out + (dense_scale * splat_basis(a, pixels, dense_w, basis, shape=shape),)
+        return out
+
+    adj = jax.linear_transpose(fwd, a0)
+
+    def dot(u, v):
+        return sum(jnp.vdot(x, y).real for x, y in zip(jax.tree.leaves(u), jax.tree.leaves(v)))
+
+    def sub(u, v, alpha):
+        return jax.tree.map(lambda x, y: x - alpha * y, u, v)
+
+    b = (data, jnp.zeros((pairs.shape[0],) + a0.shape[1:], a0.dtype))
+    if dense is not None:
+        b = b + (dense_scale * dense,)
+    norm_b = jnp.sqrt(dot(data, data))
+    r = sub(b, fwd(a0), 1.0)
+    s = adj(r)[0] - damping * a0
+    state = (a0, r, s, s, dot(s, s))
+
+    def step(state, _):
+        x, r, s, p, gamma = state
+        q = fwd(p)
+        delta = dot(q, q) + damping * dot(p, p)
+        alpha = jnp.where(delta > 0, gamma / jnp.where(delta > 0, delta, 1.0), 0.0)
+        x = x + alpha * p
+        r = sub(r, q, alpha)
+        s = adj(r)[0] - damping * x
+        g_new = dot(s, s)
+        beta = jnp.where(gamma > 0, g_new / jnp.where(gamma > 0, gamma, 1.0), 0.0)
+        return (x, r, s, s + beta * p, g_new), jnp.sqrt(dot(r[0], r[0])) / norm_b
+
+    r0 = jnp.sqrt(dot(r[0], r[0])) / norm_b
+    (x, _, _, _, _), hist = lax.scan(step, state, None, length=iterations)
+    return x, jnp.concatenate([r0[None], hist])
+
+
+def fit_footprints(dot_frames: np.ndarray, system: DotSystem, basis: np.ndarray, *,
+                   init: np.ndarray | None = None, damping: float = 1e-2, smoothness: float = 1.0,
+                   extra_frames: np.ndarray | None = None, extra_weights: np.ndarray | None = None,
+                   extra_weight: float = 0.1, iterations: int = 40) -> FitResult:
+    """Footprints of ``system.pixels`` whose splat reproduces ``dot_frames``.
+
+    Args:
+      dot_frames: ``(S, H, W, C)`` dot frames with the black (ambient) frame subtracted, frame
+        ``i`` of shift ``shifts[i]`` as given to :func:`dot_system`.
+      system: :func:`dot_system`.
+      basis: ``(R + 1, K, K, C)`` orthonormal per channel (:func:`sssjax.basis.fit_basis`).
+      init: ``(N, K, K, C)`` starting footprints (e.g. the crop targets), projected onto the basis;
+        default zero.
+      damping: ``lam`` relative to the mean squared bilinear weight per pixel (the scale of
+        ``A^T A``'s diagonal), so it means the same at any size.
+      smoothness: ``mu``, the weight of ``sum ||a_x - a_x'||^2`` over 4-neighbours, relative to
+        the same scale: neighbouring pixels see almost the same dots shifted by a pixel, so
+        without it the split of light between them is ill-posed.
+      extra_frames: optional ``(E, H, W, C)`` further captures of the view (white frame, HF PSP
+        frames; black subtracted) that the footprints must also reproduce, with
+        ``extra_weights (E, H, W, C)`` their patterns sampled at each pixel (zero off the fitted
+        pixels) and ``extra_weight`` the weight of their residual.
+      iterations: CGLS iterations.
+
+    Returns a :class:`FitResult`.
+    """
+    dot_frames = jnp.asarray(dot_frames, jnp.float32)
+    if dot_frames.shape[:3] != (system.frames,) + tuple(system.shape):
+        raise ValueError(f"dot_frames: expected ({system.frames}, {system.shape[0]}, {system.shape[1]}, C), "
+                         f"got {tuple(dot_frames.shape)}")
+    n = len(system.pixels)
+    basis = jnp.asarray(basis, jnp.float32)
+    c = dot_frames.shape[-1]
+    if n == 0:
+        z = jnp.zeros((0, basis.shape[0], c))
+        return FitResult(z, jnp.zeros((0,) + basis.shape[1:3] + (c,)), jnp.zeros((iterations + 1,)))
+    a0 = jnp.zeros((n, basis.shape[0], c), jnp.float32) if init is None else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
+    diag = float(np.sum(system.weight ** 2)) / max(n, 1)
+    pairs = jnp.asarray(neighbour_pairs(system.pixels), jnp.int32)
+    dense = None if extra_frames is None else jnp.asarray(extra_frames, jnp.float32)
+    dense_w = None if extra_frames is None else jnp.asarray(extra_weights, jnp.float32)
+    a, hist = _cgls(dot_frames, basis, a0, jnp.float32(damping * diag), jnp.float32(smoothness * diag), pairs,
+                    dense, dense_w, jnp.float32(extra_weight), jnp.asarray(system.pixels, jnp.int32),
+                    **system_arrays(system),
+                    iterations=int(iterations))
+    fp = jnp.maximum(basis_lib.reconstruct(a, basis), 0.0)
+    return FitResult(a, fp, hist)
+
+
+
+
+def crosstalk_estimate(red: np.ndarray, green: np.ndarray, blue: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The camera's colour mixing ``M (3, 3)`` up to column scale, from flat R/G/B captures.
+
+    A flat projector colour ``c`` gives ``M[:, c] * E_c(y)`` at every pixel, so the colour of the
+    capture summed over the object is column ``c`` of ``M`` times a scale; columns are scaled to
+    ``M[c, c] = 1`` (the scale belongs to the footprints' per-channel energy). Fitting footprints on
+    ``M^-1`` applied to the dot frames keeps the mixing out of them: a per-channel footprint cannot
+    hold it (a red pattern lights only the red channel of a splat), the colour matrix fitted after
+    relighting can.
+
+    Args: ``(H, W, 3)`` black-subtracted captures and the ``(H, W)`` pixels to sum over.
+    """
+    cols = []
+    for c, img in enumerate((red, green, blue)):
+        s = np.asarray(img, np.float64)[mask].sum(0)
+        if not s[c] > 0:
+            raise ValueError(f"flat capture of channel {c} has no light in channel {c} inside the mask")
+        cols.append(s / s[c])
+    return np.stack(cols, 1).astype(np.float32)
+
+
+class TargetFitConfig(NamedTuple):
+    """Settings of the dot-consistent target fit (docs/fidelity.md has the ablation)."""
+
+    rank: int = 8             # principal components of the crop targets beside the mean
+    deltas: int = 9           # impulses at the centre's 3x3 added to the basis
+    damping: float = 0.01
+    smoothness: float = 1.0
+    extra_weight: float = 0.3  # weight of the white frame and HF PSP frames as constraints (0: off)
+    iterations: int = 40
+    unmix: bool = True         # fit on M^-1 (dot frames), M from the R/G/B captures
+
+
+def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int, correspondence: np.ndarray,
+                 fit_mask: np.ndarray, coords: np.ndarray, basis: np.ndarray, projector_shape: tuple[int, int],
+                 k: int, extra_frames: np.ndarray | None = None, extra_patterns: np.ndarray | None = None,
+                 crosstalk: np.ndarray | None = None, init: np.ndarray | None = None,
+                 config: TargetFitConfig = TargetFitConfig()) -> tuple[np.ndarray, dict]:
+    """Dot-consistent footprints of one view at ``coords (N, 2)`` (its dataset pixels).
+
+    Args:
+      dot_frames: ``(S, H, W, C)`` black-subtracted dot frames of shifts ``dot_shifts (S, 2)``.
+      correspondence: ``(H, W, 2)`` decoded; fit_mask: ``(H, W)`` the pixels whose footprints are
+        fitted (every valid pixel, so light of pixels outside the dataset is explained too).
+      coords: pixels to return (a subset of ``fit_mask``); basis: ``(R', K, K, C)``.
+      extra_frames / extra_patterns: ``(E, H, W, C)`` black-subtracted captures and ``(E, Hp, Wp, C)``
+        their projector images (white, HF PSP), used when ``config.extra_weight > 0``.
+      crosstalk: ``(3, 3)`` mixing to undo (:func:`crosstalk_estimate`), or None.
+      init: optional ``(N_fit, K, K, C)`` start.
+
+    Returns ``(targets (N, K, K, C), info)``; ``info`` holds the relative dot residual.
+    """
+    from sssjax import splat as splat_lib
+
+    system = dot_system(correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing,
+                        shifts=dot_shifts, k=k)
+    unmix = None if crosstalk is None else np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
+    data = dot_frames if unmix is None else dot_frames @ unmix
+    kw = {}
+    if config.extra_weight > 0 and extra_frames is not None and len(extra_frames):
+        corr = np.where(fit_mask[..., None], correspondence, np.nan)
+        kw = dict(extra_frames=extra_frames if unmix is None else extra_frames @ unmix,
+                  extra_weights=np.asarray(splat_lib.sample_projector(jnp.asarray(extra_patterns, jnp.float32),
+                                                                      jnp.asarray(corr, jnp.float32))),
+                  extra_weight=config.extra_weight)
+    res = fit_footprints(data, system, basis, init=init, damping=config.damping, smoothness=config.smoothness,
+                         iterations=config.iterations, **kw)
+    h, w = fit_mask.shape
+    row = -np.ones((h, w), np.int64)
+    row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))
+    r = row[coords[:, 0], coords[:, 1]]
+    fp = np.asarray(res.footprints)
+    out = np.zeros((len(coords),) + fp.shape[1:], np.float32)
+    out[r >= 0] = fp[r[r >= 0]]
+    hist = np.asarray(res.residual)
+    return out, {"dot_residual": float(hist[-1]), "dot_residual_start": float(hist[0]),
+                 "fitted_pixels": int(len(system.pixels)), "patches": int(len(system.frame))}

@@ -1,0 +1,161 @@
+"""Dot-consistent footprints (sssjax.dotfit, sssjax.basis) against the simulator's truth and the
+dense splat (docs/fidelity.md)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sssjax import baselines, basis as basis_lib, dotfit, footprints as fpx, patterns, sim, splat
+from sssjax.sim.scene import SimConfig
+
+M = 10  # dot spacing of the smoke size
+
+
+@pytest.fixture(scope="module")
+def ideal_view():
+    """A small noiseless view in an ideal world: the smoke soap's true footprints and geometry,
+    dot frames rendered by the splat itself (no cross-talk, ambient or sensor)."""
+    cfg = SimConfig(camera_shape=(64, 64), projector_shape=(48, 48), k=16, grid=128)
+    scene = sim.build_scene(jax.random.key(3), "soap", "front", cfg)
+    fp = np.asarray(sim.footprints.to_tiles(scene.footprints))
+    corr = np.asarray(scene.correspondence)
+    lit = np.asarray(scene.lit)
+    shifts = np.array(patterns.dot_shifts(M))
+    dots = np.stack([patterns.dot_grid(48, 48, spacing=M, shift=tuple(s)) for s in shifts])[..., None].repeat(3, -1)
+    w = splat.sample_projector(jnp.asarray(dots), jnp.asarray(np.where(lit[..., None], corr, np.nan)))
+    frames = np.asarray(splat.splat(jnp.asarray(fp * lit[..., None, None, None]), w))
+    return dict(fp=fp, corr=corr, lit=lit, obj=np.asarray(scene.object_mask), shifts=shifts, frames=frames)
+
+
+@pytest.fixture(scope="module")
+def ideal_system(ideal_view):
+    v = ideal_view
+    return dotfit.dot_system(v["corr"], v["lit"], projector_shape=(48, 48), spacing=M, shifts=v["shifts"], k=16)
+
+
+def test_render_dots_equals_the_dense_splat(ideal_view, ideal_system):
+    """The sparse dot operator equals sssjax.splat of every dot pattern (bilinear weights,
+    projector border clamping, several patches per dot) to float32 rounding."""
+    v, system = ideal_view, ideal_system
+    got = np.asarray(dotfit.render_dots(jnp.asarray(v["fp"][system.pixels[:, 0], system.pixels[:, 1]]),
+                                        **dotfit.system_arrays(system)))
+    np.testing.assert_allclose(got, v["frames"], atol=1e-6 * v["frames"].max())
+
+
+def test_render_dots_adjoint_identity(ideal_system):
+    """<A f, c> == <f, A^T c> for the dot operator's transpose (what CGLS uses)."""
+    arr = dotfit.system_arrays(ideal_system)
+    n = len(ideal_system.pixels)
+    f = jax.random.normal(jax.random.key(0), (n, 16, 16, 3))
+    c = jax.random.normal(jax.random.key(1), (ideal_system.frames, 64, 64, 3))
+    fwd = lambda x: dotfit.render_dots(x, **arr)  # noqa: E731
+    (adj,) = jax.linear_transpose(fwd, f)(c)
+    np.testing.assert_allclose(float(jnp.vdot(fwd(f), c)), float(jnp.vdot(f, adj)), rtol=1e-4)
+
+
+def test_splat_basis_equals_splat_of_reconstructed_footprints(ideal_view, ideal_system):
+    """The FFT form of the low-rank splat equals sssjax.splat on the reconstructed footprints."""
+    v, system = ideal_view, ideal_system
+    tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
+    b = basis_lib.fit_basis(tiles, 4)
+    a = basis_lib.project(jnp.asarray(tiles), jnp.asarray(b))
+    full = np.zeros_like(v["fp"])
+    full[system.pixels[:, 0], system.pixels[:, 1]] = np.asarray(basis_lib.reconstruct(a, jnp.asarray(b)))
+    w = jax.random.uniform(jax.random.key(2), (2, 64, 64, 3))
+    ref = np.asarray(splat.splat(jnp.asarray(full), w))
+    got = np.asarray(dotfit.splat_basis(a, jnp.asarray(system.pixels), w, jnp.asarray(b), shape=(64, 64)))
+    np.testing.assert_allclose(got, ref, atol=1e-5 * np.abs(ref).max())
+
+
+def test_basis_is_orthonormal_and_spans_the_mean():
+    """fit_basis returns per-channel orthonormal tiles whose first one is the normalised mean."""
+    tiles = np.random.default_rng(0).random((200, 8, 8, 3)).astype(np.float32)
+    b = basis_lib.fit_basis(tiles, 5, deltas=5)
+    assert b.shape == (11, 8, 8, 3)
+    for c in range(3):
+        flat = b[..., c].reshape(11, -1)
+        np.testing.assert_allclose(flat @ flat.T, np.eye(11), atol=1e-5)
+        mean = tiles[..., c].mean(0).ravel()
+        np.testing.assert_allclose(flat[0], mean / np.linalg.norm(mean), atol=1e-5)
+    with pytest.raises(ValueError, match="rank"):
+        basis_lib.fit_basis(tiles, 64)
+
+
+def _relight(fp, corr, mask, pattern):
+    w = splat.sample_projector(jnp.asarray(pattern)[None], jnp.asarray(np.where(mask[..., None], corr, np.nan)))
+    return np.asarray(splat.splat(jnp.asarray(fp * mask[..., None, None, None], jnp.float32), w))[0]
+
+
+def _psnr(a, b, mask):
+    return 10 * np.log10(np.percentile(b[mask], 99.9) ** 2 / np.mean((a[mask] - b[mask]) ** 2))
+
+
+def test_fit_reproduces_the_dot_frames_and_beats_crop_targets(ideal_view, ideal_system):
+    """On a noiseless view whose footprints the basis holds, the fitted footprints reproduce every
+    dot frame to 1e-3 relative error and relight a fine pattern (4 px stripes) more than 5 dB
+    closer to the truth than the paper's crop targets."""
+    v, system = ideal_view, ideal_system
+    tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
+    b = basis_lib.fit_basis(tiles, 16)
+    res = dotfit.fit_footprints(v["frames"], system, b, damping=1e-6, smoothness=0.0, iterations=150)
+    assert float(res.residual[-1]) < 1e-3, np.asarray(res.residual)[::25]
+    fitted = np.zeros_like(v["fp"])
+    fitted[system.pixels[:, 0], system.pixels[:, 1]] = np.asarray(res.footprints)
+    crop = fpx.extract_view(correspondence=v["corr"], valid=v["obj"], hf_frames=np.zeros((6, 64, 64, 3), np.float32),
+                            dot_frames=v["frames"], dot_shifts=v["shifts"], spacing=M, k=16)
+    cropped = np.zeros_like(v["fp"])
+    cropped[crop["coords"][:, 0], crop["coords"][:, 1]] = crop["targets"]
+    stripes = patterns.relight_test_patterns(48, 48)["stripes_4"]
+    obj = v["obj"]
+    truth = _relight(v["fp"], v["corr"], v["lit"], stripes)
+    p_fit = _psnr(_relight(fitted, v["corr"], obj, stripes), truth, obj)
+    p_crop = _psnr(_relight(cropped, v["corr"], obj, stripes), truth, obj)
+    p_true = _psnr(_relight(v["fp"], v["corr"], obj, stripes), truth, obj)
+    assert p_fit > p_crop + 5.0, (p_fit, p_crop, p_true)
+
+
+def test_fit_of_pure_noise_stays_near_zero(ideal_view, ideal_system):
+    """Dot frames of pure noise (no light) give footprints near zero: the regularised fit does not
+    turn noise at the virtual rig's dark-frame level into light (energy below 5 % of the real
+    footprints')."""
+    v, system = ideal_view, ideal_system
+    tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
+    b = basis_lib.fit_basis(tiles, 8, deltas=9)
+    sigma = 0.003 * float(v["frames"].max())  # the demo sessions' dark-frame noise (2 DN of a 0.17 peak)
+    noise = sigma * np.random.default_rng(0).standard_normal(v["frames"].shape).astype(np.float32)
+    res = dotfit.fit_footprints(noise, system, b)
+    real = dotfit.fit_footprints(v["frames"], system, b)
+    e_noise = float(np.abs(np.asarray(res.footprints).sum((1, 2))).mean())
+    e_real = float(np.asarray(real.footprints).sum((1, 2)).mean())
+    assert e_noise < 0.05 * e_real, (e_noise, e_real)
+
+
+def test_crosstalk_estimate_recovers_the_mixing_up_to_column_scale():
+    """Flat R/G/B captures of a mixing camera give M with unit diagonal: M_true / diag(M_true)."""
+    rng = np.random.default_rng(1)
+    m = np.array([[0.92, 0.06, 0.02], [0.05, 0.90, 0.05], [0.02, 0.08, 0.90]])
+    energy = rng.random((16, 16, 3)) + 0.5
+    flats = [energy[..., c:c + 1] * m[:, c] for c in range(3)]
+    got = dotfit.crosstalk_estimate(*flats, np.ones((16, 16), bool))
+    np.testing.assert_allclose(got, m / np.diag(m)[None], rtol=1e-5)
+
+
+def test_light_transport_baseline_of_a_flat_pattern_is_the_white_splat(ideal_view):
+    """sum_j P(j) D_j with a flat pattern is the sum of all dot frames: the splat of the all-ones
+    pattern, exactly (the dot patterns tile the projector), on the object."""
+    v = ideal_view
+    flat = np.full((1, 48, 48, 3), 0.7, np.float32)
+    got = baselines.light_transport_relight(v["frames"], v["shifts"], M, v["corr"], flat)[0]
+    obj = v["obj"]  # away from the projector's border, where the nearest dot may lie outside it
+    np.testing.assert_allclose(got[obj], 0.7 * v["frames"].sum(0)[obj], rtol=1e-5, atol=1e-7)
+
+
+def test_dot_system_rejects_repeated_shifts(ideal_view):
+    """Two dot frames with the same shift are an error naming the shift."""
+    v = ideal_view
+    with pytest.raises(ValueError, match=r"dot shift \(0, 0\) appears twice"):
+        dotfit.dot_system(v["corr"], v["lit"], projector_shape=(48, 48), spacing=M,
+                          shifts=np.array([[0, 0], [0, 0]]), k=16)
