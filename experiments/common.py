@@ -50,6 +50,9 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.loss.name = "mse"        # mse | msle | weighted_mse (the paper's inverse-Gaussian weighted MSE)
     c.loss.kwargs = ml_collections.ConfigDict()
     c.loss.weights = ml_collections.ConfigDict(dict(footprint=1.0, relit=0.0))
+    # Captures the relit-image term splats and compares with (sssjax.relit_loss.SEQUENCES):
+    # "dots" trains on the dot frames themselves, "psp_hf"/"relight" on fringes and test captures.
+    c.loss.relit_sequences = ("psp_hf", "relight")
 
     c.optim = ml_collections.ConfigDict(dict(name="adam", lr=2e-3 if smoke else 1e-3, clip_norm=0.0))
 

@@ -92,7 +92,8 @@ def _add_train(sub) -> None:
 
             meta = FootprintDataset(config.data.dataset).meta
             held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
-            views = [relit_loss.load_relit_view(v["session"], target_scale=meta["target_scale"])
+            seqs = tuple(config.loss.get("relit_sequences", ("psp_hf", "relight")))
+            views = [relit_loss.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=seqs)
                      for v in meta["views"] if v["name"] not in held and v["object"] not in held]
             extra = {"relit": relit_loss.make_relit_term(views, k=int(meta["k"]))}
         res = train_and_evaluate(config, a.workdir, extra_terms=extra)

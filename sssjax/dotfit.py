@@ -368,6 +368,7 @@ class TargetFitConfig(NamedTuple):
     extra_weight: float = 0.3  # weight of the white frame and HF PSP frames as constraints (0: off)
     iterations: int = 40
     unmix: bool = True         # fit on M^-1 (dot frames), M from the R/G/B captures
+    energy_gains: bool = True  # then per-pixel gains so the footprints reproduce the white/HF frames
 
 
 def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int, correspondence: np.ndarray,
@@ -409,6 +410,18 @@ def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int
     row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))
     r = row[coords[:, 0], coords[:, 1]]
     fp = np.asarray(res.footprints)
+    if config.energy_gains and kw:
+        # The low-rank fit leaves per-pixel energy errors the white/HF frames still see; a gain
+        # per pixel and channel removes them (docs/fidelity.md: +2-4 dB on smooth patterns).
+        from sssjax.relight import energy_gains
+
+        full = np.zeros((h, w) + fp.shape[1:], np.float32)
+        full[system.pixels[:, 0], system.pixels[:, 1]] = fp
+        sel = np.zeros((h, w), bool)
+        sel[system.pixels[:, 0], system.pixels[:, 1]] = True
+        gains = np.asarray(energy_gains(jnp.asarray(full), jnp.asarray(kw["extra_weights"]),
+                                        jnp.asarray(kw["extra_frames"], jnp.float32), jnp.asarray(sel)))
+        fp = fp * gains[system.pixels[:, 0], system.pixels[:, 1]][:, None, None, :]
     out = np.zeros((len(coords),) + fp.shape[1:], np.float32)
     out[r >= 0] = fp[r[r >= 0]]
     hist = np.asarray(res.residual)

@@ -124,3 +124,80 @@ def make_model_predict(predict_fn: Callable, params) -> Callable[[np.ndarray, np
     """Wrap ``sssjax.train.make_predict``'s ``predict(params, inputs, energy)`` for streaming."""
     jitted = jax.jit(predict_fn)
     return lambda x, e, centres: jitted(params, jnp.asarray(x), jnp.asarray(e))
+
+
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def energy_gains(footprints: jax.Array, weights: jax.Array, frames: jax.Array, mask: jax.Array, *,
+                 damping: float = 0.1, iterations: int = 30) -> jax.Array:
+    """Per-pixel, per-channel gains ``g (H, W, C)`` that make predicted footprints reproduce the
+    view's own captures (docs/fidelity.md, "Energy from the view's captures").
+
+    Solves ``min_g sum_e ||splat(g F, w_e) - E_e||^2 + lam ||g - 1||^2`` (``lam`` relative to the
+    mean of ``A^T A``'s diagonal) by damped CGLS, on captures every view has (the white frame, the
+    HF PSP frames): the network predicts shapes from its tile, the captures fix how much light
+    each pixel sends. ``splat(g F, w) = splat(F, g w)``, so the operator is the splat in its
+    weights and its adjoint the gather (:mod:`sssjax.splat`).
+
+    Args:
+      footprints: ``(H, W, K, K, C)`` predicted footprints (zero off ``mask``).
+      weights: ``(E, H, W, C)`` the captures' patterns at each pixel's correspondence.
+      frames: ``(E, H, W, C)`` the captures, black subtracted, in the footprints' units and colour basis.
+      mask: ``(H, W)`` bool, the pixels whose gains are solved (others keep 1).
+
+    Returns ``(H, W, C)`` gains, clipped to ``[0, 4]``.
+    """
+    m = mask[None, :, :, None].astype(footprints.dtype)
+
+    def fwd(g):
+        return splat_lib.splat(footprints, weights * (g[None] * m))
+
+    def adj(r):
+        return jnp.sum(splat_lib.gather(footprints, r) * weights * m, axis=0)
+
+    ones = jnp.ones(frames.shape[1:], footprints.dtype)
+    b = frames - fwd(ones)          # solve for d = g - 1, damped towards 0
+    diag = jnp.sum(adj(fwd(ones)) * ones) / jnp.maximum(jnp.sum(m) * frames.shape[-1], 1.0)
+    lam = damping * diag
+    x = jnp.zeros_like(ones)
+    r = b
+    s = adj(r) - lam * x
+    p, gamma = s, jnp.vdot(s, s)
+
+    def step(state, _):
+        x, r, s, p, gamma = state
+        q = fwd(p)
+        delta = jnp.vdot(q, q) + lam * jnp.vdot(p, p)
+        alpha = jnp.where(delta > 0, gamma / jnp.where(delta > 0, delta, 1.0), 0.0)
+        x = x + alpha * p
+        r = r - alpha * q
+        s = adj(r) - lam * x
+        g_new = jnp.vdot(s, s)
+        beta = jnp.where(gamma > 0, g_new / jnp.where(gamma > 0, gamma, 1.0), 0.0)
+        return (x, r, s, s + beta * p, g_new), None
+
+    (x, _, _, _, _), _ = lax.scan(step, (x, r, s, p, gamma), None, length=iterations)
+    return jnp.clip(jnp.where(mask[..., None], 1.0 + x, 1.0), 0.0, 4.0)
+
+
+def predict_footprints(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], *, inputs: np.ndarray,
+                       energy: np.ndarray | None, mask: np.ndarray, k: int, batch: int = 512) -> np.ndarray:
+    """Every masked pixel's footprint ``(H, W, K, K, C)`` (zero elsewhere), in fixed-size batches
+    (the predictor signature of :func:`relight_streamed`). For views that fit in memory."""
+    h, w, cin = inputs.shape
+    yx = np.argwhere(mask)
+    out = None
+    for s in range(0, len(yx), batch):
+        chunk = yx[s:s + batch]
+        x_in = np.zeros((batch, k, k, cin), np.float32)
+        x_in[:len(chunk)] = fp_extract.crop_tiles(inputs, chunk, k)
+        c = 3 if energy is None else energy.shape[-1]
+        e_in = np.zeros((batch, c), np.float32)
+        if energy is not None:
+            e_in[:len(chunk)] = energy[chunk[:, 0], chunk[:, 1]]
+        c_in = np.full((batch, 2), -1, np.int64)
+        c_in[:len(chunk)] = chunk
+        tiles = np.asarray(predict(x_in, e_in, c_in))[:len(chunk)]
+        if out is None:
+            out = np.zeros((h, w) + tiles.shape[1:], np.float32)
+        out[chunk[:, 0], chunk[:, 1]] = tiles
+    return np.zeros((h, w, k, k, 3), np.float32) if out is None else out

@@ -50,7 +50,7 @@ from jax import lax
 
 from sssjax.splat import sample_projector, splat
 
-SEQUENCES = ("psp_hf", "relight", "calib")
+SEQUENCES = ("psp_hf", "relight", "calib", "dots")
 
 Predict = Callable[[Any, jax.Array, jax.Array], jax.Array]
 
@@ -372,7 +372,9 @@ def relit_records(session_dir: str | os.PathLike | Any, *, sequences: Sequence[s
     """``(name, frame line)`` of the patterns :func:`load_relit_view` loads, in its order.
 
     Names: ``psp_x_p4_s0`` (direction, period, step) for the HF PSP frames, the pattern file's
-    stem for relight captures (``gradient``), ``calib_red`` for calibration frames.
+    stem for relight captures (``gradient``), ``calib_red`` for calibration frames, ``dots_3_7``
+    (shift) for dot frames: with ``"dots"`` the loss splats the dot patterns and compares with
+    the dot frames, so a model trains on the captures alone (docs/fidelity.md).
     ``exclude`` names relight patterns to leave out (held out for evaluation).
 
     Raises ValueError (naming the session) for an unknown sequence, relight captures asked for
@@ -400,6 +402,11 @@ def relit_records(session_dir: str | os.PathLike | Any, *, sequences: Sequence[s
                 raise ValueError(f"{session.root}: no relight captures (sequence 'relight'), but the relit-image "
                                  "loss was asked for them; capture relight patterns or use sequences=('psp_hf',)")
             out += [(n, r) for n, r in relight if n not in exclude]
+        elif seq == "dots":
+            dots = session.select("dots")
+            if not dots:
+                raise ValueError(f"{session.root}: no dot captures (sequence 'dots') to load")
+            out += [(f"dots_{int(r['shift'][0])}_{int(r['shift'][1])}", r) for r in dots]
         else:
             calib = session.select("calib")
             if not calib:
@@ -421,7 +428,8 @@ def load_relit_view(session_dir: str | os.PathLike | Any, *, target_scale: float
       target_scale: the dataset's ``target_scale`` (``dataset.json``): captures and energy are
         multiplied by it so they are in the model's units.
       sequences: any of ``"psp_hf"`` (the six HF PSP frames, relit images of fringe patterns),
-        ``"relight"`` (relight captures), ``"calib"`` (flat R/G/B/W frames), in that order.
+        ``"relight"`` (relight captures), ``"calib"`` (flat R/G/B/W frames), ``"dots"`` (the dot
+        grid frames), in the order given.
       exclude: relight pattern names held out (see :func:`relit_records`).
       decoded: an existing :func:`sssjax.jobs.decode.decode_session` result (else decoded here).
 

@@ -159,3 +159,30 @@ def test_dot_system_rejects_repeated_shifts(ideal_view):
     with pytest.raises(ValueError, match=r"dot shift \(0, 0\) appears twice"):
         dotfit.dot_system(v["corr"], v["lit"], projector_shape=(48, 48), spacing=M,
                           shifts=np.array([[0, 0], [0, 0]]), k=16)
+
+
+def test_energy_gains_restore_the_light_a_view_captured(ideal_view):
+    """Footprints of the right shape but 30 % too little light (and 20 % too much on the right
+    half) get gains that make them reproduce the view's white and fringe captures: the relit
+    error of a held-out pattern (checker) drops by more than 10 dB."""
+    from sssjax.relight import energy_gains
+
+    v = ideal_view
+    lit = v["lit"]
+    corr = np.where(lit[..., None], v["corr"], np.nan)
+    pats = patterns.relight_test_patterns(48, 48)
+    fringes = [patterns.psp_fringe(48, 48, period=4.0, step=n, steps=3, direction=d) for d in "xy" for n in range(3)]
+    fit_p = np.stack([np.ones((48, 48, 3), np.float32)] + [np.repeat(f[..., None], 3, -1) for f in fringes])
+    w = splat.sample_projector(jnp.asarray(fit_p, jnp.float32), jnp.asarray(corr))
+    truth = jnp.asarray(v["fp"] * lit[..., None, None, None])
+    frames = splat.splat(truth, w)
+    wrong = np.where(np.arange(64)[None, :, None] < 32, 0.7, 1.2) * np.ones((64, 64, 3))
+    pred = truth * jnp.asarray(wrong, jnp.float32)[:, :, None, None, :]
+    gains = np.asarray(energy_gains(pred, w, frames, jnp.asarray(lit)))
+    test = jnp.asarray(pats["checker_8"])[None]
+    wt = splat.sample_projector(test, jnp.asarray(corr))
+    ref = np.asarray(splat.splat(truth, wt))[0]
+    before = np.asarray(splat.splat(pred, wt))[0]
+    after = np.asarray(splat.splat(pred * jnp.asarray(gains)[:, :, None, None, :], wt))[0]
+    obj = v["obj"]
+    assert _psnr(after, ref, obj) > _psnr(before, ref, obj) + 10.0, (_psnr(after, ref, obj), _psnr(before, ref, obj))

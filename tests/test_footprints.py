@@ -104,7 +104,8 @@ def test_dataset_roundtrip_batches_and_splits(tmp_path, rgb_session):
     """run_extract writes a memory-mapped dataset whose rows match the extraction, batches are a
     pure function of (seed, epoch) and cover the split once per epoch, and splits honour the
     config: random ~15% test, blocked test pixels come in whole blocks, held-out views/objects."""
-    ds_path = run_extract([str(rgb_session)], str(tmp_path / "ds"), k=16, dtype="float32", progress=False)
+    ds_path = run_extract([str(rgb_session)], str(tmp_path / "ds"), k=16, dtype="float32", targets="crop",
+                          progress=False)
     ds = FootprintDataset(ds_path)
     part = extract_session(Session(rgb_session), k=16)
     assert len(ds) == len(part["coords"])
@@ -137,8 +138,8 @@ def test_dataset_roundtrip_batches_and_splits(tmp_path, rgb_session):
 
 
 def test_extract_errors(tmp_path, rgb_session):
-    """A session without dots, a folder without dataset.json, and a truncated array are clear
-    errors naming the file."""
+    """A session without dots, a folder without dataset.json, a truncated array and an unknown
+    target kind are clear errors naming the file or argument."""
     from hw.simulate import simulate
     nodots = simulate(tmp_path / "nodots", preset="soap", size="smoke", cfa=None, dots=False, relight=(),
                       progress=False)
@@ -146,7 +147,27 @@ def test_extract_errors(tmp_path, rgb_session):
         extract_session(Session(nodots), k=16)
     with pytest.raises(DatasetError, match="dataset.json: missing"):
         FootprintDataset(tmp_path)
-    ds = run_extract([str(rgb_session)], str(tmp_path / "ds"), k=16, progress=False)
+    ds = run_extract([str(rgb_session)], str(tmp_path / "ds"), k=16, targets="crop", progress=False)
     np.save(ds / "jacobian.npy", np.zeros(3, np.float32))
+    with pytest.raises(ValueError, match="targets must be one of"):
+        run_extract([str(rgb_session)], str(tmp_path / "ds2"), k=16, targets="dots", progress=False)
     with pytest.raises(DatasetError, match="jacobian.npy: 3 rows"):
         FootprintDataset(ds)
+
+
+def test_consistent_dataset_stores_its_basis_and_fit_record(tmp_path, full_dots_session):
+    """A consistent-target dataset (the default) records its target kind, stores the basis it was
+    fitted in (orthonormal per channel) and each view's fit (residual below the starting one),
+    and its targets are non-negative footprints of the same pixels as the crop targets."""
+    ds_path = run_extract([str(full_dots_session)], str(tmp_path / "ds"), k=16, dtype="float32", progress=False)
+    ds = FootprintDataset(ds_path)
+    assert ds.meta["targets"] == "consistent"
+    basis = np.load(ds_path / "basis.npy")
+    flat = basis[..., 0].reshape(len(basis), -1)
+    np.testing.assert_allclose(flat @ flat.T, np.eye(len(basis)), atol=1e-5)
+    info = ds.meta["target_fit"]["views"]["soap/front"]
+    assert 0 < info["dot_residual"] < info["dot_residual_start"]
+    crop = extract_session(Session(full_dots_session), k=16)
+    np.testing.assert_array_equal(np.asarray(ds.arrays["coords"]), crop["coords"])
+    t = ds.take(np.arange(len(ds)), ("targets",))["targets"]
+    assert np.all(t >= 0) and np.isfinite(t).all() and t.sum() > 0
