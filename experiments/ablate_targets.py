@@ -86,7 +86,7 @@ def main(argv):
         ds_name = "crop" if spec["targets"] == "crop" else f"consistent_r{spec['rank']}"
         ds_dir = root / f"dataset_{ds_name}"
         if not (ds_dir / "dataset.json").exists():
-            fit = dotfit.TargetFitConfig(rank=int(spec.get("rank", 8)))
+            fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8))))
             run_extract(sessions, str(ds_dir), k=base.data.k, dtype=base.data.dtype, pipeline=pipeline,
                         targets=spec["targets"], fit=fit, progress=False)
         c = get_config(("smoke," if smoke else "") + (f"steps={opts['steps']}" if "steps" in opts else ""))

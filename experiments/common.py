@@ -31,6 +31,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     # Training targets: "consistent" (footprints whose splat reproduces every dot frame,
     # docs/fidelity.md) or "crop" (the paper's dot-frame crops x |det J|, the ablation).
     c.data.targets = "consistent"
+    c.data.target_fit = ml_collections.ConfigDict(dict(rank=8, iterations=10 if smoke else 40))
     c.data.batch_size = 32 if smoke else 64
     c.data.split = ml_collections.ConfigDict(dict(kind="blocked", test_fraction=0.15, block=8 if smoke else 0, seed=0,
                                                   heldout_views=[], heldout_objects=[]))
@@ -117,7 +118,10 @@ def run_sweep(config_file: str, args: list, *, name: str, size: str = "default",
         sessions.append(str(p))
     ds_dir = root / "dataset"
     if not (ds_dir / "dataset.json").exists():
-        run_extract(sessions, str(ds_dir), k=base.data.k, dtype=base.data.dtype,
+        from sssjax.dotfit import TargetFitConfig
+
+        run_extract(sessions, str(ds_dir), k=base.data.k, dtype=base.data.dtype, targets=base.data.targets,
+                    fit=TargetFitConfig(**base.data.target_fit),
                     pipeline=RawPipeline(median_size=base.data.median_size, demosaic=base.data.demosaic), progress=False)
     meta = FootprintDataset(ds_dir).meta
     rows = []

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from hw.simulate import SIZES, simulate
 from sssjax.config import load_config
+from sssjax.dotfit import TargetFitConfig
 from sssjax.io.session import RawPipeline
 from sssjax.jobs.decode import run_decode
 from sssjax.jobs.evaluate import run_evaluate
@@ -54,6 +55,7 @@ def run_demo(out: str | Path, *, config_spec: str = "experiments/paper.py", smok
     print(f"[3/5] extracting footprints -> {out / 'dataset'}")
     run_extract(sessions, str(out / "dataset"), k=int(config.data.k), dtype=str(config.data.dtype),
                 targets=str(config.data.get("targets", "consistent")),
+                fit=TargetFitConfig(**config.data.get("target_fit", {})),
                 pipeline=pipeline, progress=progress)
     config.data.dataset = str(out / "dataset")
     config.data.split.heldout_views = list(config.sim.test_views)

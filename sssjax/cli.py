@@ -113,10 +113,14 @@ def _add_relight(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--band-rows", type=int, help="rows per streamed band (memory bound)")
 
+    p.add_argument("--no-refine-energy", action="store_true",
+                   help="keep the predicted footprints' energies (default: scale them so the view's own "
+                        "white and HF PSP captures are reproduced)")
+
     def run(a):
         from sssjax.jobs.relight import run_relight
 
-        run_relight(a.run, a.session, a.pattern, a.out, band_rows=a.band_rows)
+        run_relight(a.run, a.session, a.pattern, a.out, band_rows=a.band_rows, refine_energy=not a.no_refine_energy)
 
     p.set_defaults(func=run)
 

@@ -412,16 +412,19 @@ def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int
     fp = np.asarray(res.footprints)
     if config.energy_gains and kw:
         # The low-rank fit leaves per-pixel energy errors the white/HF frames still see; a gain
-        # per pixel and channel removes them (docs/fidelity.md: +2-4 dB on smooth patterns).
+        # per pixel and channel of the returned pixels (the ones relighting will use) removes
+        # them (docs/fidelity.md: +3-4 dB on smooth patterns).
         from sssjax.relight import energy_gains
 
+        ok = r >= 0
         full = np.zeros((h, w) + fp.shape[1:], np.float32)
-        full[system.pixels[:, 0], system.pixels[:, 1]] = fp
+        full[coords[ok, 0], coords[ok, 1]] = fp[r[ok]]
         sel = np.zeros((h, w), bool)
-        sel[system.pixels[:, 0], system.pixels[:, 1]] = True
-        gains = np.asarray(energy_gains(jnp.asarray(full), jnp.asarray(kw["extra_weights"]),
+        sel[coords[ok, 0], coords[ok, 1]] = True
+        gains = np.asarray(energy_gains(jnp.asarray(full), jnp.asarray(kw["extra_weights"]) * sel[None, ..., None],
                                         jnp.asarray(kw["extra_frames"], jnp.float32), jnp.asarray(sel)))
-        fp = fp * gains[system.pixels[:, 0], system.pixels[:, 1]][:, None, None, :]
+        fp = fp.copy()
+        fp[r[ok]] *= gains[coords[ok, 0], coords[ok, 1]][:, None, None, :]
     out = np.zeros((len(coords),) + fp.shape[1:], np.float32)
     out[r >= 0] = fp[r[r >= 0]]
     hist = np.asarray(res.residual)

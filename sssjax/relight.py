@@ -59,6 +59,21 @@ def splat_band(tiles: jax.Array, weights: jax.Array) -> jax.Array:
     return out[:, :, k // 2: k // 2 + w]
 
 
+def _predict_batch(predict, inputs: np.ndarray, energy: np.ndarray | None, centres: np.ndarray, *, k: int,
+                   batch: int, channels: int) -> np.ndarray:
+    """Footprints ``(n, K, K, C)`` of ``n <= batch`` pixels ``centres (n, 2)``, predicted as one
+    zero-padded batch of fixed size (centres -1 in the padding) so jitted models never retrace."""
+    n = len(centres)
+    x_in = np.zeros((batch, k, k, inputs.shape[-1]), np.float32)
+    x_in[:n] = fp_extract.crop_tiles(inputs, centres, k)
+    e_in = np.zeros((batch, channels), np.float32)
+    if energy is not None:
+        e_in[:n] = energy[centres[:, 0], centres[:, 1]]
+    c_in = np.full((batch, 2), -1, np.int64)
+    c_in[:n] = centres
+    return np.asarray(predict(x_in, e_in, c_in))[:n]
+
+
 def relight_streamed(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], *, inputs: np.ndarray,
                      energy: np.ndarray | None, correspondence: np.ndarray, mask: np.ndarray,
                      patterns: np.ndarray, k: int, band_rows: int = 16, batch: int = 512,
@@ -76,7 +91,7 @@ def relight_streamed(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.
 
     Returns ``(P, H, W, C)`` float32 relit images (in the model's units).
     """
-    h, w, cin = inputs.shape
+    h, w, _ = inputs.shape
     if correspondence.shape != (h, w, 2) or mask.shape != (h, w):
         raise ValueError(f"correspondence {correspondence.shape} / mask {mask.shape} do not match inputs {inputs.shape}")
     patterns = jnp.asarray(patterns, jnp.float32)
@@ -93,15 +108,7 @@ def relight_streamed(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.
         tiles = np.zeros((band_rows * w, k, k, c), np.float32)
         for s in range(0, len(yx), batch):
             chunk = yx[s:s + batch]
-            centres = chunk + [r0, 0]
-            x_in = np.zeros((batch, k, k, cin), np.float32)
-            x_in[:len(chunk)] = fp_extract.crop_tiles(inputs, centres, k)
-            e_in = np.zeros((batch, c), np.float32)
-            if energy is not None:
-                e_in[:len(chunk)] = energy[centres[:, 0], centres[:, 1]]
-            c_in = np.full((batch, 2), -1, np.int64)
-            c_in[:len(chunk)] = centres
-            out = np.asarray(predict(x_in, e_in, c_in))[:len(chunk)]
+            out = _predict_batch(predict, inputs, energy, chunk + [r0, 0], k=k, batch=batch, channels=c)
             tiles[chunk[:, 0] * w + chunk[:, 1]] = out
         band_corr = jnp.full((band_rows, w, 2), jnp.nan).at[:rows].set(corr[r0:r0 + rows])
         weights = splat_lib.sample_projector(patterns, band_corr, fill=0.0)
@@ -183,20 +190,13 @@ def predict_footprints(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], n
                        energy: np.ndarray | None, mask: np.ndarray, k: int, batch: int = 512) -> np.ndarray:
     """Every masked pixel's footprint ``(H, W, K, K, C)`` (zero elsewhere), in fixed-size batches
     (the predictor signature of :func:`relight_streamed`). For views that fit in memory."""
-    h, w, cin = inputs.shape
+    h, w, _ = inputs.shape
     yx = np.argwhere(mask)
     out = None
     for s in range(0, len(yx), batch):
         chunk = yx[s:s + batch]
-        x_in = np.zeros((batch, k, k, cin), np.float32)
-        x_in[:len(chunk)] = fp_extract.crop_tiles(inputs, chunk, k)
-        c = 3 if energy is None else energy.shape[-1]
-        e_in = np.zeros((batch, c), np.float32)
-        if energy is not None:
-            e_in[:len(chunk)] = energy[chunk[:, 0], chunk[:, 1]]
-        c_in = np.full((batch, 2), -1, np.int64)
-        c_in[:len(chunk)] = chunk
-        tiles = np.asarray(predict(x_in, e_in, c_in))[:len(chunk)]
+        tiles = _predict_batch(predict, inputs, energy, chunk, k=k, batch=batch,
+                               channels=3 if energy is None else energy.shape[-1])
         if out is None:
             out = np.zeros((h, w) + tiles.shape[1:], np.float32)
         out[chunk[:, 0], chunk[:, 1]] = tiles

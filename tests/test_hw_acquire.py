@@ -94,7 +94,7 @@ def test_virtual_rig_session_equals_sssjax_simulate(acquired, tmp_path):
     assert_same_frames(ref, res.session)
     s = Session(res.session)
     counts = {q: len(s.select(q)) for q in ("black", "calib", "psp", "dots", "relight")}
-    assert counts == {"black": 2, "calib": 4, "psp": len(s.select("psp")), "dots": 2, "relight": 2}
+    assert counts == {"black": 32, "calib": 4, "psp": len(s.select("psp")), "dots": 2, "relight": 2}
     rig_meta = s.meta["rig"]
     assert rig_meta["name"] == "virtual-smoke" and rig_meta["plan"] == "paper"
     assert rig_meta["rig_sha256"] == hashlib.sha256(rig.read_bytes()).hexdigest()
@@ -179,7 +179,7 @@ def test_plans_from_the_paper_rig_file():
         return out
 
     plan, pats = build_plan("paper", cfg, shape)
-    assert counts(plan) == {"black": 2, "calib": 4, "psp": 54, "dots": 3025, "relight": 3}
+    assert counts(plan) == {"black": 32, "calib": 4, "psp": 54, "dots": 3025, "relight": 3}
     assert sorted(pats) == ["gradient", "green_white", "red_white"] and pats["gradient"].shape == (1080, 1920, 3)
     plan, pats = build_plan("psp", cfg, shape)
     assert counts(plan) == {"psp": 54} and pats == {}

@@ -330,8 +330,14 @@ def test_bad_input(tiny, view, tmp_path, full_dots_session):
         rl.load_relit_view(norelight, target_scale=1.0)
     with pytest.raises(ValueError, match="exclude names \\['checker'\\]"):
         rl.relit_records(full_dots_session, exclude=("checker",))
-    with pytest.raises(ValueError, match="sequences: unknown \\['dots'\\]"):
-        rl.relit_records(full_dots_session, sequences=("dots",))
+    with pytest.raises(ValueError, match="sequences: unknown \\['frames'\\]"):
+        rl.relit_records(full_dots_session, sequences=("frames",))
+    dots = rl.relit_records(full_dots_session, sequences=("dots",))  # the dot frames as relit images
+    from sssjax.io.session import Session
+    assert len(dots) == len(Session(full_dots_session).select("dots")) and dots[0][0].startswith("dots_")
+    nodots = filtered_session(Path(full_dots_session), tmp_path / "nodots", drop=("dots",))
+    with pytest.raises(ValueError, match="no dot captures"):
+        rl.relit_records(nodots, sequences=("dots",))
     with pytest.raises(ValueError, match="target_scale"):
         rl.load_relit_view(full_dots_session, target_scale=0.0)
 

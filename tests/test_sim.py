@@ -143,3 +143,25 @@ def test_unknown_preset_and_view():
         simulate("unused", preset="wax")
     with pytest.raises(ValueError, match="unknown view 'side'"):
         simulate("unused", preset="soap", view="side")
+
+
+def test_noiseless_ground_truth_equals_a_noiseless_capture(rgb_session):
+    """gt/expected/NAME - gt/expected/black equals a --noiseless RGB capture of NAME minus its
+    black frame to the sensor's quantisation (1 DN of 3839 per frame), for every relight pattern
+    and every flat calibration frame; and the plan took 32 black frames."""
+    import numpy as np
+
+    from hw.simulate import read_ground_truth
+    from sssjax.io.session import Session
+
+    s = Session(rgb_session)
+    gt = read_ground_truth(rgb_session)
+    assert len(s.select("black")) == 32
+    black = s.black_frame()
+    exp_black = gt["expected"]["black"]
+    recs = [(r["pattern"].split("/")[-1].split(".")[0], r) for r in s.select("relight")]
+    recs += [(r["file"].split("/")[-1].split(".")[0], r) for r in s.select("calib")]
+    assert {n for n, _ in recs} >= {"red", "green", "blue", "white", "red_white", "gradient"}
+    for name, rec in recs:
+        diff = (s.read(rec) - black) - (gt["expected"][name] - exp_black)
+        assert np.abs(diff).max() < 2.5 / 3839, (name, np.abs(diff).max())

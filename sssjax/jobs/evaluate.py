@@ -34,7 +34,7 @@ from sssjax.io import images
 from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.decode import correspondence_preview
-from sssjax.jobs.relight import compare_figure, load_run, view_inputs
+from sssjax.jobs.relight import compare_figure, load_run, refined_predictor, view_inputs
 from sssjax.relight import make_model_predict, relight_streamed, relight_unstreamed
 
 METHODS = ("unet", "unet_refined", "consistent", "crop", "light_transport", "energy_delta", "analytic", "constant", "direct_only")
@@ -150,42 +150,6 @@ def view_predictors(view: dict[str, np.ndarray], session: Session, *, model_fn, 
         if len(part["coords"]):
             preds["crop"] = baselines.measured(part["coords"], part["targets"] * scale, view["mask"].shape)
     return preds
-
-
-def refined_predictor(session: Session, view: dict[str, np.ndarray], fn: Callable, *, k: int, scale: float,
-                      batch: int) -> Callable:
-    """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
-    frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
-    frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
-    captures (:func:`sssjax.dotfit.crosstalk_estimate`)."""
-    from sssjax import dotfit, splat as splat_lib
-    from sssjax.relight import energy_gains, predict_footprints
-
-    mask = view["mask"]
-    flats = {tuple(float(v) for v in r.get("color", ())): r for r in session.select("calib")}
-    recs = session.high_frequency_records()
-    frames = [session.read(r) - view["black"] for r in recs]
-    pats = [session.projected_pattern(r) for r in recs]
-    if (1.0, 1.0, 1.0) in flats:
-        frames.append(session.read(flats[(1.0, 1.0, 1.0)]) - view["black"])
-        pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
-    frames = np.stack(frames)
-    if all(c in flats for c in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))):
-        m = dotfit.crosstalk_estimate(*(session.read(flats[c]) - view["black"] for c in
-                                        ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))), mask)
-        frames = frames @ np.linalg.inv(m).T.astype(np.float32)
-    fp = predict_footprints(fn, inputs=view["inputs"], energy=view["light"] * scale, mask=mask, k=k, batch=batch)
-    corr = np.where(mask[..., None], view["correspondence"], np.nan)
-    w = splat_lib.sample_projector(jnp.asarray(np.stack(pats), jnp.float32), jnp.asarray(corr, jnp.float32))
-    gains = np.asarray(energy_gains(jnp.asarray(fp), w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask)))
-
-    def predict(x_in, e_in, centres):
-        out = np.asarray(fn(x_in, e_in, centres))
-        ok = centres[:, 0] >= 0
-        g = np.ones((len(centres), gains.shape[-1]), np.float32)
-        g[ok] = gains[centres[ok, 0], centres[ok, 1]]
-        return out * g[:, None, None, :]
-    return predict
 
 
 def view_image_methods(session: Session, view: dict[str, np.ndarray]) -> dict[str, Callable]:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
@@ -111,6 +112,42 @@ def compare_figure(path: Path, target: np.ndarray, output: np.ndarray, mask: np.
     plt.close(fig)
 
 
+def refined_predictor(session: Session, view: dict[str, np.ndarray], fn: Callable, *, k: int, scale: float,
+                      batch: int) -> Callable:
+    """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
+    frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
+    frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
+    captures (:func:`sssjax.dotfit.crosstalk_estimate`)."""
+    from sssjax import dotfit, splat as splat_lib
+    from sssjax.relight import energy_gains, predict_footprints
+
+    mask = view["mask"]
+    flats = {tuple(float(v) for v in r.get("color", ())): r for r in session.select("calib")}
+    recs = session.high_frequency_records()
+    frames = [session.read(r) - view["black"] for r in recs]
+    pats = [session.projected_pattern(r) for r in recs]
+    if (1.0, 1.0, 1.0) in flats:
+        frames.append(session.read(flats[(1.0, 1.0, 1.0)]) - view["black"])
+        pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
+    frames = np.stack(frames)
+    if all(c in flats for c in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))):
+        m = dotfit.crosstalk_estimate(*(session.read(flats[c]) - view["black"] for c in
+                                        ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))), mask)
+        frames = frames @ np.linalg.inv(m).T.astype(np.float32)
+    fp = predict_footprints(fn, inputs=view["inputs"], energy=view["light"] * scale, mask=mask, k=k, batch=batch)
+    corr = np.where(mask[..., None], view["correspondence"], np.nan)
+    w = splat_lib.sample_projector(jnp.asarray(np.stack(pats), jnp.float32), jnp.asarray(corr, jnp.float32))
+    gains = np.asarray(energy_gains(jnp.asarray(fp), w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask)))
+
+    def predict(x_in, e_in, centres):
+        out = np.asarray(fn(x_in, e_in, centres))
+        ok = centres[:, 0] >= 0
+        g = np.ones((len(centres), gains.shape[-1]), np.float32)
+        g[ok] = gains[centres[ok, 0], centres[ok, 1]]
+        return out * g[:, None, None, :]
+    return predict
+
+
 def masked_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     """PSNR/MSE inside the mask and SSIM map averaged inside it; data range = target's 99.9th pct."""
     rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
@@ -120,8 +157,9 @@ def masked_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray) -> 
 
 
 def run_relight(run_dir: str, session_dir: str, pattern_files: Sequence[str], out: str, *,
-                band_rows: int | None = None, batch: int | None = None) -> dict[str, Any]:
-    """The relight verb."""
+                band_rows: int | None = None, batch: int | None = None, refine_energy: bool = True) -> dict[str, Any]:
+    """The relight verb. ``refine_energy``: scale each pixel's predicted footprint so the view's
+    own white and HF PSP captures are reproduced (:func:`refined_predictor`)."""
     config, meta, params, predict, step = load_run(run_dir)
     session = Session(session_dir)
     k, scale = int(meta["k"]), float(meta["target_scale"])
@@ -129,6 +167,8 @@ def run_relight(run_dir: str, session_dir: str, pattern_files: Sequence[str], ou
     batch = batch or int(config.relight.get("batch", 512))
     view = view_inputs(session)
     model_fn = make_model_predict(predict, params)
+    if refine_energy:
+        model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch)
 
     def relight_fn(pats):
         return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
