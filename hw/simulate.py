@@ -40,6 +40,7 @@ from hw.runner import Rig, acquire
 from hw.virtual import VirtualCamera, VirtualProjector
 from sssjax import patterns, plan as plans, sim
 from sssjax.io import images
+from sssjax.io.ground_truth import read_ground_truth  # noqa: F401  (re-exported: notebooks, tests)
 from sssjax.io.session import SessionWriter
 from sssjax.sim.scene import SimConfig
 
@@ -103,23 +104,6 @@ def write_ground_truth(out: Path, scene: sim.Scene, config: SimConfig, pattern_i
         expected = np.asarray(sim.render(scene, proj.emitted[None], ambient=config.ambient))[0]
         images.write_image(gt / "expected" / f"{n}.exr", expected)
     (gt / "gt.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
-
-
-def read_ground_truth(session_dir: str | Path) -> dict[str, Any]:
-    """Read a simulated session's ``gt/`` back (footprints memory-mapped)."""
-    gt = Path(session_dir) / "gt"
-    if not (gt / "gt.json").is_file():
-        raise FileNotFoundError(f"{gt / 'gt.json'}: missing; this session has no simulator ground truth")
-    out: dict[str, Any] = {"info": json.loads((gt / "gt.json").read_text())}
-    out["correspondence"] = images.read_image(gt / "correspondence.exr").astype(np.float32)
-    out["mask"] = images.read_image(gt / "mask.png") > 127
-    out["lit"] = images.read_image(gt / "lit.png") > 127
-    out["jacobian"] = images.read_image(gt / "jacobian.exr").astype(np.float32)
-    out["albedo"] = images.read_image(gt / "albedo.exr").astype(np.float32)
-    out["footprints"] = np.load(gt / "footprints.npy", mmap_mode="r")
-    out["relit"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "relit").glob("*.exr"))}
-    out["expected"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "expected").glob("*.exr"))}
-    return out
 
 
 def simulate(out: str | Path, *, preset: str, view: str = "front", seed: int = 0, size: str = "default",

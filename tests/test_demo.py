@@ -51,8 +51,8 @@ def test_evaluate_without_checkpoint_explains(tmp_path, demo):
 
 
 def test_session_without_pattern_captures_explains(tmp_path, demo):
-    """Relighting evaluation on a session with neither relight nor calibration captures names the
-    session and what it lacks."""
+    """Relighting evaluation on a session with neither relight nor calibration captures, with no
+    test pattern, or with nothing to fit the colour matrix on, names the session and what it lacks."""
     out, _ = demo
     from hw.simulate import simulate
     from sssjax.io.session import Session, SessionError
@@ -63,5 +63,20 @@ def test_session_without_pattern_captures_explains(tmp_path, demo):
     (s / "frames.jsonl").write_text("\n".join(lines) + "\n")
     session = Session(s)
     with pytest.raises(SessionError, match="no relight or calibration captures"):
+        evaluate_view("soap/front", session, predictors={}, view=view_inputs(session), k=16, scale=1.0,
+                      band_rows=16, batch=64, fig_dir=None)
+    # calibration frames but no test pattern captured; a test pattern but nothing to fit colour on
+    only_calib = simulate(tmp_path / "calib", preset="soap", size="smoke", cfa=None, dots=False, relight=(),
+                          progress=False)
+    session = Session(only_calib)
+    with pytest.raises(SessionError, match="no relight captures \\(test patterns\\)"):
+        evaluate_view("soap/front", session, predictors={}, view=view_inputs(session), k=16, scale=1.0,
+                      band_rows=16, batch=64, fig_dir=None)
+    no_calib = simulate(tmp_path / "nocalib", preset="soap", size="smoke", cfa=None, dots=False,
+                        relight=("gradient",), progress=False)
+    lines = [l for l in (no_calib / "frames.jsonl").read_text().splitlines() if '"calib"' not in l]
+    (no_calib / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    session = Session(no_calib)
+    with pytest.raises(SessionError, match="no calibration \\(R/G/B/W\\) captures"):
         evaluate_view("soap/front", session, predictors={}, view=view_inputs(session), k=16, scale=1.0,
                       band_rows=16, batch=64, fig_dir=None)

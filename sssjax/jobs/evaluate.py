@@ -31,6 +31,7 @@ import numpy as np
 
 from sssjax import baselines, color, metrics, patterns as pattern_lib
 from sssjax.io import images
+from sssjax.io.ground_truth import has_ground_truth, read_ground_truth
 from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.decode import correspondence_preview
@@ -174,20 +175,6 @@ def _mean_tile(ds: FootprintDataset, idx: np.ndarray) -> np.ndarray:
     return (acc / max(len(idx), 1)).astype(np.float32)
 
 
-def _ground_truth(session: Session) -> dict[str, Any] | None:
-    """``gt/`` of a simulated session (footprints memory-mapped), or None on a real rig's."""
-    gt = session.root / "gt"
-    if not (gt / "gt.json").is_file():
-        return None
-    out: dict[str, Any] = {"info": json.loads((gt / "gt.json").read_text())}
-    out["correspondence"] = images.read_image(gt / "correspondence.exr").astype(np.float32)
-    out["lit"] = images.read_image(gt / "lit.png") > 127
-    fp = gt / "footprints.npy"
-    out["footprints"] = np.load(fp, mmap_mode="r") if fp.is_file() else None
-    out["expected"] = {q.stem: q for q in sorted((gt / "expected").glob("*.exr"))}
-    return out
-
-
 def evaluate_view(name: str, session: Session, *, predictors: dict[str, Callable], view: dict[str, np.ndarray],
                   k: int, scale: float, band_rows: int, batch: int, fig_dir: Path | None,
                   image_methods: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None) -> dict[str, Any]:
@@ -199,7 +186,8 @@ def evaluate_view(name: str, session: Session, *, predictors: dict[str, Callable
     and, on the virtual rig, against the noiseless expected capture (``gt/expected``); the
     ``noise_floor`` entry is the capture itself scored against the noiseless image, and the
     ``ceiling_truth`` / ``ceiling_pipeline`` entries relight the true footprints through the true
-    and the decoded geometry (:func:`relit_ceilings`).
+    geometry (every lit pixel) and through the decoded correspondence and object mask (the best any
+    footprint method can reach through the same pipeline).
 
     ``image_methods`` adds methods that relight patterns ``(P, Hp, Wp, 3)`` into images
     ``(P, H, W, 3)`` directly (camera units), e.g. the light-transport baseline.
@@ -218,17 +206,16 @@ def evaluate_view(name: str, session: Session, *, predictors: dict[str, Callable
     captured = np.stack([session.read(r) - view["black"] for r in recs])
     nt = len(tests)
     mask = view["mask"]
-    gt = _ground_truth(session)
+    gt = read_ground_truth(session.root) if has_ground_truth(session.root) else None
     noiseless = None
     if gt is not None and "black" in gt["expected"] and all(n in gt["expected"] for n in pat_names):
-        black_nl = images.read_image(gt["expected"]["black"]).astype(np.float32)
-        noiseless = np.stack([images.read_image(gt["expected"][n]).astype(np.float32) - black_nl for n in pat_names])
+        noiseless = np.stack([gt["expected"][n] - gt["expected"]["black"] for n in pat_names])
     relit_all: dict[str, np.ndarray] = {m: np.asarray(fn(pats), np.float32) for m, fn in (image_methods or {}).items()}
     for method, fn in predictors.items():
         relit_all[method] = relight_streamed(fn, inputs=view["inputs"], energy=view["light"] * scale,
                                              correspondence=view["correspondence"], mask=mask, patterns=pats, k=k,
                                              band_rows=band_rows, batch=batch) / scale
-    if gt is not None and gt["footprints"] is not None and gt["footprints"].shape[2] == k:
+    if gt is not None and gt["footprints"].shape[2] == k:
         fp = jnp.asarray(np.asarray(gt["footprints"], np.float32))
         relit_all["ceiling_truth"] = np.asarray(relight_unstreamed(
             fp, jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"]), jnp.asarray(pats)))

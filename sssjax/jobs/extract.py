@@ -49,43 +49,59 @@ def dot_captures(session: Session) -> tuple[list, int, np.ndarray]:
     return dots, spacings.pop(), np.array([r["shift"] for r in dots], np.int64)
 
 
-def fit_consistent(session: Session, part: dict[str, np.ndarray], basis: np.ndarray, *, k: int,
-                   decode: DecodeConfig = DecodeConfig(),
-                   config: dotfit.TargetFitConfig = dotfit.TargetFitConfig()) -> tuple[np.ndarray, dict]:
-    """Dot-consistent targets at ``part["coords"]`` (:func:`sssjax.dotfit.view_targets`)."""
-    dots, spacing, shifts = dot_captures(session)
-    dec = decode_session(session, decode)
-    black = session.black_frame()
-    black = 0.0 if black is None else black
-    dot_frames = np.stack([session.read(r) for r in dots]) - black
-    names = {(1.0, 0.0, 0.0): "red", (0.0, 1.0, 0.0): "green", (0.0, 0.0, 1.0): "blue", (1.0, 1.0, 1.0): "white"}
+FLAT_COLOURS = {(1.0, 0.0, 0.0): "red", (0.0, 1.0, 0.0): "green", (0.0, 0.0, 1.0): "blue", (1.0, 1.0, 1.0): "white"}
+
+
+def view_light_captures(session: Session, black: np.ndarray | float, mask: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """What every view captured under known dense patterns: the HF PSP frames then the white frame
+    ``(E, H, W, 3)`` (black subtracted), their projector images ``(E, Hp, Wp, 3)``, and the camera's
+    cross-talk ``M`` from the flat R/G/B captures over ``mask``
+    (:func:`sssjax.dotfit.crosstalk_estimate`; None without them)."""
     flats = {}
     for r in session.select("calib"):
         colour = tuple(float(v) for v in r.get("color", ()))
-        if colour in names:
-            flats[names[colour]] = session.read(r) - black
-    crosstalk = None
-    if config.unmix and all(n in flats for n in ("red", "green", "blue")):
-        crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], dec.object_mask)
+        if colour in FLAT_COLOURS:
+            flats[FLAT_COLOURS[colour]] = session.read(r) - black
     hf_recs = session.high_frequency_records()
-    extra = [session.read(r) - black for r in hf_recs]
-    extra_pats = [session.projected_pattern(r) for r in hf_recs]
+    frames = [session.read(r) - black for r in hf_recs]
+    pats = [session.projected_pattern(r) for r in hf_recs]
     if "white" in flats:
-        extra.append(flats["white"])
-        extra_pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
+        frames.append(flats["white"])
+        pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
+    crosstalk = None
+    if all(n in flats for n in ("red", "green", "blue")):
+        crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], mask)
+    return np.stack(frames), np.stack(pats), crosstalk
+
+
+def fit_consistent(session: Session, part: dict[str, np.ndarray], basis: np.ndarray, *, k: int,
+                   decode: DecodeConfig = DecodeConfig(), decoded=None,
+                   config: dotfit.TargetFitConfig = dotfit.TargetFitConfig()) -> tuple[np.ndarray, dict]:
+    """Dot-consistent targets at ``part["coords"]`` (:func:`sssjax.dotfit.view_targets`);
+    ``decoded``: the session's :func:`decode_session` result if already at hand."""
+    dots, spacing, shifts = dot_captures(session)
+    dec = decoded if decoded is not None else decode_session(session, decode)
+    black = session.black_frame()
+    black = 0.0 if black is None else black
+    dot_frames = np.stack([session.read(r) for r in dots]) - black
+    extra, extra_pats, crosstalk = view_light_captures(session, black, dec.object_mask)
+    if not config.unmix:
+        crosstalk = None
     targets, info = dotfit.view_targets(
         dot_frames=dot_frames, dot_shifts=shifts, spacing=spacing, correspondence=dec.correspondence,
         fit_mask=dec.mask, coords=part["coords"], basis=basis, projector_shape=tuple(session.projector_shape), k=k,
-        extra_frames=np.stack(extra), extra_patterns=np.stack(extra_pats), crosstalk=crosstalk, config=config)
+        extra_frames=extra, extra_patterns=extra_pats, crosstalk=crosstalk, config=config)
     info["crosstalk"] = None if crosstalk is None else np.asarray(crosstalk).round(5).tolist()
     return targets, info
 
 
-def extract_session(session: Session, *, k: int, decode: DecodeConfig = DecodeConfig()) -> dict[str, np.ndarray]:
+def extract_session(session: Session, *, k: int, decode: DecodeConfig = DecodeConfig(),
+                    decoded=None) -> dict[str, np.ndarray]:
     """Extract one session's tiles with the paper's crop targets (unscaled); errors name the
-    session if it has no dots."""
+    session if it has no dots. ``decoded``: its :func:`decode_session` result if at hand."""
     dots, spacing, shifts = dot_captures(session)
-    dec = decode_session(session, decode)
+    dec = decoded if decoded is not None else decode_session(session, decode)
     black = session.black_frame()
     dot_frames = np.stack([session.read(r) for r in dots])
     return footprints.extract_view(correspondence=dec.correspondence, valid=dec.object_mask,
@@ -105,9 +121,10 @@ def run_extract(sessions: Sequence[str], out: str, *, k: int = 16, dtype: str = 
     for path in tqdm(sessions, desc="extract (crop)", unit="session", disable=not progress):
         s = Session(path, pipeline=pipeline)
         obj, view = view_name(s)
-        part = extract_session(s, k=k)
+        dec = decode_session(s) if targets == "consistent" else None  # decoded once for both passes
+        part = extract_session(s, k=k, decoded=dec)
         parts.append(part)
-        opened.append(s)
+        opened.append((s, dec))
         views.append({"name": f"{obj}/{view}", "object": obj, "view": view, "session": str(Path(path).resolve())})
     names = [v["name"] for v in views]
     if len(set(names)) != len(names):
@@ -118,9 +135,9 @@ def run_extract(sessions: Sequence[str], out: str, *, k: int = 16, dtype: str = 
         crops = np.concatenate([p["targets"] for p in parts])
         basis = basis_lib.fit_basis(crops, fit.rank, deltas=fit.deltas)
         extra["target_fit"] = dict(fit._asdict(), views={})
-        for s, part, v in tqdm(list(zip(opened, parts, views)), desc="extract (fit)", unit="session",
-                               disable=not progress):
-            part["targets"], info = fit_consistent(s, part, basis, k=k, config=fit)
+        for (s, dec), part, v in tqdm(list(zip(opened, parts, views)), desc="extract (fit)", unit="session",
+                                      disable=not progress):
+            part["targets"], info = fit_consistent(s, part, basis, k=k, decoded=dec, config=fit)
             extra["target_fit"]["views"][v["name"]] = info
     scale = footprints.target_scale(np.concatenate([p["targets"] for p in parts]))
     if basis is not None:  # before dataset.json, which marks a finished dataset

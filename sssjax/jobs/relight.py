@@ -118,25 +118,17 @@ def refined_predictor(session: Session, view: dict[str, np.ndarray], fn: Callabl
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
     frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
     captures (:func:`sssjax.dotfit.crosstalk_estimate`)."""
-    from sssjax import dotfit, splat as splat_lib
+    from sssjax import splat as splat_lib
+    from sssjax.jobs.extract import view_light_captures
     from sssjax.relight import energy_gains, predict_footprints
 
     mask = view["mask"]
-    flats = {tuple(float(v) for v in r.get("color", ())): r for r in session.select("calib")}
-    recs = session.high_frequency_records()
-    frames = [session.read(r) - view["black"] for r in recs]
-    pats = [session.projected_pattern(r) for r in recs]
-    if (1.0, 1.0, 1.0) in flats:
-        frames.append(session.read(flats[(1.0, 1.0, 1.0)]) - view["black"])
-        pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
-    frames = np.stack(frames)
-    if all(c in flats for c in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))):
-        m = dotfit.crosstalk_estimate(*(session.read(flats[c]) - view["black"] for c in
-                                        ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))), mask)
-        frames = frames @ np.linalg.inv(m).T.astype(np.float32)
+    frames, pats, crosstalk = view_light_captures(session, view["black"], mask)
+    if crosstalk is not None:
+        frames = frames @ np.linalg.inv(crosstalk).T.astype(np.float32)
     fp = predict_footprints(fn, inputs=view["inputs"], energy=view["light"] * scale, mask=mask, k=k, batch=batch)
     corr = np.where(mask[..., None], view["correspondence"], np.nan)
-    w = splat_lib.sample_projector(jnp.asarray(np.stack(pats), jnp.float32), jnp.asarray(corr, jnp.float32))
+    w = splat_lib.sample_projector(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32))
     gains = np.asarray(energy_gains(jnp.asarray(fp), w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask)))
 
     def predict(x_in, e_in, centres):

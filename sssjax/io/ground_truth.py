@@ -1,0 +1,38 @@
+"""The virtual rig's ground truth of a session (``SESSION/gt/``, written by ``hw.simulate``).
+
+What is there is listed in ``hw/simulate.py``'s docstring. Readers here so that the library
+(evaluation against the noiseless truth) and the rig share one reader; ``sssjax`` never imports
+``hw``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sssjax.io import images
+
+
+def has_ground_truth(session_dir: str | Path) -> bool:
+    """Whether a session folder holds the simulator's ``gt/`` (a virtual-rig session)."""
+    return (Path(session_dir) / "gt" / "gt.json").is_file()
+
+
+def read_ground_truth(session_dir: str | Path) -> dict[str, Any]:
+    """Read a simulated session's ``gt/`` back (footprints memory-mapped)."""
+    gt = Path(session_dir) / "gt"
+    if not (gt / "gt.json").is_file():
+        raise FileNotFoundError(f"{gt / 'gt.json'}: missing; this session has no simulator ground truth")
+    out: dict[str, Any] = {"info": json.loads((gt / "gt.json").read_text())}
+    out["correspondence"] = images.read_image(gt / "correspondence.exr").astype(np.float32)
+    out["mask"] = images.read_image(gt / "mask.png") > 127
+    out["lit"] = images.read_image(gt / "lit.png") > 127
+    out["jacobian"] = images.read_image(gt / "jacobian.exr").astype(np.float32)
+    out["albedo"] = images.read_image(gt / "albedo.exr").astype(np.float32)
+    out["footprints"] = np.load(gt / "footprints.npy", mmap_mode="r")
+    out["relit"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "relit").glob("*.exr"))}
+    out["expected"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "expected").glob("*.exr"))}
+    return out
