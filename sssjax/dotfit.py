@@ -369,6 +369,8 @@ class TargetFitConfig(NamedTuple):
     iterations: int = 40
     unmix: bool = True         # fit on M^-1 (dot frames), M from the R/G/B captures
     energy_gains: bool = True  # then per-pixel gains so the footprints reproduce the white/HF frames
+    gain_damping: float = 0.01  # the gains' damping towards 1 (sssjax.relight.energy_gains)
+    gain_iterations: int = 60
 
 
 def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int, correspondence: np.ndarray,
@@ -422,7 +424,8 @@ def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int
         sel = np.zeros((h, w), bool)
         sel[coords[ok, 0], coords[ok, 1]] = True
         gains = np.asarray(energy_gains(jnp.asarray(full), jnp.asarray(kw["extra_weights"]) * sel[None, ..., None],
-                                        jnp.asarray(kw["extra_frames"], jnp.float32), jnp.asarray(sel)))
+                                        jnp.asarray(kw["extra_frames"], jnp.float32), jnp.asarray(sel),
+                                        damping=config.gain_damping, iterations=config.gain_iterations))
         fp = fp.copy()
         fp[r[ok]] *= gains[coords[ok, 0], coords[ok, 1]][:, None, None, :]
     out = np.zeros((len(coords),) + fp.shape[1:], np.float32)

@@ -133,17 +133,36 @@ def make_model_predict(predict_fn: Callable, params) -> Callable[[np.ndarray, np
     return lambda x, e, centres: jitted(params, jnp.asarray(x), jnp.asarray(e))
 
 
+def _masked_laplacian(x: jax.Array, m: jax.Array) -> jax.Array:
+    """``G^T G x`` for the 4-neighbour differences of ``x (H, W, C)`` between pixels both in ``m``
+    ``(H, W, 1)``: the graph Laplacian of the mask (symmetric, positive semi-definite)."""
+    out = jnp.zeros_like(x)
+    for axis in (0, 1):
+        n = x.shape[axis]
+        a, b = (lambda v: lax.slice_in_dim(v, 0, n - 1, axis=axis)), (lambda v: lax.slice_in_dim(v, 1, n, axis=axis))
+        d = (b(x) - a(x)) * (a(m) * b(m))
+        pad = [(0, 0)] * x.ndim
+        pad[axis] = (1, 0)
+        out = out + jnp.pad(d, pad)            # + d at the later pixel
+        pad[axis] = (0, 1)
+        out = out - jnp.pad(d, pad)            # - d at the earlier pixel
+    return out
+
+
 @functools.partial(jax.jit, static_argnames=("iterations",))
 def energy_gains(footprints: jax.Array, weights: jax.Array, frames: jax.Array, mask: jax.Array, *,
-                 damping: float = 0.1, iterations: int = 30) -> jax.Array:
+                 damping: float = 0.01, smoothness: float = 0.0, iterations: int = 60) -> jax.Array:
     """Per-pixel, per-channel gains ``g (H, W, C)`` that make predicted footprints reproduce the
     view's own captures (docs/fidelity.md, "Energy from the view's captures").
 
-    Solves ``min_g sum_e ||splat(g F, w_e) - E_e||^2 + lam ||g - 1||^2`` (``lam`` relative to the
-    mean of ``A^T A``'s diagonal) by damped CGLS, on captures every view has (the white frame, the
-    HF PSP frames): the network predicts shapes from its tile, the captures fix how much light
-    each pixel sends. ``splat(g F, w) = splat(F, g w)``, so the operator is the splat in its
-    weights and its adjoint the gather (:mod:`sssjax.splat`).
+    Solves ``min_g sum_e ||splat(g F, w_e) - E_e||^2 + lam ||g - 1||^2 + mu sum_{x~x'} ||g_x - g_x'||^2``
+    (``lam``, ``mu`` relative to the mean of ``A^T A``'s diagonal; ``x~x'`` 4-neighbours both in
+    ``mask``) by conjugate gradients on the normal equations, on captures every view has (the
+    white frame, the HF PSP frames): the network predicts shapes from its tile, the captures fix
+    how much light each pixel sends. ``splat(g F, w) = splat(F, g w)``, so the operator is the
+    splat in its weights and its adjoint the gather (:mod:`sssjax.splat`). The captures are
+    noisy; ``mu > 0`` makes neighbouring gains agree, so the gains average that noise instead of
+    copying it into every relit image (docs/fidelity.md has the ablation).
 
     Args:
       footprints: ``(H, W, K, K, C)`` predicted footprints (zero off ``mask``).
@@ -164,25 +183,27 @@ def energy_gains(footprints: jax.Array, weights: jax.Array, frames: jax.Array, m
     ones = jnp.ones(frames.shape[1:], footprints.dtype)
     b = frames - fwd(ones)          # solve for d = g - 1, damped towards 0
     diag = jnp.sum(adj(fwd(ones)) * ones) / jnp.maximum(jnp.sum(m) * frames.shape[-1], 1.0)
-    lam = damping * diag
+    lam, mu = damping * diag, smoothness * diag
+
+    def normal(x):
+        return adj(fwd(x)) + lam * x + mu * _masked_laplacian(x, m[0])
+
     x = jnp.zeros_like(ones)
-    r = b
-    s = adj(r) - lam * x
-    p, gamma = s, jnp.vdot(s, s)
+    r = adj(b)
+    p, rr = r, jnp.vdot(r, r)
 
     def step(state, _):
-        x, r, s, p, gamma = state
-        q = fwd(p)
-        delta = jnp.vdot(q, q) + lam * jnp.vdot(p, p)
-        alpha = jnp.where(delta > 0, gamma / jnp.where(delta > 0, delta, 1.0), 0.0)
+        x, r, p, rr = state
+        q = normal(p)
+        pq = jnp.vdot(p, q)
+        alpha = jnp.where(pq > 0, rr / jnp.where(pq > 0, pq, 1.0), 0.0)
         x = x + alpha * p
         r = r - alpha * q
-        s = adj(r) - lam * x
-        g_new = jnp.vdot(s, s)
-        beta = jnp.where(gamma > 0, g_new / jnp.where(gamma > 0, gamma, 1.0), 0.0)
-        return (x, r, s, s + beta * p, g_new), None
+        rr_new = jnp.vdot(r, r)
+        beta = jnp.where(rr > 0, rr_new / jnp.where(rr > 0, rr, 1.0), 0.0)
+        return (x, r, r + beta * p, rr_new), None
 
-    (x, _, _, _, _), _ = lax.scan(step, (x, r, s, p, gamma), None, length=iterations)
+    (x, _, _, _), _ = lax.scan(step, (x, r, p, rr), None, length=iterations)
     return jnp.clip(jnp.where(mask[..., None], 1.0 + x, 1.0), 0.0, 4.0)
 
 

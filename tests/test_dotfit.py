@@ -186,3 +186,49 @@ def test_energy_gains_restore_the_light_a_view_captured(ideal_view):
     after = np.asarray(splat.splat(pred * jnp.asarray(gains)[:, :, None, None, :], wt))[0]
     obj = v["obj"]
     assert _psnr(after, ref, obj) > _psnr(before, ref, obj) + 10.0, (_psnr(after, ref, obj), _psnr(before, ref, obj))
+
+
+def test_masked_laplacian_is_the_neighbour_difference_normal_operator():
+    """_masked_laplacian(x, m) equals G^T G x for G the 4-neighbour differences between pixels both
+    in the mask, built by brute-force loops."""
+    from sssjax.relight import _masked_laplacian
+
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((7, 9, 2)).astype(np.float32)
+    m = rng.random((7, 9)) > 0.3
+    ref = np.zeros_like(x)
+    for i in range(7):
+        for j in range(9):
+            for di, dj in ((0, 1), (1, 0)):
+                a, b = (i, j), (i + di, j + dj)
+                if b[0] < 7 and b[1] < 9 and m[a] and m[b]:
+                    d = x[b] - x[a]
+                    ref[b] += d
+                    ref[a] -= d
+    got = np.asarray(_masked_laplacian(jnp.asarray(x), jnp.asarray(m[..., None], jnp.float32)))
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
+def test_smooth_gains_average_the_noise_of_the_captures(ideal_view):
+    """When the true energy error is smooth (a ramp) and the captures are noisy, the neighbour term
+    makes the solved gains closer to the truth than per-pixel gains, which copy the noise."""
+    from sssjax.relight import energy_gains
+
+    v = ideal_view
+    lit = v["lit"]
+    corr = np.where(lit[..., None], v["corr"], np.nan)
+    fringes = [patterns.psp_fringe(48, 48, period=4.0, step=n, steps=3, direction=d) for d in "xy" for n in range(3)]
+    fit_p = np.stack([np.ones((48, 48, 3), np.float32)] + [np.repeat(f[..., None], 3, -1) for f in fringes])
+    w = splat.sample_projector(jnp.asarray(fit_p, jnp.float32), jnp.asarray(corr))
+    truth = jnp.asarray(v["fp"] * lit[..., None, None, None])
+    frames = np.asarray(splat.splat(truth, w))
+    frames = frames + 0.03 * frames.max() * np.random.default_rng(5).standard_normal(frames.shape).astype(np.float32)
+    true_gain = np.broadcast_to(np.linspace(0.8, 1.25, 64)[None, :, None], (64, 64, 3)).astype(np.float32)
+    pred = truth / jnp.asarray(true_gain)[:, :, None, None, :]
+    obj = v["obj"]
+    err = {}
+    for mu in (0.0, 3.0):
+        g = np.asarray(energy_gains(pred, w, jnp.asarray(frames), jnp.asarray(lit), smoothness=mu))
+        err[mu] = float(np.sqrt(np.mean((g[obj] - true_gain[obj]) ** 2)))
+    assert err[3.0] < 0.7 * err[0.0], err
+

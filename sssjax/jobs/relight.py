@@ -113,7 +113,7 @@ def compare_figure(path: Path, target: np.ndarray, output: np.ndarray, mask: np.
 
 
 def refined_predictor(session: Session, view: dict[str, np.ndarray], fn: Callable, *, k: int, scale: float,
-                      batch: int) -> Callable:
+                      batch: int, smoothness: float = 0.0) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
     frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
@@ -129,7 +129,8 @@ def refined_predictor(session: Session, view: dict[str, np.ndarray], fn: Callabl
     fp = predict_footprints(fn, inputs=view["inputs"], energy=view["light"] * scale, mask=mask, k=k, batch=batch)
     corr = np.where(mask[..., None], view["correspondence"], np.nan)
     w = splat_lib.sample_projector(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32))
-    gains = np.asarray(energy_gains(jnp.asarray(fp), w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask)))
+    gains = np.asarray(energy_gains(jnp.asarray(fp), w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask),
+                                        smoothness=smoothness))
 
     def predict(x_in, e_in, centres):
         out = np.asarray(fn(x_in, e_in, centres))
