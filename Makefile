@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-smoke test bench clean install
+.PHONY: demo demo-smoke test test-fast bench clean install
 
 install: $(STAMP)
 
@@ -22,8 +22,13 @@ demo: $(STAMP)
 demo-smoke: $(STAMP)
 	$(BIN)/sssjax demo --smoke --out runs/demo-smoke
 
+PYTEST := $(BIN)/python -m pytest
+
 test: $(STAMP)
-	$(BIN)/python -m pytest tests
+	$(PYTEST) tests
+
+test-fast: $(STAMP)
+	$(PYTEST) -m "not slow" tests
 
 bench: $(STAMP)
 	for f in experiments/benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done

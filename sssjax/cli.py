@@ -54,7 +54,7 @@ def _add_extract(sub) -> None:
     p.add_argument("--session", action="append", required=True, help="a session folder (repeatable)")
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--k", type=int, default=16, help="footprint tile size K")
-    p.add_argument("--dtype", default="float16", help="float16 or float32 tiles")
+    p.add_argument("--dtype", default="float16", choices=("float16", "float32"), help="tile storage type")
     p.add_argument("--targets", default="consistent", choices=("consistent", "crop"),
                    help="footprints fitted to reproduce the dot frames (default) or the paper's crop targets")
     p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
@@ -177,10 +177,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     parser = build_parser()
     args = parser.parse_args(argv)
+    from sssjax.train import NonFiniteLoss
+
     try:
         args.func(args)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, NonFiniteLoss) as e:
         print(f"sssjax {args.verb}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # missing file, unwritable folder, full disk: name the path
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"sssjax {args.verb}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     return 0
 

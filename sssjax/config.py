@@ -2,11 +2,13 @@
 
 ``load_config("experiments/ablate_losses.py:loss=msle")`` imports the file and calls
 ``get_config("loss=msle")`` (big_vision style). ``parse_arg("smoke,loss=msle")`` turns such an
-argument into a dict (a bare word is ``True``).
+argument into a dict (a bare word is ``True``). An argument the config never reads (a typo such
+as ``step=4`` for ``steps=4``) is an error naming it and the arguments the config does read.
 """
 
 from __future__ import annotations
 
+import contextvars
 import importlib.util
 from pathlib import Path
 from typing import Any
@@ -14,9 +16,33 @@ from typing import Any
 import ml_collections
 
 
-def parse_arg(arg: str | None) -> dict[str, Any]:
+class ConfigArgs(dict):
+    """The parsed argument; remembers which keys the config asked for (``get``, ``in``, ``[]``)."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.asked: set[str] = set()
+
+    def get(self, key, default=None):
+        self.asked.add(key)
+        return super().get(key, default)
+
+    def __contains__(self, key):
+        self.asked.add(key)
+        return super().__contains__(key)
+
+    def __getitem__(self, key):
+        self.asked.add(key)
+        return super().__getitem__(key)
+
+
+# The arguments parsed while load_config runs a config's get_config (checked for unused keys).
+_PARSED: contextvars.ContextVar[list | None] = contextvars.ContextVar("sssjax_config_parsed", default=None)
+
+
+def parse_arg(arg: str | None) -> ConfigArgs:
     """``"smoke,loss=msle,steps=10"`` -> ``{"smoke": True, "loss": "msle", "steps": 10}``."""
-    out: dict[str, Any] = {}
+    out = ConfigArgs()
     for part in (arg or "").split(","):
         part = part.strip()
         if not part:
@@ -32,6 +58,9 @@ def parse_arg(arg: str | None) -> dict[str, Any]:
             out[k.strip()] = v
         else:
             out[part] = True
+    parsed = _PARSED.get()
+    if parsed is not None:
+        parsed.append(out)
     return out
 
 
@@ -48,11 +77,26 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     sys.path.insert(0, str(p.parent.resolve()))  # lets configs import experiments/common.py
     try:
         mod_spec.loader.exec_module(module)
+    except Exception as e:  # a config file is user code: any failure is reported with its name
+        line = f" (line {e.lineno})" if isinstance(e, SyntaxError) and e.lineno else ""
+        raise ValueError(f"{p}: could not be loaded{line}: {type(e).__name__}: {e}") from e
     finally:
         sys.path.pop(0)
     if not hasattr(module, "get_config"):
         raise ValueError(f"{p}: an experiment config must define get_config(arg=None)")
-    config = module.get_config(arg or None)
+    parsed: list[ConfigArgs] = []
+    token = _PARSED.set(parsed)
+    try:
+        config = module.get_config(arg or None)
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{p}: get_config({arg!r}) failed: {type(e).__name__}: {e}") from e
+    finally:
+        _PARSED.reset(token)
     if not isinstance(config, ml_collections.ConfigDict):
         raise ValueError(f"{p}: get_config must return an ml_collections.ConfigDict")
+    for args in parsed:
+        unused = sorted(set(args) - args.asked)
+        if unused:
+            raise ValueError(f"{p}: config argument(s) {', '.join(unused)} not used by this config "
+                             f"(it reads: {', '.join(sorted(args.asked)) or 'nothing'})")
     return config

@@ -247,6 +247,65 @@ def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict
     return state.params, model, param, step
 
 
+# Fields a resumed run may change: how long it trains and how often it logs, evaluates, saves.
+RESUMABLE_FIELDS = ("train.steps", "train.epochs", "train.log_every", "train.eval_every", "train.ckpt_every",
+                    "eval.max_samples")
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+    """Out-of-range training settings are errors naming the key (before anything is written)."""
+    def get(path: str):
+        node = config
+        for part in path.split("."):
+            if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+                return None
+            node = node[part]
+        return node
+
+    checks = [("train.steps", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0"),
+              ("train.log_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+              ("train.eval_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+              ("train.ckpt_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+              ("data.batch_size", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+              ("optim.lr", lambda v: isinstance(v, (int, float)) and math.isfinite(v) and v > 0, "a number > 0"),
+              ("data.split.test_fraction", lambda v: isinstance(v, (int, float)) and 0 <= v < 1, "in [0, 1)")]
+    for path, ok, what in checks:
+        v = get(path)
+        if v is not None and (isinstance(v, bool) or not ok(v)):
+            raise ValueError(f"config {path}={v!r}: expected {what}")
+    epochs = get("train.epochs")
+    if epochs is not None and epochs != 0 and not (isinstance(epochs, int) and epochs >= 1):
+        raise ValueError(f"config train.epochs={epochs!r}: expected an integer >= 1 (or unset)")
+
+
+def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
+    """Refuse to resume a run folder whose checkpoints were trained with another config: a clear
+    error naming the fields that differ (those in :data:`RESUMABLE_FIELDS` may change)."""
+    path = workdir / "config.json"
+    if not path.is_file() or not (workdir / "checkpoints").is_dir() or not any((workdir / "checkpoints").iterdir()):
+        return
+    try:
+        old = _flatten(json.loads(path.read_text()))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: unreadable ({e}); the run folder's checkpoints cannot be resumed") from e
+    new = _flatten(json.loads(config.to_json_best_effort()))
+    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)
+    if diff:
+        shown = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff[:8])
+        raise ValueError(f"{workdir}: holds checkpoints trained with another config ({shown}"
+                         f"{', ...' if len(diff) > 8 else ''}); resume with the same config "
+                         "(only the step count and logging intervals may change) or use a new --workdir")
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
                        extra_terms: Mapping[str, Callable] | None = None, progress: bool = True) -> dict[str, Any]:
     """Train per ``config`` into ``workdir`` (resuming if it holds checkpoints); returns the final
@@ -254,9 +313,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     import orbax.checkpoint as ocp
     from tqdm import tqdm
 
+    validate_config(config)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
+    check_resume(workdir, config)   # before config.json is rewritten: a refused resume leaves the run as it was
     ds = FootprintDataset(config.data.dataset)
     split_cfg = SplitConfig(**{k: (tuple(v) if isinstance(v, (list, tuple)) else v)
                                for k, v in config.data.split.to_dict().items()})
@@ -283,6 +343,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     key = jax.random.key(int(config.train.seed))
     init_key, train_key = jax.random.split(key)
     state = create_state(init_key, model, optimizer, k=ds.k, in_channels=int(ds.meta["in_channels"]))
+    tmp = workdir / "config.partial.json"
+    tmp.write_text(config.to_json_best_effort(indent=2) + "\n")
+    tmp.replace(workdir / "config.json")
     mngr = checkpoint_manager(workdir, int(config.train.ckpt_every))
     start = mngr.latest_step()
     if start is not None:
@@ -319,7 +382,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                     if res:
                         log.write(done, name, res)
                         results[name] = res
-            mngr.save(done, args=ocp.args.StandardSave(state))
+            # The last step is always saved, whatever ckpt_every: relight/evaluate use the newest
+            # checkpoint and final_metrics.json describes the last step.
+            mngr.save(done, args=ocp.args.StandardSave(state), force=done == steps)
             bar.update(1)
         if start_step >= steps:  # nothing to train: still report the evaluation
             for name, idx in eval_splits.items():

@@ -7,6 +7,8 @@ import pytest
 from hw.demo import run_demo
 from sssjax.patterns import TEST_PATTERNS
 
+pytestmark = pytest.mark.slow  # end to end: `make test-fast` leaves it out
+
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):

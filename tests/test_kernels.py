@@ -276,6 +276,7 @@ def test_cache_key_changes_with_cpu_and_jaxlib(tmp_path, monkeypatch) -> None:
     assert a.parent == tmp_path
 
 
+@pytest.mark.slow
 def test_switched_off_models_use_xla() -> None:
     """With SSSJAX_NATIVE_KERNELS=0 (or no compiler) conv_impl='auto' resolves to XLA's conv on
     the CPU, the net still trains a step with finite gradients, and a direct native op says why

@@ -24,6 +24,8 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
+pytestmark = pytest.mark.slow  # end to end: `make test-fast` leaves it out
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = REPO_ROOT / "notebooks"
 NOTEBOOKS = ("01_decode_a_session.ipynb", "02_look_at_footprints.ipynb", "03_relight_with_your_pattern.ipynb")

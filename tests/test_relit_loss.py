@@ -254,6 +254,7 @@ def test_loaded_view_units(full_dots_session, smoke_dataset):
     np.testing.assert_allclose(np.asarray(v.weights[6])[m], want[m], atol=0.02)
 
 
+@pytest.mark.slow
 def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session, smoke_dataset):
     """train_and_evaluate with extra_terms={"relit": make_relit_term(...)} and only the relit
     weight > 0 trains through splat: it logs loss/relit, and the relit loss on fixed crops of
@@ -281,6 +282,7 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     assert after < 0.7 * before
 
 
+@pytest.mark.slow
 def test_adaptation_writes_a_complete_report(tmp_path, full_dots_session, smoke_dataset):
     """run_adapt restores a trained run, fine-tunes it on a session without dot captures using
     the relit loss (PSP HF frames and the non-held-out relight captures), and writes adapt.json

@@ -35,6 +35,7 @@ def test_training_beats_mean_footprint(tmp_path, smoke_dataset, parameterisation
     assert list((tmp_path / "run" / "tb").iterdir())
 
 
+@pytest.mark.slow
 def test_resume_continues_the_same_curve(tmp_path, smoke_dataset):
     """Training 40 steps in two halves (the second resuming from the first's checkpoint) gives
     the same logged losses as 40 uninterrupted steps."""
@@ -51,6 +52,7 @@ def test_resume_continues_the_same_curve(tmp_path, smoke_dataset):
     np.testing.assert_allclose([lb_unique[s] for s in (10, 20, 30, 40)], la, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
     """Data-parallel training over 4 fake CPU devices gives the same loss curve as 1 device
     (within float tolerance): the batch is sharded, the state replicated."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -38,28 +39,50 @@ class DatasetError(ValueError):
     """A dataset folder is missing or inconsistent; the message names the file."""
 
 
+DTYPES = ("float16", "float32")  # the tile arrays' storage types (integers would truncate them to 0)
+DATASET_FILES = set(f"{a}.npy" for a in ARRAYS) | {"dataset.json", "basis.npy"}
+
+
+def _stage(out: Path, suffix: str) -> Path:
+    return out.parent / f".{out.name}.{suffix}"
+
+
 def write_dataset(out: str | os.PathLike, parts: Sequence[dict[str, np.ndarray]], views: Sequence[dict[str, Any]],
-                  *, k: int, target_scale: float, dtype: str = "float16", extra: dict[str, Any] | None = None) -> Path:
+                  *, k: int, target_scale: float, dtype: str = "float16", extra: dict[str, Any] | None = None,
+                  files: dict[str, np.ndarray] | None = None) -> Path:
     """Write views' extracted arrays (see :func:`sssjax.footprints.extract_view`) as one dataset.
 
-    ``views[i]`` describes ``parts[i]`` (name, object, view, session). Arrays are streamed into
-    ``.npy`` memory maps view by view; ``dataset.json`` is written last (atomically), so a
-    folder without it is an unfinished extraction.
+    ``views[i]`` describes ``parts[i]`` (name, object, view, session); ``files`` are further
+    arrays stored as ``NAME.npy`` (the target basis). The dataset is built in a sibling folder
+    ``.NAME.partial`` (arrays streamed into ``.npy`` memory maps view by view, ``dataset.json``
+    last) and swapped in whole at the end, so an interrupted or failed extraction never touches a
+    dataset already at ``out``: the old folder moves to ``.NAME.previous`` for the instant of the
+    swap (:class:`FootprintDataset` reads it from there if the process died in between).
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    if (out / "dataset.json").exists():
-        (out / "dataset.json").unlink()  # rewriting: the old arrays are about to be replaced
+    if dtype not in DTYPES:
+        raise DatasetError(f"dtype (--dtype) must be one of {DTYPES}, got {dtype!r}")
+    if out.exists():
+        if not out.is_dir():
+            raise DatasetError(f"{out}: exists and is not a folder; give a dataset folder")
+        other = sorted(p.name for p in out.iterdir() if p.name not in DATASET_FILES)
+        if other:
+            raise DatasetError(f"{out}: not a dataset folder (holds {other[:5]}); extract into a new or empty "
+                               "folder, or into an earlier dataset to replace it")
     n = sum(len(p["coords"]) for p in parts)
     if n == 0:
         raise DatasetError(f"{out}: no pixel has both a valid correspondence and a dot capture; nothing to write")
+    stage = _stage(out, "partial")
+    if stage.exists():
+        shutil.rmtree(stage)   # left by an extraction that was killed
+    stage.mkdir(parents=True)
     objects = sorted({v["object"] for v in views})
     cin = parts[0]["inputs"].shape[-1]
     c = parts[0]["targets"].shape[-1]
     shapes = {"inputs": ((n, k, k, cin), dtype), "targets": ((n, k, k, c), dtype), "coords": ((n, 2), "int32"),
               "view_id": ((n,), "int16"), "object_id": ((n,), "int16"), "light": ((n, c), "float32"),
               "jacobian": ((n,), "float32")}
-    maps = {name: np.lib.format.open_memmap(out / f"{name}.npy", mode="w+", dtype=dt, shape=shape)
+    maps = {name: np.lib.format.open_memmap(stage / f"{name}.npy", mode="w+", dtype=dt, shape=shape)
             for name, (shape, dt) in shapes.items()}
     start = 0
     for i, (p, v) in enumerate(zip(parts, views)):
@@ -76,14 +99,25 @@ def write_dataset(out: str | os.PathLike, parts: Sequence[dict[str, np.ndarray]]
     for m in maps.values():
         m.flush()
     del maps
+    for name, arr in (files or {}).items():
+        np.save(stage / f"{name}.npy", arr)
     meta = {"format": FORMAT, "k": k, "count": n, "in_channels": cin, "channels": c, "dtype": dtype,
             "target_scale": target_scale,
             "target_units": "target_scale x camera irradiance (normalised sensor units) per unit projector light",
             "views": [dict(v, count=len(p["coords"])) for p, v in zip(parts, views)], "objects": objects}
     meta.update(extra or {})
-    tmp = out / "dataset.partial.json"
-    tmp.write_text(json.dumps(meta, indent=2) + "\n")
-    tmp.replace(out / "dataset.json")
+    (stage / "dataset.json").write_text(json.dumps(meta, indent=2) + "\n")
+    for f in stage.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+    previous = _stage(out, "previous")
+    if previous.exists():
+        shutil.rmtree(previous)
+    if out.exists():
+        os.rename(out, previous)
+    os.rename(stage, out)
+    if previous.exists():
+        shutil.rmtree(previous)
     return out
 
 
@@ -134,6 +168,9 @@ class FootprintDataset:
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root)
+        previous = _stage(self.root, "previous")
+        if not (self.root / "dataset.json").is_file() and (previous / "dataset.json").is_file():
+            self.root = previous  # a re-extraction died between its two renames: the old dataset
         meta_path = self.root / "dataset.json"
         if not meta_path.is_file():
             raise DatasetError(f"{meta_path}: missing (run `sssjax extract` first, or it was interrupted)")

@@ -117,6 +117,8 @@ def _check_dims(meta: Mapping[str, Any], key: str, path: Path) -> tuple[int, int
 
 def validate_meta(meta: Mapping[str, Any], path: Path) -> None:
     """Check a session.json object: format version, camera and projector sizes, levels, cfa."""
+    if not isinstance(meta, Mapping):
+        raise SessionError(f"{path}: expected a JSON object, got {type(meta).__name__}")
     fmt = meta.get("format")
     if fmt != FORMAT:
         raise SessionError(f"{path}: unknown format version {fmt!r}, expected {FORMAT!r}")
@@ -133,6 +135,10 @@ def validate_meta(meta: Mapping[str, Any], path: Path) -> None:
             raise SessionError(f"{path}: camera.cfa: {e}") from e
     black, white = cam.get("black_level", 0), cam.get("white_level", 65535)
     blacks = black if isinstance(black, (list, tuple)) else [black]
+    for name, vals in (("black_level", blacks), ("white_level", [white])):
+        if not vals or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in vals):
+            raise SessionError(f"{path}: camera.{name} must be a number (or 4 numbers per Bayer site), "
+                               f"got {cam.get(name)!r}")
     if any(float(b) >= float(white) for b in blacks):
         raise SessionError(f"{path}: camera.black_level {black} must be below white_level {white}")
 
@@ -362,7 +368,7 @@ class SessionWriter:
     """Crash-safe, resumable writer of a session folder.
 
     Creating a writer on an existing folder resumes it: ``session.json`` must agree on format,
-    camera and projector; a torn last ``frames.jsonl`` line is truncated; :meth:`has` tells which
+    camera, projector and rig (object, view, seed, noise, ...; not the sssjax version); a torn last ``frames.jsonl`` line is truncated; :meth:`has` tells which
     frames are done (line present and file intact).
     """
 
@@ -378,10 +384,14 @@ class SessionWriter:
                 old = json.loads(meta_path.read_text())
             except ValueError as e:
                 raise SessionError(f"{meta_path}: exists but is not valid JSON ({e}); refusing to overwrite") from e
-            for key in ("format", "camera", "projector"):
-                if old.get(key) != meta.get(key):
+            def rig(m):  # the recorded rig setting (object, view, seed, noise, ...), not the version
+                return {k: v for k, v in (m.get("rig") or {}).items() if k != "sssjax"}
+
+            for key in ("format", "camera", "projector", "rig"):
+                a, b = (rig(old), rig(meta)) if key == "rig" else (old.get(key), meta.get(key))
+                if a != b:
                     raise SessionError(
-                        f"{meta_path}: existing session has {key}={old.get(key)!r}, new one {meta.get(key)!r}; "
+                        f"{meta_path}: existing session has {key}={a!r}, new one {b!r}; "
                         "refusing to mix two sessions in one folder")
             self.meta = old
         else:

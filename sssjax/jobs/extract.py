@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sssjax import basis as basis_lib, dotfit, footprints
-from sssjax.io.dataset import write_dataset
+from sssjax.io.dataset import DTYPES, write_dataset
 from sssjax.io.session import RawPipeline, Session, SessionError
 from sssjax.jobs.decode import DecodeConfig, decode_session
 
@@ -117,6 +117,8 @@ def run_extract(sessions: Sequence[str], out: str, *, k: int = 16, dtype: str = 
         raise ValueError("extract needs at least one --session")
     if targets not in TARGET_KINDS:
         raise ValueError(f"targets must be one of {TARGET_KINDS}, got {targets!r}")
+    if dtype not in DTYPES:  # before any work (write_dataset checks it too)
+        raise ValueError(f"--dtype must be one of {DTYPES} (tiles are fractions of 1), got {dtype!r}")
     parts, views, opened = [], [], []
     for path in tqdm(sessions, desc="extract (crop)", unit="session", disable=not progress):
         s = Session(path, pipeline=pipeline)
@@ -140,10 +142,8 @@ def run_extract(sessions: Sequence[str], out: str, *, k: int = 16, dtype: str = 
             part["targets"], info = fit_consistent(s, part, basis, k=k, decoded=dec, config=fit)
             extra["target_fit"]["views"][v["name"]] = info
     scale = footprints.target_scale(np.concatenate([p["targets"] for p in parts]))
-    if basis is not None:  # before dataset.json, which marks a finished dataset
-        Path(out).mkdir(parents=True, exist_ok=True)
-        np.save(Path(out) / "basis.npy", basis)
-    write_dataset(out, parts, views, k=k, target_scale=scale, dtype=dtype, extra=extra)
+    write_dataset(out, parts, views, k=k, target_scale=scale, dtype=dtype, extra=extra,
+                  files=None if basis is None else {"basis": basis})
     n = sum(len(p["coords"]) for p in parts)
     print(f"extracted {n} tiles (K={k}, {targets} targets) from {len(parts)} sessions -> {out} "
           f"(target_scale {scale:.4g})")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -85,7 +86,25 @@ def read_pattern(path: str | os.PathLike, projector_shape: tuple[int, int]) -> n
         img = np.repeat(img[..., None], 3, -1)
     if img.shape != tuple(projector_shape) + (3,):
         raise ValueError(f"{path}: pattern must be {tuple(projector_shape) + (3,)} (the projector), got {img.shape}")
+    if not np.issubdtype(img.dtype, np.floating):
+        raise ValueError(f"{path}: pattern of type {img.dtype}; expected an integer or float image")
+    if not np.isfinite(img).all():
+        raise ValueError(f"{path}: pattern holds NaN or Inf values; expected projector light in [0, 1]")
+    if img.min() < 0:
+        raise ValueError(f"{path}: pattern holds negative values (min {float(img.min()):.3g}); a projector "
+                         "emits light in [0, 1]")
     return img.astype(np.float32)
+
+
+def _check_writable(folder: Path, what: str) -> None:
+    """Make ``folder`` and prove it takes a file, before any long computation."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".sssjax-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"{folder}: {what} cannot be written ({e.strerror or e})") from e
 
 
 def compare_figure(path: Path, target: np.ndarray, output: np.ndarray, mask: np.ndarray, title: str) -> None:
@@ -153,11 +172,32 @@ def run_relight(run_dir: str, session_dir: str, pattern_files: Sequence[str], ou
                 band_rows: int | None = None, batch: int | None = None, refine_energy: bool = True) -> dict[str, Any]:
     """The relight verb. ``refine_energy``: scale each pixel's predicted footprint so the view's
     own white and HF PSP captures are reproduced (:func:`refined_predictor`)."""
+    names = [Path(p).stem for p in pattern_files]
+    seen: dict[str, str] = {}
+    for p, n in zip(pattern_files, names):
+        if n in seen:
+            raise ValueError(f"patterns {seen[n]} and {p} have the same name {n!r}: their relit images "
+                             f"would overwrite each other in {out}; rename one")
+        seen[n] = str(p)
     config, meta, params, predict, step = load_run(run_dir)
     session = Session(session_dir)
     k, scale = int(meta["k"]), float(meta["target_scale"])
     band_rows = band_rows or int(config.relight.get("band_rows", 16))
     batch = batch or int(config.relight.get("batch", 512))
+    h = int(session.meta["camera"]["height"])
+    if not 1 <= band_rows <= h:
+        raise ValueError(f"--band-rows {band_rows}: expected 1 to the camera's {h} rows")
+    if not 1 <= batch <= 1 << 16:
+        raise ValueError(f"batch {batch}: expected 1 to 65536 tiles")
+    pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
+    out_dir = Path(out)
+    _check_writable(out_dir, "the output folder (--out)")
+    color_dir = Path(run_dir) / "color"
+    try:
+        _check_writable(color_dir, "the run's colour-matrix cache")
+    except ValueError as e:
+        print(f"sssjax relight: {e}; the colour matrix is written to {out_dir} only", file=sys.stderr)
+        color_dir = None
     view = view_inputs(session)
     model_fn = make_model_predict(predict, params)
     if refine_energy:
@@ -167,15 +207,10 @@ def run_relight(run_dir: str, session_dir: str, pattern_files: Sequence[str], ou
         return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
 
     x = fit_session_color(session, view, relight_fn)
-    names = [Path(p).stem for p in pattern_files]
-    pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
     relit = color.apply_color_matrix(relight_fn(pats), x)
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "color_matrix.json").write_text(json.dumps({"X": x.tolist(), "session": str(session_dir)}, indent=2))
-    color_dir = Path(run_dir) / "color"
-    color_dir.mkdir(exist_ok=True)
-    (color_dir / f"{session.root.name}.json").write_text(json.dumps({"X": x.tolist()}, indent=2))
+    if color_dir is not None:
+        (color_dir / f"{session.root.name}.json").write_text(json.dumps({"X": x.tolist()}, indent=2))
     captures = {Path(r["pattern"]).stem: r for r in session.select("relight")}
     report: dict[str, Any] = {"run": str(run_dir), "step": step, "session": str(session_dir), "patterns": {}}
     for name, img in zip(names, relit):

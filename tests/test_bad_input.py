@@ -1,0 +1,257 @@
+"""Bad input through the CLI: a clear error (exit 2, the file or argument named, no traceback),
+and data already written is never lost (the audit of the failure modes a new user found)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import smoke_train_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cli(monkeypatch, capsys, *argv: str) -> tuple[int, str]:
+    """Run ``sssjax ARGV`` in this process; returns (exit code, stderr)."""
+    from sssjax.cli import main
+
+    # JAX is already running here: keep main() from changing XLA_FLAGS for later subprocesses.
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1")
+    try:
+        code = main(list(argv))
+    except SystemExit as e:  # argparse
+        code = e.code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    return code, err
+
+
+def digest(folder: Path) -> dict[str, str]:
+    """Every file's SHA-256 under ``folder`` (relative names)."""
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def crop_dataset(tmp_path_factory, full_dots_session):
+    """A crop-target dataset of the smoke session (fast to rebuild), in its own folder."""
+    from sssjax.jobs.extract import run_extract
+
+    out = tmp_path_factory.mktemp("bad_input") / "ds"
+    run_extract([str(full_dots_session)], str(out), k=16, dtype="float32", targets="crop", progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory, smoke_dataset):
+    """A 3-step training run saved every 2 steps (the last step is not a multiple of it)."""
+    from sssjax.train import train_and_evaluate
+
+    work = tmp_path_factory.mktemp("bad_input") / "run"
+    cfg = smoke_train_config(smoke_dataset, train__steps=3, train__ckpt_every=2, train__eval_every=3,
+                             train__log_every=1)
+    train_and_evaluate(cfg, work, progress=False)
+    return work, cfg
+
+
+# --- data loss ------------------------------------------------------------------------------
+
+def test_reextract_with_a_bad_dtype_keeps_the_dataset(monkeypatch, capsys, crop_dataset, full_dots_session):
+    """`extract --dtype int8` into an existing dataset is refused by the argument parser and the
+    dataset stays bit-identical."""
+    before = digest(crop_dataset)
+    code, err = cli(monkeypatch, capsys, "extract", "--session", str(full_dots_session), "--out", str(crop_dataset),
+                    "--dtype", "int8")
+    assert code == 2 and "--dtype" in err and "int8" in err
+    assert digest(crop_dataset) == before
+
+
+def test_failed_reextract_keeps_the_dataset(monkeypatch, capsys, crop_dataset, tmp_path):
+    """A re-extraction that fails part way (a session without dot frames) leaves the previous
+    dataset loadable and bit-identical."""
+    from hw.simulate import simulate
+    from sssjax.io.dataset import FootprintDataset
+
+    before = digest(crop_dataset)
+    nodots = simulate(tmp_path / "nodots", preset="soap", view="back", size="smoke", dots=False, relight=(),
+                      progress=False)
+    code, err = cli(monkeypatch, capsys, "extract", "--session", str(nodots), "--out", str(crop_dataset),
+                    "--targets", "crop")
+    assert code == 2 and str(nodots) in err
+    assert digest(crop_dataset) == before
+    assert len(FootprintDataset(crop_dataset)) > 0
+
+
+def test_extract_refuses_a_folder_that_is_not_a_dataset(tmp_path, full_dots_session):
+    """Extracting into a folder holding other files is refused (it would be replaced whole)."""
+    from sssjax.io.dataset import DatasetError
+    from sssjax.jobs.extract import run_extract
+
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(DatasetError, match="not a dataset folder"):
+        run_extract([str(full_dots_session)], str(tmp_path), k=16, targets="crop", progress=False)
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_dataset_is_read_from_previous_if_the_swap_was_interrupted(crop_dataset, tmp_path):
+    """A process killed between the swap's two renames leaves the old dataset at .NAME.previous;
+    loading NAME reads it from there."""
+    from sssjax.io.dataset import FootprintDataset
+
+    ds = tmp_path / "ds"
+    shutil.copytree(crop_dataset, tmp_path / ".ds.previous")
+    assert len(FootprintDataset(ds)) == len(FootprintDataset(crop_dataset))
+
+
+@pytest.mark.slow
+def test_sigkill_during_reextract_never_loses_the_dataset(crop_dataset, full_dots_session, tmp_path):
+    """SIGKILL at 10 points of a re-extraction (spread over its run time): afterwards the folder
+    always loads, and holds either the old dataset bit for bit or a complete new one."""
+    from sssjax.io.dataset import FootprintDataset
+
+    ds = tmp_path / "ds"
+    shutil.copytree(crop_dataset, ds)
+    before = digest(ds)
+    argv = [sys.executable, "-m", "sssjax.cli", "extract", "--session", str(full_dots_session), "--out", str(ds),
+            "--targets", "crop", "--dtype", "float32"]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    t0 = time.time()
+    subprocess.run(argv, env=env, check=True, capture_output=True, cwd=REPO, timeout=300)
+    full = time.time() - t0
+    shutil.rmtree(ds)
+    shutil.copytree(crop_dataset, ds)
+    rng = np.random.default_rng(0)
+    for delay in np.sort(rng.uniform(0.3, full, 10)):
+        proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        loaded = FootprintDataset(ds)
+        assert len(loaded) == len(FootprintDataset(crop_dataset))
+        now = digest(loaded.root)
+        assert now == before or set(now) == set(before), delay
+
+
+def test_resume_with_another_config_is_refused_and_keeps_the_run(short_run, tmp_path):
+    """Resuming a run folder with another config is an error naming the differing field, and
+    the run's config.json stays as it was (a later relight still loads it)."""
+    from sssjax.train import train_and_evaluate
+
+    work, cfg = short_run
+    before = (work / "config.json").read_bytes()
+    other = smoke_train_config(cfg.data.dataset, train__steps=3, train__ckpt_every=2, optim__lr=0.5)
+    with pytest.raises(ValueError, match=r"optim\.lr"):
+        train_and_evaluate(other, work, progress=False)
+    assert (work / "config.json").read_bytes() == before
+
+
+def test_last_step_is_always_checkpointed(short_run):
+    """3 steps with ckpt_every=2: the newest checkpoint is step 3, the step final_metrics.json reports."""
+    from sssjax.train import checkpoint_manager
+
+    work, _ = short_run
+    assert checkpoint_manager(work, 1).latest_step() == 3
+
+
+def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(monkeypatch, capsys, short_run,
+                                                                   full_dots_session, tmp_path):
+    """Two patterns with the same file stem would overwrite each other: refused before any work,
+    naming both files; --band-rows -3 is an error naming it; nothing is written."""
+    from sssjax.io import images
+
+    work, _ = short_run
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    pat = np.full((48, 48, 3), 0.5, np.float32)
+    for d in ("a", "b"):
+        images.write_image(tmp_path / d / "same.exr", pat)
+    out = tmp_path / "out"
+    code, err = cli(monkeypatch, capsys, "relight", "--run", str(work), "--session", str(full_dots_session),
+                    "--pattern", str(tmp_path / "a" / "same.exr"), "--pattern", str(tmp_path / "b" / "same.exr"),
+                    "--out", str(out))
+    assert code == 2 and "same name" in err and "a/same.exr" in err and "b/same.exr" in err
+    code, err = cli(monkeypatch, capsys, "relight", "--run", str(work), "--session", str(full_dots_session),
+                    "--pattern", str(tmp_path / "a" / "same.exr"), "--out", str(out), "--band-rows", "-3")
+    assert code == 2 and "--band-rows -3" in err
+    assert not out.exists() and not (work / "color").exists()
+
+
+def test_relight_refuses_non_finite_or_negative_patterns(monkeypatch, capsys, short_run, full_dots_session,
+                                                         tmp_path):
+    """A pattern with NaN or negative values is an error naming the file."""
+    from sssjax.io import images
+
+    work, _ = short_run
+    for name, val in (("nan", np.nan), ("neg", -0.2)):
+        pat = np.full((48, 48, 3), 0.5, np.float32)
+        pat[3, 4] = val
+        images.write_image(tmp_path / f"{name}.exr", pat)
+        code, err = cli(monkeypatch, capsys, "relight", "--run", str(work), "--session", str(full_dots_session),
+                        "--pattern", str(tmp_path / f"{name}.exr"), "--out", str(tmp_path / "out"))
+        assert code == 2 and f"{name}.exr" in err, err
+
+
+# --- silently wrong -------------------------------------------------------------------------
+
+def test_simulate_refuses_to_resume_into_another_object(tmp_path, monkeypatch, capsys):
+    """Resuming `simulate` into a folder holding another object's session is refused, naming
+    session.json and the differing setting."""
+    from hw.simulate import simulate
+
+    out = tmp_path / "s"
+    with pytest.raises(Exception):
+        simulate(out, preset="soap", view="front", size="smoke", relight=(), progress=False, fail_after=5)
+    code, err = cli(monkeypatch, capsys, "simulate", "--object", "orange", "--size", "smoke", "--out", str(out))
+    assert code == 2 and "session.json" in err and "orange" in err, err
+
+
+def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_path, smoke_dataset):
+    """`paper.py:smoke,step=4` (a typo) names the unused argument; steps=-1 and a negative lr name
+    the config key; a config file with a syntax error names the file and line."""
+    from sssjax.config import load_config
+    from sssjax.train import validate_config
+
+    with pytest.raises(ValueError, match=r"argument\(s\) step not used"):
+        load_config(str(REPO / "experiments" / "paper.py") + ":smoke,step=4")
+    for key, val, pat in (("train__steps", -1, r"train\.steps=-1"), ("optim__lr", -1e-3, r"optim\.lr=-0\.001"),
+                          ("train__log_every", 0, r"train\.log_every=0")):
+        with pytest.raises(ValueError, match=pat):
+            validate_config(smoke_train_config(smoke_dataset, **{key: val}))
+    bad = tmp_path / "bad.py"
+    bad.write_text("def get_config(arg=None):\n    return (\n")
+    code, err = cli(monkeypatch, capsys, "train", "--config", str(bad), "--workdir", str(tmp_path / "w"))
+    assert code == 2 and "bad.py" in err and "line" in err, err
+
+
+def test_malformed_session_json_names_the_file(tmp_path, full_dots_session):
+    """session.json that is a list, or has white_level null / black_level "abc", is an error
+    naming the file and the field."""
+    from sssjax.io.session import Session, SessionError
+
+    meta = json.loads((Path(full_dots_session) / "session.json").read_text())
+    for name, text in (("list", "[1, 2]"),
+                       ("null", json.dumps(dict(meta, camera=dict(meta["camera"], white_level=None)))),
+                       ("abc", json.dumps(dict(meta, camera=dict(meta["camera"], black_level="abc"))))):
+        s = tmp_path / name
+        shutil.copytree(full_dots_session, s)
+        (s / "session.json").write_text(text)
+        with pytest.raises(SessionError, match=r"session\.json"):
+            Session(s)
+
+
+def test_unwritable_output_is_a_clear_error(monkeypatch, capsys, full_dots_session, tmp_path):
+    """An --out that is an existing file gives exit 2 naming it, not a traceback."""
+    target = tmp_path / "file"
+    target.write_text("x")
+    code, err = cli(monkeypatch, capsys, "decode", str(full_dots_session), "--out", str(target))
+    assert code == 2 and str(target) in err, err
