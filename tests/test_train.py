@@ -14,12 +14,14 @@ from sssjax.io.dataset import TEST, TRAIN, FootprintDataset, SplitConfig, write_
 from sssjax.train import NonFiniteLoss, mean_footprint_baseline, read_metrics, train_and_evaluate
 
 
-@pytest.mark.parametrize("parameterisation, bound", [("raw", 0.95), ("energy_shape", 0.8)])
+@pytest.mark.parametrize("parameterisation, bound", [("raw", 0.8), ("energy_shape", 0.9)])
 def test_training_beats_mean_footprint(tmp_path, smoke_dataset, parameterisation, bound):
     """A short smoke training run (300 steps, the paper's random 85:15 split) brings the
     test-split footprint MSE below that of predicting the training mean footprint everywhere:
-    under 0.95x for the paper's raw footprints, under 0.8x with the measured energy
-    (energy_shape). Measured here: ~0.74x and ~0.68x."""
+    under 0.8x for the paper's raw footprints, under 0.9x with the measured energy
+    (energy_shape). Measured here: 0.72x and 0.81x. With the dot-consistent targets, whose
+    energies are fitted to reproduce the white/HF captures (light leaving a pixel), the measured
+    light arriving at the pixel is a worse energy than it was for crop targets (0.68x then)."""
     config = smoke_train_config(smoke_dataset, train__steps=300, train__eval_every=300)
     config.data.split.kind = "random"
     config.model.parameterisation = parameterisation
