@@ -27,7 +27,7 @@ from sssjax.jobs.extract import run_extract
 from sssjax.train import train_and_evaluate
 
 
-def run_demo(out: str | Path, *, config_spec: str = "experiments/paper.py", smoke: bool = False,
+def run_demo(out: str | Path, *, config_spec: str = "paper", smoke: bool = False,
              progress: bool = True) -> dict:
     """Run the main job into ``out``; returns the evaluation result."""
     t0 = time.time()
@@ -57,7 +57,7 @@ def run_demo(out: str | Path, *, config_spec: str = "experiments/paper.py", smok
                 targets=str(config.data.get("targets", "consistent")),
                 fit=TargetFitConfig(**config.data.get("target_fit", {})),
                 pipeline=pipeline, progress=progress)
-    config.data.dataset = str(out / "dataset")
+    config.data.dataset = str((out / "dataset").resolve())
     config.data.split.heldout_views = list(config.sim.test_views)
     config.data.split.heldout_objects = sorted({v.split("/")[0] for v in config.sim.unseen_views})
     print(f"  ({time.time() - t0:.0f} s)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
 from typing import Sequence
 
@@ -72,7 +73,7 @@ def _add_extract(sub) -> None:
 
 def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train a footprint model (resumes from the workdir)")
-    p.add_argument("--config", required=True, help="experiments/NAME.py[:ARG]")
+    p.add_argument("--config", required=True, help="NAME[:ARG] of experiments/NAME.py, or a config file path")
     p.add_argument("--workdir", required=True)
     p.add_argument("--dataset", help="dataset folder (overrides config.data.dataset)")
 
@@ -83,6 +84,8 @@ def _add_train(sub) -> None:
         config = load_config(a.config)
         if a.dataset:
             config.data.dataset = a.dataset
+        if config.data.dataset:  # the run records where its dataset is, from any folder
+            config.data.dataset = str(Path(config.data.dataset).resolve())
         if not config.data.dataset:
             raise ValueError("no dataset: pass --dataset DIR (from `sssjax extract`) or set config.data.dataset")
         extra = None
@@ -141,7 +144,7 @@ def _add_evaluate(sub) -> None:
 def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="the main job on the virtual rig: simulate, decode, extract, train, relight, evaluate")
     p.add_argument("--out", default="runs/demo")
-    p.add_argument("--config", default="experiments/paper.py")
+    p.add_argument("--config", default="paper", help="NAME[:ARG] of experiments/NAME.py, or a config file path")
     p.add_argument("--smoke", action="store_true", help="tiny sizes: under a minute")
 
     def run(a):

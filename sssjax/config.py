@@ -1,6 +1,7 @@
 """Experiment configs: ``experiments/NAME.py`` files with ``get_config(arg=None) -> ConfigDict``.
 
-``load_config("experiments/ablate_losses.py:loss=msle")`` imports the file and calls
+``load_config("experiments/ablate_losses.py:loss=msle")`` (or ``"ablate_losses:loss=msle"`` from
+any folder) imports the file and calls
 ``get_config("loss=msle")`` (big_vision style). ``parse_arg("smoke,loss=msle")`` turns such an
 argument into a dict (a bare word is ``True``). An argument the config never reads (a typo such
 as ``step=4`` for ``steps=4``) is an error naming it and the arguments the config does read.
@@ -64,12 +65,32 @@ def parse_arg(arg: str | None) -> ConfigArgs:
     return out
 
 
+def experiments_dir() -> Path:
+    """The ``experiments/`` folder beside the ``sssjax`` package (a checkout or an editable install)."""
+    return Path(__file__).resolve().parents[1] / "experiments"
+
+
+def resolve_config(path: str) -> Path:
+    """A config file from a path (absolute, or relative to the working directory) or a name
+    (``paper``, ``paper.py``, ``experiments/paper.py``) looked up in :func:`experiments_dir`, so
+    configs load from any working directory."""
+    p = Path(path).expanduser()
+    if p.is_file():
+        return p
+    if not p.is_absolute():
+        name = p if p.suffix == ".py" else p.with_suffix(".py")
+        for cand in (experiments_dir() / name, experiments_dir() / Path(*name.parts[1:]) if len(name.parts) > 1
+                     and name.parts[0] == "experiments" else None):
+            if cand is not None and cand.is_file():
+                return cand
+    raise FileNotFoundError(f"{p}: config file not found (looked in the working directory and in "
+                            f"{experiments_dir()})")
+
+
 def load_config(spec: str) -> ml_collections.ConfigDict:
-    """Load ``PATH[:ARG]``; errors name the file."""
+    """Load ``PATH[:ARG]`` (``PATH`` as :func:`resolve_config` finds it); errors name the file."""
     path, _, arg = spec.partition(":")
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: config file not found")
+    p = resolve_config(path)
     mod_spec = importlib.util.spec_from_file_location(f"sssjax_config_{p.stem}", p)
     module = importlib.util.module_from_spec(mod_spec)
     import sys

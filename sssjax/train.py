@@ -298,6 +298,9 @@ def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: unreadable ({e}); the run folder's checkpoints cannot be resumed") from e
     new = _flatten(json.loads(config.to_json_best_effort()))
+    for flat in (old, new):  # a dataset path is the same dataset however it was spelled
+        if isinstance(flat.get("data.dataset"), str) and flat["data.dataset"]:
+            flat["data.dataset"] = str(Path(flat["data.dataset"]).resolve())
     diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)
     if diff:
         shown = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff[:8])

@@ -2,7 +2,19 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import pytest
+
+# One persistent XLA compilation cache for the whole run, before anything imports JAX: the suite
+# builds the same programs many times (every short training compiles the same step; CLI and
+# device-count tests start fresh processes), and compiles dominate its time. A fresh folder per
+# run, so nothing carries over between runs; set JAX_COMPILATION_CACHE_DIR to choose one.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="sssjax-test-xla-cache-")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 SMOKE_SHIFTS = [(0, 0), (0, 6), (6, 0), (6, 6)]
 

@@ -70,11 +70,10 @@ def load_run(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dic
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{cfg_path}: missing; {run_dir} is not a training run folder")
     config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
-    meta_path = Path(config.data.dataset) / "dataset.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(f"{meta_path}: missing; the run's dataset (config.data.dataset) is needed for "
-                                "its K, input channels and target_scale")
-    return config, json.loads(meta_path.read_text())
+    from sssjax.jobs.relight import find_dataset
+
+    config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
+    return config, json.loads((Path(config.data.dataset) / "dataset.json").read_text())
 
 
 def adapt_params(params: Any, predict, views: Sequence[rl.RelitView], *, k: int, steps: int, lr: float,

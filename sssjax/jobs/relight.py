@@ -28,6 +28,20 @@ from sssjax.jobs.decode import DecodeConfig, decode_session
 from sssjax.relight import make_model_predict, relight_streamed
 
 
+def find_dataset(run_dir: Path, recorded: str) -> Path:
+    """The dataset of a run: the recorded path (absolute, or relative to the run folder for runs
+    recorded so), else a folder of the same name beside the run (a run moved with its dataset,
+    e.g. ``runs/demo/{run,dataset}`` copied elsewhere); errors name every place looked at."""
+    rec = Path(recorded)
+    cands = [rec] if rec.is_absolute() else [run_dir / rec, rec]
+    cands.append(run_dir.parent / rec.name)
+    for c in cands:
+        if (c / "dataset.json").is_file():
+            return c
+    raise FileNotFoundError(f"{run_dir / 'config.json'}: the run's dataset {recorded} was not found "
+                            f"(looked in: {', '.join(str(c) for c in cands)})")
+
+
 def load_run(run_dir: str | os.PathLike):
     """A run folder's config, dataset metadata, params and predict function."""
     from sssjax.train import make_predict, restore_params
@@ -37,6 +51,7 @@ def load_run(run_dir: str | os.PathLike):
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{cfg_path}: missing; {run_dir} is not a training run folder")
     config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
+    config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
     meta = FootprintDataset(config.data.dataset).meta
     params, model, param, step = restore_params(run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"]))
     predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
