@@ -18,7 +18,7 @@ def test_configs_load_by_name_from_any_folder(tmp_path, monkeypatch):
     b = load_config("experiments/paper.py:smoke")
     c = load_config(str(experiments_dir() / "paper.py") + ":smoke")
     assert a.to_json_best_effort() == b.to_json_best_effort() == c.to_json_best_effort()
-    with pytest.raises(FileNotFoundError, match=r"nosuch\.py.*not found.*experiments"):
+    with pytest.raises(FileNotFoundError, match=r"nosuch: config file not found.*experiments"):
         load_config("nosuch")
 
 
