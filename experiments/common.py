@@ -1,4 +1,4 @@
-"""The base experiment config every experiment starts from (STYLE.md: big_vision-style).
+"""The base experiment config every experiment starts from (docs/design.md: big_vision-style).
 
 Sections: ``sim`` (which virtual-rig sessions to acquire), ``data`` (dataset, split, batch),
 ``model``, ``loss``, ``optim``, ``train``, ``eval``, ``relight``. ``smoke=True`` shrinks everything

@@ -10,7 +10,7 @@ monitor and the expected projector shape: a desktop scaling factor, a window man
 moved the window, or a wrong monitor is a :class:`ProjectorSetupError`, never a silently
 resampled pattern.
 
-Sessions record linear pattern values (DESIGN.md). The projector's response is undone at
+Sessions record linear pattern values (docs/design.md). The projector's response is undone at
 display time by a per-channel LUT ``(L, 3)`` uint8 (linear value ``i / (L - 1)`` -> display
 value), fitted by :func:`hw.calibrate.fit_lut`; :func:`lut_to_display` is the NumPy twin of
 :func:`sssjax.sim.sensor.apply_lut`, which the virtual projector uses.

@@ -14,7 +14,7 @@ the frames, ``gt/`` holds what only a simulator knows::
     gt/jacobian.exr        float32 |det d pi / d x| (projector px per camera px)
     gt/albedo.exr          float32 RGB
     gt/footprints.npy      float32 (H, W, K, K, 3): each pixel's footprint per unit projector
-                           light, before colour cross-talk (DESIGN.md's F_x)
+                           light, before colour cross-talk (docs/design.md's F_x)
     gt/relit/NAME.exr      float32 RGB: splat(F, P(pi(x))) of each relight pattern: what ideal
                            relighting from footprints must reproduce (no ambient, no cross-talk)
     gt/expected/NAME.exr   float32 RGB: the noiseless expected capture of each relight pattern

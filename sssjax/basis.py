@@ -1,4 +1,4 @@
-"""Low-rank footprint basis (docs/fidelity.md; DESIGN "Footprints may be held in a low-rank basis").
+"""Low-rank footprint basis (docs/fidelity.md; docs/design.md "Footprints may be held in a low-rank basis").
 
 A footprint is held per channel as ``F_x[.., c] = sum_{r=0}^{R} a_{x,r,c} B_r[.., c]`` with
 ``B_0`` the (normalised) mean tile and ``B_1..B_R`` the leading principal components: ``R + 1``

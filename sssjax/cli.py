@@ -1,4 +1,4 @@
-"""The ``sssjax`` command line: one verb per job (DESIGN.md, CLI)."""
+"""The ``sssjax`` command line: one verb per job (docs/design.md, CLI)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
-"""Footprints that reproduce the dot frames (docs/fidelity.md; DESIGN "Light transport and footprints").
+"""Footprints that reproduce the dot frames (docs/fidelity.md; docs/design.md "Light transport and footprints").
 
 With bilinear projector sampling, the frame of the dot grid with shift ``s`` is
 
-    D_s[y] = sum_x w_s(x) F_x[y - x + K//2],     w_s(x) = P_s(pi(x))          (splat, DESIGN eq.)
+    D_s[y] = sum_x w_s(x) F_x[y - x + K//2],     w_s(x) = P_s(pi(x))          (splat, docs/design.md)
 
 and any footprints that reproduce every dot frame relight every projector pattern exactly (the
 weights are linear in P). This module finds such footprints per view: in a low-rank basis
@@ -201,7 +201,7 @@ class FitResult(NamedTuple):
 @functools.partial(jax.jit, static_argnames=("shape",))
 def splat_basis(coeffs: jax.Array, pixels: jax.Array, weights: jax.Array, basis: jax.Array, *,
                 shape: tuple[int, int]) -> jax.Array:
-    """``splat`` of low-rank footprints by FFT (DESIGN: relighting as ``R + 1`` convolutions).
+    """``splat`` of low-rank footprints by FFT (docs/design.md: relighting as ``R + 1`` convolutions).
 
     ``C[y] = sum_r (B_r conv (a_r w))[y]`` with ``F_x = sum_r a_{x,r} B_r`` centred at ``K//2``,
     equal to :func:`sssjax.splat.splat` of the reconstructed footprints.

@@ -1,4 +1,4 @@
-"""Footprint dataset extraction (DESIGN.md "Light transport and footprints"; paper, Method).
+"""Footprint dataset extraction (docs/design.md "Light transport and footprints"; paper, Method).
 
 For camera pixel x with projector coordinate pi(x), the projector pixel ``j = round(pi(x))`` was
 lit in exactly one dot frame, the one with shift ``(j_y % m, j_x % m)``. The *target* tile of x
@@ -87,7 +87,7 @@ def local_jacobian(correspondence: np.ndarray, valid: np.ndarray, *, radius: int
 
 def check_spacing(spacing: int, k: int, jacobian_det: np.ndarray) -> float:
     """Dots ``spacing`` projector px apart land ``spacing / sqrt(|det J|)`` camera px apart; that
-    must be at least K or neighbouring footprints overlap in a target tile (DESIGN.md: an error,
+    must be at least K or neighbouring footprints overlap in a target tile (docs/design.md: an error,
     not a silent overlap). Uses the 95th percentile of ``|det J|`` (the densest projection).
     Returns the distance in camera px."""
     dets = jacobian_det[np.isfinite(jacobian_det)]

@@ -1,6 +1,6 @@
 """How many XLA CPU devices a process gets (imported before JAX starts; no JAX import here).
 
-XLA CPU runs each fused elementwise loop on one thread per device (``../shared/FINDINGS.md``), so
+XLA CPU runs each fused elementwise loop on one thread per device (``docs/measurements.md``), so
 on a CPU-only machine training and relighting gain from splitting the batch (or the image rows)
 over several *host* devices: the U-Net's training step ran 1.7x faster over two host devices
 than on one on this project's 2-core machine (``experiments/benchmarks/bench_unet.py``, rows

@@ -2,7 +2,7 @@
 
 The paper reports MSE, PSNR, SSIM and LPIPS for footprints and for relit images (paper,
 Results, tables "Quantitative metrics on footprint reconstruction" and "... on relit
-results"). Peak-normalised footprint PSNR is dominated by the direct peak (FINDINGS.md), so
+results"). Peak-normalised footprint PSNR is dominated by the direct peak (docs/measurements.md), so
 the footprint tables also carry :func:`tail_error` and :func:`energy_error`.
 
 Images are ``(H, W, C)`` or batches ``(B, H, W, C)``; a batch gives one value per image,
@@ -392,8 +392,8 @@ def tail_error(pred: ArrayLike, target: ArrayLike, *, center: int = 3) -> jax.Ar
     """Relative L1 error of footprint tiles outside their central ``center x center`` window.
 
     ``sum |pred - target| / sum |target|`` over the tile pixels outside the window centred on
-    ``(K//2, K//2)`` (DESIGN.md, footprint centre) and over channels. It measures the
-    scattering tail that peak-normalised PSNR hides (FINDINGS.md, "Learning footprints").
+    ``(K//2, K//2)`` (docs/design.md, footprint centre) and over channels. It measures the
+    scattering tail that peak-normalised PSNR hides (docs/measurements.md, "Learning footprints").
 
     Args:
       pred, target: footprint tiles ``(..., K, K, C)``.
@@ -421,7 +421,7 @@ def energy_error(pred: ArrayLike, target: ArrayLike) -> jax.Array:
     """Per-channel relative error of footprint energy, ``|sum pred - sum target| / sum target``.
 
     A tile's sum is the light it sends to the camera per unit of projector light; relit
-    brightness follows it directly (FINDINGS.md, energy limits relighting).
+    brightness follows it directly (docs/measurements.md, energy limits relighting).
 
     Args:
       pred, target: footprint tiles ``(..., K, K, C)``.

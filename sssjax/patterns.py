@@ -1,7 +1,7 @@
 """Projector patterns: PSP fringes, fringe schedules, dot grids, flat colours, test patterns.
 
 All patterns are linear projector values in [0, 1], float32, channels last, indexed
-``[y_p, x_p]`` with pixel centres at integer coordinates (DESIGN.md, Conventions).
+``[y_p, x_p]`` with pixel centres at integer coordinates (docs/design.md, Conventions).
 
 PSP (paper, Background, eq. 1 with a^p = b^p = 1/2): direction ``"x"`` encodes x_p
 (vertical stripes),
@@ -10,12 +10,12 @@ PSP (paper, Background, eq. 1 with a^p = b^p = 1/2): direction ``"x"`` encodes x
 
 Schedules
 ---------
-*Heterodyne* (the paper's, DESIGN.md "Default schedule"): the high-frequency period p0 and
+*Heterodyne* (the paper's, docs/design.md "Default schedule"): the high-frequency period p0 and
 periods ``p_k = p0 L_k / (L_k - p0)`` whose beat with p0 has synthetic period
 ``L_k = p0 * 2**k`` for ``k = 2 .. ceil(log2(extent / p0))``. With p0 = 4 and a 1920 px wide
 projector that is L = 16, 32, ..., 2048: 8 periods plus p0 = 9 per direction, 54 frames with
 3 steps and 2 directions, and every projected fringe has a period between 4 and 5.34 px.
-(DESIGN.md lists "L_k = 8, 16, ..., 2048", nine values for eight periods; we start at
+(docs/design.md lists "L_k = 8, 16, ..., 2048", nine values for eight periods; we start at
 L = 4 p0 so that the count is the paper's 9 periods per direction. The first beat step,
 from L = 16 down to p0 = 4, has ratio 4; all others ratio 2.)
 
@@ -136,7 +136,7 @@ def psp_schedule(projector_shape: tuple[int, int], *, p0: float = 4.0, steps: in
 def dot_grid(height: int, width: int, *, spacing: int, shift: Sequence[int] = (0, 0)) -> np.ndarray:
     """Dot-grid frame: pixel (y_p, x_p) is 1 iff ``(y_p - s_y) % m == 0 and (x_p - s_x) % m == 0``.
 
-    Returns ``(height, width)`` float32 (DESIGN.md, Conventions; paper, Method, the (m, m) grid).
+    Returns ``(height, width)`` float32 (docs/design.md, Conventions; paper, Method, the (m, m) grid).
     """
     _check_size(height, width)
     if int(spacing) < 1:

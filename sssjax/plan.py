@@ -1,6 +1,6 @@
 """Acquisition plans: the ordered frame lines a capture session intends to take (pure).
 
-A plan is a list of ``frames.jsonl`` records (DESIGN.md, session format); every frame's
+A plan is a list of ``frames.jsonl`` records (docs/design.md, session format); every frame's
 projected pattern follows from its record alone (:func:`sssjax.io.session.pattern_for_record`).
 The runner in ``hw/`` shows and captures them in order and can resume from any point.
 """

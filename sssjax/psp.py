@@ -22,7 +22,7 @@ period must cover the projector so its phase is unambiguous; each finer level's 
 level by more than ``order_tolerance * L`` is flagged as an order error (invalid, not silently
 wrong).
 
-``jnp.arctan2`` is slow on XLA CPU (FINDINGS.md), so :func:`atan2` is a polynomial one
+``jnp.arctan2`` is slow on XLA CPU (docs/measurements.md), so :func:`atan2` is a polynomial one
 (octant reduction + Abramowitz & Stegun 4.4.49's minimax polynomial, |error| <= 1e-5 rad).
 """
 
@@ -268,7 +268,7 @@ def luminance(frames: jax.Array) -> jax.Array:
 def correspondence_jacobian_det(correspondence: jax.Array) -> jax.Array:
     """``|det d pi / d x|`` of a correspondence map ``(H, W, 2) -> (H, W)`` by central differences.
 
-    The share of one projector pixel's light that lands on one camera pixel (DESIGN.md,
+    The share of one projector pixel's light that lands on one camera pixel (docs/design.md,
     ground-truth footprints). One-sided differences at borders and next to invalid pixels;
     NaN where no difference is available.
     """

@@ -1,7 +1,7 @@
 """The end-to-end relit-image loss (issue "relit-image loss"; paper, "Inference and Relighting").
 
 Relighting renders a camera image from the predicted footprints by splatting
-(DESIGN.md, "Light transport and footprints"):
+(docs/design.md, "Light transport and footprints"):
 
     C[y] = sum_x F_x[y - x + K//2] * P(pi(x))
 

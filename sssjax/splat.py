@@ -1,6 +1,6 @@
 """Light transport by footprint splatting, its adjoint, and projector sampling.
 
-DESIGN.md "Light transport and footprints"; paper, section "Inference and Relighting": each
+docs/design.md "Light transport and footprints"; paper, section "Inference and Relighting": each
 camera pixel ``x`` owns a footprint ``F_x``, a ``(K, K, C)`` tile whose centre ``(K//2, K//2)``
 sits on ``x``; a projector image ``P`` renders the camera image
 
@@ -13,7 +13,7 @@ Layouts. The public :func:`splat` / :func:`gather` take footprints ``(H, W, K, K
 per pixel, as the network predicts them). The fast path is the *offset-major* layout
 ``(K, K, H, W, C)`` (:func:`splat_offset_major` / :func:`gather_offset_major`): for a fixed
 offset ``d`` the slab ``F[dy, dx]`` is one contiguous image, so the sum over offsets streams the
-footprints once, in order (FINDINGS.md: the per-pixel layout topped out near 13% of memory
+footprints once, in order (docs/measurements.md: the per-pixel layout topped out near 13% of memory
 bandwidth). Code that can produce footprints in that layout (the simulator, relighting) should.
 The public functions read the per-pixel layout in place, about half as fast; transposing first
 (:func:`to_offset_major`) costs several splats, so they do not.
@@ -34,7 +34,7 @@ neighbouring devices (``ppermute``). Results equal the single-device ones up to 
 (the halo rows are summed in another order).
 
 Memory. Outputs are ``P x H x W x C``, small next to the footprints, and the accumulators are
-in-place loop carries, so no call writes a large fresh buffer (FINDINGS.md: page faults made a
+in-place loop carries, so no call writes a large fresh buffer (docs/measurements.md: page faults made a
 fresh 1 GiB output 5x slower than a donated one). Only :func:`to_offset_major` and the footprint
 cotangent are footprint-sized, by nature.
 
@@ -54,7 +54,7 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 # Bytes of accumulator + weights a row block may occupy: half the 2 MiB per-core L2 of the
-# machines measured in FINDINGS.md, leaving room for the footprint stream.
+# machines measured in docs/measurements.md, leaving room for the footprint stream.
 _BLOCK_BYTES = 1 << 20
 _MIN_BLOCK_ROWS = 8
 # Per-pixel layout: footprint bytes of one (row block, dy) pass, re-read K times from cache.
@@ -446,7 +446,7 @@ def pixel_major_sharding(mesh: Mesh) -> NamedSharding:
 
 
 def splat_offset_major(footprints_om: jax.Array, weights: jax.Array, *, mesh: Mesh | None = None) -> jax.Array:
-    """Splat offset-major footprints weighted by per-pixel projector colours (DESIGN.md light
+    """Splat offset-major footprints weighted by per-pixel projector colours (docs/design.md light
     transport; paper "Inference and Relighting"): ``C[y] = sum_x F_x[y - x + K//2] * w_x``.
 
     The fast path: footprints are streamed once, in memory order, for all patterns.
@@ -475,7 +475,7 @@ def splat_offset_major(footprints_om: jax.Array, weights: jax.Array, *, mesh: Me
 def gather_offset_major(footprints_om: jax.Array, image: jax.Array, *, mesh: Mesh | None = None) -> jax.Array:
     """Adjoint of :func:`splat_offset_major` in the weights: ``g[x] = sum_d F_x[d] * image[x + d - K//2]``
     (zero outside the image), so ``<splat(F, w), c> == <w, gather(F, c)>``. This is what the
-    relit-image loss back-propagates through (DESIGN.md).
+    relit-image loss back-propagates through (docs/design.md).
 
     Args:
       footprints_om: ``(K, K, H, W, C)`` (see :func:`splat_offset_major`).
@@ -497,7 +497,7 @@ def gather_offset_major(footprints_om: jax.Array, image: jax.Array, *, mesh: Mes
 
 
 def splat(footprints: jax.Array, weights: jax.Array, *, mesh: Mesh | None = None) -> jax.Array:
-    """Render ``C[y] = sum_x F_x[y - x + K//2] * w_x`` from per-pixel footprints (DESIGN.md light
+    """Render ``C[y] = sum_x F_x[y - x + K//2] * w_x`` from per-pixel footprints (docs/design.md light
     transport; paper "Inference and Relighting": each footprint, weighted by the bilinearly
     sampled projector colour, is splatted into the framebuffer).
 

@@ -9,7 +9,7 @@ copy of every logged metric, a progress bar, periodic evaluation on the test spl
 MSE, PSNR, SSIM), and a loud stop on a non-finite loss.
 
 Losses are a dict of weighted terms (``config.loss.weights``); a term is computed only when its
-weight is > 0 (STYLE.md). ``footprint`` is the configured footprint loss; extra terms (the
+weight is > 0 (docs/design.md). ``footprint`` is the configured footprint loss; extra terms (the
 relit-image loss) are passed in as ``extra_terms``.
 
 Batches are a pure function of ``(config.train.seed, epoch)`` and the step key is

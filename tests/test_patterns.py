@@ -31,7 +31,7 @@ def test_classic_schedule_powers_of_two():
 
 
 def test_fringe_formula_and_steps():
-    """psp_fringe follows DESIGN.md: 0.5 + 0.5 cos(2 pi x_p / p - 2 pi n / N), vertical stripes
+    """psp_fringe follows docs/design.md: 0.5 + 0.5 cos(2 pi x_p / p - 2 pi n / N), vertical stripes
     for direction x, horizontal for y."""
     f = patterns.psp_fringe(5, 12, period=6.0, step=1, steps=3, direction="x")
     x = np.arange(12)

@@ -19,7 +19,7 @@ import argparse
 import os
 import time
 
-# XLA:CPU runs one fused elementwise loop on one thread per device (FINDINGS.md): expose both
+# XLA:CPU runs one fused elementwise loop on one thread per device (docs/measurements.md): expose both
 # cores as host devices so the decode can be split by rows. Must be set before jax is imported.
 from sssjax.hostdevices import configure_host_devices  # no JAX import
 

@@ -38,7 +38,7 @@ from jax.sharding import Mesh  # noqa: E402
 
 from sssjax import splat as sp  # noqa: E402
 
-QUOTED_BANDWIDTH = 29.0  # GB/s, both cores, FINDINGS.md
+QUOTED_BANDWIDTH = 29.0  # GB/s, both cores, docs/measurements.md
 
 
 def _threaded(fn, arrays, threads: int) -> None:
@@ -141,7 +141,7 @@ def main() -> None:
     bw1 = stream(stream_bytes, threads=1, repeat=args.repeat)
     print(f"STREAM ({stream_bytes >> 20} MiB arrays)  2 threads: copy {bw['copy']:.1f}  triad {bw['triad']:.1f}  "
           f"read {bw['read']:.1f} GB/s;  1 thread: copy {bw1['copy']:.1f}  triad {bw1['triad']:.1f}  "
-          f"read {bw1['read']:.1f} GB/s  (FINDINGS quote {QUOTED_BANDWIDTH:.0f} GB/s read, both cores)")
+          f"read {bw1['read']:.1f} GB/s  (measured {QUOTED_BANDWIDTH:.0f} GB/s read, both cores)")
     ref_bw = max(bw["read"], bw["triad"])
     ref_bw1 = max(bw1["read"], bw1["triad"])
 
@@ -221,7 +221,7 @@ def main() -> None:
     if note:
         print(f"* np.add.at{note}, extrapolated linearly to the full image.")
     print("GB/s F = footprint bytes / time; % bw = of the STREAM max(read, triad) measured above for as many "
-          "threads as devices used; % 29 = of the FINDINGS both-core figure.")
+          "threads as devices used; % 29 = of the both-core figure in docs/measurements.md.")
     by = {(n, p): b for n, p, _, b, _ in rows}
     for layout in ("splat (H,W,K,K,C)", "splat_offset_major"):
         s1, s8 = by[(f"{layout}, 1 device", 1)], by[(f"{layout}, 1 device", 8)]

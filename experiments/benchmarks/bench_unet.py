@@ -109,7 +109,7 @@ def jax_worker(cfg: dict) -> dict:
     devices = jax.devices()[: cfg.get("devices", 1)]
     if len(devices) != cfg.get("devices", 1):
         raise RuntimeError(f"asked for {cfg['devices']} devices, jax has {len(jax.devices())}")
-    # Data parallel on the batch axis (DESIGN.md: Mesh + shardings); one device: plain jit.
+    # Data parallel on the batch axis (docs/design.md: Mesh + shardings); one device: plain jit.
     mesh = jax.sharding.Mesh(np.array(devices), ("data",))
     batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())

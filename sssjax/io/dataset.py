@@ -1,4 +1,4 @@
-"""Footprint datasets on disk (DESIGN.md, "Footprint dataset and runs").
+"""Footprint datasets on disk (docs/design.md, "Footprint dataset and runs").
 
 A dataset folder::
 

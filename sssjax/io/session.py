@@ -1,4 +1,4 @@
-"""Capture sessions in the ``sssjax-session/1`` format (DESIGN.md, "Capture session format").
+"""Capture sessions in the ``sssjax-session/1`` format (docs/design.md, "Capture session format").
 
 A session is a folder::
 
@@ -328,7 +328,7 @@ class Session:
         return np.stack([self.read(r) for r in self.high_frequency_records()])
 
     def projected_pattern(self, record: Mapping[str, Any]) -> np.ndarray:
-        """The projector image ``(Hp, Wp, 3)`` a frame line describes (DESIGN.md: every frame's
+        """The projector image ``(Hp, Wp, 3)`` a frame line describes (docs/design.md: every frame's
         pattern follows from its line alone)."""
         return pattern_for_record(record, self.projector_shape, root=self.root)
 

@@ -4,7 +4,7 @@ Paper, Method "Learning Footprint Prediction": an Attention U-Net (Ronneberger e
 Oktay et al. 2018, "Attention U-Net: Learning Where to Look for the Pancreas") maps the
 ``K x K`` crop of the six highest-frequency PSP frames around camera pixel ``x``
 (``Cin = 18`` for RGB: 2 directions x 3 steps x RGB) to that pixel's ``K x K x 3`` footprint
-``F_x`` (DESIGN.md, "Light transport and footprints"). ``K`` is a power of two (16, 32, 64).
+``F_x`` (docs/design.md, "Light transport and footprints"). ``K`` is a power of two (16, 32, 64).
 
 Architecture (depth ``D = len(features)``):
 
@@ -38,7 +38,7 @@ as ``nn.ConvTranspose``), so checkpoints move freely between them:
   are built (``SSSJAX_NATIVE_KERNELS=0`` turns them off); otherwise, per layer, whichever XLA
   formulation was faster in training (jaxlib 0.10, 2 cores; bench_unet.py): im2col for 3x3
   convs of at most 4 x 4 pixels (XLA's conv at 2x2x128, batch 64: 16 ms forward against
-  0.6 ms, as FINDINGS.md reports), XLA's conv from 8 x 8 up, and the matmul transposed conv
+  0.6 ms, as docs/measurements.md reports), XLA's conv from 8 x 8 up, and the matmul transposed conv
   (XLA's dilated-conv kernel gradient was 3-5x slower). On XLA CPU the kernel gradients of
   XLA's 3x3 conv run at 25-50 GFLOP/s at 16-32 channels against 90-120 for the native kernels.
 """
@@ -72,7 +72,7 @@ def _check_choice(value: str, choices: Sequence[str], what: str) -> None:
 
 
 # On XLA CPU the 3x3 conv is faster than im2col from 8x8 up and far slower below
-# (bench_unet.py / FINDINGS.md: 16 ms vs 0.6 ms at 2x2x128, batch 64).
+# (bench_unet.py / docs/measurements.md: 16 ms vs 0.6 ms at 2x2x128, batch 64).
 _IM2COL_MAX_PIXELS = 16
 
 

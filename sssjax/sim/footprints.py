@@ -1,6 +1,6 @@
 """Ground-truth scattering footprints of the virtual rig (pure JAX).
 
-Each camera pixel x gets a ``(K, K, 3)`` footprint (DESIGN.md, "Light transport and
+Each camera pixel x gets a ``(K, K, 3)`` footprint (docs/design.md, "Light transport and
 footprints"), built in the offset-major layout ``(K, K, H, W, 3)`` that :mod:`sssjax.splat`
 reads fastest:
 

@@ -172,7 +172,7 @@ def projector_jacobian_det(height: jax.Array, extent, geo: RigGeometry) -> jax.A
     """``|det d pi / d x|`` per camera pixel ``(H, W)`` from rays cast half a pixel either side.
 
     Projector pixels per camera pixel: the share of a projector pixel's light that falls on a
-    camera pixel is its inverse (DESIGN.md, ground-truth footprints). Evaluated on the pixel's
+    camera pixel is its inverse (docs/design.md, ground-truth footprints). Evaluated on the pixel's
     own surface (not across a depth edge): each offset ray intersects the height field locally.
     """
     h_max = float(jnp.max(height)) + 1.0

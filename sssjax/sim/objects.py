@@ -5,7 +5,7 @@ over the camera's field at the table (world units are camera pixels at the table
 scattering lengths are in camera px). Views ``front`` and ``back`` use different geometry and
 texture seeds (and, where it makes sense, a different pose of the shape).
 
-Materials follow DESIGN.md's footprint model: per point an albedo (RGB), the fraction of the
+Materials follow docs/design.md's footprint model: per point an albedo (RGB), the fraction of the
 entering light that scatters below the surface, a per-channel scattering length, and an
 anisotropy (orientation and aspect ratio of the kernel).
 

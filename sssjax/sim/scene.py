@@ -2,7 +2,7 @@
 
 A :class:`Scene` holds everything the simulator knows (the ground truth): the correspondence,
 which pixels the projector lights, the per-pixel footprints (offset-major), the albedo (for
-ambient light) and the global colour cross-talk. :func:`render` is DESIGN.md's light-transport
+ambient light) and the global colour cross-talk. :func:`render` is docs/design.md's light-transport
 operator plus the global effects a real rig adds::
 
     C = M_xtalk @ ( splat(F, P(pi(x))) + ambient * albedo )

@@ -2,7 +2,7 @@
 
 Projector: a display value ``v`` in [0, 255] (8 bit) emits ``black + (1 - black) (v / 255)^gamma``
 per channel. The acquisition runner applies the inverse LUT at display time so that sessions
-record linear pattern values (DESIGN.md); the residual is 8-bit quantisation.
+record linear pattern values (docs/design.md); the residual is 8-bit quantisation.
 
 Camera: linear irradiance (1 = the sensor's full range at unit exposure) times ``exposure``
 becomes ``full_well`` electrons at saturation; shot noise is Poisson (approximated by a Gaussian
