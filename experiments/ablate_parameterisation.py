@@ -33,8 +33,9 @@ def relit_terms(config, meta):
     if config.loss.weights.relit <= 0:
         return None
     from sssjax import relit_loss
+    from sssjax.jobs import relit_views
 
-    views = [relit_loss.load_relit_view(v["session"], target_scale=meta["target_scale"])
+    views = [relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"])
              for v in meta["views"] if v["name"] in config.sim.train_views]
     return {"relit": relit_loss.make_relit_term(views, k=meta["k"])}
 

@@ -57,6 +57,7 @@ def main(argv):
         configure_host_devices()
     from hw.simulate import simulate
     from sssjax import dotfit, relit_loss
+    from sssjax.jobs import relit_views
     from sssjax.io.dataset import FootprintDataset
     from sssjax.io.session import RawPipeline
     from sssjax.jobs.evaluate import run_evaluate
@@ -99,7 +100,7 @@ def main(argv):
             c.loss.weights.relit = float(spec["dots"])
             c.loss.relit_sequences = ("dots",)
             meta = FootprintDataset(ds_dir).meta
-            rv = [relit_loss.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=("dots",))
+            rv = [relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=("dots",))
                   for v in meta["views"] if v["name"] in base.sim.train_views]
             extra = {"relit": relit_loss.make_relit_term(rv, k=int(meta["k"]), patterns_per_step=8)}
         work = root / name

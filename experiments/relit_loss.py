@@ -106,9 +106,10 @@ def simulate_sessions(root: Path, config, *, progress: bool = True) -> dict[str,
 
 def relit_term(config, sessions: dict[str, Path], target_scale: float, pipeline):
     from sssjax import relit_loss as rl
+    from sssjax.jobs import relit_views
     from sssjax.io.session import Session
 
-    views = [rl.load_relit_view(Session(sessions[v], pipeline=pipeline), target_scale=target_scale,
+    views = [relit_views.load_relit_view(Session(sessions[v], pipeline=pipeline), target_scale=target_scale,
                                 sequences=tuple(config.loss.relit.sequences)) for v in config.loss.relit.views]
     pps = int(config.loss.relit.patterns_per_step) or None
     return rl.make_relit_term(views, k=int(config.data.k), crop=int(config.loss.relit.crop), patterns_per_step=pps)
@@ -117,6 +118,7 @@ def relit_term(config, sessions: dict[str, Path], target_scale: float, pipeline)
 def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> dict:
     """Relit metrics of a trained run on a session's relight captures (colour fitted on calib)."""
     from sssjax import relit_loss as rl
+    from sssjax.jobs import relit_views
     from sssjax.io.session import Session
     from sssjax.jobs.adapt import relit_metrics
     from sssjax.train import make_predict, restore_params
@@ -126,8 +128,8 @@ def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> di
     predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
     s = Session(session, pipeline=pipeline)
     seqs = ("relight", "calib")
-    names = [n for n, _ in rl.relit_records(s, sequences=seqs)]
-    view = rl.load_relit_view(s, target_scale=scale, sequences=seqs)
+    names = [n for n, _ in relit_views.relit_records(s, sequences=seqs)]
+    view = relit_views.load_relit_view(s, target_scale=scale, sequences=seqs)
     return relit_metrics(params, predict, view, names, k=k, target_scale=scale)
 
 

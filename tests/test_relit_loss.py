@@ -18,6 +18,7 @@ import pytest
 
 from conftest import smoke_train_config
 from sssjax import relit_loss as rl
+from sssjax.jobs import relit_views
 from sssjax.footprints import crop_tiles
 from sssjax.splat import splat
 from sssjax.train import build_model, make_predict
@@ -232,8 +233,8 @@ def test_loaded_view_units(full_dots_session, smoke_dataset):
 
     scale = json.loads((Path(smoke_dataset) / "dataset.json").read_text())["target_scale"]
     s = Session(full_dots_session)
-    v = rl.load_relit_view(s, target_scale=scale, exclude=("gradient",))
-    names = [n for n, _ in rl.relit_records(s, exclude=("gradient",))]
+    v = relit_views.load_relit_view(s, target_scale=scale, exclude=("gradient",))
+    names = [n for n, _ in relit_views.relit_records(s, exclude=("gradient",))]
     assert names[:6] == [f"psp_{d}_p4_s{i}" for d in "xy" for i in range(3)]
     assert names[6:] == ["red_white", "green_white"]
     assert v.weights.shape == (8, 64, 64, 3) and v.inputs.shape == (64, 64, 18)
@@ -262,7 +263,7 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     from sssjax.train import create_state, make_optimizer, read_metrics, restore_params, train_and_evaluate
 
     scale = json.loads((Path(smoke_dataset) / "dataset.json").read_text())["target_scale"]
-    view = rl.load_relit_view(full_dots_session, target_scale=scale)
+    view = relit_views.load_relit_view(full_dots_session, target_scale=scale)
     config = smoke_train_config(smoke_dataset, train__steps=25, train__eval_every=1000, train__ckpt_every=25)
     config.loss.weights.footprint = 0.0
     config.loss.weights.relit = 1.0
@@ -329,19 +330,19 @@ def test_bad_input(tiny, view, tmp_path, full_dots_session):
         rl.make_relit_term([], k=K, crop=CROP)
     norelight = filtered_session(Path(full_dots_session), tmp_path / "norelight", drop=("relight",))
     with pytest.raises(ValueError, match="norelight: no relight captures"):
-        rl.load_relit_view(norelight, target_scale=1.0)
+        relit_views.load_relit_view(norelight, target_scale=1.0)
     with pytest.raises(ValueError, match="exclude names \\['checker'\\]"):
-        rl.relit_records(full_dots_session, exclude=("checker",))
+        relit_views.relit_records(full_dots_session, exclude=("checker",))
     with pytest.raises(ValueError, match="sequences: unknown \\['frames'\\]"):
-        rl.relit_records(full_dots_session, sequences=("frames",))
-    dots = rl.relit_records(full_dots_session, sequences=("dots",))  # the dot frames as relit images
+        relit_views.relit_records(full_dots_session, sequences=("frames",))
+    dots = relit_views.relit_records(full_dots_session, sequences=("dots",))  # the dot frames as relit images
     from sssjax.io.session import Session
     assert len(dots) == len(Session(full_dots_session).select("dots")) and dots[0][0].startswith("dots_")
     nodots = filtered_session(Path(full_dots_session), tmp_path / "nodots", drop=("dots",))
     with pytest.raises(ValueError, match="no dot captures"):
-        rl.relit_records(nodots, sequences=("dots",))
+        relit_views.relit_records(nodots, sequences=("dots",))
     with pytest.raises(ValueError, match="target_scale"):
-        rl.load_relit_view(full_dots_session, target_scale=0.0)
+        relit_views.load_relit_view(full_dots_session, target_scale=0.0)
 
 
 def test_experiment_configs():

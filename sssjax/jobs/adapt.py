@@ -30,6 +30,7 @@ import numpy as np
 import optax
 
 from sssjax import color, relit_loss as rl
+from sssjax.jobs import relit_views
 
 CALIB = ("calib_red", "calib_green", "calib_blue")
 
@@ -142,7 +143,7 @@ def run_adapt(run_dir: str | os.PathLike, session_dir: str | os.PathLike, out: s
     session = Session(session_dir, pipeline=RawPipeline(**meta.get("raw_pipeline", {})))
     holdout = list(holdout)
     seqs = ("psp_hf", "relight", "calib") if session.select("relight") else ("psp_hf", "calib")
-    records = rl.relit_records(session, sequences=seqs)
+    records = relit_views.relit_records(session, sequences=seqs)
     names = [n for n, _ in records]
     relight = [n for n, r in records if r.get("sequence") == "relight"]
     unknown = [n for n in holdout if n not in relight]
@@ -152,7 +153,7 @@ def run_adapt(run_dir: str | os.PathLike, session_dir: str | os.PathLike, out: s
     params, model, param, ckpt_step = restore_params(run_dir, config, k=k, in_channels=cin)
     predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
     dec = decode_session(session)
-    view = rl.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=dec)
+    view = relit_views.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=dec)
     train_names = [n for n in names if n.startswith("psp_") or (n in relight and n not in holdout)]
     train_view = rl.take_patterns(view, [names.index(n) for n in train_names])
     h, w = session.camera_shape

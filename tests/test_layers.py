@@ -1,0 +1,44 @@
+"""The import graph obeys the layers of docs/design.md: numerics import no I/O, jobs, CLI or
+hardware layer; nothing in sssjax imports hw (outside the CLI's acquire and demo verbs)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1] / "sssjax"
+# Orchestration, allowed to read and write: the verbs, the trainer (a run folder), the CLI.
+ORCHESTRATION = {"cli", "train"}
+UPPER = ("sssjax.io", "sssjax.jobs", "sssjax.cli", "sssjax.train", "hw")
+
+
+def _imports(path: Path) -> set[str]:
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names |= {f"{node.module}.{a.name}" for a in node.names}
+    return names
+
+
+def _layer(path: Path) -> str:
+    rel = path.relative_to(ROOT)
+    if rel.parts[0] in ("io", "jobs"):
+        return rel.parts[0]
+    return "orchestration" if rel.stem in ORCHESTRATION and len(rel.parts) == 1 else "numerics"
+
+
+def test_numerics_import_no_io_jobs_or_hw():
+    """Every numerics module (sssjax/*.py but the CLI and trainer, models/, sim/, kernels/) imports
+    nothing from sssjax.io, sssjax.jobs, the CLI, the trainer or hw; io imports no jobs or hw."""
+    upward = []
+    for path in sorted(ROOT.rglob("*.py")):
+        layer = _layer(path)
+        for name in _imports(path):
+            if layer == "numerics" and name.startswith(UPPER):
+                upward.append(f"{path.relative_to(ROOT.parent)} imports {name}")
+            if layer == "io" and name.startswith(("sssjax.jobs", "sssjax.cli", "hw")):
+                upward.append(f"{path.relative_to(ROOT.parent)} imports {name}")
+    assert not upward, "\n".join(upward)
