@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-smoke test test-fast bench clean install
+.PHONY: demo demo-smoke test test-fast lint bench clean install
 
 install: $(STAMP)
 
@@ -26,6 +26,10 @@ PYTEST := $(BIN)/python -m pytest
 
 test: $(STAMP)
 	$(PYTEST) tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check sssjax hw experiments tests
+	$(BIN)/ruff format --check sssjax hw experiments tests
 
 test-fast: $(STAMP)
 	$(PYTEST) -m "not slow" tests

@@ -28,5 +28,11 @@ def get_config(arg=None):
 
 if __name__ == "__main__":
     opts = parse_arg(",".join(sys.argv[1:]))
-    common.run_sweep(__file__, SWEEP, name="ablate_losses", size=opts.get("size", "default"),
-                     steps=opts.get("steps"), data_from=opts.get("data_from"))
+    common.run_sweep(
+        __file__,
+        SWEEP,
+        name="ablate_losses",
+        size=opts.get("size", "default"),
+        steps=opts.get("steps"),
+        data_from=opts.get("data_from"),
+    )

@@ -35,8 +35,11 @@ def relit_terms(config, meta):
     from sssjax import relit_loss
     from sssjax.jobs import relit_views
 
-    views = [relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"])
-             for v in meta["views"] if v["name"] in config.sim.train_views]
+    views = [
+        relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"])
+        for v in meta["views"]
+        if v["name"] in config.sim.train_views
+    ]
     return {"relit": relit_loss.make_relit_term(views, k=meta["k"])}
 
 
@@ -44,5 +47,12 @@ if __name__ == "__main__":
     opts = parse_arg(",".join(sys.argv[1:]))
     only = opts.get("only")
     sweep = [a for a in SWEEP if only is None or (("relit=" in a) == (only == "relit"))]
-    common.run_sweep(__file__, sweep, name="ablate_parameterisation" + (f"_{only}" if only else ""), size=opts.get("size", "default"),
-                     steps=opts.get("steps"), data_from=opts.get("data_from"), extra_terms_fn=relit_terms)
+    common.run_sweep(
+        __file__,
+        sweep,
+        name="ablate_parameterisation" + (f"_{only}" if only else ""),
+        size=opts.get("size", "default"),
+        steps=opts.get("steps"),
+        data_from=opts.get("data_from"),
+        extra_terms_fn=relit_terms,
+    )

@@ -75,8 +75,16 @@ def main(argv):
     for v in views:
         obj, view = v.split("/")
         p = src / f"{obj}-{view}"
-        simulate(p, preset=obj, view=view, seed=base.sim.seed, size=base.sim.size, cfa=base.sim.cfa,
-                 relight=list(base.sim.relight), progress=False)
+        simulate(
+            p,
+            preset=obj,
+            view=view,
+            seed=base.sim.seed,
+            size=base.sim.size,
+            cfa=base.sim.cfa,
+            relight=list(base.sim.relight),
+            progress=False,
+        )
         sessions.append(str(p))
     pipeline = RawPipeline(median_size=base.data.median_size, demosaic=base.data.demosaic)
     only = str(opts.get("only", "")).split("+") if opts.get("only") else list(VARIANTS)
@@ -88,8 +96,16 @@ def main(argv):
         ds_dir = root / f"dataset_{ds_name}"
         if not (ds_dir / "dataset.json").exists():
             fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8))))
-            run_extract(sessions, str(ds_dir), k=base.data.k, dtype=base.data.dtype, pipeline=pipeline,
-                        targets=spec["targets"], fit=fit, progress=False)
+            run_extract(
+                sessions,
+                str(ds_dir),
+                k=base.data.k,
+                dtype=base.data.dtype,
+                pipeline=pipeline,
+                targets=spec["targets"],
+                fit=fit,
+                progress=False,
+            )
         c = get_config(("smoke," if smoke else "") + (f"steps={opts['steps']}" if "steps" in opts else ""))
         c.data.dataset = str(ds_dir)
         c.data.targets = spec["targets"]
@@ -100,15 +116,25 @@ def main(argv):
             c.loss.weights.relit = float(spec["dots"])
             c.loss.relit_sequences = ("dots",)
             meta = FootprintDataset(ds_dir).meta
-            rv = [relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=("dots",))
-                  for v in meta["views"] if v["name"] in base.sim.train_views]
+            rv = [
+                relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=("dots",))
+                for v in meta["views"]
+                if v["name"] in base.sim.train_views
+            ]
             extra = {"relit": relit_loss.make_relit_term(rv, k=int(meta["k"]), patterns_per_step=8)}
         work = root / name
         train_and_evaluate(c, work, extra_terms=extra, progress=False)
         ev = run_evaluate(work, work / "eval", progress=False)
         target_method = "crop" if spec["targets"] == "crop" else "consistent"
-        rows.append((name, _means(ev, "unet", "noiseless"), _means(ev, target_method, "noiseless"),
-                     _means(ev, "ceiling_pipeline", "noiseless"), time.time() - t0))
+        rows.append(
+            (
+                name,
+                _means(ev, "unet", "noiseless"),
+                _means(ev, target_method, "noiseless"),
+                _means(ev, "ceiling_pipeline", "noiseless"),
+                time.time() - t0,
+            )
+        )
         (root / "table.md").write_text(table(rows, size, c.train.steps))
         print(f"{name}: done in {time.time() - t0:.0f} s", flush=True)
     print(table(rows, size, c.train.steps))
@@ -116,11 +142,19 @@ def main(argv):
 
 
 def table(rows, size, steps):
-    keys = [("heldout_view", "smooth"), ("heldout_view", "fine"), ("heldout_object", "smooth"), ("heldout_object", "fine")]
+    keys = [
+        ("heldout_view", "smooth"),
+        ("heldout_view", "fine"),
+        ("heldout_object", "smooth"),
+        ("heldout_object", "fine"),
+    ]
     head = " | ".join(f"{r.replace('heldout_', '')} {k}" for r, k in keys)
-    lines = [f"# Target ablation ({size}, {steps} steps); relit PSNR (dB) vs the noiseless capture, mean per kind", "",
-             f"| variant | U-Net: {head} | targets: {head} | ceiling: {head} | s |",
-             "|---|" + "---|" * (3 * len(keys) + 1)]
+    lines = [
+        f"# Target ablation ({size}, {steps} steps); relit PSNR (dB) vs the noiseless capture, mean per kind",
+        "",
+        f"| variant | U-Net: {head} | targets: {head} | ceiling: {head} | s |",
+        "|---|" + "---|" * (3 * len(keys) + 1),
+    ]
     for name, unet, tgt, ceil, sec in rows:
         cells = [f"{d.get(k, float('nan')):.2f}" for d in (unet, tgt, ceil) for k in keys]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {sec:.0f} |")

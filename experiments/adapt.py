@@ -38,14 +38,17 @@ def get_config(arg=None):
     size = a.get("size", "smoke" if a.get("smoke") else "default")
     c = relit_exp.get_config(f"size={size},weights=footprint")
     smoke = size == "smoke"
-    c.adapt = ml_collections.ConfigDict(dict(
-        views=str(a.get("views", "soap/back")).split("+"),
-        steps=int(a.get("steps", 60 if smoke else 200)),
-        lr=float(a.get("lr", 1e-4)),
-        holdout=str(a.get("holdout", "gradient")).split("+"),
-        crop=int(a.get("crop", c.loss.relit.crop)),
-        patterns_per_step=int(a.get("patterns_per_step", 0)),
-        seed=0))
+    c.adapt = ml_collections.ConfigDict(
+        dict(
+            views=str(a.get("views", "soap/back")).split("+"),
+            steps=int(a.get("steps", 60 if smoke else 200)),
+            lr=float(a.get("lr", 1e-4)),
+            holdout=str(a.get("holdout", "gradient")).split("+"),
+            crop=int(a.get("crop", c.loss.relit.crop)),
+            patterns_per_step=int(a.get("patterns_per_step", 0)),
+            seed=0,
+        )
+    )
     return c
 
 
@@ -64,8 +67,17 @@ def nodots_session(root: Path, name: str, config) -> Path:
     path = root / "sessions" / f"{obj}-{view}-nodots"
     done = path.parent / f"{path.name}.done"
     if not (done.is_file() and (path / "gt" / "gt.json").is_file()):
-        simulate(path, preset=obj, view=view, seed=int(config.sim.seed), size=config.sim.size, cfa=config.sim.cfa,
-                 dots=False, relight=list(config.sim.relight), progress=False)
+        simulate(
+            path,
+            preset=obj,
+            view=view,
+            seed=int(config.sim.seed),
+            size=config.sim.size,
+            cfa=config.sim.cfa,
+            dots=False,
+            relight=list(config.sim.relight),
+            progress=False,
+        )
         done.write_text("")
     return path
 
@@ -86,26 +98,50 @@ def main(argv=None) -> str:
     rows = []
     for name in c.adapt.views:
         session = nodots_session(root, name, c)
-        rep = run_adapt(run, session, root / name.replace("/", "-"), steps=int(c.adapt.steps), lr=float(c.adapt.lr),
-                        holdout=tuple(c.adapt.holdout), crop=int(c.adapt.crop),
-                        patterns_per_step=int(c.adapt.patterns_per_step) or None, seed=int(c.adapt.seed))
+        rep = run_adapt(
+            run,
+            session,
+            root / name.replace("/", "-"),
+            steps=int(c.adapt.steps),
+            lr=float(c.adapt.lr),
+            holdout=tuple(c.adapt.holdout),
+            crop=int(c.adapt.crop),
+            patterns_per_step=int(c.adapt.patterns_per_step) or None,
+            seed=int(c.adapt.seed),
+        )
         rows.append((name, rep))
-    lines = [f"Self-supervised adaptation (virtual rig size {args.size}): source run {run} (footprint loss on "
-             f"soap/front); {c.adapt.steps} Adam steps at lr {c.adapt.lr:g} on the relit loss of each view's PSP HF "
-             f"frames and relight captures except {list(c.adapt.holdout)}; relit PSNR (dB, camera units, 3x3 colour "
-             f"fit on calib, object mask). Total {time.time() - t0:.0f} s.", "",
-             "| view | pattern | held out | PSNR before | PSNR after | change |", "|---|---|---|---|---|---|"]
+    lines = [
+        f"Self-supervised adaptation (virtual rig size {args.size}): source run {run} (footprint loss on "
+        f"soap/front); {c.adapt.steps} Adam steps at lr {c.adapt.lr:g} on the relit loss of each view's PSP HF "
+        f"frames and relight captures except {list(c.adapt.holdout)}; relit PSNR (dB, camera units, 3x3 colour "
+        f"fit on calib, object mask). Total {time.time() - t0:.0f} s.",
+        "",
+        "| view | pattern | held out | PSNR before | PSNR after | change |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, rep in rows:
         for p, b in rep["before"]["patterns"].items():
             a = rep["after"]["patterns"][p]
-            lines.append(f"| {name} | {p} | {'yes' if p in rep['holdout'] else 'no'} | {b['psnr']:.2f} | "
-                         f"{a['psnr']:.2f} | {a['psnr'] - b['psnr']:+.2f} |")
+            lines.append(
+                f"| {name} | {p} | {'yes' if p in rep['holdout'] else 'no'} | {b['psnr']:.2f} | "
+                f"{a['psnr']:.2f} | {a['psnr'] - b['psnr']:+.2f} |"
+            )
     table = "\n".join(lines) + "\n"
     root.mkdir(parents=True, exist_ok=True)
     (root / "table.md").write_text(table)
-    (root / "summary.json").write_text(json.dumps({n: {k: r[k] for k in ("heldout_psnr_before", "heldout_psnr_after",
-                                                                        "seen_psnr_before", "seen_psnr_after")}
-                                                   for n, r in rows}, indent=2) + "\n")
+    (root / "summary.json").write_text(
+        json.dumps(
+            {
+                n: {
+                    k: r[k]
+                    for k in ("heldout_psnr_before", "heldout_psnr_after", "seen_psnr_before", "seen_psnr_after")
+                }
+                for n, r in rows
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(table)
     print(f"table -> {root / 'table.md'}")
     return table

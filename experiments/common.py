@@ -21,11 +21,14 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.sim.test_views = ["soap/back"]
     c.sim.unseen_views = ["soap2/front"]
     c.sim.dot_stride = 2 if smoke else 1  # capture every n-th dot shift per axis (1 = the full m x m grid)
-    c.sim.relight = (["red_white", "gradient", "stripes_4"] if smoke else
-                     ["red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural"])
+    c.sim.relight = (
+        ["red_white", "gradient", "stripes_4"]
+        if smoke
+        else ["red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural"]
+    )
 
     c.data = ml_collections.ConfigDict()
-    c.data.dataset = ""        # filled by the pipeline (runs/NAME/dataset) or given by --dataset
+    c.data.dataset = ""  # filled by the pipeline (runs/NAME/dataset) or given by --dataset
     c.data.k = 16
     c.data.dtype = "float16"
     # Training targets: "consistent" (footprints whose splat reproduces every dot frame,
@@ -33,9 +36,10 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.data.targets = "consistent"
     c.data.target_fit = ml_collections.ConfigDict(dict(rank=8, iterations=10 if smoke else 40))
     c.data.batch_size = 32 if smoke else 64
-    c.data.split = ml_collections.ConfigDict(dict(kind="blocked", test_fraction=0.15, block=8 if smoke else 0, seed=0,
-                                                  heldout_views=[], heldout_objects=[]))
-    c.data.median_size = 0     # raw pipeline: median per Bayer plane (paper step i: 3); 0 = off
+    c.data.split = ml_collections.ConfigDict(
+        dict(kind="blocked", test_fraction=0.15, block=8 if smoke else 0, seed=0, heldout_views=[], heldout_objects=[])
+    )
+    c.data.median_size = 0  # raw pipeline: median per Bayer plane (paper step i: 3); 0 = off
     c.data.demosaic = "malvar2004"
 
     c.model = ml_collections.ConfigDict()
@@ -48,7 +52,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.model.max_log2 = 1.0
 
     c.loss = ml_collections.ConfigDict()
-    c.loss.name = "mse"        # mse | msle | weighted_mse (the paper's inverse-Gaussian weighted MSE)
+    c.loss.name = "mse"  # mse | msle | weighted_mse (the paper's inverse-Gaussian weighted MSE)
     c.loss.kwargs = ml_collections.ConfigDict()
     c.loss.weights = ml_collections.ConfigDict(dict(footprint=1.0, relit=0.0))
     # Captures the relit-image term splats and compares with (sssjax.relit_loss.SEQUENCES):
@@ -70,8 +74,17 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     return c
 
 
-def run_sweep(config_file: str, args: list, *, name: str, size: str = "default", steps: int | None = None,
-              methods: tuple = ("unet",), extra_terms_fn=None, data_from: str | None = None) -> str:
+def run_sweep(
+    config_file: str,
+    args: list,
+    *,
+    name: str,
+    size: str = "default",
+    steps: int | None = None,
+    methods: tuple = ("unet",),
+    extra_terms_fn=None,
+    data_from: str | None = None,
+) -> str:
     """Run one experiment file over a list of arg strings on the same virtual-rig data.
 
     Data: the base config's training, held-out and unseen views simulated at ``size`` into
@@ -113,16 +126,31 @@ def run_sweep(config_file: str, args: list, *, name: str, size: str = "default",
     for v in views:
         obj, view = v.split("/")
         p = root / "sessions" / f"{obj}-{view}"
-        simulate(p, preset=obj, view=view, seed=base.sim.seed, size=size, cfa=base.sim.cfa,
-                 relight=list(base.sim.relight), progress=False)
+        simulate(
+            p,
+            preset=obj,
+            view=view,
+            seed=base.sim.seed,
+            size=size,
+            cfa=base.sim.cfa,
+            relight=list(base.sim.relight),
+            progress=False,
+        )
         sessions.append(str(p))
     ds_dir = root / "dataset"
     if not (ds_dir / "dataset.json").exists():
         from sssjax.dotfit import TargetFitConfig
 
-        run_extract(sessions, str(ds_dir), k=base.data.k, dtype=base.data.dtype, targets=base.data.targets,
-                    fit=TargetFitConfig(**base.data.target_fit),
-                    pipeline=RawPipeline(median_size=base.data.median_size, demosaic=base.data.demosaic), progress=False)
+        run_extract(
+            sessions,
+            str(ds_dir),
+            k=base.data.k,
+            dtype=base.data.dtype,
+            targets=base.data.targets,
+            fit=TargetFitConfig(**base.data.target_fit),
+            pipeline=RawPipeline(median_size=base.data.median_size, demosaic=base.data.demosaic),
+            progress=False,
+        )
     meta = FootprintDataset(ds_dir).meta
     rows = []
     for arg in args:
@@ -151,18 +179,27 @@ def run_sweep(config_file: str, args: list, *, name: str, size: str = "default",
 
 
 def _sweep_table(name, size, steps, rows):
-    lines = [f"# {name} ({size}, {steps} steps, same data for every variant)", "",
-             "| variant | fp PSNR test | fp PSNR held-out view | fp PSNR unseen | tail err unseen | energy err unseen | "
-             "relit PSNR held-out view smooth | fine | relit PSNR unseen smooth | fine |", "|---|" + "---|" * 9]
+    lines = [
+        f"# {name} ({size}, {steps} steps, same data for every variant)",
+        "",
+        "| variant | fp PSNR test | fp PSNR held-out view | fp PSNR unseen | tail err unseen | energy err unseen | "
+        "relit PSNR held-out view smooth | fine | relit PSNR unseen smooth | fine |",
+        "|---|" + "---|" * 9,
+    ]
     for arg, fp, relit in rows:
+
         def g(split, key):
             v = fp.get(split, {}).get(key)
             return f"{v:.3g}" if v is not None else "-"
+
         def r(role, kind):
             v = relit.get((role, kind))
             return f"{v:.2f}" if v is not None else "-"
-        lines.append(f"| {arg} | {g('test', 'psnr')} | {g('heldout_view', 'psnr')} | {g('heldout_object', 'psnr')} | "
-                     f"{g('heldout_object', 'tail_error')} | {g('heldout_object', 'energy_error')} | "
-                     f"{r('heldout_view', 'smooth')} | {r('heldout_view', 'fine')} | "
-                     f"{r('heldout_object', 'smooth')} | {r('heldout_object', 'fine')} |")
+
+        lines.append(
+            f"| {arg} | {g('test', 'psnr')} | {g('heldout_view', 'psnr')} | {g('heldout_object', 'psnr')} | "
+            f"{g('heldout_object', 'tail_error')} | {g('heldout_object', 'energy_error')} | "
+            f"{r('heldout_view', 'smooth')} | {r('heldout_view', 'fine')} | "
+            f"{r('heldout_object', 'smooth')} | {r('heldout_object', 'fine')} |"
+        )
     return "\n".join(lines) + "\n"

@@ -4,7 +4,6 @@ footprints -> relit vs captured.
     python experiments/pipeline_figure.py runs/demo [docs/pipeline.png]
 """
 
-import json
 import sys
 from pathlib import Path
 
@@ -12,7 +11,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-import numpy as np
 
 from sssjax.io import images
 from sssjax.io.session import Session
@@ -26,9 +24,13 @@ def main(demo: str, out: str = "docs/pipeline.png") -> None:
     corr = images.read_image(demo / "decoded" / "soap-back" / "correspondence.png")
     gallery = images.read_image(next((demo / "report" / "figures").glob("footprints_soap_back_*.png")))
     relit = images.read_image(next((demo / "report" / "figures").glob("relit_soap_back_red_white.png")))
-    panels = [(images.to_uint8_preview(psp), "PSP frame (p = 4 px)"), (corr, "decoded correspondence"),
-              (images.to_uint8_preview(dots, gamma=3.0), "dot-grid frame"),
-              (gallery, "footprints: target / U-Net / baselines"), (relit, "captured / relit / error")]
+    panels = [
+        (images.to_uint8_preview(psp), "PSP frame (p = 4 px)"),
+        (corr, "decoded correspondence"),
+        (images.to_uint8_preview(dots, gamma=3.0), "dot-grid frame"),
+        (gallery, "footprints: target / U-Net / baselines"),
+        (relit, "captured / relit / error"),
+    ]
     widths = [1, 1, 1, 2.2, 2.6]
     fig, ax = plt.subplots(1, len(panels), figsize=(17, 3.3), gridspec_kw={"width_ratios": widths})
     for a, (img, title) in zip(ax, panels):

@@ -41,7 +41,9 @@ def main(argv):
         for j, (y, x) in enumerate(pick):
             f = tiles[y, x]
             ax[i, j + 1].imshow(to_uint8_preview(f, scale=scale, gamma=3.0))
-            tail = 1 - f[f.shape[0] // 2 - 1:f.shape[0] // 2 + 2, f.shape[1] // 2 - 1:f.shape[1] // 2 + 2].sum((0, 1)) / f.sum((0, 1))
+            tail = 1 - f[f.shape[0] // 2 - 1 : f.shape[0] // 2 + 2, f.shape[1] // 2 - 1 : f.shape[1] // 2 + 2].sum(
+                (0, 1)
+            ) / f.sum((0, 1))
             ax[i, j + 1].set_title(f"({y},{x}) tail R{tail[0]:.2f} B{tail[2]:.2f}", fontsize=7)
         for a_ in ax[i]:
             a_.set_xticks([])

@@ -44,17 +44,34 @@ def main(argv):
         if ref is None:
             ref = tiles
         common = [c for c in tiles if c in ref]
-        rel = np.sqrt(sum(float(np.sum((tiles[c] - ref[c]) ** 2)) for c in common)
-                      / max(sum(float(np.sum(ref[c] ** 2)) for c in common), 1e-12))
+        rel = np.sqrt(
+            sum(float(np.sum((tiles[c] - ref[c]) ** 2)) for c in common)
+            / max(sum(float(np.sum(ref[c] ** 2)) for c in common), 1e-12)
+        )
         g = np.asarray(gt["footprints"])
         m = np.asarray(gt["info"]["config"]["crosstalk"])
         ratio = [tiles[c].sum() / max((g[c] @ m.T).sum(), 1e-9) for c in tiles if gt["mask"][c]]
-        rows.append((name, float(np.sqrt(np.mean(err ** 2))), float(np.mean(err < 0.5)), float(dec.mask.mean()),
-                     len(tiles), rel, float(np.median(ratio))))
-    lines = [f"# Raw pipeline cost ({obj}, {size})", "",
-             "| capture / pipeline | corr RMS (proj px) | < 0.5 px | valid | tiles | target rel. L2 vs RGB | energy ratio vs GT |",
-             "|---|---|---|---|---|---|---|"]
-    lines += [f"| {n} | {r:.3f} | {100 * f:.1f}% | {100 * v:.1f}% | {t} | {e:.3f} | {q:.3f} |" for n, r, f, v, t, e, q in rows]
+        rows.append(
+            (
+                name,
+                float(np.sqrt(np.mean(err**2))),
+                float(np.mean(err < 0.5)),
+                float(dec.mask.mean()),
+                len(tiles),
+                rel,
+                float(np.median(ratio)),
+            )
+        )
+    lines = [
+        f"# Raw pipeline cost ({obj}, {size})",
+        "",
+        "| capture / pipeline | corr RMS (proj px) | < 0.5 px | valid | tiles | target rel. L2 vs RGB "
+        "| energy ratio vs GT |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {n} | {r:.3f} | {100 * f:.1f}% | {100 * v:.1f}% | {t} | {e:.3f} | {q:.3f} |" for n, r, f, v, t, e, q in rows
+    ]
     table = "\n".join(lines) + "\n"
     (root / "table.md").write_text(table)
     print(table)

@@ -63,13 +63,19 @@ def get_config(arg=None):
     rw = float(a.get("relit_weight", RELIT_WEIGHT))
     c.variant = weights
     c.loss.weights = ml_collections.ConfigDict(
-        {"footprint": {"footprint": 1.0, "relit": 0.0, "both": 1.0}[weights],
-         "relit": {"footprint": 0.0, "relit": 1.0, "both": rw}[weights]})
-    c.loss.relit = ml_collections.ConfigDict(dict(
-        crop=int(a.get("crop", 8)),
-        patterns_per_step=0,                 # 0: every pattern each step
-        sequences=["psp_hf", "relight"],     # relit images of the training views
-        views=list(c.sim.train_views)))
+        {
+            "footprint": {"footprint": 1.0, "relit": 0.0, "both": 1.0}[weights],
+            "relit": {"footprint": 0.0, "relit": 1.0, "both": rw}[weights],
+        }
+    )
+    c.loss.relit = ml_collections.ConfigDict(
+        dict(
+            crop=int(a.get("crop", 8)),
+            patterns_per_step=0,  # 0: every pattern each step
+            sequences=["psp_hf", "relight"],  # relit images of the training views
+            views=list(c.sim.train_views),
+        )
+    )
     # Same steps for every variant; a relit step costs ~(crop + K - 1)^2 / batch footprint steps
     # (every pixel reaching the crop is predicted), so budgets are small on 2 CPU cores.
     c.train.steps = int(a.get("steps", 60 if smoke else 100))
@@ -97,8 +103,16 @@ def simulate_sessions(root: Path, config, *, progress: bool = True) -> dict[str,
         if done.is_file() and (path / "gt" / "gt.json").is_file():
             continue
         t = time.time()
-        simulate(path, preset=obj, view=view, seed=int(config.sim.seed), size=config.sim.size, cfa=config.sim.cfa,
-                 relight=list(config.sim.relight), progress=progress)
+        simulate(
+            path,
+            preset=obj,
+            view=view,
+            seed=int(config.sim.seed),
+            size=config.sim.size,
+            cfa=config.sim.cfa,
+            relight=list(config.sim.relight),
+            progress=progress,
+        )
         done.write_text("")
         print(f"simulated {name} in {time.time() - t:.0f} s -> {path}")
     return out
@@ -109,15 +123,20 @@ def relit_term(config, sessions: dict[str, Path], target_scale: float, pipeline)
     from sssjax.jobs import relit_views
     from sssjax.io.session import Session
 
-    views = [relit_views.load_relit_view(Session(sessions[v], pipeline=pipeline), target_scale=target_scale,
-                                sequences=tuple(config.loss.relit.sequences)) for v in config.loss.relit.views]
+    views = [
+        relit_views.load_relit_view(
+            Session(sessions[v], pipeline=pipeline),
+            target_scale=target_scale,
+            sequences=tuple(config.loss.relit.sequences),
+        )
+        for v in config.loss.relit.views
+    ]
     pps = int(config.loss.relit.patterns_per_step) or None
     return rl.make_relit_term(views, k=int(config.data.k), crop=int(config.loss.relit.crop), patterns_per_step=pps)
 
 
 def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> dict:
     """Relit metrics of a trained run on a session's relight captures (colour fitted on calib)."""
-    from sssjax import relit_loss as rl
     from sssjax.jobs import relit_views
     from sssjax.io.session import Session
     from sssjax.jobs.adapt import relit_metrics
@@ -134,13 +153,30 @@ def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> di
 
 
 def format_table(rows: list[dict], patterns: list[str], header: str) -> str:
-    cols = ["variant", "steps", "train s", "test fp MSE", "test fp PSNR", "held-out view fp MSE",
-            "held-out view fp PSNR", *[f"relit PSNR {p}" for p in patterns], "relit PSNR mean"]
+    cols = [
+        "variant",
+        "steps",
+        "train s",
+        "test fp MSE",
+        "test fp PSNR",
+        "held-out view fp MSE",
+        "held-out view fp PSNR",
+        *[f"relit PSNR {p}" for p in patterns],
+        "relit PSNR mean",
+    ]
     lines = [header, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        vals = [r["variant"], str(r["steps"]), f"{r['seconds']:.0f}", f"{r['test_mse']:.3g}", f"{r['test_psnr']:.2f}",
-                f"{r['view_mse']:.3g}", f"{r['view_psnr']:.2f}", *[f"{r['relit'][p]:.2f}" for p in patterns],
-                f"{r['relit_mean']:.2f}"]
+        vals = [
+            r["variant"],
+            str(r["steps"]),
+            f"{r['seconds']:.0f}",
+            f"{r['test_mse']:.3g}",
+            f"{r['test_psnr']:.2f}",
+            f"{r['view_mse']:.3g}",
+            f"{r['view_psnr']:.2f}",
+            *[f"{r['relit'][p]:.2f}" for p in patterns],
+            f"{r['relit_mean']:.2f}",
+        ]
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
 
@@ -164,8 +200,13 @@ def main(argv=None) -> str:
     pipeline = RawPipeline(median_size=int(base.data.median_size), demosaic=base.data.demosaic)
     dataset = root / "dataset"
     if not (dataset / "dataset.json").is_file():
-        run_extract([str(sessions[v]) for v in [*base.sim.train_views, *base.sim.test_views]], str(dataset),
-                    k=int(base.data.k), dtype=base.data.dtype, pipeline=pipeline)
+        run_extract(
+            [str(sessions[v]) for v in [*base.sim.train_views, *base.sim.test_views]],
+            str(dataset),
+            k=int(base.data.k),
+            dtype=base.data.dtype,
+            pipeline=pipeline,
+        )
     meta = json.loads((dataset / "dataset.json").read_text())
     term = relit_term(base, sessions, float(meta["target_scale"]), pipeline)
     test_view = base.sim.test_views[0]
@@ -179,16 +220,27 @@ def main(argv=None) -> str:
         seconds = time.time() - t
         rel = evaluate_relit(run, config, sessions[test_view], meta, pipeline)
         patterns = list(rel["patterns"])
-        rows.append({"variant": variant, "steps": int(config.train.steps), "seconds": seconds,
-                     "weights": config.loss.weights.to_dict(),
-                     "test_mse": res["test"]["mse"], "test_psnr": res["test"]["psnr"],
-                     "view_mse": res["heldout_view"]["mse"], "view_psnr": res["heldout_view"]["psnr"],
-                     "relit": {p: v["psnr"] for p, v in rel["patterns"].items()}, "relit_mean": rel["mean_psnr"]})
-    header = (f"Relit-image loss ablation, virtual rig size {args.size}: train {list(base.sim.train_views)}, "
-              f"test {test_view}; K={base.data.k}, relit crop {base.loss.relit.crop}, weights footprint/relit: "
-              + ", ".join(f"{r['variant']}={r['weights']['footprint']:g}/{r['weights']['relit']:g}" for r in rows)
-              + f". Footprint MSE in target units, PSNR peak 1; relit PSNR in camera units after the 3x3 colour fit, "
-              f"inside the object mask. Total {time.time() - t0:.0f} s.")
+        rows.append(
+            {
+                "variant": variant,
+                "steps": int(config.train.steps),
+                "seconds": seconds,
+                "weights": config.loss.weights.to_dict(),
+                "test_mse": res["test"]["mse"],
+                "test_psnr": res["test"]["psnr"],
+                "view_mse": res["heldout_view"]["mse"],
+                "view_psnr": res["heldout_view"]["psnr"],
+                "relit": {p: v["psnr"] for p, v in rel["patterns"].items()},
+                "relit_mean": rel["mean_psnr"],
+            }
+        )
+    header = (
+        f"Relit-image loss ablation, virtual rig size {args.size}: train {list(base.sim.train_views)}, "
+        f"test {test_view}; K={base.data.k}, relit crop {base.loss.relit.crop}, weights footprint/relit: "
+        + ", ".join(f"{r['variant']}={r['weights']['footprint']:g}/{r['weights']['relit']:g}" for r in rows)
+        + f". Footprint MSE in target units, PSNR peak 1; relit PSNR in camera units after the 3x3 colour fit, "
+        f"inside the object mask. Total {time.time() - t0:.0f} s."
+    )
     table = format_table(rows, patterns or [], header)
     (root / "table.md").write_text(table)
     (root / "table.json").write_text(json.dumps(rows, indent=2) + "\n")

@@ -41,7 +41,7 @@ from hw.runner import AcquisitionAborted, Rig, acquire
 PLANS = ("paper", "psp", "quick")
 PAPER_DOT_SPACING = 55
 MARGIN_FRACTION = 0.10
-MARGIN_BYTES = 64 * 2 ** 20
+MARGIN_BYTES = 64 * 2**20
 
 
 class DiskSpaceError(OSError):
@@ -61,14 +61,16 @@ class AcquireResult:
 
 # -- plans ----------------------------------------------------------------------------------
 
+
 def quick_shifts(spacing: int) -> list[tuple[int, int]]:
     """Four dot shifts spread over the cell: ``(0|m/2, 0|m/2)``."""
     h = spacing // 2
     return [(0, 0), (0, h), (h, 0), (h, h)]
 
 
-def build_plan(name: str, config: RigConfig, projector_shape: tuple[int, int], *,
-               default_spacing: int = PAPER_DOT_SPACING) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
+def build_plan(
+    name: str, config: RigConfig, projector_shape: tuple[int, int], *, default_spacing: int = PAPER_DOT_SPACING
+) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
     """The plan records and relight pattern images of plan ``name`` (:data:`PLANS`)."""
     from sssjax import patterns, plan as plans
 
@@ -79,22 +81,38 @@ def build_plan(name: str, config: RigConfig, projector_shape: tuple[int, int], *
     available = patterns.relight_test_patterns(*projector_shape)
     unknown = [r for r in p.relight if r not in available]
     if unknown:
-        raise RigConfigError(f"{config.path}: plan.relight: unknown pattern(s) {unknown}; "
-                             f"choose from {sorted(available)}")
+        raise RigConfigError(
+            f"{config.path}: plan.relight: unknown pattern(s) {unknown}; choose from {sorted(available)}"
+        )
     if name == "psp":
         return plans.psp_records(projector_shape, p0=p.p0, steps=p.steps), {}
     if name == "quick":
         relight = list(p.relight[:1])
-        plan = plans.paper_plan(projector_shape, dot_spacing=spacing, dot_shifts=quick_shifts(spacing),
-                                relight=relight, p0=p.p0, steps=p.steps, black=1)
+        plan = plans.paper_plan(
+            projector_shape,
+            dot_spacing=spacing,
+            dot_shifts=quick_shifts(spacing),
+            relight=relight,
+            p0=p.p0,
+            steps=p.steps,
+            black=1,
+        )
     else:
         relight = list(p.relight)
-        plan = plans.paper_plan(projector_shape, dot_spacing=spacing, dot_shifts=p.dot_shifts, relight=relight,
-                                p0=p.p0, steps=p.steps, black=config.acquisition.black_frames)
+        plan = plans.paper_plan(
+            projector_shape,
+            dot_spacing=spacing,
+            dot_shifts=p.dot_shifts,
+            relight=relight,
+            p0=p.p0,
+            steps=p.steps,
+            black=config.acquisition.black_frames,
+        )
     return plan, {n: available[n] for n in relight}
 
 
 # -- disk space -----------------------------------------------------------------------------
+
 
 def frame_bytes(camera_meta: Mapping[str, Any]) -> int:
     """Bytes of one uncompressed 16-bit frame (a mosaic, or RGB when ``cfa`` is null)."""
@@ -102,8 +120,9 @@ def frame_bytes(camera_meta: Mapping[str, Any]) -> int:
     return int(camera_meta["height"]) * int(camera_meta["width"]) * channels * 2
 
 
-def check_disk_space(out: str | Path, needed_bytes: int, *, margin_fraction: float = MARGIN_FRACTION,
-                     margin_bytes: int = MARGIN_BYTES) -> int:
+def check_disk_space(
+    out: str | Path, needed_bytes: int, *, margin_fraction: float = MARGIN_FRACTION, margin_bytes: int = MARGIN_BYTES
+) -> int:
     """Raise :class:`DiskSpaceError` unless the disk of ``out`` has ``needed_bytes`` plus a
     margin free. Returns the free bytes."""
     probe = Path(out).absolute()
@@ -112,13 +131,16 @@ def check_disk_space(out: str | Path, needed_bytes: int, *, margin_fraction: flo
     free = int(shutil.disk_usage(probe).free)
     want = int(needed_bytes * (1 + margin_fraction)) + margin_bytes
     if free < want:
-        raise DiskSpaceError(f"{probe}: {free / 2 ** 30:.2f} GiB free, but the frames still to capture need about "
-                             f"{needed_bytes / 2 ** 30:.2f} GiB (+{margin_fraction:.0%} and "
-                             f"{margin_bytes / 2 ** 20:.0f} MiB margin): free space or choose another --out")
+        raise DiskSpaceError(
+            f"{probe}: {free / 2**30:.2f} GiB free, but the frames still to capture need about "
+            f"{needed_bytes / 2**30:.2f} GiB (+{margin_fraction:.0%} and "
+            f"{margin_bytes / 2**20:.0f} MiB margin): free space or choose another --out"
+        )
     return free
 
 
 # -- opening a rig --------------------------------------------------------------------------
+
 
 class _DeviceIds:
     """Gives a virtual camera device-like frame ids (a capture counter) for CheckedCamera;
@@ -162,8 +184,10 @@ def _projector_shape(config: RigConfig) -> tuple[int, int]:
         cfg, _ = sim_config(config.virtual.size, cfa=config.virtual.cfa)
         shape = tuple(cfg.projector_shape)
         if config.projector.shape is not None and config.projector.shape != shape:
-            raise RigConfigError(f"{config.path}: projector.height/width {config.projector.shape} differ from the "
-                                 f"virtual size {config.virtual.size!r} projector {shape}; leave them out")
+            raise RigConfigError(
+                f"{config.path}: projector.height/width {config.projector.shape} differ from the "
+                f"virtual size {config.virtual.size!r} projector {shape}; leave them out"
+            )
         return shape  # type: ignore[return-value]
     return config.projector.shape  # type: ignore[return-value]
 
@@ -184,10 +208,18 @@ def _open_virtual(config: RigConfig, lut: np.ndarray | None) -> tuple[Any, Any, 
     projector = VirtualProjector(cfg, lut=lut)
     camera = VirtualCamera(scene, projector, cfg, key=k_noise, noise=v.noise)
     s = cfg.sensor
-    cam_meta = {"height": cfg.camera_shape[0], "width": cfg.camera_shape[1], "cfa": s.cfa,
-                "black_level": s.black_level, "white_level": s.white_level}
-    rig_meta = {"virtual": dataclasses.asdict(v), "dot_spacing_default": spacing,
-                "camera_settings": {"exposure": s.exposure, "bits": s.bits}}
+    cam_meta = {
+        "height": cfg.camera_shape[0],
+        "width": cfg.camera_shape[1],
+        "cfa": s.cfa,
+        "black_level": s.black_level,
+        "white_level": s.white_level,
+    }
+    rig_meta = {
+        "virtual": dataclasses.asdict(v),
+        "dot_spacing_default": spacing,
+        "camera_settings": {"exposure": s.exposure, "bits": s.bits},
+    }
     return projector, _DeviceIds(camera), cam_meta, rig_meta
 
 
@@ -196,14 +228,25 @@ def _open_camera(config: RigConfig) -> Any:
     if c.backend == "harvesters":
         from hw.camera import HarvestersCamera
 
-        return HarvestersCamera.open(cti=list(c.cti) or None, serial=c.serial, pixel_format=c.pixel_format,
-                                     exposure_us=c.exposure_us, gain_db=c.gain_db, trigger=c.trigger,
-                                     timeout_s=c.timeout_s)
+        return HarvestersCamera.open(
+            cti=list(c.cti) or None,
+            serial=c.serial,
+            pixel_format=c.pixel_format,
+            exposure_us=c.exposure_us,
+            gain_db=c.gain_db,
+            trigger=c.trigger,
+            timeout_s=c.timeout_s,
+        )
     if c.backend == "pyspin":
         from hw.camera import PySpinCamera
 
-        return PySpinCamera(serial=c.serial, pixel_format=c.pixel_format, exposure_us=c.exposure_us,
-                            gain_db=c.gain_db, timeout_s=c.timeout_s)
+        return PySpinCamera(
+            serial=c.serial,
+            pixel_format=c.pixel_format,
+            exposure_us=c.exposure_us,
+            gain_db=c.gain_db,
+            timeout_s=c.timeout_s,
+        )
     if c.backend == "tethered":
         from hw.camera import TetheredRawCamera
 
@@ -236,18 +279,25 @@ def _real_camera_meta(config: RigConfig, camera: Any, *, require_black_level: bo
             raise RigConfigError(
                 f"{config.path}: camera.black_level: not set, and no black frames were calibrated at exposure "
                 f"{getattr(camera, 'exposure_us', None)} µs; run `python -m hw.calibrate --rig {config.path} "
-                "--steps black` (lens capped) or set camera.black_level")
+                "--steps black` (lens capped) or set camera.black_level"
+            )
         black = 0.0
     if isinstance(black, (list, tuple)):
         black = [float(b) for b in black]
         if cfa is None or len(black) != 4:
             black = float(np.mean(black))
-    return {"height": int(shape[0]), "width": int(shape[1]), "cfa": cfa, "black_level": black,
-            "white_level": float(white)}
+    return {
+        "height": int(shape[0]),
+        "width": int(shape[1]),
+        "cfa": cfa,
+        "black_level": black,
+        "white_level": float(white),
+    }
 
 
-def open_rig(config: RigConfig, *, identity_lut: bool = False,
-             require_black_level: bool = True) -> tuple[Rig, dict[str, Any]]:
+def open_rig(
+    config: RigConfig, *, identity_lut: bool = False, require_black_level: bool = True
+) -> tuple[Rig, dict[str, Any]]:
     """Open the devices of a rig config. Returns the :class:`hw.runner.Rig` (camera wrapped in
     :class:`~hw.camera.CheckedCamera`) and the ``session.json`` metadata it produces.
 
@@ -271,15 +321,26 @@ def open_rig(config: RigConfig, *, identity_lut: bool = False,
             from hw.projector import PygletProjector
 
             p = config.projector
-            projector = PygletProjector(shape, name=p.monitor_name, geometry=p.monitor_geometry, lut=lut,
-                                        vsync=p.vsync, flips=p.flips, display=p.display)
+            projector = PygletProjector(
+                shape,
+                name=p.monitor_name,
+                geometry=p.monitor_geometry,
+                lut=lut,
+                vsync=p.vsync,
+                flips=p.flips,
+                display=p.display,
+            )
             projector_info = projector.info()
             raw_camera = _open_camera(config)
             cam_meta = _real_camera_meta(config, raw_camera, require_black_level=require_black_level)
-            extra = {"camera_settings": dict(getattr(raw_camera, "settings", {})),
-                     "camera_unsupported": list(getattr(raw_camera, "unsupported", [])),
-                     "camera_device": dict(getattr(raw_camera, "device", {}))}
-        want = (cam_meta["height"], cam_meta["width"]) if cam_meta["cfa"] else (cam_meta["height"], cam_meta["width"], 3)
+            extra = {
+                "camera_settings": dict(getattr(raw_camera, "settings", {})),
+                "camera_unsupported": list(getattr(raw_camera, "unsupported", [])),
+                "camera_device": dict(getattr(raw_camera, "device", {})),
+            }
+        want = (
+            (cam_meta["height"], cam_meta["width"]) if cam_meta["cfa"] else (cam_meta["height"], cam_meta["width"], 3)
+        )
         camera = CheckedCamera(raw_camera, shape=want)
         if lut is None and config.is_virtual:
             lut = np.asarray(projector.lut)
@@ -293,31 +354,50 @@ def open_rig(config: RigConfig, *, identity_lut: bool = False,
                     pass
         raise
     rig_meta = {
-        "name": config.name, "backend": {"projector": config.projector.backend, "camera": config.camera.backend},
+        "name": config.name,
+        "backend": {"projector": config.projector.backend, "camera": config.camera.backend},
         "rig_file": config.path.name if config.path is not None else None,
         "rig_sha256": hashlib.sha256(config.path.read_bytes()).hexdigest() if config.path is not None else None,
-        "config": config.to_dict(), "projector_info": projector_info, "lut": _lut_meta(lut, lut_source),
-        "settle_s": config.settle_s, "retries": config.acquisition.retries,
+        "config": config.to_dict(),
+        "projector_info": projector_info,
+        "lut": _lut_meta(lut, lut_source),
+        "settle_s": config.settle_s,
+        "retries": config.acquisition.retries,
         "calibration": json.loads(json.dumps(dict(config.calibration), default=str)),
-        "versions": {"sssjax": __import__("sssjax").__version__, "numpy": np.__version__,
-                     "python": platform.python_version(), "harvesters": _version("harvesters"),
-                     "pyglet": _version("pyglet")},
-        **extra}
-    meta = {"format": "sssjax-session/1", "camera": cam_meta,
-            "projector": {"height": int(shape[0]), "width": int(shape[1])}, "rig": rig_meta}
+        "versions": {
+            "sssjax": __import__("sssjax").__version__,
+            "numpy": np.__version__,
+            "python": platform.python_version(),
+            "harvesters": _version("harvesters"),
+            "pyglet": _version("pyglet"),
+        },
+        **extra,
+    }
+    meta = {
+        "format": "sssjax-session/1",
+        "camera": cam_meta,
+        "projector": {"height": int(shape[0]), "width": int(shape[1])},
+        "rig": rig_meta,
+    }
     return rig, meta
 
 
 # -- resuming -------------------------------------------------------------------------------
 
+
 def _setup_keys(meta: Mapping[str, Any]) -> dict[str, Any]:
     """What must not change between the runs of one session (frames must be comparable)."""
     rig = meta.get("rig") or {}
     settings = rig.get("camera_settings") or {}
-    return {"backend": rig.get("backend"), "virtual": rig.get("virtual"),
-            "lut.sha256": (rig.get("lut") or {}).get("sha256"),
-            **{f"camera_settings.{k}": settings.get(k)
-               for k in ("PixelFormat", "ExposureTime", "ExposureTimeAbs", "Gain", "exposure", "bits")}}
+    return {
+        "backend": rig.get("backend"),
+        "virtual": rig.get("virtual"),
+        "lut.sha256": (rig.get("lut") or {}).get("sha256"),
+        **{
+            f"camera_settings.{k}": settings.get(k)
+            for k in ("PixelFormat", "ExposureTime", "ExposureTimeAbs", "Gain", "exposure", "bits")
+        },
+    }
 
 
 def _check_resume(out: Path, new_meta: Mapping[str, Any]) -> None:
@@ -329,8 +409,10 @@ def _check_resume(out: Path, new_meta: Mapping[str, Any]) -> None:
     a, b = _setup_keys(old), _setup_keys(new_meta)
     for k in a:
         if a[k] != b[k]:
-            raise RigConfigError(f"{path}: the session was captured with rig {k}={a[k]!r}, the rig now gives "
-                                 f"{b[k]!r}; resuming would mix two setups (restore it, or use a new --out)")
+            raise RigConfigError(
+                f"{path}: the session was captured with rig {k}={a[k]!r}, the rig now gives "
+                f"{b[k]!r}; resuming would mix two setups (restore it, or use a new --out)"
+            )
 
 
 def _done_files(out: Path) -> set[str]:
@@ -350,8 +432,10 @@ def _done_files(out: Path) -> set[str]:
 
 # -- the job --------------------------------------------------------------------------------
 
-def run_acquire(rig_path: str | Path, plan_name: str, out: str | Path, *, resume: bool = True,
-                progress: bool = True) -> AcquireResult:
+
+def run_acquire(
+    rig_path: str | Path, plan_name: str, out: str | Path, *, resume: bool = True, progress: bool = True
+) -> AcquireResult:
     """Capture plan ``plan_name`` on the rig of ``rig_path`` into the session folder ``out``.
 
     Raises :class:`~hw.rigconfig.RigConfigError` (bad rig file), ValueError (unknown plan),
@@ -385,8 +469,9 @@ def run_acquire(rig_path: str | Path, plan_name: str, out: str | Path, *, resume
         check_disk_space(out, needed)
         writer = SessionWriter(out, meta)
         t0 = time.monotonic()
-        captured = acquire(rig, plan, writer, pattern_images=pattern_images,
-                           retries=config.acquisition.retries, progress=progress)
+        captured = acquire(
+            rig, plan, writer, pattern_images=pattern_images, retries=config.acquisition.retries, progress=progress
+        )
         checks = {k: v for k, v in rig.camera.stats.items()} if isinstance(rig.camera, CheckedCamera) else {}
         checks["seconds"] = round(time.monotonic() - t0, 3)
     finally:
@@ -399,19 +484,29 @@ def _run_from_args(args: argparse.Namespace) -> None:
         res = run_acquire(args.rig, args.plan, args.out, resume=not args.no_resume, progress=not args.no_progress)
     except AcquisitionAborted as e:
         raise SystemExit(f"sssjax acquire: stopped: {e}\nrerun the same command to resume") from None
-    except (RigConfigError, DiskSpaceError, FileExistsError, FileNotFoundError, ValueError, ImportError,
-            RuntimeError) as e:
+    except (
+        RigConfigError,
+        DiskSpaceError,
+        FileExistsError,
+        FileNotFoundError,
+        ValueError,
+        ImportError,
+        RuntimeError,
+    ) as e:
         raise SystemExit(f"sssjax acquire: error: {e}") from None
     retried = {k: v for k, v in res.checks.items() if k in ("stale", "dropped", "incomplete") and v}
-    print(f"acquired {res.captured} frames now, {res.total} in the plan -> {res.session}"
-          + (f" (retried: {retried})" if retried else ""))
+    print(
+        f"acquired {res.captured} frames now, {res.total} in the plan -> {res.session}"
+        + (f" (retried: {retried})" if retried else "")
+    )
 
 
 def add_acquire_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``acquire`` verb to an argparse subparsers object (``sssjax acquire --rig R
     --plan P --out DIR``); its ``func`` default runs :func:`run_acquire`."""
-    p = subparsers.add_parser("acquire", help="capture a session on a real or virtual rig (resumable)",
-                              description=__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "acquire", help="capture a session on a real or virtual rig (resumable)", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--rig", required=True, help="rig YAML file (see experiments/rigs/example_rig.yaml)")
     p.add_argument("--plan", default="paper", choices=PLANS, help="what to capture (default: paper)")
     p.add_argument("--out", required=True, help="session folder to create or resume")

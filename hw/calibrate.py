@@ -42,6 +42,7 @@ DEFAULT_DELAYS = (0.0, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.
 
 # -- frames -----------------------------------------------------------------------------------
 
+
 def bayer_planes(mosaic: np.ndarray, cfa: str) -> np.ndarray:
     """``(H, W)`` mosaic -> ``(H/2, W/2, 4)`` planes [R, G1, G2, B] (G1 on the red rows), the
     NumPy twin of :func:`sssjax.raw.split_bayer`."""
@@ -51,7 +52,7 @@ def bayer_planes(mosaic: np.ndarray, cfa: str) -> np.ndarray:
     g1 = next(i for i in greens if i // 2 == r // 2)
     g2 = next(i for i in greens if i != g1)
     h, w = mosaic.shape[0] // 2, mosaic.shape[1] // 2
-    sites = np.asarray(mosaic)[:2 * h, :2 * w].reshape(h, 2, w, 2).transpose(0, 2, 1, 3).reshape(h, w, 4)
+    sites = np.asarray(mosaic)[: 2 * h, : 2 * w].reshape(h, 2, w, 2).transpose(0, 2, 1, 3).reshape(h, w, 4)
     return sites[..., [r, g1, g2, b]]
 
 
@@ -101,13 +102,14 @@ def _flat(projector: Projector, value: Sequence[int]) -> np.ndarray:
 
 # -- projector response and LUT -----------------------------------------------------------------
 
+
 @dataclasses.dataclass(frozen=True)
 class Response:
     """Camera response to raw display values: ``response[l, c]`` is the mean camera value
     (channel c) over the lit pixels when projector channel c shows ``levels[l]`` (others 0)."""
 
-    levels: np.ndarray       # (L,) int, increasing, 0 ... 255
-    response: np.ndarray     # (L, 3) float, camera units
+    levels: np.ndarray  # (L,) int, increasing, 0 ... 255
+    response: np.ndarray  # (L, 3) float, camera units
     lit_pixels: int
 
 
@@ -118,10 +120,18 @@ def default_levels(n: int = DEFAULT_LEVELS) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, 255, n)).astype(int))
 
 
-def measure_response(projector: Projector, camera: Camera, *, levels: Sequence[int] | int = DEFAULT_LEVELS,
-                     cfa: str | None | EllipsisType = ..., frames: int = 1, settle_s: float = 0.0,
-                     white_level: float | None = None, sleep: Callable[[float], None] = time.sleep,
-                     progress: bool = False) -> Response:
+def measure_response(
+    projector: Projector,
+    camera: Camera,
+    *,
+    levels: Sequence[int] | int = DEFAULT_LEVELS,
+    cfa: str | None | EllipsisType = ...,
+    frames: int = 1,
+    settle_s: float = 0.0,
+    white_level: float | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+    progress: bool = False,
+) -> Response:
     """Show each projector channel at ``levels`` raw display values and record the camera's
     response (:class:`Response`). ``cfa`` defaults to the camera's ``cfa`` attribute; a white
     frame that saturates more than 1 % of the lit pixels (``white_level``) is an error."""
@@ -141,8 +151,10 @@ def measure_response(projector: Projector, camera: Camera, *, levels: Sequence[i
     d = (white - black).sum(-1)
     mask = d > 0.25 * np.percentile(d, 99)
     if mask.sum() < 16:
-        raise ValueError(f"the projector's light reaches only {int(mask.sum())} camera pixels: aim the "
-                         "camera at the lit area and check the exposure")
+        raise ValueError(
+            f"the projector's light reaches only {int(mask.sum())} camera pixels: aim the "
+            "camera at the lit area and check the exposure"
+        )
     if white_level is not None:
         sat = float(np.mean(np.any(white[mask] >= 0.98 * white_level, axis=-1)))
         if sat > 0.01:
@@ -198,8 +210,10 @@ def response_curves(levels: np.ndarray, response: np.ndarray) -> np.ndarray:
     for c in range(3):
         span = response[-1, c] - response[0, c]
         if not span > 0:
-            raise ValueError(f"channel {'RGB'[c]}: the camera sees no more light at 255 than at 0 "
-                             f"({response[0, c]:.4g} -> {response[-1, c]:.4g})")
+            raise ValueError(
+                f"channel {'RGB'[c]}: the camera sees no more light at 255 than at 0 "
+                f"({response[0, c]:.4g} -> {response[-1, c]:.4g})"
+            )
         y = pav((response[:, c] - response[0, c]) / span)
         y = np.clip(y, 0.0, 1.0)
         y[0], y[-1] = 0.0, 1.0
@@ -241,6 +255,7 @@ def predicted_nonlinearity(levels: np.ndarray, response: np.ndarray, lut: np.nda
 
 # -- settle time ----------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass(frozen=True)
 class SettleTime:
     """Result of :func:`measure_settle_time`: ``settle_s`` (None if even the longest delay did
@@ -253,15 +268,28 @@ class SettleTime:
     tolerance: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {"settle_s": self.settle_s, "delays": list(self.delays), "tolerance": self.tolerance,
-                "rise_error": np.round(self.rise_error.max(axis=1), 5).tolist(),
-                "fall_error": np.round(self.fall_error.max(axis=1), 5).tolist()}
+        return {
+            "settle_s": self.settle_s,
+            "delays": list(self.delays),
+            "tolerance": self.tolerance,
+            "rise_error": np.round(self.rise_error.max(axis=1), 5).tolist(),
+            "fall_error": np.round(self.fall_error.max(axis=1), 5).tolist(),
+        }
 
 
-def measure_settle_time(projector: Projector, camera: Camera, *, delays: Sequence[float] = DEFAULT_DELAYS,
-                        repeats: int = 3, frames: int = 4, steady_s: float | None = None,
-                        noise_sigmas: float = 4.0, min_tolerance: float = 0.005,
-                        cfa: str | None | EllipsisType = ..., sleep: Callable[[float], None] = time.sleep) -> SettleTime:
+def measure_settle_time(
+    projector: Projector,
+    camera: Camera,
+    *,
+    delays: Sequence[float] = DEFAULT_DELAYS,
+    repeats: int = 3,
+    frames: int = 4,
+    steady_s: float | None = None,
+    noise_sigmas: float = 4.0,
+    min_tolerance: float = 0.005,
+    cfa: str | None | EllipsisType = ...,
+    sleep: Callable[[float], None] = time.sleep,
+) -> SettleTime:
     """Smallest delay after :meth:`show` from which every capture equals the steady state.
 
     Steady white and black are the means of ``frames`` captures taken ``steady_s`` (default:
@@ -332,6 +360,7 @@ def measure_settle_time(projector: Projector, camera: Camera, *, delays: Sequenc
 
 # -- black frames and latency ------------------------------------------------------------------
 
+
 @dataclasses.dataclass(frozen=True)
 class BlackFrame:
     """Dark frames at one exposure: ``level`` per Bayer plane [R, G1, G2, B] (mosaics) or per
@@ -344,14 +373,23 @@ class BlackFrame:
     mean: np.ndarray
 
     def to_dict(self) -> dict[str, Any]:
-        return {"exposure_us": self.exposure_us, "level": [round(v, 3) for v in self.level],
-                "noise_dn": round(self.noise_dn, 4)}
+        return {
+            "exposure_us": self.exposure_us,
+            "level": [round(v, 3) for v in self.level],
+            "noise_dn": round(self.noise_dn, 4),
+        }
 
 
-def measure_black_frames(camera: Camera, *, projector: Projector | None = None,
-                         exposures_us: Sequence[float] | None = None, frames: int = 8,
-                         cfa: str | None | EllipsisType = ..., settle_s: float = 0.0,
-                         sleep: Callable[[float], None] = time.sleep) -> list[BlackFrame]:
+def measure_black_frames(
+    camera: Camera,
+    *,
+    projector: Projector | None = None,
+    exposures_us: Sequence[float] | None = None,
+    frames: int = 8,
+    cfa: str | None | EllipsisType = ...,
+    settle_s: float = 0.0,
+    sleep: Callable[[float], None] = time.sleep,
+) -> list[BlackFrame]:
     """Average ``frames`` dark frames at each exposure (None: the current one only) with the
     projector black. With the lens capped this is the sensor's black level; with the lens open
     it also holds the room's ambient light (what a session's ``black`` frames capture)."""
@@ -366,7 +404,7 @@ def measure_black_frames(camera: Camera, *, projector: Projector | None = None,
         raise TypeError(f"{type(camera).__name__} cannot change its exposure; measure at the current one")
     out = []
     try:
-        for exp in (exposures_us if exposures_us is not None else [current]):
+        for exp in exposures_us if exposures_us is not None else [current]:
             if exposures_us is not None:
                 camera.set_exposure(float(exp))
             stack = np.stack([np.asarray(camera.capture(index=i).image, np.float64) for i in range(frames)])
@@ -404,10 +442,20 @@ def measure_latency(projector: Projector, camera: Camera, *, n: int = 5) -> dict
 
 # -- a rig ----------------------------------------------------------------------------------------
 
-def run_calibrate(rig_path: str | Path, *, steps: Sequence[str] = ("lut", "settle", "black", "latency"),
-                  levels: int = DEFAULT_LEVELS, frames: int = 1, delays: Sequence[float] = DEFAULT_DELAYS,
-                  repeats: int = 3, steady_s: float | None = None, exposures_us: Sequence[float] | None = None,
-                  black_frames: int = 8, progress: bool = True) -> dict[str, Any]:
+
+def run_calibrate(
+    rig_path: str | Path,
+    *,
+    steps: Sequence[str] = ("lut", "settle", "black", "latency"),
+    levels: int = DEFAULT_LEVELS,
+    frames: int = 1,
+    delays: Sequence[float] = DEFAULT_DELAYS,
+    repeats: int = 3,
+    steady_s: float | None = None,
+    exposures_us: Sequence[float] | None = None,
+    black_frames: int = 8,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Calibrate the rig of ``rig_path`` and store the results in its ``calibration:`` block.
 
     ``steps`` is any of "lut", "settle", "black", "latency" (arguments as in the functions they
@@ -429,26 +477,45 @@ def run_calibrate(rig_path: str | Path, *, steps: Sequence[str] = ("lut", "settl
         projector, camera = rig.projector, rig.camera
         cfa = meta["camera"].get("cfa")
         if "lut" in steps:
-            resp = measure_response(projector, camera, levels=levels, cfa=cfa, frames=frames,
-                                    settle_s=rig.settle_s, white_level=meta["camera"].get("white_level"),
-                                    progress=progress)
+            resp = measure_response(
+                projector,
+                camera,
+                levels=levels,
+                cfa=cfa,
+                frames=frames,
+                settle_s=rig.settle_s,
+                white_level=meta["camera"].get("white_level"),
+                progress=progress,
+            )
             lut = fit_lut(resp.levels, resp.response)
             lut_path = rig_path.with_name(rig_path.stem + ".lut.npy")
             save_lut(lut_path, lut)
             results["lut"] = relative_to_rig(config, lut_path)
-            results["lut_fit"] = {"date": date, "levels": resp.levels.tolist(), "lit_pixels": resp.lit_pixels,
-                                  "response": np.round(resp.response, 3).tolist(),
-                                  "predicted_nonlinearity": predicted_nonlinearity(resp.levels, resp.response, lut)}
+            results["lut_fit"] = {
+                "date": date,
+                "levels": resp.levels.tolist(),
+                "lit_pixels": resp.lit_pixels,
+                "response": np.round(resp.response, 3).tolist(),
+                "predicted_nonlinearity": predicted_nonlinearity(resp.levels, resp.response, lut),
+            }
         if "settle" in steps:
             st = measure_settle_time(projector, camera, delays=delays, repeats=repeats, steady_s=steady_s, cfa=cfa)
             if st.settle_s is None:
-                raise ValueError(f"the rig did not settle within {max(st.delays)} s (errors {st.to_dict()}); "
-                                 "try longer delays (--delays) or check the projector")
+                raise ValueError(
+                    f"the rig did not settle within {max(st.delays)} s (errors {st.to_dict()}); "
+                    "try longer delays (--delays) or check the projector"
+                )
             results["settle_s"] = st.settle_s
             results["settle"] = {"date": date, **st.to_dict()}
         if "black" in steps:
-            bf = measure_black_frames(camera, projector=projector, exposures_us=exposures_us, frames=black_frames,
-                                      cfa=cfa, settle_s=rig.settle_s)
+            bf = measure_black_frames(
+                camera,
+                projector=projector,
+                exposures_us=exposures_us,
+                frames=black_frames,
+                cfa=cfa,
+                settle_s=rig.settle_s,
+            )
             results["black"] = [{**b.to_dict(), "date": date} for b in bf]
         if "latency" in steps:
             results["latency"] = {"date": date, **measure_latency(projector, camera)}
@@ -461,16 +528,21 @@ def run_calibrate(rig_path: str | Path, *, steps: Sequence[str] = ("lut", "settl
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m hw.calibrate", description=__doc__.split("\n\n")[0])
     p.add_argument("--rig", required=True, help="rig YAML file (its calibration: block is updated)")
-    p.add_argument("--steps", nargs="+", default=["lut", "settle", "black", "latency"],
-                   help="any of lut settle black latency (default: all)")
+    p.add_argument(
+        "--steps",
+        nargs="+",
+        default=["lut", "settle", "black", "latency"],
+        help="any of lut settle black latency (default: all)",
+    )
     p.add_argument("--levels", type=int, default=DEFAULT_LEVELS, help="display values per channel in the ramp")
     p.add_argument("--frames", type=int, default=1, help="frames averaged per ramp level")
     p.add_argument("--delays", type=float, nargs="+", default=list(DEFAULT_DELAYS), help="settle delays to try (s)")
     p.add_argument("--exposures", type=float, nargs="+", default=None, help="black frames at these exposures (µs)")
     a = p.parse_args(argv)
     try:
-        res = run_calibrate(a.rig, steps=a.steps, levels=a.levels, frames=a.frames, delays=a.delays,
-                            exposures_us=a.exposures)
+        res = run_calibrate(
+            a.rig, steps=a.steps, levels=a.levels, frames=a.frames, delays=a.delays, exposures_us=a.exposures
+        )
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"calibrate: error: {e}", file=sys.stderr)
         return 2

@@ -59,19 +59,23 @@ class PixelFormatInfo:
 
     @property
     def white_level(self) -> int:
-        return 2 ** self.bit_depth - 1
+        return 2**self.bit_depth - 1
 
 
-_PF_RE = re.compile(r"^(?P<kind>BayerRG|BayerGR|BayerGB|BayerBG|Mono|RGBa|BGRa|RGB|BGR)"
-                    r"(?P<bits>8|10|12|14|16)(?P<packed>p|Packed)?$")
+_PF_RE = re.compile(
+    r"^(?P<kind>BayerRG|BayerGR|BayerGB|BayerBG|Mono|RGBa|BGRa|RGB|BGR)"
+    r"(?P<bits>8|10|12|14|16)(?P<packed>p|Packed)?$"
+)
 
 
 def pixel_format_info(name: str) -> PixelFormatInfo:
     """Parse a PFNC pixel format name (``BayerRG12p``, ``BayerGB16``, ``RGB8``, ``Mono12``...)."""
     m = _PF_RE.match(str(name))
     if not m:
-        raise ValueError(f"pixel format {name!r} is not supported: use a Bayer format (BayerRG8/12/12p/16, "
-                         "BayerGR..., BayerGB..., BayerBG...), RGB8/BGR8/RGBa8/BGRa8, or Mono for checks")
+        raise ValueError(
+            f"pixel format {name!r} is not supported: use a Bayer format (BayerRG8/12/12p/16, "
+            "BayerGR..., BayerGB..., BayerBG...), RGB8/BGR8/RGBa8/BGRa8, or Mono for checks"
+        )
     kind, bits, packed = m.group("kind"), int(m.group("bits")), bool(m.group("packed"))
     if kind in BAYER_CFA:
         return PixelFormatInfo(name, BAYER_CFA[kind], 1, "bayer", bits, packed)
@@ -98,6 +102,7 @@ def image_from_data(data: np.ndarray, *, width: int, height: int, fmt: PixelForm
 
 # -- checks ---------------------------------------------------------------------------------
 
+
 class CheckedCamera:
     """Wraps a camera and turns anomalies into :class:`CaptureError` (which the runner retries).
 
@@ -113,7 +118,7 @@ class CheckedCamera:
     counts each kind.
     """
 
-    WRAPS = (2 ** 16, 2 ** 32, 2 ** 64)  # GigE Vision 1.x block ids are 16 bit, GEV 2 / U3V 64 bit
+    WRAPS = (2**16, 2**32, 2**64)  # GigE Vision 1.x block ids are 16 bit, GEV 2 / U3V 64 bit
 
     def __init__(self, camera: Any, *, shape: tuple[int, ...] | None = None, check_ids: bool = True):
         self.camera = camera
@@ -145,8 +150,10 @@ class CheckedCamera:
                     raise CaptureError(f"{where}: stale frame (frame id {fid} after {prev}: an old buffer again)")
                 discarded = meta.get("discarded", 0)
                 if discarded is not None and fid > prev + 1 + int(discarded):
-                    dropped = (f"{where}: {fid - prev - 1 - int(discarded)} dropped frame(s) (frame id {fid} after "
-                               f"{prev}, {discarded} discarded): the frame may belong to an earlier trigger")
+                    dropped = (
+                        f"{where}: {fid - prev - 1 - int(discarded)} dropped frame(s) (frame id {fid} after "
+                        f"{prev}, {discarded} discarded): the frame may belong to an earlier trigger"
+                    )
             # Even a frame refused below used up its id: the next one is judged against it.
             self.last_id = fid
         incomplete = None
@@ -177,6 +184,7 @@ class CheckedCamera:
 
 
 # -- GenICam through harvesters -------------------------------------------------------------
+
 
 def _node(node_map: Any, name: str) -> Any:
     try:
@@ -222,8 +230,10 @@ def gentl_producers(cti: Sequence[str | os.PathLike] | None = None) -> list[Path
     if missing:
         raise CameraConfigError(f"GenTL producer file(s) not found: {missing}")
     if not paths:
-        raise CameraConfigError("no GenTL producer (.cti) given: set camera.cti in the rig file, $SSSJAX_GENTL_CTI, "
-                                "or $GENICAM_GENTL64_PATH (the camera vendor's SDK installs one)")
+        raise CameraConfigError(
+            "no GenTL producer (.cti) given: set camera.cti in the rig file, $SSSJAX_GENTL_CTI, "
+            "or $GENICAM_GENTL64_PATH (the camera vendor's SDK installs one)"
+        )
     return paths
 
 
@@ -268,9 +278,19 @@ class HarvestersCamera(_PixelFormatProperties):
 
     backend = "harvesters"
 
-    def __init__(self, acquirer: Any, *, harvester: Any = None, pixel_format: str | None = None,
-                 exposure_us: float | None = None, gain_db: float | None = None, trigger: str = "auto",
-                 timeout_s: float = 5.0, free_run_skip: int = 1, device: Mapping[str, Any] | None = None):
+    def __init__(
+        self,
+        acquirer: Any,
+        *,
+        harvester: Any = None,
+        pixel_format: str | None = None,
+        exposure_us: float | None = None,
+        gain_db: float | None = None,
+        trigger: str = "auto",
+        timeout_s: float = 5.0,
+        free_run_skip: int = 1,
+        device: Mapping[str, Any] | None = None,
+    ):
         if trigger not in ("auto", "software", "free_run"):
             raise ValueError(f"trigger must be 'auto', 'software' or 'free_run', got {trigger!r}")
         if timeout_s <= 0:
@@ -292,15 +312,17 @@ class HarvestersCamera(_PixelFormatProperties):
 
     # -- opening --------------------------------------------------------------------------
     @classmethod
-    def open(cls, *, cti: Sequence[str | os.PathLike] | None = None, serial: str | None = None,
-             **kwargs: Any) -> "HarvestersCamera":
+    def open(
+        cls, *, cti: Sequence[str | os.PathLike] | None = None, serial: str | None = None, **kwargs: Any
+    ) -> "HarvestersCamera":
         """Load the GenTL producer(s) (:func:`gentl_producers`), find the camera by ``serial``
         (or take the first one) and set it up (keyword arguments as in the constructor)."""
         try:
             from harvesters.core import Harvester
         except ImportError as e:
-            raise ImportError("the harvesters camera needs harvesters: pip install -e '.[hw]' "
-                              "(or pip install harvesters)") from e
+            raise ImportError(
+                "the harvesters camera needs harvesters: pip install -e '.[hw]' (or pip install harvesters)"
+            ) from e
         h = Harvester()
         try:
             for p in gentl_producers(cti):
@@ -308,8 +330,10 @@ class HarvestersCamera(_PixelFormatProperties):
             h.update()
             devices = list(h.device_info_list)
             if not devices:
-                raise CameraConfigError("no GenICam camera found (is it connected, powered, on the right network "
-                                        "interface, and is the vendor's GenTL producer the right one?)")
+                raise CameraConfigError(
+                    "no GenICam camera found (is it connected, powered, on the right network "
+                    "interface, and is the vendor's GenTL producer the right one?)"
+                )
             listing = ", ".join(f"{_info(d, 'model')} serial {_info(d, 'serial_number')}" for d in devices)
             if serial is not None:
                 hits = [i for i, d in enumerate(devices) if str(_info(d, "serial_number")) == str(serial)]
@@ -367,8 +391,9 @@ class HarvestersCamera(_PixelFormatProperties):
         self.settings[n] = _value(nm, n, value)
         return True
 
-    def _configure(self, pixel_format: str | None, exposure_us: float | None, gain_db: float | None,
-                   trigger: str) -> None:
+    def _configure(
+        self, pixel_format: str | None, exposure_us: float | None, gain_db: float | None, trigger: str
+    ) -> None:
         nm = self.node_map
         try:
             if self._ia.is_acquiring():
@@ -386,8 +411,10 @@ class HarvestersCamera(_PixelFormatProperties):
         except ValueError as e:
             raise CameraConfigError(f"camera delivers {e}; set camera.pixel_format") from None
         if self.format.channels == 1 and self.format.cfa is None:
-            raise CameraConfigError(f"camera delivers monochrome {current}: sssjax sessions need a Bayer format "
-                                    "(e.g. BayerRG12p, BayerRG16) or RGB8; set camera.pixel_format")
+            raise CameraConfigError(
+                f"camera delivers monochrome {current}: sssjax sessions need a Bayer format "
+                "(e.g. BayerRG12p, BayerRG16) or RGB8; set camera.pixel_format"
+            )
         self.settings["PixelFormat"] = current
         if exposure_us is not None:
             self._set("ExposureAuto", "Off", required=False)
@@ -400,8 +427,10 @@ class HarvestersCamera(_PixelFormatProperties):
         self._set("AcquisitionMode", "Continuous", required=False)
         has_trigger = all(_node(nm, n) is not None for n in ("TriggerMode", "TriggerSource", "TriggerSoftware"))
         if trigger == "software" and not has_trigger:
-            raise CameraConfigError("camera has no software trigger (TriggerMode/TriggerSource/TriggerSoftware); "
-                                    "set camera.trigger: free_run")
+            raise CameraConfigError(
+                "camera has no software trigger (TriggerMode/TriggerSource/TriggerSoftware); "
+                "set camera.trigger: free_run"
+            )
         self.trigger = "software" if (trigger != "free_run" and has_trigger) else "free_run"
         if self.trigger == "software":
             sel = _node(nm, "TriggerSelector")
@@ -418,10 +447,19 @@ class HarvestersCamera(_PixelFormatProperties):
         self.settings["trigger"] = self.trigger
         self.width, self.height = int(_value(nm, "Width")), int(_value(nm, "Height"))
         if self.format.cfa is not None and (self.width % 2 or self.height % 2):
-            raise CameraConfigError(f"a Bayer image must have even width and height, camera gives "
-                                    f"{self.width}x{self.height}")
-        for n in ("ExposureTime", "ExposureTimeAbs", "Gain", "BlackLevel", "DeviceModelName",
-                  "DeviceSerialNumber", "DeviceFirmwareVersion", "DeviceTemperature"):
+            raise CameraConfigError(
+                f"a Bayer image must have even width and height, camera gives {self.width}x{self.height}"
+            )
+        for n in (
+            "ExposureTime",
+            "ExposureTimeAbs",
+            "Gain",
+            "BlackLevel",
+            "DeviceModelName",
+            "DeviceSerialNumber",
+            "DeviceFirmwareVersion",
+            "DeviceTemperature",
+        ):
             v = _value(nm, n)
             if v is not None:
                 self.settings.setdefault(n, v)
@@ -497,12 +535,21 @@ class HarvestersCamera(_PixelFormatProperties):
             except Exception:
                 complete = True
             meta: dict[str, Any] = {
-                "backend": self.backend, "index": index, "frame_id": int(module.frame_id),
-                "block_id": int(module.frame_id), "discarded": discarded, "incomplete": not complete,
-                "timestamp": _info(buf, "timestamp"), "timestamp_frequency": _info(buf, "timestamp_frequency"),
-                "pixel_format": fmt.name, "bit_depth": fmt.bit_depth, "alignment": "lsb",
-                "exposure_us": self.exposure_us, "gain_db": self.settings.get("Gain"),
-                "trigger": self.trigger}
+                "backend": self.backend,
+                "index": index,
+                "frame_id": int(module.frame_id),
+                "block_id": int(module.frame_id),
+                "discarded": discarded,
+                "incomplete": not complete,
+                "timestamp": _info(buf, "timestamp"),
+                "timestamp_frequency": _info(buf, "timestamp_frequency"),
+                "pixel_format": fmt.name,
+                "bit_depth": fmt.bit_depth,
+                "alignment": "lsb",
+                "exposure_us": self.exposure_us,
+                "gain_db": self.settings.get("Gain"),
+                "trigger": self.trigger,
+            }
             image = np.zeros(self.shape, np.uint16)
             if not complete:
                 meta["incomplete_reason"] = "GenTL buffer not complete"
@@ -543,6 +590,7 @@ def _info(d: Any, key: str) -> Any:
 
 # -- FLIR Spinnaker through PySpin ----------------------------------------------------------
 
+
 class PySpinCamera(_PixelFormatProperties):
     """A FLIR camera through PySpin (Spinnaker's Python bindings, not on PyPI), stop-and-go with
     the software trigger. Needs an unpacked pixel format (``BayerRG8``, ``BayerRG16``): PySpin
@@ -551,14 +599,23 @@ class PySpinCamera(_PixelFormatProperties):
 
     backend = "pyspin"
 
-    def __init__(self, *, serial: str | None = None, pixel_format: str | None = None,
-                 exposure_us: float | None = None, gain_db: float | None = None, timeout_s: float = 5.0):
+    def __init__(
+        self,
+        *,
+        serial: str | None = None,
+        pixel_format: str | None = None,
+        exposure_us: float | None = None,
+        gain_db: float | None = None,
+        timeout_s: float = 5.0,
+    ):
         try:
             import PySpin  # type: ignore[import-not-found]
         except ImportError as e:
-            raise ImportError("PySpinCamera needs FLIR's PySpin (the spinnaker_python wheel that comes with the "
-                              "Spinnaker SDK; it is not on PyPI). Without it use camera.backend: harvesters with "
-                              "Spinnaker's GenTL producer (.cti)") from e
+            raise ImportError(
+                "PySpinCamera needs FLIR's PySpin (the spinnaker_python wheel that comes with the "
+                "Spinnaker SDK; it is not on PyPI). Without it use camera.backend: harvesters with "
+                "Spinnaker's GenTL producer (.cti)"
+            ) from e
         self._ps = PySpin
         self.timeout_s = float(timeout_s)
         self._system = PySpin.System.GetInstance()
@@ -576,8 +633,10 @@ class PySpinCamera(_PixelFormatProperties):
             if pixel_format is not None:
                 fmt = pixel_format_info(pixel_format)
                 if fmt.packed:
-                    raise CameraConfigError(f"PySpinCamera needs an unpacked pixel format, got {pixel_format}; "
-                                            "use BayerRG16 or the harvesters backend")
+                    raise CameraConfigError(
+                        f"PySpinCamera needs an unpacked pixel format, got {pixel_format}; "
+                        "use BayerRG16 or the harvesters backend"
+                    )
                 cam.PixelFormat.SetValue(getattr(PySpin, f"PixelFormat_{pixel_format}"))
             self.format = pixel_format_info(cam.PixelFormat.GetCurrentEntry().GetSymbolic())
             if self.format.packed or (self.format.cfa is None and self.format.channels == 1):
@@ -598,8 +657,12 @@ class PySpinCamera(_PixelFormatProperties):
             cam.TriggerSource.SetValue(PySpin.TriggerSource_Software)
             cam.TriggerMode.SetValue(PySpin.TriggerMode_On)
             self.width, self.height = int(cam.Width.GetValue()), int(cam.Height.GetValue())
-            self.settings.update(PixelFormat=self.format.name, ExposureTime=float(cam.ExposureTime.GetValue()),
-                                 Gain=float(cam.Gain.GetValue()), trigger="software")
+            self.settings.update(
+                PixelFormat=self.format.name,
+                ExposureTime=float(cam.ExposureTime.GetValue()),
+                Gain=float(cam.Gain.GetValue()),
+                trigger="software",
+            )
             cam.BeginAcquisition()
         except BaseException:
             self.close()
@@ -631,18 +694,28 @@ class PySpinCamera(_PixelFormatProperties):
             raise CaptureError(f"no frame within {self.timeout_s} s ({e})") from e
         try:
             incomplete = bool(img.IsIncomplete())
-            meta = {"backend": self.backend, "index": index, "frame_id": int(img.GetFrameID()),
-                    "discarded": discarded, "incomplete": incomplete, "timestamp": int(img.GetTimeStamp()),
-                    "timestamp_frequency": 10 ** 9, "pixel_format": self.format.name,
-                    "bit_depth": self.format.bit_depth, "alignment": "lsb",
-                    "exposure_us": self.exposure_us, "gain_db": self.settings.get("Gain")}
+            meta = {
+                "backend": self.backend,
+                "index": index,
+                "frame_id": int(img.GetFrameID()),
+                "discarded": discarded,
+                "incomplete": incomplete,
+                "timestamp": int(img.GetTimeStamp()),
+                "timestamp_frequency": 10**9,
+                "pixel_format": self.format.name,
+                "bit_depth": self.format.bit_depth,
+                "alignment": "lsb",
+                "exposure_us": self.exposure_us,
+                "gain_db": self.settings.get("Gain"),
+            }
             image = np.zeros(self.shape, np.uint16)
             if incomplete:
                 meta["incomplete_reason"] = f"image status {img.GetImageStatus()}"
             else:
                 try:
-                    image = image_from_data(np.asarray(img.GetNDArray()), width=self.width, height=self.height,
-                                            fmt=self.format)
+                    image = image_from_data(
+                        np.asarray(img.GetNDArray()), width=self.width, height=self.height, fmt=self.format
+                    )
                 except CaptureError as e:
                     meta.update(incomplete=True, incomplete_reason=str(e))
         finally:
@@ -672,6 +745,7 @@ class PySpinCamera(_PixelFormatProperties):
 
 # -- tethered cameras that write raw files --------------------------------------------------
 
+
 def _default_reader(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
     from sssjax.io.images import read_raw
 
@@ -697,10 +771,18 @@ class TetheredRawCamera:
 
     backend = "tethered"
 
-    def __init__(self, folder: str | os.PathLike, command: str | Sequence[str], *, timeout_s: float = 30.0,
-                 poll_s: float = 0.05, stable_s: float = 0.2, extensions: Sequence[str] | None = None,
-                 reader: Callable[[Path], tuple[np.ndarray, dict[str, Any]]] | None = None,
-                 command_timeout_s: float | None = None):
+    def __init__(
+        self,
+        folder: str | os.PathLike,
+        command: str | Sequence[str],
+        *,
+        timeout_s: float = 30.0,
+        poll_s: float = 0.05,
+        stable_s: float = 0.2,
+        extensions: Sequence[str] | None = None,
+        reader: Callable[[Path], tuple[np.ndarray, dict[str, Any]]] | None = None,
+        command_timeout_s: float | None = None,
+    ):
         from sssjax.io.images import RAW_EXTENSIONS
 
         self.folder = Path(folder)
@@ -748,8 +830,11 @@ class TetheredRawCamera:
         self._shots += 1
 
         def fill(s: str) -> str:
-            return (s.replace("{index}", str(index)).replace("{shot}", str(self._shots))
-                    .replace("{folder}", str(self.folder)))
+            return (
+                s.replace("{index}", str(index))
+                .replace("{shot}", str(self._shots))
+                .replace("{folder}", str(self.folder))
+            )
 
         if isinstance(self.command, str):
             args: Any = fill(self.command)
@@ -774,8 +859,10 @@ class TetheredRawCamera:
             new = self._new_files()
             if len(new) > 1:
                 self._set_aside_files(new)
-                raise CaptureError(f"{len(new)} new raw files appeared ({', '.join(new)}): a late file of an "
-                                   "earlier shot? all set aside")
+                raise CaptureError(
+                    f"{len(new)} new raw files appeared ({', '.join(new)}): a late file of an "
+                    "earlier shot? all set aside"
+                )
             if new:
                 path = self.folder / new[0]
                 try:
@@ -826,10 +913,18 @@ class TetheredRawCamera:
         self.white_level = info.get("white_level", self.white_level)
         self._shape = mosaic.shape
         discarded, self._set_aside = self._set_aside, 0
-        meta = {"backend": self.backend, "index": index, "frame_id": self._arrived, "discarded": discarded,
-                "file": path.name, "cfa": self.cfa, "black_level": self.black_level,
-                "white_level": self.white_level, "bit_depth": int(np.ceil(np.log2(float(self.white_level) + 1)))
-                if self.white_level else None, "capture_s": time.monotonic() - t0}
+        meta = {
+            "backend": self.backend,
+            "index": index,
+            "frame_id": self._arrived,
+            "discarded": discarded,
+            "file": path.name,
+            "cfa": self.cfa,
+            "black_level": self.black_level,
+            "white_level": self.white_level,
+            "bit_depth": int(np.ceil(np.log2(float(self.white_level) + 1))) if self.white_level else None,
+            "capture_s": time.monotonic() - t0,
+        }
         return Frame(mosaic, meta)
 
     def probe(self) -> Frame:

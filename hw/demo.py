@@ -27,8 +27,7 @@ from sssjax.jobs.extract import run_extract
 from sssjax.train import train_and_evaluate
 
 
-def run_demo(out: str | Path, *, config_spec: str = "paper", smoke: bool = False,
-             progress: bool = True) -> dict:
+def run_demo(out: str | Path, *, config_spec: str = "paper", smoke: bool = False, progress: bool = True) -> dict:
     """Run the main job into ``out``; returns the evaluation result."""
     t0 = time.time()
     out = Path(out)
@@ -44,8 +43,17 @@ def run_demo(out: str | Path, *, config_spec: str = "paper", smoke: bool = False
     for v in views:
         obj, view = v.split("/")
         path = out / "sessions" / f"{obj}-{view}"
-        simulate(path, preset=obj, view=view, seed=int(config.sim.seed), size=str(config.sim.size),
-                 cfa=config.sim.cfa, relight=list(config.sim.relight), dot_shifts=shifts, progress=progress)
+        simulate(
+            path,
+            preset=obj,
+            view=view,
+            seed=int(config.sim.seed),
+            size=str(config.sim.size),
+            cfa=config.sim.cfa,
+            relight=list(config.sim.relight),
+            dot_shifts=shifts,
+            progress=progress,
+        )
         sessions.append(str(path))
     print(f"  ({time.time() - t0:.0f} s)")
     print(f"[2/5] decoding -> {out / 'decoded'}")
@@ -53,16 +61,24 @@ def run_demo(out: str | Path, *, config_spec: str = "paper", smoke: bool = False
         run_decode(s, str(out / "decoded" / Path(s).name), pipeline=pipeline)
     print(f"  ({time.time() - t0:.0f} s)")
     print(f"[3/5] extracting footprints -> {out / 'dataset'}")
-    run_extract(sessions, str(out / "dataset"), k=int(config.data.k), dtype=str(config.data.dtype),
-                targets=str(config.data.get("targets", "consistent")),
-                fit=TargetFitConfig(**config.data.get("target_fit", {})),
-                pipeline=pipeline, progress=progress)
+    run_extract(
+        sessions,
+        str(out / "dataset"),
+        k=int(config.data.k),
+        dtype=str(config.data.dtype),
+        targets=str(config.data.get("targets", "consistent")),
+        fit=TargetFitConfig(**config.data.get("target_fit", {})),
+        pipeline=pipeline,
+        progress=progress,
+    )
     config.data.dataset = str((out / "dataset").resolve())
     config.data.split.heldout_views = list(config.sim.test_views)
     config.data.split.heldout_objects = sorted({v.split("/")[0] for v in config.sim.unseen_views})
     print(f"  ({time.time() - t0:.0f} s)")
-    print(f"[4/5] training {config.model.name} ({config.model.parameterisation}, loss {config.loss.name}) "
-          f"-> {out / 'run'}")
+    print(
+        f"[4/5] training {config.model.name} ({config.model.parameterisation}, loss {config.loss.name}) "
+        f"-> {out / 'run'}"
+    )
     train_and_evaluate(config, out / "run", progress=progress)
     print(f"  ({time.time() - t0:.0f} s)")
     print(f"[5/5] evaluating -> {out / 'report'}")

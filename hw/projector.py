@@ -87,8 +87,9 @@ def parse_geometry(value: Any) -> tuple[int, int, int, int]:
     return (x, y, w, h)
 
 
-def select_monitor(monitors: Sequence[MonitorInfo], *, name: str | None = None,
-                   geometry: Sequence[int] | str | None = None) -> MonitorInfo:
+def select_monitor(
+    monitors: Sequence[MonitorInfo], *, name: str | None = None, geometry: Sequence[int] | str | None = None
+) -> MonitorInfo:
     """Choose the projector's monitor from a list (pure; the list comes from :func:`list_monitors`).
 
     ``name`` matches exactly, else case-insensitively; ``geometry`` ``(x, y, w, h)`` must match
@@ -111,27 +112,33 @@ def select_monitor(monitors: Sequence[MonitorInfo], *, name: str | None = None,
         cands = [m for m in cands if m.geometry == geo]
         if not cands:
             what = f"named {name!r} with" if name is not None else "with"
-            raise ProjectorSetupError(f"no monitor {what} geometry {geo[2]}x{geo[3]}+{geo[0]}+{geo[1]}; "
-                                      f"monitors: {listing}")
+            raise ProjectorSetupError(
+                f"no monitor {what} geometry {geo[2]}x{geo[3]}+{geo[0]}+{geo[1]}; monitors: {listing}"
+            )
     if len(cands) > 1:
         how = "several monitors match" if (name or geometry) else "several monitors and none chosen"
-        raise ProjectorSetupError(f"{how}: {'; '.join(m.describe() for m in cands)}; choose the projector "
-                                  "by name and/or geometry (x, y, width, height)")
+        raise ProjectorSetupError(
+            f"{how}: {'; '.join(m.describe() for m in cands)}; choose the projector "
+            "by name and/or geometry (x, y, width, height)"
+        )
     return cands[0]
 
 
 # -- LUT ------------------------------------------------------------------------------------
 
+
 def check_lut(lut: Any, *, name: str = "lut") -> np.ndarray:
     """A LUT as a ``(L, 3)`` uint8 array (L >= 2), or a ValueError naming ``name``."""
     arr = np.asarray(lut)
     if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < 2:
-        raise ValueError(f"{name} must have shape (L, 3) with L >= 2 (linear value -> display value per "
-                         f"channel), got {arr.shape}")
+        raise ValueError(
+            f"{name} must have shape (L, 3) with L >= 2 (linear value -> display value per channel), got {arr.shape}"
+        )
     if arr.dtype != np.uint8:
         if not np.issubdtype(arr.dtype, np.integer) or arr.min() < 0 or arr.max() > 255:
-            raise ValueError(f"{name} must hold 8-bit display values (uint8 0..255), got {arr.dtype} "
-                             f"in [{arr.min()}, {arr.max()}]")
+            raise ValueError(
+                f"{name} must hold 8-bit display values (uint8 0..255), got {arr.dtype} in [{arr.min()}, {arr.max()}]"
+            )
         arr = arr.astype(np.uint8)
     return arr
 
@@ -179,6 +186,7 @@ def save_lut(path: str | os.PathLike, lut: np.ndarray) -> None:
 
 # -- pyglet ---------------------------------------------------------------------------------
 
+
 def _pyglet():
     try:
         import pyglet
@@ -197,16 +205,20 @@ def _pyglet_display(display: str | None):
         return pyglet.display.Display(name=display) if display else pyglet.display.get_display()
     except Exception as e:  # NoSuchDisplayException and platform errors
         if display is None and os.name == "posix" and not os.environ.get("DISPLAY"):
-            raise ProjectorSetupError("no display to open the projector window on: $DISPLAY is not set "
-                                      "(run on the rig's desktop session, or set projector.display)") from e
+            raise ProjectorSetupError(
+                "no display to open the projector window on: $DISPLAY is not set "
+                "(run on the rig's desktop session, or set projector.display)"
+            ) from e
         raise ProjectorSetupError(f"cannot open display {display or os.environ.get('DISPLAY')!r}: {e}") from e
 
 
 def list_monitors(display: str | None = None) -> list[MonitorInfo]:
     """The monitors pyglet sees (``display``: an X11 display name such as ``":1"``; None = default)."""
     disp = _pyglet_display(display)
-    return [MonitorInfo(str(s.get_monitor_name()), int(s.x), int(s.y), int(s.width), int(s.height))
-            for s in disp.get_screens()]
+    return [
+        MonitorInfo(str(s.get_monitor_name()), int(s.x), int(s.y), int(s.width), int(s.height))
+        for s in disp.get_screens()
+    ]
 
 
 class PygletProjector:
@@ -222,9 +234,18 @@ class PygletProjector:
 
     backend = "pyglet"
 
-    def __init__(self, shape: tuple[int, int], *, name: str | None = None,
-                 geometry: Sequence[int] | str | None = None, lut: np.ndarray | None = None,
-                 vsync: bool = True, flips: int = 1, display: str | None = None, timeout_s: float = 3.0):
+    def __init__(
+        self,
+        shape: tuple[int, int],
+        *,
+        name: str | None = None,
+        geometry: Sequence[int] | str | None = None,
+        lut: np.ndarray | None = None,
+        vsync: bool = True,
+        flips: int = 1,
+        display: str | None = None,
+        timeout_s: float = 3.0,
+    ):
         if len(shape) != 2 or min(shape) < 1:
             raise ValueError(f"shape must be (height, width) of the projector, got {shape}")
         if flips < 1:
@@ -238,23 +259,27 @@ class PygletProjector:
         self._gl = gl
         disp = _pyglet_display(display)
         screens = disp.get_screens()
-        infos = [MonitorInfo(str(s.get_monitor_name()), int(s.x), int(s.y), int(s.width), int(s.height))
-                 for s in screens]
+        infos = [
+            MonitorInfo(str(s.get_monitor_name()), int(s.x), int(s.y), int(s.width), int(s.height)) for s in screens
+        ]
         self.monitor = select_monitor(infos, name=name, geometry=geometry)
         hp, wp = self.shape
         if (self.monitor.height, self.monitor.width) != (hp, wp):
             raise ProjectorSetupError(
                 f"monitor {self.monitor.describe()} is {self.monitor.width}x{self.monitor.height} but the projector "
                 f"shape is {wp}x{hp} (width x height): set the display mode to the projector's native resolution "
-                "or fix projector.width/height")
+                "or fix projector.width/height"
+            )
         screen = screens[infos.index(self.monitor)]
         config = gl.Config(red_size=8, green_size=8, blue_size=8, double_buffer=True, depth_size=0)
         try:
-            self._window = pyglet.window.Window(fullscreen=True, screen=screen, vsync=vsync, config=config,
-                                                caption="sssjax projector")
+            self._window = pyglet.window.Window(
+                fullscreen=True, screen=screen, vsync=vsync, config=config, caption="sssjax projector"
+            )
         except pyglet.window.NoSuchConfigException as e:
-            raise ProjectorSetupError(f"no 8-bit-per-channel double-buffered OpenGL framebuffer on "
-                                      f"{self.monitor.describe()}: {e}") from e
+            raise ProjectorSetupError(
+                f"no 8-bit-per-channel double-buffered OpenGL framebuffer on {self.monitor.describe()}: {e}"
+            ) from e
         win = self._window
 
         @win.event
@@ -295,8 +320,9 @@ class PygletProjector:
             time.sleep(0.02)
         if problems:
             self.close()
-            raise ProjectorSetupError(f"projector window on {self.monitor.describe()} is not pixel-exact: "
-                                      + "; ".join(problems))
+            raise ProjectorSetupError(
+                f"projector window on {self.monitor.describe()} is not pixel-exact: " + "; ".join(problems)
+            )
 
     def _setup_gl(self) -> None:
         gl = self._gl
@@ -343,15 +369,17 @@ class PygletProjector:
         gl = self._gl
         values = np.asarray(values)
         if values.shape != self.shape + (3,) or values.dtype != np.uint8:
-            raise ValueError(f"display values must be uint8 of shape {self.shape + (3,)}, "
-                             f"got {values.dtype} {values.shape}")
+            raise ValueError(
+                f"display values must be uint8 of shape {self.shape + (3,)}, got {values.dtype} {values.shape}"
+            )
         self._ready()
         data = np.ascontiguousarray(values)
         hp, wp = self.shape
         gl.glPixelStorei(gl.GL_UNPACK_ALIGNMENT, 1)
         gl.glBindTexture(gl.GL_TEXTURE_2D, self._tex)
-        gl.glTexSubImage2D(gl.GL_TEXTURE_2D, 0, 0, 0, wp, hp, gl.GL_RGB, gl.GL_UNSIGNED_BYTE,
-                           data.ctypes.data_as(ctypes.c_void_p))
+        gl.glTexSubImage2D(
+            gl.GL_TEXTURE_2D, 0, 0, 0, wp, hp, gl.GL_RGB, gl.GL_UNSIGNED_BYTE, data.ctypes.data_as(ctypes.c_void_p)
+        )
         for _ in range(self.flips):
             self._blit()
             self._window.flip()
@@ -385,8 +413,11 @@ class PygletProjector:
     def info(self) -> dict[str, Any]:
         """What sessions record about the projector."""
         gl = self._gl
-        out: dict[str, Any] = {"backend": self.backend, "monitor": dataclasses.asdict(self.monitor),
-                               "flips": self.flips}
+        out: dict[str, Any] = {
+            "backend": self.backend,
+            "monitor": dataclasses.asdict(self.monitor),
+            "flips": self.flips,
+        }
         try:
             out["gl_renderer"] = gl.gl_info.get_renderer()
             out["gl_version"] = ".".join(map(str, gl.gl_info.get_version()))

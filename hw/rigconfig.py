@@ -164,14 +164,17 @@ class RigConfig:
         for entry in self.calibration.get("black") or []:
             e = entry.get("exposure_us")
             if (e is None and exposure_us is None) or (
-                    e is not None and exposure_us is not None
-                    and abs(float(e) - float(exposure_us)) <= 0.01 * abs(float(exposure_us))):
+                e is not None
+                and exposure_us is not None
+                and abs(float(e) - float(exposure_us)) <= 0.01 * abs(float(exposure_us))
+            ):
                 level = entry["level"]
                 return [float(v) for v in (level if isinstance(level, (list, tuple)) else [level])]
         return None
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable copy (for the session's ``rig`` metadata)."""
+
         def conv(v: Any) -> Any:
             if isinstance(v, Path):
                 return str(v)
@@ -183,8 +186,14 @@ class RigConfig:
                 return [conv(x) for x in v]
             return v
 
-        out = {f.name: conv(dataclasses.asdict(getattr(self, f.name)) if dataclasses.is_dataclass(
-            getattr(self, f.name)) else getattr(self, f.name)) for f in dataclasses.fields(self)}
+        out = {
+            f.name: conv(
+                dataclasses.asdict(getattr(self, f.name))
+                if dataclasses.is_dataclass(getattr(self, f.name))
+                else getattr(self, f.name)
+            )
+            for f in dataclasses.fields(self)
+        }
         out["calibration"] = conv(dict(self.calibration))
         return out
 
@@ -240,8 +249,7 @@ class _Section:
             raise self.error(k, f"must be >= {minimum}, got {v}")
         return v
 
-    def float_(self, k: str, default: Any = _MISSING, *, minimum: float | None = None,
-               positive: bool = False) -> Any:
+    def float_(self, k: str, default: Any = _MISSING, *, minimum: float | None = None, positive: bool = False) -> Any:
         v = self.get(k, default)
         if default is not _MISSING and v is default:
             return v
@@ -295,12 +303,21 @@ def _projector(sec: _Section, base: Path | None) -> ProjectorConfig:
         m.done()
     lut = sec.str_("lut", None)
     cfg = ProjectorConfig(
-        backend=backend, width=sec.int_("width", None, minimum=1), height=sec.int_("height", None, minimum=1),
-        monitor_name=name, monitor_geometry=geometry, lut=None if lut is None else _resolve(base, lut),
-        vsync=sec.bool_("vsync", True), flips=sec.int_("flips", 1, minimum=1), display=sec.str_("display", None))
+        backend=backend,
+        width=sec.int_("width", None, minimum=1),
+        height=sec.int_("height", None, minimum=1),
+        monitor_name=name,
+        monitor_geometry=geometry,
+        lut=None if lut is None else _resolve(base, lut),
+        vsync=sec.bool_("vsync", True),
+        flips=sec.int_("flips", 1, minimum=1),
+        display=sec.str_("display", None),
+    )
     if backend == "pyglet" and cfg.shape is None:
-        raise sec.error("width" if cfg.width is None else "height",
-                        "is required for the pyglet projector (the projector's native resolution)")
+        raise sec.error(
+            "width" if cfg.width is None else "height",
+            "is required for the pyglet projector (the projector's native resolution)",
+        )
     sec.done()
     return cfg
 
@@ -333,7 +350,8 @@ def _camera(sec: _Section, base: Path | None) -> CameraConfig:
     folder = sec.str_("folder", None)
     cfa = sec.str_("cfa", None, choices=CFA_NAMES)
     cfg = CameraConfig(
-        backend=backend, serial=sec.str_("serial", None),
+        backend=backend,
+        serial=sec.str_("serial", None),
         cti=tuple(_resolve(base, c) for c in (cti or [])),
         pixel_format=sec.str_("pixel_format", None),
         exposure_us=sec.float_("exposure_us", None, positive=True),
@@ -342,8 +360,12 @@ def _camera(sec: _Section, base: Path | None) -> CameraConfig:
         timeout_s=sec.float_("timeout_s", 5.0, positive=True),
         black_level=_black_level(sec),
         white_level=sec.float_("white_level", None, positive=True),
-        folder=None if folder is None else _resolve(base, folder), command=command,
-        width=sec.int_("width", None, minimum=2), height=sec.int_("height", None, minimum=2), cfa=cfa)
+        folder=None if folder is None else _resolve(base, folder),
+        command=command,
+        width=sec.int_("width", None, minimum=2),
+        height=sec.int_("height", None, minimum=2),
+        cfa=cfa,
+    )
     if cfg.pixel_format is not None:
         from hw.camera import pixel_format_info
 
@@ -366,18 +388,24 @@ def _virtual(sec: _Section) -> VirtualConfig:
     cfa = sec.get("cfa", "RGGB")
     if cfa is not None and cfa not in CFA_NAMES:
         raise sec.error("cfa", f"must be one of {list(CFA_NAMES)} or null (RGB frames), got {cfa!r}")
-    cfg = VirtualConfig(object=sec.str_("object", "soap", choices=sorted(PRESETS)),
-                        view=sec.str_("view", "front", choices=list(VIEWS)),
-                        seed=sec.int_("seed", 0), size=sec.str_("size", "smoke", choices=VIRTUAL_SIZES),
-                        cfa=cfa, noise=sec.bool_("noise", True))
+    cfg = VirtualConfig(
+        object=sec.str_("object", "soap", choices=sorted(PRESETS)),
+        view=sec.str_("view", "front", choices=list(VIEWS)),
+        seed=sec.int_("seed", 0),
+        size=sec.str_("size", "smoke", choices=VIRTUAL_SIZES),
+        cfa=cfa,
+        noise=sec.bool_("noise", True),
+    )
     sec.done()
     return cfg
 
 
 def _acquisition(sec: _Section) -> AcquisitionConfig:
-    cfg = AcquisitionConfig(settle_s=sec.float_("settle_s", None, minimum=0.0),
-                            retries=sec.int_("retries", 2, minimum=0),
-                            black_frames=sec.int_("black_frames", 32, minimum=0))
+    cfg = AcquisitionConfig(
+        settle_s=sec.float_("settle_s", None, minimum=0.0),
+        retries=sec.int_("retries", 2, minimum=0),
+        black_frames=sec.int_("black_frames", 32, minimum=0),
+    )
     sec.done()
     return cfg
 
@@ -386,16 +414,23 @@ def _plan(sec: _Section) -> PlanConfig:
     shifts = sec.get("dot_shifts", None)
     if shifts is not None:
         if not isinstance(shifts, list) or not all(
-                isinstance(s, (list, tuple)) and len(s) == 2 and all(isinstance(v, int) and not isinstance(v, bool)
-                                                                     for v in s) for s in shifts):
+            isinstance(s, (list, tuple))
+            and len(s) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in s)
+            for s in shifts
+        ):
             raise sec.error("dot_shifts", f"must be a list of [sy, sx] integer pairs, got {shifts!r}")
         shifts = tuple((int(a), int(b)) for a, b in shifts)
     relight = sec.get("relight", ["red_white", "green_white", "gradient"])
     if not isinstance(relight, list) or not all(isinstance(r, str) for r in relight):
         raise sec.error("relight", f"must be a list of relight pattern names, got {relight!r}")
-    cfg = PlanConfig(dot_spacing=sec.int_("dot_spacing", None, minimum=2), dot_shifts=shifts,
-                     relight=tuple(relight), p0=sec.float_("p0", 4.0, positive=True),
-                     steps=sec.int_("steps", 3, minimum=3))
+    cfg = PlanConfig(
+        dot_spacing=sec.int_("dot_spacing", None, minimum=2),
+        dot_shifts=shifts,
+        relight=tuple(relight),
+        p0=sec.float_("p0", 4.0, positive=True),
+        steps=sec.int_("steps", 3, minimum=3),
+    )
     if cfg.dot_spacing is not None and cfg.dot_shifts is not None:
         for s in cfg.dot_shifts:
             if not all(0 <= v < cfg.dot_spacing for v in s):
@@ -428,9 +463,11 @@ def parse_rig_config(data: Any, *, path: str | os.PathLike | None = None) -> Rig
         raise top.error("camera", "is required (a section with at least 'backend')")
     camera = _camera(top.section("camera"), base)
     if (projector.backend == "virtual") != (camera.backend == "virtual"):
-        raise top.error("camera.backend" if camera.backend != "virtual" else "projector.backend",
-                        "the virtual camera renders the virtual projector's light: use both virtual "
-                        f"backends or neither (projector: {projector.backend}, camera: {camera.backend})")
+        raise top.error(
+            "camera.backend" if camera.backend != "virtual" else "projector.backend",
+            "the virtual camera renders the virtual projector's light: use both virtual "
+            f"backends or neither (projector: {projector.backend}, camera: {camera.backend})",
+        )
     virtual = _virtual(top.section("virtual")) if camera.backend == "virtual" else None
     if virtual is None and "virtual" in top.data:
         raise top.error("virtual", "only applies to the virtual backends")
@@ -438,8 +475,16 @@ def parse_rig_config(data: Any, *, path: str | os.PathLike | None = None) -> Rig
     plan = _plan(top.section("plan"))
     calibration = _calibration(top.section("calibration"))
     top.done()
-    return RigConfig(path=base, name=name, projector=projector, camera=camera, virtual=virtual,
-                     acquisition=acquisition, plan=plan, calibration=calibration)
+    return RigConfig(
+        path=base,
+        name=name,
+        projector=projector,
+        camera=camera,
+        virtual=virtual,
+        acquisition=acquisition,
+        plan=plan,
+        calibration=calibration,
+    )
 
 
 def load_rig_config(path: str | os.PathLike) -> RigConfig:
@@ -465,16 +510,20 @@ def update_calibration(path: str | os.PathLike, updates: Mapping[str, Any]) -> R
     old = load_rig_config(path)
     merged = {**dict(old.calibration), **_plain(dict(updates))}
     lines = path.read_text().splitlines(keepends=True)
-    block = ("# Written by `python -m hw.calibrate`; edit or delete to recalibrate.\n" if not any(
-        _TOP_KEY.match(l) for l in lines) else "")
+    block = (
+        "# Written by `python -m hw.calibrate`; edit or delete to recalibrate.\n"
+        if not any(_TOP_KEY.match(l) for l in lines)
+        else ""
+    )
     block += yaml.safe_dump({"calibration": merged}, sort_keys=False, default_flow_style=None, width=100)
     start = next((i for i, l in enumerate(lines) if _TOP_KEY.match(l)), None)
     if start is None:
         text = "".join(lines)
         text = text + ("" if not text or text.endswith("\n") else "\n") + "\n" + block
     else:
-        end = next((j for j in range(start + 1, len(lines))
-                    if lines[j].strip() and not lines[j][0].isspace()), len(lines))
+        end = next(
+            (j for j in range(start + 1, len(lines)) if lines[j].strip() and not lines[j][0].isspace()), len(lines)
+        )
         text = "".join(lines[:start]) + block + "".join(lines[end:])
     parse_rig_config(yaml.safe_load(text), path=path)  # never write a file that does not load
     tmp = path.with_name(path.name + ".partial")

@@ -51,8 +51,9 @@ def check_frame(frame: Frame, camera_meta: Mapping[str, Any], where: str) -> Non
         raise CaptureError(f"{where}: camera returned {frame.image.dtype}, expected uint16 sensor units")
 
 
-def write_patterns(writer: SessionWriter, plan: Sequence[Mapping[str, Any]],
-                   pattern_images: Mapping[str, np.ndarray]) -> None:
+def write_patterns(
+    writer: SessionWriter, plan: Sequence[Mapping[str, Any]], pattern_images: Mapping[str, np.ndarray]
+) -> None:
     """Store the relight pattern files the plan names (``patterns/NAME.exr``), atomically."""
     for rec in plan:
         rel = rec.get("pattern")
@@ -70,9 +71,15 @@ def write_patterns(writer: SessionWriter, plan: Sequence[Mapping[str, Any]],
         tmp.replace(path)
 
 
-def acquire(rig: Rig, plan: Sequence[Mapping[str, Any]], writer: SessionWriter, *,
-            pattern_images: Mapping[str, np.ndarray] | None = None, retries: int = 2,
-            progress: bool = True) -> int:
+def acquire(
+    rig: Rig,
+    plan: Sequence[Mapping[str, Any]],
+    writer: SessionWriter,
+    *,
+    pattern_images: Mapping[str, np.ndarray] | None = None,
+    retries: int = 2,
+    progress: bool = True,
+) -> int:
     """Capture every planned frame not yet in the session. Returns the number captured now."""
     from tqdm import tqdm
 
@@ -80,8 +87,14 @@ def acquire(rig: Rig, plan: Sequence[Mapping[str, Any]], writer: SessionWriter, 
     write_patterns(writer, plan, pattern_images or {})
     todo = [(i, rec) for i, rec in enumerate(plan) if not writer.has(rec["file"])]
     projector_shape = (int(writer.meta["projector"]["height"]), int(writer.meta["projector"]["width"]))
-    bar = tqdm(todo, desc=f"acquire {writer.root.name}", unit="frame", disable=not progress,
-               initial=len(plan) - len(todo), total=len(plan))
+    bar = tqdm(
+        todo,
+        desc=f"acquire {writer.root.name}",
+        unit="frame",
+        disable=not progress,
+        initial=len(plan) - len(todo),
+        total=len(plan),
+    )
     captured = 0
     for index, rec in bar:
         pattern = pattern_for_record(rec, projector_shape, root=writer.root)
@@ -97,10 +110,12 @@ def acquire(rig: Rig, plan: Sequence[Mapping[str, Any]], writer: SessionWriter, 
                 if attempt == retries:
                     raise AcquisitionAborted(
                         f"frame {rec['file']} failed {retries + 1} times ({e}); {captured} frames captured "
-                        f"this run, the session in {writer.root} is resumable") from e
+                        f"this run, the session in {writer.root} is resumable"
+                    ) from e
             except Exception as e:
                 raise AcquisitionAborted(
-                    f"frame {rec['file']}: {type(e).__name__}: {e}; the session in {writer.root} is resumable") from e
+                    f"frame {rec['file']}: {type(e).__name__}: {e}; the session in {writer.root} is resumable"
+                ) from e
         writer.write_frame(rec, frame.image)
         captured += 1
     return captured

@@ -77,8 +77,9 @@ def relight_pattern_images(names: Iterable[str], projector_shape: tuple[int, int
     return out
 
 
-def write_ground_truth(out: Path, scene: sim.Scene, config: SimConfig, pattern_images: dict[str, np.ndarray],
-                       info: dict[str, Any]) -> None:
+def write_ground_truth(
+    out: Path, scene: sim.Scene, config: SimConfig, pattern_images: dict[str, np.ndarray], info: dict[str, Any]
+) -> None:
     """Write ``gt/`` (see the module docstring)."""
     gt = out / "gt"
     (gt / "relit").mkdir(parents=True, exist_ok=True)
@@ -96,8 +97,10 @@ def write_ground_truth(out: Path, scene: sim.Scene, config: SimConfig, pattern_i
         relit = np.asarray(sim.render_relit(scene, stack))
         for n, r in zip(names, relit):
             images.write_image(gt / "relit" / f"{n}.exr", r)
-    flat = {name: np.broadcast_to(np.asarray(col, np.float32), tuple(config.projector_shape) + (3,))
-            for name, col in patterns.CALIBRATION_COLORS.items()}
+    flat = {
+        name: np.broadcast_to(np.asarray(col, np.float32), tuple(config.projector_shape) + (3,))
+        for name, col in patterns.CALIBRATION_COLORS.items()
+    }
     flat["black"] = np.zeros(tuple(config.projector_shape) + (3,), np.float32)
     for n, pat in {**pattern_images, **flat}.items():
         proj.show(np.ascontiguousarray(pat))
@@ -106,11 +109,23 @@ def write_ground_truth(out: Path, scene: sim.Scene, config: SimConfig, pattern_i
     (gt / "gt.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
 
 
-def simulate(out: str | Path, *, preset: str, view: str = "front", seed: int = 0, size: str = "default",
-             cfa: str | None = "RGGB", dots: bool = True, dot_shifts: Sequence[Sequence[int]] | None = None,
-             relight: Iterable[str] = DEFAULT_RELIGHT, noise: bool = True, progress: bool = True,
-             fail_after: int | None = None, config: SimConfig | None = None,
-             dot_spacing: int | None = None) -> Path:
+def simulate(
+    out: str | Path,
+    *,
+    preset: str,
+    view: str = "front",
+    seed: int = 0,
+    size: str = "default",
+    cfa: str | None = "RGGB",
+    dots: bool = True,
+    dot_shifts: Sequence[Sequence[int]] | None = None,
+    relight: Iterable[str] = DEFAULT_RELIGHT,
+    noise: bool = True,
+    progress: bool = True,
+    fail_after: int | None = None,
+    config: SimConfig | None = None,
+    dot_spacing: int | None = None,
+) -> Path:
     """Acquire a virtual-rig session of ``preset``/``view`` into ``out`` (resumable) plus ``gt/``."""
     if preset not in sim.PRESETS:
         raise ValueError(f"unknown object preset {preset!r}; choose one of {sorted(sim.PRESETS)}")
@@ -129,20 +144,40 @@ def simulate(out: str | Path, *, preset: str, view: str = "front", seed: int = 0
     s = cfg.sensor
     meta = {
         "format": "sssjax-session/1",
-        "camera": {"height": cfg.camera_shape[0], "width": cfg.camera_shape[1], "cfa": s.cfa,
-                   "black_level": s.black_level, "white_level": s.white_level},
+        "camera": {
+            "height": cfg.camera_shape[0],
+            "width": cfg.camera_shape[1],
+            "cfa": s.cfa,
+            "black_level": s.black_level,
+            "white_level": s.white_level,
+        },
         "projector": {"height": cfg.projector_shape[0], "width": cfg.projector_shape[1]},
-        "rig": {"backend": "virtual", "object": preset, "view": view, "seed": seed, "size": size,
-                "noise": noise, "sssjax": __import__("sssjax").__version__},
+        "rig": {
+            "backend": "virtual",
+            "object": preset,
+            "view": view,
+            "seed": seed,
+            "size": size,
+            "noise": noise,
+            "sssjax": __import__("sssjax").__version__,
+        },
     }
     writer = SessionWriter(out, meta)
-    info = {"object": preset, "view": view, "seed": seed, "size": size, "k": cfg.k, "dot_spacing": spacing,
-            "config": json.loads(json.dumps(dataclasses.asdict(cfg))),
-            "footprint_units": "camera irradiance per unit projector light, before cross-talk"}
+    info = {
+        "object": preset,
+        "view": view,
+        "seed": seed,
+        "size": size,
+        "k": cfg.k,
+        "dot_spacing": spacing,
+        "config": json.loads(json.dumps(dataclasses.asdict(cfg))),
+        "footprint_units": "camera irradiance per unit projector light, before cross-talk",
+    }
     if not (out / "gt" / "gt.json").is_file():
         write_ground_truth(out, scene, cfg, pattern_images, info)
-    plan = plans.paper_plan(cfg.projector_shape, dot_spacing=spacing if dots else None,
-                            dot_shifts=dot_shifts, relight=relight)
+    plan = plans.paper_plan(
+        cfg.projector_shape, dot_spacing=spacing if dots else None, dot_shifts=dot_shifts, relight=relight
+    )
     projector = VirtualProjector(cfg)
     camera = VirtualCamera(scene, projector, cfg, key=k_noise, noise=noise, fail_after=fail_after)
     acquire(Rig(projector, camera), plan, writer, pattern_images=pattern_images, progress=progress)

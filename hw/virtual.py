@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from hw.devices import CaptureError, Frame
+from hw.devices import Frame
 from sssjax import sim
 from sssjax.sim.scene import Scene, SimConfig
 
@@ -46,8 +46,16 @@ class VirtualCamera:
     """Renders what the virtual projector shows. ``fail_after`` makes it raise after n captures
     (fault injection for resume tests); ``noise=False`` gives the noiseless expected value."""
 
-    def __init__(self, scene: Scene, projector: VirtualProjector, config: SimConfig, *,
-                 key: jax.Array, noise: bool = True, fail_after: int | None = None):
+    def __init__(
+        self,
+        scene: Scene,
+        projector: VirtualProjector,
+        config: SimConfig,
+        *,
+        key: jax.Array,
+        noise: bool = True,
+        fail_after: int | None = None,
+    ):
         self.scene, self.projector, self.config = scene, projector, config
         self.key, self.noise, self.fail_after = key, noise, fail_after
         self.count = 0
@@ -60,8 +68,17 @@ class VirtualCamera:
         irr = _render_one(self.scene, self.projector.emitted, self.config.ambient)
         raw = self._expose(jax.random.fold_in(self.key, index), irr)
         s = self.config.sensor
-        return Frame(np.asarray(raw), {"frame_id": self.count, "index": index, "exposure": s.exposure, "gain": 1.0,
-                                       "bit_depth": s.bits, "backend": "virtual"})
+        return Frame(
+            np.asarray(raw),
+            {
+                "frame_id": self.count,
+                "index": index,
+                "exposure": s.exposure,
+                "gain": 1.0,
+                "bit_depth": s.bits,
+                "backend": "virtual",
+            },
+        )
 
     def close(self) -> None:
         pass

@@ -55,6 +55,7 @@ def measured(coords: np.ndarray, targets: np.ndarray, shape: tuple[int, int]) ->
         out = np.zeros((len(centres),) + targets.shape[1:], np.float32)
         out[idx >= 0] = targets[idx[idx >= 0]]
         return out
+
     return predict
 
 
@@ -73,8 +74,15 @@ def constant(mean_tile: np.ndarray) -> Predict:
     return lambda x_in, e_in, centres: np.broadcast_to(mean_tile, (len(centres),) + mean_tile.shape).copy()
 
 
-def analytic_covariance(hf_frames: np.ndarray, correspondence: np.ndarray, valid: np.ndarray, *, p0: float,
-                        black: np.ndarray | None = None, k: int) -> np.ndarray:
+def analytic_covariance(
+    hf_frames: np.ndarray,
+    correspondence: np.ndarray,
+    valid: np.ndarray,
+    *,
+    p0: float,
+    black: np.ndarray | None = None,
+    k: int,
+) -> np.ndarray:
     """Per-pixel ``(s_xx, s_yy)`` ``(H, W, 2)`` in camera px^2 from the HF fringes (see module doc).
 
     ``hf_frames`` ``(2N, H, W, C)``: N x-fringe steps then N y-fringe steps.
@@ -89,7 +97,9 @@ def analytic_covariance(hf_frames: np.ndarray, correspondence: np.ndarray, valid
     jac = fp_extract.local_jacobian(correspondence, valid)
     kx = 2 * np.pi / p0 * jac[..., 0, :]  # wave vector of the x fringes in camera space (d/dx, d/dy)
     ky = 2 * np.pi / p0 * jac[..., 1, :]
-    a = np.stack([np.stack([kx[..., 0] ** 2, kx[..., 1] ** 2], -1), np.stack([ky[..., 0] ** 2, ky[..., 1] ** 2], -1)], -2)
+    a = np.stack(
+        [np.stack([kx[..., 0] ** 2, kx[..., 1] ** 2], -1), np.stack([ky[..., 0] ** 2, ky[..., 1] ** 2], -1)], -2
+    )
     rhs = np.stack([-2 * np.log(rx), -2 * np.log(ry)], -1)
     det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
     ok = np.isfinite(det) & (np.abs(det) > 1e-9)
@@ -110,14 +120,18 @@ def analytic(cov: np.ndarray, *, k: int) -> Predict:
     def predict(x_in, e_in, centres):
         s = _pixels(cov, centres)
         s = np.where(centres[:, :1] >= 0, s, 1.0)
-        g = np.exp(-0.5 * (dx[None] ** 2 / s[:, None, None, 0:1][..., 0] + dy[None] ** 2 / s[:, None, None, 1:2][..., 0]))
+        g = np.exp(
+            -0.5 * (dx[None] ** 2 / s[:, None, None, 0:1][..., 0] + dy[None] ** 2 / s[:, None, None, 1:2][..., 0])
+        )
         g = g / g.sum(axis=(1, 2), keepdims=True)
         return (g[..., None] * np.maximum(e_in, 0.0)[:, None, None, :]).astype(np.float32)
+
     return predict
 
 
-def light_transport_relight(dot_frames: np.ndarray, shifts: np.ndarray, spacing: int, correspondence: np.ndarray,
-                            patterns: np.ndarray) -> np.ndarray:
+def light_transport_relight(
+    dot_frames: np.ndarray, shifts: np.ndarray, spacing: int, correspondence: np.ndarray, patterns: np.ndarray
+) -> np.ndarray:
     """Relit images ``(P, H, W, C)`` as ``sum_j P(j) D_j``: each black-subtracted dot frame
     ``dot_frames (S, H, W, C)`` (shift ``shifts[s]``) weighted, at camera pixel y, by the pattern
     ``(P, Hp, Wp, C)`` at the dot of that frame nearest to ``pi(y)`` (the dot whose light reaches

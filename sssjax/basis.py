@@ -17,8 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def fit_basis(tiles: np.ndarray, rank: int, *, max_samples: int = 20000, seed: int = 0,
-              deltas: int = 0) -> np.ndarray:
+def fit_basis(tiles: np.ndarray, rank: int, *, max_samples: int = 20000, seed: int = 0, deltas: int = 0) -> np.ndarray:
     """Per-channel PCA basis of footprint tiles.
 
     Args:
@@ -79,4 +78,4 @@ def explained_variance(tiles: np.ndarray, basis: np.ndarray) -> float:
     """Fraction of the tiles' energy (sum of squares) the basis captures: ``||P F||^2 / ||F||^2``."""
     tiles = np.asarray(tiles, np.float64)
     a = np.einsum("nijc,rijc->nrc", tiles, basis)
-    return float(np.sum(a ** 2) / max(np.sum(tiles ** 2), 1e-30))
+    return float(np.sum(a**2) / max(np.sum(tiles**2), 1e-30))

@@ -24,9 +24,17 @@ def _add_simulate(sub) -> None:
     p.add_argument("--relight", nargs="*", default=list(sim_job.DEFAULT_RELIGHT), help="relight patterns to capture")
 
     def run(a):
-        out = sim_job.simulate(a.out, preset=a.object, view=a.view, seed=a.seed,
-                               size="smoke" if a.smoke else a.size, cfa=None if a.rgb else "RGGB",
-                               dots=not a.no_dots, relight=a.relight, noise=not a.noiseless)
+        out = sim_job.simulate(
+            a.out,
+            preset=a.object,
+            view=a.view,
+            seed=a.seed,
+            size="smoke" if a.smoke else a.size,
+            cfa=None if a.rgb else "RGGB",
+            dots=not a.no_dots,
+            relight=a.relight,
+            noise=not a.noiseless,
+        )
         print(f"simulated {a.object}/{a.view} -> {out} (ground truth in {out / 'gt'})")
 
     p.set_defaults(func=run)
@@ -44,8 +52,12 @@ def _add_decode(sub) -> None:
         from sssjax.io.session import RawPipeline
         from sssjax.jobs.decode import DecodeConfig, run_decode
 
-        run_decode(a.session, a.out, config=DecodeConfig(min_modulation=a.min_modulation),
-                   pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic))
+        run_decode(
+            a.session,
+            a.out,
+            config=DecodeConfig(min_modulation=a.min_modulation),
+            pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic),
+        )
 
     p.set_defaults(func=run)
 
@@ -56,8 +68,12 @@ def _add_extract(sub) -> None:
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--k", type=int, default=16, help="footprint tile size K")
     p.add_argument("--dtype", default="float16", choices=("float16", "float32"), help="tile storage type")
-    p.add_argument("--targets", default="consistent", choices=("consistent", "crop"),
-                   help="footprints fitted to reproduce the dot frames (default) or the paper's crop targets")
+    p.add_argument(
+        "--targets",
+        default="consistent",
+        choices=("consistent", "crop"),
+        help="footprints fitted to reproduce the dot frames (default) or the paper's crop targets",
+    )
     p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
     p.add_argument("--demosaic", default="malvar2004")
 
@@ -65,8 +81,14 @@ def _add_extract(sub) -> None:
         from sssjax.io.session import RawPipeline
         from sssjax.jobs.extract import run_extract
 
-        run_extract(a.session, a.out, k=a.k, dtype=a.dtype, targets=a.targets,
-                    pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic))
+        run_extract(
+            a.session,
+            a.out,
+            k=a.k,
+            dtype=a.dtype,
+            targets=a.targets,
+            pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic),
+        )
 
     p.set_defaults(func=run)
 
@@ -97,8 +119,11 @@ def _add_train(sub) -> None:
             meta = FootprintDataset(config.data.dataset).meta
             held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
             seqs = tuple(config.loss.get("relit_sequences", ("psp_hf", "relight")))
-            views = [relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=seqs)
-                     for v in meta["views"] if v["name"] not in held and v["object"] not in held]
+            views = [
+                relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=seqs)
+                for v in meta["views"]
+                if v["name"] not in held and v["object"] not in held
+            ]
             extra = {"relit": relit_loss.make_relit_term(views, k=int(meta["k"]))}
         res = train_and_evaluate(config, a.workdir, extra_terms=extra)
         for split, m in res.items():
@@ -117,9 +142,12 @@ def _add_relight(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--band-rows", type=int, help="rows per streamed band (memory bound)")
 
-    p.add_argument("--no-refine-energy", action="store_true",
-                   help="keep the predicted footprints' energies (default: scale them so the view's own "
-                        "white and HF PSP captures are reproduced)")
+    p.add_argument(
+        "--no-refine-energy",
+        action="store_true",
+        help="keep the predicted footprints' energies (default: scale them so the view's own "
+        "white and HF PSP captures are reproduced)",
+    )
 
     def run(a):
         from sssjax.jobs.relight import run_relight
@@ -143,7 +171,9 @@ def _add_evaluate(sub) -> None:
 
 
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="the main job on the virtual rig: simulate, decode, extract, train, relight, evaluate")
+    p = sub.add_parser(
+        "demo", help="the main job on the virtual rig: simulate, decode, extract, train, relight, evaluate"
+    )
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--config", default="paper", help="NAME[:ARG] of experiments/NAME.py, or a config file path")
     p.add_argument("--smoke", action="store_true", help="tiny sizes: under a minute")
@@ -165,8 +195,16 @@ def _add_acquire(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sssjax", description=__doc__)
     sub = parser.add_subparsers(dest="verb", required=True)
-    for add in (_add_simulate, _add_acquire, _add_decode, _add_extract, _add_train, _add_relight, _add_evaluate,
-                _add_demo):
+    for add in (
+        _add_simulate,
+        _add_acquire,
+        _add_decode,
+        _add_extract,
+        _add_train,
+        _add_relight,
+        _add_evaluate,
+        _add_demo,
+    ):
         add(sub)
     return parser
 

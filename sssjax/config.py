@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextvars
 import importlib.util
 from pathlib import Path
-from typing import Any
 
 import ml_collections
 
@@ -79,12 +78,15 @@ def resolve_config(path: str) -> Path:
         return p
     if not p.is_absolute():
         name = p if p.suffix == ".py" else p.with_suffix(".py")
-        for cand in (experiments_dir() / name, experiments_dir() / Path(*name.parts[1:]) if len(name.parts) > 1
-                     and name.parts[0] == "experiments" else None):
+        for cand in (
+            experiments_dir() / name,
+            experiments_dir() / Path(*name.parts[1:])
+            if len(name.parts) > 1 and name.parts[0] == "experiments"
+            else None,
+        ):
             if cand is not None and cand.is_file():
                 return cand
-    raise FileNotFoundError(f"{p}: config file not found (looked in the working directory and in "
-                            f"{experiments_dir()})")
+    raise FileNotFoundError(f"{p}: config file not found (looked in the working directory and in {experiments_dir()})")
 
 
 def load_config(spec: str) -> ml_collections.ConfigDict:
@@ -118,6 +120,8 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     for args in parsed:
         unused = sorted(set(args) - args.asked)
         if unused:
-            raise ValueError(f"{p}: config argument(s) {', '.join(unused)} not used by this config "
-                             f"(it reads: {', '.join(sorted(args.asked)) or 'nothing'})")
+            raise ValueError(
+                f"{p}: config argument(s) {', '.join(unused)} not used by this config "
+                f"(it reads: {', '.join(sorted(args.asked)) or 'nothing'})"
+            )
     return config

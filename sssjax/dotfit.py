@@ -63,7 +63,9 @@ class DotSystem(NamedTuple):
     counts: tuple[int, ...]
 
 
-def bilinear_corners(correspondence: np.ndarray, projector_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def bilinear_corners(
+    correspondence: np.ndarray, projector_shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The four projector pixels and weights :func:`sssjax.splat.sample_projector` uses.
 
     Returns ``jy, jx (..., 4)`` int and ``beta (..., 4)`` float (0 where the coordinate is
@@ -86,8 +88,16 @@ def bilinear_corners(correspondence: np.ndarray, projector_shape: tuple[int, int
     return jy, jx, np.where(inside[..., None], beta, 0.0).astype(np.float32)
 
 
-def dot_system(correspondence: np.ndarray, pixel_mask: np.ndarray, *, projector_shape: tuple[int, int],
-               spacing: int, shifts: np.ndarray, k: int, max_radius: int = 4) -> DotSystem:
+def dot_system(
+    correspondence: np.ndarray,
+    pixel_mask: np.ndarray,
+    *,
+    projector_shape: tuple[int, int],
+    spacing: int,
+    shifts: np.ndarray,
+    k: int,
+    max_radius: int = 4,
+) -> DotSystem:
     """Which fitted pixel reaches which captured dot, and with what bilinear weight.
 
     Args:
@@ -115,8 +125,18 @@ def dot_system(correspondence: np.ndarray, pixel_mask: np.ndarray, *, projector_
     dot_id = (jy * projector_shape[1] + jx)[keep]
     b, fr = beta[keep], fr[keep]
     if len(pix) == 0:
-        return DotSystem(pixels, np.zeros(0, np.int64), np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64),
-                         np.zeros((0,), np.float32), 0, k, (h, w), len(shifts), (0,))
+        return DotSystem(
+            pixels,
+            np.zeros(0, np.int64),
+            np.zeros((0, 2), np.int64),
+            np.zeros((0, 2), np.int64),
+            np.zeros((0,), np.float32),
+            0,
+            k,
+            (h, w),
+            len(shifts),
+            (0,),
+        )
     # Duplicate (pixel, dot) pairs happen at the projector's border (clamped corners): merge them.
     pair = pix * (projector_shape[0] * projector_shape[1]) + dot_id
     upair, inv = np.unique(pair, return_inverse=True)
@@ -139,8 +159,10 @@ def dot_system(correspondence: np.ndarray, pixel_mask: np.ndarray, *, projector_
             break
         group = np.where(far, ginv + (ginv.max() + 1) * (1 + (py - ay[ginv] > 0) + 2 * (px - ax[ginv] > 0)), ginv)
     else:
-        raise ValueError(f"the pixels of some dot spread more than max_radius={max_radius} camera px around "
-                         "every grouping tried: the correspondence is too noisy")
+        raise ValueError(
+            f"the pixels of some dot spread more than max_radius={max_radius} camera px around "
+            "every grouping tried: the correspondence is too noisy"
+        )
     dinv = ginv
     oy, ox = py - ay[dinv], px - ax[dinv]
     radius = int(max(np.abs(oy).max(), np.abs(ox).max()))
@@ -154,12 +176,25 @@ def dot_system(correspondence: np.ndarray, pixel_mask: np.ndarray, *, projector_
     origin = np.stack([ay - k // 2 - radius, ax - k // 2 - radius], -1)
     index = np.stack([dinv[order], pix[order]], -1)
     weight = b[order].astype(np.float32)
-    return DotSystem(pixels, frame, origin, index, weight, radius, k, (h, w), len(shifts), tuple(int(c) for c in counts))
+    return DotSystem(
+        pixels, frame, origin, index, weight, radius, k, (h, w), len(shifts), tuple(int(c) for c in counts)
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("radius", "shape", "frames", "counts", "patches"))
-def render_dots(footprints: jax.Array, index: jax.Array, weight: jax.Array, frame: jax.Array, origin: jax.Array,
-                *, radius: int, shape: tuple[int, int], frames: int, counts: tuple[int, ...], patches: int) -> jax.Array:
+def render_dots(
+    footprints: jax.Array,
+    index: jax.Array,
+    weight: jax.Array,
+    frame: jax.Array,
+    origin: jax.Array,
+    *,
+    radius: int,
+    shape: tuple[int, int],
+    frames: int,
+    counts: tuple[int, ...],
+    patches: int,
+) -> jax.Array:
     """The dot frames ``(S, H, W, C)`` that footprints ``(N, K, K, C)`` of the system's pixels render
     (the splat of every dot pattern; see the module docstring). Linear in ``footprints``."""
     n, k, _, c = footprints.shape
@@ -173,7 +208,7 @@ def render_dots(footprints: jax.Array, index: jax.Array, weight: jax.Array, fram
         oy, ox = divmod(o, side)
         sl = slice(start, start + cnt)
         tile = footprints[index[sl, 1]] * weight[sl, None, None, None]
-        out_p = out_p.at[index[sl, 0], oy:oy + k, ox:ox + k].add(tile)
+        out_p = out_p.at[index[sl, 0], oy : oy + k, ox : ox + k].add(tile)
         start += cnt
     h, w = shape
     pad = ell
@@ -181,26 +216,34 @@ def render_dots(footprints: jax.Array, index: jax.Array, weight: jax.Array, fram
     rows = origin[:, 0, None] + pad + jnp.arange(ell)
     cols = origin[:, 1, None] + pad + jnp.arange(ell)
     out = out.at[frame[:, None, None], rows[:, :, None], cols[:, None, :]].add(out_p)
-    return out[:, pad:pad + h, pad:pad + w]
+    return out[:, pad : pad + h, pad : pad + w]
 
 
 def system_arrays(system: DotSystem) -> dict:
     """The system's device arrays and static arguments for :func:`render_dots`."""
-    return dict(index=jnp.asarray(system.index, jnp.int32), weight=jnp.asarray(system.weight),
-                frame=jnp.asarray(system.frame, jnp.int32), origin=jnp.asarray(system.origin, jnp.int32),
-                radius=system.radius, shape=tuple(system.shape), frames=system.frames, counts=system.counts,
-                patches=len(system.frame))
+    return dict(
+        index=jnp.asarray(system.index, jnp.int32),
+        weight=jnp.asarray(system.weight),
+        frame=jnp.asarray(system.frame, jnp.int32),
+        origin=jnp.asarray(system.origin, jnp.int32),
+        radius=system.radius,
+        shape=tuple(system.shape),
+        frames=system.frames,
+        counts=system.counts,
+        patches=len(system.frame),
+    )
 
 
 class FitResult(NamedTuple):
-    coeffs: jax.Array      # (N, R + 1, C)
+    coeffs: jax.Array  # (N, R + 1, C)
     footprints: jax.Array  # (N, K, K, C), clipped at 0
-    residual: jax.Array    # (iterations + 1,) relative data residual ||D - A a|| / ||D|| per iteration
+    residual: jax.Array  # (iterations + 1,) relative data residual ||D - A a|| / ||D|| per iteration
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
-def splat_basis(coeffs: jax.Array, pixels: jax.Array, weights: jax.Array, basis: jax.Array, *,
-                shape: tuple[int, int]) -> jax.Array:
+def splat_basis(
+    coeffs: jax.Array, pixels: jax.Array, weights: jax.Array, basis: jax.Array, *, shape: tuple[int, int]
+) -> jax.Array:
     """``splat`` of low-rank footprints by FFT (docs/design.md: relighting as ``R + 1`` convolutions).
 
     ``C[y] = sum_r (B_r conv (a_r w))[y]`` with ``F_x = sum_r a_{x,r} B_r`` centred at ``K//2``,
@@ -217,11 +260,11 @@ def splat_basis(coeffs: jax.Array, pixels: jax.Array, weights: jax.Array, basis:
     r1, k, _, c = basis.shape
     hp, wp = h + k, w + k
     img = jnp.zeros((h, w, r1, c), coeffs.dtype).at[pixels[:, 0], pixels[:, 1]].add(coeffs)  # pixels are distinct
-    v = img[None] * weights[:, :, :, None, :]                     # (P, H, W, R+1, C)
+    v = img[None] * weights[:, :, :, None, :]  # (P, H, W, R+1, C)
     vf = jnp.fft.rfft2(v, s=(hp, wp), axes=(1, 2))
     # Kernel g[t] = B[t + K//2] at circular index t (mod the padded size).
     g = jnp.roll(jnp.pad(basis, ((0, 0), (0, hp - k), (0, wp - k), (0, 0))), (-(k // 2), -(k // 2)), axis=(1, 2))
-    gf = jnp.fft.rfft2(g, axes=(1, 2))                              # (R+1, Hp, Wp//2+1, C)
+    gf = jnp.fft.rfft2(g, axes=(1, 2))  # (R+1, Hp, Wp//2+1, C)
     out = jnp.fft.irfft2(jnp.einsum("pyxrc,ryxc->pyxc", vf, gf), s=(hp, wp), axes=(1, 2))
     return out[:, :h, :w].astype(coeffs.dtype)
 
@@ -241,13 +284,45 @@ def neighbour_pairs(pixels: np.ndarray) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("radius", "shape", "frames", "counts", "patches", "iterations"))
-def _cgls(data, basis, a0, damping, smooth, pairs, dense, dense_w, dense_scale, pixels, index, weight, frame, origin,
-          *, radius, shape, frames, counts, patches, iterations):
+def _cgls(
+    data,
+    basis,
+    a0,
+    damping,
+    smooth,
+    pairs,
+    dense,
+    dense_w,
+    dense_scale,
+    pixels,
+    index,
+    weight,
+    frame,
+    origin,
+    *,
+    radius,
+    shape,
+    frames,
+    counts,
+    patches,
+    iterations,
+):
     """Damped CGLS on ``|| [A; sqrt(mu) L; s A_dense] a - [D; 0; s E] ||^2 + lam ||a||^2`` (L: neighbour
     differences; ``A_dense``: the splat of the extra frames' patterns)."""
+
     def fwd(a):
-        frames_ = render_dots(basis_lib.reconstruct(a, basis), index, weight, frame, origin, radius=radius,
-                              shape=shape, frames=frames, counts=counts, patches=patches)
+        frames_ = render_dots(
+            basis_lib.reconstruct(a, basis),
+            index,
+            weight,
+            frame,
+            origin,
+            radius=radius,
+            shape=shape,
+            frames=frames,
+            counts=counts,
+            patches=patches,
+        )
         out = (frames_, jnp.sqrt(smooth) * (a[pairs[:, 0]] - a[pairs[:, 1]]))
         if dense is not None:
             out = out + (dense_scale * splat_basis(a, pixels, dense_w, basis, shape=shape),)
@@ -286,10 +361,19 @@ def _cgls(data, basis, a0, damping, smooth, pairs, dense, dense_w, dense_scale, 
     return x, jnp.concatenate([r0[None], hist])
 
 
-def fit_footprints(dot_frames: np.ndarray, system: DotSystem, basis: np.ndarray, *,
-                   init: np.ndarray | None = None, damping: float = 1e-2, smoothness: float = 1.0,
-                   extra_frames: np.ndarray | None = None, extra_weights: np.ndarray | None = None,
-                   extra_weight: float = 0.1, iterations: int = 40) -> FitResult:
+def fit_footprints(
+    dot_frames: np.ndarray,
+    system: DotSystem,
+    basis: np.ndarray,
+    *,
+    init: np.ndarray | None = None,
+    damping: float = 1e-2,
+    smoothness: float = 1.0,
+    extra_frames: np.ndarray | None = None,
+    extra_weights: np.ndarray | None = None,
+    extra_weight: float = 0.1,
+    iterations: int = 40,
+) -> FitResult:
     """Footprints of ``system.pixels`` whose splat reproduces ``dot_frames``.
 
     Args:
@@ -314,27 +398,41 @@ def fit_footprints(dot_frames: np.ndarray, system: DotSystem, basis: np.ndarray,
     """
     dot_frames = jnp.asarray(dot_frames, jnp.float32)
     if dot_frames.shape[:3] != (system.frames,) + tuple(system.shape):
-        raise ValueError(f"dot_frames: expected ({system.frames}, {system.shape[0]}, {system.shape[1]}, C), "
-                         f"got {tuple(dot_frames.shape)}")
+        raise ValueError(
+            f"dot_frames: expected ({system.frames}, {system.shape[0]}, {system.shape[1]}, C), "
+            f"got {tuple(dot_frames.shape)}"
+        )
     n = len(system.pixels)
     basis = jnp.asarray(basis, jnp.float32)
     c = dot_frames.shape[-1]
     if n == 0:
         z = jnp.zeros((0, basis.shape[0], c))
         return FitResult(z, jnp.zeros((0,) + basis.shape[1:3] + (c,)), jnp.zeros((iterations + 1,)))
-    a0 = jnp.zeros((n, basis.shape[0], c), jnp.float32) if init is None else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
-    diag = float(np.sum(system.weight ** 2)) / max(n, 1)
+    a0 = (
+        jnp.zeros((n, basis.shape[0], c), jnp.float32)
+        if init is None
+        else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
+    )
+    diag = float(np.sum(system.weight**2)) / max(n, 1)
     pairs = jnp.asarray(neighbour_pairs(system.pixels), jnp.int32)
     dense = None if extra_frames is None else jnp.asarray(extra_frames, jnp.float32)
     dense_w = None if extra_frames is None else jnp.asarray(extra_weights, jnp.float32)
-    a, hist = _cgls(dot_frames, basis, a0, jnp.float32(damping * diag), jnp.float32(smoothness * diag), pairs,
-                    dense, dense_w, jnp.float32(extra_weight), jnp.asarray(system.pixels, jnp.int32),
-                    **system_arrays(system),
-                    iterations=int(iterations))
+    a, hist = _cgls(
+        dot_frames,
+        basis,
+        a0,
+        jnp.float32(damping * diag),
+        jnp.float32(smoothness * diag),
+        pairs,
+        dense,
+        dense_w,
+        jnp.float32(extra_weight),
+        jnp.asarray(system.pixels, jnp.int32),
+        **system_arrays(system),
+        iterations=int(iterations),
+    )
     fp = jnp.maximum(basis_lib.reconstruct(a, basis), 0.0)
     return FitResult(a, fp, hist)
-
-
 
 
 def crosstalk_estimate(red: np.ndarray, green: np.ndarray, blue: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -361,23 +459,35 @@ def crosstalk_estimate(red: np.ndarray, green: np.ndarray, blue: np.ndarray, mas
 class TargetFitConfig(NamedTuple):
     """Settings of the dot-consistent target fit (docs/fidelity.md has the ablation)."""
 
-    rank: int = 8             # principal components of the crop targets beside the mean
-    deltas: int = 9           # impulses at the centre's 3x3 added to the basis
+    rank: int = 8  # principal components of the crop targets beside the mean
+    deltas: int = 9  # impulses at the centre's 3x3 added to the basis
     damping: float = 0.01
     smoothness: float = 1.0
     extra_weight: float = 0.3  # weight of the white frame and HF PSP frames as constraints (0: off)
     iterations: int = 40
-    unmix: bool = True         # fit on M^-1 (dot frames), M from the R/G/B captures
+    unmix: bool = True  # fit on M^-1 (dot frames), M from the R/G/B captures
     energy_gains: bool = True  # then per-pixel gains so the footprints reproduce the white/HF frames
     gain_damping: float = 0.01  # the gains' damping towards 1 (sssjax.relight.energy_gains)
     gain_iterations: int = 60
 
 
-def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int, correspondence: np.ndarray,
-                 fit_mask: np.ndarray, coords: np.ndarray, basis: np.ndarray, projector_shape: tuple[int, int],
-                 k: int, extra_frames: np.ndarray | None = None, extra_patterns: np.ndarray | None = None,
-                 crosstalk: np.ndarray | None = None, init: np.ndarray | None = None,
-                 config: TargetFitConfig = TargetFitConfig()) -> tuple[np.ndarray, dict]:
+def view_targets(
+    *,
+    dot_frames: np.ndarray,
+    dot_shifts: np.ndarray,
+    spacing: int,
+    correspondence: np.ndarray,
+    fit_mask: np.ndarray,
+    coords: np.ndarray,
+    basis: np.ndarray,
+    projector_shape: tuple[int, int],
+    k: int,
+    extra_frames: np.ndarray | None = None,
+    extra_patterns: np.ndarray | None = None,
+    crosstalk: np.ndarray | None = None,
+    init: np.ndarray | None = None,
+    config: TargetFitConfig = TargetFitConfig(),
+) -> tuple[np.ndarray, dict]:
     """Dot-consistent footprints of one view at ``coords (N, 2)`` (its dataset pixels).
 
     Args:
@@ -394,19 +504,31 @@ def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int
     """
     from sssjax import splat as splat_lib
 
-    system = dot_system(correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing,
-                        shifts=dot_shifts, k=k)
+    system = dot_system(
+        correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing, shifts=dot_shifts, k=k
+    )
     unmix = None if crosstalk is None else np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
     data = dot_frames if unmix is None else dot_frames @ unmix
     kw = {}
     if config.extra_weight > 0 and extra_frames is not None and len(extra_frames):
         corr = np.where(fit_mask[..., None], correspondence, np.nan)
-        kw = dict(extra_frames=extra_frames if unmix is None else extra_frames @ unmix,
-                  extra_weights=np.asarray(splat_lib.sample_projector(jnp.asarray(extra_patterns, jnp.float32),
-                                                                      jnp.asarray(corr, jnp.float32))),
-                  extra_weight=config.extra_weight)
-    res = fit_footprints(data, system, basis, init=init, damping=config.damping, smoothness=config.smoothness,
-                         iterations=config.iterations, **kw)
+        kw = dict(
+            extra_frames=extra_frames if unmix is None else extra_frames @ unmix,
+            extra_weights=np.asarray(
+                splat_lib.sample_projector(jnp.asarray(extra_patterns, jnp.float32), jnp.asarray(corr, jnp.float32))
+            ),
+            extra_weight=config.extra_weight,
+        )
+    res = fit_footprints(
+        data,
+        system,
+        basis,
+        init=init,
+        damping=config.damping,
+        smoothness=config.smoothness,
+        iterations=config.iterations,
+        **kw,
+    )
     h, w = fit_mask.shape
     row = -np.ones((h, w), np.int64)
     row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))
@@ -423,13 +545,24 @@ def view_targets(*, dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int
         full[coords[ok, 0], coords[ok, 1]] = fp[r[ok]]
         sel = np.zeros((h, w), bool)
         sel[coords[ok, 0], coords[ok, 1]] = True
-        gains = np.asarray(energy_gains(jnp.asarray(full), jnp.asarray(kw["extra_weights"]) * sel[None, ..., None],
-                                        jnp.asarray(kw["extra_frames"], jnp.float32), jnp.asarray(sel),
-                                        damping=config.gain_damping, iterations=config.gain_iterations))
+        gains = np.asarray(
+            energy_gains(
+                jnp.asarray(full),
+                jnp.asarray(kw["extra_weights"]) * sel[None, ..., None],
+                jnp.asarray(kw["extra_frames"], jnp.float32),
+                jnp.asarray(sel),
+                damping=config.gain_damping,
+                iterations=config.gain_iterations,
+            )
+        )
         fp = fp.copy()
         fp[r[ok]] *= gains[coords[ok, 0], coords[ok, 1]][:, None, None, :]
     out = np.zeros((len(coords),) + fp.shape[1:], np.float32)
     out[r >= 0] = fp[r[r >= 0]]
     hist = np.asarray(res.residual)
-    return out, {"dot_residual": float(hist[-1]), "dot_residual_start": float(hist[0]),
-                 "fitted_pixels": int(len(system.pixels)), "patches": int(len(system.frame))}
+    return out, {
+        "dot_residual": float(hist[-1]),
+        "dot_residual_start": float(hist[0]),
+        "fitted_pixels": int(len(system.pixels)),
+        "patches": int(len(system.frame)),
+    }

@@ -69,7 +69,7 @@ def local_jacobian(correspondence: np.ndarray, valid: np.ndarray, *, radius: int
     cxx = box(w * xx * xx) - s * mx * mx
     cyy = box(w * yy * yy) - s * my * my
     cxy = box(w * xx * yy) - s * mx * my
-    det_c = cxx * cyy - cxy ** 2
+    det_c = cxx * cyy - cxy**2
     grads = []
     for ch in range(2):
         v = np.where(valid, correspondence[..., ch], 0.0).astype(np.float64)
@@ -98,7 +98,8 @@ def check_spacing(spacing: int, k: int, jacobian_det: np.ndarray) -> float:
         raise ValueError(
             f"dot spacing m={spacing} projector px puts dots {distance:.1f} camera px apart, less than the "
             f"footprint size K={k}: neighbouring footprints would overlap; capture with m >= "
-            f"{int(np.ceil(k * np.sqrt(np.percentile(dets, 95))))} or use a smaller K")
+            f"{int(np.ceil(k * np.sqrt(np.percentile(dets, 95))))} or use a smaller K"
+        )
     return distance
 
 
@@ -108,9 +109,18 @@ def hf_input_image(hf_frames: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.transpose(hf_frames, (1, 2, 0, 3)).reshape(h, w, n * c))
 
 
-def extract_view(*, correspondence: np.ndarray, valid: np.ndarray, hf_frames: np.ndarray,
-                 dot_frames: np.ndarray, dot_shifts: np.ndarray, spacing: int, k: int,
-                 black: np.ndarray | None = None, jacobian_det: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def extract_view(
+    *,
+    correspondence: np.ndarray,
+    valid: np.ndarray,
+    hf_frames: np.ndarray,
+    dot_frames: np.ndarray,
+    dot_shifts: np.ndarray,
+    spacing: int,
+    k: int,
+    black: np.ndarray | None = None,
+    jacobian_det: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """Input and target tiles of every valid pixel of one view whose dot was captured.
 
     Args:
@@ -146,9 +156,13 @@ def extract_view(*, correspondence: np.ndarray, valid: np.ndarray, hf_frames: np
         jac.append(jacobian_det[yx[:, 0], yx[:, 1]])
     if not coords:
         c = hf_frames.shape[-1]
-        return {"inputs": np.zeros((0, k, k, inputs_img.shape[-1]), np.float32),
-                "targets": np.zeros((0, k, k, c), np.float32), "coords": np.zeros((0, 2), np.int64),
-                "jacobian": np.zeros((0,), np.float32), "light": np.zeros((0, c), np.float32)}
+        return {
+            "inputs": np.zeros((0, k, k, inputs_img.shape[-1]), np.float32),
+            "targets": np.zeros((0, k, k, c), np.float32),
+            "coords": np.zeros((0, 2), np.int64),
+            "jacobian": np.zeros((0,), np.float32),
+            "light": np.zeros((0, c), np.float32),
+        }
     coords = np.concatenate(coords)
     order = np.lexsort((coords[:, 1], coords[:, 0]))  # raster order: deterministic
     coords = coords[order]

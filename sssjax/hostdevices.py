@@ -32,8 +32,7 @@ def default_count() -> int:
     return max(1, min(n, MAX_DEFAULT_DEVICES))
 
 
-def configure_host_devices(environ: MutableMapping[str, str] | None = None, *,
-                           count: int | None = None) -> int | None:
+def configure_host_devices(environ: MutableMapping[str, str] | None = None, *, count: int | None = None) -> int | None:
     """Set the XLA CPU host-device count in ``environ`` (default ``os.environ``).
 
     ``count`` asks for a fixed number of devices (benchmarks that time a given split);

@@ -23,9 +23,7 @@ Array = jax.Array
 
 def _check_same_shape(pred: Array, target: Array) -> None:
     if jnp.shape(pred) != jnp.shape(target):
-        raise ValueError(
-            f"pred and target must have the same shape, got {jnp.shape(pred)} and {jnp.shape(target)}"
-        )
+        raise ValueError(f"pred and target must have the same shape, got {jnp.shape(pred)} and {jnp.shape(target)}")
 
 
 def _check_positive(value: float, name: str) -> None:
@@ -83,9 +81,7 @@ def msle(pred: Array, target: Array, *, eps: float = 1.0) -> Array:
     return jnp.mean(jnp.square(log_t - log_p))
 
 
-def inverse_gaussian_weights(
-    target: Array, *, sigma: float = 0.1, eps: float = 1e-8, w_max: float = 100.0
-) -> Array:
+def inverse_gaussian_weights(target: Array, *, sigma: float = 0.1, eps: float = 1e-8, w_max: float = 100.0) -> Array:
     """Per-element weights of the inverse-Gaussian weighted MSE (paper, "Learning Footprint
     Prediction"): ``P' = P + eps``, ``W = w_max exp(-P'^2 / (2 sigma^2))``,
     ``W = clamp(W, 1, w_max)``; dark target pixels get weights near ``w_max``, bright ones 1.
@@ -157,9 +153,7 @@ def footprint_loss(pred: Array, target: Array, *, name: str, **kwargs: float) ->
     return LOSSES[name](pred, target, **kwargs)
 
 
-def combine(
-    terms: Mapping[str, Array], weights: Mapping[str, float]
-) -> tuple[Array, dict[str, Array]]:
+def combine(terms: Mapping[str, Array], weights: Mapping[str, float]) -> tuple[Array, dict[str, Array]]:
     """Weighted sum of named scalar loss terms (multinerf ``train_utils`` style).
 
     ``total = sum_{k: weights[k] > 0} weights[k] * terms[k]``. The training loop computes a
@@ -179,14 +173,10 @@ def combine(
         if not isinstance(weight, numbers.Real) or weight < 0:
             raise ValueError(f"weights[{name!r}] must be a non-negative number, got {weight!r}")
         if weight > 0 and name not in terms:
-            raise ValueError(
-                f"weights[{name!r}] = {weight} but terms has no {name!r} term (terms: {sorted(terms)})"
-            )
+            raise ValueError(f"weights[{name!r}] = {weight} but terms has no {name!r} term (terms: {sorted(terms)})")
     for name, term in terms.items():
         if name not in weights:
-            raise ValueError(
-                f"terms[{name!r}] has no weight (weights: {sorted(weights)}); give it 0.0 to log it only"
-            )
+            raise ValueError(f"terms[{name!r}] has no weight (weights: {sorted(weights)}); give it 0.0 to log it only")
         if jnp.ndim(term) != 0:
             raise ValueError(f"terms[{name!r}] must be a scalar, got shape {jnp.shape(term)}")
     total = jnp.zeros((), jnp.float32)

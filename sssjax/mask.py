@@ -27,12 +27,12 @@ import numpy as np
 class MaskConfig:
     """Thresholds of the built-in mask (camera values in [0, 1])."""
 
-    light_fraction: float = 0.4    # of the 99th percentile of received light
-    min_light: float = 0.02        # absolute floor of received light
-    min_modulation: float = 0.02   # floor of the HF modulation B
-    open_px: int = 1               # radius of the opening (removes specks)
-    close_px: int = 2              # radius of the closing (fills pinholes)
-    keep_components: int = 1       # largest connected components kept
+    light_fraction: float = 0.4  # of the 99th percentile of received light
+    min_light: float = 0.02  # absolute floor of received light
+    min_modulation: float = 0.02  # floor of the HF modulation B
+    open_px: int = 1  # radius of the opening (removes specks)
+    close_px: int = 2  # radius of the closing (fills pinholes)
+    keep_components: int = 1  # largest connected components kept
     min_component_fraction: float = 0.01  # components smaller than this share of the image are dropped
 
 
@@ -40,8 +40,14 @@ def _disk(r: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
-def object_mask(mean: np.ndarray, modulation: np.ndarray, *, black: np.ndarray | None = None,
-                valid: np.ndarray | None = None, config: MaskConfig = MaskConfig()) -> np.ndarray:
+def object_mask(
+    mean: np.ndarray,
+    modulation: np.ndarray,
+    *,
+    black: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    config: MaskConfig = MaskConfig(),
+) -> np.ndarray:
     """Boolean object mask ``(H, W)``.
 
     Args:
@@ -83,8 +89,9 @@ def object_mask(mean: np.ndarray, modulation: np.ndarray, *, black: np.ndarray |
     return out
 
 
-def sam_mask(image: np.ndarray, *, checkpoint: str | os.PathLike, model_type: str = "vit_b",
-             point: tuple[int, int] | None = None) -> np.ndarray:
+def sam_mask(
+    image: np.ndarray, *, checkpoint: str | os.PathLike, model_type: str = "vit_b", point: tuple[int, int] | None = None
+) -> np.ndarray:
     """Segment Anything mask of the object in ``image`` ``(H, W, 3)`` linear RGB in [0, 1].
 
     Runs only when ``segment_anything`` (and torch) are installed and ``checkpoint`` is a local
@@ -95,17 +102,21 @@ def sam_mask(image: np.ndarray, *, checkpoint: str | os.PathLike, model_type: st
     try:
         from segment_anything import SamPredictor, sam_model_registry  # type: ignore
     except ImportError as e:
-        raise RuntimeError("Segment Anything is not installed (pip install segment-anything torch); "
-                           "using the built-in mask instead") from e
+        raise RuntimeError(
+            "Segment Anything is not installed (pip install segment-anything torch); using the built-in mask instead"
+        ) from e
     if not ckpt.is_file():
-        raise RuntimeError(f"{ckpt}: Segment Anything checkpoint not found (sssjax never downloads it); "
-                           "using the built-in mask instead")
+        raise RuntimeError(
+            f"{ckpt}: Segment Anything checkpoint not found (sssjax never downloads it); "
+            "using the built-in mask instead"
+        )
     sam = sam_model_registry[model_type](checkpoint=str(ckpt))
     predictor = SamPredictor(sam)
     disp = (np.clip(image, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)
     predictor.set_image(disp)
     h, w = disp.shape[:2]
     py, px = point if point is not None else (h // 2, w // 2)
-    masks, scores, _ = predictor.predict(point_coords=np.array([[px, py]]), point_labels=np.array([1]),
-                                         multimask_output=True)
+    masks, scores, _ = predictor.predict(
+        point_coords=np.array([[px, py]]), point_labels=np.array([1]), multimask_output=True
+    )
     return np.asarray(masks[int(np.argmax(scores))], bool)

@@ -56,8 +56,7 @@ def _check_size(height: int, width: int) -> None:
         raise ValueError(f"pattern size must be positive, got height={height}, width={width}")
 
 
-def psp_fringe(height: int, width: int, *, period: float, step: int, steps: int,
-               direction: str = "x") -> np.ndarray:
+def psp_fringe(height: int, width: int, *, period: float, step: int, steps: int, direction: str = "x") -> np.ndarray:
     """PSP fringe ``0.5 + 0.5 cos(2 pi u / period - 2 pi step / steps)``, u = x_p or y_p.
 
     Returns a ``(height, width)`` float32 image (paper, Background, eq. 1).
@@ -98,7 +97,7 @@ def heterodyne_periods(p0: float, extent: int, *, first_ratio: int = 4) -> tuple
         raise ValueError(f"first_ratio must be a power of two >= 2, got {first_ratio}")
     k_min = int(math.log2(first_ratio))
     k_max = max(k_min, math.ceil(math.log2(extent / p0)))
-    beats = [p0 * 2.0 ** k for k in range(k_min, k_max + 1)]
+    beats = [p0 * 2.0**k for k in range(k_min, k_max + 1)]
     return (float(p0),) + tuple(float(p0 * L / (L - p0)) for L in beats)
 
 
@@ -109,11 +108,12 @@ def classic_periods(p0: float, extent: int) -> tuple[float, ...]:
     if extent < 1:
         raise ValueError(f"extent must be >= 1 projector px, got {extent}")
     k_max = max(1, math.ceil(math.log2(extent / p0)))
-    return tuple(float(p0 * 2.0 ** k) for k in range(0, k_max + 1))
+    return tuple(float(p0 * 2.0**k) for k in range(0, k_max + 1))
 
 
-def psp_schedule(projector_shape: tuple[int, int], *, p0: float = 4.0, steps: int = 3,
-                 kind: str = "heterodyne") -> list[FringeFrame]:
+def psp_schedule(
+    projector_shape: tuple[int, int], *, p0: float = 4.0, steps: int = 3, kind: str = "heterodyne"
+) -> list[FringeFrame]:
     """The full PSP frame list: for each direction ("x" then "y"), each period, each step.
 
     ``projector_shape`` is ``(height, width)``. With the defaults and a 1080x1920 projector
@@ -163,8 +163,15 @@ def flat(height: int, width: int, color: Sequence[float]) -> np.ndarray:
     return np.broadcast_to(c, (height, width, 3)).copy()
 
 
-def stripes(height: int, width: int, *, period: int, color_a: Sequence[float] = (1, 1, 1),
-            color_b: Sequence[float] = (0, 0, 0), direction: str = "x") -> np.ndarray:
+def stripes(
+    height: int,
+    width: int,
+    *,
+    period: int,
+    color_a: Sequence[float] = (1, 1, 1),
+    color_b: Sequence[float] = (0, 0, 0),
+    direction: str = "x",
+) -> np.ndarray:
     """Square-wave stripes of ``period`` projector px alternating two colours ``(H, W, 3)``.
 
     ``color_a`` fills the first half of each period. The paper's red-white and green-white
@@ -175,7 +182,7 @@ def stripes(height: int, width: int, *, period: int, color_a: Sequence[float] = 
     if int(period) < 2:
         raise ValueError(f"stripe period must be >= 2 projector px, got {period}")
     u = np.arange(width if direction == "x" else height)
-    first = ((u % period) < (period / 2))
+    first = (u % period) < (period / 2)
     first = first[None, :] if direction == "x" else first[:, None]
     first = np.broadcast_to(first, (height, width))[..., None]
     a = np.asarray(color_a, np.float32)
@@ -229,8 +236,9 @@ def relight_test_patterns(height: int, width: int, *, stripe_period: int = 16) -
     fine stripes and checkers of 4 and 8 projector px and a natural-image-like texture."""
     return {
         "red_white": stripes(height, width, period=stripe_period, color_a=(1, 0, 0), color_b=(1, 1, 1)),
-        "green_white": stripes(height, width, period=stripe_period, color_a=(0, 1, 0), color_b=(1, 1, 1),
-                               direction="y"),
+        "green_white": stripes(
+            height, width, period=stripe_period, color_a=(0, 1, 0), color_b=(1, 1, 1), direction="y"
+        ),
         "gradient": gradient(height, width),
         "stripes_4": stripes(height, width, period=4),
         "stripes_8": stripes(height, width, period=8, direction="y"),
@@ -241,9 +249,19 @@ def relight_test_patterns(height: int, width: int, *, stripe_period: int = 16) -
 
 # Smooth patterns test a footprint's energy, fine ones its shape (docs/fidelity.md). The flat
 # R/G/B/W frames fit the colour matrix and are never scored.
-PATTERN_KINDS = {"red_white": "smooth", "green_white": "smooth", "gradient": "smooth", "stripes_4": "fine",
-                 "stripes_8": "fine", "checker_8": "fine", "natural": "fine",
-                 "red": "smooth", "green": "smooth", "blue": "smooth", "white": "smooth"}
+PATTERN_KINDS = {
+    "red_white": "smooth",
+    "green_white": "smooth",
+    "gradient": "smooth",
+    "stripes_4": "fine",
+    "stripes_8": "fine",
+    "checker_8": "fine",
+    "natural": "fine",
+    "red": "smooth",
+    "green": "smooth",
+    "blue": "smooth",
+    "white": "smooth",
+}
 TEST_PATTERNS = ("red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural")
 
 

@@ -39,8 +39,17 @@ import jax.numpy as jnp
 TWO_PI = 2.0 * math.pi
 
 # Abramowitz & Stegun 4.4.49: atan(z) ~ z * sum_k a_{2k} z^{2k} on [0, 1], |err| <= 2e-8.
-_ATAN_COEFFS = (1.0, -0.3333314528, 0.1999355085, -0.1420889944, 0.1065626393,
-                -0.0752896400, 0.0429096138, -0.0161657367, 0.0028662257)
+_ATAN_COEFFS = (
+    1.0,
+    -0.3333314528,
+    0.1999355085,
+    -0.1420889944,
+    0.1065626393,
+    -0.0752896400,
+    0.0429096138,
+    -0.0161657367,
+    0.0028662257,
+)
 
 
 def atan2(y: jax.Array, x: jax.Array) -> jax.Array:
@@ -109,8 +118,9 @@ class UnwrapLevel:
     beat_with: int | None = None
 
 
-def plan_unwrapping(periods: Sequence[float], *, extent: int, max_ratio: float = 8.0,
-                    name: str = "periods") -> tuple[UnwrapLevel, ...]:
+def plan_unwrapping(
+    periods: Sequence[float], *, extent: int, max_ratio: float = 8.0, name: str = "periods"
+) -> tuple[UnwrapLevel, ...]:
     """Derive the coarse-to-fine unwrapping hierarchy from a direction's projected periods.
 
     The smallest period p0 is the finest level. Every other period p is used directly when
@@ -145,11 +155,13 @@ def plan_unwrapping(periods: Sequence[float], *, extent: int, max_ratio: float =
         if coarse.period / fine.period > max_ratio:
             raise ValueError(
                 f"{name}: levels {coarse.period:.4g} px and {fine.period:.4g} px differ by more than "
-                f"max_ratio={max_ratio}; the coarse level cannot resolve the finer fringe order")
+                f"max_ratio={max_ratio}; the coarse level cannot resolve the finer fringe order"
+            )
     if levels[0].period < extent:
         raise ValueError(
             f"{name}: the schedule cannot be unwrapped: its longest (synthetic) period "
-            f"{levels[0].period:.4g} px is shorter than the projector extent {extent} px")
+            f"{levels[0].period:.4g} px is shorter than the projector extent {extent} px"
+        )
     return tuple(levels)
 
 
@@ -165,13 +177,14 @@ def level_phases(phi, levels: Sequence[UnwrapLevel]) -> list[jax.Array]:
     return out
 
 
-def unwrap_hierarchical(phases: jax.Array, periods: Sequence[float], *,
-                        order_tolerance: float = 0.3) -> tuple[jax.Array, jax.Array]:
+def unwrap_hierarchical(
+    phases: jax.Array, periods: Sequence[float], *, order_tolerance: float = 0.3
+) -> tuple[jax.Array, jax.Array]:
     """Hierarchical temporal unwrapping of level phases, coarse to fine (paper eq. 4).
 
     Args:
-      phases: ``(L, ...)`` (or a length-L sequence of arrays) wrapped phases in [0, 2 pi) of levels with ``periods`` (longest first,
-        the first covering the whole projector).
+      phases: ``(L, ...)`` (or a length-L sequence of arrays) wrapped phases in [0, 2 pi) of levels
+        with ``periods`` (longest first, the first covering the whole projector).
       periods: ``L`` static level periods in projector px.
       order_tolerance: largest accepted disagreement between a coarse estimate and the finer
         level, as a fraction of the finer period.
@@ -196,14 +209,13 @@ class Decoded(NamedTuple):
     """Result of :func:`decode_psp`; all maps ``(H, W)`` unless noted."""
 
     correspondence: jax.Array  # (H, W, 2): x_p, y_p in projector px, NaN where invalid
-    mask: jax.Array            # valid pixels
-    modulation: jax.Array      # B of the high-frequency fringes (mean of x and y)
-    mean: jax.Array            # A of the high-frequency fringes
-    order_error: jax.Array     # pixels whose fringe orders disagreed across levels
+    mask: jax.Array  # valid pixels
+    modulation: jax.Array  # B of the high-frequency fringes (mean of x and y)
+    mean: jax.Array  # A of the high-frequency fringes
+    order_error: jax.Array  # pixels whose fringe orders disagreed across levels
 
 
-def decode_direction(frames: jax.Array, levels: Sequence[UnwrapLevel], *,
-                     order_tolerance: float = 0.3):
+def decode_direction(frames: jax.Array, levels: Sequence[UnwrapLevel], *, order_tolerance: float = 0.3):
     """Unwrapped coordinate of one direction from ``(P, N, H, W)`` frames (period, step, ...).
 
     Returns ``(position, consistent, min_modulation, a_hf, b_hf)``, each ``(H, W)``.
@@ -218,18 +230,27 @@ def decode_direction(frames: jax.Array, levels: Sequence[UnwrapLevel], *,
         phi[i], a_i, b[i] = wrapped_phase(frames[i])
         if i == i0:
             a_hf = a_i
-    position, consistent = unwrap_hierarchical(level_phases(phi, levels), [lv.period for lv in levels],
-                                               order_tolerance=order_tolerance)
+    position, consistent = unwrap_hierarchical(
+        level_phases(phi, levels), [lv.period for lv in levels], order_tolerance=order_tolerance
+    )
     b_min = functools.reduce(jnp.minimum, [b[i] for i in used])
     return position, consistent, b_min, a_hf, b[i0]
 
 
-@functools.partial(jax.jit, static_argnames=("levels_x", "levels_y", "projector_shape",
-                                             "min_modulation", "order_tolerance"))
-def decode_psp(frames_x: jax.Array, frames_y: jax.Array, *, levels_x: tuple[UnwrapLevel, ...],
-               levels_y: tuple[UnwrapLevel, ...], projector_shape: tuple[int, int],
-               min_modulation: float = 0.01, order_tolerance: float = 0.3,
-               saturated: jax.Array | None = None) -> Decoded:
+@functools.partial(
+    jax.jit, static_argnames=("levels_x", "levels_y", "projector_shape", "min_modulation", "order_tolerance")
+)
+def decode_psp(
+    frames_x: jax.Array,
+    frames_y: jax.Array,
+    *,
+    levels_x: tuple[UnwrapLevel, ...],
+    levels_y: tuple[UnwrapLevel, ...],
+    projector_shape: tuple[int, int],
+    min_modulation: float = 0.01,
+    order_tolerance: float = 0.3,
+    saturated: jax.Array | None = None,
+) -> Decoded:
     """Camera-to-projector correspondence and validity from both directions' PSP frames.
 
     Args:
@@ -272,6 +293,7 @@ def correspondence_jacobian_det(correspondence: jax.Array) -> jax.Array:
     ground-truth footprints). One-sided differences at borders and next to invalid pixels;
     NaN where no difference is available.
     """
+
     def d(axis):
         fwd = jnp.roll(correspondence, -1, axis) - correspondence
         bwd = correspondence - jnp.roll(correspondence, 1, axis)

@@ -62,8 +62,7 @@ def _check_method(method: str) -> str:
 def _check_mosaic_shape(shape: tuple[int, ...], name: str, *, min_size: int = 2) -> None:
     if len(shape) != 2 or shape[0] % 2 or shape[1] % 2 or min(shape) < min_size:
         raise ValueError(
-            f"{name} must be a 2-D Bayer mosaic (H, W) with even H, W >= {min_size}, "
-            f"got shape {tuple(shape)}"
+            f"{name} must be a 2-D Bayer mosaic (H, W) with even H, W >= {min_size}, got shape {tuple(shape)}"
         )
 
 
@@ -286,9 +285,7 @@ def _median_planes_impl(mosaic: jax.Array, size: int) -> jax.Array:
     r = size // 2
     hh, ww = mosaic.shape
     padded = _pad_planes_symmetric(mosaic, r)
-    views = [
-        lax.slice(padded, (2 * i, 2 * j), (2 * i + hh, 2 * j + ww)) for i in range(size) for j in range(size)
-    ]
+    views = [lax.slice(padded, (2 * i, 2 * j), (2 * i + hh, 2 * j + ww)) for i in range(size) for j in range(size)]
     return _median_of(views)
 
 
@@ -315,9 +312,7 @@ def _from_kernel(kernel: list[list[float]], scale: float) -> _Taps:
 
 # Malvar et al. 2004, Fig. 2: green at red/blue sites; red/blue at a green site whose row
 # holds that colour ("ROW") or whose column does ("COL"); red at blue sites and vice versa.
-_MALVAR_G = _from_kernel(
-    [[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1], [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]], 8
-)
+_MALVAR_G = _from_kernel([[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1], [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]], 8)
 _MALVAR_ROW = _from_kernel(
     [[0, 0, 0.5, 0, 0], [0, -1, 0, -1, 0], [-1, 4, 5, 4, -1], [0, -1, 0, -1, 0], [0, 0, 0.5, 0, 0]], 8
 )

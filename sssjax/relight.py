@@ -50,17 +50,19 @@ def splat_band(tiles: jax.Array, weights: jax.Array) -> jax.Array:
 
     def body(i, out):
         dy, dx = i // k, i % k
-        f = lax.dynamic_index_in_dim(lax.dynamic_index_in_dim(tiles, dy, axis=2, keepdims=False),
-                                     dx, axis=2, keepdims=False)  # (B, W, C)
+        f = lax.dynamic_index_in_dim(
+            lax.dynamic_index_in_dim(tiles, dy, axis=2, keepdims=False), dx, axis=2, keepdims=False
+        )  # (B, W, C)
         cur = lax.dynamic_slice(out, (0, dy, dx, 0), (p, b, w, c))
         return lax.dynamic_update_slice(out, cur + f[None] * weights, (0, dy, dx, 0))
 
     out = lax.fori_loop(0, k * k, body, out)
-    return out[:, :, k // 2: k // 2 + w]
+    return out[:, :, k // 2 : k // 2 + w]
 
 
-def _predict_batch(predict, inputs: np.ndarray, energy: np.ndarray | None, centres: np.ndarray, *, k: int,
-                   batch: int, channels: int) -> np.ndarray:
+def _predict_batch(
+    predict, inputs: np.ndarray, energy: np.ndarray | None, centres: np.ndarray, *, k: int, batch: int, channels: int
+) -> np.ndarray:
     """Footprints ``(n, K, K, C)`` of ``n <= batch`` pixels ``centres (n, 2)``, predicted as one
     zero-padded batch of fixed size (centres -1 in the padding) so jitted models never retrace."""
     n = len(centres)
@@ -74,10 +76,19 @@ def _predict_batch(predict, inputs: np.ndarray, energy: np.ndarray | None, centr
     return np.asarray(predict(x_in, e_in, c_in))[:n]
 
 
-def relight_streamed(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], *, inputs: np.ndarray,
-                     energy: np.ndarray | None, correspondence: np.ndarray, mask: np.ndarray,
-                     patterns: np.ndarray, k: int, band_rows: int = 16, batch: int = 512,
-                     progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+def relight_streamed(
+    predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+    *,
+    inputs: np.ndarray,
+    energy: np.ndarray | None,
+    correspondence: np.ndarray,
+    mask: np.ndarray,
+    patterns: np.ndarray,
+    k: int,
+    band_rows: int = 16,
+    batch: int = 512,
+    progress: Callable[[int, int], None] | None = None,
+) -> np.ndarray:
     """Relight a view with ``P`` patterns, streaming footprints band by band.
 
     Args:
@@ -93,7 +104,9 @@ def relight_streamed(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.
     """
     h, w, _ = inputs.shape
     if correspondence.shape != (h, w, 2) or mask.shape != (h, w):
-        raise ValueError(f"correspondence {correspondence.shape} / mask {mask.shape} do not match inputs {inputs.shape}")
+        raise ValueError(
+            f"correspondence {correspondence.shape} / mask {mask.shape} do not match inputs {inputs.shape}"
+        )
     patterns = jnp.asarray(patterns, jnp.float32)
     if patterns.ndim != 4:
         raise ValueError(f"patterns must be (P, Hp, Wp, C), got {patterns.shape}")
@@ -103,24 +116,25 @@ def relight_streamed(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.
     for r0 in range(0, h, band_rows):
         rows = min(band_rows, h - r0)
         band_mask = np.zeros((band_rows, w), bool)
-        band_mask[:rows] = mask[r0:r0 + rows]
+        band_mask[:rows] = mask[r0 : r0 + rows]
         yx = np.argwhere(band_mask)
         tiles = np.zeros((band_rows * w, k, k, c), np.float32)
         for s in range(0, len(yx), batch):
-            chunk = yx[s:s + batch]
+            chunk = yx[s : s + batch]
             out = _predict_batch(predict, inputs, energy, chunk + [r0, 0], k=k, batch=batch, channels=c)
             tiles[chunk[:, 0] * w + chunk[:, 1]] = out
-        band_corr = jnp.full((band_rows, w, 2), jnp.nan).at[:rows].set(corr[r0:r0 + rows])
+        band_corr = jnp.full((band_rows, w, 2), jnp.nan).at[:rows].set(corr[r0 : r0 + rows])
         weights = splat_lib.sample_projector(patterns, band_corr, fill=0.0)
         strip = splat_band(jnp.asarray(tiles.reshape(band_rows, w, k, k, c)), weights)
-        frame[:, r0:r0 + band_rows + k - 1] += np.asarray(strip)[:, : min(band_rows + k - 1, h + k - 1 - r0)]
+        frame[:, r0 : r0 + band_rows + k - 1] += np.asarray(strip)[:, : min(band_rows + k - 1, h + k - 1 - r0)]
         if progress is not None:
             progress(r0 + rows, h)
-    return frame[:, k // 2: k // 2 + h]
+    return frame[:, k // 2 : k // 2 + h]
 
 
-def relight_unstreamed(footprints: jax.Array, correspondence: jax.Array, mask: jax.Array,
-                       patterns: jax.Array) -> jax.Array:
+def relight_unstreamed(
+    footprints: jax.Array, correspondence: jax.Array, mask: jax.Array, patterns: jax.Array
+) -> jax.Array:
     """Reference: all footprints ``(H, W, K, K, C)`` at once through the public splat."""
     corr = jnp.where(mask[..., None], correspondence, jnp.nan)
     weights = splat_lib.sample_projector(patterns, corr, fill=0.0)
@@ -143,15 +157,23 @@ def _masked_laplacian(x: jax.Array, m: jax.Array) -> jax.Array:
         d = (b(x) - a(x)) * (a(m) * b(m))
         pad = [(0, 0)] * x.ndim
         pad[axis] = (1, 0)
-        out = out + jnp.pad(d, pad)            # + d at the later pixel
+        out = out + jnp.pad(d, pad)  # + d at the later pixel
         pad[axis] = (0, 1)
-        out = out - jnp.pad(d, pad)            # - d at the earlier pixel
+        out = out - jnp.pad(d, pad)  # - d at the earlier pixel
     return out
 
 
 @functools.partial(jax.jit, static_argnames=("iterations",))
-def energy_gains(footprints: jax.Array, weights: jax.Array, frames: jax.Array, mask: jax.Array, *,
-                 damping: float = 0.01, smoothness: float = 0.0, iterations: int = 60) -> jax.Array:
+def energy_gains(
+    footprints: jax.Array,
+    weights: jax.Array,
+    frames: jax.Array,
+    mask: jax.Array,
+    *,
+    damping: float = 0.01,
+    smoothness: float = 0.0,
+    iterations: int = 60,
+) -> jax.Array:
     """Per-pixel, per-channel gains ``g (H, W, C)`` that make predicted footprints reproduce the
     view's own captures (docs/fidelity.md, "Energy from the view's captures").
 
@@ -181,7 +203,7 @@ def energy_gains(footprints: jax.Array, weights: jax.Array, frames: jax.Array, m
         return jnp.sum(splat_lib.gather(footprints, r) * weights * m, axis=0)
 
     ones = jnp.ones(frames.shape[1:], footprints.dtype)
-    b = frames - fwd(ones)          # solve for d = g - 1, damped towards 0
+    b = frames - fwd(ones)  # solve for d = g - 1, damped towards 0
     diag = jnp.sum(adj(fwd(ones)) * ones) / jnp.maximum(jnp.sum(m) * frames.shape[-1], 1.0)
     lam, mu = damping * diag, smoothness * diag
 
@@ -207,17 +229,25 @@ def energy_gains(footprints: jax.Array, weights: jax.Array, frames: jax.Array, m
     return jnp.clip(jnp.where(mask[..., None], 1.0 + x, 1.0), 0.0, 4.0)
 
 
-def predict_footprints(predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], *, inputs: np.ndarray,
-                       energy: np.ndarray | None, mask: np.ndarray, k: int, batch: int = 512) -> np.ndarray:
+def predict_footprints(
+    predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+    *,
+    inputs: np.ndarray,
+    energy: np.ndarray | None,
+    mask: np.ndarray,
+    k: int,
+    batch: int = 512,
+) -> np.ndarray:
     """Every masked pixel's footprint ``(H, W, K, K, C)`` (zero elsewhere), in fixed-size batches
     (the predictor signature of :func:`relight_streamed`). For views that fit in memory."""
     h, w, _ = inputs.shape
     yx = np.argwhere(mask)
     out = None
     for s in range(0, len(yx), batch):
-        chunk = yx[s:s + batch]
-        tiles = _predict_batch(predict, inputs, energy, chunk, k=k, batch=batch,
-                               channels=3 if energy is None else energy.shape[-1])
+        chunk = yx[s : s + batch]
+        tiles = _predict_batch(
+            predict, inputs, energy, chunk, k=k, batch=batch, channels=3 if energy is None else energy.shape[-1]
+        )
         if out is None:
             out = np.zeros((h, w) + tiles.shape[1:], np.float32)
         out[chunk[:, 0], chunk[:, 1]] = tiles

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from sssjax.splat import sample_projector, splat
+from sssjax.splat import splat
 
 SEQUENCES = ("psp_hf", "relight", "calib", "dots")
 
@@ -107,8 +107,9 @@ def _check_crop(crop: int, k: int, h: int, w: int, name: str) -> None:
     if not isinstance(crop, (int, np.integer)) or crop < 1:
         raise ValueError(f"crop: expected a crop size >= 1 pixel, got {crop!r}")
     if crop > min(h, w):
-        raise ValueError(f"crop: a {crop} x {crop} crop is larger than {name}'s {h} x {w} image; "
-                         f"use crop <= {min(h, w)}")
+        raise ValueError(
+            f"crop: a {crop} x {crop} crop is larger than {name}'s {h} x {w} image; use crop <= {min(h, w)}"
+        )
 
 
 # ----------------------------------------------------------------------------- crops
@@ -143,8 +144,9 @@ def _window_tiles(window: jax.Array, r: int, k: int) -> jax.Array:
     return tiles.reshape(r * r, k, k, window.shape[-1])
 
 
-def region_footprints(params: Any, predict: Predict, view: RelitView, origin: jax.Array, *, k: int,
-                      crop: int) -> tuple[jax.Array, jax.Array]:
+def region_footprints(
+    params: Any, predict: Predict, view: RelitView, origin: jax.Array, *, k: int, crop: int
+) -> tuple[jax.Array, jax.Array]:
     """Footprints and pattern weights of every pixel that reaches a crop (module docstring).
 
     Args:
@@ -179,8 +181,16 @@ def region_footprints(params: Any, predict: Predict, view: RelitView, origin: ja
     return fp.reshape(r, r, k, k, c), weights
 
 
-def crop_relit_loss(params: Any, predict: Predict, view: RelitView, origin: jax.Array, *, k: int, crop: int,
-                    patterns: jax.Array | None = None) -> jax.Array:
+def crop_relit_loss(
+    params: Any,
+    predict: Predict,
+    view: RelitView,
+    origin: jax.Array,
+    *,
+    k: int,
+    crop: int,
+    patterns: jax.Array | None = None,
+) -> jax.Array:
     """The relit-image loss of one crop: object-masked squared error of the splatted rendering.
 
     ``sum over object pixels y of the crop, patterns p, channels c of
@@ -207,7 +217,7 @@ def crop_relit_loss(params: Any, predict: Predict, view: RelitView, origin: jax.
         p = patterns.shape[0]
     fp, weights = region_footprints(params, predict, view, origin, k=k, crop=crop)
     lo = k - 1 - k // 2
-    rendered = splat(fp, weights)[:, lo:lo + crop, lo:lo + crop]
+    rendered = splat(fp, weights)[:, lo : lo + crop, lo : lo + crop]
     y0, x0, z = origin[0], origin[1], jnp.int32(0)
     captured = lax.dynamic_slice(view.captured, (z, y0, x0, z), (p, crop, crop, c))
     mask = lax.dynamic_slice(jnp.asarray(view.mask, bool), (y0, x0), (crop, crop))
@@ -215,8 +225,16 @@ def crop_relit_loss(params: Any, predict: Predict, view: RelitView, origin: jax.
     return jnp.sum(sq) / (crop * crop * p * c)
 
 
-def relit_loss(params: Any, predict: Predict, view: RelitView, key: jax.Array, *, k: int, crop: int = 16,
-               patterns_per_step: int | None = None) -> jax.Array:
+def relit_loss(
+    params: Any,
+    predict: Predict,
+    view: RelitView,
+    key: jax.Array,
+    *,
+    k: int,
+    crop: int = 16,
+    patterns_per_step: int | None = None,
+) -> jax.Array:
     """The relit-image loss on a random crop (issue "relit-image loss"; paper "Inference and
     Relighting": footprints weighted by the bilinearly sampled projector colour, splatted).
 
@@ -240,12 +258,13 @@ def relit_loss(params: Any, predict: Predict, view: RelitView, key: jax.Array, *
     origin = sample_crop(k_crop, view.mask, crop=crop)
     patterns = None
     if patterns_per_step is not None and int(patterns_per_step) < p:
-        patterns = jax.random.permutation(k_pat, p)[:int(patterns_per_step)]
+        patterns = jax.random.permutation(k_pat, p)[: int(patterns_per_step)]
     return crop_relit_loss(params, predict, view, origin, k=k, crop=crop, patterns=patterns)
 
 
-def make_relit_term(views: Sequence[RelitView], *, k: int, crop: int = 16,
-                    patterns_per_step: int | None = None) -> Callable[[Any, Predict, Any, jax.Array], jax.Array]:
+def make_relit_term(
+    views: Sequence[RelitView], *, k: int, crop: int = 16, patterns_per_step: int | None = None
+) -> Callable[[Any, Predict, Any, jax.Array], jax.Array]:
     """The relit-image loss as a training term: ``term(params, predict, batch, key) -> scalar``
     for ``sssjax.train.train_and_evaluate(extra_terms={"relit": term})`` (``batch`` is unused).
 
@@ -264,8 +283,9 @@ def make_relit_term(views: Sequence[RelitView], *, k: int, crop: int = 16,
         p, h, w, cin, c = check_view(v, name=f"views[{i}]")
         _check_crop(crop, k, h, w, f"views[{i}]")
         if patterns_per_step is not None and not 1 <= int(patterns_per_step) <= p:
-            raise ValueError(f"patterns_per_step: expected 1..{p} (views[{i}] has {p} patterns) or None, "
-                             f"got {patterns_per_step}")
+            raise ValueError(
+                f"patterns_per_step: expected 1..{p} (views[{i}] has {p} patterns) or None, got {patterns_per_step}"
+            )
         shapes.append(jax.tree.map(jnp.shape, tuple(v)))
     loss = functools.partial(relit_loss, k=k, crop=crop, patterns_per_step=patterns_per_step)
 
@@ -274,6 +294,7 @@ def make_relit_term(views: Sequence[RelitView], *, k: int, crop: int = 16,
 
         def term(params, predict, batch, key):
             return loss(params, predict, view, key)
+
         return term
 
     if all(s == shapes[0] for s in shapes):
@@ -283,6 +304,7 @@ def make_relit_term(views: Sequence[RelitView], *, k: int, crop: int = 16,
             k_view, k_loss = jax.random.split(key)
             i = jax.random.randint(k_view, (), 0, len(views))
             return loss(params, predict, jax.tree.map(lambda a: a[i], stacked), k_loss)
+
         return term
 
     def term(params, predict, batch, key):
@@ -290,6 +312,7 @@ def make_relit_term(views: Sequence[RelitView], *, k: int, crop: int = 16,
         i = jax.random.randint(k_view, (), 0, len(views))
         branches = [functools.partial(lambda v, pr, kk: loss(pr, predict, v, kk), v) for v in views]
         return lax.switch(i, branches, params, k_loss)
+
     return term
 
 
@@ -323,7 +346,7 @@ def predict_footprints(params: Any, predict: Predict, view: RelitView, *, k: int
     out = np.zeros((h * w, k, k, c), np.float32)
     n = len(coords)
     for s in range(0, n, chunk):
-        part = coords[s:s + chunk]
+        part = coords[s : s + chunk]
         m = len(part)
         if m < chunk:
             part = np.concatenate([part, np.repeat(part[-1:], chunk - m, 0)])

@@ -74,8 +74,10 @@ def _check_footprints(footprints: jax.Array, name: str, offset_major: bool) -> t
     else:
         h, w, k0, k1, c = footprints.shape
     if k0 != k1:
-        raise ValueError(f"{name}: footprint tiles must be square {layout}, got K sizes {k0} x {k1} "
-                         f"(shape {tuple(footprints.shape)})")
+        raise ValueError(
+            f"{name}: footprint tiles must be square {layout}, got K sizes {k0} x {k1} "
+            f"(shape {tuple(footprints.shape)})"
+        )
     if k0 < 1 or h < 1 or w < 1 or c < 1:
         raise ValueError(f"{name}: every dimension must be >= 1, got shape {tuple(footprints.shape)}")
     if not jnp.issubdtype(footprints.dtype, jnp.floating):
@@ -88,8 +90,10 @@ def _check_image(image: jax.Array, name: str, h: int, w: int, c: int) -> bool:
     if image.ndim not in (3, 4):
         raise ValueError(f"{name}: expected (H, W, C) or (P, H, W, C), got shape {tuple(image.shape)}")
     if tuple(image.shape[-3:]) != (h, w, c):
-        raise ValueError(f"{name}: spatial size and channels {tuple(image.shape[-3:])} do not match the "
-                         f"footprints' (H, W, C) = {(h, w, c)}")
+        raise ValueError(
+            f"{name}: spatial size and channels {tuple(image.shape[-3:])} do not match the "
+            f"footprints' (H, W, C) = {(h, w, c)}"
+        )
     if image.ndim == 4 and image.shape[0] < 1:
         raise ValueError(f"{name}: the pattern batch is empty, shape {tuple(image.shape)}")
     if not jnp.issubdtype(image.dtype, jnp.floating):
@@ -105,8 +109,10 @@ def _mesh_split(mesh: Mesh, h: int, k: int) -> int:
     if h % n:
         raise ValueError(f"mesh: the footprints' H = {h} rows must divide evenly over the mesh's {n} devices")
     if n > 1 and h // n < k - 1:
-        raise ValueError(f"mesh: each of the {n} devices gets {h // n} rows, fewer than the K - 1 = {k - 1} "
-                         "row halo; use fewer devices")
+        raise ValueError(
+            f"mesh: each of the {n} devices gets {h // n} rows, fewer than the K - 1 = {k - 1} "
+            "row halo; use fewer devices"
+        )
     return n
 
 
@@ -159,6 +165,7 @@ def _splat_local(f: jax.Array, wm: jax.Array, k: int, c: int, dtype, layout: str
                 cur = lax.dynamic_slice(acc, (0, dy, dx * c), (p, rows, wc))
                 acc = lax.dynamic_update_slice(acc, cur + f_row[dx].astype(dtype)[None] * wb, (0, dy, dx * c))
             return acc
+
         return tap_row
 
     def hw_row(r0, wb):
@@ -171,6 +178,7 @@ def _splat_local(f: jax.Array, wm: jax.Array, k: int, c: int, dtype, layout: str
                 s = s + jnp.pad(f_row[None, :, :, dx] * wb4, ((0, 0), (0, 0), (dx, k - 1 - dx), (0, 0)))
             cur = lax.dynamic_slice(acc, (0, dy, 0), (p, rows, lc))
             return lax.dynamic_update_slice(acc, cur + s.reshape(p, rows, lc), (0, dy, 0))
+
         return tap_row
 
     def block(b, out):
@@ -201,8 +209,9 @@ def _gather_local(f: jax.Array, img_pad: jax.Array, k: int, c: int, dtype, layou
             f_row = lax.dynamic_slice(f, (dy, 0, r0, 0), (1, k, rows, wc))[0]
             img_row = lax.dynamic_slice_in_dim(img_b, dy, rows, 1)
             for dx in range(k):
-                acc = acc + f_row[dx].astype(dtype)[None] * img_row[:, :, dx * c:dx * c + wc]
+                acc = acc + f_row[dx].astype(dtype)[None] * img_row[:, :, dx * c : dx * c + wc]
             return acc
+
         return tap_row
 
     def hw_row(r0, img_b):
@@ -213,8 +222,9 @@ def _gather_local(f: jax.Array, img_pad: jax.Array, k: int, c: int, dtype, layou
             img_row = lax.dynamic_slice_in_dim(img4, dy, rows, 1)
             s = 0
             for dx in range(k):  # a reduction over each pixel's contiguous (K, C) row
-                s = s + f_row[None, :, :, dx] * img_row[:, :, dx:dx + w]
+                s = s + f_row[None, :, :, dx] * img_row[:, :, dx : dx + w]
             return acc + s.reshape(p, rows, wc)
+
         return tap_row
 
     def block(b, g):
@@ -235,6 +245,7 @@ def _outer_local(a: jax.Array, b_pad: jax.Array, k: int, c: int, dtype, layout: 
     w = wc // c
     a32 = a.astype(jnp.float32)
     if layout == "om":
+
         def tap(i, out):
             dy, dx = i // k, i % k
             win = lax.dynamic_slice(b_pad, (0, dy, dx * c), (p, h, wc)).astype(jnp.float32)
@@ -247,7 +258,7 @@ def _outer_local(a: jax.Array, b_pad: jax.Array, k: int, c: int, dtype, layout: 
 
     def tap_row(dy, out):
         rows_b = lax.dynamic_slice_in_dim(b4, dy, h, 1).astype(jnp.float32)
-        slab = jnp.stack([jnp.sum(a4 * rows_b[:, :, dx:dx + w], axis=0) for dx in range(k)], axis=2)
+        slab = jnp.stack([jnp.sum(a4 * rows_b[:, :, dx : dx + w], axis=0) for dx in range(k)], axis=2)
         return lax.dynamic_update_slice(out, slab.astype(dtype)[:, :, None], (0, 0, dy, 0, 0))
 
     return lax.fori_loop(0, k, tap_row, jnp.zeros((h, w, k, k, c), dtype))
@@ -278,25 +289,30 @@ def _splat_impl(f, wm, k: int, c: int, mesh: Mesh | None, dtype, layout: str) ->
     _, h, wc = wm.shape
     if mesh is None or mesh.size == 1:
         out = _splat_local(f, wm, k, c, dtype, layout)
-        return out[:, lo:lo + h, lo * c:lo * c + wc]
+        return out[:, lo : lo + h, lo * c : lo * c + wc]
     axes = tuple(mesh.axis_names)
     n = int(mesh.size)
 
     def body(f_l, wm_l):
         hl = wm_l.shape[1]
-        out = _splat_local(f_l, wm_l, k, c, dtype, layout)[:, :, lo * c:lo * c + wc]
-        own = out[:, lo:lo + hl]
+        out = _splat_local(f_l, wm_l, k, c, dtype, layout)[:, :, lo * c : lo * c + wc]
+        own = out[:, lo : lo + hl]
         # Rows above this shard belong to the previous device, rows below to the next one.
         up = lax.ppermute(out[:, :lo], axes, [(i + 1, i) for i in range(n - 1)])
-        down = lax.ppermute(out[:, lo + hl:], axes, [(i, i + 1) for i in range(n - 1)])
+        down = lax.ppermute(out[:, lo + hl :], axes, [(i, i + 1) for i in range(n - 1)])
         if lo:
-            own = own.at[:, hl - lo:].add(up)
+            own = own.at[:, hl - lo :].add(up)
         if k - 1 - lo:
-            own = own.at[:, :k - 1 - lo].add(down)
+            own = own.at[:, : k - 1 - lo].add(down)
         return own
 
-    return jax.shard_map(body, mesh=mesh, in_specs=(_f_spec(mesh, layout), _row_spec(mesh, 1, 3)),
-                         out_specs=_row_spec(mesh, 1, 3), check_vma=False)(f, wm)
+    return jax.shard_map(
+        body,
+        mesh=mesh,
+        in_specs=(_f_spec(mesh, layout), _row_spec(mesh, 1, 3)),
+        out_specs=_row_spec(mesh, 1, 3),
+        check_vma=False,
+    )(f, wm)
 
 
 def _halo_rows(x_pad: jax.Array, axes: tuple, hl: int, k: int) -> jax.Array:
@@ -317,8 +333,13 @@ def _gather_impl(f, im, k: int, c: int, mesh: Mesh | None, dtype, layout: str) -
         return _gather_local(f_l, _halo_rows(im_pad_r, axes, hl, k), k, c, dtype, layout)
 
     # The image is small next to the footprints: replicate it and let each device cut its halo.
-    return jax.shard_map(body, mesh=mesh, in_specs=(_f_spec(mesh, layout), PartitionSpec()),
-                         out_specs=_row_spec(mesh, 1, 3), check_vma=False)(f, im_pad)
+    return jax.shard_map(
+        body,
+        mesh=mesh,
+        in_specs=(_f_spec(mesh, layout), PartitionSpec()),
+        out_specs=_row_spec(mesh, 1, 3),
+        check_vma=False,
+    )(f, im_pad)
 
 
 def _outer_impl(a, b, k: int, c: int, mesh: Mesh | None, dtype, layout: str) -> jax.Array:
@@ -332,8 +353,13 @@ def _outer_impl(a, b, k: int, c: int, mesh: Mesh | None, dtype, layout: str) -> 
     def body(a_l, b_pad_r):
         return _outer_local(a_l, _halo_rows(b_pad_r, axes, hl, k), k, c, dtype, layout)
 
-    return jax.shard_map(body, mesh=mesh, in_specs=(_row_spec(mesh, 1, 3), PartitionSpec()),
-                         out_specs=_f_spec(mesh, layout), check_vma=False)(a, b_pad)
+    return jax.shard_map(
+        body,
+        mesh=mesh,
+        in_specs=(_row_spec(mesh, 1, 3), PartitionSpec()),
+        out_specs=_f_spec(mesh, layout),
+        check_vma=False,
+    )(a, b_pad)
 
 
 # ----------------------------------------------------------------------------- linear ops + VJPs
@@ -569,8 +595,10 @@ def sample_projector(pattern: jax.Array, correspondence: jax.Array, *, fill: flo
     if pattern.ndim not in (3, 4):
         raise ValueError(f"pattern: expected (Hp, Wp, C) or (P, Hp, Wp, C), got shape {tuple(pattern.shape)}")
     if correspondence.ndim != 3 or correspondence.shape[-1] != 2:
-        raise ValueError(f"correspondence: expected (H, W, 2) with [..., 0] = x_p, [..., 1] = y_p, "
-                         f"got shape {tuple(correspondence.shape)}")
+        raise ValueError(
+            f"correspondence: expected (H, W, 2) with [..., 0] = x_p, [..., 1] = y_p, "
+            f"got shape {tuple(correspondence.shape)}"
+        )
     hp, wp = pattern.shape[-3], pattern.shape[-2]
     if hp < 1 or wp < 1:
         raise ValueError(f"pattern: projector size must be >= 1 x 1, got shape {tuple(pattern.shape)}")

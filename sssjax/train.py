@@ -18,7 +18,6 @@ Batches are a pure function of ``(config.train.seed, epoch)`` and the step key i
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -26,7 +25,6 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
-import flax
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -66,9 +64,11 @@ def build_model(model_cfg: Mapping[str, Any]):
 
 def make_predict(model, parameterisation: str, *, max_log2: float = 1.0) -> Callable:
     """``predict(params, inputs (B,K,K,Cin), energy (B,C)) -> footprints (B,K,K,C)`` in target units."""
+
     def predict(params, inputs, energy):
         out = model.apply({"params": params}, inputs)
         return fp_param.to_footprint(out, energy, parameterisation=parameterisation, max_log2=max_log2)
+
     return predict
 
 
@@ -89,8 +89,9 @@ def create_state(key: jax.Array, model, optimizer, *, k: int, in_channels: int) 
     return TrainState.create(apply_fn=model.apply, params=params, tx=optimizer)
 
 
-def make_train_step(predict: Callable, loss_cfg: Mapping[str, Any],
-                    extra_terms: Mapping[str, Callable] | None = None) -> Callable:
+def make_train_step(
+    predict: Callable, loss_cfg: Mapping[str, Any], extra_terms: Mapping[str, Callable] | None = None
+) -> Callable:
     """Pure ``train_step(state, batch, key) -> (state, metrics)``.
 
     ``extra_terms[name](params, predict, batch, key) -> scalar`` adds named loss terms (e.g. the
@@ -102,8 +103,10 @@ def make_train_step(predict: Callable, loss_cfg: Mapping[str, Any],
     extra_terms = dict(extra_terms or {})
     for term, w in weights.items():
         if w > 0 and term != "footprint" and term not in extra_terms:
-            raise ValueError(f"loss.weights names term {term!r} with weight {w}, but no such term is available "
-                             f"(available: {['footprint', *extra_terms]})")
+            raise ValueError(
+                f"loss.weights names term {term!r} with weight {w}, but no such term is available "
+                f"(available: {['footprint', *extra_terms]})"
+            )
 
     def loss_fn(params, batch, key):
         terms = {}
@@ -134,8 +137,14 @@ def make_eval_step(predict: Callable) -> Callable:
     def eval_step(params, batch):
         pred = predict(params, batch["inputs"], batch["energy"])
         t = batch["targets"]
-        return {"mse": metrics.mse(pred, t), "psnr": metrics.psnr(pred, t), "ssim": metrics.ssim(pred, t),
-                "tail_error": metrics.tail_error(pred, t), "energy_error": jnp.mean(metrics.energy_error(pred, t), -1)}
+        return {
+            "mse": metrics.mse(pred, t),
+            "psnr": metrics.psnr(pred, t),
+            "ssim": metrics.ssim(pred, t),
+            "tail_error": metrics.tail_error(pred, t),
+            "energy_error": jnp.mean(metrics.energy_error(pred, t), -1),
+        }
+
     return eval_step
 
 
@@ -157,14 +166,18 @@ def device_mesh(batch_size: int | None = None) -> Mesh:
 
 def prepare_batch(batch: Mapping[str, np.ndarray], scale: float, sharding: NamedSharding | None) -> dict:
     """Host batch -> device arrays; ``energy`` is the measured light in target units."""
-    out = {"inputs": batch["inputs"], "targets": batch["targets"],
-           "energy": np.asarray(batch["light"], np.float32) * np.float32(scale)}
+    out = {
+        "inputs": batch["inputs"],
+        "targets": batch["targets"],
+        "energy": np.asarray(batch["light"], np.float32) * np.float32(scale),
+    }
     out = {k: np.asarray(v, np.float32) for k, v in out.items()}
     return jax.device_put(out, sharding) if sharding is not None else out
 
 
-def evaluate_split(eval_step, params, ds: FootprintDataset, indices: np.ndarray, *, batch_size: int,
-                   sharding, max_samples: int = 0) -> dict[str, float]:
+def evaluate_split(
+    eval_step, params, ds: FootprintDataset, indices: np.ndarray, *, batch_size: int, sharding, max_samples: int = 0
+) -> dict[str, float]:
     """Mean footprint metrics over (a deterministic subset of) ``indices``."""
     idx = np.sort(indices)
     if max_samples and len(idx) > max_samples:
@@ -174,7 +187,7 @@ def evaluate_split(eval_step, params, ds: FootprintDataset, indices: np.ndarray,
     sums: dict[str, float] = {}
     count = 0
     for s in range(0, len(idx) - len(idx) % bs, bs):
-        batch = prepare_batch(ds.take(idx[s:s + bs], BATCH_KEYS), ds.meta["target_scale"], sharding)
+        batch = prepare_batch(ds.take(idx[s : s + bs], BATCH_KEYS), ds.meta["target_scale"], sharding)
         m = jax.device_get(eval_step(params, batch))
         for key, v in m.items():
             sums[key] = sums.get(key, 0.0) + float(np.sum(v))
@@ -239,8 +252,10 @@ def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict
     mngr = checkpoint_manager(workdir, 1)
     step = mngr.latest_step()
     if step is None:
-        raise FileNotFoundError(f"{workdir / 'checkpoints'}: no checkpoint; train the run first "
-                                f"(`sssjax train --config ... --workdir {workdir}`)")
+        raise FileNotFoundError(
+            f"{workdir / 'checkpoints'}: no checkpoint; train the run first "
+            f"(`sssjax train --config ... --workdir {workdir}`)"
+        )
     model, param = build_model(config.model)
     state = create_state(jax.random.key(0), model, make_optimizer(config.optim), k=k, in_channels=in_channels)
     state = mngr.restore(step, args=ocp.args.StandardRestore(state))
@@ -248,8 +263,14 @@ def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict
 
 
 # Fields a resumed run may change: how long it trains and how often it logs, evaluates, saves.
-RESUMABLE_FIELDS = ("train.steps", "train.epochs", "train.log_every", "train.eval_every", "train.ckpt_every",
-                    "eval.max_samples")
+RESUMABLE_FIELDS = (
+    "train.steps",
+    "train.epochs",
+    "train.log_every",
+    "train.eval_every",
+    "train.ckpt_every",
+    "eval.max_samples",
+)
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -263,6 +284,7 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
 
 def validate_config(config: ml_collections.ConfigDict) -> None:
     """Out-of-range training settings are errors naming the key (before anything is written)."""
+
     def get(path: str):
         node = config
         for part in path.split("."):
@@ -271,13 +293,15 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             node = node[part]
         return node
 
-    checks = [("train.steps", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0"),
-              ("train.log_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
-              ("train.eval_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
-              ("train.ckpt_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
-              ("data.batch_size", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
-              ("optim.lr", lambda v: isinstance(v, (int, float)) and math.isfinite(v) and v > 0, "a number > 0"),
-              ("data.split.test_fraction", lambda v: isinstance(v, (int, float)) and 0 <= v < 1, "in [0, 1)")]
+    checks = [
+        ("train.steps", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0"),
+        ("train.log_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+        ("train.eval_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+        ("train.ckpt_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+        ("data.batch_size", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+        ("optim.lr", lambda v: isinstance(v, (int, float)) and math.isfinite(v) and v > 0, "a number > 0"),
+        ("data.split.test_fraction", lambda v: isinstance(v, (int, float)) and 0 <= v < 1, "in [0, 1)"),
+    ]
     for path, ok, what in checks:
         v = get(path)
         if v is not None and (isinstance(v, bool) or not ok(v)):
@@ -304,13 +328,20 @@ def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
     diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)
     if diff:
         shown = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff[:8])
-        raise ValueError(f"{workdir}: holds checkpoints trained with another config ({shown}"
-                         f"{', ...' if len(diff) > 8 else ''}); resume with the same config "
-                         "(only the step count and logging intervals may change) or use a new --workdir")
+        raise ValueError(
+            f"{workdir}: holds checkpoints trained with another config ({shown}"
+            f"{', ...' if len(diff) > 8 else ''}); resume with the same config "
+            "(only the step count and logging intervals may change) or use a new --workdir"
+        )
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike, *,
-                       extra_terms: Mapping[str, Callable] | None = None, progress: bool = True) -> dict[str, Any]:
+def train_and_evaluate(
+    config: ml_collections.ConfigDict,
+    workdir: str | os.PathLike,
+    *,
+    extra_terms: Mapping[str, Callable] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Train per ``config`` into ``workdir`` (resuming if it holds checkpoints); returns the final
     evaluation metrics per split."""
     import orbax.checkpoint as ocp
@@ -319,14 +350,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     validate_config(config)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    check_resume(workdir, config)   # before config.json is rewritten: a refused resume leaves the run as it was
+    check_resume(workdir, config)  # before config.json is rewritten: a refused resume leaves the run as it was
     ds = FootprintDataset(config.data.dataset)
-    split_cfg = SplitConfig(**{k: (tuple(v) if isinstance(v, (list, tuple)) else v)
-                               for k, v in config.data.split.to_dict().items()})
+    split_cfg = SplitConfig(
+        **{k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in config.data.split.to_dict().items()}
+    )
     labels = ds.split(split_cfg)
     train_idx = np.flatnonzero(labels == TRAIN)
-    eval_splits = {name: np.flatnonzero(labels == code) for name, code in
-                   (("test", TEST), ("heldout_view", 2), ("heldout_object", 3))}
+    eval_splits = {
+        name: np.flatnonzero(labels == code)
+        for name, code in (("test", TEST), ("heldout_view", 2), ("heldout_object", 3))
+    }
     eval_splits = {k: v for k, v in eval_splits.items() if len(v)}
 
     bs = int(config.data.batch_size)
@@ -335,8 +369,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     mesh = device_mesh(bs)
     n_dev = mesh.size
     if n_dev < jax.local_device_count():
-        print(f"sssjax train: data.batch_size={bs} splits evenly over {n_dev} of the "
-              f"{jax.local_device_count()} local devices; training on {n_dev}", file=sys.stderr)
+        print(
+            f"sssjax train: data.batch_size={bs} splits evenly over {n_dev} of the "
+            f"{jax.local_device_count()} local devices; training on {n_dev}",
+            file=sys.stderr,
+        )
     batch_sharding = NamedSharding(mesh, P("batch"))
     replicated = NamedSharding(mesh, P())
 
@@ -374,14 +411,23 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             if done % int(config.train.log_every) == 0 or done == steps:
                 m = {k: float(v) for k, v in jax.device_get(m).items()}
                 if not all(math.isfinite(v) for v in m.values()):
-                    raise NonFiniteLoss(f"non-finite training metrics at step {done}: {m}; stopping "
-                                        f"(last good checkpoint in {workdir / 'checkpoints'})")
+                    raise NonFiniteLoss(
+                        f"non-finite training metrics at step {done}: {m}; stopping "
+                        f"(last good checkpoint in {workdir / 'checkpoints'})"
+                    )
                 log.write(done, "train", m)
                 bar.set_postfix(loss=f"{m['loss']:.3g}")
             if done % int(config.train.eval_every) == 0 or done == steps:
                 for name, idx in eval_splits.items():
-                    res = evaluate_split(eval_step, state.params, ds, idx, batch_size=bs, sharding=batch_sharding,
-                                         max_samples=int(config.eval.max_samples))
+                    res = evaluate_split(
+                        eval_step,
+                        state.params,
+                        ds,
+                        idx,
+                        batch_size=bs,
+                        sharding=batch_sharding,
+                        max_samples=int(config.eval.max_samples),
+                    )
                     if res:
                         log.write(done, name, res)
                         results[name] = res
@@ -391,8 +437,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             bar.update(1)
         if start_step >= steps:  # nothing to train: still report the evaluation
             for name, idx in eval_splits.items():
-                results[name] = evaluate_split(eval_step, state.params, ds, idx, batch_size=bs,
-                                               sharding=batch_sharding, max_samples=int(config.eval.max_samples))
+                results[name] = evaluate_split(
+                    eval_step,
+                    state.params,
+                    ds,
+                    idx,
+                    batch_size=bs,
+                    sharding=batch_sharding,
+                    max_samples=int(config.eval.max_samples),
+                )
     finally:
         bar.close()
         mngr.wait_until_finished()
@@ -406,9 +459,12 @@ def mean_footprint_baseline(ds: FootprintDataset, train_idx: np.ndarray, test_id
     """Footprint metrics of predicting the training mean tile everywhere (a baseline)."""
     mean = np.zeros((ds.k, ds.k, ds.meta["channels"]), np.float64)
     for s in range(0, len(train_idx), 4096):
-        mean += ds.take(train_idx[s:s + 4096], ("targets",))["targets"].sum(0)
+        mean += ds.take(train_idx[s : s + 4096], ("targets",))["targets"].sum(0)
     mean = (mean / max(len(train_idx), 1)).astype(np.float32)
     t = ds.take(test_idx, ("targets",))["targets"]
     pred = np.broadcast_to(mean, t.shape)
-    return {"mse": float(np.mean((pred - t) ** 2)), "psnr": float(np.mean(metrics.psnr(pred, t))),
-            "loss_mse": float(np.mean((pred - t) ** 2))}
+    return {
+        "mse": float(np.mean((pred - t) ** 2)),
+        "psnr": float(np.mean(metrics.psnr(pred, t))),
+        "loss_mse": float(np.mean((pred - t) ** 2)),
+    }

@@ -25,8 +25,9 @@ def rgb_session(tmp_path_factory):
     from hw.simulate import simulate
 
     out = tmp_path_factory.mktemp("sessions") / "soap-front-rgb"
-    return simulate(out, preset="soap", view="front", size="smoke", cfa=None, noise=False,
-                    dot_shifts=SMOKE_SHIFTS, progress=False)
+    return simulate(
+        out, preset="soap", view="front", size="smoke", cfa=None, noise=False, dot_shifts=SMOKE_SHIFTS, progress=False
+    )
 
 
 @pytest.fixture(scope="session")

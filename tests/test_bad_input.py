@@ -38,8 +38,11 @@ def cli(monkeypatch, capsys, *argv: str) -> tuple[int, str]:
 
 def digest(folder: Path) -> dict[str, str]:
     """Every file's SHA-256 under ``folder`` (relative names)."""
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -58,20 +61,31 @@ def short_run(tmp_path_factory, smoke_dataset):
     from sssjax.train import train_and_evaluate
 
     work = tmp_path_factory.mktemp("bad_input") / "run"
-    cfg = smoke_train_config(smoke_dataset, train__steps=3, train__ckpt_every=2, train__eval_every=3,
-                             train__log_every=1)
+    cfg = smoke_train_config(
+        smoke_dataset, train__steps=3, train__ckpt_every=2, train__eval_every=3, train__log_every=1
+    )
     train_and_evaluate(cfg, work, progress=False)
     return work, cfg
 
 
 # --- data loss ------------------------------------------------------------------------------
 
+
 def test_reextract_with_a_bad_dtype_keeps_the_dataset(monkeypatch, capsys, crop_dataset, full_dots_session):
     """`extract --dtype int8` into an existing dataset is refused by the argument parser and the
     dataset stays bit-identical."""
     before = digest(crop_dataset)
-    code, err = cli(monkeypatch, capsys, "extract", "--session", str(full_dots_session), "--out", str(crop_dataset),
-                    "--dtype", "int8")
+    code, err = cli(
+        monkeypatch,
+        capsys,
+        "extract",
+        "--session",
+        str(full_dots_session),
+        "--out",
+        str(crop_dataset),
+        "--dtype",
+        "int8",
+    )
     assert code == 2 and "--dtype" in err and "int8" in err
     assert digest(crop_dataset) == before
 
@@ -83,10 +97,12 @@ def test_failed_reextract_keeps_the_dataset(monkeypatch, capsys, crop_dataset, t
     from sssjax.io.dataset import FootprintDataset
 
     before = digest(crop_dataset)
-    nodots = simulate(tmp_path / "nodots", preset="soap", view="back", size="smoke", dots=False, relight=(),
-                      progress=False)
-    code, err = cli(monkeypatch, capsys, "extract", "--session", str(nodots), "--out", str(crop_dataset),
-                    "--targets", "crop")
+    nodots = simulate(
+        tmp_path / "nodots", preset="soap", view="back", size="smoke", dots=False, relight=(), progress=False
+    )
+    code, err = cli(
+        monkeypatch, capsys, "extract", "--session", str(nodots), "--out", str(crop_dataset), "--targets", "crop"
+    )
     assert code == 2 and str(nodots) in err
     assert digest(crop_dataset) == before
     assert len(FootprintDataset(crop_dataset)) > 0
@@ -122,8 +138,20 @@ def test_sigkill_during_reextract_never_loses_the_dataset(crop_dataset, full_dot
     ds = tmp_path / "ds"
     shutil.copytree(crop_dataset, ds)
     before = digest(ds)
-    argv = [sys.executable, "-m", "sssjax.cli", "extract", "--session", str(full_dots_session), "--out", str(ds),
-            "--targets", "crop", "--dtype", "float32"]
+    argv = [
+        sys.executable,
+        "-m",
+        "sssjax.cli",
+        "extract",
+        "--session",
+        str(full_dots_session),
+        "--out",
+        str(ds),
+        "--targets",
+        "crop",
+        "--dtype",
+        "float32",
+    ]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     t0 = time.time()
     subprocess.run(argv, env=env, check=True, capture_output=True, cwd=REPO, timeout=300)
@@ -163,8 +191,9 @@ def test_last_step_is_always_checkpointed(short_run):
     assert checkpoint_manager(work, 1).latest_step() == 3
 
 
-def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(monkeypatch, capsys, short_run,
-                                                                   full_dots_session, tmp_path):
+def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(
+    monkeypatch, capsys, short_run, full_dots_session, tmp_path
+):
     """Two patterns with the same file stem would overwrite each other: refused before any work,
     naming both files; --band-rows -3 is an error naming it; nothing is written."""
     from sssjax.io import images
@@ -176,18 +205,42 @@ def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(monkeypatch,
     for d in ("a", "b"):
         images.write_image(tmp_path / d / "same.exr", pat)
     out = tmp_path / "out"
-    code, err = cli(monkeypatch, capsys, "relight", "--run", str(work), "--session", str(full_dots_session),
-                    "--pattern", str(tmp_path / "a" / "same.exr"), "--pattern", str(tmp_path / "b" / "same.exr"),
-                    "--out", str(out))
+    code, err = cli(
+        monkeypatch,
+        capsys,
+        "relight",
+        "--run",
+        str(work),
+        "--session",
+        str(full_dots_session),
+        "--pattern",
+        str(tmp_path / "a" / "same.exr"),
+        "--pattern",
+        str(tmp_path / "b" / "same.exr"),
+        "--out",
+        str(out),
+    )
     assert code == 2 and "same name" in err and "a/same.exr" in err and "b/same.exr" in err
-    code, err = cli(monkeypatch, capsys, "relight", "--run", str(work), "--session", str(full_dots_session),
-                    "--pattern", str(tmp_path / "a" / "same.exr"), "--out", str(out), "--band-rows", "-3")
+    code, err = cli(
+        monkeypatch,
+        capsys,
+        "relight",
+        "--run",
+        str(work),
+        "--session",
+        str(full_dots_session),
+        "--pattern",
+        str(tmp_path / "a" / "same.exr"),
+        "--out",
+        str(out),
+        "--band-rows",
+        "-3",
+    )
     assert code == 2 and "--band-rows -3" in err
     assert not out.exists() and not (work / "color").exists()
 
 
-def test_relight_refuses_non_finite_or_negative_patterns(monkeypatch, capsys, short_run, full_dots_session,
-                                                         tmp_path):
+def test_relight_refuses_non_finite_or_negative_patterns(monkeypatch, capsys, short_run, full_dots_session, tmp_path):
     """A pattern with NaN or negative values is an error naming the file."""
     from sssjax.io import images
 
@@ -196,12 +249,24 @@ def test_relight_refuses_non_finite_or_negative_patterns(monkeypatch, capsys, sh
         pat = np.full((48, 48, 3), 0.5, np.float32)
         pat[3, 4] = val
         images.write_image(tmp_path / f"{name}.exr", pat)
-        code, err = cli(monkeypatch, capsys, "relight", "--run", str(work), "--session", str(full_dots_session),
-                        "--pattern", str(tmp_path / f"{name}.exr"), "--out", str(tmp_path / "out"))
+        code, err = cli(
+            monkeypatch,
+            capsys,
+            "relight",
+            "--run",
+            str(work),
+            "--session",
+            str(full_dots_session),
+            "--pattern",
+            str(tmp_path / f"{name}.exr"),
+            "--out",
+            str(tmp_path / "out"),
+        )
         assert code == 2 and f"{name}.exr" in err, err
 
 
 # --- silently wrong -------------------------------------------------------------------------
+
 
 def test_simulate_refuses_to_resume_into_another_object(tmp_path, monkeypatch, capsys):
     """Resuming `simulate` into a folder holding another object's session is refused, naming
@@ -223,8 +288,11 @@ def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_p
 
     with pytest.raises(ValueError, match=r"argument\(s\) step not used"):
         load_config(str(REPO / "experiments" / "paper.py") + ":smoke,step=4")
-    for key, val, pat in (("train__steps", -1, r"train\.steps=-1"), ("optim__lr", -1e-3, r"optim\.lr=-0\.001"),
-                          ("train__log_every", 0, r"train\.log_every=0")):
+    for key, val, pat in (
+        ("train__steps", -1, r"train\.steps=-1"),
+        ("optim__lr", -1e-3, r"optim\.lr=-0\.001"),
+        ("train__log_every", 0, r"train\.log_every=0"),
+    ):
         with pytest.raises(ValueError, match=pat):
             validate_config(smoke_train_config(smoke_dataset, **{key: val}))
     bad = tmp_path / "bad.py"
@@ -239,9 +307,11 @@ def test_malformed_session_json_names_the_file(tmp_path, full_dots_session):
     from sssjax.io.session import Session, SessionError
 
     meta = json.loads((Path(full_dots_session) / "session.json").read_text())
-    for name, text in (("list", "[1, 2]"),
-                       ("null", json.dumps(dict(meta, camera=dict(meta["camera"], white_level=None)))),
-                       ("abc", json.dumps(dict(meta, camera=dict(meta["camera"], black_level="abc"))))):
+    for name, text in (
+        ("list", "[1, 2]"),
+        ("null", json.dumps(dict(meta, camera=dict(meta["camera"], white_level=None)))),
+        ("abc", json.dumps(dict(meta, camera=dict(meta["camera"], black_level="abc")))),
+    ):
         s = tmp_path / name
         shutil.copytree(full_dots_session, s)
         (s / "session.json").write_text(text)

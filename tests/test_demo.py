@@ -26,8 +26,17 @@ def test_demo_smoke_writes_the_report_with_filled_tables(demo):
     assert "soap2/front" in report and "soap/back" in report
     data = json.loads((out / "report" / "report.json").read_text())
     for view, info in data["relit"].items():
-        for method in ("unet", "consistent", "crop", "direct_only", "energy_delta", "constant", "analytic",
-                       "ceiling_truth", "ceiling_pipeline"):
+        for method in (
+            "unet",
+            "consistent",
+            "crop",
+            "direct_only",
+            "energy_delta",
+            "constant",
+            "analytic",
+            "ceiling_truth",
+            "ceiling_pipeline",
+        ):
             assert all(abs(m["psnr"]) < 1e3 for m in info[method].values()), (view, method)
             # scored on test patterns only, against the capture and the noiseless image
             assert set(info[method]) <= set(TEST_PATTERNS), (view, method, sorted(info[method]))
@@ -44,6 +53,7 @@ def test_evaluate_without_checkpoint_explains(tmp_path, demo):
     """Evaluating a run folder that has no checkpoint says what is missing and how to make it."""
     out, _ = demo
     from sssjax.jobs.evaluate import run_evaluate
+
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text((out / "run" / "config.json").read_text())
     with pytest.raises(FileNotFoundError, match="no checkpoint; train the run first"):
@@ -60,25 +70,55 @@ def test_session_without_pattern_captures_explains(tmp_path, demo):
     from sssjax.io.session import Session, SessionError
     from sssjax.jobs.evaluate import evaluate_view
     from sssjax.jobs.relight import view_inputs
+
     s = simulate(tmp_path / "bare", preset="soap", size="smoke", cfa=None, dots=False, relight=(), progress=False)
     lines = [l for l in (s / "frames.jsonl").read_text().splitlines() if '"calib"' not in l]
     (s / "frames.jsonl").write_text("\n".join(lines) + "\n")
     session = Session(s)
     with pytest.raises(SessionError, match="no relight or calibration captures"):
-        evaluate_view("soap/front", session, predictors={}, view=view_inputs(session), k=16, scale=1.0,
-                      band_rows=16, batch=64, fig_dir=None)
+        evaluate_view(
+            "soap/front",
+            session,
+            predictors={},
+            view=view_inputs(session),
+            k=16,
+            scale=1.0,
+            band_rows=16,
+            batch=64,
+            fig_dir=None,
+        )
     # calibration frames but no test pattern captured; a test pattern but nothing to fit colour on
-    only_calib = simulate(tmp_path / "calib", preset="soap", size="smoke", cfa=None, dots=False, relight=(),
-                          progress=False)
+    only_calib = simulate(
+        tmp_path / "calib", preset="soap", size="smoke", cfa=None, dots=False, relight=(), progress=False
+    )
     session = Session(only_calib)
     with pytest.raises(SessionError, match="no relight captures \\(test patterns\\)"):
-        evaluate_view("soap/front", session, predictors={}, view=view_inputs(session), k=16, scale=1.0,
-                      band_rows=16, batch=64, fig_dir=None)
-    no_calib = simulate(tmp_path / "nocalib", preset="soap", size="smoke", cfa=None, dots=False,
-                        relight=("gradient",), progress=False)
+        evaluate_view(
+            "soap/front",
+            session,
+            predictors={},
+            view=view_inputs(session),
+            k=16,
+            scale=1.0,
+            band_rows=16,
+            batch=64,
+            fig_dir=None,
+        )
+    no_calib = simulate(
+        tmp_path / "nocalib", preset="soap", size="smoke", cfa=None, dots=False, relight=("gradient",), progress=False
+    )
     lines = [l for l in (no_calib / "frames.jsonl").read_text().splitlines() if '"calib"' not in l]
     (no_calib / "frames.jsonl").write_text("\n".join(lines) + "\n")
     session = Session(no_calib)
     with pytest.raises(SessionError, match="no calibration \\(R/G/B/W\\) captures"):
-        evaluate_view("soap/front", session, predictors={}, view=view_inputs(session), k=16, scale=1.0,
-                      band_rows=16, batch=64, fig_dir=None)
+        evaluate_view(
+            "soap/front",
+            session,
+            predictors={},
+            view=view_inputs(session),
+            k=16,
+            scale=1.0,
+            band_rows=16,
+            batch=64,
+            fig_dir=None,
+        )

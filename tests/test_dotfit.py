@@ -40,8 +40,11 @@ def test_render_dots_equals_the_dense_splat(ideal_view, ideal_system):
     """The sparse dot operator equals sssjax.splat of every dot pattern (bilinear weights,
     projector border clamping, several patches per dot) to float32 rounding."""
     v, system = ideal_view, ideal_system
-    got = np.asarray(dotfit.render_dots(jnp.asarray(v["fp"][system.pixels[:, 0], system.pixels[:, 1]]),
-                                        **dotfit.system_arrays(system)))
+    got = np.asarray(
+        dotfit.render_dots(
+            jnp.asarray(v["fp"][system.pixels[:, 0], system.pixels[:, 1]]), **dotfit.system_arrays(system)
+        )
+    )
     np.testing.assert_allclose(got, v["frames"], atol=1e-6 * v["frames"].max())
 
 
@@ -104,8 +107,15 @@ def test_fit_reproduces_the_dot_frames_and_beats_crop_targets(ideal_view, ideal_
     assert float(res.residual[-1]) < 1e-3, np.asarray(res.residual)[::25]
     fitted = np.zeros_like(v["fp"])
     fitted[system.pixels[:, 0], system.pixels[:, 1]] = np.asarray(res.footprints)
-    crop = fpx.extract_view(correspondence=v["corr"], valid=v["obj"], hf_frames=np.zeros((6, 64, 64, 3), np.float32),
-                            dot_frames=v["frames"], dot_shifts=v["shifts"], spacing=M, k=16)
+    crop = fpx.extract_view(
+        correspondence=v["corr"],
+        valid=v["obj"],
+        hf_frames=np.zeros((6, 64, 64, 3), np.float32),
+        dot_frames=v["frames"],
+        dot_shifts=v["shifts"],
+        spacing=M,
+        k=16,
+    )
     cropped = np.zeros_like(v["fp"])
     cropped[crop["coords"][:, 0], crop["coords"][:, 1]] = crop["targets"]
     stripes = patterns.relight_test_patterns(48, 48)["stripes_4"]
@@ -138,7 +148,7 @@ def test_crosstalk_estimate_recovers_the_mixing_up_to_column_scale():
     rng = np.random.default_rng(1)
     m = np.array([[0.92, 0.06, 0.02], [0.05, 0.90, 0.05], [0.02, 0.08, 0.90]])
     energy = rng.random((16, 16, 3)) + 0.5
-    flats = [energy[..., c:c + 1] * m[:, c] for c in range(3)]
+    flats = [energy[..., c : c + 1] * m[:, c] for c in range(3)]
     got = dotfit.crosstalk_estimate(*flats, np.ones((16, 16), bool))
     np.testing.assert_allclose(got, m / np.diag(m)[None], rtol=1e-5)
 
@@ -157,8 +167,9 @@ def test_dot_system_rejects_repeated_shifts(ideal_view):
     """Two dot frames with the same shift are an error naming the shift."""
     v = ideal_view
     with pytest.raises(ValueError, match=r"dot shift \(0, 0\) appears twice"):
-        dotfit.dot_system(v["corr"], v["lit"], projector_shape=(48, 48), spacing=M,
-                          shifts=np.array([[0, 0], [0, 0]]), k=16)
+        dotfit.dot_system(
+            v["corr"], v["lit"], projector_shape=(48, 48), spacing=M, shifts=np.array([[0, 0], [0, 0]]), k=16
+        )
 
 
 def test_energy_gains_restore_the_light_a_view_captured(ideal_view):
@@ -231,4 +242,3 @@ def test_smooth_gains_average_the_noise_of_the_captures(ideal_view):
         g = np.asarray(energy_gains(pred, w, jnp.asarray(frames), jnp.asarray(lit), smoothness=mu))
         err[mu] = float(np.sqrt(np.mean((g[obj] - true_gain[obj]) ** 2)))
     assert err[3.0] < 0.7 * err[0.0], err
-

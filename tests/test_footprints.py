@@ -5,9 +5,16 @@ import pytest
 import scipy.ndimage as ndi
 
 from hw.virtual import VirtualProjector
-from sssjax import footprints, patterns, sim
-from sssjax.io.dataset import (HELDOUT_OBJECT, HELDOUT_VIEW, TEST, TRAIN, DatasetError, FootprintDataset,
-                               SplitConfig, make_split)
+from sssjax import footprints, patterns
+from sssjax.io.dataset import (
+    HELDOUT_OBJECT,
+    HELDOUT_VIEW,
+    TEST,
+    DatasetError,
+    FootprintDataset,
+    SplitConfig,
+    make_split,
+)
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.extract import extract_session, run_extract
 from hw.simulate import read_ground_truth, sim_config
@@ -38,12 +45,20 @@ def test_targets_equal_rendered_dot_response_exactly(rgb_session):
     dots = s.select("dots")
     black = np.mean([s.read(r) for r in s.select("black")], axis=0)
     part = footprints.extract_view(
-        correspondence=gt["correspondence"], valid=gt["mask"], hf_frames=s.high_frequency_frames(),
-        dot_frames=np.stack([s.read(r) for r in dots]), dot_shifts=np.array([r["shift"] for r in dots]),
-        spacing=dots[0]["spacing"], k=cfg.k, black=black, jacobian_det=gt["jacobian"])
+        correspondence=gt["correspondence"],
+        valid=gt["mask"],
+        hf_frames=s.high_frequency_frames(),
+        dot_frames=np.stack([s.read(r) for r in dots]),
+        dot_shifts=np.array([r["shift"] for r in dots]),
+        spacing=dots[0]["spacing"],
+        k=cfg.k,
+        black=black,
+        jacobian_det=gt["jacobian"],
+    )
     assert len(part["coords"]) > 10
     import jax.numpy as jnp
     from sssjax import splat
+
     vp = VirtualProjector(cfg)
     scene_f = jnp.asarray(np.asarray(gt["footprints"]))
     corr = jnp.asarray(gt["correspondence"])
@@ -104,13 +119,15 @@ def test_dataset_roundtrip_batches_and_splits(tmp_path, rgb_session):
     """run_extract writes a memory-mapped dataset whose rows match the extraction, batches are a
     pure function of (seed, epoch) and cover the split once per epoch, and splits honour the
     config: random ~15% test, blocked test pixels come in whole blocks, held-out views/objects."""
-    ds_path = run_extract([str(rgb_session)], str(tmp_path / "ds"), k=16, dtype="float32", targets="crop",
-                          progress=False)
+    ds_path = run_extract(
+        [str(rgb_session)], str(tmp_path / "ds"), k=16, dtype="float32", targets="crop", progress=False
+    )
     ds = FootprintDataset(ds_path)
     part = extract_session(Session(rgb_session), k=16)
     assert len(ds) == len(part["coords"])
-    np.testing.assert_allclose(ds.take(np.arange(5))["targets"], part["targets"][:5] * ds.meta["target_scale"],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        ds.take(np.arange(5))["targets"], part["targets"][:5] * ds.meta["target_scale"], rtol=1e-6
+    )
     assert isinstance(ds.arrays["inputs"], np.memmap)
     idx = np.arange(len(ds))
     b1 = [b["targets"] for b in ds.batches(idx, 8, seed=1, epoch=0, names=("targets",))]
@@ -141,8 +158,10 @@ def test_extract_errors(tmp_path, rgb_session):
     """A session without dots, a folder without dataset.json, a truncated array and an unknown
     target kind are clear errors naming the file or argument."""
     from hw.simulate import simulate
-    nodots = simulate(tmp_path / "nodots", preset="soap", size="smoke", cfa=None, dots=False, relight=(),
-                      progress=False)
+
+    nodots = simulate(
+        tmp_path / "nodots", preset="soap", size="smoke", cfa=None, dots=False, relight=(), progress=False
+    )
     with pytest.raises(SessionError, match="no dot captures"):
         extract_session(Session(nodots), k=16)
     with pytest.raises(DatasetError, match="dataset.json: missing"):

@@ -69,8 +69,9 @@ def assert_same_frames(a: Path, b: Path) -> None:
     fa, fb = frames_of(a), frames_of(b)
     assert fa == fb
     for rec in fa:
-        np.testing.assert_array_equal(images.read_image(a / rec["file"]), images.read_image(b / rec["file"]),
-                                      err_msg=rec["file"])
+        np.testing.assert_array_equal(
+            images.read_image(a / rec["file"]), images.read_image(b / rec["file"]), err_msg=rec["file"]
+        )
 
 
 @pytest.fixture(scope="module")
@@ -89,8 +90,18 @@ def test_virtual_rig_session_equals_sssjax_simulate(acquired, tmp_path):
     cfg = load_rig_config(rig)
     assert res.captured == res.total == len(frames_of(res.session))
     assert res.checks["stale"] == res.checks["dropped"] == res.checks["incomplete"] == 0
-    ref = simulate(tmp_path / "sim", preset="soap", view="front", seed=0, size="smoke", cfa="RGGB",
-                   dot_shifts=cfg.plan.dot_shifts, relight=cfg.plan.relight, noise=True, progress=False)
+    ref = simulate(
+        tmp_path / "sim",
+        preset="soap",
+        view="front",
+        seed=0,
+        size="smoke",
+        cfa="RGGB",
+        dot_shifts=cfg.plan.dot_shifts,
+        relight=cfg.plan.relight,
+        noise=True,
+        progress=False,
+    )
     assert_same_frames(ref, res.session)
     s = Session(res.session)
     counts = {q: len(s.select(q)) for q in ("black", "calib", "psp", "dots", "relight")}
@@ -144,7 +155,7 @@ def test_disk_space_is_checked_before_capturing(acquired, tmp_path, monkeypatch)
     """With less free space than the frames to capture need (plus margin), acquire stops before
     the first frame with an error giving both sizes."""
     rig, _ = acquired
-    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10 ** 12, 10 ** 12 - 1000, 1000))
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**12, 10**12 - 1000, 1000))
     with pytest.raises(DiskSpaceError, match=r"0.00 GiB free, but the frames still to capture need about"):
         run_acquire(rig, "paper", tmp_path / "s", progress=False)
     assert not (tmp_path / "s" / "frames.jsonl").exists()
@@ -153,8 +164,8 @@ def test_disk_space_is_checked_before_capturing(acquired, tmp_path, monkeypatch)
 def test_check_disk_space_margin(tmp_path, monkeypatch):
     """The check passes with needed * 1.1 + 64 MiB free and fails just below; a folder that does
     not exist yet is judged by its nearest existing parent."""
-    need = 10 * 2 ** 20
-    want = int(need * 1.1) + 64 * 2 ** 20
+    need = 10 * 2**20
+    want = int(need * 1.1) + 64 * 2**20
     for free, ok in ((want, True), (want - 1, False)):
         monkeypatch.setattr(shutil, "disk_usage", lambda p, f=free: shutil._ntuple_diskusage(f, 0, f))
         if ok:
@@ -196,27 +207,37 @@ camera: {backend: harvesters, serial: 1234, pixel_format: BayerRG12p, exposure_u
 """
 
 
-@pytest.mark.parametrize("text, message", [
-    ("projector: {backend: dlp}\ncamera: {backend: virtual}", "projector.backend: must be one of"),
-    ("projector: {backend: virtual}", "camera: is required"),
-    (GOOD + "camra: {}", "camra: unknown key"),
-    (GOOD.replace("exposure_us: 20000", "exposure_us: fast"), "camera.exposure_us: must be a number"),
-    (GOOD.replace("exposure_us: 20000", "exposure: 20000"), "camera.exposure: unknown key"),
-    (GOOD.replace("width: 1920, ", ""), "projector.width: is required for the pyglet projector"),
-    (GOOD.replace("BayerRG12p", "YUV8"), "camera.pixel_format: pixel format 'YUV8' is not supported"),
-    (GOOD.replace("monitor: HDMI-1", "monitor: {geometry: [0, 0, 10]}"), "projector.monitor.geometry: geometry must be"),
-    (GOOD.replace("harvesters", "virtual"), "use both virtual backends or neither"),
-    ("projector: {backend: pyglet, width: 8, height: 8}\ncamera: {backend: tethered, command: 'true'}",
-     "camera.folder: is required for the tethered camera"),
-    (GOOD + "acquisition: {retries: -1}", "acquisition.retries: must be >= 0"),
-    (GOOD + "plan: {dot_spacing: 10, dot_shifts: [[0, 12]]}", "plan.dot_shifts: shift \\[0, 12\\] is outside"),
-    (GOOD + "plan: {dot_shifts: [[0]]}", "plan.dot_shifts: must be a list of"),
-    ("projector: {backend: virtual}\ncamera: {backend: virtual}\nvirtual: {object: teapot}",
-     "virtual.object: must be one of"),
-    (GOOD + "virtual: {object: soap}", "virtual: only applies to the virtual backends"),
-    ("projector: [1, 2]\ncamera: {backend: virtual}", "projector must be a mapping"),
-    (GOOD + "calibration: {settle_s: -1}", "calibration.settle_s: must be >= 0"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("projector: {backend: dlp}\ncamera: {backend: virtual}", "projector.backend: must be one of"),
+        ("projector: {backend: virtual}", "camera: is required"),
+        (GOOD + "camra: {}", "camra: unknown key"),
+        (GOOD.replace("exposure_us: 20000", "exposure_us: fast"), "camera.exposure_us: must be a number"),
+        (GOOD.replace("exposure_us: 20000", "exposure: 20000"), "camera.exposure: unknown key"),
+        (GOOD.replace("width: 1920, ", ""), "projector.width: is required for the pyglet projector"),
+        (GOOD.replace("BayerRG12p", "YUV8"), "camera.pixel_format: pixel format 'YUV8' is not supported"),
+        (
+            GOOD.replace("monitor: HDMI-1", "monitor: {geometry: [0, 0, 10]}"),
+            "projector.monitor.geometry: geometry must be",
+        ),
+        (GOOD.replace("harvesters", "virtual"), "use both virtual backends or neither"),
+        (
+            "projector: {backend: pyglet, width: 8, height: 8}\ncamera: {backend: tethered, command: 'true'}",
+            "camera.folder: is required for the tethered camera",
+        ),
+        (GOOD + "acquisition: {retries: -1}", "acquisition.retries: must be >= 0"),
+        (GOOD + "plan: {dot_spacing: 10, dot_shifts: [[0, 12]]}", "plan.dot_shifts: shift \\[0, 12\\] is outside"),
+        (GOOD + "plan: {dot_shifts: [[0]]}", "plan.dot_shifts: must be a list of"),
+        (
+            "projector: {backend: virtual}\ncamera: {backend: virtual}\nvirtual: {object: teapot}",
+            "virtual.object: must be one of",
+        ),
+        (GOOD + "virtual: {object: soap}", "virtual: only applies to the virtual backends"),
+        ("projector: [1, 2]\ncamera: {backend: virtual}", "projector must be a mapping"),
+        (GOOD + "calibration: {settle_s: -1}", "calibration.settle_s: must be >= 0"),
+    ],
+)
 def test_bad_rig_files_name_the_key(tmp_path, text, message):
     """Each malformed rig file is a RigConfigError naming the file and the dotted key."""
     path = tmp_path / "rig.yaml"
@@ -279,6 +300,7 @@ def test_update_calibration_rewrites_only_its_block(tmp_path):
 
 # -- calibration of the virtual rig -------------------------------------------------------------
 
+
 def test_calibrate_the_virtual_rig_then_acquire_with_its_lut(tmp_path):
     """hw.calibrate on the virtual rig fits a LUT through the simulated scene (ambient light,
     cross-talk, sensor) that linearises the virtual projector within 2%, finds a zero settle
@@ -288,8 +310,7 @@ def test_calibrate_the_virtual_rig_then_acquire_with_its_lut(tmp_path):
     from hw.projector import load_lut, lut_to_display
 
     rig = rig_file(tmp_path)
-    res = run_calibrate(rig, levels=17, delays=(0.0, 0.001), repeats=1, steady_s=0.0, black_frames=2,
-                        progress=False)
+    res = run_calibrate(rig, levels=17, delays=(0.0, 0.001), repeats=1, steady_s=0.0, black_frames=2, progress=False)
     cfg = load_rig_config(rig)
     assert cfg.calibration["lut"] == "rig.lut.npy" and cfg.lut_path == tmp_path / "rig.lut.npy"
     assert cfg.settle_s == 0.0 and res["settle"]["settle_s"] == 0.0
@@ -309,6 +330,7 @@ def test_calibrate_the_virtual_rig_then_acquire_with_its_lut(tmp_path):
 
 
 # -- the CLI verb ----------------------------------------------------------------------------
+
 
 def test_acquire_verb_parses_and_reports(tmp_path, monkeypatch, capsys):
     """add_acquire_parser adds `acquire --rig --plan --out`; its function runs run_acquire with

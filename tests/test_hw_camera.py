@@ -18,16 +18,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hw.camera import (CameraConfigError, CheckedCamera, HarvestersCamera, TetheredRawCamera, gentl_producers,
-                       image_from_data, pixel_format_info)
+from hw.camera import (
+    CameraConfigError,
+    CheckedCamera,
+    HarvestersCamera,
+    TetheredRawCamera,
+    gentl_producers,
+    image_from_data,
+    pixel_format_info,
+)
 from hw.devices import CaptureError, Frame
 
 # The fake camera unpacks pixels with harvesters' own PFNC code, as a real fetch does.
-needs_harvesters = pytest.mark.skipif(importlib.util.find_spec("harvesters") is None,
-                                      reason="harvesters not installed (pip install -e '.[hw]')")
+needs_harvesters = pytest.mark.skipif(
+    importlib.util.find_spec("harvesters") is None, reason="harvesters not installed (pip install -e '.[hw]')"
+)
 
 
 # -- pixel formats -----------------------------------------------------------------------------
+
 
 def test_pixel_format_info():
     """PFNC names map to CFA, channels, bit depth and packing; unknown names are errors."""
@@ -46,13 +55,15 @@ def test_image_from_data_shapes_and_incomplete():
     few values is a CaptureError."""
     rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
     bgra = np.concatenate([rgb[..., ::-1], np.full((2, 3, 1), 255, np.uint8)], -1)
-    np.testing.assert_array_equal(image_from_data(bgra.ravel(), width=3, height=2, fmt=pixel_format_info("BGRa8")),
-                                  rgb.astype(np.uint16))
+    np.testing.assert_array_equal(
+        image_from_data(bgra.ravel(), width=3, height=2, fmt=pixel_format_info("BGRa8")), rgb.astype(np.uint16)
+    )
     with pytest.raises(CaptureError, match="incomplete frame"):
         image_from_data(np.zeros(5, np.uint16), width=3, height=2, fmt=pixel_format_info("BayerRG16"))
 
 
 # -- a fake GenICam camera -------------------------------------------------------------------
+
 
 def pack_12p(values: np.ndarray) -> np.ndarray:
     """PFNC 12p: pixel pairs in 3 bytes, little-endian bit order (independent of harvesters)."""
@@ -140,11 +151,15 @@ class FakeBuffer:
         if truncate:
             data = data[: data.size // 2]
         # What harvesters' Component2DImage does with the raw buffer: PFNC expand (unpacks 12p).
-        comp = types.SimpleNamespace(data=Dictionary.get_proxy(symbolic=fmt).expand(data), width=image.shape[1],
-                                     height=image.shape[0], data_format=fmt)
+        comp = types.SimpleNamespace(
+            data=Dictionary.get_proxy(symbolic=fmt).expand(data),
+            width=image.shape[1],
+            height=image.shape[0],
+            data_format=fmt,
+        )
         self.payload = types.SimpleNamespace(components=[comp])
         self.module = types.SimpleNamespace(frame_id=frame_id, is_complete=lambda: complete)
-        self.timestamp, self.timestamp_frequency = 1000 * frame_id, 10 ** 9
+        self.timestamp, self.timestamp_frequency = 1000 * frame_id, 10**9
         self._acq = acq
 
     def queue(self):
@@ -163,25 +178,43 @@ class FakeAcquirer:
     trigger), ``incomplete``, ``truncate``."""
 
     def __init__(self, *, width=8, height=6, pixel_format="BayerRG12", formats=None, features=True):
-        formats = formats or ["BayerRG12", "BayerRG12p", "BayerRG12Packed", "BayerRG16", "BayerRG8", "BayerGB12p",
-                              "RGB8", "BGR8", "RGBa8", "Mono8"]
+        formats = formats or [
+            "BayerRG12",
+            "BayerRG12p",
+            "BayerRG12Packed",
+            "BayerRG16",
+            "BayerRG8",
+            "BayerGB12p",
+            "RGB8",
+            "BGR8",
+            "RGBa8",
+            "Mono8",
+        ]
         self.width, self.height = width, height
-        nodes = {"PixelFormat": FakeNode(pixel_format, symbolics=formats), "Width": FakeNode(width),
-                 "Height": FakeNode(height)}
+        nodes = {
+            "PixelFormat": FakeNode(pixel_format, symbolics=formats),
+            "Width": FakeNode(width),
+            "Height": FakeNode(height),
+        }
         if features:
+
             def source_check(v):
                 if nodes["TriggerMode"].value == "On":
                     raise FakeAccessException("TriggerSource is locked while TriggerMode is On")
 
             nodes.update(
                 ExposureAuto=FakeNode("Continuous", symbolics=["Off", "Continuous"]),
-                ExposureTime=FakeNode(1000.0, min=10.0, max=1e6), GainAuto=FakeNode("Once", symbolics=["Off", "Once"]),
-                Gain=FakeNode(0.0, min=0.0, max=24.0), GammaEnable=FakeNode(True),
+                ExposureTime=FakeNode(1000.0, min=10.0, max=1e6),
+                GainAuto=FakeNode("Once", symbolics=["Off", "Once"]),
+                Gain=FakeNode(0.0, min=0.0, max=24.0),
+                GammaEnable=FakeNode(True),
                 AcquisitionMode=FakeNode("SingleFrame", symbolics=["Continuous", "SingleFrame"]),
                 TriggerSelector=FakeNode("AcquisitionStart", symbolics=["AcquisitionStart", "FrameStart"]),
                 TriggerMode=FakeNode("Off", symbolics=["Off", "On"]),
                 TriggerSource=FakeNode("Line0", symbolics=["Line0", "Software"], check=source_check),
-                TriggerSoftware=FakeNode(execute=self._trigger), DeviceSerialNumber=FakeNode("1234"))
+                TriggerSoftware=FakeNode(execute=self._trigger),
+                DeviceSerialNumber=FakeNode("1234"),
+            )
         self.nm = FakeNodeMap(nodes)
         self.remote_device = types.SimpleNamespace(node_map=self.nm)
         self.acquiring = self.destroyed = False
@@ -194,7 +227,7 @@ class FakeAcquirer:
     def image(self, frame_id):
         rng = np.random.default_rng(frame_id)
         fmt = pixel_format_info(self.nm.PixelFormat.value)
-        hi = 2 ** fmt.bit_depth
+        hi = 2**fmt.bit_depth
         shape = (self.height, self.width) if fmt.channels == 1 else (self.height, self.width, 3)
         return rng.integers(0, hi, shape).astype(np.uint16)
 
@@ -208,8 +241,14 @@ class FakeAcquirer:
         fault = self.faults.pop(0) if self.faults else None
         img = self.image(self.block_id)
         self.images[self.block_id] = img
-        buf = FakeBuffer(self, self.block_id, self.nm.PixelFormat.value, img, complete=fault != "incomplete",
-                         truncate=fault == "truncate")
+        buf = FakeBuffer(
+            self,
+            self.block_id,
+            self.nm.PixelFormat.value,
+            img,
+            complete=fault != "incomplete",
+            truncate=fault == "truncate",
+        )
         if fault == "late":
             self.held.append(buf)
         elif fault != "lose":
@@ -244,14 +283,40 @@ def test_configures_what_the_node_map_offers():
     ia = FakeAcquirer()
     cam = HarvestersCamera(ia, pixel_format="BayerGB12p", exposure_us=20000, gain_db=3.0, trigger="software")
     nm = ia.nm
-    got = {n: getattr(nm, n).value for n in ("ExposureAuto", "ExposureTime", "GainAuto", "Gain", "GammaEnable",
-                                              "AcquisitionMode", "TriggerSelector", "TriggerMode", "TriggerSource",
-                                              "PixelFormat")}
-    assert got == {"ExposureAuto": "Off", "ExposureTime": 20000.0, "GainAuto": "Off", "Gain": 3.0,
-                   "GammaEnable": False, "AcquisitionMode": "Continuous", "TriggerSelector": "FrameStart",
-                   "TriggerMode": "On", "TriggerSource": "Software", "PixelFormat": "BayerGB12p"}
-    assert (cam.cfa, cam.white_level, cam.shape, cam.trigger, cam.exposure_us) == ("GBRG", 4095, (6, 8), "software",
-                                                                                   20000.0)
+    got = {
+        n: getattr(nm, n).value
+        for n in (
+            "ExposureAuto",
+            "ExposureTime",
+            "GainAuto",
+            "Gain",
+            "GammaEnable",
+            "AcquisitionMode",
+            "TriggerSelector",
+            "TriggerMode",
+            "TriggerSource",
+            "PixelFormat",
+        )
+    }
+    assert got == {
+        "ExposureAuto": "Off",
+        "ExposureTime": 20000.0,
+        "GainAuto": "Off",
+        "Gain": 3.0,
+        "GammaEnable": False,
+        "AcquisitionMode": "Continuous",
+        "TriggerSelector": "FrameStart",
+        "TriggerMode": "On",
+        "TriggerSource": "Software",
+        "PixelFormat": "BayerGB12p",
+    }
+    assert (cam.cfa, cam.white_level, cam.shape, cam.trigger, cam.exposure_us) == (
+        "GBRG",
+        4095,
+        (6, 8),
+        "software",
+        20000.0,
+    )
     assert cam.settings["ExposureTime"] == 20000.0 and cam.settings["DeviceSerialNumber"] == "1234"
     assert cam.unsupported == [] and ia.acquiring
     cam.close()
@@ -259,8 +324,9 @@ def test_configures_what_the_node_map_offers():
 
 
 @needs_harvesters
-@pytest.mark.parametrize("fmt", ["BayerRG12p", "BayerRG12Packed", "BayerRG12", "BayerRG16", "BayerRG8",
-                                 "RGB8", "BGR8", "RGBa8"])
+@pytest.mark.parametrize(
+    "fmt", ["BayerRG12p", "BayerRG12Packed", "BayerRG12", "BayerRG16", "BayerRG8", "RGB8", "BGR8", "RGBa8"]
+)
 def test_capture_returns_the_sent_pixels(fmt):
     """Each capture triggers once and returns exactly the image the camera sent (packed 12-bit
     formats unpacked, colour orders fixed), with its block id, levels and settings."""
@@ -272,7 +338,12 @@ def test_capture_returns_the_sent_pixels(fmt):
         assert frame.image.dtype == np.uint16
         m = frame.metadata
         assert (m["frame_id"], m["discarded"], m["bit_depth"], m["pixel_format"], m["exposure_us"]) == (
-            i + 1, 0, pixel_format_info(fmt).bit_depth, fmt, 5000.0)
+            i + 1,
+            0,
+            pixel_format_info(fmt).bit_depth,
+            fmt,
+            5000.0,
+        )
     assert ia.block_id == 3 and ia.requeued == 3
     cam.close()
 
@@ -322,6 +393,7 @@ def test_lost_late_and_incomplete_frames_are_retryable_and_then_recover():
 
 # -- frame checks ----------------------------------------------------------------------------
 
+
 class Scripted:
     """A camera returning scripted (frame_id, discarded, shape, incomplete) frames."""
 
@@ -344,9 +416,20 @@ def test_checked_camera_classifies_frame_ids():
     (and resets the reference); a counter wrap passes; free running (discarded None) allows
     jumps; a wrong shape or the incomplete flag is incomplete; each is a CaptureError."""
     s = (4, 4)
-    script = [(1, 0, s, 0), (2, 0, s, 0), (2, 0, s, 0), (5, 0, s, 0), (6, 0, s, 0), (9, 2, s, 0),
-              (10, None, s, 0), (20, None, s, 0), (21, 0, (4, 2), 0), (22, 0, s, 1), (65535, 65512, s, 0),
-              (1, 0, s, 0)]
+    script = [
+        (1, 0, s, 0),
+        (2, 0, s, 0),
+        (2, 0, s, 0),
+        (5, 0, s, 0),
+        (6, 0, s, 0),
+        (9, 2, s, 0),
+        (10, None, s, 0),
+        (20, None, s, 0),
+        (21, 0, (4, 2), 0),
+        (22, 0, s, 1),
+        (65535, 65512, s, 0),
+        (1, 0, s, 0),
+    ]
     cam = CheckedCamera(Scripted(script))
     outcome = []
     for i in range(len(script)):
@@ -362,6 +445,7 @@ def test_checked_camera_classifies_frame_ids():
 
 
 # -- a real GenTL producer -----------------------------------------------------------------------
+
 
 def _producer() -> list[str] | None:
     for var in ("SSSJAX_GENTL_CTI", "GENICAM_GENTL64_PATH"):
@@ -452,17 +536,25 @@ def test_pyspin_missing_is_a_clear_error():
 
 # -- tethered raw files ------------------------------------------------------------------------
 
+
 def write_dng(path: Path, mosaic: np.ndarray, *, cfa: str = "RGGB", black: int = 64, white: int = 4095) -> None:
     """A minimal DNG (CFA, 16 bit) that LibRaw reads: DNG version, CFA pattern, levels, matrix."""
     tifffile = pytest.importorskip("tifffile")
     pat = bytes({"R": 0, "G": 1, "B": 2}[c] for c in cfa)
-    extratags = [(271, "s", 0, "sssjax", True), (272, "s", 0, "test", True),
-                 (33421, "H", 2, (2, 2), True), (33422, "B", 4, pat, True),
-                 (50706, "B", 4, (1, 4, 0, 0), True), (50707, "B", 4, (1, 1, 0, 0), True),
-                 (50708, "s", 0, "sssjax test camera", True), (50714, "H", 1, black, True),
-                 (50717, "H", 1, white, True),
-                 (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True),
-                 (50728, "2I", 3, (1, 1, 1, 1, 1, 1), True), (50778, "H", 1, 21, True)]
+    extratags = [
+        (271, "s", 0, "sssjax", True),
+        (272, "s", 0, "test", True),
+        (33421, "H", 2, (2, 2), True),
+        (33422, "B", 4, pat, True),
+        (50706, "B", 4, (1, 4, 0, 0), True),
+        (50707, "B", 4, (1, 1, 0, 0), True),
+        (50708, "s", 0, "sssjax test camera", True),
+        (50714, "H", 1, black, True),
+        (50717, "H", 1, white, True),
+        (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True),
+        (50728, "2I", 3, (1, 1, 1, 1, 1, 1), True),
+        (50778, "H", 1, 21, True),
+    ]
     tifffile.imwrite(path, mosaic, photometric=32803, subfiletype=0, extratags=extratags, metadata=None)
 
 
@@ -501,8 +593,10 @@ def test_tethered_camera_waits_for_slow_and_partial_files(tmp_path, dng):
     folder = tmp_path / "shots"
     folder.mkdir()
     half = src.stat().st_size // 2
-    cmd = (f"(sleep 0.3; head -c {half} '{src}' > {{folder}}/p_{{index}}.dng; sleep 0.4; "
-           f"tail -c +{half + 1} '{src}' >> {{folder}}/p_{{index}}.dng) > /dev/null 2>&1 &")
+    cmd = (
+        f"(sleep 0.3; head -c {half} '{src}' > {{folder}}/p_{{index}}.dng; sleep 0.4; "
+        f"tail -c +{half + 1} '{src}' >> {{folder}}/p_{{index}}.dng) > /dev/null 2>&1 &"
+    )
     cam = TetheredRawCamera(folder, cmd, stable_s=0.1, timeout_s=10)
     f = cam.capture(index=0)
     np.testing.assert_array_equal(f.image, mosaic)
@@ -521,8 +615,10 @@ def test_tethered_camera_failures_are_retryable(tmp_path, dng):
         TetheredRawCamera(folder, "true", timeout_s=0.2).capture(index=0)
     flag = tmp_path / "twice"
     flag.write_text("")
-    cmd = (f"cp '{src}' {{folder}}/a_{{index}}.dng; if [ -f '{flag}' ]; then cp '{src}' {{folder}}/b_{{index}}.dng; "
-           f"rm '{flag}'; fi")
+    cmd = (
+        f"cp '{src}' {{folder}}/a_{{index}}.dng; if [ -f '{flag}' ]; then cp '{src}' {{folder}}/b_{{index}}.dng; "
+        f"rm '{flag}'; fi"
+    )
     cam = CheckedCamera(TetheredRawCamera(folder, cmd, stable_s=0.05))
     with pytest.raises(CaptureError, match="2 new raw files appeared"):
         cam.capture(index=0)

@@ -31,29 +31,48 @@ def world():
     """A smoke-size noiseless scene, a short paper plan (2 dot shifts, 1 relight pattern)."""
     cfg, spacing = sim_config("smoke")
     scene = sim.build_scene(jax.random.key(0), "soap", "front", cfg)
-    plan = plans.paper_plan(cfg.projector_shape, dot_spacing=spacing, dot_shifts=[(0, 0), (spacing // 2,) * 2],
-                            relight=["gradient"])
+    plan = plans.paper_plan(
+        cfg.projector_shape, dot_spacing=spacing, dot_shifts=[(0, 0), (spacing // 2,) * 2], relight=["gradient"]
+    )
     s = cfg.sensor
-    meta = {"format": "sssjax-session/1",
-            "camera": {"height": cfg.camera_shape[0], "width": cfg.camera_shape[1], "cfa": s.cfa,
-                       "black_level": s.black_level, "white_level": s.white_level},
-            "projector": {"height": cfg.projector_shape[0], "width": cfg.projector_shape[1]}, "rig": {}}
-    return {"cfg": cfg, "scene": scene, "plan": plan, "meta": meta,
-            "patterns": relight_pattern_images(["gradient"], cfg.projector_shape)}
+    meta = {
+        "format": "sssjax-session/1",
+        "camera": {
+            "height": cfg.camera_shape[0],
+            "width": cfg.camera_shape[1],
+            "cfa": s.cfa,
+            "black_level": s.black_level,
+            "white_level": s.white_level,
+        },
+        "projector": {"height": cfg.projector_shape[0], "width": cfg.projector_shape[1]},
+        "rig": {},
+    }
+    return {
+        "cfg": cfg,
+        "scene": scene,
+        "plan": plan,
+        "meta": meta,
+        "patterns": relight_pattern_images(["gradient"], cfg.projector_shape),
+    }
 
 
 def virtual_rig(world, *, fail_after=None):
     proj = VirtualProjector(world["cfg"])
-    cam = VirtualCamera(world["scene"], proj, world["cfg"], key=jax.random.key(1), noise=False,
-                        fail_after=fail_after)
+    cam = VirtualCamera(world["scene"], proj, world["cfg"], key=jax.random.key(1), noise=False, fail_after=fail_after)
     return proj, cam
 
 
 def run(world, out, camera_wrapper=lambda c: c, *, fail_after=None, retries=2):
     proj, cam = virtual_rig(world, fail_after=fail_after)
     checked = CheckedCamera(camera_wrapper(DeviceIds(cam)))
-    n = acquire(Rig(proj, checked), world["plan"], SessionWriter(out, world["meta"]),
-                pattern_images=world["patterns"], retries=retries, progress=False)
+    n = acquire(
+        Rig(proj, checked),
+        world["plan"],
+        SessionWriter(out, world["meta"]),
+        pattern_images=world["patterns"],
+        retries=retries,
+        progress=False,
+    )
     return n, checked
 
 
@@ -78,6 +97,7 @@ def reference(world, tmp_path_factory):
 
 
 # -- faulty devices -------------------------------------------------------------------------
+
 
 class DeviceIds:
     """Gives the virtual camera a device's frame counter (one id per frame it sends)."""
@@ -173,6 +193,7 @@ def test_mixed_faults_across_a_crash(world, reference, tmp_path):
 
 
 # -- settle time ---------------------------------------------------------------------------------
+
 
 class Clock:
     def __init__(self):

@@ -23,16 +23,29 @@ from scipy.optimize import minimize
 
 from hw import calibrate
 from hw.devices import Frame
-from hw.projector import (MonitorInfo, ProjectorSetupError, check_lut, identity_lut, load_lut,
-                          lut_to_display, parse_geometry, save_lut, select_monitor)
+from hw.projector import (
+    MonitorInfo,
+    ProjectorSetupError,
+    check_lut,
+    identity_lut,
+    load_lut,
+    lut_to_display,
+    parse_geometry,
+    save_lut,
+    select_monitor,
+)
 from sssjax import raw, sim
 from hw.simulate import sim_config
 
-MONITORS = [MonitorInfo("eDP-1", 0, 0, 2560, 1600), MonitorInfo("HDMI-1", 2560, 0, 1920, 1080),
-            MonitorInfo("DP-2", 4480, 0, 1920, 1080)]
+MONITORS = [
+    MonitorInfo("eDP-1", 0, 0, 2560, 1600),
+    MonitorInfo("HDMI-1", 2560, 0, 1920, 1080),
+    MonitorInfo("DP-2", 4480, 0, 1920, 1080),
+]
 
 
 # -- monitors and geometry -------------------------------------------------------------------
+
 
 def test_select_monitor_by_name_geometry_or_both():
     """A name picks that output (case-insensitively if no exact match), a geometry the output
@@ -68,13 +81,19 @@ def test_parse_geometry_forms_and_errors():
     assert parse_geometry({"x": 1920, "y": 0, "width": 1920, "height": 1080}) == (1920, 0, 1920, 1080)
     assert parse_geometry("1920x1080+1920+0") == (1920, 0, 1920, 1080)
     assert parse_geometry("800x600-800+0") == (-800, 0, 800, 600)
-    for bad, msg in [("1920x1080", "WIDTHxHEIGHT"), ([1, 2, 3], "x, y, width, height"),
-                     ([0, 0, 0, 10], "positive"), ([0, 0, 1.5, 2], "integers"), ({"x": 0}, "missing")]:
+    for bad, msg in [
+        ("1920x1080", "WIDTHxHEIGHT"),
+        ([1, 2, 3], "x, y, width, height"),
+        ([0, 0, 0, 10], "positive"),
+        ([0, 0, 1.5, 2], "integers"),
+        ({"x": 0}, "missing"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             parse_geometry(bad)
 
 
 # -- LUTs --------------------------------------------------------------------------------------
+
 
 def test_lut_to_display_matches_the_simulators_apply_lut():
     """The NumPy LUT lookup equals sssjax.sim.apply_lut (the virtual projector's) on random
@@ -105,6 +124,7 @@ def test_check_lut_and_files(tmp_path):
 
 
 # -- projector response calibration ----------------------------------------------------------
+
 
 class Photometer:
     """A camera looking at a diffuse white target lit by the whole projector: it sees the mean
@@ -184,8 +204,13 @@ def test_pav_is_the_least_squares_monotone_fit():
     y = np.sort(rng.uniform(0, 1, 9)) + rng.normal(0, 0.15, 9)
     got = calibrate.pav(y)
     cons = [{"type": "ineq", "fun": (lambda f, i=i: f[i + 1] - f[i])} for i in range(len(y) - 1)]
-    ref = minimize(lambda f: np.sum((f - y) ** 2), np.full_like(y, y.mean()), constraints=cons,
-                   method="SLSQP", options={"ftol": 1e-12, "maxiter": 500}).x
+    ref = minimize(
+        lambda f: np.sum((f - y) ** 2),
+        np.full_like(y, y.mean()),
+        constraints=cons,
+        method="SLSQP",
+        options={"ftol": 1e-12, "maxiter": 500},
+    ).x
     assert np.all(np.diff(got) >= 0)
     np.testing.assert_allclose(got, ref, atol=1e-5)
 
@@ -221,7 +246,7 @@ def read_xwd(path) -> np.ndarray:
     masks = f[14:17]
     assert bpp == 32 and masks == (0xFF0000, 0x00FF00, 0x0000FF), (bpp, masks)
     px = np.frombuffer(data, np.uint8, count=height * bpl, offset=header + 12 * ncolors).reshape(height, bpl)
-    px = px[:, :width * 4].reshape(height, width, 4)
+    px = px[:, : width * 4].reshape(height, width, 4)
     return px[..., [2, 1, 0]] if byte_order == 0 else px[..., [1, 2, 3]]
 
 
@@ -235,8 +260,23 @@ def xserver(tmp_path_factory):
     fbdir = tmp_path_factory.mktemp("xvfb")
     r, w = os.pipe()
     log = open(fbdir / "xvfb.log", "wb")
-    proc = subprocess.Popen([exe, "-displayfd", str(w), "-screen", "0", f"{SCREEN[1]}x{SCREEN[0]}x24",
-                             "-fbdir", str(fbdir), "-nolisten", "tcp"], pass_fds=(w,), stdout=log, stderr=log)
+    proc = subprocess.Popen(
+        [
+            exe,
+            "-displayfd",
+            str(w),
+            "-screen",
+            "0",
+            f"{SCREEN[1]}x{SCREEN[0]}x24",
+            "-fbdir",
+            str(fbdir),
+            "-nolisten",
+            "tcp",
+        ],
+        pass_fds=(w,),
+        stdout=log,
+        stderr=log,
+    )
     os.close(w)
     number = b""
     deadline = time.monotonic() + 20

@@ -26,13 +26,16 @@ def _rel(a, b) -> float:
     return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
 
 
-@pytest.mark.parametrize("shape", [
-    (2, 5, 10, 18, 16),   # odd height, width not a multiple of the pixel block, Cin 18
-    (3, 4, 3, 5, 7),      # Cout padded to 16 lanes, tiny width
-    (2, 8, 8, 16, 32),
-    (1, 2, 2, 24, 64),    # bottleneck-like
-    (2, 6, 12, 33, 48),   # Cin remainder in the kernel gradient, Cout 3 x 16
-])
+@pytest.mark.parametrize(
+    "shape",
+    [
+        (2, 5, 10, 18, 16),  # odd height, width not a multiple of the pixel block, Cin 18
+        (3, 4, 3, 5, 7),  # Cout padded to 16 lanes, tiny width
+        (2, 8, 8, 16, 32),
+        (1, 2, 2, 24, 64),  # bottleneck-like
+        (2, 6, 12, 33, 48),  # Cin remainder in the kernel gradient, Cout 3 x 16
+    ],
+)
 def test_conv3x3_matches_xla_values_and_vjp(shape) -> None:
     """conv3x3 equals lax.conv_general_dilated (NHWC/HWIO, 'SAME') and its VJP (dx, dw) equals
     XLA's within 1e-5 relative, for odd sizes, padded channel counts and every block width."""
@@ -176,8 +179,9 @@ def test_ops_under_vmap() -> None:
         return jax.vmap(jax.grad(lambda x: jnp.sum(jnp.sin(pool(x)))))(x)
 
     ref_pool = lambda x: jnp.max(x.reshape(2, 4, 2, 4, 2, 16), axis=(2, 4))
-    np.testing.assert_allclose(np.asarray(jax.jit(lambda x: pool_grad(ops.max_pool_2x2))(x)),
-                               np.asarray(pool_grad(ref_pool)), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(lambda x: pool_grad(ops.max_pool_2x2))(x)), np.asarray(pool_grad(ref_pool)), rtol=1e-6
+    )
 
 
 def test_dense_dot_general_falls_back() -> None:
@@ -188,8 +192,9 @@ def test_dense_dot_general_falls_back() -> None:
     y = ops.dense_dot_general(x, w, (((2,), (1,)), ((0,), (0,))))
     np.testing.assert_allclose(np.asarray(y), 4.0)
     with jax.enable_x64(True):
-        y64 = ops.dense_dot_general(jnp.ones((3, 4), jnp.float64), jnp.ones((4, 2), jnp.float64),
-                                    (((1,), (0,)), ((), ())))
+        y64 = ops.dense_dot_general(
+            jnp.ones((3, 4), jnp.float64), jnp.ones((4, 2), jnp.float64), (((1,), (0,)), ((), ()))
+        )
         assert y64.dtype == jnp.float64
 
 
@@ -233,7 +238,8 @@ _SHARDED = textwrap.dedent("""
 
 def test_sharded_over_four_host_devices() -> None:
     """Under jit with the batch sharded over 4 XLA host devices, the native conv, concatenating
-    conv, max-pool, scale-shift-ReLU and dense ops give their unsharded gradients (1e-5) and XLA's (1e-4), keep the batch sharding, gather no operand (each device convolves its
+    conv, max-pool, scale-shift-ReLU and dense ops give their unsharded gradients (1e-5) and XLA's
+    (1e-4), keep the batch sharding, gather no operand (each device convolves its
     own shard) and all-reduce the kernel gradients."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=300)

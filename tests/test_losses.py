@@ -101,9 +101,7 @@ def test_weighted_mse_gradients_treat_w_as_constant() -> None:
     """W is not differentiated: d loss / d y_hat = -2 W^2 (y - y_hat) / n and
     d loss / d y = 2 W^2 (y - y_hat) / n, with W from the target."""
     pred, target = _data(6)
-    gp, gt = jax.grad(losses.inverse_gaussian_weighted_mse, argnums=(0, 1))(
-        jnp.asarray(pred), jnp.asarray(target)
-    )
+    gp, gt = jax.grad(losses.inverse_gaussian_weighted_mse, argnums=(0, 1))(jnp.asarray(pred), jnp.asarray(target))
     w = _weights_ref(target, 0.1, 1e-8, 100.0)
     diff = target.astype(np.float64) - pred.astype(np.float64)
     np.testing.assert_allclose(np.asarray(gp), -2 * w**2 * diff / diff.size, rtol=1e-4, atol=1e-9)
@@ -117,9 +115,7 @@ def test_gradients_finite_at_zero(name: str) -> None:
     zeros = jnp.zeros((4, 4, 3))
     ones = jnp.full((4, 4, 3), 0.5)
     for pred, target in [(zeros, ones), (ones, zeros), (zeros, zeros)]:
-        gp, gt = jax.grad(
-            lambda p, t: losses.footprint_loss(p, t, name=name), argnums=(0, 1)
-        )(pred, target)
+        gp, gt = jax.grad(lambda p, t: losses.footprint_loss(p, t, name=name), argnums=(0, 1))(pred, target)
         assert np.all(np.isfinite(gp)) and np.all(np.isfinite(gt)), (name, pred[0, 0, 0])
     # Nonzero pull towards the target from a zero prediction.
     gp = jax.grad(lambda p: losses.footprint_loss(p, ones, name=name))(zeros)
@@ -135,9 +131,7 @@ def test_footprint_loss_dispatch_and_jit() -> None:
             float(losses.footprint_loss(pred, target, name=name)), float(fn(pred, target)), rtol=1e-6
         )
     eager = losses.footprint_loss(pred, target, name="weighted_mse", sigma=0.2)
-    jitted = jax.jit(lambda p, t: losses.footprint_loss(p, t, name="weighted_mse", sigma=0.2))(
-        pred, target
-    )
+    jitted = jax.jit(lambda p, t: losses.footprint_loss(p, t, name="weighted_mse", sigma=0.2))(pred, target)
     np.testing.assert_allclose(float(jitted), float(eager), rtol=1e-6)
     np.testing.assert_allclose(float(eager), _wmse_ref(pred, target, sigma=0.2), rtol=1e-5)
 

@@ -101,8 +101,9 @@ def test_attention_gate_matches_oktay_equations() -> None:
 
     def ref(x, g):
         x, g = np.asarray(x, np.float64), np.asarray(g, np.float64)
-        f = np.maximum(x @ np.asarray(p["W_x"]["kernel"]) + g @ np.asarray(p["W_g"]["kernel"])
-                       + np.asarray(p["W_g"]["bias"]), 0.0)
+        f = np.maximum(
+            x @ np.asarray(p["W_x"]["kernel"]) + g @ np.asarray(p["W_g"]["kernel"]) + np.asarray(p["W_g"]["bias"]), 0.0
+        )
         q = f @ np.asarray(p["psi"]["kernel"]) + np.asarray(p["psi"]["bias"])
         return x / (1 + np.exp(-q))
 
@@ -219,9 +220,7 @@ def test_adam_overfits_fixed_batch(attn) -> None:
 
     @jax.jit
     def step(p, s):
-        loss, g = jax.value_and_grad(
-            lambda p: jnp.mean(jnp.square(model.apply({"params": p}, x) - target))
-        )(p)
+        loss, g = jax.value_and_grad(lambda p: jnp.mean(jnp.square(model.apply({"params": p}, x) - target)))(p)
         u, s = tx.update(g, s, p)
         return optax.apply_updates(p, u), s, loss
 
@@ -244,12 +243,9 @@ def test_batch_norm_train_and_eval() -> None:
     y, updates = model.apply(variables, x, train=True, mutable=["batch_stats"])
     assert y.shape == (3, 16, 16, 3)
     kernel = variables["params"]["down_0"]["Conv3x3_0"]["kernel"]
-    conv = jax.lax.conv_general_dilated(
-        x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
-    )
+    conv = jax.lax.conv_general_dilated(x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
     got = updates["batch_stats"]["down_0"]["BatchNorm_0"]["mean"]
-    np.testing.assert_allclose(np.asarray(got), 0.1 * np.asarray(conv.mean(axis=(0, 1, 2))),
-                               rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(got), 0.1 * np.asarray(conv.mean(axis=(0, 1, 2))), rtol=1e-4, atol=1e-6)
     y_eval = model.apply({**variables, **updates}, x, train=False)
     assert y_eval.shape == (3, 16, 16, 3) and np.all(np.isfinite(np.asarray(y_eval)))
 

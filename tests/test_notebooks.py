@@ -56,8 +56,21 @@ def kernel_name() -> str:
         return "python3"
     name = "sssjax-venv"
     if not _spec_launches_this_python(name):
-        subprocess.run([sys.executable, "-m", "ipykernel", "install", "--sys-prefix", "--name", name,
-                        "--display-name", "sssjax (venv)"], check=True, capture_output=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "ipykernel",
+                "install",
+                "--sys-prefix",
+                "--name",
+                name,
+                "--display-name",
+                "sssjax (venv)",
+            ],
+            check=True,
+            capture_output=True,
+        )
     return name
 
 
@@ -78,8 +91,9 @@ def executed(kernel_name, tmp_path_factory):
             if name not in done:
                 nb = nbformat.read(NOTEBOOK_DIR / name, as_version=4)
                 nb.cells.append(nbformat.v4.new_code_cell(PROBE))
-                client = nbclient.NotebookClient(nb, timeout=600, kernel_name=kernel_name,
-                                                 resources={"metadata": {"path": str(REPO_ROOT)}})
+                client = nbclient.NotebookClient(
+                    nb, timeout=600, kernel_name=kernel_name, resources={"metadata": {"path": str(REPO_ROOT)}}
+                )
                 client.execute()
                 done[name] = nb
             return done[name]
@@ -176,7 +190,9 @@ def test_relight_notebook(executed):
     assert _images(nb) >= 3  # pattern, relit side by side, comparison figure
     s = _summary(nb)
     assert s["train_steps"] == 30
-    assert {"my_pattern.exr", "my_pattern.png", "red_white.exr", "red_white_compare.png", "relight.json"} <= set(s["outputs"])
+    assert {"my_pattern.exr", "my_pattern.png", "red_white.exr", "red_white_compare.png", "relight.json"} <= set(
+        s["outputs"]
+    )
     assert s["relit_finite"] and s["relit_shape"][-1] == 3
     assert s["red_white_psnr"] > 15.0, s
     assert s["true_relit_mean"] > 0.0

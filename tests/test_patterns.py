@@ -63,15 +63,18 @@ def test_relight_patterns_sizes_and_range():
     assert colours == {(1.0, 0.0, 0.0), (1.0, 1.0, 1.0)}
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: patterns.psp_fringe(4, 4, period=0, step=0, steps=3), "period"),
-    (lambda: patterns.psp_fringe(4, 4, period=4, step=3, steps=3), "step"),
-    (lambda: patterns.psp_fringe(4, 4, period=4, step=0, steps=2), "steps"),
-    (lambda: patterns.psp_fringe(4, 4, period=4, step=0, steps=3, direction="z"), "direction"),
-    (lambda: patterns.dot_grid(4, 4, spacing=3, shift=(3, 0)), "shift"),
-    (lambda: patterns.flat(4, 4, (1, 2, 0)), "color"),
-    (lambda: patterns.psp_schedule((8, 8), kind="gray"), "kind"),
-])
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: patterns.psp_fringe(4, 4, period=0, step=0, steps=3), "period"),
+        (lambda: patterns.psp_fringe(4, 4, period=4, step=3, steps=3), "step"),
+        (lambda: patterns.psp_fringe(4, 4, period=4, step=0, steps=2), "steps"),
+        (lambda: patterns.psp_fringe(4, 4, period=4, step=0, steps=3, direction="z"), "direction"),
+        (lambda: patterns.dot_grid(4, 4, spacing=3, shift=(3, 0)), "shift"),
+        (lambda: patterns.flat(4, 4, (1, 2, 0)), "color"),
+        (lambda: patterns.psp_schedule((8, 8), kind="gray"), "kind"),
+    ],
+)
 def test_bad_arguments_raise(call, match):
     """Bad pattern arguments are clear errors naming the argument."""
     with pytest.raises(ValueError, match=match):

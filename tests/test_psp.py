@@ -13,13 +13,17 @@ from hypothesis import given, settings, strategies as st
 from sssjax import patterns, psp
 
 HP, WP = 256, 320  # projector
-H, W = 48, 64      # camera
+H, W = 48, 64  # camera
 
 
 def render(periods, coord, steps, *, a=0.5, b=0.5):
     """Camera images of fringes at per-pixel projector coordinates: (P, N, H, W)."""
-    return np.stack([np.stack([a + b * np.cos(2 * np.pi * coord / p - 2 * np.pi * n / steps)
-                               for n in range(steps)]) for p in periods]).astype(np.float32)
+    return np.stack(
+        [
+            np.stack([a + b * np.cos(2 * np.pi * coord / p - 2 * np.pi * n / steps) for n in range(steps)])
+            for p in periods
+        ]
+    ).astype(np.float32)
 
 
 def scene_coords():
@@ -27,11 +31,11 @@ def scene_coords():
     projector does not reach (no light at all)."""
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
     xp = 20 + 4.1 * xx + 2.0 * np.sin(yy / 7.0)
-    xp[:, 40:] += 25.0                       # depth edge: the correspondence jumps
+    xp[:, 40:] += 25.0  # depth edge: the correspondence jumps
     yp = 10 + 4.3 * yy + 0.3 * xx
     albedo = np.ones((H, W))
-    albedo[5:15, 5:20] = 0.08                # dark material
-    albedo[30:, 50:] = 0.0                   # projector shadow: no light
+    albedo[5:15, 5:20] = 0.08  # dark material
+    albedo[30:, 50:] = 0.0  # projector shadow: no light
     return xp, yp, albedo
 
 
@@ -48,8 +52,9 @@ def decode(kind, steps, noise=0.0, seed=0, albedo=None):
         fy = fy + rng.normal(0, noise, fy.shape).astype(np.float32)
     lx = psp.plan_unwrapping(px, extent=WP)
     ly = psp.plan_unwrapping(py, extent=HP)
-    dec = psp.decode_psp(jnp.asarray(fx), jnp.asarray(fy), levels_x=lx, levels_y=ly, projector_shape=(HP, WP),
-                         min_modulation=0.02)
+    dec = psp.decode_psp(
+        jnp.asarray(fx), jnp.asarray(fy), levels_x=lx, levels_y=ly, projector_shape=(HP, WP), min_modulation=0.02
+    )
     return dec, xp, yp, alb
 
 
@@ -64,7 +69,7 @@ def test_noiseless_correspondence_subpixel(kind, steps):
     assert np.all(mask == lit)
     c = np.asarray(dec.correspondence)
     err = np.hypot(c[..., 0] - xp, c[..., 1] - yp)[mask]
-    assert np.sqrt(np.mean(err ** 2)) < 0.05
+    assert np.sqrt(np.mean(err**2)) < 0.05
     assert np.all(np.isnan(c[~mask]))
 
 
@@ -96,8 +101,12 @@ def test_wrapped_phase_matches_opencv_psp():
     sp = cv2.structured_light.SinusoidalPattern_create(params)
     yy = np.arange(h)[:, None]
     x = np.arange(w)[None, :] + 1.5 * np.sin(yy / 15.0)  # a smooth, non-trivial phase field
-    frames = [np.ascontiguousarray(np.round(127.5 + 100 * np.cos(2 * np.pi * x / period - 2 * np.pi * n / 3)
-                                            ).astype(np.uint8)) for n in range(3)]
+    frames = [
+        np.ascontiguousarray(
+            np.round(127.5 + 100 * np.cos(2 * np.pi * x / period - 2 * np.pi * n / 3)).astype(np.uint8)
+        )
+        for n in range(3)
+    ]
     ours, _, _ = psp.wrapped_phase(jnp.asarray(np.stack(frames).astype(np.float32)))
     theirs = sp.computePhaseMap(frames)
     theirs = np.asarray(theirs[0] if isinstance(theirs, tuple) else theirs)
@@ -109,8 +118,12 @@ def test_wrapped_phase_matches_opencv_psp():
 
 
 @settings(max_examples=40, deadline=None)
-@given(a=st.floats(0.05, 0.9), b=st.floats(0.01, 0.5), phi=st.floats(0, 2 * math.pi - 1e-4),
-       steps=st.sampled_from([3, 4, 5, 8]))
+@given(
+    a=st.floats(0.05, 0.9),
+    b=st.floats(0.01, 0.5),
+    phi=st.floats(0, 2 * math.pi - 1e-4),
+    steps=st.sampled_from([3, 4, 5, 8]),
+)
 def test_wrapped_phase_recovers_a_b_phi(a, b, phi, steps):
     """For any A, B > 0 and phase, N-step PSP recovers them (eq. 2-3) to float32 precision."""
     n = np.arange(steps)
@@ -122,8 +135,10 @@ def test_wrapped_phase_recovers_a_b_phi(a, b, phi, steps):
 
 
 @settings(max_examples=30, deadline=None)
-@given(hnp.arrays(np.float32, (64,), elements=st.floats(-10, 10, width=32, allow_subnormal=False)),
-       hnp.arrays(np.float32, (64,), elements=st.floats(-10, 10, width=32, allow_subnormal=False)))
+@given(
+    hnp.arrays(np.float32, (64,), elements=st.floats(-10, 10, width=32, allow_subnormal=False)),
+    hnp.arrays(np.float32, (64,), elements=st.floats(-10, 10, width=32, allow_subnormal=False)),
+)
 def test_polynomial_atan2_matches_numpy(y, x):
     """The polynomial atan2 agrees with NumPy's to 2e-5 rad on random inputs (0 at the origin;
     XLA CPU flushes subnormals to zero, so they are left out)."""
@@ -153,11 +168,14 @@ def test_decode_jit_vmap_over_batch():
     np.testing.assert_allclose(batched[0][1], single[0], atol=1e-6)
 
 
-@pytest.mark.parametrize("periods, extent, match", [
-    ((4.0, 4.571428571428571, 5.333333333333333), 320, "cannot be unwrapped"),
-    ((4.0, 8.0, 512.0), 320, "max_ratio"),
-    ((4.0, 4.0, 8.0), 8, "repeats"),
-])
+@pytest.mark.parametrize(
+    "periods, extent, match",
+    [
+        ((4.0, 4.571428571428571, 5.333333333333333), 320, "cannot be unwrapped"),
+        ((4.0, 8.0, 512.0), 320, "max_ratio"),
+        ((4.0, 4.0, 8.0), 8, "repeats"),
+    ],
+)
 def test_bad_schedules_raise(periods, extent, match):
     """Schedules that cannot be unwrapped (longest synthetic period shorter than the projector,
     a gap between levels, a repeated period) are clear errors."""

@@ -193,8 +193,10 @@ def test_menon_close_to_colour_demosaicing(cfa: str, images: dict[str, np.ndarra
         peer = cd.demosaicing_CFA_Bayer_Menon2007(mosaic, cfa)
         inner = np.s_[4:-4, 4:-4]
         ours_psnr, peer_psnr = _psnr(ours[inner], image[inner]), _psnr(peer[inner], image[inner])
-        print(f"menon2007 {cfa} {name}: ours {ours_psnr:.2f} dB, colour-demosaicing {peer_psnr:.2f} dB, "
-              f"ours vs theirs {_psnr(ours, peer):.1f} dB")
+        print(
+            f"menon2007 {cfa} {name}: ours {ours_psnr:.2f} dB, colour-demosaicing {peer_psnr:.2f} dB, "
+            f"ours vs theirs {_psnr(ours, peer):.1f} dB"
+        )
         assert _psnr(ours, peer) >= 40.0
         assert abs(ours_psnr - peer_psnr) < 0.2
 

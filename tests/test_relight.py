@@ -11,12 +11,14 @@ from sssjax import color, metrics, relight
 def lookup_predict(table):
     """A 'model' that returns the footprint stored for the pixel whose (y, x) index the input
     tile's centre encodes: relighting with known footprints through the streamed path."""
+
     def predict(x_in, e_in, centres):
         k = x_in.shape[1]
         yx = np.rint(x_in[:, k // 2, k // 2, :2]).astype(int)
         valid = centres[:, 0] >= 0
         assert np.array_equal(yx[valid], centres[valid])  # the tiles are cut around their centres
         return table[yx[:, 0], yx[:, 1]]
+
     return predict
 
 
@@ -34,8 +36,17 @@ def test_streamed_equals_unstreamed():
     corr = np.stack(np.meshgrid(np.linspace(0, 9, w), np.linspace(0, 7, h)), -1).astype(np.float32)
     mask = rng.random((h, w)) > 0.3
     pats = rng.random((2, 8, 10, 3)).astype(np.float32)
-    got = relight.relight_streamed(lookup_predict(table), inputs=index_image(h, w), energy=None,
-                                   correspondence=corr, mask=mask, patterns=pats, k=k, band_rows=4, batch=7)
+    got = relight.relight_streamed(
+        lookup_predict(table),
+        inputs=index_image(h, w),
+        energy=None,
+        correspondence=corr,
+        mask=mask,
+        patterns=pats,
+        k=k,
+        band_rows=4,
+        batch=7,
+    )
     want = relight.relight_unstreamed(jnp.asarray(table), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
     np.testing.assert_allclose(got, np.asarray(want), atol=1e-5)
 
@@ -45,14 +56,23 @@ def test_ground_truth_footprints_reproduce_simulator(rgb_session):
     relit images of the test patterns: PSNR > 60 dB inside the lit area (measured ~ float32 exact)."""
     gt = read_ground_truth(rgb_session)
     from sssjax.io.session import Session
+
     s = Session(rgb_session)
     table = np.asarray(gt["footprints"])
     h, w = table.shape[:2]
     names = sorted(gt["relit"])
     pats = np.stack([s.projected_pattern({"sequence": "relight", "pattern": f"patterns/{n}.exr"}) for n in names])
-    got = relight.relight_streamed(lookup_predict(table), inputs=index_image(h, w), energy=None,
-                                   correspondence=np.nan_to_num(gt["correspondence"], nan=-10.0), mask=gt["lit"],
-                                   patterns=pats, k=table.shape[2], band_rows=8, batch=256)
+    got = relight.relight_streamed(
+        lookup_predict(table),
+        inputs=index_image(h, w),
+        energy=None,
+        correspondence=np.nan_to_num(gt["correspondence"], nan=-10.0),
+        mask=gt["lit"],
+        patterns=pats,
+        k=table.shape[2],
+        band_rows=8,
+        batch=256,
+    )
     for n, img in zip(names, got):
         want = gt["relit"][n]
         psnr = float(metrics.psnr(img / want.max(), want / want.max()))
@@ -79,13 +99,16 @@ def test_color_matrix_improves_relit_psnr_on_virtual_rig(rgb_session):
     fitting the colour matrix from the R/G/B/W captures raises relit PSNR against the noiseless
     expected captures of the test patterns."""
     from sssjax.io.session import Session
+
     gt = read_ground_truth(rgb_session)
     s = Session(rgb_session)
     table = jnp.asarray(np.asarray(gt["footprints"]))
     corr, lit = jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"])
     calib = s.select("calib")
     black = np.mean([s.read(r) for r in s.select("black")], 0)
-    relit_cal = np.asarray(relight.relight_unstreamed(table, corr, lit, jnp.asarray(np.stack([s.projected_pattern(r) for r in calib]))))
+    relit_cal = np.asarray(
+        relight.relight_unstreamed(table, corr, lit, jnp.asarray(np.stack([s.projected_pattern(r) for r in calib])))
+    )
     cap_cal = np.stack([s.read(r) - black for r in calib])
     m = gt["mask"]
     x = color.fit_color_matrix(relit_cal[:, m].reshape(-1, 3), cap_cal[:, m].reshape(-1, 3))

@@ -48,11 +48,14 @@ def cheap_params(model, k: int, cin: int, seed: int = 0):
 def synthetic_view(seed: int = 0) -> rl.RelitView:
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:H, 0:W]
-    mask = (yy - 11) ** 2 + (xx - 14) ** 2 < 9.5 ** 2  # touches the top, left and right borders
-    return rl.RelitView(inputs=jnp.asarray(rng.random((H, W, CIN), np.float32)),
-                        energy=jnp.asarray(rng.random((H, W, 3), np.float32)), mask=jnp.asarray(mask),
-                        weights=jnp.asarray(rng.random((P, H, W, 3), np.float32)),
-                        captured=jnp.asarray(rng.random((P, H, W, 3), np.float32)))
+    mask = (yy - 11) ** 2 + (xx - 14) ** 2 < 9.5**2  # touches the top, left and right borders
+    return rl.RelitView(
+        inputs=jnp.asarray(rng.random((H, W, CIN), np.float32)),
+        energy=jnp.asarray(rng.random((H, W, 3), np.float32)),
+        mask=jnp.asarray(mask),
+        weights=jnp.asarray(rng.random((P, H, W, 3), np.float32)),
+        captured=jnp.asarray(rng.random((P, H, W, 3), np.float32)),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -75,9 +78,9 @@ def brute_force_loss(params, predict, view, origin, crop):
     fp = fp * np.asarray(view.mask)[..., None, None, None]
     full = np.asarray(splat(jnp.asarray(fp), view.weights), np.float64)
     y0, x0 = origin
-    m = np.asarray(view.mask)[y0:y0 + crop, x0:x0 + crop]
+    m = np.asarray(view.mask)[y0 : y0 + crop, x0 : x0 + crop]
     captured = np.asarray(view.captured, np.float64)
-    d = (full[:, y0:y0 + crop, x0:x0 + crop] - captured[:, y0:y0 + crop, x0:x0 + crop]) ** 2
+    d = (full[:, y0 : y0 + crop, x0 : x0 + crop] - captured[:, y0 : y0 + crop, x0 : x0 + crop]) ** 2
     return (d * m[None, :, :, None]).sum() / (crop * crop * d.shape[0] * 3), full
 
 
@@ -91,12 +94,14 @@ def test_crop_loss_equals_brute_force(tiny, view):
     for origin in [(0, 0), (16, 16), (5, 9), (16, 0), (0, 16)]:
         want, full = brute_force_loss(params, predict, view, origin, CROP)
         np.testing.assert_allclose(float(f(params, jnp.array(origin))), want, rtol=2e-5)
-    np.testing.assert_allclose(np.asarray(rl.relight_full(params, predict, view, k=K, chunk=100)), full,
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(rl.relight_full(params, predict, view, k=K, chunk=100)), full, rtol=1e-5, atol=1e-6
+    )
     sub = rl.take_patterns(view, [2, 0])
     want, _ = brute_force_loss(params, predict, sub, (5, 9), CROP)
-    got = jax.jit(lambda p: rl.crop_relit_loss(p, predict, view, jnp.array([5, 9]), k=K, crop=CROP,
-                                               patterns=jnp.array([2, 0])))(params)
+    got = jax.jit(
+        lambda p: rl.crop_relit_loss(p, predict, view, jnp.array([5, 9]), k=K, crop=CROP, patterns=jnp.array([2, 0]))
+    )(params)
     np.testing.assert_allclose(float(got), want, rtol=2e-5)
 
 
@@ -106,7 +111,7 @@ def test_sampled_crops_overlap_the_object(view):
     origins = np.asarray(jax.vmap(lambda kk: rl.sample_crop(kk, view.mask, crop=CROP))(keys))
     assert origins.min() >= 0 and origins[:, 0].max() <= H - CROP and origins[:, 1].max() <= W - CROP
     mask = np.asarray(view.mask)
-    assert all(mask[y:y + CROP, x:x + CROP].any() for y, x in origins)
+    assert all(mask[y : y + CROP, x : x + CROP].any() for y, x in origins)
     assert len({tuple(o) for o in origins}) > 50
 
 
@@ -124,13 +129,16 @@ def test_ground_truth_footprints_give_zero_loss(view):
         def predict(params, tiles, energy):
             yx = jnp.round(tiles[:, K // 2, K // 2, :2]).astype(jnp.int32)
             return table[yx[:, 0], yx[:, 1]]
+
         return predict
 
     captured = splat(gt * view.mask[..., None, None, None], view.weights)
     v = view._replace(inputs=jnp.asarray(ids), captured=captured)
-    scale = float(jnp.mean(captured ** 2))
-    loss = jax.jit(lambda table, kk, n: rl.relit_loss(None, predict_gt(table), v, kk, k=K, crop=CROP,
-                                                      patterns_per_step=n), static_argnums=2)
+    scale = float(jnp.mean(captured**2))
+    loss = jax.jit(
+        lambda table, kk, n: rl.relit_loss(None, predict_gt(table), v, kk, k=K, crop=CROP, patterns_per_step=n),
+        static_argnums=2,
+    )
     for i in range(6):
         assert float(loss(gt, jax.random.key(i), 2 if i % 2 else None)) < 1e-10 * scale
     wrong = gt * (1 + 0.1 * jnp.asarray(rng.standard_normal(gt.shape), jnp.float32))
@@ -181,8 +189,13 @@ def test_gradient_matches_finite_differences(tiny, view, tmp_path):
             out.append([analytic, (lp - lm) / (2 * eps)])
         print(json.dumps(out))
     """)
-    r = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, timeout=600,
-                       env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    r = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     pairs = json.loads(r.stdout.strip().splitlines()[-1])
     for analytic, numeric in pairs:
@@ -195,8 +208,9 @@ def test_relit_term_over_views(tiny, view):
     on the view; with views of different shapes (lax.switch) it equals relit_loss on the view
     it picked, and both views get picked."""
     predict, params, _ = tiny
-    small = rl.RelitView(*(a[..., :20, :20, :] if a.ndim >= 3 and a.shape[-1] in (3, CIN) else a[:20, :20]
-                           for a in view))
+    small = rl.RelitView(
+        *(a[..., :20, :20, :] if a.ndim >= 3 and a.shape[-1] in (3, CIN) else a[:20, :20] for a in view)
+    )
     assert small.weights.shape == (P, 20, 20, 3) and small.mask.shape == (20, 20)
     same = jax.jit(lambda p, kk: rl.make_relit_term([view, view], k=K, crop=CROP)(p, predict, None, kk))
     mixed = jax.jit(lambda p, kk: rl.make_relit_term([view, small], k=K, crop=CROP)(p, predict, None, kk))
@@ -267,8 +281,12 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     config = smoke_train_config(smoke_dataset, train__steps=25, train__eval_every=1000, train__ckpt_every=25)
     config.loss.weights.footprint = 0.0
     config.loss.weights.relit = 1.0
-    train_and_evaluate(config, tmp_path / "run", progress=False,
-                       extra_terms={"relit": rl.make_relit_term([view], k=16, crop=8, patterns_per_step=4)})
+    train_and_evaluate(
+        config,
+        tmp_path / "run",
+        progress=False,
+        extra_terms={"relit": rl.make_relit_term([view], k=16, crop=8, patterns_per_step=4)},
+    )
     logged = [m for m in read_metrics(tmp_path / "run") if m["split"] == "train"]
     assert "loss/relit" in logged[0] and "loss/footprint" not in logged[0]
     params, model, param, _ = restore_params(tmp_path / "run", config, k=16, in_channels=18)
@@ -276,8 +294,9 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     init_key = jax.random.split(jax.random.key(int(config.train.seed)))[0]
     init = create_state(init_key, model, make_optimizer(config.optim), k=16, in_channels=18).params
     origins = jnp.stack([rl.sample_crop(jax.random.key(i), view.mask, crop=8) for i in range(8)])
-    crops = jax.jit(lambda p: jnp.mean(jax.vmap(
-        lambda o: rl.crop_relit_loss(p, predict, view, o, k=16, crop=8))(origins)))
+    crops = jax.jit(
+        lambda p: jnp.mean(jax.vmap(lambda o: rl.crop_relit_loss(p, predict, view, o, k=16, crop=8))(origins))
+    )
     before, after = float(crops(init)), float(crops(params))
     print("relit loss on fixed crops: init", before, "trained", after)
     assert after < 0.7 * before
@@ -337,6 +356,7 @@ def test_bad_input(tiny, view, tmp_path, full_dots_session):
         relit_views.relit_records(full_dots_session, sequences=("frames",))
     dots = relit_views.relit_records(full_dots_session, sequences=("dots",))  # the dot frames as relit images
     from sssjax.io.session import Session
+
     assert len(dots) == len(Session(full_dots_session).select("dots")) and dots[0][0].startswith("dots_")
     nodots = filtered_session(Path(full_dots_session), tmp_path / "nodots", drop=("dots",))
     with pytest.raises(ValueError, match="no dot captures"):

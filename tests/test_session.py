@@ -1,7 +1,6 @@
 """The sssjax-session/1 format: reading, validation, crash-safe writing (sssjax.io.session)."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -10,9 +9,12 @@ from sssjax import plan as plans
 from sssjax.io import images
 from sssjax.io.session import Session, SessionError, SessionWriter
 
-META = {"format": "sssjax-session/1",
-        "camera": {"height": 8, "width": 10, "cfa": None, "black_level": 0, "white_level": 65535},
-        "projector": {"height": 8, "width": 8}, "rig": {"backend": "test", "extra": [1, 2]}}
+META = {
+    "format": "sssjax-session/1",
+    "camera": {"height": 8, "width": 10, "cfa": None, "black_level": 0, "white_level": 65535},
+    "projector": {"height": 8, "width": 8},
+    "rig": {"backend": "test", "extra": [1, 2]},
+}
 
 
 def make_session(root, *, periods=(4.0, 8.0), steps=3):

@@ -27,6 +27,7 @@ def test_dot_frames_equal_splat_of_dot_pattern(rgb_session):
     dots = patterns.dot_grid(*cfg.projector_shape, spacing=rec["spacing"], shift=rec["shift"])
     proj = np.repeat(dots[..., None], 3, -1)
     from hw.virtual import VirtualProjector
+
     vp = VirtualProjector(cfg)
     vp.show(proj)
     weights = splat.sample_projector(jnp.asarray(vp.emitted), jnp.asarray(gt["correspondence"]), fill=0.0)
@@ -56,14 +57,15 @@ def test_decoding_recovers_ground_truth_correspondence(preset, tmp_path):
     correspondence: RMS under 0.35 projector px on the object and 90% of valid pixels under
     0.5 px (the strongly scattering marble and the printed part's depth edges are the hardest),
     and the decoded mask covers most of the lit object."""
-    out = simulate(tmp_path / preset, preset=preset, view="front", size="smoke", cfa=None, dots=False,
-                   relight=(), progress=False)
+    out = simulate(
+        tmp_path / preset, preset=preset, view="front", size="smoke", cfa=None, dots=False, relight=(), progress=False
+    )
     gt = read_ground_truth(out)
     dec = decode_session(Session(out))
     both = dec.mask & gt["lit"]
     err = np.hypot(*(dec.correspondence - gt["correspondence"])[both].T)
     on_obj = np.hypot(*(dec.correspondence - gt["correspondence"])[both & gt["mask"]].T)
-    rms = float(np.sqrt(np.mean(on_obj ** 2)))
+    rms = float(np.sqrt(np.mean(on_obj**2)))
     frac = float(np.mean(err < 0.5))
     print(f"{preset}: rms {rms:.3f} px on the object, {100 * frac:.1f}% < 0.5 px, valid {dec.mask.mean():.3f}")
     assert rms < 0.35
@@ -82,7 +84,7 @@ def test_presets_differ():
         f = np.asarray(scene.footprints)  # (K, K, H, W, 3)
         obj = np.asarray(scene.object_mask)
         k = f.shape[0] // 2
-        core = f[k - 1:k + 2, k - 1:k + 2].sum((0, 1))[obj]
+        core = f[k - 1 : k + 2, k - 1 : k + 2].sum((0, 1))[obj]
         total = f.sum((0, 1))[obj]
         stats[name] = 1 - (core / np.maximum(total, 1e-9)).mean(axis=0)  # tail fraction per channel
     assert stats["orange"][0] > stats["orange"][2] + 0.1  # red scatters further than blue
@@ -98,8 +100,9 @@ def test_resume_equals_uninterrupted_and_is_deterministic(tmp_path, rgb_session)
     """An acquisition whose camera fails after 20 frames aborts resumably; rerunning it yields a
     session identical byte for byte to an uninterrupted one (same seed), with no duplicate line
     and no partial file. Two uninterrupted runs are byte-identical too (determinism)."""
-    kwargs = dict(preset="soap", view="front", size="smoke", cfa=None, noise=False,
-                  dot_shifts=SMOKE_SHIFTS, progress=False)
+    kwargs = dict(
+        preset="soap", view="front", size="smoke", cfa=None, noise=False, dot_shifts=SMOKE_SHIFTS, progress=False
+    )
     with pytest.raises(AcquisitionAborted, match="resumable"):
         simulate(tmp_path / "b", fail_after=20, **kwargs)
     lines = (tmp_path / "b" / "frames.jsonl").read_text().splitlines()

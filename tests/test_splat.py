@@ -68,8 +68,9 @@ def _bilinear_loop(pattern: np.ndarray, corr: np.ndarray, fill: float) -> np.nda
             x0, y0 = int(np.floor(x)), int(np.floor(y))
             x1, y1 = min(x0 + 1, wp - 1), min(y0 + 1, hp - 1)
             ax, ay = x - x0, y - y0
-            out[i, j] = ((1 - ay) * ((1 - ax) * pattern[y0, x0] + ax * pattern[y0, x1])
-                         + ay * ((1 - ax) * pattern[y1, x0] + ax * pattern[y1, x1]))
+            out[i, j] = (1 - ay) * ((1 - ax) * pattern[y0, x0] + ax * pattern[y0, x1]) + ay * (
+                (1 - ax) * pattern[y1, x0] + ax * pattern[y1, x1]
+            )
     return out
 
 
@@ -120,8 +121,9 @@ def test_linear_in_pattern():
     batch = sp.splat(f, wb)
     for i in range(P):
         np.testing.assert_allclose(np.asarray(batch[i]), np.asarray(sp.splat(f, wb[i])), rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(jax.vmap(sp.splat, in_axes=(None, 0))(f, wb)), np.asarray(batch),
-                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(sp.splat, in_axes=(None, 0))(f, wb)), np.asarray(batch), rtol=1e-6, atol=1e-6
+    )
 
 
 @pytest.mark.parametrize("k", KS)
@@ -130,18 +132,21 @@ def test_offset_major_equals_public(k):
     f, w, wb, img, _ = _inputs(k)
     fo = sp.to_offset_major(f)
     np.testing.assert_array_equal(np.asarray(fo), np.transpose(f, (2, 3, 0, 1, 4)))
-    np.testing.assert_allclose(np.asarray(sp.splat_offset_major(fo, wb)), np.asarray(sp.splat(f, wb)),
-                               rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(sp.gather_offset_major(fo, img)), np.asarray(sp.gather(f, img)),
-                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(sp.splat_offset_major(fo, wb)), np.asarray(sp.splat(f, wb)), rtol=1e-6, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        np.asarray(sp.gather_offset_major(fo, img)), np.asarray(sp.gather(f, img)), rtol=1e-6, atol=1e-6
+    )
 
 
 def test_jit_equals_eager(jitted):
     """The jitted public functions give the eager results."""
     f, w, wb, img, _ = _inputs(5)
     np.testing.assert_allclose(np.asarray(jitted["splat"](f, wb)), np.asarray(sp.splat(f, wb)), rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(jitted["gather"](f, img)), np.asarray(sp.gather(f, img)),
-                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(jitted["gather"](f, img)), np.asarray(sp.gather(f, img)), rtol=1e-6, atol=1e-6
+    )
 
 
 def test_ragged_row_blocks(monkeypatch):
@@ -154,8 +159,10 @@ def test_ragged_row_blocks(monkeypatch):
     monkeypatch.setattr(sp, "_HW_BLOCK_BYTES", W * k * C * 4 * 5)
     assert H % sp._om_rows(H, W, k, C, P) != 0 and H % sp._hw_rows(H, W, k, C) != 0
     fo = sp.to_offset_major(f)
-    for got_s, got_g in ((sp.splat(f, wb), sp.gather(f, imgb)),
-                         (sp.splat_offset_major(fo, wb), sp.gather_offset_major(fo, imgb))):
+    for got_s, got_g in (
+        (sp.splat(f, wb), sp.gather(f, imgb)),
+        (sp.splat_offset_major(fo, wb), sp.gather_offset_major(fo, imgb)),
+    ):
         np.testing.assert_allclose(np.asarray(got_s)[2], _splat_add_at(f, wb[2]), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np.asarray(got_g)[2], _gather_loop(f, imgb[2]), rtol=1e-5, atol=1e-5)
 
@@ -174,7 +181,7 @@ def test_gradients_are_the_analytic_ones(k):
     ref = np.zeros((H, W, k, k, C))
     for dy in range(k):
         for dx in range(k):
-            ref[:, :, dy, dx] = np.sum(c_pad[:, dy:dy + H, dx:dx + W] * wb, axis=0)
+            ref[:, :, dy, dx] = np.sum(c_pad[:, dy : dy + H, dx : dx + W] * wb, axis=0)
     np.testing.assert_allclose(np.asarray(g_f), ref, rtol=1e-5, atol=1e-5)
     fo = sp.to_offset_major(f)
     g_img = jax.grad(lambda c_: jnp.vdot(sp.gather_offset_major(fo, c_), wb))(jnp.asarray(imgb))
@@ -195,11 +202,11 @@ def test_float16_footprints_promote():
 def _correspondence(rng: np.random.Generator, hp: int, wp: int) -> np.ndarray:
     corr = np.stack([rng.uniform(-0.5, wp - 0.5, (H, W)), rng.uniform(-0.5, hp - 0.5, (H, W))], -1)
     corr = corr.astype(np.float32)
-    corr[0, 0] = (np.nan, 2.0)         # invalid
-    corr[0, 1] = (-0.6, 1.0)           # just left of the projector
-    corr[0, 2] = (wp - 0.5, 1.0)       # right edge is exclusive
-    corr[0, 3] = (1.0, hp + 3.0)       # below
-    corr[0, 4] = (-0.5, -0.5)          # the inclusive corner: clamps to pixel (0, 0)
+    corr[0, 0] = (np.nan, 2.0)  # invalid
+    corr[0, 1] = (-0.6, 1.0)  # just left of the projector
+    corr[0, 2] = (wp - 0.5, 1.0)  # right edge is exclusive
+    corr[0, 3] = (1.0, hp + 3.0)  # below
+    corr[0, 4] = (-0.5, -0.5)  # the inclusive corner: clamps to pixel (0, 0)
     corr[0, 5] = (wp - 0.51, hp - 0.51)
     return corr
 
@@ -300,8 +307,7 @@ def test_sharded_equals_unsharded():
     gradients equal the single-device results, in both layouts; too few rows per device for the
     halo raises."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, "-c", _SHARDED_CHECK], env=env, capture_output=True, text=True,
-                         timeout=600)
+    res = subprocess.run([sys.executable, "-c", _SHARDED_CHECK], env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "SHARDED-OK" in res.stdout, res.stdout + res.stderr
 
 
@@ -309,22 +315,25 @@ _F5 = np.zeros((H, W, 5, 5, C), np.float32)
 _W = np.zeros((H, W, C), np.float32)
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: sp.splat(_F5[0], _W), "footprints: expected a rank-5"),
-    (lambda: sp.splat(np.zeros((H, W, 5, 4, C), np.float32), _W), "footprints: footprint tiles must be square"),
-    (lambda: sp.splat(_F5, _W[:-1]), "weights: spatial size"),
-    (lambda: sp.splat(_F5, _W[..., :2]), "weights: spatial size and channels"),
-    (lambda: sp.splat(_F5, _W[0]), "weights: expected"),
-    (lambda: sp.splat(_F5, np.zeros((H, W, C), np.int32)), "weights: expected a floating dtype"),
-    (lambda: sp.gather(_F5, _W[None, None]), "image: expected"),
-    (lambda: sp.gather(_F5, _W[:, :-1]), "image: spatial size"),
-    (lambda: sp.splat_offset_major(_F5, _W), "footprints_om: footprint tiles must be square"),
-    (lambda: sp.gather_offset_major(np.zeros((5, 5, H, W, C), np.float32), _W[:-2]), "image: spatial"),
-    (lambda: sp.splat_offset_major(np.zeros((5, 5, H, W, C), np.float32), _W, mesh="cpu"), "mesh: expected"),
-    (lambda: sp.to_offset_major(np.zeros((5, 5, H, W), np.float32)), "footprints: expected a rank-5"),
-    (lambda: sp.sample_projector(np.zeros((4, 4), np.float32), np.zeros((H, W, 2))), "pattern: expected"),
-    (lambda: sp.sample_projector(np.zeros((4, 4, 3), np.float32), np.zeros((H, W, 3))), "correspondence: expected"),
-])
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: sp.splat(_F5[0], _W), "footprints: expected a rank-5"),
+        (lambda: sp.splat(np.zeros((H, W, 5, 4, C), np.float32), _W), "footprints: footprint tiles must be square"),
+        (lambda: sp.splat(_F5, _W[:-1]), "weights: spatial size"),
+        (lambda: sp.splat(_F5, _W[..., :2]), "weights: spatial size and channels"),
+        (lambda: sp.splat(_F5, _W[0]), "weights: expected"),
+        (lambda: sp.splat(_F5, np.zeros((H, W, C), np.int32)), "weights: expected a floating dtype"),
+        (lambda: sp.gather(_F5, _W[None, None]), "image: expected"),
+        (lambda: sp.gather(_F5, _W[:, :-1]), "image: spatial size"),
+        (lambda: sp.splat_offset_major(_F5, _W), "footprints_om: footprint tiles must be square"),
+        (lambda: sp.gather_offset_major(np.zeros((5, 5, H, W, C), np.float32), _W[:-2]), "image: spatial"),
+        (lambda: sp.splat_offset_major(np.zeros((5, 5, H, W, C), np.float32), _W, mesh="cpu"), "mesh: expected"),
+        (lambda: sp.to_offset_major(np.zeros((5, 5, H, W), np.float32)), "footprints: expected a rank-5"),
+        (lambda: sp.sample_projector(np.zeros((4, 4), np.float32), np.zeros((H, W, 2))), "pattern: expected"),
+        (lambda: sp.sample_projector(np.zeros((4, 4, 3), np.float32), np.zeros((H, W, 3))), "correspondence: expected"),
+    ],
+)
 def test_bad_shapes_raise(call, match):
     """Wrong ranks, non-square tiles, mismatched sizes, dtypes and meshes raise ValueError naming the argument."""
     with pytest.raises(ValueError, match=match):

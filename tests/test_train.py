@@ -72,8 +72,13 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
     out = {}
     for n in (1, 4):
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        r = subprocess.run([sys.executable, "-c", script, str(tmp_path / f"d{n}")], env=env, capture_output=True,
-                           text=True, timeout=600)
+        r = subprocess.run(
+            [sys.executable, "-c", script, str(tmp_path / f"d{n}")],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         out[n] = json.loads(r.stdout.strip().splitlines()[-1])
     assert out[4]["devices"] == 4 and out[1]["devices"] == 1
@@ -92,12 +97,22 @@ def test_non_finite_loss_stops_loudly(tmp_path):
     """A dataset whose targets hold NaN makes training stop with NonFiniteLoss naming the step."""
     rng = np.random.default_rng(0)
     n, k = 64, 16
-    part = {"inputs": rng.random((n, k, k, 18), np.float32), "targets": rng.random((n, k, k, 3), np.float32),
-            "coords": np.stack([np.arange(n) // 8 * 16, np.arange(n) % 8 * 16], 1), "jacobian": np.ones(n, np.float32),
-            "light": np.ones((n, 3), np.float32)}
+    part = {
+        "inputs": rng.random((n, k, k, 18), np.float32),
+        "targets": rng.random((n, k, k, 3), np.float32),
+        "coords": np.stack([np.arange(n) // 8 * 16, np.arange(n) % 8 * 16], 1),
+        "jacobian": np.ones(n, np.float32),
+        "light": np.ones((n, 3), np.float32),
+    }
     part["targets"][3, 2, 2, 1] = np.nan
-    ds = write_dataset(tmp_path / "ds", [part], [{"name": "x/front", "object": "x", "view": "front"}], k=k,
-                       target_scale=1.0, dtype="float32")
+    ds = write_dataset(
+        tmp_path / "ds",
+        [part],
+        [{"name": "x/front", "object": "x", "view": "front"}],
+        k=k,
+        target_scale=1.0,
+        dtype="float32",
+    )
     config = smoke_train_config(ds, train__steps=20, train__log_every=5)
     config.data.split.test_fraction = 0.0
     with pytest.raises(NonFiniteLoss, match="non-finite training metrics at step 5"):
@@ -120,6 +135,7 @@ def test_data_parallel_count_divides_the_batch() -> None:
     """Training uses the most local devices that split the batch evenly (all of them when the
     device count divides it), and rejects empty batches or device lists by name."""
     from sssjax.train import data_parallel_count
+
     assert [data_parallel_count(n, 64) for n in (1, 2, 3, 4, 6, 8, 128)] == [1, 2, 2, 4, 4, 8, 64]
     assert data_parallel_count(4, 6) == 3
     with pytest.raises(ValueError, match="batch"):
@@ -132,6 +148,7 @@ def test_configure_host_devices_respects_the_user() -> None:
     flags kept), and a clear error naming SSSJAX_CPU_DEVICES or count for a value that is not a
     positive integer."""
     from sssjax.hostdevices import FLAG, MAX_DEFAULT_DEVICES, configure_host_devices, default_count
+
     env = {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"}
     assert configure_host_devices(env) == default_count() <= MAX_DEFAULT_DEVICES
     assert env["XLA_FLAGS"] == f"--xla_cpu_enable_fast_math=false {FLAG}={default_count()}"

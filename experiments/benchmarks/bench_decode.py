@@ -27,7 +27,6 @@ configure_host_devices(count=os.cpu_count() or 1)
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from sssjax import patterns, psp
@@ -49,8 +48,12 @@ def render_frames(h: int, w: int, hp: int, wp: int, rng: np.random.Generator):
     out = {}
     for d, coord, extent in (("x", xp, wp), ("y", yp, hp)):
         periods = patterns.heterodyne_periods(4, extent)
-        fr = np.stack([np.stack([0.5 + 0.4 * np.cos(2 * np.pi * coord / p - 2 * np.pi * n / 3) for n in range(3)])
-                       for p in periods]).astype(np.float32)
+        fr = np.stack(
+            [
+                np.stack([0.5 + 0.4 * np.cos(2 * np.pi * coord / p - 2 * np.pi * n / 3) for n in range(3)])
+                for p in periods
+            ]
+        ).astype(np.float32)
         fr += rng.normal(0, 0.005, fr.shape).astype(np.float32)
         out[d] = (periods, fr)
     return out
@@ -69,8 +72,10 @@ def numpy_decode(fx, fy, lx, ly, hp, wp):
         res = [numpy_wrapped(f) for f in frames]
         phi = np.stack([r[0] for r in res])
         bmin = np.min(np.stack([r[2] for r in res]), axis=0)
-        ph = [phi[lv.index] if lv.beat_with is None else np.mod(phi[lv.index] - phi[lv.beat_with], 2 * np.pi)
-              for lv in levels]
+        ph = [
+            phi[lv.index] if lv.beat_with is None else np.mod(phi[lv.index] - phi[lv.beat_with], 2 * np.pi)
+            for lv in levels
+        ]
         pos = ph[0] * levels[0].period / (2 * np.pi)
         ok = np.ones(pos.shape, bool)
         for p, lv in zip(ph[1:], levels[1:]):
@@ -79,6 +84,7 @@ def numpy_decode(fx, fy, lx, ly, hp, wp):
             ok &= np.abs(new - pos) <= 0.3 * lv.period
             pos = new
         return pos, ok, bmin
+
     x, okx, bx = direction(fx, lx)
     y, oky, by = direction(fy, ly)
     mask = okx & oky & (bx > 0.01) & (by > 0.01) & (x >= -0.5) & (x < wp - 0.5) & (y >= -0.5) & (y < hp - 0.5)
@@ -124,8 +130,10 @@ def main() -> None:
     print(f"{'impl':<22}{'ms':>10}{'frames/s':>12}")
     for name, t in (("sssjax (jit)", t_jax), ("OpenCV PSP", t_cv), ("NumPy arctan2", t_np)):
         print(f"{name:<22}{1e3 * t:>10.1f}{3 / t:>12.1f}")
-    print(f"ratio sssjax/OpenCV {t_cv / t_jax:.1f}x (target >= 10x, aim 30x); sssjax/NumPy {t_np / t_jax:.1f}x; "
-          f"max |phase - NumPy| {err:.2e} rad")
+    print(
+        f"ratio sssjax/OpenCV {t_cv / t_jax:.1f}x (target >= 10x, aim 30x); sssjax/NumPy {t_np / t_jax:.1f}x; "
+        f"max |phase - NumPy| {err:.2e} rad"
+    )
 
     # --- full decode --------------------------------------------------------------------------
     fx_j, fy_j = jax.device_put(fx), jax.device_put(fy)
@@ -137,6 +145,7 @@ def main() -> None:
     t_full1 = best_of(lambda: jax.block_until_ready(full()), repeats)
     # Rows split over the host devices: decoding is elementwise, so GSPMD parallelises it.
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
     n_dev = len(jax.devices())
     t_full = t_full1
     if n_dev > 1 and h % n_dev == 0:
@@ -162,9 +171,11 @@ def main() -> None:
     print(f"{'sssjax (jit, 1 device)':<22}{t_full1:>10.3f}")
     print(f"{'sssjax (jit, rows/dev)':<22}{t_full:>10.3f}")
     print(f"{'NumPy':<22}{t_full_np:>10.3f}")
-    print(f"ratio sssjax/NumPy {t_full_np / t_full:.1f}x; target < 0.5 s per set: "
-          f"{'met' if t_full < 0.5 else 'NOT met'}; masks agree on {100 * agree:.2f}% of pixels; "
-          f"valid {100 * float(dec.mask.mean()):.1f}%")
+    print(
+        f"ratio sssjax/NumPy {t_full_np / t_full:.1f}x; target < 0.5 s per set: "
+        f"{'met' if t_full < 0.5 else 'NOT met'}; masks agree on {100 * agree:.2f}% of pixels; "
+        f"valid {100 * float(dec.mask.mean()):.1f}%"
+    )
 
 
 if __name__ == "__main__":

@@ -158,9 +158,11 @@ def main() -> None:
     truth = natural_canvas(height, width)
     mosaic = cd.mosaicing_CFA_Bayer(truth, cfa)
     mosaic_dev = jax.device_put(mosaic.astype(np.float32))
-    print(f"demosaic {height}x{width} {cfa} mosaic, jax {jax.__version__} on {jax.devices()[0].platform}, "
-          f"OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads), best of {args.repeats}, "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    print(
+        f"demosaic {height}x{width} {cfa} mosaic, jax {jax.__version__} on {jax.devices()[0].platform}, "
+        f"OpenCV {cv2.__version__} ({cv2.getNumThreads()} threads), best of {args.repeats}, "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    )
 
     results: list[tuple[str, str, float, float]] = []
     for method, peer in PEER_METHODS.items():

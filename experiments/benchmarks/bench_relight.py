@@ -47,10 +47,21 @@ def throughput(h: int, w: int, k: int, batch: int, band: int) -> None:
     print(f"{'patterns':>9}{'total s':>10}{'MP/s':>8}{'predict s':>11}{'splat s':>9}")
     for p in (1, 8):
         pats = rng.random((p, h // 2, w // 2, 3), dtype=np.float32)
-        run = lambda: relight_streamed(predict, inputs=inputs, energy=None, correspondence=corr, mask=mask,
-                                       patterns=pats, k=k, band_rows=band, batch=batch)
+        run = lambda: relight_streamed(
+            predict,
+            inputs=inputs,
+            energy=None,
+            correspondence=corr,
+            mask=mask,
+            patterns=pats,
+            k=k,
+            band_rows=band,
+            batch=batch,
+        )
         run()  # compile
-        t = time.perf_counter(); run(); total = time.perf_counter() - t
+        t = time.perf_counter()
+        run()
+        total = time.perf_counter() - t
         # Prediction alone (same batches), then splatting alone (same bands).
         x = np.zeros((batch, k, k, 18), np.float32)
         e = np.zeros((batch, 3), np.float32)
@@ -83,8 +94,17 @@ def memory_worker(h: int, w: int, k: int, band: int, bands: int, batch: int, p: 
     mask = rng.random((rows, w)) < 0.02  # sparse: the memory bound does not depend on the mask
     pats = rng.random((p, 1080, 1920, 3), dtype=np.float32)
     t = time.perf_counter()
-    relight_streamed(predict, inputs=inputs, energy=None, correspondence=corr, mask=mask, patterns=pats, k=k,
-                     band_rows=band, batch=batch)
+    relight_streamed(
+        predict,
+        inputs=inputs,
+        energy=None,
+        correspondence=corr,
+        mask=mask,
+        patterns=pats,
+        k=k,
+        band_rows=band,
+        batch=batch,
+    )
     dt = time.perf_counter() - t
     print(json.dumps({"seconds": dt, "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 
@@ -108,21 +128,43 @@ def main() -> None:
     h, w, k, band, p, batch = 3000, 3200, 64, 4, 8, 256
     if a.quick:
         h, w, k, band = 3000, 3200, 16, 4
-    budget = band * w * k * k * 3 * 4 + p * (band + k - 1) * (w + k - 1) * 3 * 4 + batch * k * k * 18 * 4 \
+    budget = (
+        band * w * k * k * 3 * 4
+        + p * (band + k - 1) * (w + k - 1) * 3 * 4
+        + batch * k * k * 18 * 4
         + p * (band * a.bands + k - 1) * w * 3 * 4
-    r = subprocess.run([sys.executable, __file__, "--memory-worker", str(h), str(w), str(k), str(band), str(a.bands),
-                        str(batch), str(p)], capture_output=True, text=True)
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            __file__,
+            "--memory-worker",
+            str(h),
+            str(w),
+            str(k),
+            str(band),
+            str(a.bands),
+            str(batch),
+            str(p),
+        ],
+        capture_output=True,
+        text=True,
+    )
     if r.returncode != 0:
         print(r.stderr[-2000:])
         raise SystemExit("memory worker failed")
     res = json.loads(r.stdout.strip().splitlines()[-1])
     full_fb = p * h * w * 3 * 4
-    print(f"\nmemory: {h}x{w} camera, K={k}, {band}-row bands, {p} patterns: ran {a.bands} bands "
-          f"({band * a.bands} rows) in {res['seconds']:.1f} s -> {res['seconds'] * h / (band * a.bands) / 60:.0f} min "
-          f"extrapolated for the image (2% of pixels masked)")
-    print(f"peak RSS {res['max_rss_mb']:.0f} MB (process incl. JAX runtime and the 8 projector patterns); streamed "
-          f"working set per the budget formula {budget / 2**20:.0f} MB + the full framebuffer {full_fb / 2**20:.0f} MB; "
-          f"all footprints at once would be {h * w * k * k * 3 * 4 / 2**30:.0f} GiB")
+    print(
+        f"\nmemory: {h}x{w} camera, K={k}, {band}-row bands, {p} patterns: ran {a.bands} bands "
+        f"({band * a.bands} rows) in {res['seconds']:.1f} s -> {res['seconds'] * h / (band * a.bands) / 60:.0f} min "
+        f"extrapolated for the image (2% of pixels masked)"
+    )
+    print(
+        f"peak RSS {res['max_rss_mb']:.0f} MB (process incl. JAX runtime and the 8 projector patterns); streamed "
+        f"working set per the budget formula {budget / 2**20:.0f} MB + the full framebuffer {full_fb / 2**20:.0f} MB; "
+        f"all footprints at once would be {h * w * k * k * 3 * 4 / 2**30:.0f} GiB"
+    )
 
 
 if __name__ == "__main__":

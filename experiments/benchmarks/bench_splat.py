@@ -45,7 +45,7 @@ def _threaded(fn, arrays, threads: int) -> None:
     """Run ``fn(*chunks)`` on ``threads`` equal slices of ``arrays`` at once (NumPy drops the GIL)."""
     n = arrays[0].shape[0]
     cuts = np.linspace(0, n, threads + 1).astype(int)
-    ts = [threading.Thread(target=fn, args=tuple(a[cuts[i]:cuts[i + 1]] for a in arrays)) for i in range(threads)]
+    ts = [threading.Thread(target=fn, args=tuple(a[cuts[i] : cuts[i + 1]] for a in arrays)) for i in range(threads)]
     for t in ts:
         t.start()
     for t in ts:
@@ -64,13 +64,13 @@ def stream(nbytes: int, threads: int, repeat: int) -> dict[str, float]:
 
     def triad(dst, x, y):
         for i in range(0, dst.shape[0], chunk):
-            d = dst[i:i + chunk]
-            np.multiply(y[i:i + chunk], 3.0, out=d)
-            d += x[i:i + chunk]
+            d = dst[i : i + chunk]
+            np.multiply(y[i : i + chunk], 3.0, out=d)
+            d += x[i : i + chunk]
 
     def read(x):
         for i in range(0, x.shape[0], chunk * 16):
-            np.add.reduce(x[i:i + chunk * 16])
+            np.add.reduce(x[i : i + chunk * 16])
 
     out = {}
     for name, fn, arrs, moved in (("copy", copy, (a, b), 2), ("triad", triad, (a, b, c), 3), ("read", read, (b,), 1)):
@@ -109,8 +109,7 @@ def numpy_add_at(f_rows: np.ndarray, w_rows: np.ndarray, k: int, width: int, out
     w_rows (P, r, W, C) -> (P, r + K - 1, W + K - 1, C) (not cropped)."""
     r = f_rows.shape[0]
     p, c = w_rows.shape[0], f_rows.shape[-1]
-    ys, xs, dy, dx = np.meshgrid(np.arange(r), np.arange(width), np.arange(k), np.arange(k), indexing="ij",
-                                 sparse=True)
+    ys, xs, dy, dx = np.meshgrid(np.arange(r), np.arange(width), np.arange(k), np.arange(k), indexing="ij", sparse=True)
     ty = np.broadcast_to(ys + dy, (r, width, k, k))
     tx = np.broadcast_to(xs + dx, (r, width, k, k))
     out = np.zeros((out_rows, width + k - 1, p, c), np.float32)
@@ -133,15 +132,19 @@ def main() -> None:
 
     devices = jax.devices()
     n_dev = min(_DEVICES, len(devices))
-    print(f"jax {jax.__version__}, {len(devices)} XLA host devices, {os.cpu_count()} CPUs (load average "
-          f"{os.getloadavg()[0]:.1f}); camera {h}x{w}, K={k}, C={c}; footprints "
-          f"{h * w * k * k * c * 4 / 1e9:.2f} GB float32; best of {args.repeat}")
+    print(
+        f"jax {jax.__version__}, {len(devices)} XLA host devices, {os.cpu_count()} CPUs (load average "
+        f"{os.getloadavg()[0]:.1f}); camera {h}x{w}, K={k}, C={c}; footprints "
+        f"{h * w * k * k * c * 4 / 1e9:.2f} GB float32; best of {args.repeat}"
+    )
 
     bw = stream(stream_bytes, threads=2, repeat=args.repeat)
     bw1 = stream(stream_bytes, threads=1, repeat=args.repeat)
-    print(f"STREAM ({stream_bytes >> 20} MiB arrays)  2 threads: copy {bw['copy']:.1f}  triad {bw['triad']:.1f}  "
-          f"read {bw['read']:.1f} GB/s;  1 thread: copy {bw1['copy']:.1f}  triad {bw1['triad']:.1f}  "
-          f"read {bw1['read']:.1f} GB/s  (measured {QUOTED_BANDWIDTH:.0f} GB/s read, both cores)")
+    print(
+        f"STREAM ({stream_bytes >> 20} MiB arrays)  2 threads: copy {bw['copy']:.1f}  triad {bw['triad']:.1f}  "
+        f"read {bw['read']:.1f} GB/s;  1 thread: copy {bw1['copy']:.1f}  triad {bw1['triad']:.1f}  "
+        f"read {bw1['read']:.1f} GB/s  (measured {QUOTED_BANDWIDTH:.0f} GB/s read, both cores)"
+    )
     ref_bw = max(bw["read"], bw["triad"])
     ref_bw1 = max(bw1["read"], bw1["triad"])
 
@@ -160,14 +163,16 @@ def main() -> None:
     subset_out = {}
     for p, ww in ((1, w1[None]), (8, w8)):
         wr = np.asarray(ww)[:, :add_rows]
-        best = min(_time(lambda: subset_out.__setitem__(p, numpy_add_at(f_sub, wr, k, w, add_rows + k - 1)))
-                   for _ in range(1 if not args.quick else args.repeat))
+        best = min(
+            _time(lambda: subset_out.__setitem__(p, numpy_add_at(f_sub, wr, k, w, add_rows + k - 1)))  # noqa: F821
+            for _ in range(1 if not args.quick else args.repeat)
+        )
         np_times[p] = best * h / add_rows
     note = "" if add_rows == h else f" (timed on {add_rows} of {h} rows, x{h / add_rows:.0f})"
     # Cross-check: on a camera of just the subset rows, sssjax must equal NumPy's image rows.
     lo = k // 2
     check = np.asarray(sp.splat(f_sub, w8[:, :add_rows]))
-    ref = subset_out[8][:, lo:lo + add_rows, lo:lo + w]
+    ref = subset_out[8][:, lo : lo + add_rows, lo : lo + w]
     err = float(np.max(np.abs(check - ref)) / np.max(np.abs(ref)))
     del f_sub, subset_out
 
@@ -175,10 +180,10 @@ def main() -> None:
     # other processes hits them alike (this machine's cores are shared).
     results = {}  # (name, devices) -> the P = 8 image, to check that every variant agrees
     for layout, om, fn_s, fn_g, shard in (
-            ("splat (H,W,K,K,C)", False, sp.splat, sp.gather, sp.pixel_major_sharding),
-            ("splat_offset_major", True, sp.splat_offset_major, sp.gather_offset_major,
-             sp.offset_major_sharding)):
-        gname = "gather" + layout[len("splat"):]
+        ("splat (H,W,K,K,C)", False, sp.splat, sp.gather, sp.pixel_major_sharding),
+        ("splat_offset_major", True, sp.splat_offset_major, sp.gather_offset_major, sp.offset_major_sharding),
+    ):
+        gname = "gather" + layout[len("splat") :]
         tasks = []  # (name, P, fn, args, reference bandwidth)
         arrays = []
         for m in (None, mesh) if mesh is not None else (None,):
@@ -191,8 +196,11 @@ def main() -> None:
                 tasks.append(("to_offset_major (transpose)", 0, jax.jit(sp.to_offset_major), (f,), ref_b))
             s_fn = jax.jit(lambda f_, w_, fn=fn_s, m=m: fn(f_, w_, mesh=m))
             g_fn = jax.jit(lambda f_, w_, fn=fn_g, m=m: fn(f_, w_, mesh=m))
-            tasks += [(f"{layout}, {where}", 1, s_fn, (f, w1), ref_b), (f"{layout}, {where}", 8, s_fn, (f, w8), ref_b),
-                      (f"{gname}, {where}", 1, g_fn, (f, w1), ref_b)]
+            tasks += [
+                (f"{layout}, {where}", 1, s_fn, (f, w1), ref_b),
+                (f"{layout}, {where}", 8, s_fn, (f, w8), ref_b),
+                (f"{gname}, {where}", 1, g_fn, (f, w1), ref_b),
+            ]
         firsts = [_time(lambda t=t: jax.block_until_ready(t[2](*t[3]))) for t in tasks]
         bests = [float("inf")] * len(tasks)
         for _ in range(args.repeat):
@@ -208,31 +216,43 @@ def main() -> None:
     del results
 
     print()
-    print(f"{'operation':34s} {'P':>2s} {'first s':>8s} {'best ms':>9s} {'vs add.at':>10s} {'GB/s F':>7s} "
-          f"{'% bw':>5s} {'% 29':>5s}")
+    print(
+        f"{'operation':34s} {'P':>2s} {'first s':>8s} {'best ms':>9s} {'vs add.at':>10s} {'GB/s F':>7s} "
+        f"{'% bw':>5s} {'% 29':>5s}"
+    )
     for p in (1, 8):
-        print(f"{'numpy F*w + np.add.at' + ('*' if note else ''):34s} {p:2d} {'':8s} {np_times[p] * 1e3:9.0f} "
-              f"{1.0:10.2f} {fbytes / np_times[p] / 1e9:7.2f}")
+        print(
+            f"{'numpy F*w + np.add.at' + ('*' if note else ''):34s} {p:2d} {'':8s} {np_times[p] * 1e3:9.0f} "
+            f"{1.0:10.2f} {fbytes / np_times[p] / 1e9:7.2f}"
+        )
     for name, p, first, best, ref_b in rows:
         ratio = f"{np_times[p] / best:10.1f}" if p else f"{'':10s}"
         gbs = fbytes / best / 1e9
-        print(f"{name:34s} {p if p else '':>2} {first:8.2f} {best * 1e3:9.1f} {ratio} {gbs:7.2f} "
-              f"{100 * gbs / ref_b:5.0f} {100 * gbs / QUOTED_BANDWIDTH:5.0f}")
+        print(
+            f"{name:34s} {p if p else '':>2} {first:8.2f} {best * 1e3:9.1f} {ratio} {gbs:7.2f} "
+            f"{100 * gbs / ref_b:5.0f} {100 * gbs / QUOTED_BANDWIDTH:5.0f}"
+        )
     if note:
         print(f"* np.add.at{note}, extrapolated linearly to the full image.")
-    print("GB/s F = footprint bytes / time; % bw = of the STREAM max(read, triad) measured above for as many "
-          "threads as devices used; % 29 = of the both-core figure in docs/measurements.md.")
+    print(
+        "GB/s F = footprint bytes / time; % bw = of the STREAM max(read, triad) measured above for as many "
+        "threads as devices used; % 29 = of the both-core figure in docs/measurements.md."
+    )
     by = {(n, p): b for n, p, _, b, _ in rows}
     for layout in ("splat (H,W,K,K,C)", "splat_offset_major"):
         s1, s8 = by[(f"{layout}, 1 device", 1)], by[(f"{layout}, 1 device", 8)]
         line = f"{layout}: time(8 patterns) / time(1 pattern) = {s8 / s1:.2f} on 1 device"
         if mesh is not None:
             m1, m8 = by[(f"{layout}, {n_dev} devices", 1)], by[(f"{layout}, {n_dev} devices", 8)]
-            line += (f", {m8 / m1:.2f} on {n_dev} devices; {n_dev}-device speed-up {s1 / m1:.2f}x (P=1), "
-                     f"{s8 / m8:.2f}x (P=8)")
+            line += (
+                f", {m8 / m1:.2f} on {n_dev} devices; {n_dev}-device speed-up {s1 / m1:.2f}x (P=1), "
+                f"{s8 / m8:.2f}x (P=8)"
+            )
         print(line)
-    print(f"max relative difference: sssjax vs np.add.at on the subset {err:.1e}; between the sssjax "
-          f"variants (layouts, device counts) {agree:.1e}")
+    print(
+        f"max relative difference: sssjax vs np.add.at on the subset {err:.1e}; between the sssjax "
+        f"variants (layouts, device counts) {agree:.1e}"
+    )
     print(f"load average at the end {os.getloadavg()[0]:.1f} (other processes on these cores slow every row)")
 
 

@@ -38,6 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from sssjax.hostdevices import default_count  # noqa: E402  (no JAX import)
+
 TORCH_VENV = ROOT / ".venv-torch"
 TORCH_REQUIREMENT = "torch==2.13.0"
 
@@ -244,9 +245,7 @@ def ensure_torch_venv() -> Path:
     if not python.exists():
         print(f"creating {TORCH_VENV.name} with {TORCH_REQUIREMENT} (once) ...", flush=True)
         subprocess.run(["python3", "-m", "venv", str(TORCH_VENV)], check=True)
-        subprocess.run(
-            [str(TORCH_VENV / "bin" / "pip"), "install", TORCH_REQUIREMENT, "numpy"], check=True
-        )
+        subprocess.run([str(TORCH_VENV / "bin" / "pip"), "install", TORCH_REQUIREMENT, "numpy"], check=True)
     return python
 
 
@@ -298,12 +297,24 @@ def main() -> None:
     # the batch split over one XLA host device per core.
     n_host = default_count()
     if n_host > 1 and cfg["batch"] % n_host == 0:
-        jobs.insert(1, (f"sssjax auto [{n_host} host devices: CLI default]", "jax",
-                        {**cfg, "conv_impl": "auto", "devices": n_host},
-                        f"--xla_force_host_platform_device_count={n_host}"))
-        jobs.insert(2, (f"sssjax auto, XLA only [{n_host} host devices]", "jax",
-                        {**cfg, "conv_impl": "auto", "devices": n_host, "native": False},
-                        f"--xla_force_host_platform_device_count={n_host}"))
+        jobs.insert(
+            1,
+            (
+                f"sssjax auto [{n_host} host devices: CLI default]",
+                "jax",
+                {**cfg, "conv_impl": "auto", "devices": n_host},
+                f"--xla_force_host_platform_device_count={n_host}",
+            ),
+        )
+        jobs.insert(
+            2,
+            (
+                f"sssjax auto, XLA only [{n_host} host devices]",
+                "jax",
+                {**cfg, "conv_impl": "auto", "devices": n_host, "native": False},
+                f"--xla_force_host_platform_device_count={n_host}",
+            ),
+        )
     if args.flags:
         for name, (flags, devices, cores) in JAX_VARIANTS.items():
             job_cfg = {**cfg, "conv_impl": "auto", "devices": devices, "cores": cores}
@@ -340,9 +351,7 @@ def main() -> None:
             print(f"{label:<50} {'error: ' + r['error'][:60]}")
             continue
         ratio = f"{r['samples_per_s'] / torch_best:.2f}x" if torch_best else "-"
-        print(
-            f"{label:<50} {r['samples_per_s']:>10.1f} {r['step_ms']:>9.1f} {r['cpu_ms']:>8.0f} {ratio:>9}"
-        )
+        print(f"{label:<50} {r['samples_per_s']:>10.1f} {r['step_ms']:>9.1f} {r['cpu_ms']:>8.0f} {ratio:>9}")
     if torch_best:
         print(f"ratio = samples/s / best PyTorch row ({torch_best:.1f} samples/s)")
         if jax_best:

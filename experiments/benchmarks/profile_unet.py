@@ -94,8 +94,13 @@ def main() -> None:
     for name, t in ms.items():
         if name in ops:
             shape, opcode, op = ops[name]
-            direction = ("backward" if "transpose(" in op or opcode.endswith(("wgrad", "wgrad2", "_tn", "_bwd")) else
-                         "forward" if op else "either pass")
+            direction = (
+                "backward"
+                if "transpose(" in op or opcode.endswith(("wgrad", "wgrad2", "_tn", "_bwd"))
+                else "forward"
+                if op
+                else "either pass"
+            )
             cats[(category(op, opcode), direction)] += t
             total += t
     print(f"XLA ops: {total:.1f} ms per training step (batch {args.batch}, K={args.k}, {args.steps} traced steps)")

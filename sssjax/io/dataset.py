@@ -47,9 +47,17 @@ def _stage(out: Path, suffix: str) -> Path:
     return out.parent / f".{out.name}.{suffix}"
 
 
-def write_dataset(out: str | os.PathLike, parts: Sequence[dict[str, np.ndarray]], views: Sequence[dict[str, Any]],
-                  *, k: int, target_scale: float, dtype: str = "float16", extra: dict[str, Any] | None = None,
-                  files: dict[str, np.ndarray] | None = None) -> Path:
+def write_dataset(
+    out: str | os.PathLike,
+    parts: Sequence[dict[str, np.ndarray]],
+    views: Sequence[dict[str, Any]],
+    *,
+    k: int,
+    target_scale: float,
+    dtype: str = "float16",
+    extra: dict[str, Any] | None = None,
+    files: dict[str, np.ndarray] | None = None,
+) -> Path:
     """Write views' extracted arrays (see :func:`sssjax.footprints.extract_view`) as one dataset.
 
     ``views[i]`` describes ``parts[i]`` (name, object, view, session); ``files`` are further
@@ -67,23 +75,33 @@ def write_dataset(out: str | os.PathLike, parts: Sequence[dict[str, np.ndarray]]
             raise DatasetError(f"{out}: exists and is not a folder; give a dataset folder")
         other = sorted(p.name for p in out.iterdir() if p.name not in DATASET_FILES)
         if other:
-            raise DatasetError(f"{out}: not a dataset folder (holds {other[:5]}); extract into a new or empty "
-                               "folder, or into an earlier dataset to replace it")
+            raise DatasetError(
+                f"{out}: not a dataset folder (holds {other[:5]}); extract into a new or empty "
+                "folder, or into an earlier dataset to replace it"
+            )
     n = sum(len(p["coords"]) for p in parts)
     if n == 0:
         raise DatasetError(f"{out}: no pixel has both a valid correspondence and a dot capture; nothing to write")
     stage = _stage(out, "partial")
     if stage.exists():
-        shutil.rmtree(stage)   # left by an extraction that was killed
+        shutil.rmtree(stage)  # left by an extraction that was killed
     stage.mkdir(parents=True)
     objects = sorted({v["object"] for v in views})
     cin = parts[0]["inputs"].shape[-1]
     c = parts[0]["targets"].shape[-1]
-    shapes = {"inputs": ((n, k, k, cin), dtype), "targets": ((n, k, k, c), dtype), "coords": ((n, 2), "int32"),
-              "view_id": ((n,), "int16"), "object_id": ((n,), "int16"), "light": ((n, c), "float32"),
-              "jacobian": ((n,), "float32")}
-    maps = {name: np.lib.format.open_memmap(stage / f"{name}.npy", mode="w+", dtype=dt, shape=shape)
-            for name, (shape, dt) in shapes.items()}
+    shapes = {
+        "inputs": ((n, k, k, cin), dtype),
+        "targets": ((n, k, k, c), dtype),
+        "coords": ((n, 2), "int32"),
+        "view_id": ((n,), "int16"),
+        "object_id": ((n,), "int16"),
+        "light": ((n, c), "float32"),
+        "jacobian": ((n,), "float32"),
+    }
+    maps = {
+        name: np.lib.format.open_memmap(stage / f"{name}.npy", mode="w+", dtype=dt, shape=shape)
+        for name, (shape, dt) in shapes.items()
+    }
     start = 0
     for i, (p, v) in enumerate(zip(parts, views)):
         m = len(p["coords"])
@@ -101,10 +119,18 @@ def write_dataset(out: str | os.PathLike, parts: Sequence[dict[str, np.ndarray]]
     del maps
     for name, arr in (files or {}).items():
         np.save(stage / f"{name}.npy", arr)
-    meta = {"format": FORMAT, "k": k, "count": n, "in_channels": cin, "channels": c, "dtype": dtype,
-            "target_scale": target_scale,
-            "target_units": "target_scale x camera irradiance (normalised sensor units) per unit projector light",
-            "views": [dict(v, count=len(p["coords"])) for p, v in zip(parts, views)], "objects": objects}
+    meta = {
+        "format": FORMAT,
+        "k": k,
+        "count": n,
+        "in_channels": cin,
+        "channels": c,
+        "dtype": dtype,
+        "target_scale": target_scale,
+        "target_units": "target_scale x camera irradiance (normalised sensor units) per unit projector light",
+        "views": [dict(v, count=len(p["coords"])) for p, v in zip(parts, views)],
+        "objects": objects,
+    }
     meta.update(extra or {})
     (stage / "dataset.json").write_text(json.dumps(meta, indent=2) + "\n")
     for f in stage.iterdir():
@@ -125,16 +151,17 @@ def write_dataset(out: str | os.PathLike, parts: Sequence[dict[str, np.ndarray]]
 class SplitConfig:
     """How pixels are split (see the module docstring). Views are named "object/view"."""
 
-    kind: str = "blocked"          # "random" (the paper's 85:15) or "blocked"
+    kind: str = "blocked"  # "random" (the paper's 85:15) or "blocked"
     test_fraction: float = 0.15
-    block: int = 0                 # blocked: block size in camera px (0 = 2 K)
+    block: int = 0  # blocked: block size in camera px (0 = 2 K)
     seed: int = 0
     heldout_views: tuple[str, ...] = ()
     heldout_objects: tuple[str, ...] = ()
 
 
-def make_split(meta: dict[str, Any], coords: np.ndarray, view_id: np.ndarray, object_id: np.ndarray,
-               config: SplitConfig) -> np.ndarray:
+def make_split(
+    meta: dict[str, Any], coords: np.ndarray, view_id: np.ndarray, object_id: np.ndarray, config: SplitConfig
+) -> np.ndarray:
     """Split label per sample ``(N,)`` int8: TRAIN, TEST, HELDOUT_VIEW or HELDOUT_OBJECT."""
     if config.kind not in ("random", "blocked"):
         raise DatasetError(f"split kind must be 'random' or 'blocked', got {config.kind!r}")
@@ -198,8 +225,13 @@ class FootprintDataset:
         return int(self.meta["k"])
 
     def split(self, config: SplitConfig) -> np.ndarray:
-        return make_split(self.meta, np.asarray(self.arrays["coords"]), np.asarray(self.arrays["view_id"]),
-                          np.asarray(self.arrays["object_id"]), config)
+        return make_split(
+            self.meta,
+            np.asarray(self.arrays["coords"]),
+            np.asarray(self.arrays["view_id"]),
+            np.asarray(self.arrays["object_id"]),
+            config,
+        )
 
     def take(self, indices: np.ndarray, names: Sequence[str] = ("inputs", "targets")) -> dict[str, np.ndarray]:
         """Rows ``indices`` of the named arrays as float32 (read in sorted order from the maps)."""
@@ -213,14 +245,22 @@ class FootprintDataset:
             out[n] = np.asarray(rows[inv], np.float32 if rows.dtype.kind == "f" else rows.dtype)
         return out
 
-    def batches(self, indices: np.ndarray, batch_size: int, *, seed: int, epoch: int,
-                names: Sequence[str] = ("inputs", "targets"), drop_last: bool = True) -> Iterator[dict[str, np.ndarray]]:
+    def batches(
+        self,
+        indices: np.ndarray,
+        batch_size: int,
+        *,
+        seed: int,
+        epoch: int,
+        names: Sequence[str] = ("inputs", "targets"),
+        drop_last: bool = True,
+    ) -> Iterator[dict[str, np.ndarray]]:
         """Shuffled batches of ``indices``; the order is a pure function of ``(seed, epoch)`` so a
         resumed run sees the same batches."""
         rng = np.random.default_rng([seed, epoch])
         perm = np.asarray(indices)[rng.permutation(len(indices))]
         stop = len(perm) - (len(perm) % batch_size if drop_last else 0)
         for s in range(0, stop, batch_size):
-            chunk = perm[s:s + batch_size]
+            chunk = perm[s : s + batch_size]
             if len(chunk):
                 yield self.take(chunk, names)

@@ -111,8 +111,7 @@ def _read_oiio(path: Path) -> np.ndarray:
     return data.reshape(expected)
 
 
-def write_image(path: str | os.PathLike, image: np.ndarray, *,
-                channel_names: Sequence[str] | None = None) -> None:
+def write_image(path: str | os.PathLike, image: np.ndarray, *, channel_names: Sequence[str] | None = None) -> None:
     """Write ``image`` ``(H, W)`` or ``(H, W, C)`` to ``path``; the format follows the extension.
 
     ``.npy`` via NumPy; PNG/TIFF keep uint8/uint16 as is; EXR is written as float32 (NaN kept).

@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -136,9 +135,12 @@ def validate_meta(meta: Mapping[str, Any], path: Path) -> None:
     black, white = cam.get("black_level", 0), cam.get("white_level", 65535)
     blacks = black if isinstance(black, (list, tuple)) else [black]
     for name, vals in (("black_level", blacks), ("white_level", [white])):
-        if not vals or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in vals):
-            raise SessionError(f"{path}: camera.{name} must be a number (or 4 numbers per Bayer site), "
-                               f"got {cam.get(name)!r}")
+        if not vals or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in vals
+        ):
+            raise SessionError(
+                f"{path}: camera.{name} must be a number (or 4 numbers per Bayer site), got {cam.get(name)!r}"
+            )
     if any(float(b) >= float(white) for b in blacks):
         raise SessionError(f"{path}: camera.black_level {black} must be below white_level {white}")
 
@@ -232,7 +234,8 @@ class Session:
                 if sorted(got) != list(range(n)):
                     raise SessionError(
                         f"{where}: PSP direction {direction} period {period:g} has steps {sorted(got)}, "
-                        f"expected each of 0..{n - 1} once (a missing or duplicated frame)")
+                        f"expected each of 0..{n - 1} once (a missing or duplicated frame)"
+                    )
 
     # -- pixels ---------------------------------------------------------------------------
     def _normalise(self, arr: np.ndarray, path: Path) -> np.ndarray:
@@ -271,9 +274,14 @@ class Session:
             black, white = cam.get("black_level", 0), cam.get("white_level", 65535)
         else:
             black, white = 0.0, 1.0
-        out = raw.preprocess_mosaic(np.asarray(mosaic, np.float32), cfa=self.cfa, black_level=black,
-                                    white_level=white, median_size=self.pipeline.median_size,
-                                    method=self.pipeline.demosaic)
+        out = raw.preprocess_mosaic(
+            np.asarray(mosaic, np.float32),
+            cfa=self.cfa,
+            black_level=black,
+            white_level=white,
+            median_size=self.pipeline.median_size,
+            method=self.pipeline.demosaic,
+        )
         return np.asarray(out, np.float32)
 
     def black_frame(self) -> np.ndarray | None:
@@ -315,8 +323,10 @@ class Session:
             if not periods:
                 raise SessionError(f"{self.root}: no PSP frames of direction {direction!r}")
             p0 = min(periods)
-            out += sorted((r for r in self.select("psp") if r["direction"] == direction
-                           and float(r["period"]) == p0), key=lambda r: int(r["step"]))
+            out += sorted(
+                (r for r in self.select("psp") if r["direction"] == direction and float(r["period"]) == p0),
+                key=lambda r: int(r["step"]),
+            )
         return out
 
     def high_frequency_frames(self) -> np.ndarray:
@@ -333,14 +343,21 @@ class Session:
         return pattern_for_record(record, self.projector_shape, root=self.root)
 
 
-def pattern_for_record(record: Mapping[str, Any], projector_shape: tuple[int, int], *,
-                       root: Path | None = None) -> np.ndarray:
+def pattern_for_record(
+    record: Mapping[str, Any], projector_shape: tuple[int, int], *, root: Path | None = None
+) -> np.ndarray:
     """The linear projector image ``(Hp, Wp, 3)`` of a frame line."""
     hp, wp = projector_shape
     seq = record.get("sequence")
     if seq == "psp":
-        f = patterns.psp_fringe(hp, wp, period=float(record["period"]), step=int(record["step"]),
-                                steps=int(record["steps"]), direction=record["direction"])
+        f = patterns.psp_fringe(
+            hp,
+            wp,
+            period=float(record["period"]),
+            step=int(record["step"]),
+            steps=int(record["steps"]),
+            direction=record["direction"],
+        )
         return np.repeat(f[..., None], 3, axis=-1)
     if seq == "dots":
         d = patterns.dot_grid(hp, wp, spacing=int(record["spacing"]), shift=record["shift"])
@@ -368,7 +385,8 @@ class SessionWriter:
     """Crash-safe, resumable writer of a session folder.
 
     Creating a writer on an existing folder resumes it: ``session.json`` must agree on format,
-    camera, projector and rig (object, view, seed, noise, ...; not the sssjax version); a torn last ``frames.jsonl`` line is truncated; :meth:`has` tells which
+    camera, projector and rig (object, view, seed, noise, ...; not the sssjax version); a torn
+    last ``frames.jsonl`` line is truncated; :meth:`has` tells which
     frames are done (line present and file intact).
     """
 
@@ -384,6 +402,7 @@ class SessionWriter:
                 old = json.loads(meta_path.read_text())
             except ValueError as e:
                 raise SessionError(f"{meta_path}: exists but is not valid JSON ({e}); refusing to overwrite") from e
+
             def rig(m):  # the recorded rig setting (object, view, seed, noise, ...), not the version
                 return {k: v for k, v in (m.get("rig") or {}).items() if k != "sssjax"}
 
@@ -392,7 +411,8 @@ class SessionWriter:
                 if a != b:
                     raise SessionError(
                         f"{meta_path}: existing session has {key}={a!r}, new one {b!r}; "
-                        "refusing to mix two sessions in one folder")
+                        "refusing to mix two sessions in one folder"
+                    )
             self.meta = old
         else:
             self._atomic_text(meta_path, json.dumps(meta, indent=2, sort_keys=True) + "\n")
@@ -421,8 +441,10 @@ class SessionWriter:
         path = self.root / "plan.jsonl"
         if path.exists():
             if path.read_text() != lines:
-                raise SessionError(f"{path}: an existing plan differs from the new one; refusing to resume "
-                                   "a different acquisition into this folder")
+                raise SessionError(
+                    f"{path}: an existing plan differs from the new one; refusing to resume "
+                    "a different acquisition into this folder"
+                )
             return
         self._atomic_text(path, lines)
 
@@ -472,4 +494,4 @@ def quantise(image: np.ndarray, *, black_level: float, white_level: float, bits:
     """Normalised linear values -> integer sensor units ``round(x (white - black) + black)``,
     clipped to the container (uint16)."""
     x = np.asarray(image, np.float64) * (white_level - black_level) + black_level
-    return np.clip(np.round(x), 0, 2 ** bits - 1).astype(np.uint16)
+    return np.clip(np.round(x), 0, 2**bits - 1).astype(np.uint16)

@@ -35,8 +35,17 @@ from sssjax.jobs import relit_views
 CALIB = ("calib_red", "calib_green", "calib_blue")
 
 
-def relit_metrics(params: Any, predict, view: rl.RelitView, names: Sequence[str], *, k: int,
-                  target_scale: float, evaluate: Sequence[str] | None = None, chunk: int = 1024) -> dict[str, Any]:
+def relit_metrics(
+    params: Any,
+    predict,
+    view: rl.RelitView,
+    names: Sequence[str],
+    *,
+    k: int,
+    target_scale: float,
+    evaluate: Sequence[str] | None = None,
+    chunk: int = 1024,
+) -> dict[str, Any]:
     """Relit MSE/PSNR per pattern (module docstring) of the patterns ``evaluate`` (default: all
     but the calibration frames). ``view`` must hold the ``calib_red/green/blue`` patterns
     (``names`` lists the view's patterns in order)."""
@@ -49,16 +58,20 @@ def relit_metrics(params: Any, predict, view: rl.RelitView, names: Sequence[str]
     captured = np.asarray(view.captured) / target_scale
     mask = np.asarray(view.mask)
     cal = [names.index(c) for c in CALIB]
-    x = color.fit_color_matrix(np.concatenate([relit[i][mask] for i in cal]),
-                               np.concatenate([captured[i][mask] for i in cal]))
+    x = color.fit_color_matrix(
+        np.concatenate([relit[i][mask] for i in cal]), np.concatenate([captured[i][mask] for i in cal])
+    )
     out: dict[str, Any] = {"color_matrix": np.asarray(x).tolist(), "patterns": {}}
     for n in evaluate:
         i = names.index(n)
         corrected = color.apply_color_matrix(relit[i], x)
         mse = float(np.mean((corrected[mask] - captured[i][mask]) ** 2))
         raw = float(np.mean((relit[i][mask] - captured[i][mask]) ** 2))
-        out["patterns"][n] = {"mse": mse, "psnr": -10.0 * math.log10(max(mse, 1e-30)),
-                              "psnr_no_color": -10.0 * math.log10(max(raw, 1e-30))}
+        out["patterns"][n] = {
+            "mse": mse,
+            "psnr": -10.0 * math.log10(max(mse, 1e-30)),
+            "psnr_no_color": -10.0 * math.log10(max(raw, 1e-30)),
+        }
     ps = [v["psnr"] for v in out["patterns"].values()]
     out["mean_psnr"] = float(np.mean(ps)) if ps else float("nan")
     return out
@@ -77,9 +90,20 @@ def load_run(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dic
     return config, json.loads((Path(config.data.dataset) / "dataset.json").read_text())
 
 
-def adapt_params(params: Any, predict, views: Sequence[rl.RelitView], *, k: int, steps: int, lr: float,
-                 crop: int, patterns_per_step: int | None = None, seed: int = 0,
-                 log_every: int = 10, progress: bool = True) -> tuple[Any, list[dict[str, float]]]:
+def adapt_params(
+    params: Any,
+    predict,
+    views: Sequence[rl.RelitView],
+    *,
+    k: int,
+    steps: int,
+    lr: float,
+    crop: int,
+    patterns_per_step: int | None = None,
+    seed: int = 0,
+    log_every: int = 10,
+    progress: bool = True,
+) -> tuple[Any, list[dict[str, float]]]:
     """Fine-tune ``params`` with Adam on the relit-image loss of ``views`` for ``steps`` steps.
 
     Returns the adapted params and the logged losses ``[{"step", "loss"}]``. Stops with a
@@ -109,9 +133,19 @@ def adapt_params(params: Any, predict, views: Sequence[rl.RelitView], *, k: int,
     return params, log
 
 
-def run_adapt(run_dir: str | os.PathLike, session_dir: str | os.PathLike, out: str | os.PathLike, *, steps: int,
-              lr: float, holdout: Sequence[str] = ("gradient",), crop: int | None = None,
-              patterns_per_step: int | None = None, seed: int = 0, progress: bool = True) -> dict[str, Any]:
+def run_adapt(
+    run_dir: str | os.PathLike,
+    session_dir: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    steps: int,
+    lr: float,
+    holdout: Sequence[str] = ("gradient",),
+    crop: int | None = None,
+    patterns_per_step: int | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Adapt a trained run to ``session_dir`` with the relit-image loss and report held-out relit PSNR.
 
     Args:
@@ -148,8 +182,10 @@ def run_adapt(run_dir: str | os.PathLike, session_dir: str | os.PathLike, out: s
     relight = [n for n, r in records if r.get("sequence") == "relight"]
     unknown = [n for n in holdout if n not in relight]
     if unknown:
-        raise ValueError(f"{session.root}: holdout names {unknown}, which are not relight captures of this "
-                         f"session (it has {relight})")
+        raise ValueError(
+            f"{session.root}: holdout names {unknown}, which are not relight captures of this "
+            f"session (it has {relight})"
+        )
     params, model, param, ckpt_step = restore_params(run_dir, config, k=k, in_channels=cin)
     predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
     dec = decode_session(session)
@@ -162,8 +198,18 @@ def run_adapt(run_dir: str | os.PathLike, session_dir: str | os.PathLike, out: s
     crop = min(crop, h, w)
 
     before = relit_metrics(params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
-    new_params, log = adapt_params(params, predict, [train_view], k=k, steps=steps, lr=lr, crop=crop,
-                                   patterns_per_step=patterns_per_step, seed=seed, progress=progress)
+    new_params, log = adapt_params(
+        params,
+        predict,
+        [train_view],
+        k=k,
+        steps=steps,
+        lr=lr,
+        crop=crop,
+        patterns_per_step=patterns_per_step,
+        seed=seed,
+        progress=progress,
+    )
     after = relit_metrics(new_params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
 
     def mean_of(res, which):
@@ -172,14 +218,28 @@ def run_adapt(run_dir: str | os.PathLike, session_dir: str | os.PathLike, out: s
 
     seen = [n for n in relight if n not in holdout]
     report = {
-        "run": str(run_dir), "checkpoint_step": int(ckpt_step), "session": str(session_dir),
-        "session_has_dots": bool(session.select("dots")), "object_pixels": int(np.asarray(view.mask).sum()),
-        "steps": int(steps), "lr": float(lr), "crop": crop, "patterns_per_step": patterns_per_step, "seed": seed,
-        "holdout": holdout, "train_patterns": train_names, "k": k, "target_scale": scale,
-        "before": before, "after": after,
-        "heldout_psnr_before": mean_of(before, holdout), "heldout_psnr_after": mean_of(after, holdout),
-        "seen_psnr_before": mean_of(before, seen), "seen_psnr_after": mean_of(after, seen),
-        "loss": log, "seconds": time.time() - t0,
+        "run": str(run_dir),
+        "checkpoint_step": int(ckpt_step),
+        "session": str(session_dir),
+        "session_has_dots": bool(session.select("dots")),
+        "object_pixels": int(np.asarray(view.mask).sum()),
+        "steps": int(steps),
+        "lr": float(lr),
+        "crop": crop,
+        "patterns_per_step": patterns_per_step,
+        "seed": seed,
+        "holdout": holdout,
+        "train_patterns": train_names,
+        "k": k,
+        "target_scale": scale,
+        "before": before,
+        "after": after,
+        "heldout_psnr_before": mean_of(before, holdout),
+        "heldout_psnr_after": mean_of(after, holdout),
+        "seen_psnr_before": mean_of(before, seen),
+        "seen_psnr_after": mean_of(after, seen),
+        "loss": log,
+        "seconds": time.time() - t0,
     }
     report["heldout_improved"] = bool(report["heldout_psnr_after"] > report["heldout_psnr_before"])
     out.mkdir(parents=True, exist_ok=True)
@@ -196,9 +256,13 @@ def format_report(report: Mapping[str, Any]) -> str:
     for n, b in report["before"]["patterns"].items():
         a = report["after"]["patterns"][n]
         rows.append(f"| {n} | {'yes' if n in report['holdout'] else 'no'} | {b['psnr']:.2f} | {a['psnr']:.2f} |")
-    first, last = report["loss"][0]["loss"] if report["loss"] else float("nan"), \
-        report["loss"][-1]["loss"] if report["loss"] else float("nan")
-    rows.append(f"\nadaptation: {report['steps']} steps, lr {report['lr']:g}, crop {report['crop']}; relit loss "
-                f"{first:.4g} -> {last:.4g}; held-out PSNR {report['heldout_psnr_before']:.2f} -> "
-                f"{report['heldout_psnr_after']:.2f} dB")
+    first, last = (
+        report["loss"][0]["loss"] if report["loss"] else float("nan"),
+        report["loss"][-1]["loss"] if report["loss"] else float("nan"),
+    )
+    rows.append(
+        f"\nadaptation: {report['steps']} steps, lr {report['lr']:g}, crop {report['crop']}; relit loss "
+        f"{first:.4g} -> {last:.4g}; held-out PSNR {report['heldout_psnr_before']:.2f} -> "
+        f"{report['heldout_psnr_after']:.2f} dB"
+    )
     return "\n".join(rows)

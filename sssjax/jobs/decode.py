@@ -41,12 +41,12 @@ class DecodeConfig:
 @dataclasses.dataclass
 class DecodeResult:
     correspondence: np.ndarray  # (H, W, 2)
-    mask: np.ndarray            # (H, W) bool, valid correspondence
-    object_mask: np.ndarray     # (H, W) bool, valid and on the object
-    direct: np.ndarray          # (H, W, 3)
-    global_: np.ndarray         # (H, W, 3)
-    modulation: np.ndarray      # (H, W)
-    order_error: np.ndarray     # (H, W) bool
+    mask: np.ndarray  # (H, W) bool, valid correspondence
+    object_mask: np.ndarray  # (H, W) bool, valid and on the object
+    direct: np.ndarray  # (H, W, 3)
+    global_: np.ndarray  # (H, W, 3)
+    modulation: np.ndarray  # (H, W)
+    order_error: np.ndarray  # (H, W) bool
     summary: dict[str, Any]
 
 
@@ -58,15 +58,25 @@ def decode_session(session: Session, config: DecodeConfig = DecodeConfig()) -> D
     for direction, extent in (("x", wp), ("y", hp)):
         periods, stack = session.psp_stack(direction)  # (P, N, H, W, 3)
         levels[direction] = psp.plan_unwrapping(
-            periods, extent=extent, max_ratio=config.max_ratio,
-            name=f"{session.root / 'frames.jsonl'}: PSP direction {direction}")
+            periods,
+            extent=extent,
+            max_ratio=config.max_ratio,
+            name=f"{session.root / 'frames.jsonl'}: PSP direction {direction}",
+        )
         sat = np.any(stack >= config.saturation, axis=(0, 1, 4))
         saturated = sat if saturated is None else saturated | sat
         stacks[direction] = np.asarray(psp.luminance(jnp.asarray(stack)))
         hf.append(stack[levels[direction][-1].index])  # (N, H, W, 3) at p0
-    dec = psp.decode_psp(stacks["x"], stacks["y"], levels_x=levels["x"], levels_y=levels["y"],
-                         projector_shape=(hp, wp), min_modulation=config.min_modulation,
-                         order_tolerance=config.order_tolerance, saturated=jnp.asarray(saturated))
+    dec = psp.decode_psp(
+        stacks["x"],
+        stacks["y"],
+        levels_x=levels["x"],
+        levels_y=levels["y"],
+        projector_shape=(hp, wp),
+        min_modulation=config.min_modulation,
+        order_tolerance=config.order_tolerance,
+        saturated=jnp.asarray(saturated),
+    )
     direct, glob = zip(*(psp.direct_global_from_psp(jnp.asarray(f)) for f in hf))
     direct = np.asarray(0.5 * (direct[0] + direct[1]))
     glob = np.asarray(0.5 * (glob[0] + glob[1]))
@@ -87,8 +97,16 @@ def decode_session(session: Session, config: DecodeConfig = DecodeConfig()) -> D
     }
     if session.cfa is not None:
         summary["raw_pipeline"] = session.pipeline.to_dict()
-    return DecodeResult(np.asarray(dec.correspondence), mask, obj, direct, glob,
-                        np.asarray(dec.modulation), np.asarray(dec.order_error), summary)
+    return DecodeResult(
+        np.asarray(dec.correspondence),
+        mask,
+        obj,
+        direct,
+        glob,
+        np.asarray(dec.modulation),
+        np.asarray(dec.order_error),
+        summary,
+    )
 
 
 def correspondence_preview(corr: np.ndarray, projector_shape: tuple[int, int]) -> np.ndarray:
@@ -105,8 +123,9 @@ def write_decode(result: DecodeResult, out: str | os.PathLike) -> Path:
     """Write a :class:`DecodeResult` into ``out`` (see the module docstring)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    images.write_image(out / "correspondence.exr", result.correspondence.astype(np.float32),
-                       channel_names=("x_p", "y_p"))
+    images.write_image(
+        out / "correspondence.exr", result.correspondence.astype(np.float32), channel_names=("x_p", "y_p")
+    )
     images.write_image(out / "mask.png", (result.mask * 255).astype(np.uint8))
     images.write_image(out / "object_mask.png", (result.object_mask * 255).astype(np.uint8))
     images.write_image(out / "direct.exr", result.direct.astype(np.float32))
@@ -134,15 +153,18 @@ def read_decode(out: str | os.PathLike) -> dict[str, np.ndarray]:
     }
 
 
-def run_decode(session_dir: str, out: str, *, config: DecodeConfig = DecodeConfig(),
-               pipeline: RawPipeline = RawPipeline()) -> DecodeResult:
+def run_decode(
+    session_dir: str, out: str, *, config: DecodeConfig = DecodeConfig(), pipeline: RawPipeline = RawPipeline()
+) -> DecodeResult:
     """The decode verb: read, decode, write, print a one-line summary."""
     session = Session(session_dir, pipeline=pipeline)
     result = decode_session(session, config)
     write_decode(result, out)
     s = result.summary
-    print(f"decoded {session_dir}: camera {s['camera']['height']}x{s['camera']['width']}, projector "
-          f"{s['projector']['height']}x{s['projector']['width']}, valid {100 * s['valid_fraction']:.1f}%, "
-          f"object {100 * s['object_fraction']:.1f}%, "
-          f"order errors {s['order_errors']}, saturated {s['saturated']} -> {out}")
+    print(
+        f"decoded {session_dir}: camera {s['camera']['height']}x{s['camera']['width']}, projector "
+        f"{s['projector']['height']}x{s['projector']['width']}, valid {100 * s['valid_fraction']:.1f}%, "
+        f"object {100 * s['object_fraction']:.1f}%, "
+        f"order errors {s['order_errors']}, saturated {s['saturated']} -> {out}"
+    )
     return result

@@ -38,7 +38,17 @@ from sssjax.jobs.decode import correspondence_preview
 from sssjax.jobs.relight import compare_figure, load_run, refined_predictor, view_inputs
 from sssjax.relight import make_model_predict, relight_streamed, relight_unstreamed
 
-METHODS = ("unet", "unet_refined", "consistent", "crop", "light_transport", "energy_delta", "analytic", "constant", "direct_only")
+METHODS = (
+    "unet",
+    "unet_refined",
+    "consistent",
+    "crop",
+    "light_transport",
+    "energy_delta",
+    "analytic",
+    "constant",
+    "direct_only",
+)
 REFERENCES = ("noise_floor", "ceiling_truth", "ceiling_pipeline")
 TARGET_METHODS = ("consistent", "crop")  # the dataset's targets (and the crop targets beside consistent ones)
 SPLIT_LABEL = {v: k for k, v in SPLIT_NAMES.items()}
@@ -57,8 +67,13 @@ def tile_mosaic(tiles: np.ndarray, per_side: int = 8) -> np.ndarray:
 
 @jax.jit
 def _tile_metrics(p: jax.Array, t: jax.Array) -> dict[str, jax.Array]:
-    return {"mse": metrics.mse(p, t), "psnr": metrics.psnr(p, t), "ssim": metrics.ssim(p, t),
-            "tail_error": metrics.tail_error(p, t), "energy_error": jnp.mean(metrics.energy_error(p, t), -1)}
+    return {
+        "mse": metrics.mse(p, t),
+        "psnr": metrics.psnr(p, t),
+        "ssim": metrics.ssim(p, t),
+        "tail_error": metrics.tail_error(p, t),
+        "energy_error": jnp.mean(metrics.energy_error(p, t), -1),
+    }
 
 
 @jax.jit
@@ -76,7 +91,7 @@ def footprint_metrics(pred: np.ndarray, target: np.ndarray, *, chunk: int = 256)
         return {}
     sums: dict[str, float] = {}
     for s in range(0, n, chunk):
-        p, t = pred[s:s + chunk], target[s:s + chunk]
+        p, t = pred[s : s + chunk], target[s : s + chunk]
         m = len(p)
         if m < chunk:
             pad = ((0, chunk - m),) + ((0, 0),) * (p.ndim - 1)
@@ -89,10 +104,10 @@ def footprint_metrics(pred: np.ndarray, target: np.ndarray, *, chunk: int = 256)
         mp, mt = tile_mosaic(np.clip(pred, 0, 1)), tile_mosaic(np.clip(target, 0, 1))
         vals = []
         for s in range(0, len(mp), 4):
-            a, b = mp[s:s + 4], mt[s:s + 4]
+            a, b = mp[s : s + 4], mt[s : s + 4]
             m = len(a)
             if m < 4:
-                a, b = np.concatenate([a, mp[:4 - m]]), np.concatenate([b, mt[:4 - m]])
+                a, b = np.concatenate([a, mp[: 4 - m]]), np.concatenate([b, mt[: 4 - m]])
                 a, b = a[:4], b[:4]
                 if len(a) < 4:  # fewer than 4 mosaics in all: repeat to the fixed batch
                     a, b = np.resize(a, (4,) + a.shape[1:]), np.resize(b, (4,) + b.shape[1:])
@@ -106,8 +121,11 @@ def relit_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray, *, l
     rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
     rng = rng if rng > 0 else 1.0
     a, b = output / rng, target / rng
-    out = {"mse": float(metrics.mse(a, b, mask=mask)), "psnr": float(metrics.psnr(a, b, mask=mask)),
-           "ssim": float(metrics.ssim(a, b, mask=mask))}
+    out = {
+        "mse": float(metrics.mse(a, b, mask=mask)),
+        "psnr": float(metrics.psnr(a, b, mask=mask)),
+        "ssim": float(metrics.ssim(a, b, mask=mask)),
+    }
     if lpips and min(a.shape[:2]) >= 31:
         m = mask[..., None]
         out["lpips"] = float(metrics.lpips(np.clip(a * m, 0, 1), np.clip(b * m, 0, 1)))
@@ -117,7 +135,7 @@ def relit_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray, *, l
 def _predict_tiles(fn, inputs: np.ndarray, energy: np.ndarray, centres: np.ndarray, batch: int = 512) -> np.ndarray:
     out = []
     for s in range(0, len(inputs), batch):
-        x, e, c = inputs[s:s + batch], energy[s:s + batch], centres[s:s + batch]
+        x, e, c = inputs[s : s + batch], energy[s : s + batch], centres[s : s + batch]
         n = len(x)
         if n < batch:  # keep one shape for the jitted model
             x = np.concatenate([x, np.zeros((batch - n,) + x.shape[1:], x.dtype)])
@@ -127,21 +145,33 @@ def _predict_tiles(fn, inputs: np.ndarray, energy: np.ndarray, centres: np.ndarr
     return np.concatenate(out) if out else np.zeros((0,))
 
 
-def view_predictors(view: dict[str, np.ndarray], session: Session, *, model_fn, k: int, scale: float,
-                    mean_tile: np.ndarray, coords: np.ndarray, targets: np.ndarray,
-                    target_kind: str = "crop") -> dict[str, Callable]:
+def view_predictors(
+    view: dict[str, np.ndarray],
+    session: Session,
+    *,
+    model_fn,
+    k: int,
+    scale: float,
+    mean_tile: np.ndarray,
+    coords: np.ndarray,
+    targets: np.ndarray,
+    target_kind: str = "crop",
+) -> dict[str, Callable]:
     """The U-Net and every baseline as per-pixel predictors for one view; ``targets`` (model units)
     at ``coords`` are the dataset's, of kind ``target_kind``; beside consistent targets the view's
     crop targets are cut too (the paper's ablation)."""
     periods, _ = session.psp_periods("x")
     hf = session.high_frequency_frames()
-    cov = baselines.analytic_covariance(hf, view["correspondence"], view["mask"], p0=min(periods),
-                                        black=view["black"], k=k)
-    preds = {"unet": model_fn,
-             "direct_only": baselines.direct_only(view["direct"], k=k, scale=scale),
-             "energy_delta": baselines.energy_delta(k=k),
-             "constant": baselines.constant(mean_tile),
-             "analytic": baselines.analytic(cov, k=k)}
+    cov = baselines.analytic_covariance(
+        hf, view["correspondence"], view["mask"], p0=min(periods), black=view["black"], k=k
+    )
+    preds = {
+        "unet": model_fn,
+        "direct_only": baselines.direct_only(view["direct"], k=k, scale=scale),
+        "energy_delta": baselines.energy_delta(k=k),
+        "constant": baselines.constant(mean_tile),
+        "analytic": baselines.analytic(cov, k=k),
+    }
     if len(coords):
         preds[target_kind] = baselines.measured(coords, targets, view["mask"].shape)
     if target_kind != "crop" and session.select("dots"):
@@ -171,13 +201,23 @@ def view_image_methods(session: Session, view: dict[str, np.ndarray]) -> dict[st
 def _mean_tile(ds: FootprintDataset, idx: np.ndarray) -> np.ndarray:
     acc = np.zeros((ds.k, ds.k, int(ds.meta["channels"])), np.float64)
     for s in range(0, len(idx), 4096):
-        acc += ds.take(idx[s:s + 4096], ("targets",))["targets"].sum(0)
+        acc += ds.take(idx[s : s + 4096], ("targets",))["targets"].sum(0)
     return (acc / max(len(idx), 1)).astype(np.float32)
 
 
-def evaluate_view(name: str, session: Session, *, predictors: dict[str, Callable], view: dict[str, np.ndarray],
-                  k: int, scale: float, band_rows: int, batch: int, fig_dir: Path | None,
-                  image_methods: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None) -> dict[str, Any]:
+def evaluate_view(
+    name: str,
+    session: Session,
+    *,
+    predictors: dict[str, Callable],
+    view: dict[str, np.ndarray],
+    k: int,
+    scale: float,
+    band_rows: int,
+    batch: int,
+    fig_dir: Path | None,
+    image_methods: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None,
+) -> dict[str, Any]:
     """Relit metrics per method and test pattern for one view.
 
     Every method relights the view's relight captures (the test patterns) and its R/G/B/W
@@ -212,20 +252,36 @@ def evaluate_view(name: str, session: Session, *, predictors: dict[str, Callable
         noiseless = np.stack([gt["expected"][n] - gt["expected"]["black"] for n in pat_names])
     relit_all: dict[str, np.ndarray] = {m: np.asarray(fn(pats), np.float32) for m, fn in (image_methods or {}).items()}
     for method, fn in predictors.items():
-        relit_all[method] = relight_streamed(fn, inputs=view["inputs"], energy=view["light"] * scale,
-                                             correspondence=view["correspondence"], mask=mask, patterns=pats, k=k,
-                                             band_rows=band_rows, batch=batch) / scale
+        relit_all[method] = (
+            relight_streamed(
+                fn,
+                inputs=view["inputs"],
+                energy=view["light"] * scale,
+                correspondence=view["correspondence"],
+                mask=mask,
+                patterns=pats,
+                k=k,
+                band_rows=band_rows,
+                batch=batch,
+            )
+            / scale
+        )
     if gt is not None and gt["footprints"].shape[2] == k:
         fp = jnp.asarray(np.asarray(gt["footprints"], np.float32))
-        relit_all["ceiling_truth"] = np.asarray(relight_unstreamed(
-            fp, jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"]), jnp.asarray(pats)))
-        relit_all["ceiling_pipeline"] = np.asarray(relight_unstreamed(
-            fp, jnp.asarray(view["correspondence"]), jnp.asarray(mask), jnp.asarray(pats)))
+        relit_all["ceiling_truth"] = np.asarray(
+            relight_unstreamed(fp, jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"]), jnp.asarray(pats))
+        )
+        relit_all["ceiling_pipeline"] = np.asarray(
+            relight_unstreamed(fp, jnp.asarray(view["correspondence"]), jnp.asarray(mask), jnp.asarray(pats))
+        )
     res: dict[str, Any] = {}
     if noiseless is not None:
         res["noise_floor"] = {}
         for pn, cap, nl in zip(pat_names, captured[:nt], noiseless):
-            m = {"kind": pattern_lib.PATTERN_KINDS.get(pn, "fine"), "noiseless": relit_metrics(cap, nl, mask, lpips=False)}
+            m = {
+                "kind": pattern_lib.PATTERN_KINDS.get(pn, "fine"),
+                "noiseless": relit_metrics(cap, nl, mask, lpips=False),
+            }
             res["noise_floor"][pn] = m
     for method, relit in relit_all.items():
         x = color.fit_color_matrix(relit[nt:][:, mask].reshape(-1, 3), captured[nt:][:, mask].reshape(-1, 3))
@@ -239,9 +295,14 @@ def evaluate_view(name: str, session: Session, *, predictors: dict[str, Callable
             res[method][pn] = m
             if fig_dir is not None and method == "unet":
                 ref = tgt if noiseless is None else noiseless[i]
-                compare_figure(fig_dir / f"relit_{name.replace('/', '_')}_{pn}.png", ref, out, mask,
-                               f"{name} {pn}: U-Net PSNR {m['psnr']:.2f} dB vs capture"
-                               + ("" if noiseless is None else f", {m['noiseless']['psnr']:.2f} dB vs noiseless"))
+                compare_figure(
+                    fig_dir / f"relit_{name.replace('/', '_')}_{pn}.png",
+                    ref,
+                    out,
+                    mask,
+                    f"{name} {pn}: U-Net PSNR {m['psnr']:.2f} dB vs capture"
+                    + ("" if noiseless is None else f", {m['noiseless']['psnr']:.2f} dB vs noiseless"),
+                )
     return res
 
 
@@ -302,23 +363,40 @@ def _fmt(m: dict[str, float], keys=("mse", "psnr", "ssim", "lpips")) -> str:
 
 def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]]) -> Path:
     """``report.md``: the paper's three tables, the baselines, pattern kinds, figures."""
-    lines = [f"# sssjax evaluation: {result['run']}", "",
-             f"Checkpoint step {result['step']}. Footprints in target units (peak ~1); relit images "
-             "colour-corrected per method (3x3 matrix fitted on the R/G/B/W captures, which are not scored), inside the "
-             "object mask, data range = the reference's 99.9th percentile.", ""]
-    lines += ["## Table 1: footprints (U-Net vs dot-grid targets)", "",
-              "| object/view | split | MSE | PSNR | SSIM | LPIPS | tail err | energy err |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# sssjax evaluation: {result['run']}",
+        "",
+        f"Checkpoint step {result['step']}. Footprints in target units (peak ~1); relit images "
+        "colour-corrected per method (3x3 matrix fitted on the R/G/B/W captures, which are not scored), inside the "
+        "object mask, data range = the reference's 99.9th percentile.",
+        "",
+    ]
+    lines += [
+        "## Table 1: footprints (U-Net vs dot-grid targets)",
+        "",
+        "| object/view | split | MSE | PSNR | SSIM | LPIPS | tail err | energy err |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for view, splits in result["footprints"].items():
         for split, methods in splits.items():
             m = methods.get("unet", {})
             if m:
                 lines.append(f"| {view} | {split} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |")
-    for title, roles in (("Table 2: relit images per pattern (training and held-out views)", ("train", "heldout_view", "test")),
-                         ("Table 3: unseen object", ("heldout_object",))):
-        lines += ["", f"## {title}", "", "U-Net, colour-corrected, inside the object mask; PSNR against the capture and "
-                  "against the noiseless expected capture (nl), and the distance to the pipeline ceiling (nl).", "",
-                  "| object/view | pattern | kind | MSE | PSNR | SSIM | LPIPS | PSNR nl | SSIM nl | ceiling - U-Net (dB, nl) |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+    for title, roles in (
+        ("Table 2: relit images per pattern (training and held-out views)", ("train", "heldout_view", "test")),
+        ("Table 3: unseen object", ("heldout_object",)),
+    ):
+        lines += [
+            "",
+            f"## {title}",
+            "",
+            "U-Net, colour-corrected, inside the object mask; PSNR against the capture and "
+            "against the noiseless expected capture (nl), and the distance to the pipeline ceiling (nl).",
+            "",
+            "| object/view | pattern | kind | MSE | PSNR | SSIM | LPIPS | PSNR nl | SSIM nl "
+            "| ceiling - U-Net (dB, nl) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for view, info in result["relit"].items():
             if result["roles"].get(view) not in roles:
                 continue
@@ -330,25 +408,42 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
                 lines.append(f"| {view} | {pn} | {m['kind']} | {_fmt(m)} | {nlc} | {gap} |")
     cols = [c for c in (*REFERENCES, *METHODS) if any(c in info for info in result["relit"].values())]
     for against, title in (("noiseless", "against the noiseless expected capture"), ("capture", "against the capture")):
-        lines += ["", f"## Relit PSNR (dB) per test pattern, {title}", "",
-                  "noise_floor: the capture itself; ceiling_truth: true footprints, true geometry; ceiling_pipeline: "
-                  "true footprints through the decoded correspondence and object mask; consistent / crop: the "
-                  "dot-consistent and the paper's crop targets; light_transport: sum_j P(j) D_j of the dot frames.", "",
-                  "| object/view | pattern | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+        lines += [
+            "",
+            f"## Relit PSNR (dB) per test pattern, {title}",
+            "",
+            "noise_floor: the capture itself; ceiling_truth: true footprints, true geometry; ceiling_pipeline: "
+            "true footprints through the decoded correspondence and object mask; consistent / crop: the "
+            "dot-consistent and the paper's crop targets; light_transport: sum_j P(j) D_j of the dot frames.",
+            "",
+            "| object/view | pattern | " + " | ".join(cols) + " |",
+            "|---|---|" + "---|" * len(cols),
+        ]
         for view, info in result["relit"].items():
             pats = list(info.get("unet", next(iter(info.values()), {})))
             for pn in pats:
                 cells = []
                 for c in cols:
                     m = info.get(c, {}).get(pn)
-                    v = None if m is None else (m.get("noiseless", {}).get("psnr") if against == "noiseless"
-                                                else (None if c == "noise_floor" else m.get("psnr")))
+                    v = (
+                        None
+                        if m is None
+                        else (
+                            m.get("noiseless", {}).get("psnr")
+                            if against == "noiseless"
+                            else (None if c == "noise_floor" else m.get("psnr"))
+                        )
+                    )
                     cells.append("-" if v is None else f"{v:.2f}")
                 if any(cc != "-" for cc in cells):
                     lines.append(f"| {view} | {pn} | " + " | ".join(cells) + " |")
-    lines += ["", "## Baselines: relit PSNR (dB) per view, mean over smooth / fine test patterns, vs capture", "",
-              "| object/view | " + " | ".join(f"{m} smooth | {m} fine" for m in METHODS) + " |",
-              "|---|" + "---|" * (2 * len(METHODS))]
+    lines += [
+        "",
+        "## Baselines: relit PSNR (dB) per view, mean over smooth / fine test patterns, vs capture",
+        "",
+        "| object/view | " + " | ".join(f"{m} smooth | {m} fine" for m in METHODS) + " |",
+        "|---|" + "---|" * (2 * len(METHODS)),
+    ]
     for view, info in result["relit"].items():
         cells = []
         for m in METHODS:
@@ -356,15 +451,22 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
                 vals = [v["psnr"] for v in info.get(m, {}).values() if v["kind"] == kind]
                 cells.append(f"{np.mean(vals):.2f}" if vals else "-")
         lines.append(f"| {view} | " + " | ".join(cells) + " |")
-    lines += ["", "## Baselines: footprint metrics on held-out pixels", "",
-              "| object/view | split | method | MSE | PSNR | SSIM | LPIPS | tail err | energy err |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Baselines: footprint metrics on held-out pixels",
+        "",
+        "| object/view | split | method | MSE | PSNR | SSIM | LPIPS | tail err | energy err |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for view, splits in result["footprints"].items():
         for split, methods in splits.items():
             if split == "train":
                 continue
             for meth, m in methods.items():
                 if m:
-                    lines.append(f"| {view} | {split} | {meth} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |")
+                    lines.append(
+                        f"| {view} | {split} | {meth} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |"
+                    )
     lines += ["", "## Headline", ""]
     for k, v in result["headline"].items():
         lines.append(f"- {k}: {v}")
@@ -376,8 +478,14 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
     return path
 
 
-def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tiles: int = 4096,
-                 methods: tuple[str, ...] = METHODS, progress: bool = True) -> dict[str, Any]:
+def run_evaluate(
+    run_dir: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    max_tiles: int = 4096,
+    methods: tuple[str, ...] = METHODS,
+    progress: bool = True,
+) -> dict[str, Any]:
     """The evaluate verb: see the module docstring."""
     from tqdm import tqdm
 
@@ -385,8 +493,9 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
     config, meta, params, predict, step = load_run(run_dir)
     ds = FootprintDataset(config.data.dataset)
     k, scale = ds.k, float(meta["target_scale"])
-    split_cfg = SplitConfig(**{kk: (tuple(v) if isinstance(v, (list, tuple)) else v)
-                               for kk, v in config.data.split.to_dict().items()})
+    split_cfg = SplitConfig(
+        **{kk: (tuple(v) if isinstance(v, (list, tuple)) else v) for kk, v in config.data.split.to_dict().items()}
+    )
     labels = ds.split(split_cfg)
     mean_tile = _mean_tile(ds, np.flatnonzero(labels == TRAIN))
     model_fn = make_model_predict(predict, params)
@@ -407,9 +516,17 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
         if result["roles"][name] == "test":
             result["roles"][name] = "train"
         rows = ds.take(idx_v, ("targets", "coords"))
-        preds = view_predictors(view, session, model_fn=model_fn, k=k, scale=scale, mean_tile=mean_tile,
-                                coords=np.asarray(rows["coords"], np.int64), targets=rows["targets"],
-                                target_kind=str(ds.meta.get("targets", "crop")))
+        preds = view_predictors(
+            view,
+            session,
+            model_fn=model_fn,
+            k=k,
+            scale=scale,
+            mean_tile=mean_tile,
+            coords=np.asarray(rows["coords"], np.int64),
+            targets=rows["targets"],
+            target_kind=str(ds.meta.get("targets", "crop")),
+        )
         if "unet_refined" in methods and "unet" in preds:
             preds["unet_refined"] = refined_predictor(session, view, preds["unet"], k=k, scale=scale, batch=batch)
         preds = {m: f for m, f in preds.items() if m in methods}
@@ -434,16 +551,29 @@ def run_evaluate(run_dir: str | os.PathLike, out: str | os.PathLike, *, max_tile
                 pick = np.linspace(0, len(idx) - 1, min(8, len(idx))).astype(int)
                 gallery = [("target", d["targets"][pick])]
                 for meth in [m for m in ("unet", "analytic", "constant") if m in preds]:
-                    gallery.append((meth, _predict_tiles(preds[meth], d["inputs"][pick], energy[pick], centres[pick], batch=batch)))
+                    gallery.append(
+                        (meth, _predict_tiles(preds[meth], d["inputs"][pick], energy[pick], centres[pick], batch=batch))
+                    )
                 f = fig_dir / f"footprints_{name.replace('/', '_')}_{split}.png"
                 footprint_gallery(f, gallery, f"{name} ({split}): footprints at {len(pick)} pixels")
                 figures["footprints"].append(f"figures/{f.name}")
-        result["relit"][name] = evaluate_view(name, session, predictors=preds, view=view, k=k, scale=scale,
-                                              band_rows=band_rows, batch=batch, fig_dir=fig_dir,
-                                              image_methods=image_methods)
+        result["relit"][name] = evaluate_view(
+            name,
+            session,
+            predictors=preds,
+            view=view,
+            k=k,
+            scale=scale,
+            band_rows=band_rows,
+            batch=batch,
+            fig_dir=fig_dir,
+            image_methods=image_methods,
+        )
         figures["relit"] += [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in result["relit"][name]["unet"]]
         base = name.replace("/", "_")
-        images.write_image(fig_dir / f"corr_{base}.png", correspondence_preview(view["correspondence"], session.projector_shape))
+        images.write_image(
+            fig_dir / f"corr_{base}.png", correspondence_preview(view["correspondence"], session.projector_shape)
+        )
         images.write_image(fig_dir / f"direct_{base}.png", images.to_uint8_preview(view["direct"]))
         images.write_image(fig_dir / f"global_{base}.png", images.to_uint8_preview(view["global"]))
         images.write_image(fig_dir / f"mask_{base}.png", (view["mask"] * 255).astype(np.uint8))
@@ -482,8 +612,13 @@ def headline(result: dict[str, Any]) -> dict[str, str]:
             u, c = _psnr(info, "unet", p, against), _psnr(info, "ceiling_pipeline", p, against)
             parts.append(f"{p} {u:.2f}" + (f" (ceiling {c:.2f})" if c is not None else ""))
         out[f"{result['roles'][v]} {v} U-Net relit PSNR vs {against} (dB)"] = ", ".join(parts)
-    means = {m: np.mean([np.mean([x["psnr"] for x in result["relit"][v][m].values()]) for v in held
-                         if m in result["relit"][v]]) for m in METHODS if any(m in result["relit"][v] for v in held)}
+    means = {
+        m: np.mean(
+            [np.mean([x["psnr"] for x in result["relit"][v][m].values()]) for v in held if m in result["relit"][v]]
+        )
+        for m in METHODS
+        if any(m in result["relit"][v] for v in held)
+    }
     out["mean relit PSNR vs capture on held-out views"] = ", ".join(f"{m} {p:.2f} dB" for m, p in means.items())
     if "unet" not in means:
         return out

@@ -52,8 +52,9 @@ def dot_captures(session: Session) -> tuple[list, int, np.ndarray]:
 FLAT_COLOURS = {(1.0, 0.0, 0.0): "red", (0.0, 1.0, 0.0): "green", (0.0, 0.0, 1.0): "blue", (1.0, 1.0, 1.0): "white"}
 
 
-def view_light_captures(session: Session, black: np.ndarray | float, mask: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def view_light_captures(
+    session: Session, black: np.ndarray | float, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """What every view captured under known dense patterns: the HF PSP frames then the white frame
     ``(E, H, W, 3)`` (black subtracted), their projector images ``(E, Hp, Wp, 3)``, and the camera's
     cross-talk ``M`` from the flat R/G/B captures over ``mask``
@@ -75,9 +76,16 @@ def view_light_captures(session: Session, black: np.ndarray | float, mask: np.nd
     return np.stack(frames), np.stack(pats), crosstalk
 
 
-def fit_consistent(session: Session, part: dict[str, np.ndarray], basis: np.ndarray, *, k: int,
-                   decode: DecodeConfig = DecodeConfig(), decoded=None,
-                   config: dotfit.TargetFitConfig = dotfit.TargetFitConfig()) -> tuple[np.ndarray, dict]:
+def fit_consistent(
+    session: Session,
+    part: dict[str, np.ndarray],
+    basis: np.ndarray,
+    *,
+    k: int,
+    decode: DecodeConfig = DecodeConfig(),
+    decoded=None,
+    config: dotfit.TargetFitConfig = dotfit.TargetFitConfig(),
+) -> tuple[np.ndarray, dict]:
     """Dot-consistent targets at ``part["coords"]`` (:func:`sssjax.dotfit.view_targets`);
     ``decoded``: the session's :func:`decode_session` result if already at hand."""
     dots, spacing, shifts = dot_captures(session)
@@ -89,29 +97,56 @@ def fit_consistent(session: Session, part: dict[str, np.ndarray], basis: np.ndar
     if not config.unmix:
         crosstalk = None
     targets, info = dotfit.view_targets(
-        dot_frames=dot_frames, dot_shifts=shifts, spacing=spacing, correspondence=dec.correspondence,
-        fit_mask=dec.mask, coords=part["coords"], basis=basis, projector_shape=tuple(session.projector_shape), k=k,
-        extra_frames=extra, extra_patterns=extra_pats, crosstalk=crosstalk, config=config)
+        dot_frames=dot_frames,
+        dot_shifts=shifts,
+        spacing=spacing,
+        correspondence=dec.correspondence,
+        fit_mask=dec.mask,
+        coords=part["coords"],
+        basis=basis,
+        projector_shape=tuple(session.projector_shape),
+        k=k,
+        extra_frames=extra,
+        extra_patterns=extra_pats,
+        crosstalk=crosstalk,
+        config=config,
+    )
     info["crosstalk"] = None if crosstalk is None else np.asarray(crosstalk).round(5).tolist()
     return targets, info
 
 
-def extract_session(session: Session, *, k: int, decode: DecodeConfig = DecodeConfig(),
-                    decoded=None) -> dict[str, np.ndarray]:
+def extract_session(
+    session: Session, *, k: int, decode: DecodeConfig = DecodeConfig(), decoded=None
+) -> dict[str, np.ndarray]:
     """Extract one session's tiles with the paper's crop targets (unscaled); errors name the
     session if it has no dots. ``decoded``: its :func:`decode_session` result if at hand."""
     dots, spacing, shifts = dot_captures(session)
     dec = decoded if decoded is not None else decode_session(session, decode)
     black = session.black_frame()
     dot_frames = np.stack([session.read(r) for r in dots])
-    return footprints.extract_view(correspondence=dec.correspondence, valid=dec.object_mask,
-                                   hf_frames=session.high_frequency_frames(), dot_frames=dot_frames,
-                                   dot_shifts=shifts, spacing=spacing, k=k, black=black)
+    return footprints.extract_view(
+        correspondence=dec.correspondence,
+        valid=dec.object_mask,
+        hf_frames=session.high_frequency_frames(),
+        dot_frames=dot_frames,
+        dot_shifts=shifts,
+        spacing=spacing,
+        k=k,
+        black=black,
+    )
 
 
-def run_extract(sessions: Sequence[str], out: str, *, k: int = 16, dtype: str = "float16",
-                pipeline: RawPipeline = RawPipeline(), progress: bool = True, targets: str = "consistent",
-                fit: dotfit.TargetFitConfig = dotfit.TargetFitConfig()) -> Path:
+def run_extract(
+    sessions: Sequence[str],
+    out: str,
+    *,
+    k: int = 16,
+    dtype: str = "float16",
+    pipeline: RawPipeline = RawPipeline(),
+    progress: bool = True,
+    targets: str = "consistent",
+    fit: dotfit.TargetFitConfig = dotfit.TargetFitConfig(),
+) -> Path:
     """The extract verb: every session -> one dataset folder ``out`` (see the module docstring)."""
     if not sessions:
         raise ValueError("extract needs at least one --session")
@@ -137,14 +172,24 @@ def run_extract(sessions: Sequence[str], out: str, *, k: int = 16, dtype: str = 
         crops = np.concatenate([p["targets"] for p in parts])
         basis = basis_lib.fit_basis(crops, fit.rank, deltas=fit.deltas)
         extra["target_fit"] = dict(fit._asdict(), views={})
-        for (s, dec), part, v in tqdm(list(zip(opened, parts, views)), desc="extract (fit)", unit="session",
-                                      disable=not progress):
+        for (s, dec), part, v in tqdm(
+            list(zip(opened, parts, views)), desc="extract (fit)", unit="session", disable=not progress
+        ):
             part["targets"], info = fit_consistent(s, part, basis, k=k, decoded=dec, config=fit)
             extra["target_fit"]["views"][v["name"]] = info
     scale = footprints.target_scale(np.concatenate([p["targets"] for p in parts]))
-    write_dataset(out, parts, views, k=k, target_scale=scale, dtype=dtype, extra=extra,
-                  files=None if basis is None else {"basis": basis})
+    write_dataset(
+        out,
+        parts,
+        views,
+        k=k,
+        target_scale=scale,
+        dtype=dtype,
+        extra=extra,
+        files=None if basis is None else {"basis": basis},
+    )
     n = sum(len(p["coords"]) for p in parts)
-    print(f"extracted {n} tiles (K={k}, {targets} targets) from {len(parts)} sessions -> {out} "
-          f"(target_scale {scale:.4g})")
+    print(
+        f"extracted {n} tiles (K={k}, {targets} targets) from {len(parts)} sessions -> {out} (target_scale {scale:.4g})"
+    )
     return Path(out)

@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -38,8 +37,10 @@ def find_dataset(run_dir: Path, recorded: str) -> Path:
     for c in cands:
         if (c / "dataset.json").is_file():
             return c
-    raise FileNotFoundError(f"{run_dir / 'config.json'}: the run's dataset {recorded} was not found "
-                            f"(looked in: {', '.join(str(c) for c in cands)})")
+    raise FileNotFoundError(
+        f"{run_dir / 'config.json'}: the run's dataset {recorded} was not found "
+        f"(looked in: {', '.join(str(c) for c in cands)})"
+    )
 
 
 def load_run(run_dir: str | os.PathLike):
@@ -65,21 +66,45 @@ def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> 
     hf = session.high_frequency_frames()
     black = session.black_frame()
     black = np.zeros_like(hf[0]) if black is None else black
-    return {"inputs": fp_extract.hf_input_image(hf), "light": 2.0 * hf.mean(0) - black,
-            "correspondence": dec.correspondence, "mask": dec.object_mask, "black": black,
-            "direct": dec.direct, "global": dec.global_}
+    return {
+        "inputs": fp_extract.hf_input_image(hf),
+        "light": 2.0 * hf.mean(0) - black,
+        "correspondence": dec.correspondence,
+        "mask": dec.object_mask,
+        "black": black,
+        "direct": dec.direct,
+        "global": dec.global_,
+    }
 
 
-def relight_view(predict_model: Callable, view: dict[str, np.ndarray], patterns: np.ndarray, *, k: int,
-                 target_scale: float, band_rows: int = 16, batch: int = 512) -> np.ndarray:
+def relight_view(
+    predict_model: Callable,
+    view: dict[str, np.ndarray],
+    patterns: np.ndarray,
+    *,
+    k: int,
+    target_scale: float,
+    band_rows: int = 16,
+    batch: int = 512,
+) -> np.ndarray:
     """Relit images ``(P, H, W, 3)`` in camera units (before colour correction)."""
-    out = relight_streamed(predict_model, inputs=view["inputs"], energy=view["light"] * target_scale,
-                           correspondence=view["correspondence"], mask=view["mask"], patterns=patterns, k=k,
-                           band_rows=band_rows, batch=batch)
+    out = relight_streamed(
+        predict_model,
+        inputs=view["inputs"],
+        energy=view["light"] * target_scale,
+        correspondence=view["correspondence"],
+        mask=view["mask"],
+        patterns=patterns,
+        k=k,
+        band_rows=band_rows,
+        batch=batch,
+    )
     return out / target_scale
 
 
-def fit_session_color(session: Session, view: dict[str, np.ndarray], relight_fn: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+def fit_session_color(
+    session: Session, view: dict[str, np.ndarray], relight_fn: Callable[[np.ndarray], np.ndarray]
+) -> np.ndarray:
     """The 3x3 colour matrix from the session's calibration captures (R/G/B and W if present)."""
     calib = session.select("calib")
     if not calib:
@@ -106,8 +131,9 @@ def read_pattern(path: str | os.PathLike, projector_shape: tuple[int, int]) -> n
     if not np.isfinite(img).all():
         raise ValueError(f"{path}: pattern holds NaN or Inf values; expected projector light in [0, 1]")
     if img.min() < 0:
-        raise ValueError(f"{path}: pattern holds negative values (min {float(img.min()):.3g}); a projector "
-                         "emits light in [0, 1]")
+        raise ValueError(
+            f"{path}: pattern holds negative values (min {float(img.min()):.3g}); a projector emits light in [0, 1]"
+        )
     return img.astype(np.float32)
 
 
@@ -146,8 +172,16 @@ def compare_figure(path: Path, target: np.ndarray, output: np.ndarray, mask: np.
     plt.close(fig)
 
 
-def refined_predictor(session: Session, view: dict[str, np.ndarray], fn: Callable, *, k: int, scale: float,
-                      batch: int, smoothness: float = 0.0) -> Callable:
+def refined_predictor(
+    session: Session,
+    view: dict[str, np.ndarray],
+    fn: Callable,
+    *,
+    k: int,
+    scale: float,
+    batch: int,
+    smoothness: float = 0.0,
+) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
     frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
@@ -163,8 +197,11 @@ def refined_predictor(session: Session, view: dict[str, np.ndarray], fn: Callabl
     fp = predict_footprints(fn, inputs=view["inputs"], energy=view["light"] * scale, mask=mask, k=k, batch=batch)
     corr = np.where(mask[..., None], view["correspondence"], np.nan)
     w = splat_lib.sample_projector(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32))
-    gains = np.asarray(energy_gains(jnp.asarray(fp), w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask),
-                                        smoothness=smoothness))
+    gains = np.asarray(
+        energy_gains(
+            jnp.asarray(fp), w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask), smoothness=smoothness
+        )
+    )
 
     def predict(x_in, e_in, centres):
         out = np.asarray(fn(x_in, e_in, centres))
@@ -172,6 +209,7 @@ def refined_predictor(session: Session, view: dict[str, np.ndarray], fn: Callabl
         g = np.ones((len(centres), gains.shape[-1]), np.float32)
         g[ok] = gains[centres[ok, 0], centres[ok, 1]]
         return out * g[:, None, None, :]
+
     return predict
 
 
@@ -179,20 +217,34 @@ def masked_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray) -> 
     """PSNR/MSE inside the mask and SSIM map averaged inside it; data range = target's 99.9th pct."""
     rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
     a, b = output / rng, target / rng
-    return {"mse": float(metrics.mse(a, b, mask=mask)), "psnr": float(metrics.psnr(a, b, mask=mask)),
-            "ssim": float(metrics.ssim(a, b, mask=mask)), "data_range": rng}
+    return {
+        "mse": float(metrics.mse(a, b, mask=mask)),
+        "psnr": float(metrics.psnr(a, b, mask=mask)),
+        "ssim": float(metrics.ssim(a, b, mask=mask)),
+        "data_range": rng,
+    }
 
 
-def run_relight(run_dir: str, session_dir: str, pattern_files: Sequence[str], out: str, *,
-                band_rows: int | None = None, batch: int | None = None, refine_energy: bool = True) -> dict[str, Any]:
+def run_relight(
+    run_dir: str,
+    session_dir: str,
+    pattern_files: Sequence[str],
+    out: str,
+    *,
+    band_rows: int | None = None,
+    batch: int | None = None,
+    refine_energy: bool = True,
+) -> dict[str, Any]:
     """The relight verb. ``refine_energy``: scale each pixel's predicted footprint so the view's
     own white and HF PSP captures are reproduced (:func:`refined_predictor`)."""
     names = [Path(p).stem for p in pattern_files]
     seen: dict[str, str] = {}
     for p, n in zip(pattern_files, names):
         if n in seen:
-            raise ValueError(f"patterns {seen[n]} and {p} have the same name {n!r}: their relit images "
-                             f"would overwrite each other in {out}; rename one")
+            raise ValueError(
+                f"patterns {seen[n]} and {p} have the same name {n!r}: their relit images "
+                f"would overwrite each other in {out}; rename one"
+            )
         seen[n] = str(p)
     config, meta, params, predict, step = load_run(run_dir)
     session = Session(session_dir)
@@ -235,8 +287,13 @@ def run_relight(run_dir: str, session_dir: str, pattern_files: Sequence[str], ou
             target = session.read(captures[name]) - view["black"]
             m = masked_metrics(img, target, view["mask"])
             report["patterns"][name] = m
-            compare_figure(out_dir / f"{name}_compare.png", target, img, view["mask"],
-                           f"{name}: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}")
+            compare_figure(
+                out_dir / f"{name}_compare.png",
+                target,
+                img,
+                view["mask"],
+                f"{name}: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}",
+            )
     (out_dir / "relight.json").write_text(json.dumps(report, indent=2) + "\n")
     parts = [f"{n} {m['psnr']:.2f} dB" for n, m in report["patterns"].items()]
     print(f"relit {len(names)} patterns -> {out_dir}" + (f" (vs captures: {', '.join(parts)})" if parts else ""))

@@ -26,8 +26,12 @@ def _hf_records(session) -> list[dict[str, Any]]:
     return session.high_frequency_records()
 
 
-def relit_records(session_dir: str | os.PathLike | Any, *, sequences: Sequence[str] = ("psp_hf", "relight"),
-                  exclude: Sequence[str] = ()) -> list[tuple[str, dict[str, Any]]]:
+def relit_records(
+    session_dir: str | os.PathLike | Any,
+    *,
+    sequences: Sequence[str] = ("psp_hf", "relight"),
+    exclude: Sequence[str] = (),
+) -> list[tuple[str, dict[str, Any]]]:
     """``(name, frame line)`` of the patterns :func:`load_relit_view` loads, in its order.
 
     Names: ``psp_x_p4_s0`` (direction, period, step) for the HF PSP frames, the pattern file's
@@ -49,17 +53,22 @@ def relit_records(session_dir: str | os.PathLike | Any, *, sequences: Sequence[s
     names = {n for n, _ in relight}
     unknown = [n for n in exclude if n not in names]
     if unknown:
-        raise ValueError(f"{session.root}: exclude names {unknown}, which are not relight patterns of this "
-                         f"session (it has {sorted(names)})")
+        raise ValueError(
+            f"{session.root}: exclude names {unknown}, which are not relight patterns of this "
+            f"session (it has {sorted(names)})"
+        )
     out: list[tuple[str, dict[str, Any]]] = []
     for seq in sequences:
         if seq == "psp_hf":
-            out += [(f"psp_{r['direction']}_p{float(r['period']):g}_s{int(r['step'])}", r)
-                    for r in _hf_records(session)]
+            out += [
+                (f"psp_{r['direction']}_p{float(r['period']):g}_s{int(r['step'])}", r) for r in _hf_records(session)
+            ]
         elif seq == "relight":
             if not relight:
-                raise ValueError(f"{session.root}: no relight captures (sequence 'relight'), but the relit-image "
-                                 "loss was asked for them; capture relight patterns or use sequences=('psp_hf',)")
+                raise ValueError(
+                    f"{session.root}: no relight captures (sequence 'relight'), but the relit-image "
+                    "loss was asked for them; capture relight patterns or use sequences=('psp_hf',)"
+                )
             out += [(n, r) for n, r in relight if n not in exclude]
         elif seq == "dots":
             dots = session.select("dots")
@@ -72,14 +81,20 @@ def relit_records(session_dir: str | os.PathLike | Any, *, sequences: Sequence[s
                 raise ValueError(f"{session.root}: no calibration captures (sequence 'calib') to load")
             out += [(f"calib_{Path(r['file']).stem}", r) for r in calib]
     if not out:
-        raise ValueError(f"{session.root}: no patterns left to load from {tuple(sequences)} "
-                         f"after exclude={tuple(exclude)}")
+        raise ValueError(
+            f"{session.root}: no patterns left to load from {tuple(sequences)} after exclude={tuple(exclude)}"
+        )
     return out
 
 
-def load_relit_view(session_dir: str | os.PathLike | Any, *, target_scale: float,
-                    sequences: Sequence[str] = ("psp_hf", "relight"), exclude: Sequence[str] = (),
-                    decoded: Any = None) -> RelitView:
+def load_relit_view(
+    session_dir: str | os.PathLike | Any,
+    *,
+    target_scale: float,
+    sequences: Sequence[str] = ("psp_hf", "relight"),
+    exclude: Sequence[str] = (),
+    decoded: Any = None,
+) -> RelitView:
     """Read and decode a session into a :class:`RelitView` (impure: reads files).
 
     Args:
@@ -109,8 +124,10 @@ def load_relit_view(session_dir: str | os.PathLike | Any, *, target_scale: float
     pats = np.stack([session.projected_pattern(r) for _, r in records]).astype(np.float32)
     weights = sample_projector(jnp.asarray(pats), jnp.asarray(dec.correspondence, jnp.float32))
     captured = np.stack([session.read(r) - black for _, r in records]) * scale
-    return RelitView(inputs=jnp.asarray(hf_input_image(hf), jnp.float32),
-                     energy=jnp.asarray(energy, jnp.float32),
-                     mask=jnp.asarray(np.asarray(dec.object_mask, bool)),
-                     weights=jnp.asarray(weights, jnp.float32),
-                     captured=jnp.asarray(captured, jnp.float32))
+    return RelitView(
+        inputs=jnp.asarray(hf_input_image(hf), jnp.float32),
+        energy=jnp.asarray(energy, jnp.float32),
+        mask=jnp.asarray(np.asarray(dec.object_mask, bool)),
+        weights=jnp.asarray(weights, jnp.float32),
+        captured=jnp.asarray(captured, jnp.float32),
+    )

@@ -27,12 +27,19 @@ import warnings
 from pathlib import Path
 
 SOURCE = Path(__file__).with_name("cpu_kernels.cc")
-TARGETS = {"sssjax_conv3x3_fwd": "SssjaxConv3x3Fwd", "sssjax_conv3x3_wgrad": "SssjaxConv3x3Wgrad",
-           "sssjax_conv3x3_fwd2": "SssjaxConv3x3Fwd2", "sssjax_conv3x3_wgrad2": "SssjaxConv3x3Wgrad2",
-           "sssjax_matmul_tn": "SssjaxMatmulTn", "sssjax_maxpool2": "SssjaxMaxPool2",
-           "sssjax_maxpool2_bwd": "SssjaxMaxPool2Bwd", "sssjax_scale_shift_relu": "SssjaxScaleShiftRelu",
-           "sssjax_scale_shift_relu_bwd": "SssjaxScaleShiftReluBwd", "sssjax_upsample2": "SssjaxUpsample2",
-           "sssjax_upsample2_bwd": "SssjaxUpsample2Bwd"}
+TARGETS = {
+    "sssjax_conv3x3_fwd": "SssjaxConv3x3Fwd",
+    "sssjax_conv3x3_wgrad": "SssjaxConv3x3Wgrad",
+    "sssjax_conv3x3_fwd2": "SssjaxConv3x3Fwd2",
+    "sssjax_conv3x3_wgrad2": "SssjaxConv3x3Wgrad2",
+    "sssjax_matmul_tn": "SssjaxMatmulTn",
+    "sssjax_maxpool2": "SssjaxMaxPool2",
+    "sssjax_maxpool2_bwd": "SssjaxMaxPool2Bwd",
+    "sssjax_scale_shift_relu": "SssjaxScaleShiftRelu",
+    "sssjax_scale_shift_relu_bwd": "SssjaxScaleShiftReluBwd",
+    "sssjax_upsample2": "SssjaxUpsample2",
+    "sssjax_upsample2_bwd": "SssjaxUpsample2Bwd",
+}
 CXXFLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
 ENV_SWITCH = "SSSJAX_NATIVE_KERNELS"
 ENV_CACHE = "SSSJAX_KERNEL_CACHE"
@@ -96,8 +103,15 @@ def library_path(cxx: str, environ: dict | None = None) -> Path:
 
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout.splitlines()[:1]
     key = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(CXXFLAGS).encode(), cxx.encode(), str(version).encode(),
-                 jaxlib.__version__.encode(), platform.machine().encode(), _cpu_flags().encode()):
+    for part in (
+        SOURCE.read_bytes(),
+        " ".join(CXXFLAGS).encode(),
+        cxx.encode(),
+        str(version).encode(),
+        jaxlib.__version__.encode(),
+        platform.machine().encode(),
+        _cpu_flags().encode(),
+    ):
         key.update(part)
         key.update(b"\0")
     return cache_dir(environ) / f"cpu_kernels-{key.hexdigest()[:16]}.so"

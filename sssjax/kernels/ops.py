@@ -55,16 +55,24 @@ def available() -> bool:
 
 def supported(x: Array, w: Array) -> bool:
     """:func:`conv3x3` handles these operands: float32, NHWC input, (3, 3, Cin, Cout) kernel."""
-    return (x.dtype == jnp.float32 and w.dtype == jnp.float32 and x.ndim == 4 and w.ndim == 4
-            and w.shape[:2] == (3, 3) and w.shape[2] == x.shape[-1])
+    return (
+        x.dtype == jnp.float32
+        and w.dtype == jnp.float32
+        and x.ndim == 4
+        and w.ndim == 4
+        and w.shape[:2] == (3, 3)
+        and w.shape[2] == x.shape[-1]
+    )
 
 
 def _require() -> None:
     """Register the FFI targets (built on first use); a clear error if that is impossible."""
     if not build.load():
-        raise RuntimeError("sssjax native kernels are unavailable (switched off by "
-                           f"{build.ENV_SWITCH}=0, or no C++ compiler / failed build: see the warning); "
-                           "use conv_impl='xla'")
+        raise RuntimeError(
+            "sssjax native kernels are unavailable (switched off by "
+            f"{build.ENV_SWITCH}=0, or no C++ compiler / failed build: see the warning); "
+            "use conv_impl='xla'"
+        )
 
 
 def _pad_channels(a: Array, multiple: int) -> Array:
@@ -74,13 +82,17 @@ def _pad_channels(a: Array, multiple: int) -> Array:
 
 # --- the FFI calls, on whatever (local) shapes they are given ------------------------------------
 
+
 def _ffi(target: str, shape: tuple | list[tuple], *args: Array):
     """Call FFI ``target`` on ``args``; ``shape`` of the result (a list: of each of several results),
     all in the dtype of the first argument."""
     _require()
     dtype = args[0].dtype
-    out = ([jax.ShapeDtypeStruct(s, dtype) for s in shape] if isinstance(shape, list)
-           else jax.ShapeDtypeStruct(shape, dtype))
+    out = (
+        [jax.ShapeDtypeStruct(s, dtype) for s in shape]
+        if isinstance(shape, list)
+        else jax.ShapeDtypeStruct(shape, dtype)
+    )
     return jax.ffi.ffi_call(target, out)(*args)
 
 
@@ -142,6 +154,7 @@ def _ssr_bwd_call(x: Array, y: Array, dy: Array, a: Array) -> tuple[Array, Array
 
 # --- batch partitioning ----------------------------------------------------------------------------
 
+
 def _batch_axes(sharding) -> tuple:
     """Mesh axes that shard dimension 0 of an operand (``()`` when it is not sharded)."""
     if not isinstance(sharding, NamedSharding) or not len(sharding.spec):
@@ -176,8 +189,7 @@ def _batch_partitioned(call: Callable, rule: str) -> Callable:
 
     def result_shardings(mesh, axes, result_shape):
         shapes = result_shape if multi else (result_shape,)
-        out = tuple(NamedSharding(mesh, P() if red else _spec(axes, len(r.shape)))
-                    for r, red in zip(shapes, reduced))
+        out = tuple(NamedSharding(mesh, P() if red else _spec(axes, len(r.shape))) for r, red in zip(shapes, reduced))
         return out if multi else out[0]
 
     def infer(mesh, arg_shapes, result_shape):
@@ -185,8 +197,9 @@ def _batch_partitioned(call: Callable, rule: str) -> Callable:
 
     def partition(mesh, arg_shapes, result_shape):
         axes = _batch_axes(arg_shapes[0].sharding)
-        args = tuple(NamedSharding(mesh, _spec(axes, len(a.shape)) if on else P())
-                     for a, on in zip(arg_shapes, batched))
+        args = tuple(
+            NamedSharding(mesh, _spec(axes, len(a.shape)) if on else P()) for a, on in zip(arg_shapes, batched)
+        )
 
         def lower(*xs):
             ys = call(*xs)
@@ -197,8 +210,13 @@ def _batch_partitioned(call: Callable, rule: str) -> Callable:
         return mesh, lower, result_shardings(mesh, axes, result_shape), args
 
     reduction = {"reduction_factors": (batch,)} if any(reduced) else {}
-    op.def_partition(infer_sharding_from_operands=infer, partition=partition, sharding_rule=rule,
-                     need_replication_factors=others, **reduction)
+    op.def_partition(
+        infer_sharding_from_operands=infer,
+        partition=partition,
+        sharding_rule=rule,
+        need_replication_factors=others,
+        **reduction,
+    )
     return _vmappable(op, batched, reduced, multi)
 
 
@@ -206,6 +224,7 @@ def _vmappable(op: Callable, batched: list[bool], reduced: list[bool], multi: bo
     """``op`` under ``jax.vmap``: the mapped axis is folded into the batch axis (one call) when
     only batch-major operands are mapped and no result sums over the batch; otherwise (mapped
     kernels, kernel gradients) one call per mapped element (``lax.map``)."""
+
     @custom_vmap
     def f(*xs):
         return op(*xs)
@@ -214,8 +233,10 @@ def _vmappable(op: Callable, batched: list[bool], reduced: list[bool], multi: bo
     def rule(axis_size, in_batched, *xs):
         out_batched = (True,) * len(reduced) if multi else True
         if all(on or not mapped for on, mapped in zip(batched, in_batched)) and not any(reduced):
-            full = [x if mapped else jnp.broadcast_to(x, (axis_size,) + x.shape) if on else x
-                    for x, on, mapped in zip(xs, batched, in_batched)]
+            full = [
+                x if mapped else jnp.broadcast_to(x, (axis_size,) + x.shape) if on else x
+                for x, on, mapped in zip(xs, batched, in_batched)
+            ]
             merged = [x.reshape((-1,) + x.shape[2:]) if on else x for x, on in zip(full, batched)]
             ys = op(*merged)
             ys = ys if multi else (ys,)
@@ -246,6 +267,7 @@ _pool_bwd = _batch_partitioned(_pool_bwd_call, "b h w c, b i j c, b i j c -> b h
 
 
 # --- the differentiable ops ---------------------------------------------------------------------------
+
 
 @jax.custom_vjp
 def conv3x3(x: Array, w: Array) -> Array:
@@ -311,18 +333,26 @@ def _dense_bwd(res, dy):
 dense.defvjp(_dense_fwd, _dense_bwd)
 
 
-def dense_dot_general(lhs: Array, rhs: Array, dimension_numbers, precision=None,
-                      preferred_element_type=None) -> Array:
+def dense_dot_general(lhs: Array, rhs: Array, dimension_numbers, precision=None, preferred_element_type=None) -> Array:
     """Drop-in ``lax.dot_general`` for ``nn.Dense(dot_general=...)``: :func:`dense` for float32
     ``(..., K) x (K, M)`` contractions when the native kernels are available, else
     ``lax.dot_general`` unchanged."""
     (lc, rc), (lb, rb) = dimension_numbers
-    if (tuple(lc) == (lhs.ndim - 1,) and tuple(rc) == (0,) and not lb and not rb and rhs.ndim == 2
-            and lhs.dtype == rhs.dtype == jnp.float32 and precision is None
-            and preferred_element_type in (None, jnp.float32) and available()):
+    if (
+        tuple(lc) == (lhs.ndim - 1,)
+        and tuple(rc) == (0,)
+        and not lb
+        and not rb
+        and rhs.ndim == 2
+        and lhs.dtype == rhs.dtype == jnp.float32
+        and precision is None
+        and preferred_element_type in (None, jnp.float32)
+        and available()
+    ):
         return dense(lhs, rhs)
-    return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
-                               preferred_element_type=preferred_element_type)
+    return jax.lax.dot_general(
+        lhs, rhs, dimension_numbers, precision=precision, preferred_element_type=preferred_element_type
+    )
 
 
 @jax.custom_vjp

@@ -39,9 +39,7 @@ def get_model(name: str, **kwargs: Any) -> nn.Module:
     if name not in MODELS:
         raise ValueError(f"name must be one of {sorted(MODELS)}, got {name!r}")
     if "attention" in kwargs:
-        raise ValueError(
-            f"attention is fixed by the model name ({name!r}); pick 'attention_unet' or 'unet'"
-        )
+        raise ValueError(f"attention is fixed by the model name ({name!r}); pick 'attention_unet' or 'unet'")
     return MODELS[name](**kwargs)
 
 

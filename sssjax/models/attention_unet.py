@@ -112,8 +112,7 @@ def use_native(conv_impl: str, dtype: Dtype = jnp.float32) -> bool:
     _check_choice(conv_impl, CONV_IMPLS, "conv_impl")
     if conv_impl != "auto":
         return conv_impl == "native"
-    return (jax.default_backend() == "cpu" and jnp.dtype(dtype) == jnp.float32
-            and native_ops.available())
+    return jax.default_backend() == "cpu" and jnp.dtype(dtype) == jnp.float32 and native_ops.available()
 
 
 def dense_dot_general(conv_impl: str, dtype: Dtype = jnp.float32) -> Callable | None:
@@ -137,14 +136,10 @@ def im2col_conv3x3(x: Array, kernel: Array) -> Array:
       ``(B, H, W, Cout)``, without bias.
     """
     if kernel.shape[:2] != (3, 3) or kernel.shape[2] != x.shape[-1]:
-        raise ValueError(
-            f"kernel must be (3, 3, {x.shape[-1]}, Cout) for x of shape {x.shape}, got {kernel.shape}"
-        )
+        raise ValueError(f"kernel must be (3, 3, {x.shape[-1]}, Cout) for x of shape {x.shape}, got {kernel.shape}")
     _, h, w, cin = x.shape
     xpad = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    patches = jnp.concatenate(
-        [xpad[:, u : u + h, v : v + w, :] for u in range(3) for v in range(3)], axis=-1
-    )
+    patches = jnp.concatenate([xpad[:, u : u + h, v : v + w, :] for u in range(3) for v in range(3)], axis=-1)
     return jnp.dot(patches, kernel.reshape(9 * cin, kernel.shape[-1]))
 
 
@@ -173,14 +168,8 @@ class Conv3x3(nn.Module):
         if pair is not None:
             x = pair[0]
         cin = x.shape[-1] + (pair[1].shape[-1] if pair is not None else 0)
-        kernel = self.param(
-            "kernel", _default_kernel_init, (3, 3, cin, self.features), self.param_dtype
-        )
-        bias = (
-            self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
-            if self.use_bias
-            else None
-        )
+        kernel = self.param("kernel", _default_kernel_init, (3, 3, cin, self.features), self.param_dtype)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype) if self.use_bias else None
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         impl = resolve_conv_impl(self.conv_impl, pixels=x.shape[-3] * x.shape[-2], dtype=x.dtype)
         if pair is not None:
@@ -196,9 +185,7 @@ class Conv3x3(nn.Module):
         elif impl == "im2col":
             y = im2col_conv3x3(x, kernel)
         else:
-            y = lax.conv_general_dilated(
-                x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
-            )
+            y = lax.conv_general_dilated(x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
         if bias is not None:
             y = y + bias
         return y
@@ -206,11 +193,15 @@ class Conv3x3(nn.Module):
     @staticmethod
     def _check_native(x: Array, kernel: Array) -> None:
         if not native_ops.available():
-            raise ValueError("conv_impl='native' needs the CPU backend and the native kernels "
-                             "(python -m sssjax.kernels builds them; SSSJAX_NATIVE_KERNELS=0 turns them off)")
+            raise ValueError(
+                "conv_impl='native' needs the CPU backend and the native kernels "
+                "(python -m sssjax.kernels builds them; SSSJAX_NATIVE_KERNELS=0 turns them off)"
+            )
         if not native_ops.supported(x, kernel):
-            raise ValueError(f"conv_impl='native' computes in float32, got {x.dtype} "
-                             f"(use conv_impl='auto' or 'xla' for other dtypes)")
+            raise ValueError(
+                f"conv_impl='native' computes in float32, got {x.dtype} "
+                f"(use conv_impl='auto' or 'xla' for other dtypes)"
+            )
 
 
 class UpConv2x2(nn.Module):
@@ -248,7 +239,9 @@ class UpConv2x2(nn.Module):
             )(x)
         # Same submodule name and param shapes as the "xla" branch: checkpoints interchange.
         return _UpConvMatmul(
-            self.features, dtype=self.dtype, param_dtype=self.param_dtype,
+            self.features,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
             dot_general=dense_dot_general(self.conv_impl, jnp.result_type(x, self.param_dtype)),
             name="ConvTranspose_0",
         )(x)
@@ -263,9 +256,7 @@ class _UpConvMatmul(nn.Module):
     @nn.compact
     def __call__(self, x: Array) -> Array:
         b, h, w, cin = x.shape
-        kernel = self.param(
-            "kernel", _default_kernel_init, (2, 2, cin, self.features), self.param_dtype
-        )
+        kernel = self.param("kernel", _default_kernel_init, (2, 2, cin, self.features), self.param_dtype)
         bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         # Flip: ConvTranspose without transpose_kernel applies kernel[1 - a, 1 - c] at (a, c).
@@ -275,8 +266,10 @@ class _UpConvMatmul(nn.Module):
         # 6-D transpose (7 ms of a training step at 32 x 32 x 16, batch 64).
         kf = kernel[::-1, ::-1]
         dot = self.dot_general or lax.dot_general
-        rows = [dot(x, jnp.transpose(kf[a], (1, 0, 2)).reshape(cin, 2 * self.features),
-                    (((x.ndim - 1,), (0,)), ((), ()))) for a in range(2)]
+        rows = [
+            dot(x, jnp.transpose(kf[a], (1, 0, 2)).reshape(cin, 2 * self.features), (((x.ndim - 1,), (0,)), ((), ())))
+            for a in range(2)
+        ]
         y = jnp.concatenate([r.reshape(b, h, 1, 2 * w * self.features) for r in rows], axis=2)
         return y.reshape(b, 2 * h, 2 * w, self.features) + bias
 
@@ -378,8 +371,13 @@ class GroupNorm(nn.Module):
         a = (lax.rsqrt(var + self.epsilon) * scale.reshape(g[1:])).reshape(x.shape[0], c)
         b = bias - jnp.broadcast_to(mean, g).reshape(x.shape[0], c) * a
         dtype = self.dtype or x.dtype
-        if (self.relu and x.ndim == 4 and xf.dtype == jnp.float32 and jnp.dtype(dtype) == jnp.float32
-                and use_native(self.conv_impl, xf.dtype)):
+        if (
+            self.relu
+            and x.ndim == 4
+            and xf.dtype == jnp.float32
+            and jnp.dtype(dtype) == jnp.float32
+            and use_native(self.conv_impl, xf.dtype)
+        ):
             return native_ops.scale_shift_relu(xf, a, b)
         shape = (x.shape[0],) + (1,) * len(axes) + (c,)
         y = xf * a.reshape(shape) + b.reshape(shape)
@@ -469,9 +467,7 @@ class AttentionGate(nn.Module):
           ``x * alpha``, ``(B, H, W, Cx)``.
         """
         if x.ndim != 4 or g.ndim != 4 or x.shape[0] != g.shape[0]:
-            raise ValueError(
-                f"x and g must be (B, H, W, C) with the same B, got {x.shape} and {g.shape}"
-            )
+            raise ValueError(f"x and g must be (B, H, W, C) with the same B, got {x.shape} and {g.shape}")
         native = use_native(self.conv_impl, jnp.result_type(x, jnp.float32) if self.dtype is None else self.dtype)
         dot = native_ops.dense_dot_general if native else None
         theta_x = nn.Dense(self.inter_channels, use_bias=False, dtype=self.dtype, dot_general=dot, name="W_x")(x)
@@ -547,16 +543,12 @@ class UNet(nn.Module):
             raise ValueError(f"x must be (B, K, K, Cin), got shape {x.shape}")
         factor = 2 ** (len(features) - 1)
         if x.shape[1] % factor or x.shape[2] % factor:
-            raise ValueError(
-                f"x's spatial size {x.shape[1:3]} must be divisible by 2**(len(features)-1) = {factor}"
-            )
+            raise ValueError(f"x's spatial size {x.shape[1:3]} must be divisible by 2**(len(features)-1) = {factor}")
 
         skips = []
         h = x
         for level, f in enumerate(features):
-            h = ConvBlock(f, self.norm, self.conv_impl, self.dtype, name=f"down_{level}")(
-                h, train=train
-            )
+            h = ConvBlock(f, self.norm, self.conv_impl, self.dtype, name=f"down_{level}")(h, train=train)
             if level < len(features) - 1:
                 skips.append(h)
                 h = _max_pool_2x2(h, self.conv_impl)
@@ -565,16 +557,18 @@ class UNet(nn.Module):
             f = features[level]
             skip = skips[level]
             if self.attention:
-                skip = AttentionGate(max(f // 2, 1), dtype=self.dtype, conv_impl=self.conv_impl,
-                                     name=f"gate_{level}")(
+                skip = AttentionGate(max(f // 2, 1), dtype=self.dtype, conv_impl=self.conv_impl, name=f"gate_{level}")(
                     skip, h
                 )
             up = UpConv2x2(f, self.conv_impl, self.dtype, name=f"up_{level}")(h)
-            h = ConvBlock(f, self.norm, self.conv_impl, self.dtype, name=f"dec_{level}")(
-                (skip, up), train=train
-            )
+            h = ConvBlock(f, self.norm, self.conv_impl, self.dtype, name=f"dec_{level}")((skip, up), train=train)
 
         dot = dense_dot_general(self.conv_impl, h.dtype)
-        y = nn.Dense(self.out_channels, dtype=self.dtype, name="head", dot_general=dot,
-                     bias_init=nn.initializers.constant(_HEAD_BIAS[self.output_activation]))(h)
+        y = nn.Dense(
+            self.out_channels,
+            dtype=self.dtype,
+            name="head",
+            dot_general=dot,
+            bias_init=nn.initializers.constant(_HEAD_BIAS[self.output_activation]),
+        )(h)
         return _OUTPUT_FNS[self.output_activation](y)

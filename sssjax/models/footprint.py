@@ -38,8 +38,9 @@ def network_activation(parameterisation: str, raw_activation: str) -> str:
     return raw_activation if check(parameterisation) == "raw" else "none"
 
 
-def to_footprint(out: jax.Array, energy: jax.Array | None, *, parameterisation: str,
-                 max_log2: float = 1.0) -> jax.Array:
+def to_footprint(
+    out: jax.Array, energy: jax.Array | None, *, parameterisation: str, max_log2: float = 1.0
+) -> jax.Array:
     """Network output ``(B, K, K, C')`` and measured energy ``(B, C)`` -> footprints ``(B, K, K, C)``."""
     check(parameterisation)
     if parameterisation == "raw":

@@ -31,9 +31,17 @@ def offsets(k: int) -> tuple[jax.Array, jax.Array]:
     return jnp.meshgrid(d, d, indexing="ij")
 
 
-def footprints_offset_major(energy: jax.Array, albedo: jax.Array, scatter: jax.Array,
-                            length: jax.Array, theta: jax.Array, aspect: jax.Array, *, k: int,
-                            psf_sigma: float = 0.6) -> jax.Array:
+def footprints_offset_major(
+    energy: jax.Array,
+    albedo: jax.Array,
+    scatter: jax.Array,
+    length: jax.Array,
+    theta: jax.Array,
+    aspect: jax.Array,
+    *,
+    k: int,
+    psf_sigma: float = 0.6,
+) -> jax.Array:
     """Footprints ``(K, K, H, W, 3)`` from per-pixel parameters.
 
     Args:
@@ -57,7 +65,7 @@ def footprints_offset_major(energy: jax.Array, albedo: jax.Array, scatter: jax.A
     rho = jnp.sqrt((u / (lc * root)) ** 2 + (v * root / lc) ** 2)
     kern = jnp.exp(-rho)
     kern = kern / jnp.sum(kern, axis=(0, 1), keepdims=True)
-    psf = jnp.exp(-(dx ** 2 + dy ** 2) / (2 * psf_sigma ** 2))
+    psf = jnp.exp(-(dx**2 + dy**2) / (2 * psf_sigma**2))
     psf = psf / jnp.sum(psf, axis=(0, 1), keepdims=True)
     frac = scatter[None, None, :, :, None]
     weight = (energy[..., None] * albedo)[None, None]

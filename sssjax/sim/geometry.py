@@ -53,11 +53,11 @@ class RigGeometry:
 class SurfaceHit(NamedTuple):
     """Per-camera-pixel geometry ``(H, W, ...)``."""
 
-    point: jax.Array          # (H, W, 3) world hit point
-    normal: jax.Array         # (H, W, 3) unit normal facing the camera
-    on_object: jax.Array      # (H, W) bool: hit the object (height > threshold), not the table
+    point: jax.Array  # (H, W, 3) world hit point
+    normal: jax.Array  # (H, W, 3) unit normal facing the camera
+    on_object: jax.Array  # (H, W) bool: hit the object (height > threshold), not the table
     correspondence: jax.Array  # (H, W, 2) x_p, y_p (not masked)
-    lit: jax.Array            # (H, W) bool: inside the projector and not in its shadow
+    lit: jax.Array  # (H, W) bool: inside the projector and not in its shadow
     cos_projector: jax.Array  # (H, W) cosine between normal and the direction to the projector
 
 
@@ -66,8 +66,9 @@ def _rotation_y(angle: float) -> jax.Array:
     return jnp.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def sample_height(height: jax.Array, extent: tuple[float, float, float, float], x: jax.Array,
-                  y: jax.Array) -> jax.Array:
+def sample_height(
+    height: jax.Array, extent: tuple[float, float, float, float], x: jax.Array, y: jax.Array
+) -> jax.Array:
     """Bilinear lookup of a height grid ``(Gy, Gx)`` covering ``extent = (x0, x1, y0, y1)``;
     zero (the table) outside."""
     x0, x1, y0, y1 = extent
@@ -94,18 +95,23 @@ def _project(points: jax.Array, geo: RigGeometry) -> tuple[jax.Array, jax.Array]
 def camera_rays(cam: Pinhole, *, offset: tuple[float, float] = (0.0, 0.0)) -> jax.Array:
     """Unnormalised ray directions ``(H, W, 3)`` with z = 1 through pixel centres (+ offset)."""
     cx, cy = cam.principal
-    v, u = jnp.meshgrid(jnp.arange(cam.height, dtype=jnp.float32) + offset[0],
-                        jnp.arange(cam.width, dtype=jnp.float32) + offset[1], indexing="ij")
+    v, u = jnp.meshgrid(
+        jnp.arange(cam.height, dtype=jnp.float32) + offset[0],
+        jnp.arange(cam.width, dtype=jnp.float32) + offset[1],
+        indexing="ij",
+    )
     return jnp.stack([(u - cx) / cam.focal, (v - cy) / cam.focal, jnp.ones_like(u)], axis=-1)
 
 
-def intersect(height: jax.Array, extent, rays: jax.Array, *, table_depth: float, h_max: float,
-              steps: int = 96, refine: int = 24) -> jax.Array:
+def intersect(
+    height: jax.Array, extent, rays: jax.Array, *, table_depth: float, h_max: float, steps: int = 96, refine: int = 24
+) -> jax.Array:
     """Depth t of the first hit of rays ``(..., 3)`` (z = 1) with ``z = table_depth - h``.
 
     March ``steps`` samples over ``[table_depth - h_max, table_depth]``, take the first sign change
     of ``f(t) = t - (table_depth - h(t d))``, then bisect ``refine`` times. Returns ``(...)``.
     """
+
     def f(t):
         p = rays * t[..., None]
         return t - (table_depth - sample_height(height, extent, p[..., 0], p[..., 1]))
@@ -127,8 +133,9 @@ def intersect(height: jax.Array, extent, rays: jax.Array, *, table_depth: float,
     return 0.5 * (lo + hi)
 
 
-def surface_hit(height: jax.Array, extent, geo: RigGeometry, *, object_threshold: float = 0.5,
-                shadow_steps: int = 64) -> SurfaceHit:
+def surface_hit(
+    height: jax.Array, extent, geo: RigGeometry, *, object_threshold: float = 0.5, shadow_steps: int = 64
+) -> SurfaceHit:
     """Cast every camera pixel's ray into the height field; see the module docstring."""
     h_max = float(jnp.max(height)) + 1.0
     rays = camera_rays(geo.camera)
@@ -136,17 +143,26 @@ def surface_hit(height: jax.Array, extent, geo: RigGeometry, *, object_threshold
     point = rays * t[..., None]
     # Normal from the height gradient (central differences in world units).
     eps = 0.25
-    hx = (sample_height(height, extent, point[..., 0] + eps, point[..., 1])
-          - sample_height(height, extent, point[..., 0] - eps, point[..., 1])) / (2 * eps)
-    hy = (sample_height(height, extent, point[..., 0], point[..., 1] + eps)
-          - sample_height(height, extent, point[..., 0], point[..., 1] - eps)) / (2 * eps)
+    hx = (
+        sample_height(height, extent, point[..., 0] + eps, point[..., 1])
+        - sample_height(height, extent, point[..., 0] - eps, point[..., 1])
+    ) / (2 * eps)
+    hy = (
+        sample_height(height, extent, point[..., 0], point[..., 1] + eps)
+        - sample_height(height, extent, point[..., 0], point[..., 1] - eps)
+    ) / (2 * eps)
     normal = -jnp.stack([hx, hy, jnp.ones_like(hx)], axis=-1)  # faces the camera (-z)
     normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
     on_object = sample_height(height, extent, point[..., 0], point[..., 1]) > object_threshold
     corr, zp = _project(point, geo)
     hp, wp = geo.projector.height, geo.projector.width
-    inside = ((corr[..., 0] >= -0.5) & (corr[..., 0] < wp - 0.5) & (corr[..., 1] >= -0.5)
-              & (corr[..., 1] < hp - 0.5) & (zp > 0))
+    inside = (
+        (corr[..., 0] >= -0.5)
+        & (corr[..., 0] < wp - 0.5)
+        & (corr[..., 1] >= -0.5)
+        & (corr[..., 1] < hp - 0.5)
+        & (zp > 0)
+    )
     # Shadow ray towards the projector centre: occluded if any sample lies below the surface.
     origin = jnp.array([geo.baseline, 0.0, 0.0])
     to_proj = origin - point

@@ -33,12 +33,12 @@ VIEWS = ("front", "back")
 class Material(NamedTuple):
     """Maps on the object grid ``(Gy, Gx[, 3])``; world extent is carried by the scene."""
 
-    height: jax.Array      # (Gy, Gx) world units above the table, 0 = table
-    albedo: jax.Array      # (Gy, Gx, 3) in [0, 1]
-    scatter: jax.Array     # (Gy, Gx) fraction of light that scatters below the surface
-    length: jax.Array      # (Gy, Gx, 3) scattering length per channel, camera px
-    theta: jax.Array       # (Gy, Gx) kernel orientation, radians
-    aspect: jax.Array      # (Gy, Gx) kernel aspect ratio >= 1
+    height: jax.Array  # (Gy, Gx) world units above the table, 0 = table
+    albedo: jax.Array  # (Gy, Gx, 3) in [0, 1]
+    scatter: jax.Array  # (Gy, Gx) fraction of light that scatters below the surface
+    length: jax.Array  # (Gy, Gx, 3) scattering length per channel, camera px
+    theta: jax.Array  # (Gy, Gx) kernel orientation, radians
+    aspect: jax.Array  # (Gy, Gx) kernel aspect ratio >= 1
 
 
 def grid(shape: tuple[int, int]) -> tuple[jax.Array, jax.Array]:
@@ -48,8 +48,9 @@ def grid(shape: tuple[int, int]) -> tuple[jax.Array, jax.Array]:
     return y, x
 
 
-def smooth_noise(key: jax.Array, shape: tuple[int, int], *, frequency: float, octaves: int = 3,
-                 waves: int = 8) -> jax.Array:
+def smooth_noise(
+    key: jax.Array, shape: tuple[int, int], *, frequency: float, octaves: int = 3, waves: int = 8
+) -> jax.Array:
     """A smooth random field ``(Gy, Gx)`` of zero mean and unit-ish amplitude: sums of random
     plane waves at ``frequency`` (cycles over the grid) and its octaves."""
     y, x = grid(shape)
@@ -59,7 +60,7 @@ def smooth_noise(key: jax.Array, shape: tuple[int, int], *, frequency: float, oc
         k1, k2, k3, key = jax.random.split(key, 4)
         ang = jax.random.uniform(k1, (waves,), maxval=2 * math.pi)
         phase = jax.random.uniform(k2, (waves,), maxval=2 * math.pi)
-        f = frequency * (2.0 ** o) * jax.random.uniform(k3, (waves,), minval=0.7, maxval=1.3)
+        f = frequency * (2.0**o) * jax.random.uniform(k3, (waves,), minval=0.7, maxval=1.3)
         arg = (jnp.cos(ang)[:, None, None] * x + jnp.sin(ang)[:, None, None] * y) * math.pi * f[:, None, None]
         total = total + amp * jnp.sum(jnp.cos(arg + phase[:, None, None]), axis=0) / math.sqrt(waves)
         amp *= 0.5
@@ -74,8 +75,7 @@ def _smoothstep(e0, e1, v):
 def _patches(key, shape, palette, *, frequency=1.5, softness=0.15):
     """Smoothly blended colour patches ``(Gy, Gx, 3)`` from a palette ``(P, 3)``."""
     n = palette.shape[0]
-    fields = jnp.stack([smooth_noise(k, shape, frequency=frequency, octaves=2)
-                        for k in jax.random.split(key, n)])
+    fields = jnp.stack([smooth_noise(k, shape, frequency=frequency, octaves=2) for k in jax.random.split(key, n)])
     weights = jax.nn.softmax(fields / softness, axis=0)
     return jnp.einsum("pyx,pc->yxc", weights, palette)
 
@@ -100,8 +100,9 @@ def _rotate(y, x, angle):
     return c * y - s * x, s * y + c * x
 
 
-def soap(key: jax.Array, shape: tuple[int, int], *, view: str = "front", size: float = 64.0,
-         variant: int = 0) -> Material:
+def soap(
+    key: jax.Array, shape: tuple[int, int], *, view: str = "front", size: float = 64.0, variant: int = 0
+) -> Material:
     """A bar of soap with an imprint, smooth colour patches, wide scattering."""
     k = _view_key(jax.random.fold_in(key, 11 + variant), view)
     kg, kc, kl, kt, kn = jax.random.split(k, 5)
@@ -110,13 +111,13 @@ def soap(key: jax.Array, shape: tuple[int, int], *, view: str = "front", size: f
     ry, rx = _rotate(y, x, angle)
     if variant == 0:
         h = _rounded_box(ry, rx, half_x=0.8, half_y=0.55, radius=0.25, height=0.22 * size)
-        imprint = jnp.exp(-((jnp.sqrt((rx / 0.4) ** 2 + (ry / 0.2) ** 2) - 1.0) / 0.12) ** 2)
+        imprint = jnp.exp(-(((jnp.sqrt((rx / 0.4) ** 2 + (ry / 0.2) ** 2) - 1.0) / 0.12) ** 2))
         palette = jnp.array([[0.85, 0.55, 0.65], [0.95, 0.85, 0.6], [0.6, 0.8, 0.9]])
         base_len, aspect = 4.0, 1.2
     else:  # soap2: oval bar, letter-like grooves, other colours
         r = jnp.sqrt((rx / 0.85) ** 2 + (ry / 0.58) ** 2)
-        h = 0.2 * size * jnp.sqrt(jnp.clip(1 - r ** 4, 0, 1))
-        imprint = jnp.exp(-((jnp.sin(rx * 14.0) * (jnp.abs(ry) < 0.12)) / 0.5) ** 2) * (jnp.abs(rx) < 0.35)
+        h = 0.2 * size * jnp.sqrt(jnp.clip(1 - r**4, 0, 1))
+        imprint = jnp.exp(-(((jnp.sin(rx * 14.0) * (jnp.abs(ry) < 0.12)) / 0.5) ** 2)) * (jnp.abs(rx) < 0.35)
         palette = jnp.array([[0.6, 0.85, 0.6], [0.9, 0.9, 0.8], [0.8, 0.7, 0.95]])
         base_len, aspect = 3.2, 1.4
     h = jnp.where(h > 0, h - 0.04 * size * imprint * (h > 0.5 * h.max()), h)
@@ -125,8 +126,14 @@ def soap(key: jax.Array, shape: tuple[int, int], *, view: str = "front", size: f
     n = smooth_noise(kl, shape, frequency=1.0, octaves=2)
     length = base_len * (1 + 0.2 * n)[..., None] * jnp.array([1.3, 1.0, 0.8])
     theta = 0.6 * smooth_noise(kt, shape, frequency=0.6, octaves=1) + angle
-    return Material(h, albedo, jnp.full(shape, 0.75), length, theta,
-                    jnp.full(shape, aspect) + 0.2 * jnp.abs(smooth_noise(kn, shape, frequency=1.0, octaves=1)))
+    return Material(
+        h,
+        albedo,
+        jnp.full(shape, 0.75),
+        length,
+        theta,
+        jnp.full(shape, aspect) + 0.2 * jnp.abs(smooth_noise(kn, shape, frequency=1.0, octaves=1)),
+    )
 
 
 def soap2(key: jax.Array, shape: tuple[int, int], *, view: str = "front", size: float = 64.0) -> Material:
@@ -160,13 +167,13 @@ def leaf(key: jax.Array, shape: tuple[int, int], *, view: str = "front", size: f
     ry, rx = _rotate(y, x, angle)
     outline = (rx / 0.8) ** 2 + (ry / (0.45 * (1 - 0.6 * (rx / 0.8) ** 2) + 1e-3)) ** 2
     inside = (outline < 1) & (jnp.abs(rx) < 0.8)
-    h = jnp.where(inside, 0.05 * size + 0.12 * size * (1 - ry ** 2 / 0.25), 0.0)
+    h = jnp.where(inside, 0.05 * size + 0.12 * size * (1 - ry**2 / 0.25), 0.0)
     h = jnp.clip(h, 0, None) * inside
     # Veins: the midrib along x and side veins at +-50 degrees from it.
     side_dir = jnp.sign(ry) * 0.9
     vein_phase = (rx - side_dir * jnp.abs(ry)) * 18.0 + 0.8 * smooth_noise(kv, shape, frequency=1.5, octaves=1)
-    side = jnp.exp(-(jnp.sin(vein_phase) / 0.18) ** 2)
-    mid = jnp.exp(-(ry / 0.025) ** 2)
+    side = jnp.exp(-((jnp.sin(vein_phase) / 0.18) ** 2))
+    mid = jnp.exp(-((ry / 0.025) ** 2))
     vein = jnp.clip(side + mid, 0, 1)
     base = jnp.array([0.25, 0.6, 0.15]) + 0.05 * smooth_noise(kc, shape, frequency=2.0)[..., None]
     albedo = base * (1 - 0.35 * vein)[..., None] + vein[..., None] * jnp.array([0.12, 0.2, 0.03])
@@ -187,7 +194,7 @@ def marble(key: jax.Array, shape: tuple[int, int], *, view: str = "front", size:
     h = _rounded_box(ry, rx, half_x=0.75, half_y=0.6, radius=0.05, height=0.12 * size)
     turb = smooth_noise(kv, shape, frequency=2.0, octaves=3)
     vein_arg = 6.0 * (rx + 0.6 * ry) + 2.5 * turb
-    vein = jnp.exp(-(jnp.sin(vein_arg) / 0.25) ** 2)
+    vein = jnp.exp(-((jnp.sin(vein_arg) / 0.25) ** 2))
     albedo = jnp.array([0.9, 0.9, 0.88]) * (1 - 0.55 * vein)[..., None]
     # Kernel elongates along the veins' direction (perpendicular to the gradient of vein_arg).
     gy, gx = jnp.gradient(vein_arg)
@@ -202,16 +209,16 @@ def printed(key: jax.Array, shape: tuple[int, int], *, view: str = "front", size
     kg, kc = jax.random.split(k)
     y, x = grid(shape)
     teeth = int(jax.random.randint(kg, (), 7, 11))
-    r = jnp.sqrt(x ** 2 + y ** 2)
+    r = jnp.sqrt(x**2 + y**2)
     a = jnp.arctan2(y, x)
     rim = 0.62 + 0.08 * jnp.sign(jnp.sin(teeth * a))
     h = jnp.where(r < rim, 0.15 * size, 0.0)
-    h = jnp.where(r < 0.35, 0.3 * size, h)             # stepped hub
-    h = jnp.where(r < 0.12, 0.0, h)                    # axle hole
+    h = jnp.where(r < 0.35, 0.3 * size, h)  # stepped hub
+    h = jnp.where(r < 0.12, 0.0, h)  # axle hole
     holes = jnp.zeros_like(r, dtype=bool)
     for i in range(5):
         cx, cy = 0.47 * math.cos(2 * math.pi * i / 5), 0.47 * math.sin(2 * math.pi * i / 5)
-        holes |= (x - cx) ** 2 + (y - cy) ** 2 < 0.07 ** 2
+        holes |= (x - cx) ** 2 + (y - cy) ** 2 < 0.07**2
     h = jnp.where(holes, 0.0, h)
     albedo = jnp.broadcast_to(jnp.array([0.9, 0.85, 0.5]), shape + (3,))
     albedo = albedo * (1 + 0.03 * smooth_noise(kc, shape, frequency=4.0))[..., None]
@@ -222,12 +229,18 @@ def printed(key: jax.Array, shape: tuple[int, int], *, view: str = "front", size
 
 
 PRESETS: dict[str, Callable[..., Material]] = {
-    "soap": soap, "soap2": soap2, "orange": orange, "leaf": leaf, "marble": marble, "printed": printed,
+    "soap": soap,
+    "soap2": soap2,
+    "orange": orange,
+    "leaf": leaf,
+    "marble": marble,
+    "printed": printed,
 }
 
 
-def make_material(key: jax.Array, name: str, shape: tuple[int, int], *, view: str = "front",
-                  size: float = 64.0) -> Material:
+def make_material(
+    key: jax.Array, name: str, shape: tuple[int, int], *, view: str = "front", size: float = 64.0
+) -> Material:
     """The named preset's maps on a ``shape`` grid (``size``: object scale in world units)."""
     if name not in PRESETS:
         raise ValueError(f"unknown object preset {name!r}; choose one of {sorted(PRESETS)}")

@@ -37,19 +37,17 @@ class SimConfig:
     # Projector pixels per camera pixel at the table (|det d pi/dx|): < 1, the camera is finer,
     # as on the paper's rig (3000x3200 camera, 1080x1920 projector).
     projector_density: float = 0.25
-    baseline: float = 0.2        # as a fraction of the table depth
+    baseline: float = 0.2  # as a fraction of the table depth
     table_depth: float = 600.0
-    object_size: float = 64.0    # object scale (height units) in world units
-    object_fill: float = 1.0     # object grid covers this fraction of the camera's field
-    grid: int = 256              # material grid resolution
+    object_size: float = 64.0  # object scale (height units) in world units
+    object_fill: float = 1.0  # object grid covers this fraction of the camera's field
+    grid: int = 256  # material grid resolution
     ambient: float = 0.01
-    crosstalk: tuple[tuple[float, float, float], ...] = ((0.92, 0.06, 0.02),
-                                                         (0.05, 0.90, 0.05),
-                                                         (0.02, 0.08, 0.90))
+    crosstalk: tuple[tuple[float, float, float], ...] = ((0.92, 0.06, 0.02), (0.05, 0.90, 0.05), (0.02, 0.08, 0.90))
     projector: ProjectorResponse = ProjectorResponse()
     sensor: SensorModel = SensorModel()
     psf_sigma: float = 0.6
-    exposure_gain: float = 0.9   # irradiance of a white, fully lit, albedo-1 pixel
+    exposure_gain: float = 0.9  # irradiance of a white, fully lit, albedo-1 pixel
 
     def geometry(self) -> geometry.RigGeometry:
         h, w = self.camera_shape
@@ -60,19 +58,22 @@ class SimConfig:
         return geometry.RigGeometry(
             camera=geometry.Pinhole(h, w, f),
             projector=geometry.Pinhole(hp, wp, fp),
-            baseline=baseline, yaw=math.atan2(baseline, self.table_depth), table_depth=self.table_depth)
+            baseline=baseline,
+            yaw=math.atan2(baseline, self.table_depth),
+            table_depth=self.table_depth,
+        )
 
 
 class Scene(NamedTuple):
     """Ground truth of one object view on the virtual rig."""
 
-    footprints: jax.Array      # (K, K, H, W, 3) offset-major, per unit projector light
+    footprints: jax.Array  # (K, K, H, W, 3) offset-major, per unit projector light
     correspondence: jax.Array  # (H, W, 2) x_p, y_p; NaN where the projector does not reach
-    lit: jax.Array             # (H, W) bool: the projector reaches the pixel
-    object_mask: jax.Array     # (H, W) bool: lit and on the object (not the table)
-    jacobian: jax.Array        # (H, W) |det d pi / d x|
-    albedo: jax.Array          # (H, W, 3)
-    crosstalk: jax.Array       # (3, 3) camera = M @ scene radiance
+    lit: jax.Array  # (H, W) bool: the projector reaches the pixel
+    object_mask: jax.Array  # (H, W) bool: lit and on the object (not the table)
+    jacobian: jax.Array  # (H, W) |det d pi / d x|
+    albedo: jax.Array  # (H, W, 3)
+    crosstalk: jax.Array  # (3, 3) camera = M @ scene radiance
 
 
 def _sample_map(m: jax.Array, extent, x: jax.Array, y: jax.Array) -> jax.Array:
@@ -103,8 +104,9 @@ def build_scene(key: jax.Array, preset: str, view: str, config: SimConfig) -> Sc
     theta = 0.5 * jnp.arctan2(s2, c2)
     aspect = jnp.where(obj, _sample_map(mat.aspect, extent, px, py), 1.0)
     energy = jnp.where(hit.lit, jac, 0.0) * config.exposure_gain / config.projector_density
-    fp = footprints.footprints_offset_major(energy, albedo, scatter, length, theta, aspect,
-                                            k=config.k, psf_sigma=config.psf_sigma)
+    fp = footprints.footprints_offset_major(
+        energy, albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma
+    )
     corr = jnp.where(hit.lit[..., None], hit.correspondence, jnp.nan)
     return Scene(fp, corr, hit.lit, hit.lit & obj, jac, albedo, jnp.asarray(config.crosstalk, jnp.float32))
 

@@ -52,7 +52,7 @@ class SensorModel:
     """Camera sensor parameters (12-bit machine-vision camera by default)."""
 
     full_well: float = 10000.0
-    read_noise: float = 2.0       # DN
+    read_noise: float = 2.0  # DN
     black_level: int = 256
     bits: int = 12
     exposure: float = 1.0
@@ -60,7 +60,7 @@ class SensorModel:
 
     @property
     def white_level(self) -> int:
-        return 2 ** self.bits - 1
+        return 2**self.bits - 1
 
 
 def expose(key: jax.Array, irradiance: jax.Array, sensor: SensorModel, *, noise: bool = True) -> jax.Array:
