@@ -110,22 +110,7 @@ def _add_train(sub) -> None:
             config.data.dataset = str(Path(config.data.dataset).resolve())
         if not config.data.dataset:
             raise ValueError("no dataset: pass --dataset DIR (from `sssjax extract`) or set config.data.dataset")
-        extra = None
-        if config.loss.weights.get("relit", 0.0) > 0:  # the relit-image loss on the dataset's training views
-            from sssjax import relit_loss
-            from sssjax.jobs import relit_views
-            from sssjax.io.dataset import FootprintDataset
-
-            meta = FootprintDataset(config.data.dataset).meta
-            held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
-            seqs = tuple(config.loss.get("relit_sequences", ("psp_hf", "relight")))
-            views = [
-                relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=seqs)
-                for v in meta["views"]
-                if v["name"] not in held and v["object"] not in held
-            ]
-            extra = {"relit": relit_loss.make_relit_term(views, k=int(meta["k"]))}
-        res = train_and_evaluate(config, a.workdir, extra_terms=extra)
+        res = train_and_evaluate(config, a.workdir)  # the loss terms follow config.loss
         for split, m in res.items():
             if isinstance(m, dict) and m:
                 print(f"{split}: " + ", ".join(f"{k} {v:.4g}" for k, v in m.items()))

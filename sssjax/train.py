@@ -9,8 +9,9 @@ copy of every logged metric, a progress bar, periodic evaluation on the test spl
 MSE, PSNR, SSIM), and a loud stop on a non-finite loss.
 
 Losses are a dict of weighted terms (``config.loss.weights``); a term is computed only when its
-weight is > 0 (docs/design.md). ``footprint`` is the configured footprint loss; extra terms (the
-relit-image loss) are passed in as ``extra_terms``.
+weight is > 0 (docs/design.md). ``footprint`` is the configured footprint loss; ``relit`` (the
+relit-image loss, :func:`config_terms`) is built from the config and the dataset, so the CLI, the
+demo and every sweep train the same loss for the same config.
 
 Batches are a pure function of ``(config.train.seed, epoch)`` and the step key is
 ``fold_in(key, step)``, so a resumed run continues the same loss curve as an uninterrupted one.
@@ -335,6 +336,34 @@ def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
         )
 
 
+def config_terms(config: ml_collections.ConfigDict, meta: Mapping[str, Any]) -> dict[str, Callable]:
+    """The loss terms beside ``footprint`` that ``config.loss.weights`` switches on, built from the
+    config and the dataset's metadata: ``relit`` (the relit-image loss on the dataset's training
+    views, over the captures ``config.loss.relit_sequences``; ``"dots"`` trains on the dot frames),
+    crop ``config.loss.relit.crop`` (default 16)."""
+    terms: dict[str, Callable] = {}
+    if float(config.loss.weights.get("relit", 0.0)) > 0:
+        from sssjax import relit_loss
+        from sssjax.jobs import relit_views
+
+        held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
+        seqs = tuple(config.loss.get("relit_sequences", ("psp_hf", "relight")))
+        relit_cfg = config.loss.get("relit", None)
+        crop = int(relit_cfg.get("crop", 16)) if relit_cfg is not None else 16
+        views = [
+            relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=seqs)
+            for v in meta["views"]
+            if v["name"] not in held and v["object"] not in held
+        ]
+        if not views:
+            raise ValueError("loss.weights.relit > 0 but every view of the dataset is held out")
+        terms["relit"] = relit_loss.make_relit_term(views, k=int(meta["k"]), crop=crop)
+    unknown = sorted(set(config.loss.weights) - {"footprint", "relit"})
+    if unknown:
+        raise ValueError(f"config loss.weights: unknown terms {unknown}; known: footprint, relit")
+    return terms
+
+
 def train_and_evaluate(
     config: ml_collections.ConfigDict,
     workdir: str | os.PathLike,
@@ -343,7 +372,8 @@ def train_and_evaluate(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train per ``config`` into ``workdir`` (resuming if it holds checkpoints); returns the final
-    evaluation metrics per split."""
+    evaluation metrics per split. The loss terms are :func:`config_terms` unless ``extra_terms``
+    gives them (experiments that build a term of their own)."""
     import orbax.checkpoint as ocp
     from tqdm import tqdm
 
@@ -393,6 +423,8 @@ def train_and_evaluate(
     state = jax.device_put(state, replicated)
     start_step = int(state.step)
 
+    if extra_terms is None:
+        extra_terms = config_terms(config, ds.meta)
     train_step = jax.jit(make_train_step(predict, config.loss, extra_terms), donate_argnums=0)
     eval_step = jax.jit(make_eval_step(predict))
     steps = int(config.train.steps)
