@@ -21,7 +21,7 @@ import numpy as np
 
 from hw.devices import Camera, CaptureError, Frame, Projector
 from sssjax.io import images
-from sssjax.io.session import SessionWriter, pattern_for_record
+from sssjax.io.session import SessionWriter, pattern_for_record, temp_path
 
 
 class AcquisitionAborted(RuntimeError):
@@ -66,7 +66,7 @@ def write_patterns(
         if name not in pattern_images:
             raise AcquisitionAborted(f"plan frame {rec['file']} needs pattern {rel!r}, which was not given")
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + ".partial" + path.suffix)
+        tmp = temp_path(writer.root, path)
         images.write_image(tmp, np.asarray(pattern_images[name], np.float32))
         tmp.replace(path)
 

@@ -325,3 +325,80 @@ def test_unwritable_output_is_a_clear_error(monkeypatch, capsys, full_dots_sessi
     target.write_text("x")
     code, err = cli(monkeypatch, capsys, "decode", str(full_dots_session), "--out", str(target))
     assert code == 2 and str(target) in err, err
+
+
+def _copy_session(src, dst):
+    shutil.copytree(src, dst)
+    return dst, [json.loads(line) for line in (Path(dst) / "frames.jsonl").read_text().splitlines() if line.strip()]
+
+
+def test_frames_of_another_type_or_range_are_errors(full_dots_session, tmp_path):
+    """A uint8 frame in a 12-bit session, a bool frame, and float frames in sensor units (not
+    [0, 1]) are errors naming the file, not frames that decode to a collapsed valid area."""
+    from sssjax.io.session import Session, SessionError
+
+    s, recs = _copy_session(full_dots_session, tmp_path / "s")
+    rec = next(r for r in recs if r["sequence"] == "psp")
+    session = Session(s)
+    h, w = session.camera_shape
+    for name, arr, pat in (
+        ("u8", np.full((h, w), 100, np.uint8), "cannot hold"),
+        ("bool", np.ones((h, w), bool), "type bool"),
+        ("float", np.full((h, w), 300.0, np.float32), r"float frames hold normalised values"),
+    ):
+        path = s / f"{name}.npy"
+        np.save(path, arr)
+        with pytest.raises(SessionError, match=pat):
+            session.read(dict(rec, file=f"{name}.npy"))
+
+
+def test_relight_pattern_path_may_not_leave_the_session(full_dots_session, tmp_path):
+    """A relight line whose pattern path climbs out of the session (../../x.png) is refused when
+    the session is opened, naming frames.jsonl and the path."""
+    from sssjax.io.session import Session, SessionError
+
+    s, recs = _copy_session(full_dots_session, tmp_path / "s")
+    lines = []
+    for r in recs:
+        if r.get("sequence") == "relight":
+            r = dict(r, pattern="../../outside.exr")
+        lines.append(json.dumps(r))
+    (s / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    with pytest.raises(SessionError, match=r"frames\.jsonl.*pattern '\.\./\.\./outside\.exr'"):
+        Session(s)
+
+
+def test_writer_never_writes_through_a_planted_symlink(tmp_path):
+    """A symlink planted at a frame's temporary name, or a frame folder that links outside the
+    session, is refused; the file outside stays untouched."""
+    from sssjax.io.session import SessionError, SessionWriter
+
+    meta = {"camera": {"height": 4, "width": 4, "cfa": None}, "projector": {"height": 4, "width": 4}}
+    writer = SessionWriter(tmp_path / "s", meta)
+    outside = tmp_path / "outside.npy"
+    outside.write_bytes(b"precious")
+    (tmp_path / "s" / "black").mkdir()
+    (tmp_path / "s" / "black" / "0000.partial.npy").symlink_to(outside)
+    with pytest.raises(SessionError, match="symbolic link"):
+        writer.write_frame({"sequence": "black", "file": "black/0000.npy"}, np.zeros((4, 4, 3), np.float32))
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "s" / "dots").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(SessionError, match="outside"):
+        writer.write_frame({"sequence": "black", "file": "dots/0001.npy"}, np.zeros((4, 4, 3), np.float32))
+    assert outside.read_bytes() == b"precious" and not list((tmp_path / "elsewhere").iterdir())
+
+
+def test_decoding_a_dark_session_says_why(monkeypatch, capsys, full_dots_session, tmp_path):
+    """A session whose fringe frames are all black decodes no pixel: exit 2 with the reason
+    (dark frames), and no decode folder is written."""
+    from sssjax.io import images
+
+    s, recs = _copy_session(full_dots_session, tmp_path / "s")
+    meta = json.loads((s / "session.json").read_text())
+    h, w = meta["camera"]["height"], meta["camera"]["width"]
+    for r in recs:
+        if r["sequence"] == "psp":
+            images.write_image(s / r["file"], np.full((h, w), meta["camera"]["black_level"], np.uint16))
+    code, err = cli(monkeypatch, capsys, "decode", str(s), "--out", str(tmp_path / "dec"))
+    assert code == 2 and "dark" in err and "0.0% of pixels decoded" in err, err
+    assert not (tmp_path / "dec").exists()

@@ -149,8 +149,10 @@ def validate_record(rec: Mapping[str, Any], where: str) -> None:
     """Check one frames.jsonl line: file, and the keys its sequence needs."""
     if not isinstance(rec.get("file"), str) or not rec["file"]:
         raise SessionError(f"{where}: line has no 'file'")
-    if Path(rec["file"]).is_absolute() or ".." in Path(rec["file"]).parts:
-        raise SessionError(f"{where}: file {rec['file']!r} must be a relative path inside the session")
+    for key in ("file", "pattern"):
+        val = rec.get(key)
+        if key in rec and (not isinstance(val, str) or Path(val).is_absolute() or ".." in Path(val).parts):
+            raise SessionError(f"{where}: {key} {rec[key]!r} must be a relative path inside the session")
     seq = rec.get("sequence")
     if seq not in SEQUENCE_KEYS:
         return  # unknown sequences are kept, not interpreted
@@ -240,7 +242,21 @@ class Session:
     # -- pixels ---------------------------------------------------------------------------
     def _normalise(self, arr: np.ndarray, path: Path) -> np.ndarray:
         cam = self.meta["camera"]
+        if arr.dtype == bool or np.issubdtype(arr.dtype, np.complexfloating) or arr.dtype == np.int8:
+            raise SessionError(
+                f"{path}: frame of type {arr.dtype}; expected unsigned integer sensor values or float values in [0, 1]"
+            )
         if np.issubdtype(arr.dtype, np.integer):
+            white_level = cam.get("white_level")
+            if white_level is not None and np.iinfo(arr.dtype).max < float(white_level):
+                raise SessionError(
+                    f"{path}: {arr.dtype} frame cannot hold this session's white_level {white_level} "
+                    "(a frame of another bit depth?)"
+                )
+            if arr.size and (int(arr.min()) < 0 or (white_level is not None and int(arr.max()) > float(white_level))):
+                raise SessionError(
+                    f"{path}: sensor values {int(arr.min())}..{int(arr.max())} outside 0..white_level {white_level}"
+                )
             black = np.asarray(cam.get("black_level", 0), np.float32)
             white = np.float32(cam.get("white_level", np.iinfo(arr.dtype).max))
             if self.cfa is None:
@@ -250,6 +266,11 @@ class Session:
         arr = arr.astype(np.float32)
         if not np.all(np.isfinite(arr)):
             raise SessionError(f"{path}: frame has NaN or infinite pixels")
+        if arr.size and (arr.max() > 2.0 or arr.min() < -1.0):
+            raise SessionError(
+                f"{path}: float frame spans {arr.min():.4g}..{arr.max():.4g}; float frames hold "
+                "normalised values in [0, 1] (store sensor units as unsigned integers)"
+            )
         return arr
 
     def read_file(self, rel: str) -> np.ndarray:
@@ -381,6 +402,26 @@ def pattern_for_record(
     raise SessionError(f"frame {record.get('file')}: no projector pattern for sequence {seq!r}")
 
 
+def temp_path(root: Path, path: Path) -> Path:
+    """A fresh temporary name beside ``path`` (``NAME.partial.EXT``) inside the folder ``root``.
+
+    Refuses a destination whose folder leads outside ``root`` (a planted symlink) and a temporary
+    name that is a symlink; the temporary file is created exclusively (``O_EXCL | O_NOFOLLOW``),
+    so nothing is ever written through a link."""
+    root_r = Path(root).resolve()
+    parent = path.parent.resolve()
+    if parent != root_r and root_r not in parent.parents:
+        raise SessionError(f"{path}: its folder resolves to {parent}, outside {root_r}; refusing to write there")
+    tmp = path.with_name(path.stem + ".partial" + path.suffix)
+    if tmp.is_symlink():
+        raise SessionError(f"{tmp}: is a symbolic link; refusing to write through it")
+    if tmp.exists():
+        tmp.unlink()  # left by a killed writer
+    fd = os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    os.close(fd)
+    return tmp
+
+
 class SessionWriter:
     """Crash-safe, resumable writer of a session folder.
 
@@ -427,7 +468,7 @@ class SessionWriter:
         self._done = {r["file"]: r for r in records if "file" in r}
 
     def _atomic_text(self, path: Path, text: str) -> None:
-        tmp = path.with_name(path.stem + ".partial" + path.suffix)
+        tmp = temp_path(self.root, path)
         with open(tmp, "w") as f:
             f.write(text)
             f.flush()
@@ -475,7 +516,7 @@ class SessionWriter:
             raise SessionError(f"{self.root / rel}: refusing to write a frame with NaN or infinite pixels")
         path = self.root / rel
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + ".partial" + path.suffix)
+        tmp = temp_path(self.root, path)
         images.write_image(tmp, image)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())

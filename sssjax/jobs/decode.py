@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -156,11 +157,32 @@ def read_decode(out: str | os.PathLike) -> dict[str, np.ndarray]:
 def run_decode(
     session_dir: str, out: str, *, config: DecodeConfig = DecodeConfig(), pipeline: RawPipeline = RawPipeline()
 ) -> DecodeResult:
-    """The decode verb: read, decode, write, print a one-line summary."""
+    """The decode verb: read, decode, write, print a one-line summary. A session where no pixel
+    decodes is an error saying why (dark, saturated, or no fringe modulation); under 5 % a warning."""
     session = Session(session_dir, pipeline=pipeline)
     result = decode_session(session, config)
-    write_decode(result, out)
     s = result.summary
+    n_px = s["camera"]["height"] * s["camera"]["width"]
+    if s["valid_fraction"] < 0.05:
+        hf = session.high_frequency_frames()
+        mean = float(np.mean(hf))
+        if s["saturated"] > 0.5 * n_px:
+            why = f"{s['saturated']} of {n_px} pixels are saturated (lower the exposure)"
+        elif mean < 0.01:
+            why = (
+                f"the fringe frames are dark (mean {mean:.4f} of the sensor range; raise the exposure or "
+                "check the projector)"
+            )
+        else:
+            why = (
+                f"the fringes' modulation is below --min-modulation {config.min_modulation} almost everywhere "
+                "(no projector light reaches the object, or the frames are noise)"
+            )
+        msg = f"{session_dir}: {100 * s['valid_fraction']:.1f}% of pixels decoded: {why}"
+        if s["valid_fraction"] == 0:
+            raise ValueError(msg + "; nothing written")
+        print(f"sssjax decode: warning: {msg}", file=sys.stderr)
+    write_decode(result, out)
     print(
         f"decoded {session_dir}: camera {s['camera']['height']}x{s['camera']['width']}, projector "
         f"{s['projector']['height']}x{s['projector']['width']}, valid {100 * s['valid_fraction']:.1f}%, "
