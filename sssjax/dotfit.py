@@ -35,6 +35,7 @@ import numpy as np
 from jax import lax
 
 from sssjax import basis as basis_lib
+from sssjax.lowrank import splat_lowrank
 
 
 class DotSystem(NamedTuple):
@@ -244,29 +245,12 @@ class FitResult(NamedTuple):
 def splat_basis(
     coeffs: jax.Array, pixels: jax.Array, weights: jax.Array, basis: jax.Array, *, shape: tuple[int, int]
 ) -> jax.Array:
-    """``splat`` of low-rank footprints by FFT (docs/design.md: relighting as ``R + 1`` convolutions).
-
-    ``C[y] = sum_r (B_r conv (a_r w))[y]`` with ``F_x = sum_r a_{x,r} B_r`` centred at ``K//2``,
-    equal to :func:`sssjax.splat.splat` of the reconstructed footprints.
-
-    Args:
-      coeffs: ``(N, R + 1, C)`` of the pixels ``pixels (N, 2)`` ``[y, x]``.
-      weights: ``(P, H, W, C)`` projector colour at each pixel (``P(pi(x))``).
-      basis: ``(R + 1, K, K, C)``; shape: ``(H, W)``.
-
-    Returns ``(P, H, W, C)``.
-    """
+    """``splat`` of the low-rank footprints of ``pixels (N, 2)`` ``[y, x]`` (coefficients
+    ``(N, R + 1, C)``) with weights ``(P, H, W, C)``, by FFT (:func:`sssjax.lowrank.splat_lowrank`);
+    ``shape``: ``(H, W)``. Returns ``(P, H, W, C)``."""
     h, w = shape
-    r1, k, _, c = basis.shape
-    hp, wp = h + k, w + k
-    img = jnp.zeros((h, w, r1, c), coeffs.dtype).at[pixels[:, 0], pixels[:, 1]].add(coeffs)  # pixels are distinct
-    v = img[None] * weights[:, :, :, None, :]  # (P, H, W, R+1, C)
-    vf = jnp.fft.rfft2(v, s=(hp, wp), axes=(1, 2))
-    # Kernel g[t] = B[t + K//2] at circular index t (mod the padded size).
-    g = jnp.roll(jnp.pad(basis, ((0, 0), (0, hp - k), (0, wp - k), (0, 0))), (-(k // 2), -(k // 2)), axis=(1, 2))
-    gf = jnp.fft.rfft2(g, axes=(1, 2))  # (R+1, Hp, Wp//2+1, C)
-    out = jnp.fft.irfft2(jnp.einsum("pyxrc,ryxc->pyxc", vf, gf), s=(hp, wp), axes=(1, 2))
-    return out[:, :h, :w].astype(coeffs.dtype)
+    img = jnp.zeros((h, w) + coeffs.shape[1:], coeffs.dtype).at[pixels[:, 0], pixels[:, 1]].add(coeffs)
+    return splat_lowrank(img, basis, weights)
 
 
 def neighbour_pairs(pixels: np.ndarray) -> np.ndarray:
