@@ -402,3 +402,20 @@ def test_decoding_a_dark_session_says_why(monkeypatch, capsys, full_dots_session
     code, err = cli(monkeypatch, capsys, "decode", str(s), "--out", str(tmp_path / "dec"))
     assert code == 2 and "dark" in err and "0.0% of pixels decoded" in err, err
     assert not (tmp_path / "dec").exists()
+
+
+def test_a_dataset_moved_with_its_sessions_finds_them(crop_dataset, full_dots_session, tmp_path):
+    """dataset.json records each session's path relative to the dataset too: a dataset copied
+    elsewhere together with its sessions (the recorded absolute path gone) opens them there."""
+    from sssjax.io.dataset import FootprintDataset
+
+    moved = tmp_path / "moved"
+    shutil.copytree(full_dots_session, moved / "sessions" / "soap")
+    shutil.copytree(crop_dataset, moved / "dataset")
+    meta = json.loads((moved / "dataset" / "dataset.json").read_text())
+    assert meta["views"][0]["session_relative"]  # written by extract
+    meta["views"][0].update(session=str(tmp_path / "gone"), session_relative="../sessions/soap")
+    (moved / "dataset" / "dataset.json").write_text(json.dumps(meta))
+    assert FootprintDataset(moved / "dataset").meta["views"][0]["session"] == str(
+        (moved / "sessions" / "soap").resolve()
+    )

@@ -204,6 +204,13 @@ class FootprintDataset:
         self.meta = json.loads(meta_path.read_text())
         if self.meta.get("format") != FORMAT:
             raise DatasetError(f"{meta_path}: unknown format {self.meta.get('format')!r}, expected {FORMAT!r}")
+        for key in ("k", "count", "views", "in_channels", "channels", "target_scale"):
+            if key not in self.meta:
+                raise DatasetError(f"{meta_path}: missing {key!r} (not a complete sssjax dataset)")
+        for v in self.meta["views"]:  # a dataset moved together with its sessions still finds them
+            rel = v.get("session_relative")
+            if rel and not Path(v["session"]).exists() and (Path(meta_path).parent / rel).exists():
+                v["session"] = str((Path(meta_path).parent / rel).resolve())
         self.arrays: dict[str, np.ndarray] = {}
         for name in ARRAYS:
             path = self.root / f"{name}.npy"

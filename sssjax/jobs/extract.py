@@ -15,6 +15,8 @@ stored in ``dataset.json``.
 
 from __future__ import annotations
 
+import os
+
 from pathlib import Path
 from typing import Sequence
 
@@ -162,7 +164,17 @@ def run_extract(
         part = extract_session(s, k=k, decoded=dec)
         parts.append(part)
         opened.append((s, dec))
-        views.append({"name": f"{obj}/{view}", "object": obj, "view": view, "session": str(Path(path).resolve())})
+        session_abs = Path(path).resolve()
+        views.append(
+            {
+                "name": f"{obj}/{view}",
+                "object": obj,
+                "view": view,
+                "session": str(session_abs),
+                # found again when the dataset moves together with its sessions
+                "session_relative": os.path.relpath(session_abs, Path(out).resolve()),
+            }
+        )
     names = [v["name"] for v in views]
     if len(set(names)) != len(names):
         raise ValueError(f"two sessions have the same object/view name: {names}")
