@@ -435,6 +435,21 @@ def train_and_evaluate(
     batches = _train_batches(ds, train_idx, bs, int(config.train.seed), start_step)
     bar = tqdm(total=steps, initial=start_step, desc=f"train {workdir.name}", unit="step", disable=not progress)
     results: dict[str, Any] = {}
+
+    def evaluate_all(params) -> dict[str, Any]:
+        return {
+            name: evaluate_split(
+                eval_step,
+                params,
+                ds,
+                idx,
+                batch_size=bs,
+                sharding=batch_sharding,
+                max_samples=int(config.eval.max_samples),
+            )
+            for name, idx in eval_splits.items()
+        }
+
     try:
         for step in range(start_step, steps):
             batch = prepare_batch(next(batches), scale, batch_sharding)
@@ -450,16 +465,7 @@ def train_and_evaluate(
                 log.write(done, "train", m)
                 bar.set_postfix(loss=f"{m['loss']:.3g}")
             if done % int(config.train.eval_every) == 0 or done == steps:
-                for name, idx in eval_splits.items():
-                    res = evaluate_split(
-                        eval_step,
-                        state.params,
-                        ds,
-                        idx,
-                        batch_size=bs,
-                        sharding=batch_sharding,
-                        max_samples=int(config.eval.max_samples),
-                    )
+                for name, res in evaluate_all(state.params).items():
                     if res:
                         log.write(done, name, res)
                         results[name] = res
@@ -468,16 +474,7 @@ def train_and_evaluate(
             mngr.save(done, args=ocp.args.StandardSave(state), force=done == steps)
             bar.update(1)
         if start_step >= steps:  # nothing to train: still report the evaluation
-            for name, idx in eval_splits.items():
-                results[name] = evaluate_split(
-                    eval_step,
-                    state.params,
-                    ds,
-                    idx,
-                    batch_size=bs,
-                    sharding=batch_sharding,
-                    max_samples=int(config.eval.max_samples),
-                )
+            results.update(evaluate_all(state.params))
     finally:
         bar.close()
         mngr.wait_until_finished()

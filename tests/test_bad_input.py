@@ -36,6 +36,14 @@ def cli(monkeypatch, capsys, *argv: str) -> tuple[int, str]:
     return code, err
 
 
+def relight_cli(monkeypatch, capsys, run, session, patterns, out, *extra: str) -> tuple[int, str]:
+    """``sssjax relight`` of ``patterns`` (one ``--pattern`` each) through :func:`cli`."""
+    argv = ["relight", "--run", str(run), "--session", str(session), "--out", str(out)]
+    for p in patterns:
+        argv += ["--pattern", str(p)]
+    return cli(monkeypatch, capsys, *argv, *extra)
+
+
 def digest(folder: Path) -> dict[str, str]:
     """Every file's SHA-256 under ``folder`` (relative names)."""
     return {
@@ -205,37 +213,10 @@ def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(
     for d in ("a", "b"):
         images.write_image(tmp_path / d / "same.exr", pat)
     out = tmp_path / "out"
-    code, err = cli(
-        monkeypatch,
-        capsys,
-        "relight",
-        "--run",
-        str(work),
-        "--session",
-        str(full_dots_session),
-        "--pattern",
-        str(tmp_path / "a" / "same.exr"),
-        "--pattern",
-        str(tmp_path / "b" / "same.exr"),
-        "--out",
-        str(out),
-    )
+    same = [tmp_path / "a" / "same.exr", tmp_path / "b" / "same.exr"]
+    code, err = relight_cli(monkeypatch, capsys, work, full_dots_session, same, out)
     assert code == 2 and "same name" in err and "a/same.exr" in err and "b/same.exr" in err
-    code, err = cli(
-        monkeypatch,
-        capsys,
-        "relight",
-        "--run",
-        str(work),
-        "--session",
-        str(full_dots_session),
-        "--pattern",
-        str(tmp_path / "a" / "same.exr"),
-        "--out",
-        str(out),
-        "--band-rows",
-        "-3",
-    )
+    code, err = relight_cli(monkeypatch, capsys, work, full_dots_session, same[:1], out, "--band-rows", "-3")
     assert code == 2 and "--band-rows -3" in err
     assert not out.exists() and not (work / "color").exists()
 
@@ -249,18 +230,8 @@ def test_relight_refuses_non_finite_or_negative_patterns(monkeypatch, capsys, sh
         pat = np.full((48, 48, 3), 0.5, np.float32)
         pat[3, 4] = val
         images.write_image(tmp_path / f"{name}.exr", pat)
-        code, err = cli(
-            monkeypatch,
-            capsys,
-            "relight",
-            "--run",
-            str(work),
-            "--session",
-            str(full_dots_session),
-            "--pattern",
-            str(tmp_path / f"{name}.exr"),
-            "--out",
-            str(tmp_path / "out"),
+        code, err = relight_cli(
+            monkeypatch, capsys, work, full_dots_session, [tmp_path / f"{name}.exr"], tmp_path / "out"
         )
         assert code == 2 and f"{name}.exr" in err, err
 
