@@ -1,8 +1,36 @@
 """sssjax: neural acquisition and representation of subsurface scattering, in JAX.
 
-Pure JAX modules (``patterns``, ``psp``, ``splat``, ``raw``, ``sim``, ``models``,
-``losses``, ``metrics``) take arrays and return arrays; ``sssjax.io`` and the CLI are
-the only places that touch files.
+The numerics take arrays and return arrays (docs/design.md, "Layers"):
+
+    sssjax.patterns   PSP fringes, dot grids, test patterns
+    sssjax.psp        PSP decoding: phases, heterodyne unwrapping, direct/global
+    sssjax.raw        levels, median per Bayer plane, demosaicing (bilinear, Malvar 2004, Menon 2007)
+    sssjax.splat      the light-transport operator (splat) and its adjoint (gather)
+    sssjax.lowrank    relighting from low-rank footprints by FFT
+    sssjax.basis      low-rank footprint bases; sssjax.dotfit footprints that reproduce dot frames
+    sssjax.models     the Attention U-Net; sssjax.losses, sssjax.metrics
+    sssjax.relight    relighting with a model, energy gains; sssjax.color the 3x3 colour matrix
+    sssjax.sim        the virtual rig's scenes and sensor
+
+``sssjax.io`` reads and writes, ``sssjax.jobs`` runs the CLI's verbs. Submodules load on first
+use (``import sssjax; sssjax.psp.decode(...)``), so importing the package starts no JAX backend
+(``sssjax.hostdevices`` must configure XLA's CPU devices first).
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 __version__ = "0.1.0"
+
+__all__ = [
+    "basis", "baselines", "color", "dotfit", "footprints", "io", "jobs", "losses", "lowrank", "metrics",
+    "models", "patterns", "psp", "raw", "relight", "relit_loss", "sim", "splat", "train",
+]  # fmt: skip
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        return importlib.import_module(f"sssjax.{name}")
+    raise AttributeError(f"module 'sssjax' has no attribute {name!r}")

@@ -42,3 +42,20 @@ def test_numerics_import_no_io_jobs_or_hw():
             if layer == "io" and name.startswith(("sssjax.jobs", "sssjax.cli", "hw")):
                 upward.append(f"{path.relative_to(ROOT.parent)} imports {name}")
     assert not upward, "\n".join(upward)
+
+
+def test_the_package_exposes_its_modules_lazily():
+    """`import sssjax` starts no JAX (so the CLI can set XLA's host devices first), and every name
+    in sssjax.__all__ is a submodule reachable as an attribute."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, sssjax\n"
+        "assert 'jax' not in sys.modules, 'import sssjax imported jax'\n"
+        "mods = [getattr(sssjax, n) for n in sssjax.__all__]\n"
+        "assert all(m.__name__ == 'sssjax.' + n for m, n in zip(mods, sssjax.__all__))\n"
+        "print('OK')\n"
+    )
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-2000:]
