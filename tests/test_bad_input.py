@@ -390,3 +390,42 @@ def test_a_dataset_moved_with_its_sessions_finds_them(crop_dataset, full_dots_se
     assert FootprintDataset(moved / "dataset").meta["views"][0]["session"] == str(
         (moved / "sessions" / "soap").resolve()
     )
+
+
+def test_dot_lines_with_a_repeated_or_outside_shift_are_refused(full_dots_session, tmp_path):
+    """Two dot frames with the same shift, or a shift outside the grid, are errors naming
+    frames.jsonl and the shift (they would pick a wrong frame or drop tiles)."""
+    from sssjax.io.session import Session, SessionError
+
+    for name, change, pat in (
+        ("repeat", lambda d: [d[0], dict(d[1], shift=d[0]["shift"])], "same shift"),
+        ("outside", lambda d: [dict(d[0], shift=[0, 99])], "outside the grid"),
+    ):
+        s, recs = _copy_session(full_dots_session, tmp_path / name)
+        dots = [r for r in recs if r["sequence"] == "dots"]
+        new = change(dots)
+        others = [r for r in recs if r["sequence"] != "dots"]
+        (s / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in others + new + dots[len(new) :]))
+        with pytest.raises(SessionError, match=rf"frames\.jsonl.*{pat}"):
+            Session(s)
+
+
+def test_dataset_whose_k_does_not_match_its_arrays_is_refused(crop_dataset, tmp_path):
+    """dataset.json's k must match the tile arrays (else training and relighting use a wrong K)."""
+    from sssjax.io.dataset import DatasetError, FootprintDataset
+
+    ds = tmp_path / "ds"
+    shutil.copytree(crop_dataset, ds)
+    meta = json.loads((ds / "dataset.json").read_text())
+    (ds / "dataset.json").write_text(json.dumps(dict(meta, k=8)))
+    with pytest.raises(DatasetError, match=r"inputs\.npy: tiles of 16x16, dataset\.json says k=8"):
+        FootprintDataset(ds)
+
+
+def test_extract_with_a_bad_k_names_it(monkeypatch, capsys, full_dots_session, tmp_path):
+    """`extract --k 0` or `--k -1` is an error about K, before any work."""
+    for k in ("0", "-1"):
+        code, err = cli(
+            monkeypatch, capsys, "extract", "--session", str(full_dots_session), "--out", str(tmp_path / "ds"), "--k", k
+        )
+        assert code == 2 and f"--k {k}" in err and "tile size K" in err, err

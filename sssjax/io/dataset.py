@@ -222,6 +222,10 @@ class FootprintDataset:
                 raise DatasetError(f"{path}: unreadable ({e})") from e
             if len(arr) != self.meta["count"]:
                 raise DatasetError(f"{path}: {len(arr)} rows, dataset.json says {self.meta['count']}")
+            if name in ("inputs", "targets") and arr.shape[1:3] != (int(self.meta["k"]),) * 2:
+                raise DatasetError(
+                    f"{path}: tiles of {arr.shape[1]}x{arr.shape[2]}, dataset.json says k={self.meta['k']}"
+                )
             self.arrays[name] = arr
 
     def __len__(self) -> int:

@@ -161,6 +161,19 @@ def validate_record(rec: Mapping[str, Any], where: str) -> None:
         raise SessionError(f"{where}: {seq} frame {rec['file']} lacks {missing}")
     if seq == "psp" and rec["direction"] not in patterns.DIRECTIONS:
         raise SessionError(f"{where}: frame {rec['file']}: direction must be 'x' or 'y', got {rec['direction']!r}")
+    if seq == "dots":
+        try:
+            m = int(rec["spacing"])
+            sy, sx = (int(v) for v in rec["shift"])
+        except (TypeError, ValueError) as e:
+            raise SessionError(
+                f"{where}: dots frame {rec['file']}: spacing must be an integer and shift [s_y, s_x]"
+            ) from e
+        if m < 1 or not (0 <= sy < m and 0 <= sx < m):
+            raise SessionError(
+                f"{where}: dots frame {rec['file']}: shift {[sy, sx]} outside the grid of spacing {m} "
+                f"(each of s_y, s_x in 0..{m - 1})"
+            )
 
 
 class Session:
@@ -191,6 +204,15 @@ class Session:
             if not (self.root / rec["file"]).is_file():
                 raise SessionError(f"{self.root / rec['file']}: missing frame listed in {frames_path} line {i + 1}")
         self._check_psp_schedule()
+        shifts: dict[tuple[int, int], str] = {}
+        for rec in self.select("dots"):
+            key = (int(rec["shift"][0]), int(rec["shift"][1]))
+            if key in shifts:
+                raise SessionError(
+                    f"{frames_path}: dot frames {shifts[key]} and {rec['file']} have the same shift "
+                    f"{list(key)}; each shift is captured once"
+                )
+            shifts[key] = rec["file"]
 
     # -- metadata -------------------------------------------------------------------------
     @property

@@ -152,6 +152,8 @@ def run_extract(
     """The extract verb: every session -> one dataset folder ``out`` (see the module docstring)."""
     if not sessions:
         raise ValueError("extract needs at least one --session")
+    if not (isinstance(k, int) and 1 <= k <= 512):
+        raise ValueError(f"--k {k}: the footprint tile size K must be a whole number of pixels from 1 to 512")
     if targets not in TARGET_KINDS:
         raise ValueError(f"targets must be one of {TARGET_KINDS}, got {targets!r}")
     if dtype not in DTYPES:  # before any work (write_dataset checks it too)
