@@ -16,7 +16,7 @@ and writes ``runs/relit_loss/SIZE/table.md``: footprint MSE/PSNR (target units) 
 split of soap/front and on the held-out view soap/back, and the relit PSNR of soap/back's
 relight captures (whole view relit from predicted footprints, colour corrected with a 3x3
 matrix fitted on the relit R/G/B calibration frames, inside the object mask, camera units;
-:func:`sssjax.jobs.adapt.relit_metrics`).
+:func:`sssjax.jobs.adapt.view_relit_metrics`).
 
 Arguments (``get_config`` / ``--config experiments/relit_loss.py:ARG``): ``weights=footprint|relit|both``,
 ``size=smoke|default`` (or ``smoke``), ``relit_weight=`` (the relit term's weight in ``both``),
@@ -139,7 +139,7 @@ def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> di
     """Relit metrics of a trained run on a session's relight captures (colour fitted on calib)."""
     from sssjax.jobs import relit_views
     from sssjax.io.session import Session
-    from sssjax.jobs.adapt import relit_metrics
+    from sssjax.jobs.adapt import view_relit_metrics
     from sssjax.train import make_predict, restore_params
 
     k, scale = int(meta["k"]), float(meta["target_scale"])
@@ -149,7 +149,7 @@ def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> di
     seqs = ("relight", "calib")
     names = [n for n, _ in relit_views.relit_records(s, sequences=seqs)]
     view = relit_views.load_relit_view(s, target_scale=scale, sequences=seqs)
-    return relit_metrics(params, predict, view, names, k=k, target_scale=scale)
+    return view_relit_metrics(params, predict, view, names, k=k, target_scale=scale)
 
 
 def format_table(rows: list[dict], patterns: list[str], header: str) -> str:

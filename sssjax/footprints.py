@@ -103,6 +103,12 @@ def check_spacing(spacing: int, k: int, jacobian_det: np.ndarray) -> float:
     return distance
 
 
+def measured_light(hf_frames: np.ndarray, black: np.ndarray | float | None = None) -> np.ndarray:
+    """Light received at each pixel ``(H, W, C)`` from the HF PSP frames ``(6, H, W, C)``: direct +
+    global = ``2A`` of the half-on fringes (``A`` their mean), ambient (``black``) removed."""
+    return 2.0 * np.asarray(hf_frames).mean(axis=0) - (0.0 if black is None else black)
+
+
 def hf_input_image(hf_frames: np.ndarray) -> np.ndarray:
     """The six high-frequency frames ``(2N, H, W, C)`` as one ``(H, W, 2N * C)`` input image."""
     n, h, w, c = hf_frames.shape
@@ -141,8 +147,7 @@ def extract_view(
     owner = dot_shift_of(correspondence, spacing=spacing)
     frame_of = {(int(s[0]), int(s[1])): i for i, s in enumerate(dot_shifts)}
     inputs_img = hf_input_image(hf_frames)
-    # Light received at the pixel (direct + global = 2A of the half-on fringes), ambient removed.
-    light_img = 2.0 * hf_frames.mean(axis=0) - (0.0 if black is None else black)
+    light_img = measured_light(hf_frames, black)
     coords, targets, jac = [], [], []
     for shift, d in frame_of.items():
         sel = valid & (owner[..., 0] == shift[0]) & (owner[..., 1] == shift[1]) & np.isfinite(jacobian_det)

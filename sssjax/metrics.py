@@ -424,3 +424,27 @@ def energy_error(pred: ArrayLike, target: ArrayLike) -> jax.Array:
     sp = jnp.sum(pred, axis=(-3, -2))
     st = jnp.sum(target, axis=(-3, -2))
     return jnp.abs(sp - st) / st
+
+
+def relit_image_metrics(
+    output: np.ndarray, target: np.ndarray, mask: np.ndarray, *, lpips_net: str | None = None
+) -> dict[str, float]:
+    """MSE, PSNR and SSIM of a relit image ``(H, W, C)`` inside ``mask (H, W)`` (LPIPS too with
+    ``lpips_net``, on images at least 31 px a side), the data range being the target's 99.9th
+    percentile inside the mask (so a bright outlier pixel does not set the scale).
+
+    Returns ``mse, psnr, ssim, data_range[, lpips]``."""
+    mask = np.asarray(mask, bool)
+    rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
+    rng = rng if rng > 0 else 1.0
+    a, b = np.asarray(output) / rng, np.asarray(target) / rng
+    out = {
+        "mse": float(mse(a, b, mask=mask)),
+        "psnr": float(psnr(a, b, mask=mask)),
+        "ssim": float(ssim(a, b, mask=mask)),
+        "data_range": rng,
+    }
+    if lpips_net and min(a.shape[:2]) >= 31:
+        m = mask[..., None]
+        out["lpips"] = float(lpips(np.clip(a * m, 0, 1), np.clip(b * m, 0, 1), net=lpips_net))
+    return out

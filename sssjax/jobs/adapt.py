@@ -7,7 +7,7 @@ relit-image loss alone (:mod:`sssjax.relit_loss`; the six HF PSP frames plus the
 captures not held out), and reports the relit PSNR of the held-out relight patterns before and
 after: ``OUT/adapt.json`` (and ``OUT/params.msgpack``, the adapted parameters).
 
-Relit metrics (:func:`relit_metrics`, also used by ``experiments/relit_loss.py``): the whole view
+Relit metrics (:func:`view_relit_metrics`, also used by ``experiments/relit_loss.py``): the whole view
 relit from the predicted footprints (:func:`sssjax.relit_loss.relight_full`), in camera units
 (the model's target units divided by ``target_scale``), colour corrected by the global 3x3
 matrix fitted by least squares to the session's R/G/B calibration frames relit the same way
@@ -35,7 +35,7 @@ from sssjax.jobs import relit_views
 CALIB = ("calib_red", "calib_green", "calib_blue")
 
 
-def relit_metrics(
+def view_relit_metrics(
     params: Any,
     predict,
     view: rl.RelitView,
@@ -77,7 +77,7 @@ def relit_metrics(
     return out
 
 
-def load_run(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
+def load_run_config(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
     """A run folder's resolved config and its dataset's ``dataset.json``."""
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
@@ -172,7 +172,7 @@ def run_adapt(
         raise ValueError(f"lr: expected a positive learning rate, got {lr}")
     t0 = time.time()
     run_dir, out = Path(run_dir), Path(out)
-    config, meta = load_run(run_dir)
+    config, meta = load_run_config(run_dir)
     k, cin, scale = int(meta["k"]), int(meta["in_channels"]), float(meta["target_scale"])
     session = Session(session_dir, pipeline=RawPipeline(**meta.get("raw_pipeline", {})))
     holdout = list(holdout)
@@ -197,7 +197,7 @@ def run_adapt(
     crop = int(crop or relit_cfg.get("crop", 16) or 16)
     crop = min(crop, h, w)
 
-    before = relit_metrics(params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
+    before = view_relit_metrics(params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
     new_params, log = adapt_params(
         params,
         predict,
@@ -210,7 +210,7 @@ def run_adapt(
         seed=seed,
         progress=progress,
     )
-    after = relit_metrics(new_params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
+    after = view_relit_metrics(new_params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
 
     def mean_of(res, which):
         v = [res["patterns"][n]["psnr"] for n in which]

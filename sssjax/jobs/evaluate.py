@@ -117,19 +117,8 @@ def footprint_metrics(pred: np.ndarray, target: np.ndarray, *, chunk: int = 256)
 
 
 def relit_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray, *, lpips: bool = True) -> dict[str, float]:
-    """Relit-image metrics inside the object mask, data range = the target's 99.9th percentile."""
-    rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
-    rng = rng if rng > 0 else 1.0
-    a, b = output / rng, target / rng
-    out = {
-        "mse": float(metrics.mse(a, b, mask=mask)),
-        "psnr": float(metrics.psnr(a, b, mask=mask)),
-        "ssim": float(metrics.ssim(a, b, mask=mask)),
-    }
-    if lpips and min(a.shape[:2]) >= 31:
-        m = mask[..., None]
-        out["lpips"] = float(metrics.lpips(np.clip(a * m, 0, 1), np.clip(b * m, 0, 1)))
-    return out
+    """Relit-image metrics inside the object mask (:func:`sssjax.metrics.relit_image_metrics`)."""
+    return metrics.relit_image_metrics(output, target, mask, lpips_net="alex" if lpips else None)
 
 
 def _predict_tiles(fn, inputs: np.ndarray, energy: np.ndarray, centres: np.ndarray, batch: int = 512) -> np.ndarray:

@@ -68,7 +68,7 @@ def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> 
     black = np.zeros_like(hf[0]) if black is None else black
     return {
         "inputs": fp_extract.hf_input_image(hf),
-        "light": 2.0 * hf.mean(0) - black,
+        "light": fp_extract.measured_light(hf, black),
         "correspondence": dec.correspondence,
         "mask": dec.object_mask,
         "black": black,
@@ -213,18 +213,6 @@ def refined_predictor(
     return predict
 
 
-def masked_metrics(output: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, float]:
-    """PSNR/MSE inside the mask and SSIM map averaged inside it; data range = target's 99.9th pct."""
-    rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
-    a, b = output / rng, target / rng
-    return {
-        "mse": float(metrics.mse(a, b, mask=mask)),
-        "psnr": float(metrics.psnr(a, b, mask=mask)),
-        "ssim": float(metrics.ssim(a, b, mask=mask)),
-        "data_range": rng,
-    }
-
-
 def run_relight(
     run_dir: str,
     session_dir: str,
@@ -285,7 +273,7 @@ def run_relight(
         images.write_image(out_dir / f"{name}.png", images.to_uint8_preview(img))
         if name in captures:
             target = session.read(captures[name]) - view["black"]
-            m = masked_metrics(img, target, view["mask"])
+            m = metrics.relit_image_metrics(img, target, view["mask"])
             report["patterns"][name] = m
             compare_figure(
                 out_dir / f"{name}_compare.png",

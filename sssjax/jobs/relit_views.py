@@ -10,7 +10,7 @@ from typing import Any, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from sssjax.footprints import hf_input_image
+from sssjax.footprints import hf_input_image, measured_light
 from sssjax.io.session import Session
 from sssjax.jobs.decode import decode_session
 from sssjax.relit_loss import SEQUENCES, RelitView
@@ -120,7 +120,7 @@ def load_relit_view(
     black = np.zeros((h, w, 3), np.float32) if black is None else black
     hf = session.high_frequency_frames()
     scale = np.float32(target_scale)
-    energy = (2.0 * hf.mean(axis=0) - black) * scale
+    energy = measured_light(hf, black) * scale
     pats = np.stack([session.projected_pattern(r) for _, r in records]).astype(np.float32)
     weights = sample_projector(jnp.asarray(pats), jnp.asarray(dec.correspondence, jnp.float32))
     captured = np.stack([session.read(r) - black for _, r in records]) * scale
