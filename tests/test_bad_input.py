@@ -429,3 +429,29 @@ def test_extract_with_a_bad_k_names_it(monkeypatch, capsys, full_dots_session, t
             monkeypatch, capsys, "extract", "--session", str(full_dots_session), "--out", str(tmp_path / "ds"), "--k", k
         )
         assert code == 2 and f"--k {k}" in err and "tile size K" in err, err
+
+
+def test_decode_is_kept_and_redone_when_a_frame_changes(full_dots_session, tmp_path):
+    """decode_session keeps its result in SESSION/decoded/: a second call reads it back equal
+    (bit for bit); rewriting a PSP frame or asking another threshold decodes afresh; a damaged
+    cache file is decoded again, not trusted."""
+    from sssjax.io import images
+    from sssjax.io.session import Session
+    from sssjax.jobs.decode import DecodeConfig, cache_key, decode_session
+
+    s, recs = _copy_session(full_dots_session, tmp_path / "s")
+    session = Session(s)
+    first = decode_session(session, cache=False)
+    kept = decode_session(session)
+    again = decode_session(session)
+    for name in ("correspondence", "mask", "object_mask", "direct", "global_"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(first, name))
+    assert (s / "decoded" / f"{cache_key(session, DecodeConfig())}.npz").is_file()
+    assert cache_key(session, DecodeConfig(min_modulation=0.02)) != cache_key(session, DecodeConfig())
+    rec = next(r for r in recs if r["sequence"] == "psp")
+    old = cache_key(session, DecodeConfig())
+    time.sleep(0.01)
+    images.write_image(s / rec["file"], images.read_image(s / rec["file"]))
+    assert cache_key(session, DecodeConfig()) != old
+    (s / "decoded" / f"{cache_key(session, DecodeConfig())}.npz").write_bytes(b"damaged")
+    np.testing.assert_array_equal(decode_session(session).mask, kept.mask)

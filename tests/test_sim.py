@@ -93,7 +93,10 @@ def test_presets_differ():
 
 
 def _session_files(root):
-    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+    """The captured files (not the decode kept in decoded/ by whichever test decoded it first)."""
+    return sorted(
+        p.relative_to(root) for p in root.rglob("*") if p.is_file() and "decoded" not in p.relative_to(root).parts
+    )
 
 
 def test_resume_equals_uninterrupted_and_is_deterministic(tmp_path, rgb_session):

@@ -9,11 +9,18 @@ Writes into ``OUT``::
     global.exr           float32 RGB, 2(A - B)
     correspondence.png   preview: x_p in red, y_p in green (scaled to the projector), invalid black
     decode.json          summary: sizes, schedule, thresholds, valid fraction, raw pipeline
+
+Every later stage (extract, relight, evaluate, adapt, the relit-image loss) needs the same decode
+of a session; :func:`decode_session` keeps it in ``SESSION/decoded/KEY.npz``, keyed by the decode
+config, the raw pipeline, ``session.json`` and every PSP and black frame's line, size and
+modification time, so a session is decoded once and a changed frame or setting is decoded afresh. A session
+folder that cannot be written is simply decoded each time.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import sys
@@ -51,8 +58,51 @@ class DecodeResult:
     summary: dict[str, Any]
 
 
-def decode_session(session: Session, config: DecodeConfig = DecodeConfig()) -> DecodeResult:
-    """Decode a session's PSP frames (luminance for the phase, per channel for direct/global)."""
+CACHE_VERSION = 1  # bump when the decoder's output changes for the same inputs
+
+
+def cache_key(session: Session, config: DecodeConfig) -> str:
+    """What a session's decode depends on, hashed (see the module docstring)."""
+    h = hashlib.sha256()
+    h.update(
+        json.dumps(
+            [CACHE_VERSION, dataclasses.asdict(config), session.pipeline.to_dict()], sort_keys=True, default=str
+        ).encode()
+    )
+    h.update((session.root / "session.json").read_bytes())
+    for rec in session.select("psp") + session.select("black"):  # the black frames shape the object mask
+        st = (session.root / rec["file"]).stat()
+        h.update(json.dumps([rec, st.st_size, st.st_mtime_ns], sort_keys=True).encode())
+    return h.hexdigest()[:24]
+
+
+_ARRAYS = ("correspondence", "mask", "object_mask", "direct", "global_", "modulation", "order_error")
+
+
+def decode_session(session: Session, config: DecodeConfig = DecodeConfig(), *, cache: bool = True) -> DecodeResult:
+    """Decode a session's PSP frames (luminance for the phase, per channel for direct/global), or
+    read the decode kept in ``SESSION/decoded/`` for the same inputs (``cache``; module docstring)."""
+    path = session.root / "decoded" / f"{cache_key(session, config)}.npz" if cache else None
+    if path is not None and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                summary = dict(json.loads(str(z["summary"])), session=str(session.root))
+                return DecodeResult(*(z[n] for n in _ARRAYS), summary)
+        except (OSError, ValueError, KeyError):
+            pass  # damaged: decode again and replace it
+    result = _decode(session, config)
+    if path is not None:
+        try:
+            path.parent.mkdir(exist_ok=True)
+            tmp = path.with_name(f"{path.stem}.partial-{os.getpid()}.npz")
+            np.savez(tmp, summary=json.dumps(result.summary), **{n: getattr(result, n) for n in _ARRAYS})
+            os.replace(tmp, path)
+        except OSError:
+            pass  # a read-only session: decode each time
+    return result
+
+
+def _decode(session: Session, config: DecodeConfig) -> DecodeResult:
     hp, wp = session.projector_shape
     stacks, levels, hf = {}, {}, []
     saturated = None
