@@ -358,9 +358,6 @@ def config_terms(config: ml_collections.ConfigDict, meta: Mapping[str, Any]) -> 
         if not views:
             raise ValueError("loss.weights.relit > 0 but every view of the dataset is held out")
         terms["relit"] = relit_loss.make_relit_term(views, k=int(meta["k"]), crop=crop)
-    unknown = sorted(set(config.loss.weights) - {"footprint", "relit"})
-    if unknown:
-        raise ValueError(f"config loss.weights: unknown terms {unknown}; known: footprint, relit")
     return terms
 
 
