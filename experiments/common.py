@@ -34,7 +34,9 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     # Training targets: "consistent" (footprints whose splat reproduces every dot frame,
     # docs/fidelity.md) or "crop" (the paper's dot-frame crops x |det J|, the ablation).
     c.data.targets = "consistent"
-    c.data.target_fit = ml_collections.ConfigDict(dict(rank=8, iterations=10 if smoke else 40))
+    c.data.target_fit = ml_collections.ConfigDict(
+        dict(rank=8, iterations=10 if smoke else 40, gain_iterations=20 if smoke else 60)
+    )
     c.data.batch_size = 32 if smoke else 64
     c.data.split = ml_collections.ConfigDict(
         dict(kind="blocked", test_fraction=0.15, block=8 if smoke else 0, seed=0, heldout_views=[], heldout_objects=[])
