@@ -18,16 +18,23 @@ import time
 from pathlib import Path
 
 from hw.simulate import SIZES, simulate
-from sssjax.config import load_config
+from sssjax.config import apply_overrides, load_config
 from sssjax.jobs.pipeline import run_pipeline
 
 
-def run_demo(out: str | Path, *, config_spec: str = "paper", smoke: bool = False, progress: bool = True) -> dict:
+def run_demo(
+    out: str | Path,
+    *,
+    config_spec: str = "paper",
+    smoke: bool = False,
+    progress: bool = True,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> dict:
     """Run the main job into ``out``; returns the evaluation result."""
     t0 = time.time()
     out = Path(out)
     spec = config_spec + (":smoke" if smoke and ":" not in config_spec else "")
-    config = load_config(spec)
+    config = apply_overrides(load_config(spec), list(overrides))
     views = list(config.sim.train_views) + list(config.sim.test_views) + list(config.sim.unseen_views)
     sessions = []
     stride = int(config.sim.get("dot_stride", 1))

@@ -103,7 +103,9 @@ def _add_train(sub) -> None:
         from sssjax.config import load_config
         from sssjax.train import train_and_evaluate
 
-        config = load_config(a.config)
+        from sssjax.config import apply_overrides
+
+        config = apply_overrides(load_config(a.config), a.overrides)
         if a.dataset:
             config.data.dataset = a.dataset
         if config.data.dataset:  # the run records where its dataset is, from any folder
@@ -166,7 +168,7 @@ def _add_demo(sub) -> None:
     def run(a):
         from hw.demo import run_demo  # drives the virtual rig
 
-        run_demo(a.out, config_spec=a.config, smoke=a.smoke)
+        run_demo(a.out, config_spec=a.config, smoke=a.smoke, overrides=a.overrides)
 
     p.set_defaults(func=run)
 
@@ -203,7 +205,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"sssjax: error: {e}", file=sys.stderr)
         return 2
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    overrides = [e for e in extra if e.startswith("--config.")]
+    if len(overrides) != len(extra):
+        parser.parse_args(argv)  # argparse's own error for what is neither an option nor an override
+    if overrides and args.verb not in ("train", "demo"):
+        parser.error(f"{overrides[0]}: config overrides apply to the train and demo verbs")
+    args.overrides = overrides
     from sssjax.train import NonFiniteLoss
 
     try:

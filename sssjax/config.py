@@ -125,3 +125,38 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
                 f"(it reads: {', '.join(sorted(args.asked)) or 'nothing'})"
             )
     return config
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides: list[str]) -> ml_collections.ConfigDict:
+    """Apply ``--config.SECTION.KEY=VALUE`` overrides (ml_collections' config_flags style) in place.
+
+    The key must exist; the value is a Python literal (``100``, ``1e-3``, ``(16, 32)``, ``True``)
+    or else a string, and must have the existing value's type (an int may stand for a float).
+    Errors name the override."""
+    import ast
+
+    for item in overrides:
+        if not item.startswith("--config.") or "=" not in item:
+            raise ValueError(f"{item!r}: expected --config.SECTION.KEY=VALUE")
+        path, _, text = item[len("--config.") :].partition("=")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        node, parts = config, path.split(".")
+        for i, part in enumerate(parts[:-1]):
+            if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+                raise ValueError(f"{item}: config has no {'.'.join(parts[: i + 1])!r}")
+            node = node[part]
+        last = parts[-1]
+        if not isinstance(node, ml_collections.ConfigDict) or last not in node:
+            raise ValueError(f"{item}: config has no {path!r}")
+        old = node[last]
+        if isinstance(old, (list, tuple)) and isinstance(value, (list, tuple)):
+            value = type(old)(value)
+        elif isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if old is not None and type(value) is not type(old):
+            raise ValueError(f"{item}: {path} is {type(old).__name__} ({old!r}), got {type(value).__name__}")
+        node[last] = value
+    return config

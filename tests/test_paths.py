@@ -35,3 +35,35 @@ def test_a_run_moved_with_its_dataset_finds_it(tmp_path):
     assert find_dataset(moved / "run", gone) == moved / "dataset"
     with pytest.raises(FileNotFoundError, match=r"config\.json: the run's dataset .*nothere"):
         find_dataset(moved / "run", str(tmp_path / "nothere"))
+
+
+def test_config_overrides_set_existing_keys_with_their_types():
+    """--config.SECTION.KEY=VALUE sets existing keys (literals parsed, ints accepted for floats,
+    tuples kept tuples); an unknown key or a value of another type is an error naming it."""
+    from sssjax.config import apply_overrides, load_config
+
+    c = apply_overrides(
+        load_config("paper:smoke"),
+        ["--config.train.steps=7", "--config.optim.lr=1", "--config.model.features=(8, 16)", "--config.loss.name=msle"],
+    )
+    assert (c.train.steps, c.optim.lr, c.model.features, c.loss.name) == (7, 1.0, (8, 16), "msle")
+    with pytest.raises(ValueError, match=r"--config\.train\.step=3: config has no 'train\.step'"):
+        apply_overrides(c, ["--config.train.step=3"])
+    with pytest.raises(ValueError, match=r"train\.steps is int \(7\), got str"):
+        apply_overrides(c, ["--config.train.steps=many"])
+
+
+def test_cli_passes_overrides_to_train_only(tmp_path, capsys, monkeypatch):
+    """`sssjax decode ... --config.x=1` is refused by the parser (overrides are for train and
+    demo); `sssjax train --config paper:smoke --config.train.nosuch=1` names the key, exit 2."""
+    import os
+
+    from sssjax.cli import main
+
+    # JAX already runs here: keep main() from setting XLA_FLAGS for later subprocesses.
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1")
+    with pytest.raises(SystemExit) as e:
+        main(["decode", str(tmp_path), "--out", str(tmp_path / "o"), "--config.train.steps=1"])
+    assert e.value.code == 2
+    code = main(["train", "--config", "paper:smoke", "--workdir", str(tmp_path / "w"), "--config.train.nosuch=1"])
+    assert code == 2 and "train.nosuch" in capsys.readouterr().err
