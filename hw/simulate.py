@@ -109,6 +109,23 @@ def write_ground_truth(
     (gt / "gt.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
 
 
+def session_meta(cfg: SimConfig, *, rig: dict) -> dict:
+    """``session.json`` of a virtual-rig session with the simulator's camera, projector and sensor."""
+    s = cfg.sensor
+    return {
+        "format": "sssjax-session/1",
+        "camera": {
+            "height": cfg.camera_shape[0],
+            "width": cfg.camera_shape[1],
+            "cfa": s.cfa,
+            "black_level": s.black_level,
+            "white_level": s.white_level,
+        },
+        "projector": {"height": cfg.projector_shape[0], "width": cfg.projector_shape[1]},
+        "rig": rig,
+    }
+
+
 def simulate(
     out: str | Path,
     *,
@@ -141,18 +158,9 @@ def simulate(
     scene = sim.build_scene(k_scene, preset, view, cfg)
     relight = list(relight)
     pattern_images = relight_pattern_images(relight, cfg.projector_shape)
-    s = cfg.sensor
-    meta = {
-        "format": "sssjax-session/1",
-        "camera": {
-            "height": cfg.camera_shape[0],
-            "width": cfg.camera_shape[1],
-            "cfa": s.cfa,
-            "black_level": s.black_level,
-            "white_level": s.white_level,
-        },
-        "projector": {"height": cfg.projector_shape[0], "width": cfg.projector_shape[1]},
-        "rig": {
+    meta = session_meta(
+        cfg,
+        rig={
             "backend": "virtual",
             "object": preset,
             "view": view,
@@ -161,7 +169,7 @@ def simulate(
             "noise": noise,
             "sssjax": __import__("sssjax").__version__,
         },
-    }
+    )
     writer = SessionWriter(out, meta)
     info = {
         "object": preset,

@@ -17,8 +17,6 @@ linear in ``a`` and in ``w`` and differentiable in both (``jax.grad`` through th
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -66,7 +64,7 @@ def splat_lowrank(coeffs: jax.Array, basis: jax.Array, weights: jax.Array) -> ja
     return lax.map(one_pattern, weights).astype(coeffs.dtype)
 
 
-@functools.partial(jax.jit, static_argnames=())
+@jax.jit
 def relight_lowrank(
     coeffs: jax.Array, basis: jax.Array, correspondence: jax.Array, mask: jax.Array, patterns: jax.Array
 ) -> jax.Array:

@@ -448,3 +448,15 @@ def relit_image_metrics(
         m = mask[..., None]
         out["lpips"] = float(lpips(np.clip(a * m, 0, 1), np.clip(b * m, 0, 1), net=lpips_net))
     return out
+
+
+def footprint_metrics(pred: ArrayLike, target: ArrayLike) -> dict[str, jax.Array]:
+    """Per-tile footprint metrics of ``(N, K, K, C)`` tiles: MSE, PSNR, SSIM, tail error and the
+    channel-mean energy error, each ``(N,)`` (the trainer's evaluation and ``sssjax evaluate``)."""
+    return {
+        "mse": mse(pred, target),
+        "psnr": psnr(pred, target),
+        "ssim": ssim(pred, target),
+        "tail_error": tail_error(pred, target),
+        "energy_error": jnp.mean(energy_error(pred, target), -1),
+    }

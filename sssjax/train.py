@@ -136,15 +136,7 @@ def make_train_step(
 
 def make_eval_step(predict: Callable) -> Callable:
     def eval_step(params, batch):
-        pred = predict(params, batch["inputs"], batch["energy"])
-        t = batch["targets"]
-        return {
-            "mse": metrics.mse(pred, t),
-            "psnr": metrics.psnr(pred, t),
-            "ssim": metrics.ssim(pred, t),
-            "tail_error": metrics.tail_error(pred, t),
-            "energy_error": jnp.mean(metrics.energy_error(pred, t), -1),
-        }
+        return metrics.footprint_metrics(predict(params, batch["inputs"], batch["energy"]), batch["targets"])
 
     return eval_step
 

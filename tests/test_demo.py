@@ -71,11 +71,7 @@ def test_session_without_pattern_captures_explains(tmp_path, demo):
     from sssjax.jobs.evaluate import evaluate_view
     from sssjax.jobs.relight import view_inputs
 
-    s = simulate(tmp_path / "bare", preset="soap", size="smoke", cfa=None, dots=False, relight=(), progress=False)
-    lines = [l for l in (s / "frames.jsonl").read_text().splitlines() if '"calib"' not in l]
-    (s / "frames.jsonl").write_text("\n".join(lines) + "\n")
-    session = Session(s)
-    with pytest.raises(SessionError, match="no relight or calibration captures"):
+    def evaluate_bare(session):
         evaluate_view(
             "soap/front",
             session,
@@ -87,23 +83,20 @@ def test_session_without_pattern_captures_explains(tmp_path, demo):
             batch=64,
             fig_dir=None,
         )
+
+    s = simulate(tmp_path / "bare", preset="soap", size="smoke", cfa=None, dots=False, relight=(), progress=False)
+    lines = [l for l in (s / "frames.jsonl").read_text().splitlines() if '"calib"' not in l]
+    (s / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    session = Session(s)
+    with pytest.raises(SessionError, match="no relight or calibration captures"):
+        evaluate_bare(session)
     # calibration frames but no test pattern captured; a test pattern but nothing to fit colour on
     only_calib = simulate(
         tmp_path / "calib", preset="soap", size="smoke", cfa=None, dots=False, relight=(), progress=False
     )
     session = Session(only_calib)
     with pytest.raises(SessionError, match="no relight captures \\(test patterns\\)"):
-        evaluate_view(
-            "soap/front",
-            session,
-            predictors={},
-            view=view_inputs(session),
-            k=16,
-            scale=1.0,
-            band_rows=16,
-            batch=64,
-            fig_dir=None,
-        )
+        evaluate_bare(session)
     no_calib = simulate(
         tmp_path / "nocalib", preset="soap", size="smoke", cfa=None, dots=False, relight=("gradient",), progress=False
     )
@@ -111,14 +104,4 @@ def test_session_without_pattern_captures_explains(tmp_path, demo):
     (no_calib / "frames.jsonl").write_text("\n".join(lines) + "\n")
     session = Session(no_calib)
     with pytest.raises(SessionError, match="no calibration \\(R/G/B/W\\) captures"):
-        evaluate_view(
-            "soap/front",
-            session,
-            predictors={},
-            view=view_inputs(session),
-            k=16,
-            scale=1.0,
-            band_rows=16,
-            batch=64,
-            fig_dir=None,
-        )
+        evaluate_bare(session)

@@ -23,7 +23,7 @@ from hw.virtual import VirtualCamera, VirtualProjector
 from sssjax import plan as plans, sim
 from sssjax.io import images
 from sssjax.io.session import Session, SessionWriter
-from hw.simulate import relight_pattern_images, sim_config
+from hw.simulate import relight_pattern_images, session_meta, sim_config
 
 
 @pytest.fixture(scope="module")
@@ -34,19 +34,7 @@ def world():
     plan = plans.paper_plan(
         cfg.projector_shape, dot_spacing=spacing, dot_shifts=[(0, 0), (spacing // 2,) * 2], relight=["gradient"]
     )
-    s = cfg.sensor
-    meta = {
-        "format": "sssjax-session/1",
-        "camera": {
-            "height": cfg.camera_shape[0],
-            "width": cfg.camera_shape[1],
-            "cfa": s.cfa,
-            "black_level": s.black_level,
-            "white_level": s.white_level,
-        },
-        "projector": {"height": cfg.projector_shape[0], "width": cfg.projector_shape[1]},
-        "rig": {},
-    }
+    meta = session_meta(cfg, rig={})
     return {
         "cfg": cfg,
         "scene": scene,

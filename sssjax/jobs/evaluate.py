@@ -65,15 +65,7 @@ def tile_mosaic(tiles: np.ndarray, per_side: int = 8) -> np.ndarray:
     return pad.reshape(m, per_side * k, per_side * k, -1)
 
 
-@jax.jit
-def _tile_metrics(p: jax.Array, t: jax.Array) -> dict[str, jax.Array]:
-    return {
-        "mse": metrics.mse(p, t),
-        "psnr": metrics.psnr(p, t),
-        "ssim": metrics.ssim(p, t),
-        "tail_error": metrics.tail_error(p, t),
-        "energy_error": jnp.mean(metrics.energy_error(p, t), -1),
-    }
+_tile_metrics = jax.jit(metrics.footprint_metrics)
 
 
 @jax.jit
