@@ -412,16 +412,30 @@ def pattern_for_record(
     if seq == "relight":
         if root is None:
             raise SessionError("relight frames need the session folder to find their pattern file")
-        path = root / record["pattern"]
-        img = images.read_image(path)
-        if np.issubdtype(img.dtype, np.integer):
-            img = img.astype(np.float32) / np.iinfo(img.dtype).max
-        if img.ndim == 2:
-            img = np.repeat(img[..., None], 3, axis=-1)
-        if img.shape != (hp, wp, 3):
-            raise SessionError(f"{path}: pattern must be {(hp, wp, 3)} (projector size), got {img.shape}")
-        return img.astype(np.float32)
+        return read_pattern(root / record["pattern"], (hp, wp))
     raise SessionError(f"frame {record.get('file')}: no projector pattern for sequence {seq!r}")
+
+
+def read_pattern(path: str | os.PathLike, projector_shape: tuple[int, int]) -> np.ndarray:
+    """A pattern image file as linear projector values ``(Hp, Wp, 3)`` float32: integer images are
+    scaled by their type's maximum, grey images repeated over RGB; the size must be the
+    projector's and the values finite and non-negative (SessionError naming the file)."""
+    img = images.read_image(path)
+    if np.issubdtype(img.dtype, np.integer):
+        img = img.astype(np.float32) / np.iinfo(img.dtype).max
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, -1)
+    if img.shape != tuple(projector_shape) + (3,):
+        raise SessionError(f"{path}: pattern must be {tuple(projector_shape) + (3,)} (the projector), got {img.shape}")
+    if not np.issubdtype(img.dtype, np.floating):
+        raise SessionError(f"{path}: pattern of type {img.dtype}; expected an integer or float image")
+    if not np.isfinite(img).all():
+        raise SessionError(f"{path}: pattern holds NaN or Inf values; expected projector light in [0, 1]")
+    if img.min() < 0:
+        raise SessionError(
+            f"{path}: pattern holds negative values (min {float(img.min()):.3g}); a projector emits light in [0, 1]"
+        )
+    return img.astype(np.float32)
 
 
 def temp_path(root: Path, path: Path) -> Path:

@@ -22,7 +22,7 @@ import numpy as np
 from sssjax import color, footprints as fp_extract, metrics
 from sssjax.io import images
 from sssjax.io.dataset import FootprintDataset
-from sssjax.io.session import Session, SessionError
+from sssjax.io.session import Session, SessionError, read_pattern
 from sssjax.jobs.decode import DecodeConfig, decode_session
 from sssjax.relight import make_model_predict, relight_streamed
 
@@ -114,27 +114,6 @@ def fit_session_color(
     captured = np.stack([session.read(r) - view["black"] for r in calib])
     m = view["mask"]
     return color.fit_color_matrix(relit[:, m].reshape(-1, 3), captured[:, m].reshape(-1, 3))
-
-
-def read_pattern(path: str | os.PathLike, projector_shape: tuple[int, int]) -> np.ndarray:
-    """A pattern image file as linear projector values ``(Hp, Wp, 3)``: integer images are scaled
-    by their type's maximum; the size must be the projector's."""
-    img = images.read_image(path)
-    if np.issubdtype(img.dtype, np.integer):
-        img = img.astype(np.float32) / np.iinfo(img.dtype).max
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, -1)
-    if img.shape != tuple(projector_shape) + (3,):
-        raise ValueError(f"{path}: pattern must be {tuple(projector_shape) + (3,)} (the projector), got {img.shape}")
-    if not np.issubdtype(img.dtype, np.floating):
-        raise ValueError(f"{path}: pattern of type {img.dtype}; expected an integer or float image")
-    if not np.isfinite(img).all():
-        raise ValueError(f"{path}: pattern holds NaN or Inf values; expected projector light in [0, 1]")
-    if img.min() < 0:
-        raise ValueError(
-            f"{path}: pattern holds negative values (min {float(img.min()):.3g}); a projector emits light in [0, 1]"
-        )
-    return img.astype(np.float32)
 
 
 def _check_writable(folder: Path, what: str) -> None:
