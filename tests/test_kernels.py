@@ -282,19 +282,43 @@ def test_cache_key_changes_with_cpu_and_jaxlib(tmp_path, monkeypatch) -> None:
     assert a.parent == tmp_path
 
 
+def test_load_never_compiles(tmp_path, monkeypatch) -> None:
+    """Loading the kernels (what resolving conv_impl='auto' does when a model is built) never runs
+    the compiler: with an empty kernel cache it returns False with a warning naming
+    `python -m sssjax.kernels`, and the cache stays empty."""
+    monkeypatch.setenv("SSSJAX_KERNEL_CACHE", str(tmp_path))
+    monkeypatch.setenv("SSSJAX_NATIVE_KERNELS", "1")
+    with pytest.warns(UserWarning, match="python -m sssjax.kernels"):
+        assert build.load.__wrapped__() is False
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_auto_ops_are_resolved_at_construction() -> None:
+    """get_model resolves conv_impl once: with the kernels built, 'auto' on the CPU gives the
+    native ops (falling back to the 'cpu' XLA ops for float64), 'xla' gives XLA's, and off the
+    CPU backend 'auto' is XLA's; the model carries the resolved ops, not a string."""
+    from sssjax.models import get_model, resolve_ops
+
+    assert get_model("attention_unet", features=(8, 16)).ops.name == "native"
+    assert resolve_ops("auto").fallback.name == "cpu"
+    assert get_model("attention_unet", features=(8, 16), conv_impl="xla").ops.name == "xla"
+    assert resolve_ops("auto", backend="gpu").name == "xla"
+
+
 @pytest.mark.slow
 def test_switched_off_models_use_xla() -> None:
-    """With SSSJAX_NATIVE_KERNELS=0 (or no compiler) conv_impl='auto' resolves to XLA's conv on
-    the CPU, the net still trains a step with finite gradients, and a direct native op says why
+    """With SSSJAX_NATIVE_KERNELS=0 (or no compiler) conv_impl='auto' resolves to the XLA 'cpu' ops,
+    the net still trains a step with finite gradients, and a direct native op says why
     it cannot run."""
     script = textwrap.dedent("""
         import jax, jax.numpy as jnp
         from sssjax.models import get_model
-        from sssjax.models.attention_unet import resolve_conv_impl
+        from sssjax.models import resolve_ops
         from sssjax.kernels import ops
         assert not ops.available()
-        assert resolve_conv_impl("auto", pixels=64) == "xla"
+        assert resolve_ops("auto").name == "cpu"
         m = get_model("attention_unet", features=(8, 16))
+        assert m.ops.name == "cpu"
         x = jnp.ones((2, 8, 8, 18))
         p = m.init(jax.random.key(0), x)["params"]
         g = jax.grad(lambda p: jnp.mean(m.apply({"params": p}, x) ** 2))(p)

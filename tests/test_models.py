@@ -10,7 +10,8 @@ import optax
 import pytest
 
 from sssjax.models import AttentionGate, get_model
-from sssjax.models.attention_unet import Conv3x3, GroupNorm, UNet, UpConv2x2, _group_count
+from sssjax.models import UNet, resolve_ops
+from sssjax.models.layers import Conv3x3, GroupNorm, UpConv2x2, group_count
 from sssjax.kernels import ops as native_ops
 
 FEATURES = (8, 16)
@@ -134,19 +135,19 @@ def test_vanilla_and_attention_param_trees(attn) -> None:
     assert y.shape == (2, 16, 16, 3)
 
 
-_IMPLS = ("im2col", "xla") + (("native",) if native_ops.available() else ())
+_IMPLS = ("im2col", "xla", "cpu") + (("native",) if native_ops.available() else ())
 
 
 @pytest.mark.parametrize("size", [2, 4, 9])
 def test_im2col_conv_equals_nn_conv(size: int) -> None:
-    """Conv3x3(conv_impl='im2col'), ('xla') and ('native') have nn.Conv's parameter tree and,
+    """Conv3x3 with the 'im2col', 'xla', 'cpu' and 'native' ops has nn.Conv's parameter tree and,
     with the same parameters, equal nn.Conv(3x3, 'SAME') within 1e-5 (borders included)."""
     x = jax.random.normal(jax.random.key(4), (3, size, size + 1, 5))
     ref = nn.Conv(7, (3, 3), padding="SAME")
     p = ref.init(jax.random.key(5), x)
     want = np.asarray(ref.apply(p, x))
     for impl in _IMPLS:
-        mine = Conv3x3(7, conv_impl=impl)
+        mine = Conv3x3(7, ops=resolve_ops(impl))
         assert jax.tree_util.tree_map(jnp.shape, mine.init(jax.random.key(5), x)) == (
             jax.tree_util.tree_map(jnp.shape, p)
         )
@@ -161,7 +162,7 @@ def test_matmul_upconv_equals_nn_conv_transpose() -> None:
     p = ref.init(jax.random.key(7), x)
     want = np.asarray(ref.apply(p, x))
     for impl in _IMPLS:
-        mine = UpConv2x2(5, conv_impl=impl)
+        mine = UpConv2x2(5, ops=resolve_ops(impl))
         p_mine = {"params": {"ConvTranspose_0": p["params"]}}
         assert jax.tree_util.tree_map(jnp.shape, mine.init(jax.random.key(7), x)) == (
             jax.tree_util.tree_map(jnp.shape, p_mine)
@@ -170,7 +171,7 @@ def test_matmul_upconv_equals_nn_conv_transpose() -> None:
 
 
 def test_conv_impls_share_checkpoints(attn, apply_jit) -> None:
-    """The whole net has one parameter tree for conv_impl 'xla', 'im2col', 'native' and 'auto',
+    """The whole net has one parameter tree for conv_impl 'xla', 'im2col', 'cpu', 'native' and 'auto',
     and the same parameters give the same footprints (checkpoints are interchangeable)."""
     _, params = attn
     x = _tiles(16, seed=8)
@@ -189,10 +190,10 @@ def test_native_conv_rejects_float64() -> None:
     handle it, and 'auto' quietly uses XLA's conv for it (the relit loss's float64 checks)."""
     with jax.enable_x64(True):
         x = jnp.ones((1, 4, 4, 2), jnp.float64)
-        mine = Conv3x3(16, conv_impl="native", param_dtype=jnp.float64)
+        mine = Conv3x3(16, ops=resolve_ops("native"), param_dtype=jnp.float64)
         with pytest.raises(ValueError, match="float32, got float64.*'auto' or 'xla'"):
             mine.init(jax.random.key(0), x)
-        auto = Conv3x3(16, conv_impl="auto", param_dtype=jnp.float64)
+        auto = Conv3x3(16, ops=resolve_ops("auto"), param_dtype=jnp.float64)
         y = auto.apply(auto.init(jax.random.key(0), x), x)
         assert y.dtype == jnp.float64
 
@@ -273,7 +274,7 @@ def test_bfloat16_dtype_keeps_float32_params() -> None:
 
 def test_group_count() -> None:
     """GroupNorm uses the largest divisor of the channel count that is <= 8."""
-    assert [_group_count(c) for c in (1, 3, 6, 8, 12, 16, 128)] == [1, 3, 6, 8, 6, 8, 8]
+    assert [group_count(c) for c in (1, 3, 6, 8, 12, 16, 128)] == [1, 3, 6, 8, 6, 8, 8]
 
 
 @pytest.mark.parametrize("groups", [1, 4, 16])
@@ -300,7 +301,7 @@ def test_group_norm_relu_equals_relu_of_flax_group_norm(impl: str) -> None:
     conv_impl='native') equals relu(nn.GroupNorm) in values and in gradients wrt input and
     parameters."""
     x = 3.0 * jax.random.normal(jax.random.key(2), (3, 8, 8, 16)) + 1.0
-    ours, ref = GroupNorm(num_groups=4, relu=True, conv_impl=impl), nn.GroupNorm(num_groups=4)
+    ours, ref = GroupNorm(num_groups=4, relu=True, ops=resolve_ops(impl)), nn.GroupNorm(num_groups=4)
     p = {"params": {"scale": jnp.linspace(0.5, 2.0, 16), "bias": jnp.linspace(-1.0, 1.0, 16)}}
     np.testing.assert_allclose(ours.apply(p, x), jax.nn.relu(ref.apply(p, x)), atol=2e-6)
     w = jax.random.normal(jax.random.key(3), x.shape)
@@ -316,9 +317,11 @@ def test_bad_input_errors() -> None:
     get_model, a non-4D x, and a K not divisible by 2**(depth-1)."""
     x = _tiles(16)
     key = jax.random.key(0)
-    for field, value in [("norm", "instance"), ("output_activation", "tanh"), ("conv_impl", "fft")]:
+    for field, value in [("norm", "instance"), ("output_activation", "tanh")]:
         with pytest.raises(ValueError, match=field):
             UNet(features=FEATURES, **{field: value}).init(key, x)
+    with pytest.raises(ValueError, match="conv_impl"):
+        get_model("attention_unet", features=FEATURES, conv_impl="fft")
     with pytest.raises(ValueError, match="attention_unet"):
         get_model("resnet")
     with pytest.raises(ValueError, match="attention"):

@@ -1,16 +1,16 @@
 """Build, cache and register the native CPU kernels (``cpu_kernels.cc``) as XLA FFI targets.
 
-The C++ source ships with the package and is compiled on first use with the system C++
+The C++ source ships with the package and is compiled by ``python -m sssjax.kernels`` (which
+``make install`` runs), never while a model is built or traced, with the system C++
 compiler (``$CXX``, else ``c++``/``g++``/``clang++``) against the XLA FFI headers that jaxlib
 ships (``jax.ffi.include_dir()``), with ``-O3 -march=native``. The shared library is cached in
 ``$SSSJAX_KERNEL_CACHE`` (default ``~/.cache/sssjax/kernels``) under a name that hashes the
 source, the compiler and its flags, the jaxlib version and this CPU's feature flags, so a cache
-shared between machines never hands one CPU another's instructions. ``make install`` builds it
-ahead of time (``python -m sssjax.kernels``); a build is written to a temporary file and renamed
+shared between machines never hands one CPU another's instructions. A build is written to a temporary file and renamed
 into place, so concurrent first uses and interrupted builds cannot leave a broken library.
 
 ``SSSJAX_NATIVE_KERNELS=0`` turns the kernels off (the models then use XLA's convolutions);
-without a compiler they are off with one warning. Nothing here downloads anything.
+unbuilt (or without a compiler) they are off with one warning. Nothing here downloads anything.
 """
 
 from __future__ import annotations
@@ -148,18 +148,28 @@ def build(environ: dict | None = None, *, force: bool = False) -> Path:
 
 @functools.lru_cache(maxsize=None)
 def load() -> bool:
-    """Build (once), load and register the FFI targets; ``True`` if the native kernels are usable.
+    """Load and register the already-built FFI targets; ``True`` if the native kernels are usable.
 
-    ``False`` (with one warning saying why) when they are switched off, there is no compiler or
-    the build fails; the callers then use XLA's own convolutions.
+    Never compiles: ``make install`` / ``python -m sssjax.kernels`` (:func:`build`) does that.
+    ``False`` (with one warning saying why) when they are switched off, not built for this
+    source, compiler, jaxlib and CPU, or fail to load; the models then use XLA's convolutions.
     """
     if not enabled():
         return False
     import jax
 
+    cxx = find_compiler()
+    path = library_path(cxx) if cxx is not None else None
+    if path is None or not path.exists():
+        warnings.warn(
+            "sssjax native CPU kernels are not built for this jaxlib and CPU (python -m sssjax.kernels "
+            "builds them); using XLA's convolutions",
+            stacklevel=2,
+        )
+        return False
     try:
-        lib = ctypes.cdll.LoadLibrary(str(build()))
-    except (KernelBuildError, OSError) as e:
+        lib = ctypes.cdll.LoadLibrary(str(path))
+    except OSError as e:
         warnings.warn(f"sssjax native CPU kernels unavailable, using XLA's convolutions: {e}", stacklevel=2)
         return False
     for target, symbol in TARGETS.items():

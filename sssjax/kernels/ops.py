@@ -335,8 +335,7 @@ dense.defvjp(_dense_fwd, _dense_bwd)
 
 def dense_dot_general(lhs: Array, rhs: Array, dimension_numbers, precision=None, preferred_element_type=None) -> Array:
     """Drop-in ``lax.dot_general`` for ``nn.Dense(dot_general=...)``: :func:`dense` for float32
-    ``(..., K) x (K, M)`` contractions when the native kernels are available, else
-    ``lax.dot_general`` unchanged."""
+    ``(..., K) x (K, M)`` contractions, else ``lax.dot_general`` unchanged."""
     (lc, rc), (lb, rb) = dimension_numbers
     if (
         tuple(lc) == (lhs.ndim - 1,)
@@ -347,7 +346,6 @@ def dense_dot_general(lhs: Array, rhs: Array, dimension_numbers, precision=None,
         and lhs.dtype == rhs.dtype == jnp.float32
         and precision is None
         and preferred_element_type in (None, jnp.float32)
-        and available()
     ):
         return dense(lhs, rhs)
     return jax.lax.dot_general(

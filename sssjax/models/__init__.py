@@ -14,6 +14,7 @@ from typing import Any
 import flax.linen as nn
 
 from sssjax.models.attention_unet import AttentionGate, UNet
+from sssjax.models.layers import CONV_IMPLS, UNetOps, resolve_ops
 
 MODELS: Mapping[str, Callable[..., nn.Module]] = MappingProxyType(
     {
@@ -23,14 +24,16 @@ MODELS: Mapping[str, Callable[..., nn.Module]] = MappingProxyType(
 )
 
 
-def get_model(name: str, **kwargs: Any) -> nn.Module:
+def get_model(name: str, *, conv_impl: str = "auto", **kwargs: Any) -> nn.Module:
     """Build the model registered under ``name``.
 
     Args:
       name: ``"attention_unet"`` (``UNet(attention=True)``) or ``"unet"``
         (``UNet(attention=False)``).
+      conv_impl: how the layers are computed (``"auto"``, ``"xla"``, ``"im2col"``, ``"cpu"``,
+        ``"native"``; :mod:`sssjax.models.layers`), resolved here, once, to the model's ``ops``.
       **kwargs: further ``UNet`` fields (``features``, ``norm``, ``output_activation``,
-        ``conv_impl``, ``dtype``, ``out_channels``); ``attention`` is fixed by the name.
+        ``dtype``, ``out_channels``); ``attention`` is fixed by the name.
 
     Returns:
       an unbound Flax Linen module; ``model.init(key, x)`` / ``model.apply(params, x)`` with
@@ -40,7 +43,9 @@ def get_model(name: str, **kwargs: Any) -> nn.Module:
         raise ValueError(f"name must be one of {sorted(MODELS)}, got {name!r}")
     if "attention" in kwargs:
         raise ValueError(f"attention is fixed by the model name ({name!r}); pick 'attention_unet' or 'unet'")
-    return MODELS[name](**kwargs)
+    if "ops" in kwargs:
+        raise ValueError("get_model takes conv_impl (a name), not ops; build UNet(ops=...) directly for custom ops")
+    return MODELS[name](ops=resolve_ops(conv_impl), **kwargs)
 
 
-__all__ = ["MODELS", "AttentionGate", "UNet", "get_model"]
+__all__ = ["CONV_IMPLS", "MODELS", "AttentionGate", "UNet", "UNetOps", "get_model", "resolve_ops"]
