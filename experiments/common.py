@@ -38,6 +38,12 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
         dict(rank=8, iterations=10 if smoke else 40, gain_iterations=20 if smoke else 60)
     )
     c.data.batch_size = 32 if smoke else 64
+    # The dense predictor (model.name = "dense_attention_unet") trains on `batch` crops of
+    # `crop` x `crop` pixels of the views' coefficient maps (sssjax.models.dense), the pixels within
+    # `margin` of a crop edge inside the image unsupervised (they lack the context of a whole view).
+    c.data.dense = ml_collections.ConfigDict(
+        dict(crop=16 if smoke else 48, batch=8 if smoke else 8, margin=0 if smoke else 8)
+    )
     c.data.split = ml_collections.ConfigDict(
         dict(kind="blocked", test_fraction=0.15, block=8 if smoke else 0, seed=0, heldout_views=[], heldout_objects=[])
     )

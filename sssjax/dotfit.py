@@ -471,7 +471,8 @@ def view_targets(
     crosstalk: np.ndarray | None = None,
     init: np.ndarray | None = None,
     config: TargetFitConfig = TargetFitConfig(),
-) -> tuple[np.ndarray, dict]:
+    dense: bool = False,
+) -> tuple[np.ndarray, dict] | tuple[np.ndarray, dict, np.ndarray]:
     """Dot-consistent footprints of one view at ``coords (N, 2)`` (its dataset pixels).
 
     Args:
@@ -484,9 +485,13 @@ def view_targets(
       crosstalk: ``(3, 3)`` mixing to undo (:func:`crosstalk_estimate`), or None.
       init: optional ``(N_fit, K, K, C)`` start.
 
-    Returns ``(targets (N, K, K, C), info)``; ``info`` holds the relative dot residual.
+    Returns ``(targets (N, K, K, C), info)``; ``info`` holds the relative dot residual. With
+    ``dense``, also the coefficient map ``(H, W, R', C)`` of the same footprints at ``coords``
+    (zero elsewhere; the targets are its reconstruction clipped at 0): the dense predictor's
+    targets (:mod:`sssjax.models.dense`).
     """
     from sssjax import splat as splat_lib
+    from sssjax.relight import energy_gains
 
     system = dot_system(
         correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing, shifts=dot_shifts, k=k
@@ -518,12 +523,11 @@ def view_targets(
     row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))
     r = row[coords[:, 0], coords[:, 1]]
     fp = np.asarray(res.footprints)
+    gains = None
     if config.energy_gains and kw:
         # The low-rank fit leaves per-pixel energy errors the white/HF frames still see; a gain
         # per pixel and channel of the returned pixels (the ones relighting will use) removes
         # them (docs/fidelity.md: +3-4 dB on smooth patterns).
-        from sssjax.relight import energy_gains
-
         ok = r >= 0
         full = np.zeros((h, w) + fp.shape[1:], np.float32)
         full[coords[ok, 0], coords[ok, 1]] = fp[r[ok]]
@@ -544,9 +548,20 @@ def view_targets(
     out = np.zeros((len(coords),) + fp.shape[1:], np.float32)
     out[r >= 0] = fp[r[r >= 0]]
     hist = np.asarray(res.residual)
-    return out, {
+    coeff_map = None
+    if dense:
+        # The same footprints as the targets, as coefficients: those of the returned pixels, times
+        # the same gains (a gain scales a pixel's coefficients of its channel).
+        coeff_map = np.zeros((h, w) + tuple(res.coeffs.shape[1:]), np.float32)
+        ok = r >= 0
+        a = np.asarray(res.coeffs)[r[ok]]
+        if gains is not None:
+            a = a * gains[coords[ok, 0], coords[ok, 1]][:, None, :]
+        coeff_map[coords[ok, 0], coords[ok, 1]] = a
+    info = {
         "dot_residual": float(hist[-1]),
         "dot_residual_start": float(hist[0]),
         "fitted_pixels": int(len(system.pixels)),
         "patches": int(len(system.frame)),
     }
+    return (out, info, coeff_map) if dense else (out, info)

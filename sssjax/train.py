@@ -36,7 +36,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from sssjax import losses, metrics
 from sssjax.io.dataset import TEST, TRAIN, FootprintDataset, SplitConfig
-from sssjax.models import footprint as fp_param, get_model
+from sssjax.models import DENSE_MODELS, dense as dense_lib, footprint as fp_param, get_model
 
 BATCH_KEYS = ("inputs", "targets", "light")
 
@@ -49,22 +49,50 @@ class NonFiniteLoss(FloatingPointError):
     """The loss became NaN or infinite; training stops instead of writing garbage."""
 
 
-def build_model(model_cfg: Mapping[str, Any]):
-    """The network of ``config.model`` and its parameterisation."""
+# The parameterisations of dense models (sssjax.models.dense): basis coefficients, or coefficients
+# per unit of the measured light (config.model.parameterisation "raw" / "energy_*").
+DENSE, DENSE_ENERGY = "dense", "dense_energy"
+
+
+def is_dense(config: ml_collections.ConfigDict) -> bool:
+    """The config trains a dense predictor (``model.name`` in :data:`sssjax.models.DENSE_MODELS`)."""
+    return config.model.get("name", "attention_unet") in DENSE_MODELS
+
+
+def build_model(model_cfg: Mapping[str, Any], *, basis_size: int | None = None):
+    """The network of ``config.model`` and its parameterisation. Dense models' ``R' C`` output
+    channels are coefficients in a basis of ``basis_size`` functions: ``"dense"`` (absolute, for
+    ``parameterisation = "raw"``) or ``"dense_energy"`` (per unit of the measured light, for the
+    energy parameterisations)."""
     cfg = dict(model_cfg)
     name = cfg.pop("name", "attention_unet")
     param = fp_param.check(cfg.pop("parameterisation", "raw"))
     cfg.pop("max_log2", None)
     channels = cfg.pop("channels", 3)
-    cfg["out_channels"] = fp_param.network_channels(param, channels)
-    cfg["output_activation"] = fp_param.network_activation(param, cfg.get("output_activation", "softplus"))
     if "features" in cfg:
         cfg["features"] = tuple(cfg["features"])
+    if name in DENSE_MODELS:
+        if not basis_size:
+            raise ValueError(f"model.name={name!r} predicts basis coefficients: it needs the dataset's basis size")
+        if cfg.get("norm", "group") in ("group", "batch"):
+            raise ValueError(
+                f"model.norm={cfg.get('norm', 'group')!r} with model.name={name!r}: its statistics span the whole "
+                "image, so a pixel's coefficients would depend on the crop or view around it; use a per-pixel "
+                "norm, model.norm='layer' (or 'none')"
+            )
+        cfg["out_channels"] = int(basis_size) * channels
+        cfg["output_activation"] = "none"  # coefficients take either sign
+        return get_model(name, **cfg), DENSE if param == "raw" else DENSE_ENERGY
+    cfg["out_channels"] = fp_param.network_channels(param, channels)
+    cfg["output_activation"] = fp_param.network_activation(param, cfg.get("output_activation", "softplus"))
     return get_model(name, **cfg), param
 
 
-def make_predict(model, parameterisation: str, *, max_log2: float = 1.0) -> Callable:
-    """``predict(params, inputs (B,K,K,Cin), energy (B,C)) -> footprints (B,K,K,C)`` in target units."""
+def make_predict(model, parameterisation: str, *, max_log2: float = 1.0, basis: np.ndarray | None = None) -> Callable:
+    """``predict(params, inputs (B,K,K,Cin), energy (B,C)) -> footprints (B,K,K,C)`` in target units
+    (a dense model read at each tile's centre, :func:`sssjax.models.dense.tile_predict`)."""
+    if parameterisation in (DENSE, DENSE_ENERGY):
+        return dense_lib.tile_predict(model, basis, relative=parameterisation == DENSE_ENERGY)
 
     def predict(params, inputs, energy):
         out = model.apply({"params": params}, inputs)
@@ -91,12 +119,18 @@ def create_state(key: jax.Array, model, optimizer, *, k: int, in_channels: int) 
 
 
 def make_train_step(
-    predict: Callable, loss_cfg: Mapping[str, Any], extra_terms: Mapping[str, Callable] | None = None
+    predict: Callable,
+    loss_cfg: Mapping[str, Any],
+    extra_terms: Mapping[str, Callable] | None = None,
+    *,
+    footprint_term: Callable | None = None,
 ) -> Callable:
     """Pure ``train_step(state, batch, key) -> (state, metrics)``.
 
     ``extra_terms[name](params, predict, batch, key) -> scalar`` adds named loss terms (e.g. the
-    relit-image loss); each is computed only when its weight is > 0.
+    relit-image loss); each is computed only when its weight is > 0. ``footprint_term(params,
+    batch) -> scalar`` replaces the configured footprint loss on tiles (the dense predictor's
+    :func:`sssjax.models.dense.dense_loss` on crops).
     """
     weights = dict(loss_cfg.get("weights", {"footprint": 1.0}))
     name = loss_cfg.get("name", "mse")
@@ -111,7 +145,9 @@ def make_train_step(
 
     def loss_fn(params, batch, key):
         terms = {}
-        if weights.get("footprint", 0) > 0:
+        if weights.get("footprint", 0) > 0 and footprint_term is not None:
+            terms["footprint"] = footprint_term(params, batch)
+        elif weights.get("footprint", 0) > 0:
             pred = predict(params, batch["inputs"], batch["energy"])
             terms["footprint"] = losses.footprint_loss(pred, batch["targets"], name=name, **kwargs)
         for i, (term, fn) in enumerate(extra_terms.items()):
@@ -177,15 +213,26 @@ def evaluate_split(
         idx = idx[np.linspace(0, len(idx) - 1, max_samples).astype(int)]
     n_dev = sharding.mesh.size if sharding is not None else 1
     bs = max(n_dev, (batch_size // n_dev) * n_dev)
-    sums: dict[str, float] = {}
-    count = 0
+    sums: dict[str, list[float]] = {}
     for s in range(0, len(idx) - len(idx) % bs, bs):
         batch = prepare_batch(ds.take(idx[s : s + bs], BATCH_KEYS), ds.meta["target_scale"], sharding)
-        m = jax.device_get(eval_step(params, batch))
-        for key, v in m.items():
-            sums[key] = sums.get(key, 0.0) + float(np.sum(v))
-        count += bs
-    return {k: v / count for k, v in sums.items()} if count else {}
+        _add_finite(sums, jax.device_get(eval_step(params, batch)))
+    return _means(sums)
+
+
+def _add_finite(sums: dict[str, list[float]], per_tile: Mapping[str, np.ndarray]) -> None:
+    """Accumulate per-tile metrics, skipping non-finite values: the relative errors are undefined
+    (inf / NaN) for a target with no energy or no tail, which a mean would otherwise swallow whole."""
+    for key, v in per_tile.items():
+        v = np.asarray(v, np.float64).ravel()
+        ok = np.isfinite(v)
+        acc = sums.setdefault(key, [0.0, 0.0])
+        acc[0] += float(v[ok].sum())
+        acc[1] += float(ok.sum())
+
+
+def _means(sums: dict[str, list[float]]) -> dict[str, float]:
+    return {k: (s / n if n else float("nan")) for k, (s, n) in sums.items()}
 
 
 class MetricLog:
@@ -249,10 +296,20 @@ def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict
             f"{workdir / 'checkpoints'}: no checkpoint; train the run first "
             f"(`sssjax train --config ... --workdir {workdir}`)"
         )
-    model, param = build_model(config.model)
+    basis = run_basis(workdir) if is_dense(config) else None
+    model, param = build_model(config.model, basis_size=None if basis is None else len(basis))
     state = create_state(jax.random.key(0), model, make_optimizer(config.optim), k=k, in_channels=in_channels)
     state = mngr.restore(step, args=ocp.args.StandardRestore(state))
     return state.params, model, param, step
+
+
+def run_basis(workdir: str | os.PathLike) -> np.ndarray:
+    """The footprint basis ``(R', K, K, C)`` a dense run predicts coefficients in (``RUN/basis.npy``,
+    copied from the dataset when training starts)."""
+    path = Path(workdir) / "basis.npy"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing; a dense run stores its dataset's basis there when it trains")
+    return np.load(path)
 
 
 # Fields a resumed run may change: how long it trains and how often it logs, evaluates, saves.
@@ -328,6 +385,114 @@ def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
         )
 
 
+class DenseData:
+    """The dense predictor's training data: crops of the training views' HF images and
+    coefficient maps (:meth:`sssjax.io.dataset.FootprintDataset.dense`), with a weight of 1 on
+    every fitted pixel outside the test blocks (the split of the tile samples, carried over: a
+    block holding a test sample is left out whole) and 0 elsewhere; held-out views take no part.
+
+    ``batch(step)`` is a pure function of ``(seed, step)``: a resumed run sees the same crops.
+    """
+
+    def __init__(
+        self, ds: FootprintDataset, labels: np.ndarray, split: SplitConfig, *, crop: int, seed: int, margin: int = 0
+    ):
+        dense = ds.dense()
+        self.inputs = np.asarray(dense["dense_inputs"], np.float32)
+        self.coeffs = np.asarray(dense["dense_coeffs"], np.float32)
+        self.light = np.asarray(dense["dense_light"], np.float32)
+        weight = np.asarray(dense["dense_mask"], bool).copy()
+        v, h, w = weight.shape
+        if not 1 <= crop <= min(h, w):
+            raise ValueError(f"config data.dense.crop={crop}: expected 1 to the views' {min(h, w)} pixels")
+        coords = np.asarray(ds.arrays["coords"], np.int64)
+        view_id = np.asarray(ds.arrays["view_id"], np.int64)
+        block = split.block or 2 * ds.k
+        for vi in range(v):
+            mine = view_id == vi
+            if np.any(labels[mine] > TEST):  # a held-out view or object
+                weight[vi] = False
+                continue
+            test = coords[mine & (labels == TEST)]
+            if split.kind == "blocked":
+                for by, bx in {(int(y) // block, int(x) // block) for y, x in test}:
+                    weight[vi, by * block : (by + 1) * block, bx * block : (bx + 1) * block] = False
+            else:
+                weight[vi, test[:, 0], test[:, 1]] = False
+        self.weight = weight.astype(np.float32)
+        self.pixels = np.argwhere(weight)  # (N, 3) [view, y, x]
+        if len(self.pixels) == 0:
+            raise ValueError("the dense predictor has no training pixel (every view held out or in the test split)")
+        if not 0 <= margin < (crop + 1) // 2:
+            raise ValueError(f"config data.dense.margin={margin}: expected 0 to less than half the crop ({crop})")
+        self.crop, self.seed, self.margin = int(crop), int(seed), int(margin)
+
+    def mean_coeffs(self, *, relative: bool = False) -> np.ndarray:
+        """``(R', C)`` mean coefficients of the training pixels (``relative``: per unit of the
+        measured light, over pixels that received light)."""
+        v, y, x = self.pixels.T
+        a = self.coeffs[v, y, x]
+        if not relative:
+            return a.mean(axis=0)
+        light = self.light[v, y, x][:, None, :]  # (N, 1, C)
+        lit = light > 1e-3 * max(float(light.max()), 1e-30)
+        return np.where(lit, a / np.where(lit, light, 1.0), 0.0).sum(0) / np.maximum(lit.sum(0), 1)
+
+    def batch(self, step: int, size: int) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng([self.seed, step])
+        _, h, w = self.weight.shape
+        s = self.crop
+        m = self.margin
+        pick = self.pixels[rng.integers(0, len(self.pixels), size)]
+        off = rng.integers(m, s - m, (size, 2))
+        y0 = np.clip(pick[:, 1] - off[:, 0], 0, h - s)
+        x0 = np.clip(pick[:, 2] - off[:, 1], 0, w - s)
+        iy = y0[:, None] + np.arange(s)  # (B, S)
+        ix = x0[:, None] + np.arange(s)
+        v = pick[:, 0, None, None]
+        yy, xx = iy[:, :, None], ix[:, None, :]
+        weight = self.weight[v, yy, xx]
+        if m:
+            # Pixels within `margin` of a crop edge that cuts the image saw less context than they
+            # will in a whole view: not supervised (at the image's own edges the context is the same).
+            r = np.arange(s)
+            cut_y = ((r[None] < m) & (y0[:, None] > 0)) | ((r[None] >= s - m) & (y0[:, None] + s < h))
+            cut_x = ((r[None] < m) & (x0[:, None] > 0)) | ((r[None] >= s - m) & (x0[:, None] + s < w))
+            weight = weight * ~(cut_y[:, :, None] | cut_x[:, None, :])
+        return {
+            "inputs": self.inputs[v, yy, xx],
+            "coeffs": self.coeffs[v, yy, xx],
+            "weight": weight,
+            "light": self.light[v, yy, xx],
+        }
+
+
+def evaluate_dense(
+    apply_view: Callable, params, ds: FootprintDataset, indices: np.ndarray, *, basis: np.ndarray, max_samples: int = 0
+) -> dict[str, float]:
+    """Mean footprint metrics of a dense model over (a deterministic subset of) ``indices``: each
+    view's coefficient map predicted in one pass (``apply_view(params, image (1, H, W, Cin), light
+    (1, H, W, C))``), read at the samples' pixels."""
+    idx = np.sort(indices)
+    if max_samples and len(idx) > max_samples:
+        idx = idx[np.linspace(0, len(idx) - 1, max_samples).astype(int)]
+    if not len(idx):
+        return {}
+    dense = ds.dense()
+    d = ds.take(idx, ("targets", "coords", "view_id"))
+    sums: dict[str, list[float]] = {}
+    for vi in np.unique(d["view_id"]):
+        sel = d["view_id"] == vi
+        coeffs = apply_view(
+            params,
+            jnp.asarray(np.asarray(dense["dense_inputs"][vi : vi + 1], np.float32)),
+            jnp.asarray(np.asarray(dense["dense_light"][vi : vi + 1], np.float32)),
+        )[0]
+        pred = dense_lib.footprints_at(coeffs, jnp.asarray(d["coords"][sel], jnp.int32), jnp.asarray(basis))
+        _add_finite(sums, jax.device_get(metrics.footprint_metrics(pred, jnp.asarray(d["targets"][sel]))))
+    return _means(sums)
+
+
 def config_terms(config: ml_collections.ConfigDict, meta: Mapping[str, Any]) -> dict[str, Callable]:
     """The loss terms beside ``footprint`` that ``config.loss.weights`` switches on, built from the
     config and the dataset's metadata: ``relit`` (the relit-image loss on the dataset's training
@@ -396,12 +561,42 @@ def train_and_evaluate(
     batch_sharding = NamedSharding(mesh, P("batch"))
     replicated = NamedSharding(mesh, P())
 
-    model, param = build_model(config.model)
-    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
+    dense = is_dense(config)
+    basis = ds.basis() if dense else None
+    if dense:
+        bs = int(config.data.get("dense", {}).get("batch", 16))
+        mesh = device_mesh(bs)
+        batch_sharding = NamedSharding(mesh, P("batch"))
+        replicated = NamedSharding(mesh, P())
+        tmp = workdir / "basis.partial.npy"
+        np.save(tmp, basis)  # the run predicts coefficients in this basis (relight/evaluate read it)
+        tmp.replace(workdir / "basis.npy")
+    model, param = build_model(config.model, basis_size=None if basis is None else len(basis))
+    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
     optimizer = make_optimizer(config.optim)
     key = jax.random.key(int(config.train.seed))
     init_key, train_key = jax.random.split(key)
     state = create_state(init_key, model, optimizer, k=ds.k, in_channels=int(ds.meta["in_channels"]))
+    if dense:
+        dense_cfg = config.data.get("dense", {})
+        dense_data = DenseData(
+            ds,
+            labels,
+            split_cfg,
+            crop=int(dense_cfg.get("crop", 32)),
+            margin=int(dense_cfg.get("margin", 0)),
+            seed=int(config.train.seed),
+        )
+        # Start from the training pixels' mean coefficients everywhere: the head's bias, with its
+        # kernel zero (a random head adds O(1) noise to coefficients of order 0.01-0.1).
+        params = dict(state.params)
+        mean = dense_data.mean_coeffs(relative=param == DENSE_ENERGY)
+        params["head"] = dict(
+            params["head"],
+            bias=jnp.asarray(mean.reshape(-1), jnp.float32),
+            kernel=jnp.zeros_like(params["head"]["kernel"]),
+        )
+        state = state.replace(params=params)
     tmp = workdir / "config.partial.json"
     tmp.write_text(config.to_json_best_effort(indent=2) + "\n")
     tmp.replace(workdir / "config.json")
@@ -414,18 +609,39 @@ def train_and_evaluate(
 
     if extra_terms is None:
         extra_terms = config_terms(config, ds.meta)
-    train_step = jax.jit(make_train_step(predict, config.loss, extra_terms), donate_argnums=0)
+    footprint_term = None
+    if dense:
+        r, tile_values = len(basis), ds.k * ds.k * int(ds.meta["channels"])
+
+        relative = param == DENSE_ENERGY
+
+        def footprint_term(params, batch):
+            light = batch["light"] if relative else None
+            pred = dense_lib.apply_dense(model, params, batch["inputs"], basis_size=r, light=light)
+            return dense_lib.dense_loss(pred, batch["coeffs"], batch["weight"], tile_values=tile_values)
+
+        apply_view = jax.jit(
+            lambda p, x, light: dense_lib.apply_dense(model, p, x, basis_size=r, light=light if relative else None)
+        )
+    train_step = jax.jit(
+        make_train_step(predict, config.loss, extra_terms, footprint_term=footprint_term), donate_argnums=0
+    )
     eval_step = jax.jit(make_eval_step(predict))
     steps = int(config.train.steps)
     if config.train.get("epochs"):
         steps = int(config.train.epochs) * max(1, len(train_idx) // bs)
     log = MetricLog(workdir)
     scale = float(ds.meta["target_scale"])
-    batches = _train_batches(ds, train_idx, bs, int(config.train.seed), start_step)
+    batches = None if dense else _train_batches(ds, train_idx, bs, int(config.train.seed), start_step)
     bar = tqdm(total=steps, initial=start_step, desc=f"train {workdir.name}", unit="step", disable=not progress)
     results: dict[str, Any] = {}
 
     def evaluate_all(params) -> dict[str, Any]:
+        if dense:
+            return {
+                name: evaluate_dense(apply_view, params, ds, idx, basis=basis, max_samples=int(config.eval.max_samples))
+                for name, idx in eval_splits.items()
+            }
         return {
             name: evaluate_split(
                 eval_step,
@@ -441,7 +657,10 @@ def train_and_evaluate(
 
     try:
         for step in range(start_step, steps):
-            batch = prepare_batch(next(batches), scale, batch_sharding)
+            if dense:
+                batch = jax.device_put(dense_data.batch(step, bs), batch_sharding)
+            else:
+                batch = prepare_batch(next(batches), scale, batch_sharding)
             state, m = train_step(state, batch, train_key)
             done = step + 1
             if done % int(config.train.log_every) == 0 or done == steps:
@@ -468,7 +687,7 @@ def train_and_evaluate(
         bar.close()
         mngr.wait_until_finished()
         log.close()
-    results["train_samples"] = int(len(train_idx))
+    results["train_samples"] = int(len(dense_data.pixels) if dense else len(train_idx))
     (workdir / "final_metrics.json").write_text(json.dumps(results, indent=2) + "\n")
     return results
 

@@ -40,7 +40,9 @@ class DatasetError(ValueError):
 
 
 DTYPES = ("float16", "float32")  # the tile arrays' storage types (integers would truncate them to 0)
-DATASET_FILES = set(f"{a}.npy" for a in ARRAYS) | {"dataset.json", "basis.npy"}
+# Per view (V, H, W, ...), written with consistent targets: the dense predictor's training data.
+DENSE_ARRAYS = ("dense_inputs", "dense_coeffs", "dense_mask", "dense_light")
+DATASET_FILES = set(f"{a}.npy" for a in ARRAYS + DENSE_ARRAYS) | {"dataset.json", "basis.npy"}
 
 
 def _stage(out: Path, suffix: str) -> Path:
@@ -230,6 +232,31 @@ class FootprintDataset:
 
     def __len__(self) -> int:
         return int(self.meta["count"])
+
+    def basis(self) -> np.ndarray:
+        """The footprint basis ``(R', K, K, C)`` the consistent targets were fitted in."""
+        path = self.root / "basis.npy"
+        if not path.is_file():
+            raise DatasetError(f"{path}: missing; the dataset has no footprint basis (extract with consistent targets)")
+        return np.load(path)
+
+    def dense(self) -> dict[str, np.ndarray]:
+        """Every view's dense maps, memory-mapped: ``dense_inputs (V, H, W, Cin)`` (the HF input
+        image), ``dense_coeffs (V, H, W, R', C)`` (the dot-consistent footprints of every fitted
+        pixel in the basis, target units), ``dense_mask (V, H, W)`` (the fitted pixels) and
+        ``dense_light (V, H, W, C)`` (the measured light, 2A - black, target units)."""
+        out = {}
+        for name in DENSE_ARRAYS:
+            path = self.root / f"{name}.npy"
+            if not path.is_file():
+                raise DatasetError(
+                    f"{path}: missing; the dense predictor trains on the coefficient maps that "
+                    "`sssjax extract` writes with consistent targets (re-extract the dataset)"
+                )
+            out[name] = np.load(path, mmap_mode="r")
+            if len(out[name]) != len(self.meta["views"]):
+                raise DatasetError(f"{path}: {len(out[name])} views, dataset.json lists {len(self.meta['views'])}")
+        return out
 
     @property
     def k(self) -> int:

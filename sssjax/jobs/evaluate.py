@@ -35,8 +35,8 @@ from sssjax.io.ground_truth import has_ground_truth, read_ground_truth
 from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.decode import correspondence_preview
-from sssjax.jobs.relight import compare_figure, load_run, refined_predictor, view_inputs
-from sssjax.relight import make_model_predict, relight_streamed, relight_unstreamed
+from sssjax.jobs.relight import compare_figure, load_run, refined_predictor, view_inputs, view_model_predictor
+from sssjax.relight import relight_streamed, relight_unstreamed
 
 METHODS = (
     "unet",
@@ -479,7 +479,6 @@ def run_evaluate(
     )
     labels = ds.split(split_cfg)
     mean_tile = _mean_tile(ds, np.flatnonzero(labels == TRAIN))
-    model_fn = make_model_predict(predict, params)
     band_rows = int(config.relight.get("band_rows", 16))
     batch = int(config.relight.get("batch", 512))
     fig_dir = out / "figures"
@@ -491,6 +490,7 @@ def run_evaluate(
         name = v["name"]
         session = Session(v["session"])
         view = view_inputs(session)
+        model_fn = view_model_predictor(run_dir, config, params, predict, view)
         idx_v = np.flatnonzero(view_ids == vi)
         role_codes = np.unique(labels[idx_v])
         result["roles"][name] = SPLIT_LABEL[int(role_codes.max())] if len(role_codes) else "train"

@@ -87,9 +87,10 @@ def fit_consistent(
     decode: DecodeConfig = DecodeConfig(),
     decoded=None,
     config: dotfit.TargetFitConfig = dotfit.TargetFitConfig(),
-) -> tuple[np.ndarray, dict]:
-    """Dot-consistent targets at ``part["coords"]`` (:func:`sssjax.dotfit.view_targets`);
-    ``decoded``: the session's :func:`decode_session` result if already at hand."""
+) -> tuple[np.ndarray, dict, np.ndarray]:
+    """Dot-consistent targets at ``part["coords"]`` and the coefficient map ``(H, W, R', C)`` of
+    every fitted pixel (:func:`sssjax.dotfit.view_targets`); ``decoded``: the session's
+    :func:`decode_session` result if already at hand."""
     dots, spacing, shifts = dot_captures(session)
     dec = decoded if decoded is not None else decode_session(session, decode)
     black = session.black_frame()
@@ -98,7 +99,7 @@ def fit_consistent(
     extra, extra_pats, crosstalk = view_light_captures(session, black, dec.object_mask)
     if not config.unmix:
         crosstalk = None
-    targets, info = dotfit.view_targets(
+    targets, info, coeff_map = dotfit.view_targets(
         dot_frames=dot_frames,
         dot_shifts=shifts,
         spacing=spacing,
@@ -112,9 +113,10 @@ def fit_consistent(
         extra_patterns=extra_pats,
         crosstalk=crosstalk,
         config=config,
+        dense=True,
     )
     info["crosstalk"] = None if crosstalk is None else np.asarray(crosstalk).round(5).tolist()
-    return targets, info
+    return targets, info, coeff_map
 
 
 def extract_session(
@@ -182,6 +184,7 @@ def run_extract(
         raise ValueError(f"two sessions have the same object/view name: {names}")
     extra = {"raw_pipeline": pipeline.to_dict(), "targets": targets}
     basis = None
+    dense_maps = []
     if targets == "consistent":
         crops = np.concatenate([p["targets"] for p in parts])
         basis = basis_lib.fit_basis(crops, fit.rank, deltas=fit.deltas)
@@ -189,9 +192,23 @@ def run_extract(
         for (s, dec), part, v in tqdm(
             list(zip(opened, parts, views)), desc="extract (fit)", unit="session", disable=not progress
         ):
-            part["targets"], info = fit_consistent(s, part, basis, k=k, decoded=dec, config=fit)
+            part["targets"], info, coeff_map = fit_consistent(s, part, basis, k=k, decoded=dec, config=fit)
             extra["target_fit"]["views"][v["name"]] = info
+            fitted = np.any(coeff_map != 0, axis=(-2, -1))  # the samples' pixels the fit reached
+            hf = s.high_frequency_frames()
+            light = footprints.measured_light(hf, s.black_frame())
+            dense_maps.append((footprints.hf_input_image(hf), coeff_map, fitted, light))
     scale = footprints.target_scale(np.concatenate([p["targets"] for p in parts]))
+    files = {} if basis is None else {"basis": basis}
+    if dense_maps and len({m[0].shape for m in dense_maps}) == 1:
+        # The dense predictor's training data (sssjax.models.dense): every view's HF image and the
+        # targets of its samples as coefficients; views of one camera share a shape.
+        files["dense_inputs"] = np.stack([m[0] for m in dense_maps]).astype(dtype)
+        files["dense_coeffs"] = (np.stack([m[1] for m in dense_maps]) * scale).astype(np.float32)
+        files["dense_mask"] = np.stack([m[2] for m in dense_maps]).astype(bool)
+        files["dense_light"] = (np.stack([m[3] for m in dense_maps]) * scale).astype(np.float32)
+    elif dense_maps:
+        print("sssjax extract: views of different image sizes; no dense maps written (the dense predictor needs them)")
     write_dataset(
         out,
         parts,
@@ -200,7 +217,7 @@ def run_extract(
         target_scale=scale,
         dtype=dtype,
         extra=extra,
-        files=None if basis is None else {"basis": basis},
+        files=files,
     )
     n = sum(len(p["coords"]) for p in parts)
     print(

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -45,7 +46,7 @@ def find_dataset(run_dir: Path, recorded: str) -> Path:
 
 def load_run(run_dir: str | os.PathLike):
     """A run folder's config, dataset metadata, params and predict function."""
-    from sssjax.train import make_predict, restore_params
+    from sssjax.train import is_dense, make_predict, restore_params, run_basis
 
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
@@ -55,8 +56,38 @@ def load_run(run_dir: str | os.PathLike):
     config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
     meta = FootprintDataset(config.data.dataset).meta
     params, model, param, step = restore_params(run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"]))
-    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
+    basis = run_basis(run_dir) if is_dense(config) else None
+    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
     return config, meta, params, predict, step
+
+
+def view_model_predictor(run_dir: str | os.PathLike, config, params, predict: Callable, view: dict) -> Callable:
+    """The run's model as ``fn(x_in (B, K, K, Cin), e_in (B, C), centres (B, 2)) -> (B, K, K, C)``
+    footprints for one view (:func:`sssjax.relight.relight_streamed`'s interface). A tile model
+    predicts each tile; a dense model (:mod:`sssjax.models.dense`) predicts the view's whole
+    coefficient map once, from ``view["inputs"]``, and reads it at ``centres`` (padding rows,
+    ``centres = -1``, get zero footprints)."""
+    from sssjax.models import dense as dense_lib
+    from sssjax.train import DENSE_ENERGY, build_model, is_dense, run_basis
+
+    if not is_dense(config):
+        return make_model_predict(predict, params)
+    basis = jnp.asarray(run_basis(run_dir), jnp.float32)
+    model, param = build_model(config.model, basis_size=len(basis))
+    scale = float(FootprintDataset(config.data.dataset).meta["target_scale"])
+    image = jnp.asarray(view["inputs"], jnp.float32)[None]
+    light = jnp.asarray(view["light"] * scale, jnp.float32)[None] if param == DENSE_ENERGY else None
+    coeffs = jax.jit(lambda p, x, e: dense_lib.apply_dense(model, p, x, basis_size=len(basis), light=e))(
+        params, image, light
+    )[0]
+
+    @jax.jit
+    def at(centres):
+        ok = centres[:, 0] >= 0
+        fp = dense_lib.footprints_at(coeffs, jnp.where(ok[:, None], centres, 0), basis)
+        return fp * ok[:, None, None, None]
+
+    return lambda x_in, e_in, centres: at(jnp.asarray(centres, jnp.int32))
 
 
 def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> dict[str, np.ndarray]:
@@ -233,7 +264,7 @@ def run_relight(
         print(f"sssjax relight: {e}; the colour matrix is written to {out_dir} only", file=sys.stderr)
         color_dir = None
     view = view_inputs(session)
-    model_fn = make_model_predict(predict, params)
+    model_fn = view_model_predictor(run_dir, config, params, predict, view)
     if refine_energy:
         model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch)
 

@@ -20,16 +20,20 @@ MODELS: Mapping[str, Callable[..., nn.Module]] = MappingProxyType(
     {
         "attention_unet": functools.partial(UNet, attention=True),
         "unet": functools.partial(UNet, attention=False),
+        # Fully convolutional: the whole HF image to per-pixel basis coefficients (sssjax.models.dense).
+        "dense_attention_unet": functools.partial(UNet, attention=True),
     }
 )
+DENSE_MODELS = frozenset({"dense_attention_unet"})
 
 
 def get_model(name: str, *, conv_impl: str = "auto", **kwargs: Any) -> nn.Module:
     """Build the model registered under ``name``.
 
     Args:
-      name: ``"attention_unet"`` (``UNet(attention=True)``) or ``"unet"``
-        (``UNet(attention=False)``).
+      name: ``"attention_unet"`` (``UNet(attention=True)``), ``"unet"``
+        (``UNet(attention=False)``) or ``"dense_attention_unet"`` (the attention net run over whole
+        images to basis coefficients, :mod:`sssjax.models.dense`).
       conv_impl: how the layers are computed (``"auto"``, ``"xla"``, ``"im2col"``, ``"cpu"``,
         ``"native"``; :mod:`sssjax.models.layers`), resolved here, once, to the model's ``ops``.
       **kwargs: further ``UNet`` fields (``features``, ``norm``, ``output_activation``,
@@ -48,4 +52,4 @@ def get_model(name: str, *, conv_impl: str = "auto", **kwargs: Any) -> nn.Module
     return MODELS[name](ops=resolve_ops(conv_impl), **kwargs)
 
 
-__all__ = ["CONV_IMPLS", "MODELS", "AttentionGate", "UNet", "UNetOps", "get_model", "resolve_ops"]
+__all__ = ["CONV_IMPLS", "DENSE_MODELS", "MODELS", "AttentionGate", "UNet", "UNetOps", "get_model", "resolve_ops"]

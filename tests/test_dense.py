@@ -1,0 +1,196 @@
+"""The dense predictor (sssjax.models.dense): coefficient maps, its loss, its data and its training."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import smoke_train_config
+from sssjax import basis as basis_lib
+from sssjax.io.dataset import HELDOUT_VIEW, TEST, FootprintDataset, SplitConfig
+from sssjax.models import dense as dense_lib, get_model
+from sssjax.train import DenseData, mean_footprint_baseline, train_and_evaluate
+
+R, C, K = 5, 3, 8
+
+
+@pytest.fixture(scope="module")
+def net():
+    model = get_model(
+        "dense_attention_unet", features=(8, 16), norm="layer", out_channels=R * C, output_activation="none"
+    )
+    params = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 8, 8, 18)))["params"]
+    return model, params
+
+
+def test_apply_dense_any_size_and_tile_centre(net) -> None:
+    """apply_dense maps (B, H, W, Cin) images of sizes the U-Net cannot take directly (13 x 10) to
+    (B, H, W, R', C) coefficients equal to the net's output on the zero-padded image; tile_predict
+    is the footprint of the coefficients at each tile's centre pixel, clipped at 0."""
+    model, params = net
+    x = jax.random.uniform(jax.random.key(1), (2, 13, 10, 18))
+    a = dense_lib.apply_dense(model, params, x, basis_size=R)
+    assert a.shape == (2, 13, 10, R, C)
+    padded = model.apply({"params": params}, jnp.pad(x, ((0, 0), (0, 1), (0, 0), (0, 0))))
+    np.testing.assert_allclose(a, padded[:, :13, :10].reshape(2, 13, 10, R, C), rtol=1e-5, atol=1e-6)
+    basis = basis_lib.fit_basis(np.random.default_rng(0).random((50, K, K, C)), R - 1)
+    tiles = jax.random.uniform(jax.random.key(2), (3, K, K, 18))
+    got = dense_lib.tile_predict(model, basis)(params, tiles, None)
+    centre = dense_lib.apply_dense(model, params, tiles, basis_size=R)[:, K // 2, K // 2]
+    np.testing.assert_allclose(got, np.maximum(basis_lib.reconstruct(centre, basis), 0), rtol=1e-5, atol=1e-6)
+
+
+def test_dense_model_is_local(net) -> None:
+    """With a per-pixel norm the dense model's coefficients at a pixel depend only on the image
+    near it: the same 24 x 24 patch inside two different 32 x 32 images gives the same output at
+    the patch's centre pixel (what lets a model trained on crops predict whole views), and a
+    GroupNorm dense model (statistics over the whole image) is refused."""
+    model, params = net
+    rng = np.random.default_rng(4)
+    a, b = rng.random((2, 1, 32, 32, 18), np.float32)
+    b[:, 4:28, 4:28] = a[:, 4:28, 4:28]
+    ya = dense_lib.apply_dense(model, params, jnp.asarray(a), basis_size=R)
+    yb = dense_lib.apply_dense(model, params, jnp.asarray(b), basis_size=R)
+    np.testing.assert_allclose(ya[0, 16, 16], yb[0, 16, 16], rtol=1e-4, atol=1e-5)
+    from sssjax.train import build_model
+
+    with pytest.raises(ValueError, match="model.norm='group'"):
+        build_model({"name": "dense_attention_unet", "norm": "group", "features": (8, 16)}, basis_size=R)
+
+
+def test_banded_pass_equals_the_whole_image(net) -> None:
+    """apply_dense_banded (bands of 16 rows with 24 rows of context, a height that is not a
+    multiple of the band) equals the whole-image pass of a per-pixel-norm model, light scaling
+    included."""
+    model, params = net
+    x = jax.random.uniform(jax.random.key(5), (40, 20, 18))
+    light = jax.random.uniform(jax.random.key(6), (40, 20, C))
+    whole = dense_lib.apply_dense(model, params, x[None], basis_size=R, light=light[None])[0]
+    banded = dense_lib.apply_dense_banded(model, params, x, basis_size=R, band_rows=16, halo=24, light=light)
+    assert banded.shape == (40, 20, R, C)
+    np.testing.assert_allclose(banded, whole, rtol=1e-4, atol=1e-5)
+
+
+def test_dense_loss_is_the_footprint_mse() -> None:
+    """With an orthonormal basis the weighted coefficient loss equals the mean squared error of the
+    reconstructed K x K x C footprints over the weighted pixels (brute force in NumPy float64)."""
+    rng = np.random.default_rng(3)
+    basis = basis_lib.fit_basis(rng.random((60, K, K, C)), R - 1)
+    p, t = rng.normal(size=(2, 4, 4, R, C)), rng.normal(size=(2, 4, 4, R, C))
+    w = (rng.random((2, 4, 4)) > 0.4).astype(np.float64)
+    got = float(dense_lib.dense_loss(jnp.asarray(p), jnp.asarray(t), jnp.asarray(w), tile_values=K * K * C))
+    fp = lambda a: np.einsum("...rc,rijc->...ijc", a, basis.astype(np.float64))  # noqa: E731
+    err = ((fp(p) - fp(t)) ** 2).mean(axis=(-3, -2, -1))
+    np.testing.assert_allclose(got, (w * err).sum() / w.sum(), rtol=1e-4)
+
+
+def test_dense_data_respects_the_split(smoke_dataset) -> None:
+    """The dense training data leaves out every block holding a test sample and keeps the other
+    fitted pixels; a dataset whose every view is held out is a clear error; its crops are slices
+    of the views' maps, the same for the same (seed, step); a margin leaves the crop's interior
+    weights as they were and drops some near its edges."""
+    ds = FootprintDataset(smoke_dataset)
+    held = SplitConfig(kind="blocked", block=8, heldout_views=("soap/front",))
+    with pytest.raises(ValueError, match="no training pixel"):
+        DenseData(ds, ds.split(held), held, crop=16, seed=0)
+    split = SplitConfig(kind="blocked", block=8, test_fraction=0.3)
+    labels = ds.split(split)
+    assert not np.any(labels == HELDOUT_VIEW)
+    data = DenseData(ds, labels, split, crop=16, seed=0)
+    dense = ds.dense()
+    coords, view_id = np.asarray(ds.arrays["coords"]), np.asarray(ds.arrays["view_id"])
+    test = coords[labels == TEST]
+    tv = view_id[labels == TEST]
+    assert len(test) and np.all(data.weight[tv, test[:, 0], test[:, 1]] == 0)
+    for vi in range(len(ds.meta["views"])):
+        blocks = {(y // 8, x // 8) for y, x in coords[(view_id == vi) & (labels == TEST)]}
+        keep = np.argwhere(np.asarray(dense["dense_mask"][vi]))
+        inside = [tuple(p) for p in keep if (p[0] // 8, p[1] // 8) in blocks]
+        outside = [tuple(p) for p in keep if (p[0] // 8, p[1] // 8) not in blocks]
+        assert len(outside) and all(data.weight[vi, y, x] == 1 for y, x in outside)
+        assert all(data.weight[vi, y, x] == 0 for y, x in inside)
+    b1, b2 = data.batch(7, 4), data.batch(7, 4)
+    for key in b1:
+        np.testing.assert_array_equal(b1[key], b2[key])
+    assert b1["inputs"].shape == (4, 16, 16, 18) and b1["coeffs"].shape[:3] == (4, 16, 16)
+    assert b1["weight"].sum() > 0
+    # every crop is a window of one view's arrays
+    flat = np.asarray(dense["dense_inputs"], np.float32)
+
+    def where(crop):
+        for v in range(len(flat)):
+            for y in range(flat.shape[1] - 15):
+                for x in range(flat.shape[2] - 15):
+                    if np.array_equal(flat[v, y : y + 16, x : x + 16], crop):
+                        return v, y, x
+        raise AssertionError("a crop is no window of the views")
+
+    for i in range(4):
+        v, y, x = where(b1["inputs"][i])
+        np.testing.assert_array_equal(b1["weight"][i], data.weight[v, y : y + 16, x : x + 16])
+    # With a margin, pixels within it of a crop edge that cuts the image are not supervised.
+    edged = DenseData(ds, labels, split, crop=16, seed=0, margin=4).batch(7, 4)
+    h, w = data.weight.shape[1:]
+    for i in range(4):
+        v, y, x = where(edged["inputs"][i])
+        want = data.weight[v, y : y + 16, x : x + 16].copy()
+        if y > 0:
+            want[:4] = 0
+        if y + 16 < h:
+            want[12:] = 0
+        if x > 0:
+            want[:, :4] = 0
+        if x + 16 < w:
+            want[:, 12:] = 0
+        np.testing.assert_array_equal(edged["weight"][i], want)
+
+
+def test_consistent_dense_maps_match_the_targets(smoke_dataset) -> None:
+    """The dataset's dense coefficient map holds the consistent targets: reconstructed at the
+    samples' pixels (and clipped at 0) it equals the stored targets to float16 storage rounding, and
+    its mask is exactly the samples the fit reached."""
+    ds = FootprintDataset(smoke_dataset)
+    dense, basis = ds.dense(), ds.basis()
+    vid = np.asarray(ds.arrays["view_id"])
+    idx = np.flatnonzero(vid == 0)
+    d = ds.take(idx, ("targets", "coords"))
+    fp = np.asarray(dense_lib.footprints_at(jnp.asarray(dense["dense_coeffs"][0]), jnp.asarray(d["coords"]), basis))
+    ok = d["targets"].sum(axis=(1, 2, 3)) > 0
+    rel = np.linalg.norm(fp[ok] - d["targets"][ok]) / np.linalg.norm(d["targets"][ok])
+    assert rel < 2e-3, rel
+    mask = np.zeros(dense["dense_mask"].shape[1:], bool)
+    mask[d["coords"][ok, 0], d["coords"][ok, 1]] = True
+    np.testing.assert_array_equal(np.asarray(dense["dense_mask"][0]), mask)
+
+
+def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
+    """A short dense training (300 steps on 16 x 16 crops, the paper's random split) brings the
+    test samples' footprint MSE, predicted from whole views, under 0.7x that of the training mean
+    footprint (measured 0.45x; the tile U-Net reaches 0.74x in the same test); the run keeps its
+    basis, and relighting's view predictor gives finite, non-negative footprints, zero for padding."""
+    from sssjax.jobs.relight import load_run, view_model_predictor, view_inputs
+    from sssjax.io.session import Session
+    from sssjax.io.dataset import TRAIN
+
+    config = smoke_train_config(smoke_dataset, train__steps=300, train__eval_every=300)
+    config.model.name = "dense_attention_unet"
+    config.model.norm = "layer"
+    config.data.split.kind = "random"
+    res = train_and_evaluate(config, tmp_path / "run", progress=False)
+    ds = FootprintDataset(smoke_dataset)
+    labels = ds.split(SplitConfig(**config.data.split.to_dict()))
+    base = mean_footprint_baseline(ds, np.flatnonzero(labels == TRAIN), np.flatnonzero(labels == TEST))
+    print("dense test mse", res["test"]["mse"], "mean-footprint mse", base["mse"])
+    assert res["test"]["mse"] < 0.7 * base["mse"]
+    np.testing.assert_array_equal(np.load(tmp_path / "run" / "basis.npy"), ds.basis())
+    cfg, _, params, predict, _ = load_run(tmp_path / "run")
+    session = Session(ds.meta["views"][0]["session"])
+    view = view_inputs(session)
+    fn = view_model_predictor(tmp_path / "run", cfg, params, predict, view)
+    idx = np.flatnonzero(np.asarray(ds.arrays["view_id"]) == 0)[:5]
+    centres = np.concatenate([np.asarray(ds.arrays["coords"])[idx], -np.ones((1, 2), np.int64)])
+    got = np.asarray(fn(None, None, centres))
+    assert got.shape == (6, ds.k, ds.k, 3) and np.all(got[-1] == 0) and np.all(got[:-1] >= 0)
+    assert got[:-1].sum() > 0
