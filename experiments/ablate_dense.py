@@ -24,11 +24,11 @@ SWEEP = ["model=attention_unet", "model=dense_attention_unet"]
 def get_config(arg=None):
     a = parse_arg(arg)
     c = common.get_base_config(smoke=bool(a.get("smoke", False)))
-    c.model.name = {"attention_unet": "attention_unet", "dense_attention_unet": "dense_attention_unet"}[
-        a.get("model", "attention_unet")
-    ]
-    if c.model.name == "dense_attention_unet":
-        c.model.norm = "layer"  # per pixel: GroupNorm's image statistics would tie a pixel to its crop
+    model = a.get("model", "dense_attention_unet")
+    if model == "attention_unet":
+        common.use_tile_model(c)
+    elif model != "dense_attention_unet":
+        raise ValueError(f"ablate_dense.py: model={model!r}, expected attention_unet or dense_attention_unet")
     if "steps" in a:
         c.train.steps = int(a["steps"])
     return c

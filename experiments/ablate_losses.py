@@ -20,7 +20,7 @@ def get_config(arg=None):
     a = parse_arg(arg)
     c = common.get_base_config(smoke=bool(a.get("smoke", False)))
     c.loss.name = a.get("loss", "mse")
-    c.model.name = {"unet": "unet", "attention_unet": "attention_unet"}[a.get("model", "attention_unet")]
+    common.use_tile_model(c, {"unet": "unet", "attention_unet": "attention_unet"}[a.get("model", "attention_unet")])
     if "steps" in a:
         c.train.steps = int(a["steps"])
     return c

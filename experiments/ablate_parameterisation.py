@@ -20,7 +20,7 @@ SWEEP = [f"param={p}" for p in PARAMS] + [f"param={p},relit=0.5" for p in PARAMS
 
 def get_config(arg=None):
     a = parse_arg(arg)
-    c = common.get_base_config(smoke=bool(a.get("smoke", False)))
+    c = common.use_tile_model(common.get_base_config(smoke=bool(a.get("smoke", False))))
     c.model.parameterisation = a.get("param", "raw")
     c.loss.weights.relit = float(a.get("relit", 0.0))
     if "steps" in a:

@@ -30,7 +30,7 @@ VARIANTS = {
 
 def get_config(arg=None):
     a = parse_arg(arg)
-    c = common.get_base_config(smoke=bool(a.get("smoke", False)))
+    c = common.use_tile_model(common.get_base_config(smoke=bool(a.get("smoke", False))))  # crop targets: tiles only
     if "steps" in a:
         c.train.steps = int(a["steps"])
     return c

@@ -51,9 +51,12 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.data.demosaic = "malvar2004"
 
     c.model = ml_collections.ConfigDict()
-    c.model.name = "attention_unet"
+    # The dense predictor (the Attention U-Net over whole views to basis coefficients) won the
+    # ablation against the paper's tile model (experiments/ablate_dense.py, README): the tile
+    # model is model.name = "attention_unet" with model.norm = "group".
+    c.model.name = "dense_attention_unet"
     c.model.features = (16, 32) if smoke else (16, 32, 64)
-    c.model.norm = "group"
+    c.model.norm = "layer"  # per pixel (a dense model's norm must not span the image)
     c.model.output_activation = "softplus"
     c.model.conv_impl = "auto"
     c.model.parameterisation = "energy_correction"  # won the ablation (experiments/ablate_parameterisation.py)
@@ -79,6 +82,15 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.eval = ml_collections.ConfigDict(dict(max_samples=256 if smoke else 4096))
 
     c.relight = ml_collections.ConfigDict(dict(band_rows=16 if smoke else 32, batch=256 if smoke else 1024))
+    return c
+
+
+def use_tile_model(c: ml_collections.ConfigDict, name: str = "attention_unet") -> ml_collections.ConfigDict:
+    """The paper's tile model (``attention_unet`` or ``unet``, GroupNorm over each tile) in place
+    of the default dense predictor: the ablations of the paper's losses, parameterisations, target
+    kinds and the relit-image loss are about it."""
+    c.model.name = name
+    c.model.norm = "group"
     return c
 
 

@@ -9,10 +9,10 @@ default here is a fixed step budget at lr 1e-3 (see the closing notes for reache
 Pass ``epochs=150`` for the paper's schedule (hours on a CPU).
 
 Training targets are the dot-consistent footprints (``data.targets = "consistent"``, docs/fidelity.md).
-Expected (default size, 2 CPU cores, about 8 minutes): relit PSNR against the noiseless capture
-on the unseen soap2 of about 30-33 dB for the U-Net and 32-38 dB with energies refined from the
-view's white/HF captures (``unet_refined``), beside a pipeline ceiling of 34-42 dB; the targets
-themselves 35-38 dB (README, "Quick start").
+The model is the dense predictor (the Attention U-Net over whole views to per-pixel basis
+coefficients, ``sssjax.models.dense``); ``model=tile`` trains the paper's tile U-Net instead
+(docs/fidelity.md, "Dense predictor vs the paper's tile U-Net"). README, "Quick start", has the
+numbers this config reaches.
 """
 
 import common
@@ -22,6 +22,10 @@ from sssjax.config import parse_arg
 def get_config(arg=None):
     a = parse_arg(arg)
     c = common.get_base_config(smoke=bool(a.get("smoke", False)))
+    if a.get("model", "dense") == "tile":  # the paper's tile Attention U-Net instead of the dense predictor
+        common.use_tile_model(c)
+    elif a.get("model", "dense") != "dense":
+        raise ValueError(f"paper.py: model={a.get('model')!r}, expected 'dense' (default) or 'tile'")
     c.loss.name = a.get("loss", "mse")
     if "steps" in a:
         c.train.steps = int(a["steps"])

@@ -51,7 +51,7 @@ def get_config(arg=None):
     if size not in ("smoke", "default"):
         raise ValueError(f"size must be 'smoke' or 'default', got {size!r}")
     smoke = size == "smoke"
-    c = common.get_base_config(smoke=smoke)
+    c = common.use_tile_model(common.get_base_config(smoke=smoke))
     c.sim.size = size
     c.sim.train_views = ["soap/front"]
     c.sim.test_views = ["soap/back"]

@@ -562,6 +562,8 @@ def train_and_evaluate(
     replicated = NamedSharding(mesh, P())
 
     dense = is_dense(config)
+    if dense:
+        ds.dense()  # its maps exist (a clear error for crop-target datasets) before anything is written
     basis = ds.basis() if dense else None
     if dense:
         bs = int(config.data.get("dense", {}).get("batch", 16))

@@ -53,6 +53,10 @@ def smoke_train_config(dataset, **overrides):
     from sssjax.config import load_config
 
     c = load_config("experiments/paper.py:smoke")
+    # The paper's tile model: the tests of parameterisations, losses and training mechanics are
+    # about it; tests/test_dense.py (and the demo and notebooks, on the default) cover the dense one.
+    c.model.name = "attention_unet"
+    c.model.norm = "group"
     c.data.dataset = str(dataset)
     for key, value in overrides.items():
         section, name = key.split("__")

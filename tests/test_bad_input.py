@@ -455,3 +455,17 @@ def test_decode_is_kept_and_redone_when_a_frame_changes(full_dots_session, tmp_p
     assert cache_key(session, DecodeConfig()) != old
     (s / "decoded" / f"{cache_key(session, DecodeConfig())}.npz").write_bytes(b"damaged")
     np.testing.assert_array_equal(decode_session(session).mask, kept.mask)
+
+
+def test_dense_model_on_crop_targets_is_a_clear_error(tmp_path, crop_dataset):
+    """Training the dense predictor on a crop-target dataset (no coefficient maps) stops before
+    anything is written, naming the missing file and the tile model that trains on crop targets."""
+    from sssjax.io.dataset import DatasetError
+    from sssjax.train import train_and_evaluate
+
+    cfg = smoke_train_config(crop_dataset, train__steps=2)
+    cfg.model.name, cfg.model.norm = "dense_attention_unet", "layer"
+    with pytest.raises(DatasetError, match=r"dense_inputs\.npy: missing.*crop targets.*attention_unet"):
+        train_and_evaluate(cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "config.json").exists()
+

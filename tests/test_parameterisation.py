@@ -53,7 +53,7 @@ def test_gradients_flow_through_normalisation(nets):
         model, param, params = out[p]
         target = jax.random.uniform(jax.random.key(2), (4, K, K, 3))
         predict = make_predict(model, param)
-        g = jax.grad(lambda q: jnp.mean((predict(q, x, jnp.ones((4, 3))) - target) ** 2))(params)
+        g = jax.jit(jax.grad(lambda q: jnp.mean((predict(q, x, jnp.ones((4, 3))) - target) ** 2)))(params)
         leaves = jax.tree.leaves(g)
         assert all(bool(jnp.all(jnp.isfinite(v))) for v in leaves)
         assert float(jnp.abs(g["head"]["kernel"]).sum()) > 0

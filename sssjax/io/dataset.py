@@ -249,9 +249,16 @@ class FootprintDataset:
         for name in DENSE_ARRAYS:
             path = self.root / f"{name}.npy"
             if not path.is_file():
+                kind = self.meta.get("targets", "crop")
                 raise DatasetError(
                     f"{path}: missing; the dense predictor trains on the coefficient maps that "
-                    "`sssjax extract` writes with consistent targets (re-extract the dataset)"
+                    "`sssjax extract` writes with consistent targets ("
+                    + (
+                        f"this dataset has {kind} targets: train the tile model, model.name='attention_unet' "
+                        "with model.norm='group', or extract consistent targets)"
+                        if kind != "consistent"
+                        else "re-extract the dataset)"
+                    )
                 )
             out[name] = np.load(path, mmap_mode="r")
             if len(out[name]) != len(self.meta["views"]):

@@ -164,7 +164,7 @@ def run_adapt(
 
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.decode import decode_session
-    from sssjax.train import make_predict, restore_params
+    from sssjax.train import is_dense, make_predict, restore_params, run_basis
 
     if steps < 0:
         raise ValueError(f"steps: expected >= 0 adaptation steps, got {steps}")
@@ -187,7 +187,8 @@ def run_adapt(
             f"session (it has {relight})"
         )
     params, model, param, ckpt_step = restore_params(run_dir, config, k=k, in_channels=cin)
-    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
+    basis = run_basis(run_dir) if is_dense(config) else None  # a dense model, read at each tile's centre
+    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
     dec = decode_session(session)
     view = relit_views.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=dec)
     train_names = [n for n in names if n.startswith("psp_") or (n in relight and n not in holdout)]
