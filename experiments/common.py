@@ -17,7 +17,8 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.sim.seed = 0
     c.sim.cfa = "RGGB"  # raw captures, like the paper's camera
     # Training views (with dots), test views (held out, with dots for ground truth), unseen object.
-    c.sim.train_views = ["soap/front", "leaf/front"] if smoke else ["soap/front", "orange/front", "leaf/front"]
+    # smoke: one training object is enough to exercise every role (train, held-out view, unseen object)
+    c.sim.train_views = ["soap/front"] if smoke else ["soap/front", "orange/front", "leaf/front"]
     c.sim.test_views = ["soap/back"]
     c.sim.unseen_views = ["soap2/front"]
     c.sim.dot_stride = 2 if smoke else 1  # capture every n-th dot shift per axis (1 = the full m x m grid)
