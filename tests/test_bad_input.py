@@ -468,4 +468,3 @@ def test_dense_model_on_crop_targets_is_a_clear_error(tmp_path, crop_dataset):
     with pytest.raises(DatasetError, match=r"dense_inputs\.npy: missing.*crop targets.*attention_unet"):
         train_and_evaluate(cfg, tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "config.json").exists()
-
