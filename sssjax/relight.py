@@ -202,7 +202,47 @@ def energy_gains(
     def adj(r):
         return jnp.sum(splat_lib.gather(footprints, r) * weights * m, axis=0)
 
-    ones = jnp.ones(frames.shape[1:], footprints.dtype)
+    return _solve_gains(fwd, adj, frames, mask, damping=damping, smoothness=smoothness, iterations=iterations)
+
+
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def energy_gains_lowrank(
+    coeffs: jax.Array,
+    basis: jax.Array,
+    weights: jax.Array,
+    frames: jax.Array,
+    mask: jax.Array,
+    *,
+    damping: float = 0.01,
+    smoothness: float = 0.0,
+    iterations: int = 60,
+) -> jax.Array:
+    """:func:`energy_gains` of low-rank footprints, coefficients ``(H, W, R', C)`` in ``basis``
+    ``(R', K, K, C)``: the same problem with the splat as FFT convolutions
+    (:func:`sssjax.lowrank.splat_lowrank`) and its adjoint by ``jax.linear_transpose``, so no
+    ``(H, W, K, K, C)`` footprint array exists (a full-resolution view). Returns ``(H, W, C)``."""
+    from sssjax.lowrank import splat_lowrank
+
+    m = mask[None, :, :, None].astype(coeffs.dtype)
+    a = jnp.where(mask[..., None, None], coeffs, 0.0)
+
+    def fwd(g):
+        return splat_lowrank(a, basis, weights * (g[None] * m))
+
+    ones = jnp.ones(frames.shape[1:], coeffs.dtype)
+    transpose = jax.linear_transpose(fwd, ones)
+
+    def adj(r):
+        return transpose(r)[0]
+
+    return _solve_gains(fwd, adj, frames, mask, damping=damping, smoothness=smoothness, iterations=iterations)
+
+
+def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):
+    """Conjugate gradients on ``(A^T A + lam + mu L) d = A^T (E - A 1)`` for ``g = 1 + d``
+    (:func:`energy_gains`), ``A`` given by ``fwd`` / ``adj``."""
+    m = mask[None, :, :, None].astype(frames.dtype)
+    ones = jnp.ones(frames.shape[1:], frames.dtype)
     b = frames - fwd(ones)  # solve for d = g - 1, damped towards 0
     diag = jnp.sum(adj(fwd(ones)) * ones) / jnp.maximum(jnp.sum(m) * frames.shape[-1], 1.0)
     lam, mu = damping * diag, smoothness * diag

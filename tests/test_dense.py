@@ -194,3 +194,48 @@ def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
     got = np.asarray(fn(None, None, centres))
     assert got.shape == (6, ds.k, ds.k, 3) and np.all(got[-1] == 0) and np.all(got[:-1] >= 0)
     assert got[:-1].sum() > 0
+
+
+def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
+    """For a coefficient map whose footprints are non-negative (a non-negative basis, positive
+    coefficients), the dense run's relighting operator (FFT convolutions of the map) equals
+    relight_streamed of the same footprints read per pixel, and energy_gains_lowrank equals
+    energy_gains on those footprints (the low-rank path changes the cost, not the answer)."""
+    from sssjax.jobs.relight import coefficient_predictor, lowrank_relighter
+    from sssjax.relight import energy_gains, energy_gains_lowrank, predict_footprints, relight_streamed
+    from sssjax import splat as splat_lib
+
+    rng = np.random.default_rng(7)
+    h = w = 24
+    k = 8
+    basis = rng.random((2, k, k, C)).astype(np.float32)
+    coeffs = jnp.asarray(rng.random((h, w, 2, C)).astype(np.float32))
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    view = {
+        "correspondence": np.stack([xx * 0.6 + 0.3, yy * 0.6 + 0.2], -1),
+        "mask": rng.random((h, w)) < 0.7,
+        "inputs": np.zeros((h, w, 18), np.float32),
+    }
+    pats = rng.random((3, 16, 16, C)).astype(np.float32)
+    fast = lowrank_relighter(coeffs, jnp.asarray(basis), view, scale=2.0, chunk=2)(pats)
+    fn = coefficient_predictor(coeffs, jnp.asarray(basis))
+    slow = relight_streamed(
+        fn,
+        inputs=view["inputs"],
+        energy=None,
+        correspondence=view["correspondence"],
+        mask=view["mask"],
+        patterns=pats,
+        k=k,
+        band_rows=8,
+        batch=64,
+    )
+    np.testing.assert_allclose(fast, slow / 2.0, rtol=1e-4, atol=1e-5 * float(np.abs(slow).max()))
+    fp = predict_footprints(fn, inputs=view["inputs"], energy=None, mask=view["mask"], k=k, batch=64)
+    corr = np.where(view["mask"][..., None], view["correspondence"], np.nan)
+    wts = splat_lib.sample_projector(jnp.asarray(pats), jnp.asarray(corr, jnp.float32))
+    frames = jnp.asarray(np.asarray(splat_lib.splat(jnp.asarray(fp), wts)) * rng.uniform(0.8, 1.2, (3, h, w, C)))
+    mask = jnp.asarray(view["mask"])
+    g1 = energy_gains(jnp.asarray(fp), wts, frames, mask, iterations=20)
+    g2 = energy_gains_lowrank(coeffs, jnp.asarray(basis), wts, frames, mask, iterations=20)
+    np.testing.assert_allclose(g2, g1, rtol=1e-3, atol=1e-4)

@@ -35,7 +35,17 @@ from sssjax.io.ground_truth import has_ground_truth, read_ground_truth
 from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.decode import correspondence_preview
-from sssjax.jobs.relight import compare_figure, load_run, refined_predictor, view_inputs, view_model_predictor
+from sssjax.jobs.relight import (
+    coefficient_predictor,
+    compare_figure,
+    dense_coefficients,
+    load_run,
+    lowrank_relighter,
+    refined_coefficients,
+    refined_predictor,
+    view_inputs,
+    view_model_predictor,
+)
 from sssjax.relight import relight_streamed, relight_unstreamed
 
 METHODS = (
@@ -470,8 +480,11 @@ def run_evaluate(
     """The evaluate verb: see the module docstring."""
     from tqdm import tqdm
 
+    from sssjax.train import is_dense
+
     run_dir, out = Path(run_dir), Path(out)
     config, meta, params, predict, step = load_run(run_dir)
+    dense_run = is_dense(config)
     ds = FootprintDataset(config.data.dataset)
     k, scale = ds.k, float(meta["target_scale"])
     split_cfg = SplitConfig(
@@ -490,7 +503,17 @@ def run_evaluate(
         name = v["name"]
         session = Session(v["session"])
         view = view_inputs(session)
-        model_fn = view_model_predictor(run_dir, config, params, predict, view)
+        dense_relit: dict[str, Callable] = {}
+        if dense_run:  # one pass of the model; relit by FFT convolutions (sssjax.lowrank)
+            coeffs, basis = dense_coefficients(run_dir, config, params, view)
+            model_fn = coefficient_predictor(coeffs, basis)
+            dense_relit["unet"] = lowrank_relighter(coeffs, basis, view, scale=scale)
+            if "unet_refined" in methods:
+                refined = refined_coefficients(session, view, coeffs, basis, scale=scale)
+                dense_relit["unet_refined"] = lowrank_relighter(refined, basis, view, scale=scale)
+                refined_fn = coefficient_predictor(refined, basis)
+        else:
+            model_fn = view_model_predictor(run_dir, config, params, predict, view)
         idx_v = np.flatnonzero(view_ids == vi)
         role_codes = np.unique(labels[idx_v])
         result["roles"][name] = SPLIT_LABEL[int(role_codes.max())] if len(role_codes) else "train"
@@ -509,9 +532,14 @@ def run_evaluate(
             target_kind=str(ds.meta.get("targets", "crop")),
         )
         if "unet_refined" in methods and "unet" in preds:
-            preds["unet_refined"] = refined_predictor(session, view, preds["unet"], k=k, scale=scale, batch=batch)
+            preds["unet_refined"] = (
+                refined_fn
+                if dense_relit
+                else refined_predictor(session, view, preds["unet"], k=k, scale=scale, batch=batch)
+            )
         preds = {m: f for m, f in preds.items() if m in methods}
         image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}
+        image_methods.update({m: f for m, f in dense_relit.items() if m in methods})
         # Footprint metrics per split on (a deterministic subset of) this view's tiles.
         result["footprints"][name] = {}
         for code in np.unique(labels[idx_v]):
@@ -541,7 +569,7 @@ def run_evaluate(
         result["relit"][name] = evaluate_view(
             name,
             session,
-            predictors=preds,
+            predictors={m: f for m, f in preds.items() if m not in dense_relit},
             view=view,
             k=k,
             scale=scale,

@@ -61,25 +61,30 @@ def load_run(run_dir: str | os.PathLike):
     return config, meta, params, predict, step
 
 
-def view_model_predictor(run_dir: str | os.PathLike, config, params, predict: Callable, view: dict) -> Callable:
-    """The run's model as ``fn(x_in (B, K, K, Cin), e_in (B, C), centres (B, 2)) -> (B, K, K, C)``
-    footprints for one view (:func:`sssjax.relight.relight_streamed`'s interface). A tile model
-    predicts each tile; a dense model (:mod:`sssjax.models.dense`) predicts the view's whole
-    coefficient map once, from ``view["inputs"]``, and reads it at ``centres`` (padding rows,
-    ``centres = -1``, get zero footprints)."""
+def dense_coefficients(run_dir: str | os.PathLike, config, params, view: dict) -> tuple[jax.Array, jax.Array]:
+    """A dense run's coefficient map ``(H, W, R', C)`` of one view (one banded pass of the model
+    over ``view["inputs"]``, :func:`sssjax.models.dense.apply_dense_banded`; target units) and its
+    basis ``(R', K, K, C)``."""
     from sssjax.models import dense as dense_lib
-    from sssjax.train import DENSE_ENERGY, build_model, is_dense, run_basis
+    from sssjax.train import DENSE_ENERGY, build_model, run_basis
 
-    if not is_dense(config):
-        return make_model_predict(predict, params)
     basis = jnp.asarray(run_basis(run_dir), jnp.float32)
     model, param = build_model(config.model, basis_size=len(basis))
     scale = float(FootprintDataset(config.data.dataset).meta["target_scale"])
-    image = jnp.asarray(view["inputs"], jnp.float32)[None]
-    light = jnp.asarray(view["light"] * scale, jnp.float32)[None] if param == DENSE_ENERGY else None
-    coeffs = jax.jit(lambda p, x, e: dense_lib.apply_dense(model, p, x, basis_size=len(basis), light=e))(
-        params, image, light
-    )[0]
+    image = jnp.asarray(view["inputs"], jnp.float32)
+    light = jnp.asarray(view["light"] * scale, jnp.float32) if param == DENSE_ENERGY else None
+    band = int(config.relight.get("dense_band_rows", 256))
+    coeffs = jax.jit(
+        lambda p, x, e: dense_lib.apply_dense_banded(model, p, x, basis_size=len(basis), band_rows=band, light=e)
+    )(params, image, light)
+    return coeffs, basis
+
+
+def coefficient_predictor(coeffs: jax.Array, basis: jax.Array) -> Callable:
+    """``fn(x_in, e_in, centres (B, 2)) -> (B, K, K, C)``: the footprints of a coefficient map at
+    ``centres`` (:func:`sssjax.relight.relight_streamed`'s interface; rows with ``centres = -1``,
+    the padding, get zero footprints; the inputs are not used)."""
+    from sssjax.models import dense as dense_lib
 
     @jax.jit
     def at(centres):
@@ -88,6 +93,63 @@ def view_model_predictor(run_dir: str | os.PathLike, config, params, predict: Ca
         return fp * ok[:, None, None, None]
 
     return lambda x_in, e_in, centres: at(jnp.asarray(centres, jnp.int32))
+
+
+def view_model_predictor(run_dir: str | os.PathLike, config, params, predict: Callable, view: dict) -> Callable:
+    """The run's model as ``fn(x_in (B, K, K, Cin), e_in (B, C), centres (B, 2)) -> (B, K, K, C)``
+    footprints for one view (:func:`sssjax.relight.relight_streamed`'s interface). A tile model
+    predicts each tile; a dense model (:mod:`sssjax.models.dense`) predicts the view's whole
+    coefficient map once, from ``view["inputs"]``, and reads it at ``centres``."""
+    from sssjax.train import is_dense
+
+    if not is_dense(config):
+        return make_model_predict(predict, params)
+    return coefficient_predictor(*dense_coefficients(run_dir, config, params, view))
+
+
+def refined_coefficients(
+    session: Session, view: dict[str, np.ndarray], coeffs: jax.Array, basis: jax.Array, *, scale: float
+) -> jax.Array:
+    """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
+    and HF PSP captures (:func:`sssjax.relight.energy_gains_lowrank`; the low-rank form of
+    :func:`refined_predictor`, which never builds the ``(H, W, K, K, C)`` footprints)."""
+    from sssjax import splat as splat_lib
+    from sssjax.jobs.extract import view_light_captures
+    from sssjax.relight import energy_gains_lowrank
+
+    mask = view["mask"]
+    frames, pats, crosstalk = view_light_captures(session, view["black"], mask)
+    if crosstalk is not None:
+        frames = frames @ np.linalg.inv(crosstalk).T.astype(np.float32)
+    corr = np.where(mask[..., None], view["correspondence"], np.nan)
+    w = splat_lib.sample_projector(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32))
+    gains = energy_gains_lowrank(coeffs, basis, w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask))
+    return coeffs * gains[:, :, None, :]
+
+
+def lowrank_relighter(
+    coeffs: jax.Array, basis: jax.Array, view: dict[str, np.ndarray], *, scale: float, chunk: int = 8
+) -> Callable[[np.ndarray], np.ndarray]:
+    """``relight_fn(patterns (P, Hp, Wp, 3)) -> (P, H, W, 3)`` camera units (before colour
+    correction): :func:`sssjax.lowrank.relight_lowrank` of the coefficient map inside the view's
+    mask, ``chunk`` patterns per call (one compiled shape)."""
+    from sssjax.lowrank import relight_lowrank
+
+    corr = jnp.asarray(view["correspondence"], jnp.float32)
+    mask = jnp.asarray(view["mask"])
+
+    def relight_fn(patterns):
+        pats = np.asarray(patterns, np.float32)
+        out = []
+        for s in range(0, len(pats), chunk):
+            part = pats[s : s + chunk]
+            n = len(part)
+            if n < chunk:
+                part = np.concatenate([part, np.zeros((chunk - n,) + part.shape[1:], np.float32)])
+            out.append(np.asarray(relight_lowrank(coeffs, basis, corr, mask, jnp.asarray(part)))[:n])
+        return np.concatenate(out) / scale
+
+    return relight_fn
 
 
 def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> dict[str, np.ndarray]:
@@ -263,13 +325,21 @@ def run_relight(
     except ValueError as e:
         print(f"sssjax relight: {e}; the colour matrix is written to {out_dir} only", file=sys.stderr)
         color_dir = None
-    view = view_inputs(session)
-    model_fn = view_model_predictor(run_dir, config, params, predict, view)
-    if refine_energy:
-        model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch)
+    from sssjax.train import is_dense
 
-    def relight_fn(pats):
-        return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
+    view = view_inputs(session)
+    if is_dense(config):  # one pass of the model, then FFT convolutions (sssjax.lowrank)
+        coeffs, basis = dense_coefficients(run_dir, config, params, view)
+        if refine_energy:
+            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale)
+        relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
+    else:
+        model_fn = view_model_predictor(run_dir, config, params, predict, view)
+        if refine_energy:
+            model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch)
+
+        def relight_fn(pats):
+            return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
 
     x = fit_session_color(session, view, relight_fn)
     relit = color.apply_color_matrix(relight_fn(pats), x)
