@@ -22,6 +22,12 @@ SMOKE_SHIFTS = [(0, 0), (0, 6), (6, 0), (6, 6)]
 # solvers) besides those marked `slow` where they are defined: `make test` runs them all,
 # `make test-fast` (-m "not slow") leaves them out of the inner loop.
 HEAVY = {
+    # their module fixtures train or build nets (short_run: 28 s, nets: 13 s)
+    "tests/test_bad_input.py::test_last_step_is_always_checkpointed",
+    "tests/test_bad_input.py::test_relight_refuses_non_finite_or_negative_patterns",
+    "tests/test_parameterisation.py::test_energy_shape_sums_to_measured_energy_exactly",
+    "tests/test_parameterisation.py::test_energy_correction_is_bounded",
+    "tests/test_parameterisation.py::test_raw_is_the_network_output_bit_for_bit",
     "tests/test_models.py::test_other_output_activations_nonnegative",
     "tests/test_models.py::test_group_norm_relu_equals_relu_of_flax_group_norm",
     "tests/test_sim.py::test_presets_differ",
