@@ -9,6 +9,7 @@ matrix is also stored with the run (``RUN/color/<session name>.json``).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -25,6 +26,7 @@ from sssjax.io import images
 from sssjax.io.dataset import FootprintDataset
 from sssjax.io.session import Session, SessionError, read_pattern
 from sssjax.jobs.decode import DecodeConfig, decode_session
+from sssjax.models import dense as dense_lib
 from sssjax.relight import make_model_predict, relight_streamed
 
 
@@ -65,7 +67,6 @@ def dense_coefficients(run_dir: str | os.PathLike, config, params, view: dict) -
     """A dense run's coefficient map ``(H, W, R', C)`` of one view (one banded pass of the model
     over ``view["inputs"]``, :func:`sssjax.models.dense.apply_dense_banded`; target units) and its
     basis ``(R', K, K, C)``."""
-    from sssjax.models import dense as dense_lib
     from sssjax.train import DENSE_ENERGY, build_model, run_basis
 
     basis = jnp.asarray(run_basis(run_dir), jnp.float32)
@@ -74,17 +75,20 @@ def dense_coefficients(run_dir: str | os.PathLike, config, params, view: dict) -
     image = jnp.asarray(view["inputs"], jnp.float32)
     light = jnp.asarray(view["light"] * scale, jnp.float32) if param == DENSE_ENERGY else None
     band = int(config.relight.get("dense_band_rows", 256))
-    coeffs = jax.jit(
-        lambda p, x, e: dense_lib.apply_dense_banded(model, p, x, basis_size=len(basis), band_rows=band, light=e)
-    )(params, image, light)
+    coeffs = _banded(model, params, image, basis_size=len(basis), band_rows=band, light=light)
     return coeffs, basis
+
+
+@functools.partial(jax.jit, static_argnums=0, static_argnames=("basis_size", "band_rows"))
+def _banded(model, params, image, *, basis_size: int, band_rows: int, light):
+    # One compile per model and shape, shared by every view and call (the module is static).
+    return dense_lib.apply_dense_banded(model, params, image, basis_size=basis_size, band_rows=band_rows, light=light)
 
 
 def coefficient_predictor(coeffs: jax.Array, basis: jax.Array) -> Callable:
     """``fn(x_in, e_in, centres (B, 2)) -> (B, K, K, C)``: the footprints of a coefficient map at
     ``centres`` (:func:`sssjax.relight.relight_streamed`'s interface; rows with ``centres = -1``,
     the padding, get zero footprints; the inputs are not used)."""
-    from sssjax.models import dense as dense_lib
 
     @jax.jit
     def at(centres):
