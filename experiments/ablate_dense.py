@@ -48,7 +48,7 @@ def predict_time(run_dir: Path, session_dir: str) -> float:
     times = []
     for _ in range(2):
         t0 = time.perf_counter()
-        fn = view_model_predictor(run_dir, config, params, predict, view)
+        fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
         energy = view["light"] * scale
         fp = predict_footprints(fn, inputs=view["inputs"], energy=energy, mask=view["mask"], k=k, batch=batch)
         np.asarray(fp)

@@ -61,24 +61,9 @@ def source_run(size: str, workdir: Path) -> Path:
 
 
 def nodots_session(root: Path, name: str, config) -> Path:
-    from hw.simulate import simulate
-
     obj, view = name.split("/")
     path = root / "sessions" / f"{obj}-{view}-nodots"
-    done = path.parent / f"{path.name}.done"
-    if not (done.is_file() and (path / "gt" / "gt.json").is_file()):
-        simulate(
-            path,
-            preset=obj,
-            view=view,
-            seed=int(config.sim.seed),
-            size=config.sim.size,
-            cfa=config.sim.cfa,
-            dots=False,
-            relight=list(config.sim.relight),
-            progress=False,
-        )
-        done.write_text("")
+    relit_exp.simulate_view(path, name, config, dots=False)
     return path
 
 

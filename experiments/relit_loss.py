@@ -92,29 +92,37 @@ def session_dirs(root: Path, config) -> dict[str, Path]:
     return {v: root / "sessions" / v.replace("/", "-") for v in [*config.sim.train_views, *config.sim.test_views]}
 
 
-def simulate_sessions(root: Path, config, *, progress: bool = True) -> dict[str, Path]:
-    """Simulate (or resume: complete sessions are only checked) every view of the config."""
+def simulate_view(path: Path, name: str, config, *, dots: bool = True, progress: bool = False) -> bool:
+    """Simulate the view ``name`` ("object/view") of the config into ``path`` unless a complete
+    session is there (a ``.done`` marker beside it, not inside it); True if it simulated."""
     from hw.simulate import simulate
 
+    done = path.parent / f"{path.name}.done"
+    if done.is_file() and (path / "gt" / "gt.json").is_file():
+        return False
+    obj, view = name.split("/")
+    simulate(
+        path,
+        preset=obj,
+        view=view,
+        seed=int(config.sim.seed),
+        size=config.sim.size,
+        cfa=config.sim.cfa,
+        dots=dots,
+        relight=list(config.sim.relight),
+        progress=progress,
+    )
+    done.write_text("")
+    return True
+
+
+def simulate_sessions(root: Path, config, *, progress: bool = True) -> dict[str, Path]:
+    """Simulate (or resume: complete sessions are only checked) every view of the config."""
     out = session_dirs(root, config)
     for name, path in out.items():
-        obj, view = name.split("/")
-        done = path.parent / f"{path.name}.done"  # a marker beside the session, not inside it
-        if done.is_file() and (path / "gt" / "gt.json").is_file():
-            continue
         t = time.time()
-        simulate(
-            path,
-            preset=obj,
-            view=view,
-            seed=int(config.sim.seed),
-            size=config.sim.size,
-            cfa=config.sim.cfa,
-            relight=list(config.sim.relight),
-            progress=progress,
-        )
-        done.write_text("")
-        print(f"simulated {name} in {time.time() - t:.0f} s -> {path}")
+        if simulate_view(path, name, config, progress=progress):
+            print(f"simulated {name} in {time.time() - t:.0f} s -> {path}")
     return out
 
 

@@ -139,7 +139,8 @@ def extract_view(
     Returns a dict of ``inputs (N, K, K, 2N*C)``, ``targets (N, K, K, C)`` (unscaled camera units per
     unit projector light), ``coords (N, 2)`` ``[y, x]``, ``jacobian (N,)``, ``light (N, C)`` (2A - black,
     the light measured at the pixel in the HF frames: the footprint energy of a locally uniform
-    material).
+    material), and the whole view's ``input_image (H, W, 2N*C)`` and ``light_image (H, W, C)`` those
+    are cut from.
     """
     if jacobian_det is None:
         jacobian_det = local_jacobian_det(correspondence, valid)
@@ -167,6 +168,8 @@ def extract_view(
             "coords": np.zeros((0, 2), np.int64),
             "jacobian": np.zeros((0,), np.float32),
             "light": np.zeros((0, c), np.float32),
+            "input_image": inputs_img,
+            "light_image": light_img,
         }
     coords = np.concatenate(coords)
     order = np.lexsort((coords[:, 1], coords[:, 0]))  # raster order: deterministic
@@ -177,6 +180,8 @@ def extract_view(
         "coords": coords,
         "jacobian": np.concatenate(jac)[order].astype(np.float32),
         "light": light_img[coords[:, 0], coords[:, 1]].astype(np.float32),
+        "input_image": inputs_img,
+        "light_image": light_img,
     }
 
 

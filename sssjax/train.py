@@ -208,9 +208,7 @@ def evaluate_split(
     eval_step, params, ds: FootprintDataset, indices: np.ndarray, *, batch_size: int, sharding, max_samples: int = 0
 ) -> dict[str, float]:
     """Mean footprint metrics over (a deterministic subset of) ``indices``."""
-    idx = np.sort(indices)
-    if max_samples and len(idx) > max_samples:
-        idx = idx[np.linspace(0, len(idx) - 1, max_samples).astype(int)]
+    idx = _eval_indices(indices, max_samples)
     n_dev = sharding.mesh.size if sharding is not None else 1
     bs = max(n_dev, (batch_size // n_dev) * n_dev)
     sums: dict[str, list[float]] = {}
@@ -218,6 +216,15 @@ def evaluate_split(
         batch = prepare_batch(ds.take(idx[s : s + bs], BATCH_KEYS), ds.meta["target_scale"], sharding)
         _add_finite(sums, jax.device_get(eval_step(params, batch)))
     return _means(sums)
+
+
+def _eval_indices(indices: np.ndarray, max_samples: int) -> np.ndarray:
+    """``indices`` sorted, thinned evenly to at most ``max_samples`` (0: all): the same evaluation
+    samples at every step."""
+    idx = np.sort(indices)
+    if max_samples and len(idx) > max_samples:
+        idx = idx[np.linspace(0, len(idx) - 1, max_samples).astype(int)]
+    return idx
 
 
 def _add_finite(sums: dict[str, list[float]], per_tile: Mapping[str, np.ndarray]) -> None:
@@ -468,27 +475,24 @@ class DenseData:
 
 
 def evaluate_dense(
-    apply_view: Callable, params, ds: FootprintDataset, indices: np.ndarray, *, basis: np.ndarray, max_samples: int = 0
+    view_map: Callable[[int], jax.Array],
+    ds: FootprintDataset,
+    indices: np.ndarray,
+    *,
+    basis: np.ndarray,
+    max_samples: int = 0,
 ) -> dict[str, float]:
-    """Mean footprint metrics of a dense model over (a deterministic subset of) ``indices``: each
-    view's coefficient map predicted in one pass (``apply_view(params, image (1, H, W, Cin), light
-    (1, H, W, C))``), read at the samples' pixels."""
-    idx = np.sort(indices)
-    if max_samples and len(idx) > max_samples:
-        idx = idx[np.linspace(0, len(idx) - 1, max_samples).astype(int)]
+    """Mean footprint metrics of a dense model over (a deterministic subset of) ``indices``, read
+    at the samples' pixels of their views' coefficient maps ``view_map(view_id) -> (H, W, R', C)``
+    (each predicted in one pass)."""
+    idx = _eval_indices(indices, max_samples)
     if not len(idx):
         return {}
-    dense = ds.dense()
     d = ds.take(idx, ("targets", "coords", "view_id"))
     sums: dict[str, list[float]] = {}
     for vi in np.unique(d["view_id"]):
         sel = d["view_id"] == vi
-        coeffs = apply_view(
-            params,
-            jnp.asarray(np.asarray(dense["dense_inputs"][vi : vi + 1], np.float32)),
-            jnp.asarray(np.asarray(dense["dense_light"][vi : vi + 1], np.float32)),
-        )[0]
-        pred = dense_lib.footprints_at(coeffs, jnp.asarray(d["coords"][sel], jnp.int32), jnp.asarray(basis))
+        pred = dense_lib.footprints_at(view_map(int(vi)), jnp.asarray(d["coords"][sel], jnp.int32), jnp.asarray(basis))
         _add_finite(sums, jax.device_get(metrics.footprint_metrics(pred, jnp.asarray(d["targets"][sel]))))
     return _means(sums)
 
@@ -640,8 +644,16 @@ def train_and_evaluate(
 
     def evaluate_all(params) -> dict[str, Any]:
         if dense:
+            maps: dict[int, jax.Array] = {}  # each view predicted once per evaluation, for every split
+
+            def view_map(vi: int) -> jax.Array:
+                if vi not in maps:
+                    x, e = dense_data.inputs[vi : vi + 1], dense_data.light[vi : vi + 1]
+                    maps[vi] = apply_view(params, jnp.asarray(x), jnp.asarray(e))[0]
+                return maps[vi]
+
             return {
-                name: evaluate_dense(apply_view, params, ds, idx, basis=basis, max_samples=int(config.eval.max_samples))
+                name: evaluate_dense(view_map, ds, idx, basis=basis, max_samples=int(config.eval.max_samples))
                 for name, idx in eval_splits.items()
             }
         return {

@@ -188,7 +188,7 @@ def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
     cfg, _, params, predict, _ = load_run(tmp_path / "run")
     session = Session(ds.meta["views"][0]["session"])
     view = view_inputs(session)
-    fn = view_model_predictor(tmp_path / "run", cfg, params, predict, view)
+    fn = view_model_predictor(tmp_path / "run", cfg, params, predict, view, scale=float(ds.meta["target_scale"]))
     idx = np.flatnonzero(np.asarray(ds.arrays["view_id"]) == 0)[:5]
     centres = np.concatenate([np.asarray(ds.arrays["coords"])[idx], -np.ones((1, 2), np.int64)])
     got = np.asarray(fn(None, None, centres))

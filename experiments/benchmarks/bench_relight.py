@@ -34,8 +34,24 @@ def make_predict(k: int, features, cin: int = 18):
     return make_model_predict(mp(model, param), params)
 
 
+def _relight(predict, inputs, corr, mask, pats, *, k: int, band: int, batch: int) -> np.ndarray:
+    from sssjax.relight import relight_streamed
+
+    return relight_streamed(
+        predict,
+        inputs=inputs,
+        energy=None,
+        correspondence=corr,
+        mask=mask,
+        patterns=pats,
+        k=k,
+        band_rows=band,
+        batch=batch,
+    )
+
+
 def throughput(h: int, w: int, k: int, batch: int, band: int) -> None:
-    from sssjax.relight import relight_streamed, splat_band
+    from sssjax.relight import splat_band
 
     rng = np.random.default_rng(0)
     inputs = rng.random((h, w, 18), dtype=np.float32) * 0.5
@@ -47,17 +63,7 @@ def throughput(h: int, w: int, k: int, batch: int, band: int) -> None:
     print(f"{'patterns':>9}{'total s':>10}{'MP/s':>8}{'predict s':>11}{'splat s':>9}")
     for p in (1, 8):
         pats = rng.random((p, h // 2, w // 2, 3), dtype=np.float32)
-        run = lambda: relight_streamed(
-            predict,
-            inputs=inputs,
-            energy=None,
-            correspondence=corr,
-            mask=mask,
-            patterns=pats,
-            k=k,
-            band_rows=band,
-            batch=batch,
-        )
+        run = lambda: _relight(predict, inputs, corr, mask, pats, k=k, band=band, batch=batch)
         run()  # compile
         t = time.perf_counter()
         run()
@@ -83,8 +89,6 @@ def throughput(h: int, w: int, k: int, batch: int, band: int) -> None:
 
 
 def memory_worker(h: int, w: int, k: int, band: int, bands: int, batch: int, p: int) -> None:
-    from sssjax.relight import relight_streamed
-
     predict = make_predict(k, (4, 8))
     rng = np.random.default_rng(0)
     rows = band * bands
@@ -94,17 +98,7 @@ def memory_worker(h: int, w: int, k: int, band: int, bands: int, batch: int, p: 
     mask = rng.random((rows, w)) < 0.02  # sparse: the memory bound does not depend on the mask
     pats = rng.random((p, 1080, 1920, 3), dtype=np.float32)
     t = time.perf_counter()
-    relight_streamed(
-        predict,
-        inputs=inputs,
-        energy=None,
-        correspondence=corr,
-        mask=mask,
-        patterns=pats,
-        k=k,
-        band_rows=band,
-        batch=batch,
-    )
+    _relight(predict, inputs, corr, mask, pats, k=k, band=band, batch=batch)
     dt = time.perf_counter() - t
     print(json.dumps({"seconds": dt, "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 

@@ -503,17 +503,17 @@ def run_evaluate(
         name = v["name"]
         session = Session(v["session"])
         view = view_inputs(session)
-        dense_relit: dict[str, Callable] = {}
-        if dense_run:  # one pass of the model; relit by FFT convolutions (sssjax.lowrank)
-            coeffs, basis = dense_coefficients(run_dir, config, params, view)
-            model_fn = coefficient_predictor(coeffs, basis)
-            dense_relit["unet"] = lowrank_relighter(coeffs, basis, view, scale=scale)
+        # A dense run: one pass of the model per view, its maps (and their energy-refined copy) read
+        # per pixel for the footprint metrics and relit by FFT convolutions (sssjax.lowrank).
+        maps: dict[str, Any] = {}
+        if dense_run:
+            coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
+            maps["unet"] = coeffs
             if "unet_refined" in methods:
-                refined = refined_coefficients(session, view, coeffs, basis, scale=scale)
-                dense_relit["unet_refined"] = lowrank_relighter(refined, basis, view, scale=scale)
-                refined_fn = coefficient_predictor(refined, basis)
-        else:
-            model_fn = view_model_predictor(run_dir, config, params, predict, view)
+                maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale)
+        dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items()}
+        dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
+        model_fn = dense_preds.get("unet") or view_model_predictor(run_dir, config, params, predict, view, scale=scale)
         idx_v = np.flatnonzero(view_ids == vi)
         role_codes = np.unique(labels[idx_v])
         result["roles"][name] = SPLIT_LABEL[int(role_codes.max())] if len(role_codes) else "train"
@@ -532,10 +532,8 @@ def run_evaluate(
             target_kind=str(ds.meta.get("targets", "crop")),
         )
         if "unet_refined" in methods and "unet" in preds:
-            preds["unet_refined"] = (
-                refined_fn
-                if dense_relit
-                else refined_predictor(session, view, preds["unet"], k=k, scale=scale, batch=batch)
+            preds["unet_refined"] = dense_preds.get("unet_refined") or refined_predictor(
+                session, view, preds["unet"], k=k, scale=scale, batch=batch
             )
         preds = {m: f for m, f in preds.items() if m in methods}
         image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}

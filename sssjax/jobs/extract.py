@@ -195,9 +195,7 @@ def run_extract(
             part["targets"], info, coeff_map = fit_consistent(s, part, basis, k=k, decoded=dec, config=fit)
             extra["target_fit"]["views"][v["name"]] = info
             fitted = np.any(coeff_map != 0, axis=(-2, -1))  # the samples' pixels the fit reached
-            hf = s.high_frequency_frames()
-            light = footprints.measured_light(hf, s.black_frame())
-            dense_maps.append((footprints.hf_input_image(hf), coeff_map, fitted, light))
+            dense_maps.append((part["input_image"], coeff_map, fitted, part["light_image"]))
     scale = footprints.target_scale(np.concatenate([p["targets"] for p in parts]))
     files = {} if basis is None else {"basis": basis}
     if dense_maps and len({m[0].shape for m in dense_maps}) == 1:

@@ -63,15 +63,16 @@ def load_run(run_dir: str | os.PathLike):
     return config, meta, params, predict, step
 
 
-def dense_coefficients(run_dir: str | os.PathLike, config, params, view: dict) -> tuple[jax.Array, jax.Array]:
+def dense_coefficients(
+    run_dir: str | os.PathLike, config, params, view: dict, *, scale: float
+) -> tuple[jax.Array, jax.Array]:
     """A dense run's coefficient map ``(H, W, R', C)`` of one view (one banded pass of the model
-    over ``view["inputs"]``, :func:`sssjax.models.dense.apply_dense_banded`; target units) and its
-    basis ``(R', K, K, C)``."""
+    over ``view["inputs"]``, :func:`sssjax.models.dense.apply_dense_banded`; target units, the
+    dataset's ``target_scale`` being ``scale``) and its basis ``(R', K, K, C)``."""
     from sssjax.train import DENSE_ENERGY, build_model, run_basis
 
     basis = jnp.asarray(run_basis(run_dir), jnp.float32)
     model, param = build_model(config.model, basis_size=len(basis))
-    scale = float(FootprintDataset(config.data.dataset).meta["target_scale"])
     image = jnp.asarray(view["inputs"], jnp.float32)
     light = jnp.asarray(view["light"] * scale, jnp.float32) if param == DENSE_ENERGY else None
     band = int(config.relight.get("dense_band_rows", 256))
@@ -99,16 +100,19 @@ def coefficient_predictor(coeffs: jax.Array, basis: jax.Array) -> Callable:
     return lambda x_in, e_in, centres: at(jnp.asarray(centres, jnp.int32))
 
 
-def view_model_predictor(run_dir: str | os.PathLike, config, params, predict: Callable, view: dict) -> Callable:
+def view_model_predictor(
+    run_dir: str | os.PathLike, config, params, predict: Callable, view: dict, *, scale: float
+) -> Callable:
     """The run's model as ``fn(x_in (B, K, K, Cin), e_in (B, C), centres (B, 2)) -> (B, K, K, C)``
     footprints for one view (:func:`sssjax.relight.relight_streamed`'s interface). A tile model
     predicts each tile; a dense model (:mod:`sssjax.models.dense`) predicts the view's whole
-    coefficient map once, from ``view["inputs"]``, and reads it at ``centres``."""
+    coefficient map once, from ``view["inputs"]``, and reads it at ``centres`` (``scale``: the
+    dataset's ``target_scale``)."""
     from sssjax.train import is_dense
 
     if not is_dense(config):
         return make_model_predict(predict, params)
-    return coefficient_predictor(*dense_coefficients(run_dir, config, params, view))
+    return coefficient_predictor(*dense_coefficients(run_dir, config, params, view, scale=scale))
 
 
 def refined_coefficients(
@@ -333,12 +337,12 @@ def run_relight(
 
     view = view_inputs(session)
     if is_dense(config):  # one pass of the model, then FFT convolutions (sssjax.lowrank)
-        coeffs, basis = dense_coefficients(run_dir, config, params, view)
+        coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
         if refine_energy:
             coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale)
         relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
     else:
-        model_fn = view_model_predictor(run_dir, config, params, predict, view)
+        model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
         if refine_energy:
             model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch)
 
