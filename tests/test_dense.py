@@ -239,3 +239,23 @@ def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
     g1 = energy_gains(jnp.asarray(fp), wts, frames, mask, iterations=20)
     g2 = energy_gains_lowrank(coeffs, jnp.asarray(basis), wts, frames, mask, iterations=20)
     np.testing.assert_allclose(g2, g1, rtol=1e-3, atol=1e-4)
+
+
+def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
+    """A crop larger than the views or a margin of half the crop or more is an error naming the
+    config key; paper.py refuses an unknown model; a dense run folder without its basis names the
+    missing file."""
+    from sssjax.config import load_config
+    from sssjax.train import run_basis
+
+    ds = FootprintDataset(smoke_dataset)
+    split = SplitConfig(kind="random")
+    labels = ds.split(split)
+    with pytest.raises(ValueError, match=r"data\.dense\.crop=65"):
+        DenseData(ds, labels, split, crop=65, seed=0)
+    with pytest.raises(ValueError, match=r"data\.dense\.margin=8"):
+        DenseData(ds, labels, split, crop=16, seed=0, margin=8)
+    with pytest.raises(ValueError, match="model='resnet'"):
+        load_config("paper:model=resnet")
+    with pytest.raises(FileNotFoundError, match="basis.npy: missing"):
+        run_basis(tmp_path)
