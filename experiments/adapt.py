@@ -9,8 +9,10 @@ and report the relit PSNR of its held-out relight patterns before and after (iss
 The source model is the footprint-only run of ``experiments/relit_loss.py`` (trained on
 soap/front; reused from ``runs/relit_loss/SIZE/footprint`` if that sweep ran, trained here
 otherwise). The adaptation views are simulated without dots (``ARG views=soap/back+soap2/front``
-picks them: the held-out view of the same object and the unseen soap2). Reports go to
-``runs/adapt/SIZE/VIEW/adapt.json`` and a summary table to ``runs/adapt/SIZE/table.md``.
+picks them: the held-out view of the same object and the unseen soap2). Each
+``runs/adapt/SIZE/VIEW`` is an adapted run folder (``sssjax relight --run`` loads it) with its
+report ``adapt.json``; a rerun resumes it (more ``steps=``) or refuses other settings (use another
+``--workdir``). The summary table goes to ``runs/adapt/SIZE/table.md``.
 
 Arguments: ``size=smoke|default``, ``steps=``, ``lr=``, ``holdout=gradient`` (``+``-separated),
 ``views=`` (``+``-separated), ``crop=``.

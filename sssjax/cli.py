@@ -157,6 +157,41 @@ def _add_evaluate(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _add_adapt(sub) -> None:
+    p = sub.add_parser(
+        "adapt",
+        help="fine-tune a trained run on a view without dot captures (relit-image loss); the output is a run folder",
+    )
+    p.add_argument("--run", required=True, help="the trained run folder to adapt")
+    p.add_argument("--session", required=True, help="the new view's session (PSP, calibration and relight captures)")
+    p.add_argument("--out", required=True, help="the adapted run folder (adapt.json, checkpoints; resumed if rerun)")
+    p.add_argument("--steps", type=int, default=200, help="Adam steps")
+    p.add_argument("--lr", type=float, default=1e-4, help="learning rate")
+    p.add_argument(
+        "--holdout", nargs="*", default=["gradient"], help="relight patterns kept out of the loss and evaluated"
+    )
+    p.add_argument("--crop", type=int, help="relit-loss crop size (default: the run's loss.relit.crop, or 16)")
+    p.add_argument("--patterns-per-step", type=int, help="random patterns compared per step (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+
+    def run(a):
+        from sssjax.jobs.adapt import run_adapt
+
+        run_adapt(
+            a.run,
+            a.session,
+            a.out,
+            steps=a.steps,
+            lr=a.lr,
+            holdout=tuple(a.holdout),
+            crop=a.crop,
+            patterns_per_step=a.patterns_per_step,
+            seed=a.seed,
+        )
+
+    p.set_defaults(func=run)
+
+
 def _add_demo(sub) -> None:
     p = sub.add_parser(
         "demo", help="the main job on the virtual rig: simulate, decode, extract, train, relight, evaluate"
@@ -190,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_train,
         _add_relight,
         _add_evaluate,
+        _add_adapt,
         _add_demo,
     ):
         add(sub)

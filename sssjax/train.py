@@ -15,6 +15,11 @@ demo and every sweep train the same loss for the same config.
 
 Batches are a pure function of ``(config.train.seed, epoch)`` and the step key is
 ``fold_in(key, step)``, so a resumed run continues the same loss curve as an uninterrupted one.
+
+The loop (:func:`fit`), the state (:func:`create_state`), the step (:func:`make_train_step`), the
+optimiser (:func:`make_optimizer`), the loss terms (:func:`config_terms`) and the checkpoints
+(:func:`checkpoint_manager`) are also how a trained run is adapted to a new view
+(:mod:`sssjax.jobs.adapt`): one way through the code to a run folder.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -112,9 +117,15 @@ def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation
     return optax.chain(optax.clip_by_global_norm(clip), opt) if clip else opt
 
 
-def create_state(key: jax.Array, model, optimizer, *, k: int, in_channels: int) -> TrainState:
-    # One compiled init instead of hundreds of op-by-op dispatches (seconds under load).
-    params = jax.jit(model.init)(key, jnp.zeros((1, k, k, in_channels), jnp.float32))["params"]
+def create_state(
+    key: jax.Array | None, model, optimizer, *, k: int, in_channels: int, params: Any | None = None
+) -> TrainState:
+    """A fresh :class:`TrainState` (step 0, the optimiser's initial state) of ``model``: its params
+    initialised from ``key`` for ``(1, k, k, in_channels)`` inputs, or ``params`` as given (a trained
+    model fine-tuned: :mod:`sssjax.jobs.adapt`; ``key`` is then unused)."""
+    if params is None:
+        # One compiled init instead of hundreds of op-by-op dispatches (seconds under load).
+        params = jax.jit(model.init)(key, jnp.zeros((1, k, k, in_channels), jnp.float32))["params"]
     return TrainState.create(apply_fn=model.apply, params=params, tx=optimizer)
 
 
@@ -130,7 +141,8 @@ def make_train_step(
     ``extra_terms[name](params, predict, batch, key) -> scalar`` adds named loss terms (e.g. the
     relit-image loss); each is computed only when its weight is > 0. ``footprint_term(params,
     batch) -> scalar`` replaces the configured footprint loss on tiles (the dense predictor's
-    :func:`sssjax.models.dense.dense_loss` on crops).
+    :func:`sssjax.models.dense.dense_loss` on crops). With the footprint weight 0 the batch may be
+    empty (``{}``: adaptation's relit term reads its view, :mod:`sssjax.jobs.adapt`).
     """
     weights = dict(loss_cfg.get("weights", {"footprint": 1.0}))
     name = loss_cfg.get("name", "mse")
@@ -282,6 +294,72 @@ def _train_batches(ds: FootprintDataset, idx: np.ndarray, bs: int, seed: int, st
                 continue
             yield b
             step += 1
+
+
+def fit(
+    state: TrainState,
+    train_step: Callable,
+    key: jax.Array,
+    batch_at: Callable[[int], Any],
+    *,
+    steps: int,
+    workdir: Path,
+    mngr,
+    log_every: int,
+    eval_every: int = 0,
+    evaluate: Callable[[Any], Mapping[str, Mapping[str, float]]] | None = None,
+    log_first: bool = False,
+    progress: bool = True,
+    desc: str = "train",
+) -> tuple[TrainState, dict[str, Any]]:
+    """The training loop of a run folder (training and adaptation alike).
+
+    Steps ``state, metrics = train_step(state, batch_at(step), key)`` from ``state.step`` up to
+    ``steps`` (:func:`make_train_step`; the state may be donated). Every ``log_every`` steps and at
+    the last (and at step 1 with ``log_first``) the metrics go to ``workdir/metrics.jsonl`` and
+    TensorBoard (:class:`MetricLog`); a non-finite one stops the run with :class:`NonFiniteLoss`.
+    With ``evaluate(params) -> {split: metrics}`` it evaluates every ``eval_every`` steps, at the
+    last step, and once if there is nothing left to train. Checkpoints go through ``mngr``
+    (:func:`checkpoint_manager`) at its interval and always at the last step.
+
+    Returns the final state and the latest non-empty evaluation of each split.
+    """
+    import orbax.checkpoint as ocp
+    from tqdm import tqdm
+
+    start = int(state.step)
+    log = MetricLog(workdir)
+    bar = tqdm(total=steps, initial=min(start, steps), desc=desc, unit="step", disable=not progress)
+    results: dict[str, Any] = {}
+    try:
+        for step in range(start, steps):
+            state, m = train_step(state, batch_at(step), key)
+            done = step + 1
+            if done % int(log_every) == 0 or done == steps or (log_first and done == 1):
+                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                if not all(math.isfinite(v) for v in m.values()):
+                    raise NonFiniteLoss(
+                        f"non-finite training metrics at step {done}: {m}; stopping "
+                        f"(last good checkpoint in {workdir / 'checkpoints'})"
+                    )
+                log.write(done, "train", m)
+                bar.set_postfix(loss=f"{m['loss']:.3g}")
+            if evaluate is not None and ((eval_every and done % int(eval_every) == 0) or done == steps):
+                for name, res in evaluate(state.params).items():
+                    if res:
+                        log.write(done, name, res)
+                        results[name] = res
+            # The last step is always saved, whatever the interval: relight/evaluate use the newest
+            # checkpoint and final_metrics.json describes the last step.
+            mngr.save(done, args=ocp.args.StandardSave(state), force=done == steps)
+            bar.update(1)
+        if evaluate is not None and start >= steps:  # nothing to train: still report the evaluation
+            results.update(evaluate(state.params))
+    finally:
+        bar.close()
+        mngr.wait_until_finished()
+        log.close()
+    return state, results
 
 
 def checkpoint_manager(workdir: Path, every: int):
@@ -497,28 +575,40 @@ def evaluate_dense(
     return _means(sums)
 
 
-def config_terms(config: ml_collections.ConfigDict, meta: Mapping[str, Any]) -> dict[str, Callable]:
+def config_terms(
+    config: ml_collections.ConfigDict, meta: Mapping[str, Any], *, relit_views: Sequence[Any] | None = None
+) -> dict[str, Callable]:
     """The loss terms beside ``footprint`` that ``config.loss.weights`` switches on, built from the
-    config and the dataset's metadata: ``relit`` (the relit-image loss on the dataset's training
-    views, over the captures ``config.loss.relit_sequences``; ``"dots"`` trains on the dot frames),
-    crop ``config.loss.relit.crop`` (default 16)."""
+    config and the dataset's metadata: ``relit`` (the relit-image loss,
+    :func:`sssjax.relit_loss.make_relit_term`, K ``meta["k"]``) on crops of
+    ``config.loss.relit.crop`` pixels (default 16), over ``config.loss.relit.patterns_per_step``
+    random patterns per step (0 or unset: all).
+
+    Its views are ``relit_views`` (:class:`sssjax.relit_loss.RelitView`, e.g. adaptation's view
+    without dot captures, :mod:`sssjax.jobs.adapt`), or by default the dataset's training views
+    over the captures ``config.loss.relit_sequences`` (``"dots"`` trains on the dot frames)."""
     terms: dict[str, Callable] = {}
     if float(config.loss.weights.get("relit", 0.0)) > 0:
         from sssjax import relit_loss
-        from sssjax.jobs import relit_views
 
-        held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
-        seqs = tuple(config.loss.get("relit_sequences", ("psp_hf", "relight")))
         relit_cfg = config.loss.get("relit", None)
         crop = int(relit_cfg.get("crop", 16)) if relit_cfg is not None else 16
-        views = [
-            relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=seqs)
-            for v in meta["views"]
-            if v["name"] not in held and v["object"] not in held
-        ]
-        if not views:
-            raise ValueError("loss.weights.relit > 0 but every view of the dataset is held out")
-        terms["relit"] = relit_loss.make_relit_term(views, k=int(meta["k"]), crop=crop)
+        pps = int(relit_cfg.get("patterns_per_step", 0) or 0) if relit_cfg is not None else 0
+        if relit_views is None:
+            from sssjax.jobs import relit_views as rv
+
+            held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
+            seqs = tuple(config.loss.get("relit_sequences", ("psp_hf", "relight")))
+            relit_views = [
+                rv.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=seqs)
+                for v in meta["views"]
+                if v["name"] not in held and v["object"] not in held
+            ]
+            if not relit_views:
+                raise ValueError("loss.weights.relit > 0 but every view of the dataset is held out")
+        terms["relit"] = relit_loss.make_relit_term(
+            list(relit_views), k=int(meta["k"]), crop=crop, patterns_per_step=pps or None
+        )
     return terms
 
 
@@ -533,7 +623,6 @@ def train_and_evaluate(
     evaluation metrics per split. The loss terms are :func:`config_terms` unless ``extra_terms``
     gives them (experiments that build a term of their own)."""
     import orbax.checkpoint as ocp
-    from tqdm import tqdm
 
     validate_config(config)
     workdir = Path(workdir)
@@ -636,11 +725,8 @@ def train_and_evaluate(
     steps = int(config.train.steps)
     if config.train.get("epochs"):
         steps = int(config.train.epochs) * max(1, len(train_idx) // bs)
-    log = MetricLog(workdir)
     scale = float(ds.meta["target_scale"])
     batches = None if dense else _train_batches(ds, train_idx, bs, int(config.train.seed), start_step)
-    bar = tqdm(total=steps, initial=start_step, desc=f"train {workdir.name}", unit="step", disable=not progress)
-    results: dict[str, Any] = {}
 
     def evaluate_all(params) -> dict[str, Any]:
         if dense:
@@ -669,38 +755,30 @@ def train_and_evaluate(
             for name, idx in eval_splits.items()
         }
 
-    try:
-        for step in range(start_step, steps):
-            if dense:
-                batch = jax.device_put(dense_data.batch(step, bs), batch_sharding)
-            else:
-                batch = prepare_batch(next(batches), scale, batch_sharding)
-            state, m = train_step(state, batch, train_key)
-            done = step + 1
-            if done % int(config.train.log_every) == 0 or done == steps:
-                m = {k: float(v) for k, v in jax.device_get(m).items()}
-                if not all(math.isfinite(v) for v in m.values()):
-                    raise NonFiniteLoss(
-                        f"non-finite training metrics at step {done}: {m}; stopping "
-                        f"(last good checkpoint in {workdir / 'checkpoints'})"
-                    )
-                log.write(done, "train", m)
-                bar.set_postfix(loss=f"{m['loss']:.3g}")
-            if done % int(config.train.eval_every) == 0 or done == steps:
-                for name, res in evaluate_all(state.params).items():
-                    if res:
-                        log.write(done, name, res)
-                        results[name] = res
-            # The last step is always saved, whatever ckpt_every: relight/evaluate use the newest
-            # checkpoint and final_metrics.json describes the last step.
-            mngr.save(done, args=ocp.args.StandardSave(state), force=done == steps)
-            bar.update(1)
-        if start_step >= steps:  # nothing to train: still report the evaluation
-            results.update(evaluate_all(state.params))
-    finally:
-        bar.close()
-        mngr.wait_until_finished()
-        log.close()
+    if dense:
+
+        def batch_at(step: int) -> dict:
+            return jax.device_put(dense_data.batch(step, bs), batch_sharding)
+
+    else:
+
+        def batch_at(step: int) -> dict:  # the batches follow one another: step is start_step, +1, ...
+            return prepare_batch(next(batches), scale, batch_sharding)
+
+    state, results = fit(
+        state,
+        train_step,
+        train_key,
+        batch_at,
+        steps=steps,
+        workdir=workdir,
+        mngr=mngr,
+        log_every=int(config.train.log_every),
+        eval_every=int(config.train.eval_every),
+        evaluate=evaluate_all,
+        progress=progress,
+        desc=f"train {workdir.name}",
+    )
     results["train_samples"] = int(len(dense_data.pixels) if dense else len(train_idx))
     (workdir / "final_metrics.json").write_text(json.dumps(results, indent=2) + "\n")
     return results

@@ -83,6 +83,7 @@ HEAVY = {
     "tests/test_raw.py::test_menon_float64_equals_colour_demosaicing_bit_for_bit",
     "tests/test_relight.py::test_ground_truth_footprints_reproduce_simulator",
     "tests/test_relight.py::test_streamed_equals_unstreamed",
+    "tests/test_relit_loss.py::test_adaptation_step_lowers_the_relit_loss",
     "tests/test_relit_loss.py::test_crop_loss_equals_brute_force",
     "tests/test_relit_loss.py::test_gradient_matches_finite_differences",
     "tests/test_relit_loss.py::test_ground_truth_footprints_give_zero_loss",

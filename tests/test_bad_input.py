@@ -272,6 +272,25 @@ def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_p
     assert code == 2 and "bad.py" in err and "line" in err, err
 
 
+def test_adapt_cli_names_the_bad_argument(monkeypatch, capsys, tmp_path):
+    """`sssjax adapt` reports bad input as exit 2 naming it, without a traceback: a --run folder
+    without config.json, a negative --steps, a non-positive --lr, and the source run as --out
+    (its checkpoints would be overwritten); nothing is written to --out."""
+    run, out = tmp_path / "notarun", tmp_path / "out"
+    run.mkdir()
+    base = ["adapt", "--run", str(run), "--session", str(tmp_path / "s"), "--out", str(out)]
+    for extra, pat in (
+        ((), f"{run / 'config.json'}: missing"),
+        (("--steps", "-1"), "steps: expected an integer >= 0, got -1"),
+        (("--lr", "0"), "lr: expected a positive learning rate"),
+    ):
+        code, err = cli(monkeypatch, capsys, *base, *extra)
+        assert code == 2 and f"sssjax adapt: error: {pat}" in err, err
+    code, err = cli(monkeypatch, capsys, *base[:5], "--out", str(run))
+    assert code == 2 and "is the source run folder" in err, err
+    assert not out.exists()
+
+
 def test_malformed_session_json_names_the_file(tmp_path, full_dots_session):
     """session.json that is a list, or has white_level null / black_level "abc", is an error
     naming the file and the field."""

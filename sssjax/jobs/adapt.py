@@ -5,7 +5,19 @@ footprint targets, but its PSP frames (and any relight captures) are relit image
 patterns. :func:`run_adapt` restores a trained run, fine-tunes it on such a session with the
 relit-image loss alone (:mod:`sssjax.relit_loss`; the six HF PSP frames plus the relight
 captures not held out), and reports the relit PSNR of the held-out relight patterns before and
-after: ``OUT/adapt.json`` (and ``OUT/params.msgpack``, the adapted parameters).
+after in ``OUT/adapt.json``.
+
+Adaptation is training, through the trainer's own parts (:mod:`sssjax.train`): the adapted run's
+config (:func:`adapt_config`: the source run's model and dataset, ``loss.weights`` footprint 0 and
+relit 1, Adam at the given learning rate) builds the relit term (:func:`sssjax.train.config_terms`
+on the new view), the optimiser (``make_optimizer``), a ``TrainState`` holding the source's
+params (``create_state``), the donated ``make_train_step`` and the loop :func:`sssjax.train.fit`
+(``metrics.jsonl``, TensorBoard, orbax checkpoints). ``OUT`` is therefore a run folder
+(``config.json``, ``checkpoints/``, ``basis.npy`` for a dense model) that ``restore_params``,
+``sssjax relight --run OUT`` and ``sssjax evaluate --run OUT`` load like any trained run. Rerunning
+into ``OUT`` resumes from its newest checkpoint when the adaptation's settings are the same (only
+the step count and the log/checkpoint intervals may change) and refuses otherwise; ``OUT`` may not
+be the source run folder.
 
 Relit metrics (:func:`view_relit_metrics`, also used by ``experiments/relit_loss.py``): the whole view
 relit from the predicted footprints (:func:`sssjax.relit_loss.relight_full`), in camera units
@@ -27,7 +39,6 @@ from typing import Any, Mapping, Sequence
 import jax
 import ml_collections
 import numpy as np
-import optax
 
 from sssjax import color, relit_loss as rl
 from sssjax.jobs import relit_views
@@ -90,47 +101,50 @@ def load_run_config(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDi
     return config, json.loads((Path(config.data.dataset) / "dataset.json").read_text())
 
 
-def adapt_params(
-    params: Any,
-    predict,
-    views: Sequence[rl.RelitView],
+def adapt_config(
+    config: ml_collections.ConfigDict,
     *,
-    k: int,
+    run: str | os.PathLike,
+    checkpoint_step: int,
+    session: str | os.PathLike,
     steps: int,
     lr: float,
+    holdout: Sequence[str],
+    train_patterns: Sequence[str],
     crop: int,
-    patterns_per_step: int | None = None,
-    seed: int = 0,
-    log_every: int = 10,
-    progress: bool = True,
-) -> tuple[Any, list[dict[str, float]]]:
-    """Fine-tune ``params`` with Adam on the relit-image loss of ``views`` for ``steps`` steps.
+    patterns_per_step: int | None,
+    seed: int,
+    log_every: int,
+    ckpt_every: int,
+) -> ml_collections.ConfigDict:
+    """The adapted run's config (``OUT/config.json``) from the source run's ``config``.
 
-    Returns the adapted params and the logged losses ``[{"step", "loss"}]``. Stops with a
-    FloatingPointError on a non-finite loss.
+    The model, dataset (its K, units and basis) and split stay the source's; the loss is the
+    relit term alone (``loss.weights``: footprint 0, the view has no footprint targets; relit 1)
+    on ``crop`` pixel crops over ``patterns_per_step`` patterns per step (None: all); the
+    optimiser is Adam at ``lr`` without clipping; ``train`` holds ``steps``, ``seed`` and the
+    log/checkpoint intervals; a new ``adapt`` section names the source (``run`` resolved,
+    ``checkpoint_step``), the ``session`` (resolved), ``holdout`` and ``train_patterns``, so a
+    rerun into the same folder resumes only the same adaptation (:func:`sssjax.train.check_resume`).
     """
-    from tqdm import tqdm
-
-    term = rl.make_relit_term(views, k=k, crop=crop, patterns_per_step=patterns_per_step)
-    opt = optax.adam(lr)
-
-    @jax.jit
-    def step(params, opt_state, key):
-        loss, grads = jax.value_and_grad(lambda p: term(p, predict, None, key))(params)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss
-
-    opt_state = opt.init(params)
-    key = jax.random.key(seed)
-    log: list[dict[str, float]] = []
-    for i in tqdm(range(steps), desc="adapt", unit="step", disable=not progress):
-        params, opt_state, loss = step(params, opt_state, jax.random.fold_in(key, i))
-        if (i + 1) % max(1, log_every) == 0 or i + 1 == steps or i == 0:
-            v = float(loss)
-            if not math.isfinite(v):
-                raise FloatingPointError(f"adaptation: non-finite relit loss at step {i + 1}")
-            log.append({"step": i + 1, "loss": v})
-    return params, log
+    c = config.copy_and_resolve_references()
+    c.loss.weights = ml_collections.ConfigDict({"footprint": 0.0, "relit": 1.0})
+    c.loss.relit = ml_collections.ConfigDict({"crop": int(crop), "patterns_per_step": int(patterns_per_step or 0)})
+    c.optim = ml_collections.ConfigDict({"name": "adam", "lr": float(lr), "clip_norm": 0.0})
+    c.train.steps = int(steps)
+    c.train.seed = int(seed)
+    c.train.log_every = int(log_every)
+    c.train.ckpt_every = int(ckpt_every)
+    c.adapt = ml_collections.ConfigDict(
+        {
+            "run": str(Path(run).resolve()),
+            "checkpoint_step": int(checkpoint_step),
+            "session": str(Path(session).resolve()),
+            "holdout": list(holdout),
+            "train_patterns": list(train_patterns),
+        }
+    )
+    return c
 
 
 def run_adapt(
@@ -144,6 +158,8 @@ def run_adapt(
     crop: int | None = None,
     patterns_per_step: int | None = None,
     seed: int = 0,
+    log_every: int = 10,
+    ckpt_every: int = 50,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Adapt a trained run to ``session_dir`` with the relit-image loss and report held-out relit PSNR.
@@ -152,26 +168,38 @@ def run_adapt(
       run_dir: a training run folder (``config.json``, checkpoints; its dataset for K and scale).
       session_dir: the new view's session: PSP frames, calibration frames, relight captures
         (dots, if any, are not used).
-      out: folder for ``adapt.json`` and ``params.msgpack``.
+      out: the adapted run folder (module docstring): ``adapt.json``, ``config.json``,
+        ``checkpoints/``, ``metrics.jsonl``, ``tb/`` (and ``basis.npy`` for a dense model); an
+        existing adaptation of the same settings there is resumed.
       steps, lr: Adam steps and learning rate of the fine-tuning.
       holdout: relight pattern names kept out of the loss and evaluated.
       crop: relit-loss crop size (default the run's ``loss.relit.crop`` or 16, at most the image).
-      patterns_per_step: optional random subset of patterns per step.
+      patterns_per_step: optional random subset of patterns per step (None or 0: all).
+      seed: the training key's seed (crops and pattern subsets).
+      log_every, ckpt_every: steps between logged losses and between checkpoints (the first and
+        last steps are always logged, the last always saved).
 
-    Returns the report written to ``OUT/adapt.json``.
+    Returns the report written to ``OUT/adapt.json``; its ``loss`` is the logged relit loss
+    ``[{"step", "loss"}]``. Stops with :class:`sssjax.train.NonFiniteLoss` on a non-finite loss.
     """
-    import flax.serialization
+    import orbax.checkpoint as ocp
 
+    from sssjax import train as tr
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.decode import decode_session
-    from sssjax.train import is_dense, make_predict, restore_params, run_basis
 
-    if steps < 0:
-        raise ValueError(f"steps: expected >= 0 adaptation steps, got {steps}")
-    if not lr > 0:
+    for name, v, least in (("steps", steps, 0), ("log_every", log_every, 1), ("ckpt_every", ckpt_every, 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+            raise ValueError(f"{name}: expected an integer >= {least}, got {v!r}")
+    if isinstance(lr, bool) or not (isinstance(lr, (int, float, np.number)) and math.isfinite(lr) and lr > 0):
         raise ValueError(f"lr: expected a positive learning rate, got {lr}")
     t0 = time.time()
     run_dir, out = Path(run_dir), Path(out)
+    if out.resolve() == run_dir.resolve():
+        raise ValueError(
+            f"out: {out} is the source run folder; adapt into another folder (the source's config "
+            "and checkpoints would be overwritten)"
+        )
     config, meta = load_run_config(run_dir)
     k, cin, scale = int(meta["k"]), int(meta["in_channels"]), float(meta["target_scale"])
     session = Session(session_dir, pipeline=RawPipeline(**meta.get("raw_pipeline", {})))
@@ -186,32 +214,79 @@ def run_adapt(
             f"{session.root}: holdout names {unknown}, which are not relight captures of this "
             f"session (it has {relight})"
         )
-    params, model, param, ckpt_step = restore_params(run_dir, config, k=k, in_channels=cin)
-    basis = run_basis(run_dir) if is_dense(config) else None  # a dense model, read at each tile's centre
-    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
-    dec = decode_session(session)
-    view = relit_views.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=dec)
     train_names = [n for n in names if n.startswith("psp_") or (n in relight and n not in holdout)]
-    train_view = rl.take_patterns(view, [names.index(n) for n in train_names])
     h, w = session.camera_shape
     relit_cfg = config.loss.get("relit", {}) or {}
     crop = int(crop or relit_cfg.get("crop", 16) or 16)
     crop = min(crop, h, w)
-
-    before = view_relit_metrics(params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
-    new_params, log = adapt_params(
-        params,
-        predict,
-        [train_view],
-        k=k,
+    params, model, param, ckpt_step = tr.restore_params(run_dir, config, k=k, in_channels=cin)
+    acfg = adapt_config(
+        config,
+        run=run_dir,
+        checkpoint_step=ckpt_step,
+        session=session_dir,
         steps=steps,
         lr=lr,
+        holdout=holdout,
+        train_patterns=train_names,
         crop=crop,
         patterns_per_step=patterns_per_step,
         seed=seed,
-        progress=progress,
+        log_every=log_every,
+        ckpt_every=ckpt_every,
     )
-    after = view_relit_metrics(new_params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
+    tr.validate_config(acfg)
+    out.mkdir(parents=True, exist_ok=True)
+    tr.check_resume(out, acfg)  # before config.json is rewritten: a refused resume leaves OUT as it was
+
+    basis = tr.run_basis(run_dir) if tr.is_dense(config) else None  # a dense model, read at each tile's centre
+    predict = tr.make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
+    dec = decode_session(session)
+    view = relit_views.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=dec)
+    train_view = rl.take_patterns(view, [names.index(n) for n in train_names])
+    terms = tr.config_terms(acfg, meta, relit_views=[train_view])  # the relit term; bad crop/subset raise here
+    before = view_relit_metrics(params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
+
+    if basis is not None:  # restore_params of OUT reads the basis beside the checkpoints
+        np.save(out / "basis.partial.npy", basis)
+        (out / "basis.partial.npy").replace(out / "basis.npy")
+    tmp = out / "config.partial.json"
+    tmp.write_text(acfg.to_json_best_effort(indent=2) + "\n")
+    tmp.replace(out / "config.json")
+    state = tr.create_state(None, model, tr.make_optimizer(acfg.optim), k=k, in_channels=cin, params=params)
+    mngr = tr.checkpoint_manager(out, ckpt_every)
+    resumed = mngr.latest_step()
+    if resumed is not None:
+        state = mngr.restore(resumed, args=ocp.args.StandardRestore(state))
+    train_step = jax.jit(tr.make_train_step(predict, acfg.loss, terms), donate_argnums=0)
+    _, train_key = jax.random.split(jax.random.key(int(seed)))  # as train_and_evaluate's
+
+    def no_batch(step: int) -> dict:  # the relit term reads the view, not a batch; no footprint term
+        return {}
+
+    state, _ = tr.fit(
+        state,
+        train_step,
+        train_key,
+        no_batch,
+        steps=steps,
+        workdir=out,
+        mngr=mngr,
+        log_every=log_every,
+        log_first=True,
+        progress=progress,
+        desc=f"adapt {out.name}",
+    )
+    if mngr.latest_step() is None:  # steps == 0: the source's params, still a run folder
+        mngr.save(int(state.step), args=ocp.args.StandardSave(state), force=True)
+        mngr.wait_until_finished()
+    adapted_step = int(state.step)
+    after = view_relit_metrics(state.params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
+    logged = {
+        int(m["step"]): float(m["loss"])
+        for m in tr.read_metrics(out)
+        if m["split"] == "train" and int(m["step"]) <= adapted_step
+    }  # by step, the latest record of each (a resumed run may log a step twice)
 
     def mean_of(res, which):
         v = [res["patterns"][n]["psnr"] for n in which]
@@ -225,6 +300,8 @@ def run_adapt(
         "session_has_dots": bool(session.select("dots")),
         "object_pixels": int(np.asarray(view.mask).sum()),
         "steps": int(steps),
+        "adapted_step": adapted_step,
+        "resumed_from": resumed,
         "lr": float(lr),
         "crop": crop,
         "patterns_per_step": patterns_per_step,
@@ -239,15 +316,15 @@ def run_adapt(
         "heldout_psnr_after": mean_of(after, holdout),
         "seen_psnr_before": mean_of(before, seen),
         "seen_psnr_after": mean_of(after, seen),
-        "loss": log,
+        "loss": [{"step": s, "loss": v} for s, v in sorted(logged.items())],
         "seconds": time.time() - t0,
     }
     report["heldout_improved"] = bool(report["heldout_psnr_after"] > report["heldout_psnr_before"])
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "params.msgpack").write_bytes(flax.serialization.to_bytes(new_params))
-    (out / "adapt.json").write_text(json.dumps(report, indent=2) + "\n")
+    tmp = out / "adapt.partial.json"
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    tmp.replace(out / "adapt.json")
     print(format_report(report))
-    print(f"adaptation report -> {out / 'adapt.json'}")
+    print(f"adaptation report -> {out / 'adapt.json'}; adapted run folder {out} (sssjax relight --run {out})")
     return report
 
 
