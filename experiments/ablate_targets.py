@@ -25,6 +25,7 @@ VARIANTS = {
     "r8": dict(targets="consistent", rank=8),
     "r16": dict(targets="consistent", rank=16),
     "r8_dots": dict(targets="consistent", rank=8, dots=0.5),
+    "r8_full": dict(targets="consistent", rank=8, fit="full"),  # common.FULL_FIT: every capture fitted
 }
 
 
@@ -92,10 +93,15 @@ def main(argv):
     for name in only:
         spec = VARIANTS[name]
         t0 = time.time()
-        ds_name = "crop" if spec["targets"] == "crop" else f"consistent_r{spec['rank']}"
+        ds_name = (
+            "crop"
+            if spec["targets"] == "crop"
+            else f"consistent_r{spec['rank']}" + ("_full" if spec.get("fit") == "full" else "")
+        )
         ds_dir = root / f"dataset_{ds_name}"
         if not (ds_dir / "dataset.json").exists():
-            fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8))))
+            extra = common.FULL_FIT if spec.get("fit") == "full" else {}
+            fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8)), **extra))
             run_extract(
                 sessions,
                 str(ds_dir),

@@ -8,6 +8,14 @@ so the whole experiment runs in seconds (tests use it).
 import ml_collections
 
 
+# The target fit's options beyond the defaults (sssjax.dotfit.TargetFitConfig): FULL_FIT fits
+# every PSP frame beside the white, the dot frames' measured Bayer samples only, and a prior of one
+# footprint-centre shape across channels (docs/fidelity.md, "soap/back: where the targets' last dB
+# go": +0.4 dB on average over the demo's test patterns, 1.75x the fit time).
+DEFAULT_FIT = dict(light_frames="hf", mosaic=False, coupling=0.0, coupling_window=0)
+FULL_FIT = dict(light_frames="psp", mosaic=True, coupling=1.0, coupling_window=3)
+
+
 def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.smoke = smoke
@@ -38,6 +46,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.data.target_fit = ml_collections.ConfigDict(
         dict(rank=8, iterations=10 if smoke else 40, gain_iterations=20 if smoke else 60)
     )
+    c.data.target_fit.update(DEFAULT_FIT)
     c.data.batch_size = 32 if smoke else 64
     # The dense predictor (model.name = "dense_attention_unet") trains on `batch` crops of
     # `crop` x `crop` pixels of the views' coefficient maps (sssjax.models.dense), the pixels within

@@ -11,7 +11,9 @@ Pass ``epochs=150`` for the paper's schedule (hours on a CPU).
 Training targets are the dot-consistent footprints (``data.targets = "consistent"``, docs/fidelity.md).
 The model is the dense predictor (the Attention U-Net over whole views to per-pixel basis
 coefficients, ``sssjax.models.dense``); ``model=tile`` trains the paper's tile U-Net instead
-(docs/fidelity.md, "Dense predictor vs the paper's tile U-Net"). README, "Quick start", has the
+(docs/fidelity.md, "Dense predictor vs the paper's tile U-Net"); ``fit=full`` fits the targets to
+every capture (``common.FULL_FIT``: all PSP frames, the measured Bayer samples, a channel
+coupling prior; 1.75x the fit time, docs/fidelity.md). README, "Quick start", has the
 numbers this config reaches.
 """
 
@@ -26,6 +28,10 @@ def get_config(arg=None):
         common.use_tile_model(c)
     elif a.get("model", "dense") != "dense":
         raise ValueError(f"paper.py: model={a.get('model')!r}, expected 'dense' (default) or 'tile'")
+    if a.get("fit", "default") == "full":  # every capture in the target fit (docs/fidelity.md)
+        c.data.target_fit.update(common.FULL_FIT)
+    elif a.get("fit", "default") != "default":
+        raise ValueError(f"paper.py: fit={a.get('fit')!r}, expected 'default' or 'full'")
     c.loss.name = a.get("loss", "mse")
     if "steps" in a:
         c.train.steps = int(a["steps"])

@@ -267,7 +267,10 @@ def neighbour_pairs(pixels: np.ndarray) -> np.ndarray:
     return pairs
 
 
-@functools.partial(jax.jit, static_argnames=("radius", "shape", "frames", "counts", "patches", "iterations"))
+@functools.partial(
+    jax.jit,
+    static_argnames=("radius", "shape", "frames", "counts", "patches", "iterations", "window"),
+)
 def _cgls(
     data,
     basis,
@@ -275,6 +278,10 @@ def _cgls(
     damping,
     smooth,
     pairs,
+    couple,
+    ratio,
+    sampling,
+    mix_t,
     dense,
     dense_w,
     dense_scale,
@@ -290,13 +297,18 @@ def _cgls(
     counts,
     patches,
     iterations,
+    window,
 ):
-    """Damped CGLS on ``|| [A; sqrt(mu) L; s A_dense] a - [D; 0; s E] ||^2 + lam ||a||^2`` (L: neighbour
-    differences; ``A_dense``: the splat of the extra frames' patterns)."""
+    """Damped CGLS on ``|| [A; sqrt(mu) L; s A_dense; sqrt(nu) X] a - [D; 0; s E; 0] ||^2 + lam ||a||^2``
+    (L: neighbour differences; ``A_dense``: the splat of the extra frames' patterns; X: the
+    channel coupling of :func:`fit_footprints`)."""
+    k = basis.shape[1]
+    lo, hi = (k // 2 - window // 2, k // 2 - window // 2 + window) if window else (0, k)
 
     def fwd(a):
+        fp = basis_lib.reconstruct(a, basis)
         frames_ = render_dots(
-            basis_lib.reconstruct(a, basis),
+            fp,
             index,
             weight,
             frame,
@@ -307,9 +319,16 @@ def _cgls(
             counts=counts,
             patches=patches,
         )
+        if sampling is not None:  # what a Bayer sensor measures of them: the mixed colour's own channel
+            frames_ = (frames_ @ mix_t) * sampling
         out = (frames_, jnp.sqrt(smooth) * (a[pairs[:, 0]] - a[pairs[:, 1]]))
         if dense is not None:
             out = out + (dense_scale * splat_basis(a, pixels, dense_w, basis, shape=shape),)
+        if ratio is not None:
+            # F_c sqrt(e_g / e_c) - F_g sqrt(e_c / e_g) for c in (r, b): one shape across channels
+            win = fp[:, lo:hi, lo:hi]
+            q = jnp.sqrt(ratio)[:, None, None, :]  # (N, 1, 1, 2): sqrt(e_c / e_g)
+            out = out + (jnp.sqrt(couple) * (win[..., 0::2] / q - win[..., 1:2] * q),)
         return out
 
     adj = jax.linear_transpose(fwd, a0)
@@ -323,6 +342,9 @@ def _cgls(
     b = (data, jnp.zeros((pairs.shape[0],) + a0.shape[1:], a0.dtype))
     if dense is not None:
         b = b + (dense_scale * dense,)
+    if ratio is not None:
+        w_ = hi - lo
+        b = b + (jnp.zeros((a0.shape[0], w_, w_, 2), a0.dtype),)
     norm_b = jnp.sqrt(dot(data, data))
     r = sub(b, fwd(a0), 1.0)
     s = adj(r)[0] - damping * a0
@@ -357,6 +379,11 @@ def fit_footprints(
     extra_weights: np.ndarray | None = None,
     extra_weight: float = 0.1,
     iterations: int = 40,
+    coupling: float = 0.0,
+    channel_energy: np.ndarray | None = None,
+    coupling_window: int = 0,
+    sampling: np.ndarray | None = None,
+    mixing: np.ndarray | None = None,
 ) -> FitResult:
     """Footprints of ``system.pixels`` whose splat reproduces ``dot_frames``.
 
@@ -377,6 +404,17 @@ def fit_footprints(
         ``extra_weights (E, H, W, C)`` their patterns sampled at each pixel (zero off the fitted
         pixels) and ``extra_weight`` the weight of their residual.
       iterations: CGLS iterations.
+      coupling: ``nu``, the weight (same scale as ``damping``) of a prior that the red and blue
+        footprint of a pixel have the green one's shape, ``sum_x ||F_{x,c} sqrt(e_g/e_c) -
+        F_{x,g} sqrt(e_c/e_g)||^2`` for ``c`` in (r, b), with ``channel_energy (N, 3)`` the pixels'
+        light per channel ``e`` (e.g. the white frame). A Bayer sensor measures each channel of a
+        dot's sharp image at a quarter (red, blue) or half (green) of its pixels; the direct peak
+        has one shape in every channel, which is what this lends the others. 0: off.
+      coupling_window: the centred ``w x w`` part of the footprint the prior covers (0: all ``K x K``).
+      sampling: optional ``(H, W, C)`` 0/1 mask of the samples the sensor measured (a Bayer
+        mosaic's :func:`sssjax.raw.cfa_masks`): the dot frames are then compared only there,
+        after the colour mixing ``mixing (C, C)`` (``M``; default identity) is applied to the
+        footprints' render, so demosaicing's interpolation of each dot's sharp image is not fitted.
 
     Returns a :class:`FitResult`.
     """
@@ -401,6 +439,12 @@ def fit_footprints(
     pairs = jnp.asarray(neighbour_pairs(system.pixels), jnp.int32)
     dense = None if extra_frames is None else jnp.asarray(extra_frames, jnp.float32)
     dense_w = None if extra_frames is None else jnp.asarray(extra_weights, jnp.float32)
+    ratio = None
+    if coupling > 0:
+        if channel_energy is None or c != 3:
+            raise ValueError("coupling needs three channels and channel_energy (N, 3)")
+        e = np.maximum(np.asarray(channel_energy, np.float64), 1e-12)
+        ratio = jnp.asarray(np.clip(e[:, 0::2] / e[:, 1:2], 1 / 400, 400), jnp.float32)
     a, hist = _cgls(
         dot_frames,
         basis,
@@ -408,12 +452,17 @@ def fit_footprints(
         jnp.float32(damping * diag),
         jnp.float32(smoothness * diag),
         pairs,
+        jnp.float32(coupling * diag),
+        ratio,
+        None if sampling is None else jnp.asarray(sampling, jnp.float32),
+        None if sampling is None else jnp.asarray(np.eye(c) if mixing is None else np.asarray(mixing).T, jnp.float32),
         dense,
         dense_w,
         jnp.float32(extra_weight),
         jnp.asarray(system.pixels, jnp.int32),
         **system_arrays(system),
         iterations=int(iterations),
+        window=int(coupling_window),
     )
     fp = jnp.maximum(basis_lib.reconstruct(a, basis), 0.0)
     return FitResult(a, fp, hist)
@@ -453,6 +502,10 @@ class TargetFitConfig(NamedTuple):
     energy_gains: bool = True  # then per-pixel gains so the footprints reproduce the white/HF frames
     gain_damping: float = 0.01  # the gains' damping towards 1 (sssjax.relight.energy_gains)
     gain_iterations: int = 60
+    coupling: float = 0.0  # prior of one shape across channels (fit_footprints; 0: off)
+    coupling_window: int = 0  # its centred window (0: the whole footprint)
+    mosaic: bool = False  # fit the dot frames' measured Bayer samples only (needs the session's cfa)
+    light_frames: str = "hf"  # the PSP frames fitted beside the white: "hf" (six) or "psp" (every one)
 
 
 def view_targets(
@@ -472,6 +525,7 @@ def view_targets(
     init: np.ndarray | None = None,
     config: TargetFitConfig = TargetFitConfig(),
     dense: bool = False,
+    cfa: str | None = None,
 ) -> tuple[np.ndarray, dict] | tuple[np.ndarray, dict, np.ndarray]:
     """Dot-consistent footprints of one view at ``coords (N, 2)`` (its dataset pixels).
 
@@ -498,6 +552,14 @@ def view_targets(
     )
     unmix = None if crosstalk is None else np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
     data = dot_frames if unmix is None else dot_frames @ unmix
+    if config.mosaic and cfa is not None:
+        from sssjax import raw
+
+        sampling = np.asarray(raw.cfa_masks(fit_mask.shape, cfa=cfa), np.float32)
+        data = dot_frames * sampling  # a demosaic keeps the measured samples: these are the raw values
+        kwm = dict(sampling=sampling, mixing=crosstalk)
+    else:
+        kwm = {}
     kw = {}
     if config.extra_weight > 0 and extra_frames is not None and len(extra_frames):
         corr = np.where(fit_mask[..., None], correspondence, np.nan)
@@ -508,6 +570,16 @@ def view_targets(
             ),
             extra_weight=config.extra_weight,
         )
+    if config.coupling > 0:
+        flat = [i for i, p in enumerate(extra_patterns if kw else ()) if np.all(np.asarray(p) == 1)]
+        if not flat:
+            raise ValueError("the channel coupling needs the white frame (extra_frames) for the pixels' colour")
+        white = kw["extra_frames"][flat[-1]]
+        kw.update(
+            coupling=config.coupling,
+            coupling_window=config.coupling_window,
+            channel_energy=white[system.pixels[:, 0], system.pixels[:, 1]],
+        )
     res = fit_footprints(
         data,
         system,
@@ -517,6 +589,7 @@ def view_targets(
         smoothness=config.smoothness,
         iterations=config.iterations,
         **kw,
+        **kwm,
     )
     h, w = fit_mask.shape
     row = -np.ones((h, w), np.int64)

@@ -243,8 +243,8 @@ def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
 
 def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
     """A crop larger than the views or a margin of half the crop or more is an error naming the
-    config key; paper.py refuses an unknown model; a dense run folder without its basis names the
-    missing file."""
+    config key; paper.py refuses an unknown model or target fit (and ``fit=full`` sets the full
+    fit's options); a dense run folder without its basis names the missing file."""
     from sssjax.config import load_config
     from sssjax.train import run_basis
 
@@ -257,5 +257,10 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
         DenseData(ds, labels, split, crop=16, seed=0, margin=8)
     with pytest.raises(ValueError, match="model='resnet'"):
         load_config("paper:model=resnet")
+    with pytest.raises(ValueError, match="fit='best'"):
+        load_config("paper:smoke,fit=best")
+    full = load_config("paper:smoke,fit=full").data.target_fit
+    assert (full.light_frames, full.mosaic, full.coupling) == ("psp", True, 1.0)
+    assert load_config("paper:smoke").data.target_fit.light_frames == "hf"
     with pytest.raises(FileNotFoundError, match="basis.npy: missing"):
         run_basis(tmp_path)

@@ -242,3 +242,65 @@ def test_smooth_gains_average_the_noise_of_the_captures(ideal_view):
         g = np.asarray(energy_gains(pred, w, jnp.asarray(frames), jnp.asarray(lit), smoothness=mu))
         err[mu] = float(np.sqrt(np.mean((g[obj] - true_gain[obj]) ** 2)))
     assert err[3.0] < 0.7 * err[0.0], err
+
+
+def test_mosaic_fit_reproduces_the_measured_samples_and_ignores_the_rest(ideal_view, ideal_system):
+    """With ``sampling`` (an RGGB sensor's samples) and a colour mixing ``M``, the fit reproduces the
+    measured samples of every dot frame to 1e-2 relative error, and what the data holds at the
+    unmeasured samples (a demosaic's interpolation) does not change the fitted coefficients."""
+    from sssjax import raw
+
+    v, system = ideal_view, ideal_system
+    tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
+    b = basis_lib.fit_basis(tiles, 8, deltas=9)
+    mix = np.array([[1.0, 0.07, 0.02], [0.05, 1.0, 0.06], [0.02, 0.09, 1.0]], np.float32)
+    sampling = np.asarray(raw.cfa_masks((64, 64), cfa="RGGB"), np.float32)
+    mixed = v["frames"] @ mix.T
+    kw = dict(damping=1e-4, smoothness=0.01, iterations=80, sampling=sampling, mixing=mix)
+    res = dotfit.fit_footprints(mixed * sampling, system, b, **kw)
+    assert float(res.residual[-1]) < 1e-2, np.asarray(res.residual)[::20]
+    other = dotfit.fit_footprints(mixed, system, b, **kw)  # the unmeasured samples filled in
+    np.testing.assert_allclose(
+        np.asarray(other.coeffs), np.asarray(res.coeffs), atol=1e-5 * float(np.abs(res.coeffs).max())
+    )
+
+
+def test_channel_coupling_lends_red_and_blue_the_green_shape(ideal_view, ideal_system):
+    """The coupling prior at a large weight makes each pixel's red and blue footprint centre (3 x 3)
+    the green one's shape scaled by the pixels' colour (relative difference below 5 %, against
+    more than that without it), and it needs the pixels' channel energies."""
+    v, system = ideal_view, ideal_system
+    tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
+    b = basis_lib.fit_basis(tiles, 8, deltas=9)
+    energy = tiles.sum((1, 2))  # (N, 3)
+
+    def mismatch(res):
+        win = np.asarray(basis_lib.reconstruct(res.coeffs, jnp.asarray(b)))[:, 7:10, 7:10]
+        q = np.sqrt(energy[:, 0::2] / energy[:, 1:2])[:, None, None, :]
+        diff = win[..., 0::2] / q - win[..., 1:2] * q
+        return float(np.linalg.norm(diff) / np.linalg.norm(win[..., 1:2] * q))
+
+    plain = dotfit.fit_footprints(v["frames"], system, b)
+    coupled = dotfit.fit_footprints(v["frames"], system, b, coupling=1e4, coupling_window=3, channel_energy=energy)
+    assert mismatch(coupled) < 0.05 < mismatch(plain), (mismatch(coupled), mismatch(plain))
+    with pytest.raises(ValueError, match="channel_energy"):
+        dotfit.fit_footprints(v["frames"], system, b, coupling=1.0)
+
+
+def test_view_light_captures_takes_every_psp_frame_on_request(full_dots_session):
+    """``frames="psp"`` returns every PSP capture (then the white frame) with its projector image,
+    ``"hf"`` the six highest-frequency ones; another value is an error naming the choices."""
+    from sssjax.io.session import Session
+    from sssjax.jobs.extract import view_light_captures
+
+    s = Session(full_dots_session)
+    mask = np.ones(s.camera_shape, bool)
+    hf, hf_p, _ = view_light_captures(s, 0.0, mask)
+    allf, all_p, _ = view_light_captures(s, 0.0, mask, frames="psp")
+    n_psp = len(s.select("psp"))
+    assert len(hf) == 7 and len(allf) == n_psp + 1 > len(hf)
+    np.testing.assert_array_equal(allf[-1], hf[-1])  # the white frame last in both
+    recs = s.select("psp")
+    np.testing.assert_array_equal(all_p[0], s.projected_pattern(recs[0]))
+    with pytest.raises(ValueError, match="hf"):
+        view_light_captures(s, 0.0, mask, frames="all")

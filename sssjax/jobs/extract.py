@@ -54,28 +54,37 @@ def dot_captures(session: Session) -> tuple[list, int, np.ndarray]:
 FLAT_COLOURS = {(1.0, 0.0, 0.0): "red", (0.0, 1.0, 0.0): "green", (0.0, 0.0, 1.0): "blue", (1.0, 1.0, 1.0): "white"}
 
 
+LIGHT_FRAMES = ("hf", "psp")
+
+
 def view_light_captures(
-    session: Session, black: np.ndarray | float, mask: np.ndarray
+    session: Session, black: np.ndarray | float, mask: np.ndarray, *, frames: str = "hf"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """What every view captured under known dense patterns: the HF PSP frames then the white frame
+    """What every view captured under known dense patterns: its PSP frames then the white frame
     ``(E, H, W, 3)`` (black subtracted), their projector images ``(E, Hp, Wp, 3)``, and the camera's
     cross-talk ``M`` from the flat R/G/B captures over ``mask``
-    (:func:`sssjax.dotfit.crosstalk_estimate`; None without them)."""
+    (:func:`sssjax.dotfit.crosstalk_estimate`; None without them).
+
+    ``frames``: ``"hf"`` the six highest-frequency PSP frames, ``"psp"`` every PSP frame (more
+    captures of known patterns average more of the sensor's noise out of what is fitted to them;
+    docs/fidelity.md)."""
+    if frames not in LIGHT_FRAMES:
+        raise ValueError(f"light frames must be one of {LIGHT_FRAMES}, got {frames!r}")
     flats = {}
     for r in session.select("calib"):
         colour = tuple(float(v) for v in r.get("color", ()))
         if colour in FLAT_COLOURS:
             flats[FLAT_COLOURS[colour]] = session.read(r) - black
-    hf_recs = session.high_frequency_records()
-    frames = [session.read(r) - black for r in hf_recs]
-    pats = [session.projected_pattern(r) for r in hf_recs]
+    recs = session.high_frequency_records() if frames == "hf" else session.select("psp")
+    images = [session.read(r) - black for r in recs]
+    pats = [session.projected_pattern(r) for r in recs]
     if "white" in flats:
-        frames.append(flats["white"])
+        images.append(flats["white"])
         pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
     crosstalk = None
     if all(n in flats for n in ("red", "green", "blue")):
         crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], mask)
-    return np.stack(frames), np.stack(pats), crosstalk
+    return np.stack(images), np.stack(pats), crosstalk
 
 
 def fit_consistent(
@@ -96,7 +105,7 @@ def fit_consistent(
     black = session.black_frame()
     black = 0.0 if black is None else black
     dot_frames = np.stack([session.read(r) for r in dots]) - black
-    extra, extra_pats, crosstalk = view_light_captures(session, black, dec.object_mask)
+    extra, extra_pats, crosstalk = view_light_captures(session, black, dec.object_mask, frames=config.light_frames)
     if not config.unmix:
         crosstalk = None
     targets, info, coeff_map = dotfit.view_targets(
@@ -114,6 +123,7 @@ def fit_consistent(
         crosstalk=crosstalk,
         config=config,
         dense=True,
+        cfa=session.cfa,
     )
     info["crosstalk"] = None if crosstalk is None else np.asarray(crosstalk).round(5).tolist()
     return targets, info, coeff_map
