@@ -151,8 +151,8 @@ def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> di
     from sssjax.train import make_predict, restore_params
 
     k, scale = int(meta["k"]), float(meta["target_scale"])
-    params, model, param, _ = restore_params(run, config, k=k, in_channels=int(meta["in_channels"]))
-    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)))
+    params, model, parameterisation, _ = restore_params(run, config, k=k, in_channels=int(meta["in_channels"]))
+    predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)))
     s = Session(session, pipeline=pipeline)
     seqs = ("relight", "calib")
     names = [n for n, _ in relit_views.relit_records(s, sequences=seqs)]

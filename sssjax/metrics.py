@@ -435,14 +435,14 @@ def relit_image_metrics(
 
     Returns ``mse, psnr, ssim, data_range[, lpips]``."""
     mask = np.asarray(mask, bool)
-    rng = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
-    rng = rng if rng > 0 else 1.0
-    a, b = np.asarray(output) / rng, np.asarray(target) / rng
+    data_range = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
+    data_range = data_range if data_range > 0 else 1.0
+    a, b = np.asarray(output) / data_range, np.asarray(target) / data_range
     out = {
         "mse": float(mse(a, b, mask=mask)),
         "psnr": float(psnr(a, b, mask=mask)),
         "ssim": float(ssim(a, b, mask=mask)),
-        "data_range": rng,
+        "data_range": data_range,
     }
     if lpips_net and min(a.shape[:2]) >= 31:
         m = mask[..., None]

@@ -71,7 +71,7 @@ def build_model(model_cfg: Mapping[str, Any], *, basis_size: int | None = None):
     energy parameterisations)."""
     cfg = dict(model_cfg)
     name = cfg.pop("name", "attention_unet")
-    param = fp_param.check(cfg.pop("parameterisation", "raw"))
+    parameterisation = fp_param.check(cfg.pop("parameterisation", "raw"))
     cfg.pop("max_log2", None)
     channels = cfg.pop("channels", 3)
     if "features" in cfg:
@@ -87,10 +87,10 @@ def build_model(model_cfg: Mapping[str, Any], *, basis_size: int | None = None):
             )
         cfg["out_channels"] = int(basis_size) * channels
         cfg["output_activation"] = "none"  # coefficients take either sign
-        return get_model(name, **cfg), DENSE if param == "raw" else DENSE_ENERGY
-    cfg["out_channels"] = fp_param.network_channels(param, channels)
-    cfg["output_activation"] = fp_param.network_activation(param, cfg.get("output_activation", "softplus"))
-    return get_model(name, **cfg), param
+        return get_model(name, **cfg), DENSE if parameterisation == "raw" else DENSE_ENERGY
+    cfg["out_channels"] = fp_param.network_channels(parameterisation, channels)
+    cfg["output_activation"] = fp_param.network_activation(parameterisation, cfg.get("output_activation", "softplus"))
+    return get_model(name, **cfg), parameterisation
 
 
 def make_predict(model, parameterisation: str, *, max_log2: float = 1.0, basis: np.ndarray | None = None) -> Callable:
@@ -382,10 +382,10 @@ def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict
             f"(`sssjax train --config ... --workdir {workdir}`)"
         )
     basis = run_basis(workdir) if is_dense(config) else None
-    model, param = build_model(config.model, basis_size=None if basis is None else len(basis))
+    model, parameterisation = build_model(config.model, basis_size=None if basis is None else len(basis))
     state = create_state(jax.random.key(0), model, make_optimizer(config.optim), k=k, in_channels=in_channels)
     state = mngr.restore(step, args=ocp.args.StandardRestore(state))
-    return state.params, model, param, step
+    return state.params, model, parameterisation, step
 
 
 def run_basis(workdir: str | os.PathLike) -> np.ndarray:
@@ -666,8 +666,8 @@ def train_and_evaluate(
         tmp = workdir / "basis.partial.npy"
         np.save(tmp, basis)  # the run predicts coefficients in this basis (relight/evaluate read it)
         tmp.replace(workdir / "basis.npy")
-    model, param = build_model(config.model, basis_size=None if basis is None else len(basis))
-    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
+    model, parameterisation = build_model(config.model, basis_size=None if basis is None else len(basis))
+    predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
     optimizer = make_optimizer(config.optim)
     key = jax.random.key(int(config.train.seed))
     init_key, train_key = jax.random.split(key)
@@ -685,7 +685,7 @@ def train_and_evaluate(
         # Start from the training pixels' mean coefficients everywhere: the head's bias, with its
         # kernel zero (a random head adds O(1) noise to coefficients of order 0.01-0.1).
         params = dict(state.params)
-        mean = dense_data.mean_coeffs(relative=param == DENSE_ENERGY)
+        mean = dense_data.mean_coeffs(relative=parameterisation == DENSE_ENERGY)
         params["head"] = dict(
             params["head"],
             bias=jnp.asarray(mean.reshape(-1), jnp.float32),
@@ -708,7 +708,7 @@ def train_and_evaluate(
     if dense:
         r, tile_values = len(basis), ds.k * ds.k * int(ds.meta["channels"])
 
-        relative = param == DENSE_ENERGY
+        relative = parameterisation == DENSE_ENERGY
 
         def footprint_term(params, batch):
             light = batch["light"] if relative else None

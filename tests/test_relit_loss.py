@@ -60,8 +60,8 @@ def synthetic_view(seed: int = 0) -> rl.RelitView:
 
 @pytest.fixture(scope="module")
 def tiny():
-    model, param = build_model({"name": "attention_unet", "features": (4, 8)})
-    return make_predict(model, param), cheap_params(model, K, CIN), model
+    model, parameterisation = build_model({"name": "attention_unet", "features": (4, 8)})
+    return make_predict(model, parameterisation), cheap_params(model, K, CIN), model
 
 
 @pytest.fixture(scope="module")
@@ -161,8 +161,8 @@ def test_gradient_matches_finite_differences(tiny, view, tmp_path):
         import flax.serialization, jax.numpy as jnp, numpy as np
         from sssjax import relit_loss as rl
         from sssjax.train import build_model, make_predict
-        model, param = build_model({{"name": "attention_unet", "features": (4, 8)}})
-        predict = make_predict(model, param)
+        model, parameterisation = build_model({{"name": "attention_unet", "features": (4, 8)}})
+        predict = make_predict(model, parameterisation)
         params = flax.serialization.msgpack_restore(open(sys.argv[1] + "/params.msgpack", "rb").read())
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
         z = np.load(sys.argv[1] + "/view.npz")
@@ -289,8 +289,8 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     )
     logged = [m for m in read_metrics(tmp_path / "run") if m["split"] == "train"]
     assert "loss/relit" in logged[0] and "loss/footprint" not in logged[0]
-    params, model, param, _ = restore_params(tmp_path / "run", config, k=16, in_channels=18)
-    predict = make_predict(model, param)
+    params, model, parameterisation, _ = restore_params(tmp_path / "run", config, k=16, in_channels=18)
+    predict = make_predict(model, parameterisation)
     init_key = jax.random.split(jax.random.key(int(config.train.seed)))[0]
     init = create_state(init_key, model, make_optimizer(config.optim), k=16, in_channels=18).params
     origins = jnp.stack([rl.sample_crop(jax.random.key(i), view.mask, crop=8) for i in range(8)])

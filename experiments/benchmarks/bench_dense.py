@@ -86,11 +86,11 @@ def main() -> None:
     sys.stdout.flush()
 
     # The tile U-Net on K x K tiles: its whole-view time from the measured tiles per second.
-    tile_model, param = build_model(
+    tile_model, parameterisation = build_model(
         {"name": "attention_unet", "features": features, "parameterisation": "energy_correction"}
     )
     tparams = jax.jit(tile_model.init)(key, jnp.zeros((1, k, k, 18)))["params"]
-    tile_predict = jax.jit(make_predict(tile_model, param))
+    tile_predict = jax.jit(make_predict(tile_model, parameterisation))
     batch = 64
     x = jax.random.uniform(key, (batch, k, k, 18), jnp.float32)
     e = jnp.ones((batch, 3), jnp.float32)

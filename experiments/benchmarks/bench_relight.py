@@ -29,9 +29,9 @@ def make_predict(k: int, features, cin: int = 18):
     from sssjax.relight import make_model_predict
     from sssjax.train import build_model, make_predict as mp
 
-    model, param = build_model({"name": "attention_unet", "features": features})
+    model, parameterisation = build_model({"name": "attention_unet", "features": features})
     params = model.init(jax.random.key(0), jnp.zeros((1, k, k, cin)))["params"]
-    return make_model_predict(mp(model, param), params)
+    return make_model_predict(mp(model, parameterisation), params)
 
 
 def _relight(predict, inputs, corr, mask, pats, *, k: int, band: int, batch: int) -> np.ndarray:

@@ -219,7 +219,7 @@ def run_adapt(
     relit_cfg = config.loss.get("relit", {}) or {}
     crop = int(crop or relit_cfg.get("crop", 16) or 16)
     crop = min(crop, h, w)
-    params, model, param, ckpt_step = tr.restore_params(run_dir, config, k=k, in_channels=cin)
+    params, model, parameterisation, ckpt_step = tr.restore_params(run_dir, config, k=k, in_channels=cin)
     acfg = adapt_config(
         config,
         run=run_dir,
@@ -240,7 +240,7 @@ def run_adapt(
     tr.check_resume(out, acfg)  # before config.json is rewritten: a refused resume leaves OUT as it was
 
     basis = tr.run_basis(run_dir) if tr.is_dense(config) else None  # a dense model, read at each tile's centre
-    predict = tr.make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
+    predict = tr.make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
     dec = decode_session(session)
     view = relit_views.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=dec)
     train_view = rl.take_patterns(view, [names.index(n) for n in train_names])

@@ -57,9 +57,11 @@ def load_run(run_dir: str | os.PathLike):
     config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
     config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
     meta = FootprintDataset(config.data.dataset).meta
-    params, model, param, step = restore_params(run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"]))
+    params, model, parameterisation, step = restore_params(
+        run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"])
+    )
     basis = run_basis(run_dir) if is_dense(config) else None
-    predict = make_predict(model, param, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
+    predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
     return config, meta, params, predict, step
 
 
@@ -72,9 +74,9 @@ def dense_coefficients(
     from sssjax.train import DENSE_ENERGY, build_model, run_basis
 
     basis = jnp.asarray(run_basis(run_dir), jnp.float32)
-    model, param = build_model(config.model, basis_size=len(basis))
+    model, parameterisation = build_model(config.model, basis_size=len(basis))
     image = jnp.asarray(view["inputs"], jnp.float32)
-    light = jnp.asarray(view["light"] * scale, jnp.float32) if param == DENSE_ENERGY else None
+    light = jnp.asarray(view["light"] * scale, jnp.float32) if parameterisation == DENSE_ENERGY else None
     band = int(config.relight.get("dense_band_rows", 256))
     coeffs = _banded(model, params, image, basis_size=len(basis), band_rows=band, light=light)
     return coeffs, basis
