@@ -46,11 +46,26 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from sssjax.lowrank import splat_lowrank
+from sssjax.models.dense import apply_dense
 from sssjax.splat import splat
 
 SEQUENCES = ("psp_hf", "relight", "calib", "dots")
 
 Predict = Callable[[Any, jax.Array, jax.Array], jax.Array]
+
+
+class DenseRelit(NamedTuple):
+    """A dense predictor for the relit-image loss (:mod:`sssjax.models.dense`): the region's
+    coefficient map comes from one pass of ``model`` over the region's input window grown by
+    ``halo`` pixels of context a side (as a whole view gives it at inference), and is rendered by
+    FFT convolutions in ``basis`` (:func:`sssjax.lowrank.splat_lowrank`), as ``sssjax relight``
+    does. ``relative``: the model predicts coefficients per unit of the measured light."""
+
+    model: Any
+    basis: jax.Array  # (R', K, K, C)
+    relative: bool = False
+    halo: int = 8
 
 
 class RelitView(NamedTuple):
@@ -181,6 +196,32 @@ def region_footprints(
     return fp.reshape(r, r, k, k, c), weights
 
 
+def region_coefficients(
+    params: Any, dense: DenseRelit, view: RelitView, origin: jax.Array, *, k: int, crop: int
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`region_footprints` for a dense predictor: the coefficient map ``(R, R, R', C)`` of
+    the region (zero off the object and beyond the image) and its weights ``(P, R, R, C)``,
+    predicted in one pass over the region's input window with ``dense.halo`` pixels of context a
+    side (zero beyond the image, as the whole-view pass pads)."""
+    p, h, w, cin, c = check_view(view)
+    _check_crop(crop, k, h, w, "view")
+    lo, hi = k - 1 - k // 2, k // 2
+    r, m = crop + k - 1, int(dense.halo)
+    origin = jnp.asarray(origin, jnp.int32)
+    y0, x0, z = origin[0], origin[1], jnp.int32(0)
+    ctx = ((lo + m, hi + m), (lo + m, hi + m), (0, 0))
+    window = lax.dynamic_slice(jnp.pad(view.inputs, ctx), (y0, x0, z), (r + 2 * m, r + 2 * m, cin))
+    light = None
+    if dense.relative:
+        light = lax.dynamic_slice(jnp.pad(view.energy, ctx), (y0, x0, z), (r + 2 * m, r + 2 * m, c))[None]
+    a = apply_dense(dense.model, params, window[None], basis_size=dense.basis.shape[0], light=light)[0]
+    a = a[m : m + r, m : m + r]
+    pad = ((lo, hi), (lo, hi))
+    mask = lax.dynamic_slice(jnp.pad(jnp.asarray(view.mask, bool), pad), (y0, x0), (r, r))
+    weights = lax.dynamic_slice(jnp.pad(view.weights, ((0, 0),) + pad + ((0, 0),)), (z, y0, x0, z), (p, r, r, c))
+    return jnp.where(mask[:, :, None, None], a, 0.0), weights
+
+
 def crop_relit_loss(
     params: Any,
     predict: Predict,
@@ -190,6 +231,7 @@ def crop_relit_loss(
     k: int,
     crop: int,
     patterns: jax.Array | None = None,
+    dense: DenseRelit | None = None,
 ) -> jax.Array:
     """The relit-image loss of one crop: object-masked squared error of the splatted rendering.
 
@@ -204,9 +246,11 @@ def crop_relit_loss(
       params, predict, view, k, crop: as :func:`region_footprints`.
       origin: ``(2,)`` int top-left ``[y0, x0]``, ``0 <= y0 <= H - crop`` (clamped otherwise).
       patterns: optional ``(n,)`` int indices of the patterns to use (default all ``P``).
+      dense: a :class:`DenseRelit` instead of ``predict`` (which is then not used): the region's
+        coefficient map rendered by FFT convolutions (:func:`region_coefficients`).
 
     Returns:
-      scalar float32; differentiable in ``params`` (through ``splat``'s VJP).
+      scalar float32; differentiable in ``params`` (through ``splat``'s VJP or the FFTs).
     """
     p, h, w, _, c = check_view(view)
     _check_crop(crop, k, h, w, "view")
@@ -215,9 +259,14 @@ def crop_relit_loss(
         patterns = jnp.asarray(patterns, jnp.int32)
         view = view._replace(weights=view.weights[patterns], captured=view.captured[patterns])
         p = patterns.shape[0]
-    fp, weights = region_footprints(params, predict, view, origin, k=k, crop=crop)
     lo = k - 1 - k // 2
-    rendered = splat(fp, weights)[:, lo : lo + crop, lo : lo + crop]
+    if dense is None:
+        fp, weights = region_footprints(params, predict, view, origin, k=k, crop=crop)
+        rendered = splat(fp, weights)
+    else:
+        a, weights = region_coefficients(params, dense, view, origin, k=k, crop=crop)
+        rendered = splat_lowrank(a, jnp.asarray(dense.basis, a.dtype), weights)
+    rendered = rendered[:, lo : lo + crop, lo : lo + crop]
     y0, x0, z = origin[0], origin[1], jnp.int32(0)
     captured = lax.dynamic_slice(view.captured, (z, y0, x0, z), (p, crop, crop, c))
     mask = lax.dynamic_slice(jnp.asarray(view.mask, bool), (y0, x0), (crop, crop))
@@ -234,6 +283,7 @@ def relit_loss(
     k: int,
     crop: int = 16,
     patterns_per_step: int | None = None,
+    dense: DenseRelit | None = None,
 ) -> jax.Array:
     """The relit-image loss on a random crop (issue "relit-image loss"; paper "Inference and
     Relighting": footprints weighted by the bilinearly sampled projector colour, splatted).
@@ -246,6 +296,7 @@ def relit_loss(
       view: a :class:`RelitView`; key: PRNG key (crop position, pattern subset).
       k: footprint size K; crop: crop size (``<= min(H, W)``).
       patterns_per_step: ``1 <= n <= P`` or None.
+      dense: a dense predictor instead of ``predict`` (:func:`crop_relit_loss`).
 
     Returns:
       scalar; see :func:`crop_relit_loss`.
@@ -259,11 +310,16 @@ def relit_loss(
     patterns = None
     if patterns_per_step is not None and int(patterns_per_step) < p:
         patterns = jax.random.permutation(k_pat, p)[: int(patterns_per_step)]
-    return crop_relit_loss(params, predict, view, origin, k=k, crop=crop, patterns=patterns)
+    return crop_relit_loss(params, predict, view, origin, k=k, crop=crop, patterns=patterns, dense=dense)
 
 
 def make_relit_term(
-    views: Sequence[RelitView], *, k: int, crop: int = 16, patterns_per_step: int | None = None
+    views: Sequence[RelitView],
+    *,
+    k: int,
+    crop: int = 16,
+    patterns_per_step: int | None = None,
+    dense: DenseRelit | None = None,
 ) -> Callable[[Any, Predict, Any, jax.Array], jax.Array]:
     """The relit-image loss as a training term: ``term(params, predict, batch, key) -> scalar``
     for ``sssjax.train.train_and_evaluate(extra_terms={"relit": term})`` (``batch`` is unused).
@@ -273,7 +329,8 @@ def make_relit_term(
     (one trace); views of different shapes go through ``lax.switch`` (one branch each).
 
     Args:
-      views: one or more :class:`RelitView`; k, crop, patterns_per_step: as :func:`relit_loss`.
+      views: one or more :class:`RelitView`; k, crop, patterns_per_step, dense: as :func:`relit_loss`
+        (with ``dense`` the term's ``predict`` argument is not used).
     """
     views = list(views)
     if not views:
@@ -287,7 +344,9 @@ def make_relit_term(
                 f"patterns_per_step: expected 1..{p} (views[{i}] has {p} patterns) or None, got {patterns_per_step}"
             )
         shapes.append(jax.tree.map(jnp.shape, tuple(v)))
-    loss = functools.partial(relit_loss, k=k, crop=crop, patterns_per_step=patterns_per_step)
+    if dense is not None and (jnp.ndim(dense.basis) != 4 or dense.basis.shape[1:3] != (k, k)):
+        raise ValueError(f"dense.basis: expected (R', {k}, {k}, C) for K = {k}, got {jnp.shape(dense.basis)}")
+    loss = functools.partial(relit_loss, k=k, crop=crop, patterns_per_step=patterns_per_step, dense=dense)
 
     if len(views) == 1:
         (view,) = views

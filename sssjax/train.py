@@ -586,7 +586,11 @@ def config_terms(
 
     Its views are ``relit_views`` (:class:`sssjax.relit_loss.RelitView`, e.g. adaptation's view
     without dot captures, :mod:`sssjax.jobs.adapt`), or by default the dataset's training views
-    over the captures ``config.loss.relit_sequences`` (``"dots"`` trains on the dot frames)."""
+    over the captures ``config.loss.relit_sequences`` (``"dots"`` trains on the dot frames).
+
+    A dense model (:func:`is_dense`) is rendered as ``sssjax relight`` renders it: the crop's
+    region predicted in one pass with ``config.loss.relit.halo`` pixels of context (default 8) and
+    relit by FFT convolutions in the dataset's basis (:class:`sssjax.relit_loss.DenseRelit`)."""
     terms: dict[str, Callable] = {}
     if float(config.loss.weights.get("relit", 0.0)) > 0:
         from sssjax import relit_loss
@@ -606,8 +610,20 @@ def config_terms(
             ]
             if not relit_views:
                 raise ValueError("loss.weights.relit > 0 but every view of the dataset is held out")
+        dense = None
+        if is_dense(config):
+            from sssjax.io.dataset import FootprintDataset
+
+            basis = FootprintDataset(config.data.dataset).basis()
+            model, parameterisation = build_model(config.model, basis_size=len(basis))
+            halo = int(relit_cfg.get("halo", 8)) if relit_cfg is not None else 8
+            if halo < 0:
+                raise ValueError(f"loss.relit.halo={halo}: expected pixels of context >= 0")
+            dense = relit_loss.DenseRelit(
+                model, jnp.asarray(basis, jnp.float32), relative=parameterisation == DENSE_ENERGY, halo=halo
+            )
         terms["relit"] = relit_loss.make_relit_term(
-            list(relit_views), k=int(meta["k"]), crop=crop, patterns_per_step=pps or None
+            list(relit_views), k=int(meta["k"]), crop=crop, patterns_per_step=pps or None, dense=dense
         )
     return terms
 

@@ -84,6 +84,7 @@ HEAVY = {
     "tests/test_relight.py::test_ground_truth_footprints_reproduce_simulator",
     "tests/test_relight.py::test_streamed_equals_unstreamed",
     "tests/test_relit_loss.py::test_adaptation_step_lowers_the_relit_loss",
+    "tests/test_relit_loss.py::test_dense_training_takes_the_relit_term_from_the_config",
     "tests/test_relit_loss.py::test_crop_loss_equals_brute_force",
     "tests/test_relit_loss.py::test_gradient_matches_finite_differences",
     "tests/test_relit_loss.py::test_ground_truth_footprints_give_zero_loss",

@@ -270,6 +270,65 @@ def test_loaded_view_units(full_dots_session, smoke_dataset):
 
 
 @pytest.mark.slow
+def test_dense_relit_loss_renders_what_the_tile_path_splats(view):
+    """With a dense predictor (one pass over the region's window, FFT rendering in the basis) the
+    crop loss and its gradient equal those of the tile path (each pixel's footprint reconstructed
+    from the same coefficients and splatted), for coefficients absolute and per unit of light;
+    the per-pixel model makes both paths see the same coefficients."""
+    import flax.linen as nn
+
+    from sssjax.models.dense import tile_predict
+
+    class PixelHead(nn.Module):
+        features: tuple = (4,)  # depth factor 1: any window size
+        out: int = 9
+
+        @nn.compact
+        def __call__(self, x):
+            return nn.softplus(nn.Dense(self.out)(x))
+
+    model = PixelHead()
+    params = model.init(jax.random.key(0), jnp.zeros((1, 2, 2, CIN)))["params"]
+    basis = jax.random.uniform(jax.random.key(1), (3, K, K, 3)) / K  # positive: no clipping on the tile path
+    origin = jnp.array([3, 5])
+    for relative in (False, True):
+        dense = rl.DenseRelit(model, basis, relative=relative, halo=2)
+        f_dense = jax.jit(
+            jax.value_and_grad(lambda p: rl.crop_relit_loss(p, None, view, origin, k=K, crop=CROP, dense=dense))
+        )
+        predict = tile_predict(model, basis, relative=relative)
+        f_tile = jax.jit(jax.value_and_grad(lambda p: rl.crop_relit_loss(p, predict, view, origin, k=K, crop=CROP)))
+        (l_d, g_d), (l_t, g_t) = f_dense(params), f_tile(params)
+        np.testing.assert_allclose(float(l_d), float(l_t), rtol=1e-5)
+        for a, b in zip(jax.tree.leaves(g_d), jax.tree.leaves(g_t)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-6 * float(np.abs(b).max()))
+    with pytest.raises(ValueError, match="dense.basis"):
+        rl.make_relit_term([view], k=K + 1, crop=CROP, dense=rl.DenseRelit(model, basis))
+
+
+def test_dense_training_takes_the_relit_term_from_the_config(tmp_path, smoke_dataset):
+    """A dense run (the default model) with ``loss.weights.relit > 0`` and no extra terms trains
+    the relit term config_terms builds (coefficient maps rendered by FFT): loss/relit is logged
+    and finite; a negative ``loss.relit.halo`` is an error naming the key."""
+    from sssjax.config import load_config
+    from sssjax.train import config_terms, read_metrics, train_and_evaluate
+
+    config = load_config("paper:smoke")
+    config.data.dataset = str(smoke_dataset)
+    config.train.steps = 3
+    config.train.log_every = 1
+    config.train.eval_every = 1000
+    config.loss.weights.relit = 0.5
+    config.loss.relit = {"crop": 8, "patterns_per_step": 2}
+    train_and_evaluate(config, tmp_path / "run", progress=False)
+    logged = [m for m in read_metrics(tmp_path / "run") if m["split"] == "train"]
+    assert all(math.isfinite(m["loss/relit"]) and m["loss/relit"] > 0 for m in logged), logged
+    meta = json.loads((Path(smoke_dataset) / "dataset.json").read_text())
+    config.loss.relit.halo = -1
+    with pytest.raises(ValueError, match=r"loss\.relit\.halo=-1"):
+        config_terms(config, meta)
+
+
 def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session, smoke_dataset):
     """train_and_evaluate with extra_terms={"relit": make_relit_term(...)} and only the relit
     weight > 0 trains through splat: it logs loss/relit, and the relit loss on fixed crops of
