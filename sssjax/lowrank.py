@@ -10,12 +10,16 @@ becomes a sum of convolutions of per-pixel coefficient-times-colour images with 
     C = sum_r  B_r * (a_r w)                      (* : 2-D convolution centred at K//2, per channel)
 
 done here by FFT, accumulated over ``r`` in the frequency domain so memory holds one transform
-per pattern and channel whatever the rank. The cost is ``(r + 1)`` forward FFTs and one inverse
-per pattern and channel: it grows with the pixels and the rank, not with ``K^2``. The operator is
-linear in ``a`` and in ``w`` and differentiable in both (``jax.grad`` through the FFTs).
+per pattern and channel whatever the rank. The transforms run on planar arrays
+``(R + 1, C, H, W)`` (:func:`to_planar`), padded to sizes of small primes (:func:`fft_size`).
+The cost is ``(r + 1)`` forward FFTs and one inverse per pattern and channel: it grows with
+the pixels and the rank, not with ``K^2``. The operator is linear in ``a`` and in ``w`` and
+differentiable in both (``jax.grad`` through the FFTs).
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -24,14 +28,71 @@ from jax import lax
 from sssjax.splat import sample_projector
 
 
-def _kernels(basis: jax.Array, shape: tuple[int, int]) -> jax.Array:
+def fft_size(n: int) -> int:
+    """The smallest ``m >= n`` whose prime factors are 2, 3, 5 and 7: the FFT sizes pocketfft /
+    ducc transform fastest (a padded side of 3064 = 8 x 383 transforms slower than 3072)."""
+    m = max(int(n), 1)
+    while True:
+        x = m
+        for p in (2, 3, 5, 7):
+            while x % p == 0:
+                x //= p
+        if x == 1:
+            return m
+        m += 1
+
+
+def _spectra(basis: jax.Array, shape: tuple[int, int]) -> jax.Array:
     """Basis tiles ``(R+1, K, K, C)`` as circular kernels on the padded grid ``shape``, FFT'd:
-    ``g[t] = B[t + K//2]`` at index ``t`` mod the size; returns ``(R+1, Hp, Wp//2+1, C)``."""
+    ``g[t] = B[t + K//2]`` at index ``t`` mod the size; returns ``(R+1, C, Hp, Wp//2+1)`` (planar:
+    every transform is over the two last, contiguous axes). One tile at a time (``lax.map``), so
+    the padded real kernels never exist all at once (2 GB at the paper's scale)."""
     hp, wp = shape
     k = basis.shape[1]
-    g = jnp.pad(basis, ((0, 0), (0, hp - k), (0, wp - k), (0, 0)))
-    g = jnp.roll(g, (-(k // 2), -(k // 2)), axis=(1, 2))
-    return jnp.fft.rfft2(g, axes=(1, 2))
+
+    def one(tile):  # (K, K, C)
+        g = jnp.pad(jnp.moveaxis(tile.astype(jnp.float32), -1, 0), ((0, 0), (0, hp - k), (0, wp - k)))
+        return jnp.fft.rfft2(jnp.roll(g, (-(k // 2), -(k // 2)), axis=(1, 2)))
+
+    return lax.map(one, basis)
+
+
+def to_planar(coeffs: jax.Array) -> jax.Array:
+    """``(H, W, R + 1, C)`` coefficients -> the planar layout ``(R + 1, C, H, W)`` the FFTs read."""
+    return jnp.transpose(coeffs, (2, 3, 0, 1))
+
+
+def _splat_planar(coeffs_p: jax.Array, basis: jax.Array, weights_of: Callable, n: int, mask: jax.Array | None):
+    """Core of :func:`splat_planar`: pattern ``i``'s weights ``(H, W, C)`` are ``weights_of(i)``
+    (made inside the loop, so no ``(P, H, W, C)`` weights array is needed)."""
+    r1, c, h, w = coeffs_p.shape
+    k = basis.shape[1]
+    shape = (fft_size(h + k), fft_size(w + k))  # room for the kernel's reach: no circular wrap-around
+    gf = _spectra(basis, shape)
+
+    def one_pattern(i):
+        wp = jnp.moveaxis(weights_of(i), -1, 0)  # (C, H, W)
+        if mask is not None:
+            wp = jnp.where(mask[None], wp, 0.0)
+
+        def add(acc, r):
+            v = lax.dynamic_index_in_dim(coeffs_p, r, 0, keepdims=False) * wp
+            g = lax.dynamic_index_in_dim(gf, r, 0, keepdims=False)
+            return acc + jnp.fft.rfft2(v, s=shape) * g, None
+
+        acc0 = jnp.zeros((c, shape[0], shape[1] // 2 + 1), jnp.complex64)
+        acc, _ = lax.scan(add, acc0, jnp.arange(r1))
+        return jnp.moveaxis(jnp.fft.irfft2(acc, s=shape)[:, :h, :w], 0, -1)
+
+    return lax.map(one_pattern, jnp.arange(n)).astype(coeffs_p.dtype)
+
+
+@jax.jit
+def splat_planar(coeffs_p: jax.Array, basis: jax.Array, weights: jax.Array) -> jax.Array:
+    """:func:`splat_lowrank` of planar coefficients ``(R + 1, C, H, W)`` (:func:`to_planar`): the
+    layout in which every FFT reads contiguous planes (a full-resolution view: no strided reads of
+    an ``(H, W, R + 1, C)`` array, and no second copy of it). Returns ``(P, H, W, C)``."""
+    return _splat_planar(coeffs_p, basis, lambda i: weights[i], weights.shape[0], None)
 
 
 @jax.jit
@@ -46,22 +107,20 @@ def splat_lowrank(coeffs: jax.Array, basis: jax.Array, weights: jax.Array) -> ja
     Returns ``(P, H, W, C)``, equal to :func:`sssjax.splat.splat` of the reconstructed
     footprints to float32 rounding (light leaving the image is dropped, as there).
     """
-    h, w, r1, c = coeffs.shape
-    k = basis.shape[1]
-    shape = (h + k, w + k)  # room for the kernel's reach: no circular wrap-around
-    gf = _kernels(basis.astype(jnp.float32), shape)
+    return splat_planar(to_planar(coeffs), basis, weights)
 
-    def one_pattern(wp):
-        def add(acc, r):
-            v = coeffs[:, :, r, :] * wp  # (H, W, C)
-            vf = jnp.fft.rfft2(v, s=shape, axes=(0, 1))
-            return acc + vf * gf[r], None
 
-        acc0 = jnp.zeros((shape[0], shape[1] // 2 + 1, c), jnp.complex64)
-        acc, _ = lax.scan(add, acc0, jnp.arange(r1))
-        return jnp.fft.irfft2(acc, s=shape, axes=(0, 1))[:h, :w]
-
-    return lax.map(one_pattern, weights).astype(coeffs.dtype)
+@jax.jit
+def relight_planar(
+    coeffs_p: jax.Array, basis: jax.Array, correspondence: jax.Array, mask: jax.Array, patterns: jax.Array
+) -> jax.Array:
+    """:func:`relight_lowrank` of planar coefficients ``(R + 1, C, H, W)``, each pattern sampled
+    and masked inside the loop: the memory of a full-resolution view is the coefficients, the
+    basis' spectra, the output and one pattern's transforms. Returns ``(P, H, W, C)``."""
+    corr = jnp.where(mask[..., None], correspondence, jnp.nan)
+    return _splat_planar(
+        coeffs_p, basis, lambda i: sample_projector(patterns[i][None], corr)[0], patterns.shape[0], mask
+    )
 
 
 @jax.jit
@@ -78,6 +137,4 @@ def relight_lowrank(
 
     Returns ``(P, H, W, C)`` relit images (before the colour matrix).
     """
-    corr = jnp.where(mask[..., None], correspondence, jnp.nan)
-    weights = sample_projector(patterns, corr)
-    return splat_lowrank(jnp.where(mask[..., None, None], coeffs, 0.0), basis, weights)
+    return relight_planar(to_planar(coeffs), basis, correspondence, mask, patterns)

@@ -63,7 +63,7 @@ def test_dense_model_is_local(net) -> None:
 def test_banded_pass_equals_the_whole_image(net) -> None:
     """apply_dense_banded (bands of 16 rows with 24 rows of context, a height that is not a
     multiple of the band) equals the whole-image pass of a per-pixel-norm model, light scaling
-    included."""
+    included; its planar layout (R', C, H, W) is the same map transposed."""
     model, params = net
     x = jax.random.uniform(jax.random.key(5), (40, 20, 18))
     light = jax.random.uniform(jax.random.key(6), (40, 20, C))
@@ -71,6 +71,10 @@ def test_banded_pass_equals_the_whole_image(net) -> None:
     banded = dense_lib.apply_dense_banded(model, params, x, basis_size=R, band_rows=16, halo=24, light=light)
     assert banded.shape == (40, 20, R, C)
     np.testing.assert_allclose(banded, whole, rtol=1e-4, atol=1e-5)
+    planar = dense_lib.apply_dense_banded(
+        model, params, x, basis_size=R, band_rows=16, halo=24, light=light, planar=True
+    )
+    np.testing.assert_array_equal(planar, np.transpose(np.asarray(banded), (2, 3, 0, 1)))
 
 
 def test_dense_loss_is_the_footprint_mse() -> None:

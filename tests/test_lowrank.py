@@ -60,3 +60,38 @@ def test_relight_lowrank_samples_the_patterns_through_the_mask():
     np.testing.assert_allclose(got, ref, atol=1e-6 * np.abs(ref).max())
     zero = np.asarray(lowrank.relight_lowrank(a, b, corr, jnp.zeros((H, W), bool), pats))
     assert np.abs(zero).max() == 0.0
+
+
+def test_fft_size_is_the_smallest_7_smooth_size():
+    """fft_size(n) is the smallest m >= n whose prime factors are all 2, 3, 5 or 7 (brute force
+    up to 3300, e.g. the paper's padded 3064 -> 3072 and 3264 -> 3360)."""
+
+    def smooth(m):
+        for p in (2, 3, 5, 7):
+            while m % p == 0:
+                m //= p
+        return m == 1
+
+    got = [lowrank.fft_size(n) for n in range(1, 3301)]
+    want = [next(m for m in range(n, 2 * n + 8) if smooth(m)) for n in range(1, 3301)]
+    assert got == want
+    assert (lowrank.fft_size(3064), lowrank.fft_size(3264)) == (3072, 3360)
+
+
+def test_planar_layout_relights_the_same_images():
+    """splat_planar of the planar coefficients and relight_planar equal splat_lowrank /
+    relight_lowrank of the (H, W, R', C) map."""
+    a, b, w = _case(4)
+    ap = lowrank.to_planar(a)
+    assert ap.shape == (R1, C, H, W)
+    np.testing.assert_array_equal(
+        np.asarray(lowrank.splat_planar(ap, b, w)), np.asarray(lowrank.splat_lowrank(a, b, w))
+    )
+    rng = np.random.default_rng(5)
+    corr = jnp.asarray(np.stack([rng.uniform(0, 15, (H, W)), rng.uniform(0, 11, (H, W))], -1), jnp.float32)
+    mask = jnp.asarray(rng.random((H, W)) > 0.3)
+    pats = jnp.asarray(rng.random((2, 12, 16, C)), jnp.float32)
+    np.testing.assert_array_equal(
+        np.asarray(lowrank.relight_planar(ap, b, corr, mask, pats)),
+        np.asarray(lowrank.relight_lowrank(a, b, corr, mask, pats)),
+    )

@@ -7,8 +7,9 @@
 The paper's scale: a 3000 x 3200 camera, a 1080 x 1920 projector, K = 64, a basis of rank 16 +
 mean, 8 patterns, every pixel masked. (1) The dense Attention U-Net (features 16/32/64,
 untrained: the cost does not depend on the weights) predicts every pixel's coefficients in
-bands of rows (``sssjax.models.dense.apply_dense_banded``); (2) ``sssjax.lowrank.relight_lowrank``
-relights the 8 patterns by FFT convolutions; each stage is timed after a compile run, and the
+bands of rows (``sssjax.models.dense.apply_dense_banded``, written in the planar layout the FFTs
+read); (2) ``sssjax.lowrank.relight_planar`` relights the 8 patterns by FFT convolutions;
+each stage is timed after a compile run, and the
 process's peak RSS is printed. (3) The tile U-Net (same features) is timed on batches of K x K
 tiles, and its time for the whole view is stated from the measured tiles per second.
 """
@@ -53,7 +54,9 @@ def main() -> None:
     params = jax.jit(model.init)(key, jnp.zeros((1, 16, 16, 18)))["params"]
     image = jax.random.uniform(key, (h, w, 18), jnp.float32)
     predict = jax.jit(
-        lambda p_, x: dense_lib.apply_dense_banded(model, p_, x, basis_size=r1, band_rows=args.band_rows, halo=32)
+        lambda p_, x: dense_lib.apply_dense_banded(
+            model, p_, x, basis_size=r1, band_rows=args.band_rows, halo=32, planar=True
+        )
     )
     basis = jax.random.normal(key, (r1, k, k, 3), jnp.float32) / k
     ys, xs = jnp.meshgrid(jnp.linspace(0, hp - 1, h), jnp.linspace(0, wp - 1, w), indexing="ij")
@@ -64,14 +67,16 @@ def main() -> None:
     t0 = time.perf_counter()
     coeffs = jax.block_until_ready(predict(params, image))
     t_first = time.perf_counter() - t0
+    del coeffs  # one map alive at a time, as in a real run
     t0 = time.perf_counter()
     coeffs = jax.block_until_ready(predict(params, image))
     t_pred = time.perf_counter() - t0
+    rss_pred = _peak_rss_gb()
     t0 = time.perf_counter()
-    jax.block_until_ready(lowrank.relight_lowrank(coeffs, basis, corr, mask, pats[:1]))
+    jax.block_until_ready(lowrank.relight_planar(coeffs, basis, corr, mask, pats[:1]))
     r_first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    jax.block_until_ready(lowrank.relight_lowrank(coeffs, basis, corr, mask, pats))
+    jax.block_until_ready(lowrank.relight_planar(coeffs, basis, corr, mask, pats))
     t_relight = time.perf_counter() - t0
     print(
         f"\n{h}x{w} camera, {hp}x{wp} projector, K={k}, rank {r1 - 1}+mean, {p} patterns, dense U-Net {features}:\n"
@@ -80,7 +85,7 @@ def main() -> None:
         f"| relight {p} patterns (FFT, {t_relight / p:.2f} s per pattern) | {t_relight:.1f} "
         f"| {r_first:.1f} (1 pattern) |\n"
         f"| end to end | {t_pred + t_relight:.1f} | |\n"
-        f"peak RSS {_peak_rss_gb():.1f} GB"
+        f"peak RSS {_peak_rss_gb():.1f} GB ({rss_pred:.1f} GB after the predict stage)"
     )
     del coeffs
     sys.stdout.flush()

@@ -141,10 +141,11 @@ def lowrank_relighter(
     coeffs: jax.Array, basis: jax.Array, view: dict[str, np.ndarray], *, scale: float, chunk: int = 8
 ) -> Callable[[np.ndarray], np.ndarray]:
     """``relight_fn(patterns (P, Hp, Wp, 3)) -> (P, H, W, 3)`` camera units (before colour
-    correction): :func:`sssjax.lowrank.relight_lowrank` of the coefficient map inside the view's
-    mask, ``chunk`` patterns per call (one compiled shape)."""
-    from sssjax.lowrank import relight_lowrank
+    correction): :func:`sssjax.lowrank.relight_planar` of the coefficient map inside the view's
+    mask (taken to the planar layout once), ``chunk`` patterns per call (one compiled shape)."""
+    from sssjax.lowrank import relight_planar, to_planar
 
+    planar = jax.jit(to_planar)(coeffs)
     corr = jnp.asarray(view["correspondence"], jnp.float32)
     mask = jnp.asarray(view["mask"])
 
@@ -156,7 +157,7 @@ def lowrank_relighter(
             n = len(part)
             if n < chunk:
                 part = np.concatenate([part, np.zeros((chunk - n,) + part.shape[1:], np.float32)])
-            out.append(np.asarray(relight_lowrank(coeffs, basis, corr, mask, jnp.asarray(part)))[:n])
+            out.append(np.asarray(relight_planar(planar, basis, corr, mask, jnp.asarray(part)))[:n])
         return np.concatenate(out) / scale
 
     return relight_fn

@@ -70,12 +70,15 @@ def apply_dense_banded(
     band_rows: int = 256,
     halo: int = 32,
     light: Array | None = None,
+    planar: bool = False,
 ) -> Array:
     """:func:`apply_dense` of one large image ``(H, W, Cin)`` in bands of ``band_rows`` output rows,
     each computed from a window with ``halo`` rows of context above and below, clamped inside the
-    image (``lax.map`` over windows of one shape: one compiled band, the memory of one band's
-    activations). Equal to the whole-image pass when ``halo`` covers the net's receptive field and
-    its norm is per pixel. Returns ``(H, W, R', C)``."""
+    image (a loop over windows of one shape: one compiled band, the memory of one band's
+    activations, each band written straight into the output). Equal to the whole-image pass when
+    ``halo`` covers the net's receptive field and its norm is per pixel. Returns ``(H, W, R', C)``,
+    or with ``planar`` the layout ``(R', C, H, W)`` the FFT relighting reads
+    (:func:`sssjax.lowrank.relight_planar`), without an intermediate copy."""
     h, w, _ = image.shape
     f = depth_factor(model)
     hp = -(-h // f) * f  # the whole-image pass pads to a multiple of f too
@@ -86,17 +89,21 @@ def apply_dense_banded(
     n = -(-hp // band)
     out_start = jnp.minimum(jnp.arange(n) * band, hp - band)
     win_start = jnp.clip(out_start - (window - band) // 2, 0, hp - window)
+    c = model.out_channels // basis_size
+    axis = 2 if planar else 0
 
-    def one(i):
+    def one(i, out):
         rows = lax.dynamic_slice_in_dim(x, win_start[i], window, axis=0)[None]
         lit = None if e is None else lax.dynamic_slice_in_dim(e, win_start[i], window, axis=0)[None]
         a = apply_dense(model, params, rows, basis_size=basis_size, light=lit)[0]
-        return lax.dynamic_slice_in_dim(a, out_start[i] - win_start[i], band, axis=0)
+        a = lax.dynamic_slice_in_dim(a, out_start[i] - win_start[i], band, axis=0)  # (band, W, R', C)
+        if planar:
+            a = jnp.transpose(a, (2, 3, 0, 1))
+        return lax.dynamic_update_slice_in_dim(out, a.astype(out.dtype), out_start[i], axis=axis)
 
-    bands = lax.map(one, jnp.arange(n))  # (n, band, W, R', C)
-    out = jnp.zeros((hp,) + bands.shape[2:], bands.dtype)
-    out = lax.fori_loop(0, n, lambda i, o: lax.dynamic_update_slice_in_dim(o, bands[i], out_start[i], axis=0), out)
-    return out[:h]
+    shape = (basis_size, c, hp, w) if planar else (hp, w, basis_size, c)
+    out = lax.fori_loop(0, n, one, jnp.zeros(shape, jnp.float32))
+    return out[:, :, :h] if planar else out[:h]
 
 
 def tile_predict(model: nn.Module, basis: Array, *, relative: bool = False) -> Callable:
