@@ -32,34 +32,6 @@ from sssjax import footprints as fp_extract
 from sssjax import splat as splat_lib
 
 
-@jax.jit
-def splat_band(tiles: jax.Array, weights: jax.Array) -> jax.Array:
-    """Splat a band of footprints into its output strip.
-
-    Args:
-      tiles: ``(B, W, K, K, C)`` footprints of ``B`` consecutive rows (zero where unmasked).
-      weights: ``(P, B, W, C)`` projector colour per pattern.
-
-    Returns:
-      ``(P, B + K - 1, W, C)``: row ``i`` is image row ``r0 + i - K // 2`` (``r0`` the band's first
-      row); light leaving the image's columns is dropped, rows are left to the caller.
-    """
-    b, w, k, _, c = tiles.shape
-    p = weights.shape[0]
-    out = jnp.zeros((p, b + k - 1, w + k - 1, c), tiles.dtype)
-
-    def body(i, out):
-        dy, dx = i // k, i % k
-        f = lax.dynamic_index_in_dim(
-            lax.dynamic_index_in_dim(tiles, dy, axis=2, keepdims=False), dx, axis=2, keepdims=False
-        )  # (B, W, C)
-        cur = lax.dynamic_slice(out, (0, dy, dx, 0), (p, b, w, c))
-        return lax.dynamic_update_slice(out, cur + f[None] * weights, (0, dy, dx, 0))
-
-    out = lax.fori_loop(0, k * k, body, out)
-    return out[:, :, k // 2 : k // 2 + w]
-
-
 def _predict_batch(
     predict, inputs: np.ndarray, energy: np.ndarray | None, centres: np.ndarray, *, k: int, batch: int, channels: int
 ) -> np.ndarray:
@@ -125,7 +97,7 @@ def relight_streamed(
             tiles[chunk[:, 0] * w + chunk[:, 1]] = out
         band_corr = jnp.full((band_rows, w, 2), jnp.nan).at[:rows].set(corr[r0 : r0 + rows])
         weights = splat_lib.sample_projector(patterns, band_corr, fill=0.0)
-        strip = splat_band(jnp.asarray(tiles.reshape(band_rows, w, k, k, c)), weights)
+        strip = splat_lib.splat_rows(jnp.asarray(tiles.reshape(band_rows, w, k, k, c)), weights)
         frame[:, r0 : r0 + band_rows + k - 1] += np.asarray(strip)[:, : min(band_rows + k - 1, h + k - 1 - r0)]
         if progress is not None:
             progress(r0 + rows, h)

@@ -551,6 +551,24 @@ def splat(footprints: jax.Array, weights: jax.Array, *, mesh: Mesh | None = None
     return _apply(_splat_folded, footprints, weights, mesh, "hw")
 
 
+@jax.jit
+def splat_rows(footprints: jax.Array, weights: jax.Array) -> jax.Array:
+    """:func:`splat` keeping the light that leaves the image's rows: ``(P, H + K - 1, W, C)``, row
+    ``i`` being image row ``i - K//2`` (columns cropped to the image as in :func:`splat`). A band of
+    rows splatted this way is added into its place in a larger framebuffer
+    (:func:`sssjax.relight.relight_streamed`): rows ``K//2 .. K//2 + H`` equal :func:`splat`.
+
+    Args: ``footprints (H, W, K, K, C)``, ``weights (P, H, W, C)``. Forward only (inference).
+    """
+    k, h, w, c = _check_footprints(footprints, "footprints", offset_major=False)
+    _check_image(weights, "weights", h, w, c)
+    p = weights.shape[0]
+    dtype = jnp.result_type(footprints.dtype, weights.dtype)
+    out = _splat_local(footprints, jnp.reshape(weights, (p, h, w * c)), k, c, dtype, "hw")
+    lo = k // 2
+    return out[:, :, lo * c : lo * c + w * c].reshape(p, h + k - 1, w, c)
+
+
 def gather(footprints: jax.Array, image: jax.Array, *, mesh: Mesh | None = None) -> jax.Array:
     """Adjoint of :func:`splat` in the weights: ``g[x] = sum_d F_x[d] * image[x + d - K//2]``
     (zero outside the image); ``<splat(F, w), c> == <w, gather(F, c)>``.

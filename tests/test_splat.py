@@ -338,3 +338,27 @@ def test_bad_shapes_raise(call, match):
     """Wrong ranks, non-square tiles, mismatched sizes, dtypes and meshes raise ValueError naming the argument."""
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_splat_rows_keeps_the_light_leaving_the_rows():
+    """splat_rows' rows K//2 .. K//2 + H equal splat, and every row it adds holds the light the
+    footprints send above or below the image: its total equals the brute-force sum of every
+    footprint value that lands inside the image's columns."""
+    rng = np.random.default_rng(7)
+    h, w, k, c = 6, 9, 5, 3
+    f = rng.random((h, w, k, k, c)).astype(np.float32)
+    wts = rng.random((2, h, w, c)).astype(np.float32)
+    got = np.asarray(sp.splat_rows(jnp.asarray(f), jnp.asarray(wts)))
+    assert got.shape == (2, h + k - 1, w, c)
+    np.testing.assert_allclose(
+        got[:, k // 2 : k // 2 + h], np.asarray(sp.splat(jnp.asarray(f), jnp.asarray(wts))), rtol=1e-5
+    )
+    want = np.zeros((2, h + k - 1, w, c))
+    for y in range(h):
+        for x in range(w):
+            for dy in range(k):
+                for dx in range(k):
+                    col = x + dx - k // 2
+                    if 0 <= col < w:
+                        want[:, y + dy, col] += f[y, x, dy, dx] * wts[:, y, x]
+    np.testing.assert_allclose(got, want, rtol=1e-5)

@@ -51,7 +51,7 @@ def _relight(predict, inputs, corr, mask, pats, *, k: int, band: int, batch: int
 
 
 def throughput(h: int, w: int, k: int, batch: int, band: int) -> None:
-    from sssjax.relight import splat_band
+    from sssjax.splat import splat_rows
 
     rng = np.random.default_rng(0)
     inputs = rng.random((h, w, 18), dtype=np.float32) * 0.5
@@ -80,10 +80,10 @@ def throughput(h: int, w: int, k: int, batch: int, band: int) -> None:
         t_pred = time.perf_counter() - t
         tiles = jnp.zeros((band, w, k, k, 3))
         wts = jnp.ones((p, band, w, 3))
-        jax.block_until_ready(splat_band(tiles, wts))
+        jax.block_until_ready(splat_rows(tiles, wts))
         t = time.perf_counter()
         for _ in range(-(-h // band)):
-            jax.block_until_ready(splat_band(tiles, wts))
+            jax.block_until_ready(splat_rows(tiles, wts))
         t_splat = time.perf_counter() - t
         print(f"{p:>9}{total:>10.2f}{h * w / 1e6 / total:>8.3f}{t_pred:>11.2f}{t_splat:>9.2f}")
 
