@@ -309,6 +309,40 @@ def test_malformed_session_json_names_the_file(tmp_path, full_dots_session):
             Session(s)
 
 
+def test_malformed_frame_lines_name_the_line(tmp_path, full_dots_session):
+    """A psp line whose period is null, a step outside 0..steps-1 or a non-integer steps is an
+    error naming frames.jsonl's line and the key (it used to end in a TypeError traceback)."""
+    from sssjax.io.session import Session, SessionError
+
+    lines = (Path(full_dots_session) / "frames.jsonl").read_text().splitlines()
+    i = next(n for n, line in enumerate(lines) if json.loads(line).get("sequence") == "psp")
+    for name, change, match in (
+        ("period", {"period": None}, "period must be a non-negative number, got None"),
+        ("step", {"step": 7}, "0 <= step < steps"),
+        ("steps", {"steps": "3"}, "steps must be a non-negative integer"),
+    ):
+        s = tmp_path / name
+        shutil.copytree(full_dots_session, s)
+        bad = list(lines)
+        bad[i] = json.dumps(dict(json.loads(lines[i]), **change))
+        (s / "frames.jsonl").write_text("\n".join(bad) + "\n")
+        with pytest.raises(SessionError, match=rf"frames\.jsonl:{i + 1}: .*{match}"):
+            Session(s)
+
+
+def test_malformed_dataset_json_names_the_file(crop_dataset, tmp_path):
+    """dataset.json that is a list or not JSON at all is a DatasetError naming it (a list used to
+    end in an AttributeError traceback)."""
+    from sssjax.io.dataset import DatasetError, FootprintDataset
+
+    for name, text in (("list", "[1, 2]"), ("garbage", "{not json")):
+        ds = tmp_path / name
+        shutil.copytree(crop_dataset, ds)
+        (ds / "dataset.json").write_text(text)
+        with pytest.raises(DatasetError, match=r"dataset\.json: (expected a JSON object|not valid JSON)"):
+            FootprintDataset(ds)
+
+
 def test_unwritable_output_is_a_clear_error(monkeypatch, capsys, full_dots_session, tmp_path):
     """An --out that is an existing file gives exit 2 naming it, not a traceback."""
     target = tmp_path / "file"

@@ -203,7 +203,12 @@ class FootprintDataset:
         meta_path = self.root / "dataset.json"
         if not meta_path.is_file():
             raise DatasetError(f"{meta_path}: missing (run `sssjax extract` first, or it was interrupted)")
-        self.meta = json.loads(meta_path.read_text())
+        try:
+            self.meta = json.loads(meta_path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise DatasetError(f"{meta_path}: not valid JSON ({e})") from e
+        if not isinstance(self.meta, dict):
+            raise DatasetError(f"{meta_path}: expected a JSON object, got {type(self.meta).__name__}")
         if self.meta.get("format") != FORMAT:
             raise DatasetError(f"{meta_path}: unknown format {self.meta.get('format')!r}, expected {FORMAT!r}")
         for key in ("k", "count", "views", "in_channels", "channels", "target_scale"):

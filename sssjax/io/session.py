@@ -161,6 +161,19 @@ def validate_record(rec: Mapping[str, Any], where: str) -> None:
         raise SessionError(f"{where}: {seq} frame {rec['file']} lacks {missing}")
     if seq == "psp" and rec["direction"] not in patterns.DIRECTIONS:
         raise SessionError(f"{where}: frame {rec['file']}: direction must be 'x' or 'y', got {rec['direction']!r}")
+    if seq == "psp":
+        for key, kind in (("period", float), ("step", int), ("steps", int)):
+            val = rec[key]
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or kind(val) != val or not val >= 0:
+                raise SessionError(
+                    f"{where}: psp frame {rec['file']}: {key} must be a non-negative "
+                    f"{'number' if kind is float else 'integer'}, got {val!r}"
+                )
+        if not rec["period"] > 0 or not 0 <= rec["step"] < rec["steps"]:
+            raise SessionError(
+                f"{where}: psp frame {rec['file']}: expected period > 0 and 0 <= step < steps, got "
+                f"period {rec['period']!r}, step {rec['step']!r}, steps {rec['steps']!r}"
+            )
     if seq == "dots":
         try:
             m = int(rec["spacing"])
