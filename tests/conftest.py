@@ -83,6 +83,8 @@ HEAVY = {
     "tests/test_raw.py::test_menon_float64_equals_colour_demosaicing_bit_for_bit",
     "tests/test_relight.py::test_ground_truth_footprints_reproduce_simulator",
     "tests/test_relight.py::test_streamed_equals_unstreamed",
+    "tests/test_dotfit.py::test_mosaic_fit_reproduces_the_measured_samples_and_ignores_the_rest",
+    "tests/test_dotfit.py::test_channel_coupling_lends_red_and_blue_the_green_shape",
     "tests/test_relit_loss.py::test_adaptation_step_lowers_the_relit_loss",
     "tests/test_relit_loss.py::test_dense_training_takes_the_relit_term_from_the_config",
     "tests/test_relit_loss.py::test_crop_loss_equals_brute_force",

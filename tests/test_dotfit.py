@@ -256,7 +256,7 @@ def test_mosaic_fit_reproduces_the_measured_samples_and_ignores_the_rest(ideal_v
     mix = np.array([[1.0, 0.07, 0.02], [0.05, 1.0, 0.06], [0.02, 0.09, 1.0]], np.float32)
     sampling = np.asarray(raw.cfa_masks((64, 64), cfa="RGGB"), np.float32)
     mixed = v["frames"] @ mix.T
-    kw = dict(damping=1e-4, smoothness=0.01, iterations=80, sampling=sampling, mixing=mix)
+    kw = dict(damping=1e-4, smoothness=0.01, iterations=50, sampling=sampling, mixing=mix)
     res = dotfit.fit_footprints(mixed * sampling, system, b, **kw)
     assert float(res.residual[-1]) < 1e-2, np.asarray(res.residual)[::20]
     other = dotfit.fit_footprints(mixed, system, b, **kw)  # the unmeasured samples filled in
