@@ -14,6 +14,7 @@ import ml_collections
 # go": +0.4 dB on average over the demo's test patterns, 1.75x the fit time).
 DEFAULT_FIT = dict(light_frames="hf", mosaic=False, coupling=0.0, coupling_window=0)
 FULL_FIT = dict(light_frames="psp", mosaic=True, coupling=1.0, coupling_window=3)
+# paper.py:fit=full also has the energy gains at inference fit every PSP capture (relight.light_frames).
 
 
 def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
@@ -91,7 +92,9 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
 
     c.eval = ml_collections.ConfigDict(dict(max_samples=256 if smoke else 4096))
 
-    c.relight = ml_collections.ConfigDict(dict(band_rows=16 if smoke else 32, batch=256 if smoke else 1024))
+    c.relight = ml_collections.ConfigDict(
+        dict(band_rows=16 if smoke else 32, batch=256 if smoke else 1024, light_frames="hf")
+    )
     return c
 
 

@@ -13,7 +13,8 @@ The model is the dense predictor (the Attention U-Net over whole views to per-pi
 coefficients, ``sssjax.models.dense``); ``model=tile`` trains the paper's tile U-Net instead
 (docs/fidelity.md, "Dense predictor vs the paper's tile U-Net"); ``fit=full`` fits the targets to
 every capture (``common.FULL_FIT``: all PSP frames, the measured Bayer samples, a channel
-coupling prior; 1.75x the fit time, docs/fidelity.md). README, "Quick start", has the
+coupling prior; 1.75x the fit time), and the energy gains at inference fit every PSP capture too
+(``relight.light_frames``; docs/fidelity.md). README, "Quick start", has the
 numbers this config reaches.
 """
 
@@ -30,6 +31,7 @@ def get_config(arg=None):
         raise ValueError(f"paper.py: model={a.get('model')!r}, expected 'dense' (default) or 'tile'")
     if a.get("fit", "default") == "full":  # every capture in the target fit (docs/fidelity.md)
         c.data.target_fit.update(common.FULL_FIT)
+        c.relight.light_frames = "psp"
     elif a.get("fit", "default") != "default":
         raise ValueError(f"paper.py: fit={a.get('fit')!r}, expected 'default' or 'full'")
     c.loss.name = a.get("loss", "mse")

@@ -61,7 +61,8 @@ DENSE, DENSE_ENERGY = "dense", "dense_energy"
 
 def is_dense(config: ml_collections.ConfigDict) -> bool:
     """The config trains a dense predictor (``model.name`` in :data:`sssjax.models.DENSE_MODELS`)."""
-    return config.model.get("name", "attention_unet") in DENSE_MODELS
+    model = config.get("model", None) or {}
+    return model.get("name", "attention_unet") in DENSE_MODELS
 
 
 def build_model(model_cfg: Mapping[str, Any], *, basis_size: int | None = None):

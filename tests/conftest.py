@@ -86,7 +86,7 @@ HEAVY = {
     "tests/test_dotfit.py::test_mosaic_fit_reproduces_the_measured_samples_and_ignores_the_rest",
     "tests/test_dotfit.py::test_channel_coupling_lends_red_and_blue_the_green_shape",
     "tests/test_relit_loss.py::test_adaptation_step_lowers_the_relit_loss",
-    "tests/test_relit_loss.py::test_dense_training_takes_the_relit_term_from_the_config",
+    "tests/test_relit_loss.py::test_config_terms_build_the_dense_relit_term",
     "tests/test_relit_loss.py::test_crop_loss_equals_brute_force",
     "tests/test_relit_loss.py::test_gradient_matches_finite_differences",
     "tests/test_relit_loss.py::test_ground_truth_footprints_give_zero_loss",

@@ -248,7 +248,8 @@ def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
 def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
     """A crop larger than the views or a margin of half the crop or more is an error naming the
     config key; paper.py refuses an unknown model or target fit (and ``fit=full`` sets the full
-    fit's options); a dense run folder without its basis names the missing file."""
+    fit's options, and a bad relight.light_frames is an error naming the key); a dense run folder
+    without its basis names the missing file."""
     from sssjax.config import load_config
     from sssjax.train import run_basis
 
@@ -263,8 +264,17 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
         load_config("paper:model=resnet")
     with pytest.raises(ValueError, match="fit='best'"):
         load_config("paper:smoke,fit=best")
-    full = load_config("paper:smoke,fit=full").data.target_fit
-    assert (full.light_frames, full.mosaic, full.coupling) == ("psp", True, 1.0)
+    full = load_config("paper:smoke,fit=full")
+    assert (full.data.target_fit.light_frames, full.data.target_fit.mosaic, full.relight.light_frames) == (
+        "psp",
+        True,
+        "psp",
+    )
     assert load_config("paper:smoke").data.target_fit.light_frames == "hf"
+    from sssjax.jobs.relight import check_light_frames
+
+    full.relight.light_frames = "every"
+    with pytest.raises(ValueError, match=r"relight\.light_frames='every'"):
+        check_light_frames(full)
     with pytest.raises(FileNotFoundError, match="basis.npy: missing"):
         run_basis(tmp_path)

@@ -306,27 +306,34 @@ def test_dense_relit_loss_renders_what_the_tile_path_splats(view):
         rl.make_relit_term([view], k=K + 1, crop=CROP, dense=rl.DenseRelit(model, basis))
 
 
-def test_dense_training_takes_the_relit_term_from_the_config(tmp_path, smoke_dataset):
-    """A dense run (the default model) with ``loss.weights.relit > 0`` and no extra terms trains
-    the relit term config_terms builds (coefficient maps rendered by FFT): loss/relit is logged
-    and finite; a negative ``loss.relit.halo`` is an error naming the key."""
+def test_config_terms_build_the_dense_relit_term(smoke_dataset, full_dots_session):
+    """For a dense config (the default model) with ``loss.weights.relit > 0``, config_terms builds
+    the relit term on coefficient maps (no tile predictor needed): on the session's view it is
+    finite, positive and has a non-zero gradient in the net's parameters; a negative
+    ``loss.relit.halo`` is an error naming the key."""
     from sssjax.config import load_config
-    from sssjax.train import config_terms, read_metrics, train_and_evaluate
+    from sssjax.train import build_model, config_terms
 
     config = load_config("paper:smoke")
     config.data.dataset = str(smoke_dataset)
-    config.train.steps = 3
-    config.train.log_every = 1
-    config.train.eval_every = 1000
     config.loss.weights.relit = 0.5
     config.loss.relit = {"crop": 8, "patterns_per_step": 2}
-    train_and_evaluate(config, tmp_path / "run", progress=False)
-    logged = [m for m in read_metrics(tmp_path / "run") if m["split"] == "train"]
-    assert all(math.isfinite(m["loss/relit"]) and m["loss/relit"] > 0 for m in logged), logged
     meta = json.loads((Path(smoke_dataset) / "dataset.json").read_text())
+    view = relit_views.load_relit_view(full_dots_session, target_scale=meta["target_scale"])
+    term = config_terms(config, meta, relit_views=[view])["relit"]
+    basis = np.load(Path(smoke_dataset) / "basis.npy")
+    model, _ = build_model(config.model, basis_size=len(basis))
+    params = cheap_params(model, 16, CIN)
+    value, grads = jax.jit(jax.value_and_grad(lambda p: term(p, None, {}, jax.random.key(1))))(params)
+    assert math.isfinite(float(value)) and float(value) > 0
+    assert float(optax_norm(grads)) > 0
     config.loss.relit.halo = -1
     with pytest.raises(ValueError, match=r"loss\.relit\.halo=-1"):
-        config_terms(config, meta)
+        config_terms(config, meta, relit_views=[view])
+
+
+def optax_norm(tree) -> jax.Array:
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
 
 
 def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session, smoke_dataset):

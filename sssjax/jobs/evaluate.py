@@ -36,6 +36,7 @@ from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.decode import correspondence_preview
 from sssjax.jobs.relight import (
+    check_light_frames,
     coefficient_predictor,
     compare_figure,
     dense_coefficients,
@@ -494,6 +495,7 @@ def run_evaluate(
     mean_tile = _mean_tile(ds, np.flatnonzero(labels == TRAIN))
     band_rows = int(config.relight.get("band_rows", 16))
     batch = int(config.relight.get("batch", 512))
+    light_frames = check_light_frames(config)  # the captures the energy gains fit
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
@@ -510,7 +512,9 @@ def run_evaluate(
             coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
             maps["unet"] = coeffs
             if "unet_refined" in methods:
-                maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale)
+                maps["unet_refined"] = refined_coefficients(
+                    session, view, coeffs, basis, scale=scale, frames=light_frames
+                )
         dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items()}
         dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
         model_fn = dense_preds.get("unet") or view_model_predictor(run_dir, config, params, predict, view, scale=scale)
@@ -533,7 +537,7 @@ def run_evaluate(
         )
         if "unet_refined" in methods and "unet" in preds:
             preds["unet_refined"] = dense_preds.get("unet_refined") or refined_predictor(
-                session, view, preds["unet"], k=k, scale=scale, batch=batch
+                session, view, preds["unet"], k=k, scale=scale, batch=batch, frames=light_frames
             )
         preds = {m: f for m, f in preds.items() if m in methods}
         image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}

@@ -117,18 +117,36 @@ def view_model_predictor(
     return coefficient_predictor(*dense_coefficients(run_dir, config, params, view, scale=scale))
 
 
+def check_light_frames(config) -> str:
+    """The run config's ``relight.light_frames`` (the PSP captures the energy gains fit beside the
+    white frame: ``"hf"``, the default, or ``"psp"``), or an error naming the key."""
+    from sssjax.jobs.extract import LIGHT_FRAMES
+
+    frames = config.relight.get("light_frames", "hf")
+    if frames not in LIGHT_FRAMES:
+        raise ValueError(f"config relight.light_frames={frames!r}: expected one of {LIGHT_FRAMES}")
+    return str(frames)
+
+
 def refined_coefficients(
-    session: Session, view: dict[str, np.ndarray], coeffs: jax.Array, basis: jax.Array, *, scale: float
+    session: Session,
+    view: dict[str, np.ndarray],
+    coeffs: jax.Array,
+    basis: jax.Array,
+    *,
+    scale: float,
+    frames: str = "hf",
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
-    and HF PSP captures (:func:`sssjax.relight.energy_gains_lowrank`; the low-rank form of
-    :func:`refined_predictor`, which never builds the ``(H, W, K, K, C)`` footprints)."""
+    and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
+    (:func:`sssjax.relight.energy_gains_lowrank`; the low-rank form of :func:`refined_predictor`,
+    which never builds the ``(H, W, K, K, C)`` footprints)."""
     from sssjax import splat as splat_lib
     from sssjax.jobs.extract import view_light_captures
     from sssjax.relight import energy_gains_lowrank
 
     mask = view["mask"]
-    frames, pats, crosstalk = view_light_captures(session, view["black"], mask)
+    frames, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames)
     if crosstalk is not None:
         frames = frames @ np.linalg.inv(crosstalk).T.astype(np.float32)
     corr = np.where(mask[..., None], view["correspondence"], np.nan)
@@ -264,6 +282,7 @@ def refined_predictor(
     scale: float,
     batch: int,
     smoothness: float = 0.0,
+    frames: str = "hf",
 ) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
@@ -274,7 +293,7 @@ def refined_predictor(
     from sssjax.relight import energy_gains, predict_footprints
 
     mask = view["mask"]
-    frames, pats, crosstalk = view_light_captures(session, view["black"], mask)
+    frames, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames)
     if crosstalk is not None:
         frames = frames @ np.linalg.inv(crosstalk).T.astype(np.float32)
     fp = predict_footprints(fn, inputs=view["inputs"], energy=view["light"] * scale, mask=mask, k=k, batch=batch)
@@ -327,6 +346,7 @@ def run_relight(
         raise ValueError(f"--band-rows {band_rows}: expected 1 to the camera's {h} rows")
     if not 1 <= batch <= 1 << 16:
         raise ValueError(f"batch {batch}: expected 1 to 65536 tiles")
+    light_frames = check_light_frames(config)
     pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
     out_dir = Path(out)
     _check_writable(out_dir, "the output folder (--out)")
@@ -342,12 +362,12 @@ def run_relight(
     if is_dense(config):  # one pass of the model, then FFT convolutions (sssjax.lowrank)
         coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
         if refine_energy:
-            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale)
+            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, frames=light_frames)
         relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
     else:
         model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
         if refine_energy:
-            model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch)
+            model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch, frames=light_frames)
 
         def relight_fn(pats):
             return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
