@@ -280,8 +280,10 @@ def test_channel_coupling_lends_red_and_blue_the_green_shape(ideal_view, ideal_s
         diff = win[..., 0::2] / q - win[..., 1:2] * q
         return float(np.linalg.norm(diff) / np.linalg.norm(win[..., 1:2] * q))
 
-    plain = dotfit.fit_footprints(v["frames"], system, b)
-    coupled = dotfit.fit_footprints(v["frames"], system, b, coupling=1e4, coupling_window=3, channel_energy=energy)
+    plain = dotfit.fit_footprints(v["frames"], system, b, iterations=20)
+    coupled = dotfit.fit_footprints(
+        v["frames"], system, b, iterations=20, coupling=1e4, coupling_window=3, channel_energy=energy
+    )
     assert mismatch(coupled) < 0.05 < mismatch(plain), (mismatch(coupled), mismatch(plain))
     with pytest.raises(ValueError, match="channel_energy"):
         dotfit.fit_footprints(v["frames"], system, b, coupling=1.0)

@@ -320,8 +320,8 @@ def test_switched_off_models_use_xla() -> None:
         m = get_model("attention_unet", features=(8, 16))
         assert m.ops.name == "cpu"
         x = jnp.ones((2, 8, 8, 18))
-        p = m.init(jax.random.key(0), x)["params"]
-        g = jax.grad(lambda p: jnp.mean(m.apply({"params": p}, x) ** 2))(p)
+        p = jax.jit(m.init)(jax.random.key(0), x)["params"]  # jitted: op by op it takes 20 s
+        g = jax.jit(jax.grad(lambda p: jnp.mean(m.apply({"params": p}, x) ** 2)))(p)
         assert all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(g))
         try:
             ops.conv3x3(x, jnp.ones((3, 3, 18, 16)))
