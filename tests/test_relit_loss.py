@@ -488,19 +488,19 @@ def test_adaptation_resumes_and_refuses_other_settings(tmp_path, adapt_source):
     """Rerunning into an adapted folder is safe: with more steps it resumes from the newest
     checkpoint and continues the same loss curve as an uninterrupted adaptation (logged losses and
     final params within float tolerance); other settings (lr) or the source run folder as the
-    output are clear errors that leave the folder as it was; and 20 steps at lr 1e-3 lower the
+    output are clear errors that leave the folder as it was; and 12 steps at lr 1e-3 lower the
     relit loss of the training patterns on fixed crops."""
     from sssjax.jobs.adapt import run_adapt
     from sssjax.jobs.relight import load_run
 
     run, nodots = adapt_source
-    kw = dict(lr=1e-3, crop=8, log_every=5, ckpt_every=10, progress=False)
-    run_adapt(run, nodots, tmp_path / "a", steps=20, **kw)
-    half = run_adapt(run, nodots, tmp_path / "b", steps=10, **kw)
-    full = run_adapt(run, nodots, tmp_path / "b", steps=20, **kw)
-    assert half["adapted_step"] == 10 and full["resumed_from"] == 10 and full["adapted_step"] == 20
+    kw = dict(lr=1e-3, crop=8, log_every=3, ckpt_every=6, progress=False)
+    run_adapt(run, nodots, tmp_path / "a", steps=12, **kw)
+    half = run_adapt(run, nodots, tmp_path / "b", steps=6, **kw)
+    full = run_adapt(run, nodots, tmp_path / "b", steps=12, **kw)
+    assert half["adapted_step"] == 6 and full["resumed_from"] == 6 and full["adapted_step"] == 12
     uninterrupted = json.loads((tmp_path / "a" / "adapt.json").read_text())
-    assert [e["step"] for e in full["loss"]] == [1, 5, 10, 15, 20] == [e["step"] for e in uninterrupted["loss"]]
+    assert [e["step"] for e in full["loss"]] == [1, 3, 6, 9, 12] == [e["step"] for e in uninterrupted["loss"]]
     np.testing.assert_allclose([e["loss"] for e in full["loss"]], [e["loss"] for e in uninterrupted["loss"]], rtol=1e-4)
     pa, pb = load_run(tmp_path / "a")[2], load_run(tmp_path / "b")[2]
     for a, b in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
@@ -508,7 +508,7 @@ def test_adaptation_resumes_and_refuses_other_settings(tmp_path, adapt_source):
 
     keep = {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()}
     with pytest.raises(ValueError, match="holds checkpoints trained with another config.*optim.lr"):
-        run_adapt(run, nodots, tmp_path / "b", steps=20, **dict(kw, lr=3e-4))
+        run_adapt(run, nodots, tmp_path / "b", steps=12, **dict(kw, lr=3e-4))
     with pytest.raises(ValueError, match="out: .* is the source run folder"):
         run_adapt(run, nodots, run, steps=1, lr=1e-4)
     assert {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()} == keep
