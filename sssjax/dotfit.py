@@ -439,6 +439,9 @@ def fit_footprints(
     pairs = jnp.asarray(neighbour_pairs(system.pixels), jnp.int32)
     dense = None if extra_frames is None else jnp.asarray(extra_frames, jnp.float32)
     dense_w = None if extra_frames is None else jnp.asarray(extra_weights, jnp.float32)
+    k = basis.shape[1]
+    if not isinstance(coupling_window, (int, np.integer)) or not 0 <= coupling_window <= k:
+        raise ValueError(f"coupling_window={coupling_window!r}: expected 0 (the whole footprint) to K = {k}")
     ratio = None
     if coupling > 0:
         if channel_energy is None or c != 3:
@@ -552,7 +555,7 @@ def view_targets(
     )
     unmix = None if crosstalk is None else np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
     data = dot_frames if unmix is None else dot_frames @ unmix
-    if config.mosaic and cfa is not None:
+    if config.mosaic and cfa is not None:  # an RGB sensor measures every sample: the usual fit
         from sssjax import raw
 
         sampling = np.asarray(raw.cfa_masks(fit_mask.shape, cfa=cfa), np.float32)

@@ -58,7 +58,8 @@ Predict = Callable[[Any, jax.Array, jax.Array], jax.Array]
 class DenseRelit(NamedTuple):
     """A dense predictor for the relit-image loss (:mod:`sssjax.models.dense`): the region's
     coefficient map comes from one pass of ``model`` over the region's input window grown by
-    ``halo`` pixels of context a side (as a whole view gives it at inference), and is rendered by
+    ``halo`` pixels of context a side, aligned to the net's pooling grid as the whole-view pass
+    is (:func:`region_coefficients`), and is rendered by
     FFT convolutions in ``basis`` (:func:`sssjax.lowrank.splat_lowrank`), as ``sssjax relight``
     does. ``relative``: the model predicts coefficients per unit of the measured light."""
 
@@ -201,21 +202,29 @@ def region_coefficients(
 ) -> tuple[jax.Array, jax.Array]:
     """:func:`region_footprints` for a dense predictor: the coefficient map ``(R, R, R', C)`` of
     the region (zero off the object and beyond the image) and its weights ``(P, R, R, C)``,
-    predicted in one pass over the region's input window with ``dense.halo`` pixels of context a
-    side (zero beyond the image, as the whole-view pass pads)."""
+    predicted in one pass over a window holding the region and ``dense.halo`` pixels of context a
+    side (zero beyond the image). The window starts at a multiple of the U-Net's pooling factor in
+    camera coordinates, as every band of the whole-view pass does
+    (:func:`sssjax.models.dense.apply_dense_banded`): the net is not shift-equivariant by less."""
+    from sssjax.models.dense import depth_factor
+
     p, h, w, cin, c = check_view(view)
     _check_crop(crop, k, h, w, "view")
     lo, hi = k - 1 - k // 2, k // 2
-    r, m = crop + k - 1, int(dense.halo)
+    r, m, f = crop + k - 1, int(dense.halo), depth_factor(dense.model)
+    size = -(-(r + 2 * m + f - 1) // f) * f  # static: holds the context whatever the alignment
+    before = lo + m + f  # padding so that every window start is inside the padded image
     origin = jnp.asarray(origin, jnp.int32)
     y0, x0, z = origin[0], origin[1], jnp.int32(0)
-    ctx = ((lo + m, hi + m), (lo + m, hi + m), (0, 0))
-    window = lax.dynamic_slice(jnp.pad(view.inputs, ctx), (y0, x0, z), (r + 2 * m, r + 2 * m, cin))
+    cy, cx = y0 - lo - m, x0 - lo - m  # camera position of the context's first pixel (may be < 0)
+    ay, ax = jnp.floor_divide(cy, f) * f, jnp.floor_divide(cx, f) * f  # aligned window start
+    ctx = ((before, size + f), (before, size + f), (0, 0))
+    window = lax.dynamic_slice(jnp.pad(view.inputs, ctx), (ay + before, ax + before, z), (size, size, cin))
     light = None
     if dense.relative:
-        light = lax.dynamic_slice(jnp.pad(view.energy, ctx), (y0, x0, z), (r + 2 * m, r + 2 * m, c))[None]
+        light = lax.dynamic_slice(jnp.pad(view.energy, ctx), (ay + before, ax + before, z), (size, size, c))[None]
     a = apply_dense(dense.model, params, window[None], basis_size=dense.basis.shape[0], light=light)[0]
-    a = a[m : m + r, m : m + r]
+    a = lax.dynamic_slice(a, (cy - ay + m, cx - ax + m, z, z), (r, r) + a.shape[2:])
     pad = ((lo, hi), (lo, hi))
     mask = lax.dynamic_slice(jnp.pad(jnp.asarray(view.mask, bool), pad), (y0, x0), (r, r))
     weights = lax.dynamic_slice(jnp.pad(view.weights, ((0, 0),) + pad + ((0, 0),)), (z, y0, x0, z), (p, r, r, c))

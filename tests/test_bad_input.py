@@ -310,16 +310,17 @@ def test_malformed_session_json_names_the_file(tmp_path, full_dots_session):
 
 
 def test_malformed_frame_lines_name_the_line(tmp_path, full_dots_session):
-    """A psp line whose period is null, a step outside 0..steps-1 or a non-integer steps is an
-    error naming frames.jsonl's line and the key (it used to end in a TypeError traceback)."""
+    """A psp line whose period is null, a NaN step, a step outside 0..steps-1 or a non-integer steps
+    is an error naming frames.jsonl's line and the key (it used to end in a TypeError traceback)."""
     from sssjax.io.session import Session, SessionError
 
     lines = (Path(full_dots_session) / "frames.jsonl").read_text().splitlines()
     i = next(n for n, line in enumerate(lines) if json.loads(line).get("sequence") == "psp")
     for name, change, match in (
-        ("period", {"period": None}, "period must be a non-negative number, got None"),
+        ("period", {"period": None}, "period must be a finite non-negative number, got None"),
+        ("nan", {"step": float("nan")}, "step must be a finite non-negative integer, got nan"),
         ("step", {"step": 7}, "0 <= step < steps"),
-        ("steps", {"steps": "3"}, "steps must be a non-negative integer"),
+        ("steps", {"steps": "3"}, "steps must be a finite non-negative integer"),
     ):
         s = tmp_path / name
         shutil.copytree(full_dots_session, s)

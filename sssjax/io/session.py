@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -164,9 +165,10 @@ def validate_record(rec: Mapping[str, Any], where: str) -> None:
     if seq == "psp":
         for key, kind in (("period", float), ("step", int), ("steps", int)):
             val = rec[key]
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or kind(val) != val or not val >= 0:
+            bad = isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val)
+            if bad or kind(val) != val or not val >= 0:
                 raise SessionError(
-                    f"{where}: psp frame {rec['file']}: {key} must be a non-negative "
+                    f"{where}: psp frame {rec['file']}: {key} must be a finite non-negative "
                     f"{'number' if kind is float else 'integer'}, got {val!r}"
                 )
         if not rec["period"] > 0 or not 0 <= rec["step"] < rec["steps"]:

@@ -67,7 +67,9 @@ def view_light_captures(
 
     ``frames``: ``"hf"`` the six highest-frequency PSP frames, ``"psp"`` every PSP frame (more
     captures of known patterns average more of the sensor's noise out of what is fitted to them;
-    docs/fidelity.md)."""
+    docs/fidelity.md). Memory grows with them: the paper's rig has 54 PSP frames, and each
+    ``(E, H, W, 3)`` array of 55 captures is 6.3 GB at 3000 x 3200, against 0.8 GB for ``"hf"``
+    (and the fit and the gains hold several), so ``"psp"`` is for views of demo size."""
     if frames not in LIGHT_FRAMES:
         raise ValueError(f"light frames must be one of {LIGHT_FRAMES}, got {frames!r}")
     flats = {}
@@ -100,6 +102,8 @@ def fit_consistent(
     """Dot-consistent targets at ``part["coords"]`` and the coefficient map ``(H, W, R', C)`` of
     every fitted pixel (:func:`sssjax.dotfit.view_targets`); ``decoded``: the session's
     :func:`decode_session` result if already at hand."""
+    if config.light_frames not in LIGHT_FRAMES:
+        raise ValueError(f"data.target_fit.light_frames={config.light_frames!r}: expected one of {LIGHT_FRAMES}")
     dots, spacing, shifts = dot_captures(session)
     dec = decoded if decoded is not None else decode_session(session, decode)
     black = session.black_frame()

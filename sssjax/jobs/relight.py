@@ -364,6 +364,7 @@ def run_relight(
         if refine_energy:
             coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, frames=light_frames)
         relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
+        del coeffs  # the relighter holds its planar copy; a full view's map is 2 GB
     else:
         model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
         if refine_energy:
