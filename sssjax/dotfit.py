@@ -554,7 +554,7 @@ def view_targets(
         correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing, shifts=dot_shifts, k=k
     )
     unmix = None if crosstalk is None else np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
-    data = dot_frames if unmix is None else dot_frames @ unmix
+    kwm = {}
     if config.mosaic and cfa is not None:  # an RGB sensor measures every sample: the usual fit
         from sssjax import raw
 
@@ -562,7 +562,7 @@ def view_targets(
         data = dot_frames * sampling  # a demosaic keeps the measured samples: these are the raw values
         kwm = dict(sampling=sampling, mixing=crosstalk)
     else:
-        kwm = {}
+        data = dot_frames if unmix is None else dot_frames @ unmix
     kw = {}
     if config.extra_weight > 0 and extra_frames is not None and len(extra_frames):
         corr = np.where(fit_mask[..., None], correspondence, np.nan)

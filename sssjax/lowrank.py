@@ -72,14 +72,11 @@ def _splat_planar(coeffs_p: jax.Array, basis: jax.Array, weights_of: Callable, n
 
     def one_pattern(i):
         wp = jnp.moveaxis(weights_of(i), -1, 0)  # (C, H, W)
-        if mask is not None:
-            wp = jnp.where(mask[None], wp, 0.0)
 
         def add(acc, r):
-            v = lax.dynamic_index_in_dim(coeffs_p, r, 0, keepdims=False)
-            if mask is not None:  # coefficients off the mask never enter (not even as 0 * inf)
+            v = lax.dynamic_index_in_dim(coeffs_p, r, 0, keepdims=False) * wp
+            if mask is not None:  # light off the mask never enters (not even as 0 * inf)
                 v = jnp.where(mask[None], v, 0.0)
-            v = v * wp
             g = lax.dynamic_index_in_dim(gf, r, 0, keepdims=False)
             return acc + jnp.fft.rfft2(v, s=shape) * g, None
 

@@ -193,13 +193,13 @@ def energy_gains_lowrank(
     ``(R', K, K, C)``: the same problem with the splat as FFT convolutions
     (:func:`sssjax.lowrank.splat_lowrank`) and its adjoint by ``jax.linear_transpose``, so no
     ``(H, W, K, K, C)`` footprint array exists (a full-resolution view). Returns ``(H, W, C)``."""
-    from sssjax.lowrank import splat_lowrank
+    from sssjax.lowrank import splat_planar, to_planar
 
     m = mask[None, :, :, None].astype(coeffs.dtype)
-    a = jnp.where(mask[..., None, None], coeffs, 0.0)
+    a = to_planar(jnp.where(mask[..., None, None], coeffs, 0.0))  # once, not in every CG step
 
     def fwd(g):
-        return splat_lowrank(a, basis, weights * (g[None] * m))
+        return splat_planar(a, basis, weights * (g[None] * m))
 
     ones = jnp.ones(frames.shape[1:], coeffs.dtype)
     transpose = jax.linear_transpose(fwd, ones)

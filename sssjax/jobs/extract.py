@@ -57,6 +57,13 @@ FLAT_COLOURS = {(1.0, 0.0, 0.0): "red", (0.0, 1.0, 0.0): "green", (0.0, 0.0, 1.0
 LIGHT_FRAMES = ("hf", "psp")
 
 
+def light_frames(value: str, key: str) -> str:
+    """``value`` if it names a choice of :data:`LIGHT_FRAMES`, else an error naming ``key``."""
+    if value not in LIGHT_FRAMES:
+        raise ValueError(f"{key}={value!r}: expected one of {LIGHT_FRAMES}")
+    return str(value)
+
+
 def view_light_captures(
     session: Session, black: np.ndarray | float, mask: np.ndarray, *, frames: str = "hf"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -70,8 +77,7 @@ def view_light_captures(
     docs/fidelity.md). Memory grows with them: the paper's rig has 54 PSP frames, and each
     ``(E, H, W, 3)`` array of 55 captures is 6.3 GB at 3000 x 3200, against 0.8 GB for ``"hf"``
     (and the fit and the gains hold several), so ``"psp"`` is for views of demo size."""
-    if frames not in LIGHT_FRAMES:
-        raise ValueError(f"light frames must be one of {LIGHT_FRAMES}, got {frames!r}")
+    light_frames(frames, "frames")
     flats = {}
     for r in session.select("calib"):
         colour = tuple(float(v) for v in r.get("color", ()))
@@ -102,8 +108,7 @@ def fit_consistent(
     """Dot-consistent targets at ``part["coords"]`` and the coefficient map ``(H, W, R', C)`` of
     every fitted pixel (:func:`sssjax.dotfit.view_targets`); ``decoded``: the session's
     :func:`decode_session` result if already at hand."""
-    if config.light_frames not in LIGHT_FRAMES:
-        raise ValueError(f"data.target_fit.light_frames={config.light_frames!r}: expected one of {LIGHT_FRAMES}")
+    light_frames(config.light_frames, "data.target_fit.light_frames")
     dots, spacing, shifts = dot_captures(session)
     dec = decoded if decoded is not None else decode_session(session, decode)
     black = session.black_frame()

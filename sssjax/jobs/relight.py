@@ -120,12 +120,27 @@ def view_model_predictor(
 def check_light_frames(config) -> str:
     """The run config's ``relight.light_frames`` (the PSP captures the energy gains fit beside the
     white frame: ``"hf"``, the default, or ``"psp"``), or an error naming the key."""
-    from sssjax.jobs.extract import LIGHT_FRAMES
+    from sssjax.jobs.extract import light_frames
 
-    frames = config.relight.get("light_frames", "hf")
-    if frames not in LIGHT_FRAMES:
-        raise ValueError(f"config relight.light_frames={frames!r}: expected one of {LIGHT_FRAMES}")
-    return str(frames)
+    return light_frames(config.relight.get("light_frames", "hf"), "config relight.light_frames")
+
+
+def gain_captures(
+    session: Session, view: dict[str, np.ndarray], *, scale: float, frames: str = "hf"
+) -> tuple[jax.Array, jax.Array]:
+    """What the energy gains fit: the view's light captures (:func:`sssjax.jobs.extract.view_light_captures`)
+    ``(E, H, W, 3)`` in the projector's colour basis (the R/G/B cross-talk undone) and target units
+    (``scale``), and their patterns sampled at each masked pixel's correspondence ``(E, H, W, 3)``."""
+    from sssjax import splat as splat_lib
+    from sssjax.jobs.extract import view_light_captures
+
+    mask = view["mask"]
+    captures, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames)
+    if crosstalk is not None:
+        captures = captures @ np.linalg.inv(crosstalk).T.astype(np.float32)
+    corr = np.where(mask[..., None], view["correspondence"], np.nan)
+    w = splat_lib.sample_projector(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32))
+    return jnp.asarray(captures * scale, jnp.float32), w
 
 
 def refined_coefficients(
@@ -141,17 +156,10 @@ def refined_coefficients(
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
     (:func:`sssjax.relight.energy_gains_lowrank`; the low-rank form of :func:`refined_predictor`,
     which never builds the ``(H, W, K, K, C)`` footprints)."""
-    from sssjax import splat as splat_lib
-    from sssjax.jobs.extract import view_light_captures
     from sssjax.relight import energy_gains_lowrank
 
-    mask = view["mask"]
-    frames, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames)
-    if crosstalk is not None:
-        frames = frames @ np.linalg.inv(crosstalk).T.astype(np.float32)
-    corr = np.where(mask[..., None], view["correspondence"], np.nan)
-    w = splat_lib.sample_projector(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32))
-    gains = energy_gains_lowrank(coeffs, basis, w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask))
+    captures, w = gain_captures(session, view, scale=scale, frames=frames)
+    gains = energy_gains_lowrank(coeffs, basis, w, captures, jnp.asarray(view["mask"]))
     return coeffs * gains[:, :, None, :]
 
 
@@ -288,22 +296,12 @@ def refined_predictor(
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
     frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
     captures (:func:`sssjax.dotfit.crosstalk_estimate`)."""
-    from sssjax import splat as splat_lib
-    from sssjax.jobs.extract import view_light_captures
     from sssjax.relight import energy_gains, predict_footprints
 
     mask = view["mask"]
-    frames, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames)
-    if crosstalk is not None:
-        frames = frames @ np.linalg.inv(crosstalk).T.astype(np.float32)
+    captures, w = gain_captures(session, view, scale=scale, frames=frames)
     fp = predict_footprints(fn, inputs=view["inputs"], energy=view["light"] * scale, mask=mask, k=k, batch=batch)
-    corr = np.where(mask[..., None], view["correspondence"], np.nan)
-    w = splat_lib.sample_projector(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32))
-    gains = np.asarray(
-        energy_gains(
-            jnp.asarray(fp), w, jnp.asarray(frames * scale, jnp.float32), jnp.asarray(mask), smoothness=smoothness
-        )
-    )
+    gains = np.asarray(energy_gains(jnp.asarray(fp), w, captures, jnp.asarray(mask), smoothness=smoothness))
 
     def predict(x_in, e_in, centres):
         out = np.asarray(fn(x_in, e_in, centres))
