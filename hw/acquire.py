@@ -25,7 +25,6 @@ import hashlib
 import importlib.metadata
 import json
 import platform
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -37,15 +36,12 @@ from hw.camera import CheckedCamera
 from hw.devices import Frame
 from hw.rigconfig import RigConfig, RigConfigError, load_rig_config
 from hw.runner import AcquisitionAborted, Rig, acquire
+from sssjax.io.space import DiskSpaceError, check_space
 
 PLANS = ("paper", "psp", "quick")
 PAPER_DOT_SPACING = 55
 MARGIN_FRACTION = 0.10
 MARGIN_BYTES = 64 * 2**20
-
-
-class DiskSpaceError(OSError):
-    """The session's disk has less free space than the frames still to capture need."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,19 +120,14 @@ def check_disk_space(
     out: str | Path, needed_bytes: int, *, margin_fraction: float = MARGIN_FRACTION, margin_bytes: int = MARGIN_BYTES
 ) -> int:
     """Raise :class:`DiskSpaceError` unless the disk of ``out`` has ``needed_bytes`` plus a
-    margin free. Returns the free bytes."""
-    probe = Path(out).absolute()
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    free = int(shutil.disk_usage(probe).free)
-    want = int(needed_bytes * (1 + margin_fraction)) + margin_bytes
-    if free < want:
-        raise DiskSpaceError(
-            f"{probe}: {free / 2**30:.2f} GiB free, but the frames still to capture need about "
-            f"{needed_bytes / 2**30:.2f} GiB (+{margin_fraction:.0%} and "
-            f"{margin_bytes / 2**20:.0f} MiB margin): free space or choose another --out"
-        )
-    return free
+    margin free (:func:`sssjax.io.space.check_space`). Returns the free bytes."""
+    return check_space(
+        out,
+        needed_bytes,
+        what="the frames still to capture",
+        margin_fraction=margin_fraction,
+        margin_bytes=margin_bytes,
+    )
 
 
 # -- opening a rig --------------------------------------------------------------------------

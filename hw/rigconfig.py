@@ -39,6 +39,9 @@ CAMERA_BACKENDS = ("harvesters", "pyspin", "tethered", "virtual")
 TRIGGERS = ("auto", "software", "free_run")
 VIRTUAL_SIZES = ("smoke", "default", "large")
 CFA_NAMES = ("RGGB", "BGGR", "GRBG", "GBRG")
+MAX_PSP_STEPS = 32  # phase steps per period (the paper: 3)
+MAX_DOT_SPACING = 256  # dot grid spacing (the paper: 55, so 55 x 55 dot frames)
+MAX_BLACK_FRAMES = 1024
 SECTIONS = ("name", "projector", "camera", "virtual", "acquisition", "plan", "calibration")
 
 _MISSING = object()
@@ -239,7 +242,7 @@ class _Section:
             raise self.error(k, f"must be one of {list(choices)}, got {v!r}")
         return v
 
-    def int_(self, k: str, default: Any = _MISSING, *, minimum: int | None = None) -> Any:
+    def int_(self, k: str, default: Any = _MISSING, *, minimum: int | None = None, maximum: int | None = None) -> Any:
         v = self.get(k, default)
         if default is not _MISSING and v is default:
             return v
@@ -247,6 +250,8 @@ class _Section:
             raise self.error(k, f"must be an integer, got {v!r}")
         if minimum is not None and v < minimum:
             raise self.error(k, f"must be >= {minimum}, got {v}")
+        if maximum is not None and v > maximum:
+            raise self.error(k, f"must be <= {maximum}, got {v}")
         return v
 
     def float_(self, k: str, default: Any = _MISSING, *, minimum: float | None = None, positive: bool = False) -> Any:
@@ -404,7 +409,7 @@ def _acquisition(sec: _Section) -> AcquisitionConfig:
     cfg = AcquisitionConfig(
         settle_s=sec.float_("settle_s", None, minimum=0.0),
         retries=sec.int_("retries", 2, minimum=0),
-        black_frames=sec.int_("black_frames", 32, minimum=0),
+        black_frames=sec.int_("black_frames", 32, minimum=0, maximum=MAX_BLACK_FRAMES),
     )
     sec.done()
     return cfg
@@ -425,11 +430,12 @@ def _plan(sec: _Section) -> PlanConfig:
     if not isinstance(relight, list) or not all(isinstance(r, str) for r in relight):
         raise sec.error("relight", f"must be a list of relight pattern names, got {relight!r}")
     cfg = PlanConfig(
-        dot_spacing=sec.int_("dot_spacing", None, minimum=2),
+        # Bounds keep a typo from planning hours of frames: the paper's rig uses 55 and 3.
+        dot_spacing=sec.int_("dot_spacing", None, minimum=2, maximum=MAX_DOT_SPACING),
         dot_shifts=shifts,
         relight=tuple(relight),
         p0=sec.float_("p0", 4.0, positive=True),
-        steps=sec.int_("steps", 3, minimum=3),
+        steps=sec.int_("steps", 3, minimum=3, maximum=MAX_PSP_STEPS),
     )
     if cfg.dot_spacing is not None and cfg.dot_shifts is not None:
         for s in cfg.dot_shifts:

@@ -111,7 +111,7 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     token = _PARSED.set(parsed)
     try:
         config = module.get_config(arg or None)
-    except (KeyError, ValueError, TypeError) as e:
+    except Exception as e:  # user code as well: any failure is reported with the file's name
         raise ValueError(f"{p}: get_config({arg!r}) failed: {type(e).__name__}: {e}") from e
     finally:
         _PARSED.reset(token)

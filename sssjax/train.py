@@ -328,7 +328,17 @@ def fit(
     import orbax.checkpoint as ocp
     from tqdm import tqdm
 
+    from sssjax.io.space import check_space
+
     start = int(state.step)
+    ckpt_bytes = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree.leaves(state))
+    ckpt_dir = workdir / "checkpoints"
+
+    def check_ckpt_space():  # before each save: a full disk stops the run here, by name
+        check_space(ckpt_dir, 2 * ckpt_bytes, what="a checkpoint", largest_file=ckpt_bytes)
+
+    if start < steps:
+        check_ckpt_space()
     log = MetricLog(workdir)
     bar = tqdm(total=steps, initial=min(start, steps), desc=desc, unit="step", disable=not progress)
     results: dict[str, Any] = {}
@@ -352,6 +362,8 @@ def fit(
                         results[name] = res
             # The last step is always saved, whatever the interval: relight/evaluate use the newest
             # checkpoint and final_metrics.json describes the last step.
+            if done == steps or mngr.should_save(done):
+                check_ckpt_space()
             mngr.save(done, args=ocp.args.StandardSave(state), force=done == steps)
             bar.update(1)
         if evaluate is not None and start >= steps:  # nothing to train: still report the evaluation
@@ -366,7 +378,11 @@ def fit(
 def checkpoint_manager(workdir: Path, every: int):
     import orbax.checkpoint as ocp
 
-    options = ocp.CheckpointManagerOptions(max_to_keep=2, save_interval_steps=max(1, every), create=True)
+    # Synchronous saves: a failed write (a full disk) is one error in the training loop, not a
+    # storm of tracebacks from orbax's writer threads after the loop has gone on.
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=2, save_interval_steps=max(1, every), create=True, enable_async_checkpointing=False
+    )
     return ocp.CheckpointManager((workdir / "checkpoints").absolute(), options=options)
 
 
@@ -430,7 +446,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         return node
 
     checks = [
-        ("train.steps", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0"),
+        ("train.steps", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1 (a run of no steps trains nothing)"),
         ("train.log_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
         ("train.eval_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
         ("train.ckpt_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),

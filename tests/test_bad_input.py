@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import ml_collections
 import numpy as np
 import pytest
 
@@ -114,6 +115,84 @@ def test_failed_reextract_keeps_the_dataset(monkeypatch, capsys, crop_dataset, t
     assert code == 2 and str(nodots) in err
     assert digest(crop_dataset) == before
     assert len(FootprintDataset(crop_dataset)) > 0
+
+
+def _limited(nbytes: int):
+    """preexec_fn: a file-size limit of ``nbytes`` (``ulimit -f``), writes past it failing with
+    EFBIG instead of SIGXFSZ: a full disk as far as this process's writes are concerned."""
+    import resource
+
+    def setup():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+
+    return setup
+
+
+def test_full_disk_during_reextract_keeps_the_dataset(crop_dataset, full_dots_session, tmp_path):
+    """`extract` over a dataset with writes capped at 256 KiB (a file-size limit standing in for a
+    full disk) exits 2 naming the folder and the size, with no traceback, no staging folder left
+    and the previous dataset bit-identical."""
+    ds = tmp_path / "ds"
+    shutil.copytree(crop_dataset, ds)
+    before = digest(ds)
+    argv = [sys.executable, "-m", "sssjax.cli", "extract", "--session", str(full_dots_session), "--out", str(ds)]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    r = subprocess.run(
+        argv + ["--targets", "crop"], env=env, capture_output=True, text=True, timeout=300, preexec_fn=_limited(1 << 18)
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert str(ds) in r.stderr and "file-size limit" in r.stderr and "unchanged" in r.stderr, r.stderr
+    assert digest(ds) == before and sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_write_failure_inside_the_dataset_stage_keeps_the_dataset(
+    monkeypatch, crop_dataset, full_dots_session, tmp_path
+):
+    """A disk that fills while the new dataset's arrays are reserved (the space check passed, then
+    ENOSPC) is a DatasetError naming the folder; the stage is removed and the old dataset kept.
+    The arrays' blocks are reserved before the memory maps are written, so this is an error, not
+    the SIGBUS a write into a sparse map on a full disk would be."""
+    import errno
+
+    from sssjax.io import dataset as dataset_io
+    from sssjax.io.dataset import DatasetError
+    from sssjax.jobs.extract import run_extract
+
+    ds = tmp_path / "ds"
+    shutil.copytree(crop_dataset, ds)
+    before = digest(ds)
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(dataset_io.os, "posix_fallocate", full)
+    with pytest.raises(DatasetError, match=r"ds: writing the new dataset failed \(No space left on device"):
+        run_extract([str(full_dots_session)], str(ds), k=16, dtype="float32", targets="crop", progress=False)
+    assert digest(ds) == before and sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_full_disk_before_a_checkpoint_stops_training_by_name(monkeypatch, short_run, tmp_path):
+    """Resuming a run on a disk with no room for a checkpoint stops before the first step with a
+    DiskSpaceError naming the checkpoints folder (it used to end in ~70 orbax writer-thread
+    tracebacks); the checkpoints and logs stay bit-identical (config.json records the new step
+    count, as every resume does)."""
+    from sssjax.io.space import DiskSpaceError
+    from sssjax.train import train_and_evaluate
+
+    work, cfg = short_run
+    run = tmp_path / "run"
+    shutil.copytree(work, run)
+    before = digest(run)
+    cfg = ml_collections.ConfigDict(cfg.to_dict())
+    cfg.train.steps = 5
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**12, 10**12 - 1000, 1000))
+    with pytest.raises(DiskSpaceError, match=r"checkpoints: 0.00 GiB free, but a checkpoint take"):
+        train_and_evaluate(cfg, run, progress=False)
+    after = digest(run)
+    assert {k: v for k, v in after.items() if k != "config.json"} == {
+        k: v for k, v in before.items() if k != "config.json"
+    }
 
 
 def test_extract_refuses_a_folder_that_is_not_a_dataset(tmp_path, full_dots_session):
@@ -252,8 +331,9 @@ def test_simulate_refuses_to_resume_into_another_object(tmp_path, monkeypatch, c
 
 
 def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_path, smoke_dataset):
-    """`paper.py:smoke,step=4` (a typo) names the unused argument; steps=-1 and a negative lr name
-    the config key; a config file with a syntax error names the file and line."""
+    """`paper.py:smoke,step=4` (a typo) names the unused argument; steps 0 or -1 and a negative lr
+    name the config key; a config file with a syntax error names the file and line, one whose
+    get_config raises any exception names the file (no traceback)."""
     from sssjax.config import load_config
     from sssjax.train import validate_config
 
@@ -261,6 +341,7 @@ def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_p
         load_config(str(REPO / "experiments" / "paper.py") + ":smoke,step=4")
     for key, val, pat in (
         ("train__steps", -1, r"train\.steps=-1"),
+        ("train__steps", 0, r"train\.steps=0: expected an integer >= 1"),
         ("optim__lr", -1e-3, r"optim\.lr=-0\.001"),
         ("train__log_every", 0, r"train\.log_every=0"),
     ):
@@ -270,6 +351,10 @@ def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_p
     bad.write_text("def get_config(arg=None):\n    return (\n")
     code, err = cli(monkeypatch, capsys, "train", "--config", str(bad), "--workdir", str(tmp_path / "w"))
     assert code == 2 and "bad.py" in err and "line" in err, err
+    boom = tmp_path / "boom.py"
+    boom.write_text("def get_config(arg=None):\n    raise RuntimeError('boom')\n")
+    code, err = cli(monkeypatch, capsys, "train", "--config", str(boom), "--workdir", str(tmp_path / "w"))
+    assert code == 2 and "boom.py" in err and "RuntimeError: boom" in err, err
 
 
 def test_adapt_cli_names_the_bad_argument(monkeypatch, capsys, tmp_path):
@@ -413,20 +498,23 @@ def test_writer_never_writes_through_a_planted_symlink(tmp_path):
     assert outside.read_bytes() == b"precious" and not list((tmp_path / "elsewhere").iterdir())
 
 
-def test_decoding_a_dark_session_says_why(monkeypatch, capsys, full_dots_session, tmp_path):
-    """A session whose fringe frames are all black decodes no pixel: exit 2 with the reason
-    (dark frames), and no decode folder is written."""
+def test_decoding_a_dark_or_noise_session_says_why(monkeypatch, capsys, full_dots_session, tmp_path):
+    """A session whose fringe frames are all black, or pure noise, decodes (almost) no pixel:
+    exit 2 with the reason (dark frames; fringe periods that disagree), and no decode folder."""
     from sssjax.io import images
 
-    s, recs = _copy_session(full_dots_session, tmp_path / "s")
-    meta = json.loads((s / "session.json").read_text())
-    h, w = meta["camera"]["height"], meta["camera"]["width"]
-    for r in recs:
-        if r["sequence"] == "psp":
-            images.write_image(s / r["file"], np.full((h, w), meta["camera"]["black_level"], np.uint16))
-    code, err = cli(monkeypatch, capsys, "decode", str(s), "--out", str(tmp_path / "dec"))
-    assert code == 2 and "dark" in err and "0.0% of pixels decoded" in err, err
-    assert not (tmp_path / "dec").exists()
+    rng = np.random.default_rng(0)
+    for kind, reason in (("dark", "dark"), ("noise", "fringe periods disagree")):
+        s, recs = _copy_session(full_dots_session, tmp_path / kind)
+        cam = json.loads((s / "session.json").read_text())["camera"]
+        shape, lo, hi = (cam["height"], cam["width"]), cam["black_level"], cam["white_level"]
+        for r in recs:
+            if r["sequence"] == "psp":
+                img = np.full(shape, lo) if kind == "dark" else rng.integers(lo, (lo + hi) // 2, shape)
+                images.write_image(s / r["file"], img.astype(np.uint16))
+        code, err = cli(monkeypatch, capsys, "decode", str(s), "--out", str(tmp_path / f"dec-{kind}"))
+        assert code == 2 and reason in err and "not a usable decode" in err, err
+        assert not (tmp_path / f"dec-{kind}").exists()
 
 
 def test_a_dataset_moved_with_its_sessions_finds_them(crop_dataset, full_dots_session, tmp_path):

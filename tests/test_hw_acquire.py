@@ -156,7 +156,7 @@ def test_disk_space_is_checked_before_capturing(acquired, tmp_path, monkeypatch)
     the first frame with an error giving both sizes."""
     rig, _ = acquired
     monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**12, 10**12 - 1000, 1000))
-    with pytest.raises(DiskSpaceError, match=r"0.00 GiB free, but the frames still to capture need about"):
+    with pytest.raises(DiskSpaceError, match=r"0.00 GiB free, but the frames still to capture take about"):
         run_acquire(rig, "paper", tmp_path / "s", progress=False)
     assert not (tmp_path / "s" / "frames.jsonl").exists()
 
@@ -229,6 +229,9 @@ camera: {backend: harvesters, serial: 1234, pixel_format: BayerRG12p, exposure_u
         (GOOD + "acquisition: {retries: -1}", "acquisition.retries: must be >= 0"),
         (GOOD + "plan: {dot_spacing: 10, dot_shifts: [[0, 12]]}", "plan.dot_shifts: shift \\[0, 12\\] is outside"),
         (GOOD + "plan: {dot_shifts: [[0]]}", "plan.dot_shifts: must be a list of"),
+        (GOOD + "plan: {steps: 100000}", "plan.steps: must be <= 32, got 100000"),
+        (GOOD + "plan: {dot_spacing: 5000}", "plan.dot_spacing: must be <= 256"),
+        (GOOD + "acquisition: {black_frames: 100000}", "acquisition.black_frames: must be <= 1024"),
         (
             "projector: {backend: virtual}\ncamera: {backend: virtual}\nvirtual: {object: teapot}",
             "virtual.object: must be one of",

@@ -21,6 +21,7 @@ held-out views and objects.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import shutil
@@ -28,6 +29,8 @@ from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
+
+from sssjax.io.space import DiskSpaceError, check_space
 
 FORMAT = "sssjax-footprints/1"
 ARRAYS = ("inputs", "targets", "coords", "view_id", "object_id", "light", "jacobian")
@@ -47,6 +50,76 @@ DATASET_FILES = set(f"{a}.npy" for a in ARRAYS + DENSE_ARRAYS) | {"dataset.json"
 
 def _stage(out: Path, suffix: str) -> Path:
     return out.parent / f".{out.name}.{suffix}"
+
+
+def _reserve(path: Path) -> None:
+    """Allocate a memory-mapped file's blocks now: on a full disk this is an OSError here, not a
+    SIGBUS when a page of the map is written later."""
+    fd = os.open(path, os.O_RDWR)
+    try:
+        os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+    except OSError as e:
+        if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):  # filesystems without it
+            raise
+    finally:
+        os.close(fd)
+
+
+def _write_stage(stage: Path, parts, views, *, k: int, dtype: str, target_scale: float, extra, files, n: int) -> None:
+    """Write the dataset's arrays and ``dataset.json`` into ``stage`` (:func:`write_dataset`)."""
+    stage.mkdir(parents=True)
+    objects = sorted({v["object"] for v in views})
+    cin = parts[0]["inputs"].shape[-1]
+    c = parts[0]["targets"].shape[-1]
+    shapes = {
+        "inputs": ((n, k, k, cin), dtype),
+        "targets": ((n, k, k, c), dtype),
+        "coords": ((n, 2), "int32"),
+        "view_id": ((n,), "int16"),
+        "object_id": ((n,), "int16"),
+        "light": ((n, c), "float32"),
+        "jacobian": ((n,), "float32"),
+    }
+    maps = {
+        name: np.lib.format.open_memmap(stage / f"{name}.npy", mode="w+", dtype=dt, shape=shape)
+        for name, (shape, dt) in shapes.items()
+    }
+    for name in maps:
+        _reserve(stage / f"{name}.npy")
+    start = 0
+    for i, (p, v) in enumerate(zip(parts, views)):
+        m = len(p["coords"])
+        sl = slice(start, start + m)
+        maps["inputs"][sl] = p["inputs"]
+        maps["targets"][sl] = p["targets"] * target_scale
+        maps["coords"][sl] = p["coords"]
+        maps["view_id"][sl] = i
+        maps["object_id"][sl] = objects.index(v["object"])
+        maps["light"][sl] = p["light"]
+        maps["jacobian"][sl] = p["jacobian"]
+        start += m
+    for m in maps.values():
+        m.flush()
+    del maps
+    for name, arr in (files or {}).items():
+        np.save(stage / f"{name}.npy", arr)
+    meta = {
+        "format": FORMAT,
+        "k": k,
+        "count": n,
+        "in_channels": cin,
+        "channels": c,
+        "dtype": dtype,
+        "target_scale": target_scale,
+        "target_units": "target_scale x camera irradiance (normalised sensor units) per unit projector light",
+        "views": [dict(v, count=len(p["coords"])) for p, v in zip(parts, views)],
+        "objects": objects,
+    }
+    meta.update(extra or {})
+    (stage / "dataset.json").write_text(json.dumps(meta, indent=2) + "\n")
+    for f in stage.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
 
 
 def write_dataset(
@@ -87,57 +160,21 @@ def write_dataset(
     stage = _stage(out, "partial")
     if stage.exists():
         shutil.rmtree(stage)  # left by an extraction that was killed
-    stage.mkdir(parents=True)
-    objects = sorted({v["object"] for v in views})
-    cin = parts[0]["inputs"].shape[-1]
-    c = parts[0]["targets"].shape[-1]
-    shapes = {
-        "inputs": ((n, k, k, cin), dtype),
-        "targets": ((n, k, k, c), dtype),
-        "coords": ((n, 2), "int32"),
-        "view_id": ((n,), "int16"),
-        "object_id": ((n,), "int16"),
-        "light": ((n, c), "float32"),
-        "jacobian": ((n,), "float32"),
-    }
-    maps = {
-        name: np.lib.format.open_memmap(stage / f"{name}.npy", mode="w+", dtype=dt, shape=shape)
-        for name, (shape, dt) in shapes.items()
-    }
-    start = 0
-    for i, (p, v) in enumerate(zip(parts, views)):
-        m = len(p["coords"])
-        sl = slice(start, start + m)
-        maps["inputs"][sl] = p["inputs"]
-        maps["targets"][sl] = p["targets"] * target_scale
-        maps["coords"][sl] = p["coords"]
-        maps["view_id"][sl] = i
-        maps["object_id"][sl] = objects.index(v["object"])
-        maps["light"][sl] = p["light"]
-        maps["jacobian"][sl] = p["jacobian"]
-        start += m
-    for m in maps.values():
-        m.flush()
-    del maps
-    for name, arr in (files or {}).items():
-        np.save(stage / f"{name}.npy", arr)
-    meta = {
-        "format": FORMAT,
-        "k": k,
-        "count": n,
-        "in_channels": cin,
-        "channels": c,
-        "dtype": dtype,
-        "target_scale": target_scale,
-        "target_units": "target_scale x camera irradiance (normalised sensor units) per unit projector light",
-        "views": [dict(v, count=len(p["coords"])) for p, v in zip(parts, views)],
-        "objects": objects,
-    }
-    meta.update(extra or {})
-    (stage / "dataset.json").write_text(json.dumps(meta, indent=2) + "\n")
-    for f in stage.iterdir():
-        with open(f, "rb") as fh:
-            os.fsync(fh.fileno())
+    item = np.dtype(dtype).itemsize
+    cin, c = parts[0]["inputs"].shape[-1], parts[0]["targets"].shape[-1]
+    need = n * (item * k * k * (cin + c) + 64) + sum(int(a.nbytes) for a in (files or {}).values())
+    try:
+        check_space(stage.parent, need, what="the new dataset", largest_file=n * item * k * k * max(cin, c))
+    except DiskSpaceError as e:
+        raise DatasetError(f"{out}: {e}; the dataset already there (if any) is unchanged") from e
+    try:
+        _write_stage(stage, parts, views, k=k, dtype=dtype, target_scale=target_scale, extra=extra, files=files, n=n)
+    except OSError as e:  # a full disk (or a file-size limit): the old dataset stays, the stage goes
+        shutil.rmtree(stage, ignore_errors=True)
+        raise DatasetError(
+            f"{out}: writing the new dataset failed ({e.strerror or e}; it needs about {need / 2**20:.0f} MiB "
+            f"in {out.parent}); the dataset already there (if any) is unchanged"
+        ) from e
     previous = _stage(out, "previous")
     if previous.exists():
         shutil.rmtree(previous)

@@ -204,33 +204,53 @@ def read_decode(out: str | os.PathLike) -> dict[str, np.ndarray]:
     }
 
 
+MIN_USABLE_FRACTION = 0.01  # under this a decode is refused: the capture, not the object, is wrong
+WARN_FRACTION = 0.05
+
+
+def decode_failure_reasons(session: Session, summary: dict[str, Any], config: DecodeConfig) -> list[str]:
+    """Why few pixels decoded, from the decode summary and the HF frames: saturation, dark frames,
+    fringe periods that disagree (order errors: frames out of order, or noise), no modulation."""
+    n_px = summary["camera"]["height"] * summary["camera"]["width"]
+    mean = float(np.mean(session.high_frequency_frames()))
+    why = []
+    if summary["saturated"] > 0.5 * n_px:
+        why.append(f"{summary['saturated']} of {n_px} pixels are saturated (lower the exposure)")
+    if mean < 0.01:
+        why.append(
+            f"the fringe frames are dark (mean {mean:.4f} of the sensor range; raise the exposure or check "
+            "the projector)"
+        )
+    if summary["order_errors"] > 0.5 * n_px:
+        why.append(
+            f"the fringe periods disagree at {summary['order_errors']} of {n_px} pixels (frames out of order, "
+            "a wrong period in frames.jsonl, or frames of noise)"
+        )
+    if not why:
+        why.append(
+            f"the fringes' modulation is below --min-modulation {config.min_modulation} almost everywhere "
+            "(no projector light reaches the object, or the frames are noise)"
+        )
+    return why
+
+
 def run_decode(
     session_dir: str, out: str, *, config: DecodeConfig = DecodeConfig(), pipeline: RawPipeline = RawPipeline()
 ) -> DecodeResult:
-    """The decode verb: read, decode, write, print a one-line summary. A session where no pixel
-    decodes is an error saying why (dark, saturated, or no fringe modulation); under 5 % a warning."""
+    """The decode verb: read, decode, write, print a one-line summary. A session where under 5 % of
+    the pixels decode is a warning saying why (:func:`decode_failure_reasons`), and an error
+    (nothing usable, nothing written) under 1 % or where the fringe periods disagree at most pixels."""
     session = Session(session_dir, pipeline=pipeline)
     result = decode_session(session, config)
     s = result.summary
-    n_px = s["camera"]["height"] * s["camera"]["width"]
-    if s["valid_fraction"] < 0.05:
-        hf = session.high_frequency_frames()
-        mean = float(np.mean(hf))
-        if s["saturated"] > 0.5 * n_px:
-            why = f"{s['saturated']} of {n_px} pixels are saturated (lower the exposure)"
-        elif mean < 0.01:
-            why = (
-                f"the fringe frames are dark (mean {mean:.4f} of the sensor range; raise the exposure or "
-                "check the projector)"
-            )
-        else:
-            why = (
-                f"the fringes' modulation is below --min-modulation {config.min_modulation} almost everywhere "
-                "(no projector light reaches the object, or the frames are noise)"
-            )
+    if s["valid_fraction"] < WARN_FRACTION:
+        why = "; ".join(decode_failure_reasons(session, s, config))
         msg = f"{session_dir}: {100 * s['valid_fraction']:.1f}% of pixels decoded: {why}"
-        if s["valid_fraction"] == 0:
-            raise ValueError(msg + "; nothing written")
+        n_px = s["camera"]["height"] * s["camera"]["width"]
+        # Where the periods disagree almost everywhere the frames are not fringes, and the few
+        # pixels that pass are chance agreements (pure noise decodes 1-3 % so).
+        if s["valid_fraction"] < MIN_USABLE_FRACTION or s["order_errors"] > 0.5 * n_px:
+            raise ValueError(f"{msg}; under {100 * MIN_USABLE_FRACTION:.0f}% is not a usable decode, nothing written")
         print(f"sssjax decode: warning: {msg}", file=sys.stderr)
     write_decode(result, out)
     print(
