@@ -31,6 +31,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -780,12 +781,19 @@ def run_audit(repo: Path, work: Path, only: list[str] | None = None) -> list[dic
                 what=case.what,
                 outcome=outcome,
                 code=r["code"],
-                message=last[0][:240],
+                message=last[0],
                 seconds=round(time.time() - t0, 1),
             )
         )
         print(f"  [{outcome:>17}] {case.id}: {last[0][:160]}", flush=True)
     return rows
+
+
+def relative(message: str) -> str:
+    """A message with the audit's machine paths cut to what the user gave (no folder names)."""
+    message = re.sub(r"/\S*?/cases/[^/\s]+/", "", message)
+    message = re.sub(r"/\S*?/work-[^/\s]+/", "", message)
+    return re.sub(r"/\S*?/(experiments|sssjax)/", r"\1/", message)
 
 
 def compare(before_path: Path, after_path: Path) -> str:
@@ -798,9 +806,9 @@ def compare(before_path: Path, after_path: Path) -> str:
         "| # | case | input | before | after | after: the message |",
         "|---|---|---|---|---|---|",
     ]
-    for r in after["cases"]:
+    for r in sorted(after["cases"], key=lambda r: r["item"]):  # stable: the case order within an item
         b = before.get(r["id"], {}).get("outcome", "-")
-        msg = r["message"].replace("|", "\\|")
+        msg = relative(r["message"])[:200].replace("|", "\\|")
         lines.append(f"| {r['item']} | {r['id']} | {r['what']} | {b} | **{r['outcome']}** | {msg} |")
     lines.append("")
     for label, rows in (("before", list(before.values())), ("after", after["cases"])):

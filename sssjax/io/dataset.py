@@ -164,9 +164,9 @@ def write_dataset(
     cin, c = parts[0]["inputs"].shape[-1], parts[0]["targets"].shape[-1]
     need = n * (item * k * k * (cin + c) + 64) + sum(int(a.nbytes) for a in (files or {}).values())
     try:
-        check_space(stage.parent, need, what="the new dataset", largest_file=n * item * k * k * max(cin, c))
+        check_space(out, need, what="the new dataset", largest_file=n * item * k * k * max(cin, c))
     except DiskSpaceError as e:
-        raise DatasetError(f"{out}: {e}; the dataset already there (if any) is unchanged") from e
+        raise DatasetError(f"{e}; the dataset already there (if any) is unchanged") from e
     try:
         _write_stage(stage, parts, views, k=k, dtype=dtype, target_scale=target_scale, extra=extra, files=files, n=n)
     except OSError as e:  # a full disk (or a file-size limit): the old dataset stays, the stage goes
