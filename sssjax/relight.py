@@ -241,6 +241,23 @@ def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):
     return jnp.clip(jnp.where(mask[..., None], 1.0 + x, 1.0), 0.0, 4.0)
 
 
+def _per_pixel(predict, reduce, *, inputs, energy, mask, k, batch, empty) -> np.ndarray:
+    """``reduce(footprints (n, K, K, C)) -> (n, ...)`` of every masked pixel's prediction, in
+    fixed-size batches, as an ``(H, W, ...)`` map (zero elsewhere; ``empty`` the trailing shape of
+    a view with no masked pixel)."""
+    h, w, _ = inputs.shape
+    yx = np.argwhere(mask)
+    out = None
+    channels = 3 if energy is None else energy.shape[-1]
+    for s in range(0, len(yx), batch):
+        chunk = yx[s : s + batch]
+        part = np.asarray(reduce(_predict_batch(predict, inputs, energy, chunk, k=k, batch=batch, channels=channels)))
+        if out is None:
+            out = np.zeros((h, w) + part.shape[1:], np.float32)
+        out[chunk[:, 0], chunk[:, 1]] = part
+    return np.zeros((h, w) + tuple(empty), np.float32) if out is None else out
+
+
 def predict_footprints(
     predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
     *,
@@ -252,15 +269,30 @@ def predict_footprints(
 ) -> np.ndarray:
     """Every masked pixel's footprint ``(H, W, K, K, C)`` (zero elsewhere), in fixed-size batches
     (the predictor signature of :func:`relight_streamed`). For views that fit in memory."""
-    h, w, _ = inputs.shape
-    yx = np.argwhere(mask)
-    out = None
-    for s in range(0, len(yx), batch):
-        chunk = yx[s : s + batch]
-        tiles = _predict_batch(
-            predict, inputs, energy, chunk, k=k, batch=batch, channels=3 if energy is None else energy.shape[-1]
-        )
-        if out is None:
-            out = np.zeros((h, w) + tiles.shape[1:], np.float32)
-        out[chunk[:, 0], chunk[:, 1]] = tiles
-    return np.zeros((h, w, k, k, 3), np.float32) if out is None else out
+    return _per_pixel(
+        predict, lambda fp: fp, inputs=inputs, energy=energy, mask=mask, k=k, batch=batch, empty=(k, k, 3)
+    )
+
+
+def predict_coefficients(
+    predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+    basis: jax.Array,
+    *,
+    inputs: np.ndarray,
+    energy: np.ndarray | None,
+    mask: np.ndarray,
+    k: int,
+    batch: int = 512,
+) -> np.ndarray:
+    """Every masked pixel's predicted footprint projected onto the orthonormal ``basis
+    (R', K, K, C)`` (:func:`sssjax.basis.project`): the coefficient map ``(H, W, R', C)`` that
+    :func:`sssjax.lowrank.relight_lowrank` relights by FFT convolutions. A tile model's K x K
+    outputs so enter the same operator as the dense predictor's; only the part of each footprint
+    outside the basis is lost (:func:`sssjax.basis.explained_variance`). The ``(H, W, K, K, C)``
+    footprints are never held, one batch at a time is."""
+    from sssjax.basis import project
+
+    basis = jnp.asarray(basis, jnp.float32)
+    reduce = jax.jit(lambda fp: project(fp, basis))
+    empty = (basis.shape[0], basis.shape[-1])
+    return _per_pixel(predict, reduce, inputs=inputs, energy=energy, mask=mask, k=k, batch=batch, empty=empty)

@@ -406,8 +406,9 @@ def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict
 
 
 def run_basis(workdir: str | os.PathLike) -> np.ndarray:
-    """The footprint basis ``(R', K, K, C)`` a dense run predicts coefficients in (``RUN/basis.npy``,
-    copied from the dataset when training starts)."""
+    """The footprint basis ``(R', K, K, C)`` a dense run predicts coefficients in, and a tile run's
+    footprints are relit through (``RUN/basis.npy``, copied from the dataset when training starts;
+    a tile run on a dataset without a basis has none)."""
     path = Path(workdir) / "basis.npy"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing; a dense run stores its dataset's basis there when it trains")
@@ -696,8 +697,12 @@ def train_and_evaluate(
         mesh = device_mesh(bs)
         batch_sharding = NamedSharding(mesh, P("batch"))
         replicated = NamedSharding(mesh, P())
+    # A dense run predicts coefficients in the dataset's basis; a tile run's footprints are
+    # relit through the same basis (sssjax.relight.predict_coefficients). relight/evaluate read it.
+    run_basis_arr = basis if dense else (ds.basis() if ds.has_basis() else None)
+    if run_basis_arr is not None:
         tmp = workdir / "basis.partial.npy"
-        np.save(tmp, basis)  # the run predicts coefficients in this basis (relight/evaluate read it)
+        np.save(tmp, run_basis_arr)
         tmp.replace(workdir / "basis.npy")
     model, parameterisation = build_model(config.model, basis_size=None if basis is None else len(basis))
     predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)

@@ -278,6 +278,21 @@ def test_last_step_is_always_checkpointed(short_run):
     assert checkpoint_manager(work, 1).latest_step() == 3
 
 
+def test_a_tile_run_keeps_its_datasets_basis(short_run, smoke_dataset):
+    """A tile run on consistent targets stores the dataset's basis beside its checkpoints, so
+    relight/evaluate relight it through the FFT operator even if the dataset is re-extracted
+    (jobs.relight.tile_basis); config relight.tile_basis false switches that off."""
+    from sssjax.io.dataset import FootprintDataset
+    from sssjax.jobs.relight import tile_basis
+
+    work, cfg = short_run
+    np.testing.assert_array_equal(np.load(work / "basis.npy"), FootprintDataset(smoke_dataset).basis())
+    np.testing.assert_array_equal(tile_basis(work, cfg), np.load(work / "basis.npy"))
+    off = ml_collections.ConfigDict(cfg.to_dict())
+    off.relight.tile_basis = False
+    assert tile_basis(work, off) is None
+
+
 def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(
     monkeypatch, capsys, short_run, full_dots_session, tmp_path
 ):

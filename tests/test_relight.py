@@ -121,3 +121,36 @@ def test_color_matrix_improves_relit_psnr_on_virtual_rig(rgb_session):
         after = float(metrics.psnr(color.apply_color_matrix(rel, x), target, mask=m))
         print(n, f"{before:.2f} -> {after:.2f} dB")
         assert after > before + 1.0
+
+
+def test_tile_predictions_relit_through_a_basis_equal_the_splat_of_their_projection():
+    """A tile model's footprints projected onto an orthonormal basis (predict_coefficients: the
+    map `sssjax relight` and evaluate relight tile runs from) hold exactly <F, B_r> at every
+    masked pixel and zero elsewhere; relit by FFT (relight_lowrank) they give the splat of the
+    projected footprints to 1e-5, and an off-basis part of the footprints is all that is lost."""
+    from sssjax import basis as basis_lib
+    from sssjax.lowrank import relight_lowrank
+
+    rng = np.random.default_rng(1)
+    h, w, k, r = 13, 11, 5, 4
+    q = np.stack([np.linalg.qr(rng.normal(size=(k * k, r)))[0].T.reshape(r, k, k) for _ in range(3)], -1)
+    basis = q.astype(np.float32)  # (R', K, K, C), orthonormal per channel
+    coeffs = rng.random((h, w, r, 3)).astype(np.float32)
+    in_span = np.einsum("hwrc,rijc->hwijc", coeffs, basis)
+    table = (in_span + 0.05 * rng.normal(size=in_span.shape)).astype(np.float32)  # plus an off-basis part
+    corr = np.stack(np.meshgrid(np.linspace(0, 9, w), np.linspace(0, 7, h)), -1).astype(np.float32)
+    mask = rng.random((h, w)) > 0.3
+    pats = rng.random((2, 8, 10, 3)).astype(np.float32)
+    got = relight.predict_coefficients(
+        lookup_predict(table), basis, inputs=index_image(h, w), energy=None, mask=mask, k=k, batch=7
+    )
+    want = np.einsum("hwijc,rijc->hwrc", table, basis) * mask[..., None, None]
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    projected = np.asarray(basis_lib.reconstruct(jnp.asarray(got), jnp.asarray(basis)))
+    relit = relight_lowrank(
+        jnp.asarray(got), jnp.asarray(basis), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats)
+    )
+    splat = relight.relight_unstreamed(jnp.asarray(projected), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
+    np.testing.assert_allclose(np.asarray(relit), np.asarray(splat), atol=1e-5)
+    raw = relight.relight_unstreamed(jnp.asarray(table), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
+    assert float(np.abs(np.asarray(raw) - np.asarray(relit)).max()) > 1e-3  # the off-basis part is what differs

@@ -275,6 +275,10 @@ class FootprintDataset:
     def __len__(self) -> int:
         return int(self.meta["count"])
 
+    def has_basis(self) -> bool:
+        """Whether the dataset stores a footprint basis (consistent targets do, crop targets not)."""
+        return (self.root / "basis.npy").is_file()
+
     def basis(self) -> np.ndarray:
         """The footprint basis ``(R', K, K, C)`` the consistent targets were fitted in."""
         path = self.root / "basis.npy"

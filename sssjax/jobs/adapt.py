@@ -13,7 +13,7 @@ relit 1, Adam at the given learning rate) builds the relit term (:func:`sssjax.t
 on the new view), the optimiser (``make_optimizer``), a ``TrainState`` holding the source's
 params (``create_state``), the donated ``make_train_step`` and the loop :func:`sssjax.train.fit`
 (``metrics.jsonl``, TensorBoard, orbax checkpoints). ``OUT`` is therefore a run folder
-(``config.json``, ``checkpoints/``, ``basis.npy`` for a dense model) that ``restore_params``,
+(``config.json``, ``checkpoints/``, ``basis.npy`` where the source has one) that ``restore_params``,
 ``sssjax relight --run OUT`` and ``sssjax evaluate --run OUT`` load like any trained run. Rerunning
 into ``OUT`` resumes from its newest checkpoint when the adaptation's settings are the same (only
 the step count and the log/checkpoint intervals may change) and refuses otherwise; ``OUT`` may not
@@ -169,7 +169,7 @@ def run_adapt(
       session_dir: the new view's session: PSP frames, calibration frames, relight captures
         (dots, if any, are not used).
       out: the adapted run folder (module docstring): ``adapt.json``, ``config.json``,
-        ``checkpoints/``, ``metrics.jsonl``, ``tb/`` (and ``basis.npy`` for a dense model); an
+        ``checkpoints/``, ``metrics.jsonl``, ``tb/`` (and ``basis.npy`` where the source has one); an
         existing adaptation of the same settings there is resumed.
       steps, lr: Adam steps and learning rate of the fine-tuning.
       holdout: relight pattern names kept out of the loss and evaluated.
@@ -247,8 +247,8 @@ def run_adapt(
     terms = tr.config_terms(acfg, meta, relit_views=[train_view])  # the relit term; bad crop/subset raise here
     before = view_relit_metrics(params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
 
-    if basis is not None:  # restore_params of OUT reads the basis beside the checkpoints
-        np.save(out / "basis.partial.npy", basis)
+    if (Path(run_dir) / "basis.npy").is_file():  # restore_params / relight of OUT read it beside the checkpoints
+        np.save(out / "basis.partial.npy", tr.run_basis(run_dir))
         (out / "basis.partial.npy").replace(out / "basis.npy")
     tmp = out / "config.partial.json"
     tmp.write_text(acfg.to_json_best_effort(indent=2) + "\n")

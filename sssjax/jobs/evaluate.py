@@ -44,6 +44,8 @@ from sssjax.jobs.relight import (
     lowrank_relighter,
     refined_coefficients,
     refined_predictor,
+    tile_basis,
+    tile_coefficients,
     view_inputs,
     view_model_predictor,
 )
@@ -496,6 +498,7 @@ def run_evaluate(
     band_rows = int(config.relight.get("band_rows", 16))
     batch = int(config.relight.get("batch", 512))
     light_frames = check_light_frames(config)  # the captures the energy gains fit
+    t_basis = tile_basis(run_dir, config)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
@@ -507,15 +510,21 @@ def run_evaluate(
         view = view_inputs(session)
         # A dense run: one pass of the model per view, its maps (and their energy-refined copy) read
         # per pixel for the footprint metrics and relit by FFT convolutions (sssjax.lowrank).
+        # A tile run with a basis: each pixel's tile prediction projected onto it, relit the same
+        # way (its footprint metrics still score the model's own K x K outputs).
         maps: dict[str, Any] = {}
-        if dense_run:
-            coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
+        if dense_run or t_basis is not None:
+            if dense_run:
+                coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
+            else:
+                tile_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
+                coeffs, basis = tile_coefficients(tile_fn, view, t_basis, k=k, scale=scale, batch=batch)
             maps["unet"] = coeffs
             if "unet_refined" in methods:
                 maps["unet_refined"] = refined_coefficients(
                     session, view, coeffs, basis, scale=scale, frames=light_frames
                 )
-        dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items()}
+        dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items() if dense_run or m != "unet"}
         dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
         model_fn = dense_preds.get("unet") or view_model_predictor(run_dir, config, params, predict, view, scale=scale)
         idx_v = np.flatnonzero(view_ids == vi)

@@ -88,6 +88,39 @@ def _banded(model, params, image, *, basis_size: int, band_rows: int, light):
     return dense_lib.apply_dense_banded(model, params, image, basis_size=basis_size, band_rows=band_rows, light=light)
 
 
+def tile_basis(run_dir: str | os.PathLike, config) -> np.ndarray | None:
+    """The basis a tile run's footprints are relit through (``RUN/basis.npy``, from a dataset of
+    consistent targets), or None: a dense run, a run without one (crop targets, runs trained before
+    it was stored), or config ``relight.tile_basis`` false (then :func:`relight_view` streams the
+    K x K footprints through :func:`sssjax.splat.splat_rows`)."""
+    from sssjax.train import is_dense, run_basis
+
+    if is_dense(config) or not config.relight.get("tile_basis", True):
+        return None
+    return run_basis(run_dir) if (Path(run_dir) / "basis.npy").is_file() else None
+
+
+def tile_coefficients(
+    model_fn: Callable, view: dict, basis: np.ndarray, *, k: int, scale: float, batch: int
+) -> tuple[jax.Array, jax.Array]:
+    """A tile model's coefficient map ``(H, W, R', C)`` of one view: every masked pixel's predicted
+    footprint projected onto ``basis`` (:func:`sssjax.relight.predict_coefficients`), so it is relit
+    by the same FFT operator as a dense run's (:func:`lowrank_relighter`); and the basis."""
+    from sssjax.relight import predict_coefficients
+
+    basis = jnp.asarray(basis, jnp.float32)
+    coeffs = predict_coefficients(
+        model_fn,
+        basis,
+        inputs=view["inputs"],
+        energy=view["light"] * scale,
+        mask=view["mask"],
+        k=k,
+        batch=batch,
+    )
+    return jnp.asarray(coeffs), basis
+
+
 def coefficient_predictor(coeffs: jax.Array, basis: jax.Array) -> Callable:
     """``fn(x_in, e_in, centres (B, 2)) -> (B, K, K, C)``: the footprints of a coefficient map at
     ``centres`` (:func:`sssjax.relight.relight_streamed`'s interface; rows with ``centres = -1``,
@@ -357,8 +390,13 @@ def run_relight(
     from sssjax.train import is_dense
 
     view = view_inputs(session)
-    if is_dense(config):  # one pass of the model, then FFT convolutions (sssjax.lowrank)
-        coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
+    t_basis = tile_basis(run_dir, config)
+    if is_dense(config) or t_basis is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
+        if is_dense(config):  # one pass of the model
+            coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
+        else:  # each pixel's tile prediction, projected onto the run's basis
+            model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
+            coeffs, basis = tile_coefficients(model_fn, view, t_basis, k=k, scale=scale, batch=batch)
         if refine_energy:
             coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, frames=light_frames)
         relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
