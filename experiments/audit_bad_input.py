@@ -293,91 +293,38 @@ def _patterns(ctx):
     return sorted((ctx.session / "patterns").glob("*.exr"))
 
 
+def relight(ctx, d, patterns, *extra, run=None) -> tuple[int | None, str]:
+    """``sssjax relight`` of ``patterns`` with the shared run (or ``run``) and session."""
+    argv = ["relight", "--run", str(run or ctx.run), "--session", str(ctx.session), "--out", str(d / "out")]
+    for p in patterns:
+        argv += ["--pattern", str(p)]
+    return ctx.cli(argv + list(extra), d)
+
+
 def c_relight_same_stem(ctx, d):
     a, b = d / "a", d / "b"
     a.mkdir(), b.mkdir()
     pats = _patterns(ctx)
     shutil.copy(pats[0], a / "same.exr")
     shutil.copy(pats[1], b / "same.exr")
-    code, out = ctx.cli(
-        [
-            "relight",
-            "--run",
-            str(ctx.run),
-            "--session",
-            str(ctx.session),
-            "--pattern",
-            str(a / "same.exr"),
-            "--pattern",
-            str(b / "same.exr"),
-            "--out",
-            str(d / "out"),
-        ],
-        d,
-    )
+    code, out = relight(ctx, d, [a / "same.exr", b / "same.exr"])
     return dict(code=code, out=out, names=["same.exr", "same name"])
 
 
 def c_relight_band_rows_negative(ctx, d):
     run = copy(ctx.run, d / "R")
     before = digest(run)
-    code, out = ctx.cli(
-        [
-            "relight",
-            "--run",
-            str(run),
-            "--session",
-            str(ctx.session),
-            "--pattern",
-            str(_patterns(ctx)[0]),
-            "--out",
-            str(d / "out"),
-            "--band-rows",
-            "-3",
-        ],
-        d,
-    )
+    code, out = relight(ctx, d, _patterns(ctx)[:1], "--band-rows", "-3", run=run)
     return dict(code=code, out=out, names=["--band-rows", "band_rows"], intact=kept(before, digest(run)))
 
 
 def c_relight_band_rows_huge(ctx, d):
-    code, out = ctx.cli(
-        [
-            "relight",
-            "--run",
-            str(ctx.run),
-            "--session",
-            str(ctx.session),
-            "--pattern",
-            str(_patterns(ctx)[0]),
-            "--out",
-            str(d / "out"),
-            "--band-rows",
-            "100000",
-        ],
-        d,
-    )
+    code, out = relight(ctx, d, _patterns(ctx)[:1], "--band-rows", "100000")
     return dict(code=code, out=out, names=["--band-rows"])
 
 
-def c_last_step_checkpointed(ctx, d):
-    cfg = d / "cfg.py"
-    cfg.write_text(
-        "import importlib.util\n"
-        f"s = importlib.util.spec_from_file_location('paper', {str(ctx.repo / 'experiments' / 'paper.py')!r})\n"
-        "import sys; sys.path.insert(0, " + repr(str(ctx.repo / "experiments")) + ")\n"
-        "m = importlib.util.module_from_spec(s); s.loader.exec_module(m)\n"
-        "def get_config(arg=None):\n"
-        "    c = m.get_config('smoke,steps=5')\n"
-        "    c.train.ckpt_every = 2\n"
-        "    return c\n"
-    )
-    code, out = ctx.cli(["train", "--config", str(cfg), "--workdir", str(d / "R"), "--dataset", str(ctx.dataset)], d)
-    steps = sorted(int(p.name) for p in (d / "R" / "checkpoints").iterdir() if p.name.isdigit()) if code == 0 else []
-    return dict(code=code, out=out + f"\ncheckpointed steps: {steps}", names=[], right=bool(steps) and steps[-1] == 5)
-
-
-def _config_file(ctx, d, body: str) -> Path:
+def _config_file(ctx, d, body: str, arg: str = "smoke,steps=4") -> Path:
+    """A config file ``d/cfg.py``: the checkout's ``paper.py:ARG`` with ``body`` applied to ``c``."""
     cfg = d / "cfg.py"
     cfg.write_text(
         "import importlib.util, sys\n"
@@ -385,11 +332,16 @@ def _config_file(ctx, d, body: str) -> Path:
         f"s = importlib.util.spec_from_file_location('paper', {str(ctx.repo / 'experiments' / 'paper.py')!r})\n"
         "m = importlib.util.module_from_spec(s); s.loader.exec_module(m)\n"
         "def get_config(arg=None):\n"
-        "    c = m.get_config('smoke,steps=4')\n"
-        + "".join(f"    {line}\n" for line in body.splitlines())
-        + "    return c\n"
+        f"    c = m.get_config({arg!r})\n" + "".join(f"    {line}\n" for line in body.splitlines()) + "    return c\n"
     )
     return cfg
+
+
+def c_last_step_checkpointed(ctx, d):
+    cfg = _config_file(ctx, d, "c.train.ckpt_every = 2", arg="smoke,steps=5")
+    code, out = ctx.cli(["train", "--config", str(cfg), "--workdir", str(d / "R"), "--dataset", str(ctx.dataset)], d)
+    steps = sorted(int(p.name) for p in (d / "R" / "checkpoints").iterdir() if p.name.isdigit()) if code == 0 else []
+    return dict(code=code, out=out + f"\ncheckpointed steps: {steps}", names=[], right=bool(steps) and steps[-1] == 5)
 
 
 def train_with(ctx, d, body=None, arg=None, names=()):
@@ -496,20 +448,7 @@ def c_pattern(fill):
         img = np.full((pm["height"], pm["width"], 3), 0.5, np.float32)
         img[3, 3] = fill
         images.write_image(d / "bad.exr", img)
-        code, out = ctx.cli(
-            [
-                "relight",
-                "--run",
-                str(ctx.run),
-                "--session",
-                str(ctx.session),
-                "--pattern",
-                str(d / "bad.exr"),
-                "--out",
-                str(d / "out"),
-            ],
-            d,
-        )
+        code, out = relight(ctx, d, [d / "bad.exr"])
         return dict(code=code, out=out, names=["bad.exr"])
 
     return run

@@ -266,33 +266,22 @@ def predict_footprints(
     mask: np.ndarray,
     k: int,
     batch: int = 512,
+    basis: jax.Array | None = None,
 ) -> np.ndarray:
     """Every masked pixel's footprint ``(H, W, K, K, C)`` (zero elsewhere), in fixed-size batches
-    (the predictor signature of :func:`relight_streamed`). For views that fit in memory."""
-    return _per_pixel(
-        predict, lambda fp: fp, inputs=inputs, energy=energy, mask=mask, k=k, batch=batch, empty=(k, k, 3)
-    )
+    (the predictor signature of :func:`relight_streamed`). For views that fit in memory.
 
+    With an orthonormal ``basis (R', K, K, C)``, each batch is projected onto it as it is predicted
+    (:func:`sssjax.basis.project`) and the coefficient map ``(H, W, R', C)`` is returned: what
+    :func:`sssjax.lowrank.relight_lowrank` relights by FFT convolutions. A tile model's outputs so
+    enter the same operator as the dense predictor's, only the part of each footprint outside the
+    basis lost; the ``(H, W, K, K, C)`` footprints are never held, one batch at a time is.
+    """
+    if basis is None:
+        reduce, empty = (lambda fp: fp), (k, k, 3)
+    else:
+        from sssjax.basis import project
 
-def predict_coefficients(
-    predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
-    basis: jax.Array,
-    *,
-    inputs: np.ndarray,
-    energy: np.ndarray | None,
-    mask: np.ndarray,
-    k: int,
-    batch: int = 512,
-) -> np.ndarray:
-    """Every masked pixel's predicted footprint projected onto the orthonormal ``basis
-    (R', K, K, C)`` (:func:`sssjax.basis.project`): the coefficient map ``(H, W, R', C)`` that
-    :func:`sssjax.lowrank.relight_lowrank` relights by FFT convolutions. A tile model's K x K
-    outputs so enter the same operator as the dense predictor's; only the part of each footprint
-    outside the basis is lost (:func:`sssjax.basis.explained_variance`). The ``(H, W, K, K, C)``
-    footprints are never held, one batch at a time is."""
-    from sssjax.basis import project
-
-    basis = jnp.asarray(basis, jnp.float32)
-    reduce = jax.jit(lambda fp: project(fp, basis))
-    empty = (basis.shape[0], basis.shape[-1])
+        basis = jnp.asarray(basis, jnp.float32)
+        reduce, empty = jax.jit(lambda fp: project(fp, basis)), (basis.shape[0], basis.shape[-1])
     return _per_pixel(predict, reduce, inputs=inputs, energy=energy, mask=mask, k=k, batch=batch, empty=empty)

@@ -124,7 +124,7 @@ def test_color_matrix_improves_relit_psnr_on_virtual_rig(rgb_session):
 
 
 def test_tile_predictions_relit_through_a_basis_equal_the_splat_of_their_projection():
-    """A tile model's footprints projected onto an orthonormal basis (predict_coefficients: the
+    """A tile model's footprints projected onto an orthonormal basis (predict_footprints with a basis: the
     map `sssjax relight` and evaluate relight tile runs from) hold exactly <F, B_r> at every
     masked pixel and zero elsewhere; relit by FFT (relight_lowrank) they give the splat of the
     projected footprints to 1e-5, and an off-basis part of the footprints is all that is lost."""
@@ -141,8 +141,8 @@ def test_tile_predictions_relit_through_a_basis_equal_the_splat_of_their_project
     corr = np.stack(np.meshgrid(np.linspace(0, 9, w), np.linspace(0, 7, h)), -1).astype(np.float32)
     mask = rng.random((h, w)) > 0.3
     pats = rng.random((2, 8, 10, 3)).astype(np.float32)
-    got = relight.predict_coefficients(
-        lookup_predict(table), basis, inputs=index_image(h, w), energy=None, mask=mask, k=k, batch=7
+    got = relight.predict_footprints(
+        lookup_predict(table), inputs=index_image(h, w), energy=None, mask=mask, k=k, batch=7, basis=basis
     )
     want = np.einsum("hwijc,rijc->hwrc", table, basis) * mask[..., None, None]
     np.testing.assert_allclose(got, want, atol=1e-5)

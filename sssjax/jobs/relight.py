@@ -104,19 +104,13 @@ def tile_coefficients(
     model_fn: Callable, view: dict, basis: np.ndarray, *, k: int, scale: float, batch: int
 ) -> tuple[jax.Array, jax.Array]:
     """A tile model's coefficient map ``(H, W, R', C)`` of one view: every masked pixel's predicted
-    footprint projected onto ``basis`` (:func:`sssjax.relight.predict_coefficients`), so it is relit
+    footprint projected onto ``basis`` (:func:`sssjax.relight.predict_footprints` with a basis), so it is relit
     by the same FFT operator as a dense run's (:func:`lowrank_relighter`); and the basis."""
-    from sssjax.relight import predict_coefficients
+    from sssjax.relight import predict_footprints
 
     basis = jnp.asarray(basis, jnp.float32)
-    coeffs = predict_coefficients(
-        model_fn,
-        basis,
-        inputs=view["inputs"],
-        energy=view["light"] * scale,
-        mask=view["mask"],
-        k=k,
-        batch=batch,
+    coeffs = predict_footprints(
+        model_fn, inputs=view["inputs"], energy=view["light"] * scale, mask=view["mask"], k=k, batch=batch, basis=basis
     )
     return jnp.asarray(coeffs), basis
 
