@@ -21,7 +21,7 @@ e.g. a 3000 x 3200 camera with K = 64, band_rows = 4, P = 8, batch = 256: 630 MB
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -241,23 +241,6 @@ def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):
     return jnp.clip(jnp.where(mask[..., None], 1.0 + x, 1.0), 0.0, 4.0)
 
 
-def _per_pixel(predict, reduce, *, inputs, energy, mask, k, batch, empty) -> np.ndarray:
-    """``reduce(footprints (n, K, K, C)) -> (n, ...)`` of every masked pixel's prediction, in
-    fixed-size batches, as an ``(H, W, ...)`` map (zero elsewhere; ``empty`` the trailing shape of
-    a view with no masked pixel)."""
-    h, w, _ = inputs.shape
-    yx = np.argwhere(mask)
-    out = None
-    channels = 3 if energy is None else energy.shape[-1]
-    for s in range(0, len(yx), batch):
-        chunk = yx[s : s + batch]
-        part = np.asarray(reduce(_predict_batch(predict, inputs, energy, chunk, k=k, batch=batch, channels=channels)))
-        if out is None:
-            out = np.zeros((h, w) + part.shape[1:], np.float32)
-        out[chunk[:, 0], chunk[:, 1]] = part
-    return np.zeros((h, w) + tuple(empty), np.float32) if out is None else out
-
-
 def predict_footprints(
     predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
     *,
@@ -266,22 +249,75 @@ def predict_footprints(
     mask: np.ndarray,
     k: int,
     batch: int = 512,
-    basis: jax.Array | None = None,
 ) -> np.ndarray:
     """Every masked pixel's footprint ``(H, W, K, K, C)`` (zero elsewhere), in fixed-size batches
-    (the predictor signature of :func:`relight_streamed`). For views that fit in memory.
+    (the predictor signature of :func:`relight_streamed`). For views that fit in memory."""
+    h, w, _ = inputs.shape
+    yx = np.argwhere(mask)
+    out = np.zeros((h, w, k, k, 3 if energy is None else energy.shape[-1]), np.float32)
+    for s in range(0, len(yx), batch):
+        chunk = yx[s : s + batch]
+        out[chunk[:, 0], chunk[:, 1]] = _predict_batch(
+            predict, inputs, energy, chunk, k=k, batch=batch, channels=out.shape[-1]
+        )
+    return out
 
-    With an orthonormal ``basis (R', K, K, C)``, each batch is projected onto it as it is predicted
-    (:func:`sssjax.basis.project`) and the coefficient map ``(H, W, R', C)`` is returned: what
-    :func:`sssjax.lowrank.relight_lowrank` relights by FFT convolutions. A tile model's outputs so
-    enter the same operator as the dense predictor's, only the part of each footprint outside the
-    basis lost; the ``(H, W, K, K, C)`` footprints are never held, one batch at a time is.
+
+def tile_coefficient_map(
+    predict: Callable[[Any, jax.Array, jax.Array], jax.Array],
+    params: Any,
+    basis: jax.Array,
+    *,
+    inputs: np.ndarray,
+    energy: np.ndarray,
+    mask: np.ndarray,
+    k: int,
+    batch: int = 512,
+) -> jax.Array:
+    """A tile model's coefficient map ``(H, W, R', C)``: every masked pixel's predicted footprint
+    projected onto the orthonormal ``basis (R', K, K, C)`` (:func:`sssjax.basis.project`), zero
+    elsewhere; what :func:`sssjax.lowrank.relight_lowrank` relights by FFT convolutions. Only the
+    part of each footprint outside the basis is lost.
+
+    All on the device, in one jitted call: the masked pixels in fixed-size chunks of ``batch``
+    (``lax.map``), each chunk's ``K x K`` crops of ``inputs (H, W, Cin)`` cut with
+    ``dynamic_slice`` (as :func:`sssjax.footprints.crop_tiles`: centred at ``K // 2``, zero
+    outside), predicted by ``predict(params, crops, energy at the pixels)``
+    (:func:`sssjax.train.make_predict`), projected and scattered into the map. The host sends the
+    image and the pixel list; no ``(H, W, K, K, C)`` array exists.
     """
-    if basis is None:
-        reduce, empty = (lambda fp: fp), (k, k, 3)
-    else:
-        from sssjax.basis import project
+    h, w, _ = inputs.shape
+    yx = np.argwhere(mask).astype(np.int32)
+    chunks = max(1, -(-len(yx) // batch))
+    centres = np.zeros((chunks * batch, 2), np.int32)
+    centres[: len(yx)] = yx
+    valid = np.arange(chunks * batch) < len(yx)
+    return _tile_map(
+        predict,
+        params,
+        jnp.asarray(basis, jnp.float32),
+        jnp.asarray(inputs, jnp.float32),
+        jnp.asarray(energy, jnp.float32),
+        jnp.asarray(centres.reshape(chunks, batch, 2)),
+        jnp.asarray(valid.reshape(chunks, batch)),
+        k=k,
+    )
 
-        basis = jnp.asarray(basis, jnp.float32)
-        reduce, empty = jax.jit(lambda fp: project(fp, basis)), (basis.shape[0], basis.shape[-1])
-    return _per_pixel(predict, reduce, inputs=inputs, energy=energy, mask=mask, k=k, batch=batch, empty=empty)
+
+@functools.partial(jax.jit, static_argnums=0, static_argnames="k")
+def _tile_map(predict, params, basis, inputs, energy, centres, valid, *, k: int):
+    from sssjax.basis import project
+
+    c = k // 2
+    padded = jnp.pad(inputs, ((c, k - c - 1), (c, k - c - 1), (0, 0)))
+
+    def chunk(args):
+        yx, ok = args
+        crops = jax.vmap(lambda p: lax.dynamic_slice(padded, (p[0], p[1], 0), (k, k, padded.shape[-1])))(yx)
+        fp = predict(params, crops, energy[yx[:, 0], yx[:, 1]])
+        return project(fp, basis) * ok[:, None, None]
+
+    coeffs = lax.map(chunk, (centres, valid))  # (chunks, batch, R', C)
+    flat = centres.reshape(-1, 2)
+    out = jnp.zeros(inputs.shape[:2] + coeffs.shape[-2:], jnp.float32)
+    return out.at[flat[:, 0], flat[:, 1]].add(coeffs.reshape((-1,) + coeffs.shape[-2:]))

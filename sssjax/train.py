@@ -698,7 +698,7 @@ def train_and_evaluate(
         batch_sharding = NamedSharding(mesh, P("batch"))
         replicated = NamedSharding(mesh, P())
     # A dense run predicts coefficients in the dataset's basis; a tile run's footprints are
-    # relit through the same basis (sssjax.relight.predict_footprints with a basis). relight/evaluate read it.
+    # relit through the same basis (sssjax.relight.tile_coefficient_map). relight/evaluate read it.
     run_basis_arr = basis if dense else (ds.basis() if ds.has_basis() else None)
     if run_basis_arr is not None:
         tmp = workdir / "basis.partial.npy"

@@ -293,6 +293,24 @@ def test_a_tile_run_keeps_its_datasets_basis(short_run, smoke_dataset):
     assert tile_basis(work, off) is None
 
 
+def test_a_tile_run_relights_through_its_basis(short_run, full_dots_session, tmp_path):
+    """`sssjax relight` of a tile run with a basis (the device-side coefficient map, then the FFT
+    operator) writes finite images of the camera's size and scores the session's capture."""
+    from sssjax.jobs.relight import run_relight
+
+    work, _ = short_run
+    from sssjax.io.session import Session
+
+    pattern = Path(full_dots_session) / Session(full_dots_session).select("relight")[0]["pattern"]
+    report = run_relight(str(work), str(full_dots_session), [str(pattern)], str(tmp_path / "out"))
+    from sssjax.io import images
+
+    img = images.read_image(tmp_path / "out" / f"{pattern.stem}.exr")
+    cam = json.loads((Path(full_dots_session) / "session.json").read_text())["camera"]
+    assert img.shape == (cam["height"], cam["width"], 3) and np.isfinite(img).all() and img.max() > 0
+    assert np.isfinite(report["patterns"][pattern.stem]["psnr"])
+
+
 def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(
     monkeypatch, capsys, short_run, full_dots_session, tmp_path
 ):

@@ -123,34 +123,44 @@ def test_color_matrix_improves_relit_psnr_on_virtual_rig(rgb_session):
         assert after > before + 1.0
 
 
-def test_tile_predictions_relit_through_a_basis_equal_the_splat_of_their_projection():
-    """A tile model's footprints projected onto an orthonormal basis (predict_footprints with a basis: the
-    map `sssjax relight` and evaluate relight tile runs from) hold exactly <F, B_r> at every
-    masked pixel and zero elsewhere; relit by FFT (relight_lowrank) they give the splat of the
-    projected footprints to 1e-5, and an off-basis part of the footprints is all that is lost."""
+def test_tile_coefficient_map_equals_the_projection_of_host_cut_tiles_and_relights_as_their_splat():
+    """tile_coefficient_map (crops, prediction and projection on the device, in chunks of 7 with a
+    partial last one) equals projecting the predictions of the host-cut tiles
+    (footprints.crop_tiles, the trusted NumPy cropper) onto the basis at every masked pixel, zero
+    elsewhere; relit by FFT (relight_lowrank) the map gives the splat of the projected footprints
+    to 1e-5, and only the off-basis part of the raw footprints is lost."""
     from sssjax import basis as basis_lib
+    from sssjax import footprints as fp_extract
     from sssjax.lowrank import relight_lowrank
 
     rng = np.random.default_rng(1)
     h, w, k, r = 13, 11, 5, 4
     q = np.stack([np.linalg.qr(rng.normal(size=(k * k, r)))[0].T.reshape(r, k, k) for _ in range(3)], -1)
     basis = q.astype(np.float32)  # (R', K, K, C), orthonormal per channel
-    coeffs = rng.random((h, w, r, 3)).astype(np.float32)
-    in_span = np.einsum("hwrc,rijc->hwijc", coeffs, basis)
-    table = (in_span + 0.05 * rng.normal(size=in_span.shape)).astype(np.float32)  # plus an off-basis part
+    inputs = rng.random((h, w, 4)).astype(np.float32)
+    energy = rng.random((h, w, 3)).astype(np.float32)
+
+    def predict(params, crops, e):  # a "model": its footprint is made from the tile and the energy
+        return params * crops[..., :3] + 0.1 * e[:, None, None, :]
+
     corr = np.stack(np.meshgrid(np.linspace(0, 9, w), np.linspace(0, 7, h)), -1).astype(np.float32)
     mask = rng.random((h, w)) > 0.3
     pats = rng.random((2, 8, 10, 3)).astype(np.float32)
-    got = relight.predict_footprints(
-        lookup_predict(table), inputs=index_image(h, w), energy=None, mask=mask, k=k, batch=7, basis=basis
+    got = np.asarray(
+        relight.tile_coefficient_map(
+            predict, jnp.float32(2.0), basis, inputs=inputs, energy=energy, mask=mask, k=k, batch=7
+        )
     )
-    want = np.einsum("hwijc,rijc->hwrc", table, basis) * mask[..., None, None]
+    yx = np.argwhere(mask)
+    table = np.zeros((h, w, k, k, 3), np.float32)
+    table[yx[:, 0], yx[:, 1]] = 2.0 * fp_extract.crop_tiles(inputs, yx, k)[..., :3] + 0.1 * energy[mask][:, None, None]
+    want = np.einsum("hwijc,rijc->hwrc", table, basis)
     np.testing.assert_allclose(got, want, atol=1e-5)
     projected = np.asarray(basis_lib.reconstruct(jnp.asarray(got), jnp.asarray(basis)))
-    relit = relight_lowrank(
-        jnp.asarray(got), jnp.asarray(basis), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats)
+    args = (jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
+    relit = relight_lowrank(jnp.asarray(got), jnp.asarray(basis), *args)
+    np.testing.assert_allclose(
+        np.asarray(relit), np.asarray(relight.relight_unstreamed(jnp.asarray(projected), *args)), atol=1e-5
     )
-    splat = relight.relight_unstreamed(jnp.asarray(projected), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
-    np.testing.assert_allclose(np.asarray(relit), np.asarray(splat), atol=1e-5)
-    raw = relight.relight_unstreamed(jnp.asarray(table), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
+    raw = relight.relight_unstreamed(jnp.asarray(table), *args)
     assert float(np.abs(np.asarray(raw) - np.asarray(relit)).max()) > 1e-3  # the off-basis part is what differs

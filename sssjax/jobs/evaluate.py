@@ -517,8 +517,7 @@ def run_evaluate(
             if dense_run:
                 coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
             else:
-                tile_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
-                coeffs, basis = tile_coefficients(tile_fn, view, t_basis, k=k, scale=scale, batch=batch)
+                coeffs, basis = tile_coefficients(predict, params, view, t_basis, k=k, scale=scale, batch=batch)
             maps["unet"] = coeffs
             if "unet_refined" in methods:
                 maps["unet_refined"] = refined_coefficients(

@@ -101,18 +101,26 @@ def tile_basis(run_dir: str | os.PathLike, config) -> np.ndarray | None:
 
 
 def tile_coefficients(
-    model_fn: Callable, view: dict, basis: np.ndarray, *, k: int, scale: float, batch: int
+    predict: Callable, params, view: dict, basis: np.ndarray, *, k: int, scale: float, batch: int
 ) -> tuple[jax.Array, jax.Array]:
-    """A tile model's coefficient map ``(H, W, R', C)`` of one view: every masked pixel's predicted
-    footprint projected onto ``basis`` (:func:`sssjax.relight.predict_footprints` with a basis), so it is relit
-    by the same FFT operator as a dense run's (:func:`lowrank_relighter`); and the basis."""
-    from sssjax.relight import predict_footprints
+    """A tile run's coefficient map ``(H, W, R', C)`` of one view: every masked pixel's predicted
+    footprint projected onto ``basis``, on the device (:func:`sssjax.relight.tile_coefficient_map`;
+    ``predict`` from :func:`sssjax.train.make_predict`), so it is relit by the same FFT operator as
+    a dense run's (:func:`lowrank_relighter`); and the basis."""
+    from sssjax.relight import tile_coefficient_map
 
     basis = jnp.asarray(basis, jnp.float32)
-    coeffs = predict_footprints(
-        model_fn, inputs=view["inputs"], energy=view["light"] * scale, mask=view["mask"], k=k, batch=batch, basis=basis
+    coeffs = tile_coefficient_map(
+        predict,
+        params,
+        basis,
+        inputs=view["inputs"],
+        energy=view["light"] * scale,
+        mask=view["mask"],
+        k=k,
+        batch=batch,
     )
-    return jnp.asarray(coeffs), basis
+    return coeffs, basis
 
 
 def coefficient_predictor(coeffs: jax.Array, basis: jax.Array) -> Callable:
@@ -389,8 +397,7 @@ def run_relight(
         if is_dense(config):  # one pass of the model
             coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
         else:  # each pixel's tile prediction, projected onto the run's basis
-            model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
-            coeffs, basis = tile_coefficients(model_fn, view, t_basis, k=k, scale=scale, batch=batch)
+            coeffs, basis = tile_coefficients(predict, params, view, t_basis, k=k, scale=scale, batch=batch)
         if refine_energy:
             coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, frames=light_frames)
         relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
