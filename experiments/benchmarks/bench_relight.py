@@ -25,13 +25,19 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def make_predict(k: int, features, cin: int = 18):
-    from sssjax.relight import make_model_predict
+def make_raw_predict(k: int, features, cin: int = 18):
+    """``(predict(params, tiles, energy), params)`` of an untrained tile Attention U-Net."""
     from sssjax.train import build_model, make_predict as mp
 
     model, parameterisation = build_model({"name": "attention_unet", "features": features})
     params = model.init(jax.random.key(0), jnp.zeros((1, k, k, cin)))["params"]
-    return make_model_predict(mp(model, parameterisation), params)
+    return mp(model, parameterisation), params
+
+
+def make_predict(k: int, features, cin: int = 18):
+    from sssjax.relight import make_model_predict
+
+    return make_model_predict(*make_raw_predict(k, features, cin))
 
 
 def _relight(predict, inputs, corr, mask, pats, *, k: int, band: int, batch: int) -> np.ndarray:
@@ -86,6 +92,39 @@ def throughput(h: int, w: int, k: int, batch: int, band: int) -> None:
             jax.block_until_ready(splat_rows(tiles, wts))
         t_splat = time.perf_counter() - t
         print(f"{p:>9}{total:>10.2f}{h * w / 1e6 / total:>8.3f}{t_pred:>11.2f}{t_splat:>9.2f}")
+    tile_basis_path(inputs, corr, mask, pats, k=k, batch=batch, streamed=total)
+
+
+def tile_basis_path(inputs, corr, mask, pats, *, k: int, batch: int, streamed: float, rank: int = 16) -> None:
+    """The same model and patterns through a run's basis (rank + mean): the coefficient map on the
+    device (sssjax.relight.tile_coefficient_map) and FFT convolutions (sssjax.lowrank), beside
+    the streamed host loop's time measured above."""
+    from sssjax.lowrank import relight_lowrank
+    from sssjax.relight import tile_coefficient_map
+
+    rng = np.random.default_rng(1)
+    q = [np.linalg.qr(rng.normal(size=(k * k, rank + 1)))[0].T.reshape(rank + 1, k, k) for _ in range(3)]
+    basis = jnp.asarray(np.stack(q, -1), jnp.float32)
+    predict, params = make_raw_predict(k, (8, 16, 32))
+    energy = np.ones(inputs.shape[:2] + (3,), np.float32)
+    args = (jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
+
+    def run():
+        coeffs = tile_coefficient_map(predict, params, basis, inputs=inputs, energy=energy, mask=mask, k=k, batch=batch)
+        return jax.block_until_ready(relight_lowrank(coeffs, basis, *args)), coeffs
+
+    run()  # compile
+    t = time.perf_counter()
+    _, coeffs = run()
+    total = time.perf_counter() - t
+    t = time.perf_counter()
+    jax.block_until_ready(relight_lowrank(coeffs, basis, *args))
+    t_fft = time.perf_counter() - t
+    print(
+        f"tile model through a rank-{rank} basis, {len(pats)} patterns: {total:.2f} s (coefficient map "
+        f"{total - t_fft:.2f} s on the device, FFT relight {t_fft:.2f} s) vs streamed {streamed:.2f} s: "
+        f"{streamed / total:.1f}x"
+    )
 
 
 def memory_worker(h: int, w: int, k: int, band: int, bands: int, batch: int, p: int) -> None:
