@@ -67,3 +67,42 @@ def test_cli_passes_overrides_to_train_only(tmp_path, capsys, monkeypatch):
     assert e.value.code == 2
     code = main(["train", "--config", "paper:smoke", "--workdir", str(tmp_path / "w"), "--config.train.nosuch=1"])
     assert code == 2 and "train.nosuch" in capsys.readouterr().err
+
+
+def test_an_installed_package_carries_its_configs(tmp_path):
+    """What `pip install <checkout>` puts in site-packages (setuptools' build_py from
+    pyproject.toml, the wheel's contents) holds experiments/ with paper.py, common.py and the rig
+    files, and from there `paper:smoke` loads in a fresh interpreter run in an empty folder (a
+    wheel without them made `sssjax demo` fail outside a checkout)."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(repo / name, src / name)
+    for pkg in ("sssjax", "hw", "experiments"):
+        shutil.copytree(repo / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.so"))
+    lib = tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-c", "import setuptools; setuptools.setup()", "build_py", "--build-lib", str(lib)],
+        cwd=src,
+        check=True,
+        capture_output=True,
+    )
+    for f in ("experiments/paper.py", "experiments/common.py", "experiments/rigs/virtual.yaml", "hw/acquire.py"):
+        assert (lib / f).is_file(), f
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code = "import sssjax.config as c; c.load_config('paper:smoke'); print(c.experiments_dir())"
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=empty,
+        env={"PYTHONPATH": str(lib), "PATH": ""},
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0 and r.stdout.strip() == str(lib / "experiments"), r.stderr
