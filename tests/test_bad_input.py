@@ -298,8 +298,10 @@ def test_a_tile_run_relights_through_its_basis(short_run, full_dots_session, tmp
     operator) writes finite images of the camera's size and scores the session's capture."""
     from sssjax.jobs.relight import run_relight
 
-    work, _ = short_run
     from sssjax.io.session import Session
+
+    work = tmp_path / "run"  # a copy: relighting writes RUN/color, which other tests check is absent
+    shutil.copytree(short_run[0], work)
 
     pattern = Path(full_dots_session) / Session(full_dots_session).select("relight")[0]["pattern"]
     report = run_relight(str(work), str(full_dots_session), [str(pattern)], str(tmp_path / "out"))
