@@ -44,12 +44,13 @@ from sssjax.jobs.relight import (
     lowrank_relighter,
     refined_coefficients,
     refined_predictor,
+    relight_view,
     tile_basis,
     tile_coefficients,
     view_inputs,
     view_model_predictor,
 )
-from sssjax.relight import relight_streamed, relight_unstreamed
+from sssjax.relight import relight_unstreamed
 
 METHODS = (
     "unet",
@@ -246,20 +247,7 @@ def evaluate_view(
         noiseless = np.stack([gt["expected"][n] - gt["expected"]["black"] for n in pat_names])
     relit_all: dict[str, np.ndarray] = {m: np.asarray(fn(pats), np.float32) for m, fn in (image_methods or {}).items()}
     for method, fn in predictors.items():
-        relit_all[method] = (
-            relight_streamed(
-                fn,
-                inputs=view["inputs"],
-                energy=view["light"] * scale,
-                correspondence=view["correspondence"],
-                mask=mask,
-                patterns=pats,
-                k=k,
-                band_rows=band_rows,
-                batch=batch,
-            )
-            / scale
-        )
+        relit_all[method] = relight_view(fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
     if gt is not None and gt["footprints"].shape[2] == k:
         fp = jnp.asarray(np.asarray(gt["footprints"], np.float32))
         relit_all["ceiling_truth"] = np.asarray(

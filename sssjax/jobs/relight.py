@@ -110,17 +110,13 @@ def tile_coefficients(
     from sssjax.relight import tile_coefficient_map
 
     basis = jnp.asarray(basis, jnp.float32)
-    coeffs = tile_coefficient_map(
-        predict,
-        params,
-        basis,
-        inputs=view["inputs"],
-        energy=view["light"] * scale,
-        mask=view["mask"],
-        k=k,
-        batch=batch,
-    )
-    return coeffs, basis
+    return tile_coefficient_map(predict, params, basis, **model_inputs(view, scale), k=k, batch=batch), basis
+
+
+def model_inputs(view: dict, scale: float) -> dict[str, np.ndarray]:
+    """What a model predicts a view's footprints from, in target units (``scale``: the dataset's
+    ``target_scale``): the HF input image, the measured light and the mask of pixels to predict."""
+    return {"inputs": view["inputs"], "energy": view["light"] * scale, "mask": view["mask"]}
 
 
 def coefficient_predictor(coeffs: jax.Array, basis: jax.Array) -> Callable:
@@ -255,10 +251,8 @@ def relight_view(
     """Relit images ``(P, H, W, 3)`` in camera units (before colour correction)."""
     out = relight_streamed(
         predict_model,
-        inputs=view["inputs"],
-        energy=view["light"] * target_scale,
+        **model_inputs(view, target_scale),
         correspondence=view["correspondence"],
-        mask=view["mask"],
         patterns=patterns,
         k=k,
         band_rows=band_rows,
