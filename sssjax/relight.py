@@ -286,7 +286,6 @@ def tile_coefficient_map(
     (:func:`sssjax.train.make_predict`), projected and scattered into the map. The host sends the
     image and the pixel list; no ``(H, W, K, K, C)`` array exists.
     """
-    h, w, _ = inputs.shape
     yx = np.argwhere(mask).astype(np.int32)
     chunks = max(1, -(-len(yx) // batch))
     centres = np.zeros((chunks * batch, 2), np.int32)

@@ -249,8 +249,12 @@ def run_decode(
         n_px = s["camera"]["height"] * s["camera"]["width"]
         # Where the periods disagree almost everywhere the frames are not fringes, and the few
         # pixels that pass are chance agreements (pure noise decodes 1-3 % so).
-        if s["valid_fraction"] < MIN_USABLE_FRACTION or s["order_errors"] > 0.5 * n_px:
+        if s["valid_fraction"] < MIN_USABLE_FRACTION:
             raise ValueError(f"{msg}; under {100 * MIN_USABLE_FRACTION:.0f}% is not a usable decode, nothing written")
+        if s["order_errors"] > 0.5 * n_px:
+            raise ValueError(
+                f"{msg}; with the periods disagreeing at most pixels it is not a usable decode, nothing written"
+            )
         print(f"sssjax decode: warning: {msg}", file=sys.stderr)
     write_decode(result, out)
     print(

@@ -39,14 +39,12 @@ from sssjax.jobs.relight import (
     check_light_frames,
     coefficient_predictor,
     compare_figure,
-    dense_coefficients,
     load_run,
     lowrank_relighter,
     refined_coefficients,
     refined_predictor,
     relight_view,
-    tile_basis,
-    tile_coefficients,
+    run_coefficients,
     view_inputs,
     view_model_predictor,
 )
@@ -486,7 +484,6 @@ def run_evaluate(
     band_rows = int(config.relight.get("band_rows", 16))
     batch = int(config.relight.get("batch", 512))
     light_frames = check_light_frames(config)  # the captures the energy gains fit
-    t_basis = tile_basis(run_dir, config)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
@@ -501,11 +498,9 @@ def run_evaluate(
         # A tile run with a basis: each pixel's tile prediction projected onto it, relit the same
         # way (its footprint metrics still score the model's own K x K outputs).
         maps: dict[str, Any] = {}
-        if dense_run or t_basis is not None:
-            if dense_run:
-                coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
-            else:
-                coeffs, basis = tile_coefficients(predict, params, view, t_basis, k=k, scale=scale, batch=batch)
+        mapped = run_coefficients(run_dir, config, params, predict, view, k=k, scale=scale, batch=batch)
+        if mapped is not None:
+            coeffs, basis = mapped
             maps["unet"] = coeffs
             if "unet_refined" in methods:
                 maps["unet_refined"] = refined_coefficients(

@@ -113,6 +113,23 @@ def tile_coefficients(
     return tile_coefficient_map(predict, params, basis, **model_inputs(view, scale), k=k, batch=batch), basis
 
 
+def run_coefficients(
+    run_dir: str | os.PathLike, config, params, predict: Callable, view: dict, *, k: int, scale: float, batch: int
+) -> tuple[jax.Array, jax.Array] | None:
+    """A run's coefficient map ``(H, W, R', C)`` of one view and its basis, relit by FFT
+    convolutions (:func:`lowrank_relighter`): a dense run's one pass (:func:`dense_coefficients`),
+    or a tile run's predictions projected onto its basis (:func:`tile_basis`,
+    :func:`tile_coefficients`). None for a tile run without a basis (streamed instead)."""
+    from sssjax.train import is_dense
+
+    if is_dense(config):
+        return dense_coefficients(run_dir, config, params, view, scale=scale)
+    basis = tile_basis(run_dir, config)
+    if basis is None:
+        return None
+    return tile_coefficients(predict, params, view, basis, k=k, scale=scale, batch=batch)
+
+
 def model_inputs(view: dict, scale: float) -> dict[str, np.ndarray]:
     """What a model predicts a view's footprints from, in target units (``scale``: the dataset's
     ``target_scale``): the HF input image, the measured light and the mask of pixels to predict."""
@@ -329,7 +346,7 @@ def refined_predictor(
 
     mask = view["mask"]
     captures, w = gain_captures(session, view, scale=scale, frames=frames)
-    fp = predict_footprints(fn, inputs=view["inputs"], energy=view["light"] * scale, mask=mask, k=k, batch=batch)
+    fp = predict_footprints(fn, **model_inputs(view, scale), k=k, batch=batch)
     gains = np.asarray(energy_gains(jnp.asarray(fp), w, captures, jnp.asarray(mask), smoothness=smoothness))
 
     def predict(x_in, e_in, centres):
@@ -383,15 +400,10 @@ def run_relight(
     except ValueError as e:
         print(f"sssjax relight: {e}; the colour matrix is written to {out_dir} only", file=sys.stderr)
         color_dir = None
-    from sssjax.train import is_dense
-
     view = view_inputs(session)
-    t_basis = tile_basis(run_dir, config)
-    if is_dense(config) or t_basis is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
-        if is_dense(config):  # one pass of the model
-            coeffs, basis = dense_coefficients(run_dir, config, params, view, scale=scale)
-        else:  # each pixel's tile prediction, projected onto the run's basis
-            coeffs, basis = tile_coefficients(predict, params, view, t_basis, k=k, scale=scale, batch=batch)
+    mapped = run_coefficients(run_dir, config, params, predict, view, k=k, scale=scale, batch=batch)
+    if mapped is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
+        coeffs, basis = mapped
         if refine_energy:
             coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, frames=light_frames)
         relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
