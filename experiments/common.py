@@ -12,7 +12,9 @@ import ml_collections
 # every PSP frame beside the white, the dot frames' measured Bayer samples only, and a prior of one
 # footprint-centre shape across channels (docs/fidelity.md, "soap/back: where the targets' last dB
 # go": +0.4 dB on average over the demo's test patterns, 1.75x the fit time).
-DEFAULT_FIT = dict(light_frames="hf", mosaic=False, coupling=0.0, coupling_window=0)
+DEFAULT_FIT = dict(
+    light_frames="hf", mosaic=False, coupling=0.0, coupling_window=0, background="delta", gain_residual="object"
+)
 FULL_FIT = dict(light_frames="psp", mosaic=True, coupling=1.0, coupling_window=3)
 # paper.py:fit=full also has the energy gains at inference fit every PSP capture (relight.light_frames).
 
@@ -93,7 +95,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.eval = ml_collections.ConfigDict(dict(max_samples=256 if smoke else 4096))
 
     c.relight = ml_collections.ConfigDict(
-        dict(band_rows=16 if smoke else 32, batch=256 if smoke else 1024, light_frames="hf")
+        dict(band_rows=16 if smoke else 32, batch=256 if smoke else 1024, light_frames="hf", gain_residual="object")
     )
     return c
 

@@ -285,6 +285,8 @@ def _cgls(
     dense,
     dense_w,
     dense_scale,
+    free,
+    delta,
     pixels,
     index,
     weight,
@@ -301,11 +303,17 @@ def _cgls(
 ):
     """Damped CGLS on ``|| [A; sqrt(mu) L; s A_dense; sqrt(nu) X] a - [D; 0; s E; 0] ||^2 + lam ||a||^2``
     (L: neighbour differences; ``A_dense``: the splat of the extra frames' patterns; X: the
-    channel coupling of :func:`fit_footprints`)."""
+    channel coupling of :func:`fit_footprints`). ``free (N, 1, 1)`` is 1 for a pixel with the
+    whole basis and 0 for a background pixel, whose footprint is its first coefficient per channel
+    times ``delta (R', C)`` (the centre impulse's coefficients)."""
     k = basis.shape[1]
     lo, hi = (k // 2 - window // 2, k // 2 - window // 2 + window) if window else (0, k)
 
+    def effective(a):
+        return free * a + (1.0 - free) * a[:, :1, :] * delta[None]
+
     def fwd(a):
+        a = effective(a)
         fp = basis_lib.reconstruct(a, basis)
         frames_ = render_dots(
             fp,
@@ -364,7 +372,7 @@ def _cgls(
 
     r0 = jnp.sqrt(dot(r[0], r[0])) / norm_b
     (x, _, _, _, _), hist = lax.scan(step, state, None, length=iterations)
-    return x, jnp.concatenate([r0[None], hist])
+    return effective(x), jnp.concatenate([r0[None], hist])
 
 
 def fit_footprints(
@@ -384,6 +392,7 @@ def fit_footprints(
     coupling_window: int = 0,
     sampling: np.ndarray | None = None,
     mixing: np.ndarray | None = None,
+    background: np.ndarray | None = None,
 ) -> FitResult:
     """Footprints of ``system.pixels`` whose splat reproduces ``dot_frames``.
 
@@ -415,6 +424,12 @@ def fit_footprints(
         mosaic's :func:`sssjax.raw.cfa_masks`): the dot frames are then compared only there,
         after the colour mixing ``mixing (C, C)`` (``M``; default identity) is applied to the
         footprints' render, so demosaicing's interpolation of each dot's sharp image is not fitted.
+      background: optional ``(N,)`` bool, pixels whose footprint is a delta at its centre (one
+        energy per channel): an opaque background (valid pixels outside the object mask). Left
+        the whole basis, a background pixel beside the object takes part of the object's light
+        (its neighbours see nearly the same dots), and relighting through the object mask then
+        loses it (docs/fidelity.md, "The object's rim"). The neighbour term couples only pixels
+        of the same kind. The basis must span the centre impulse (``deltas >= 1``).
 
     Returns a :class:`FitResult`.
     """
@@ -436,7 +451,23 @@ def fit_footprints(
         else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
     )
     diag = float(np.sum(system.weight**2)) / max(n, 1)
-    pairs = jnp.asarray(neighbour_pairs(system.pixels), jnp.int32)
+    pairs = neighbour_pairs(system.pixels)
+    free = np.ones((n, 1, 1), np.float32)
+    delta = np.zeros(basis.shape[:1] + (c,), np.float32)
+    if background is not None:
+        background = np.asarray(background, bool)
+        if background.shape != (n,):
+            raise ValueError(f"background: expected ({n},) bool, one per fitted pixel, got {background.shape}")
+        k_ = basis.shape[1]
+        impulse = np.zeros((1,) + tuple(basis.shape[1:]), np.float32)
+        impulse[0, k_ // 2, k_ // 2] = 1.0
+        delta = np.asarray(basis_lib.project(jnp.asarray(impulse), basis))[0]
+        err = np.abs(np.asarray(basis_lib.reconstruct(jnp.asarray(delta[None]), basis))[0] - impulse[0]).max()
+        if err > 1e-4:
+            raise ValueError(f"background: the basis does not span the centre impulse (error {err:.2g}); fit it with deltas >= 1")
+        free[background] = 0.0
+        pairs = pairs[background[pairs[:, 0]] == background[pairs[:, 1]]]
+    pairs = jnp.asarray(pairs, jnp.int32)
     dense = None if extra_frames is None else jnp.asarray(extra_frames, jnp.float32)
     dense_w = None if extra_frames is None else jnp.asarray(extra_weights, jnp.float32)
     k = basis.shape[1]
@@ -462,6 +493,8 @@ def fit_footprints(
         dense,
         dense_w,
         jnp.float32(extra_weight),
+        jnp.asarray(free),
+        jnp.asarray(delta),
         jnp.asarray(system.pixels, jnp.int32),
         **system_arrays(system),
         iterations=int(iterations),
@@ -509,6 +542,10 @@ class TargetFitConfig(NamedTuple):
     coupling_window: int = 0  # its centred window (0: the whole footprint)
     mosaic: bool = False  # fit the dot frames' measured Bayer samples only (needs the session's cfa)
     light_frames: str = "hf"  # the PSP frames fitted beside the white: "hf" (six) or "psp" (every one)
+    # Fitted pixels outside the object mask: "delta" (an opaque background: one energy per channel
+    # at the centre) or "free" (the whole basis, as first built); docs/fidelity.md, "The object's rim".
+    background: str = "delta"
+    gain_residual: str = "object"  # where the gains compare the captures: the "object" mask or "all" pixels
 
 
 def view_targets(
@@ -529,6 +566,7 @@ def view_targets(
     config: TargetFitConfig = TargetFitConfig(),
     dense: bool = False,
     cfa: str | None = None,
+    object_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict] | tuple[np.ndarray, dict, np.ndarray]:
     """Dot-consistent footprints of one view at ``coords (N, 2)`` (its dataset pixels).
 
@@ -541,6 +579,8 @@ def view_targets(
         their projector images (white, HF PSP), used when ``config.extra_weight > 0``.
       crosstalk: ``(3, 3)`` mixing to undo (:func:`crosstalk_estimate`), or None.
       init: optional ``(N_fit, K, K, C)`` start.
+      object_mask: ``(H, W)`` the object; with ``config.background = "delta"`` the fitted pixels
+        outside it get delta footprints (:func:`fit_footprints`'s ``background``).
 
     Returns ``(targets (N, K, K, C), info)``; ``info`` holds the relative dot residual. With
     ``dense``, also the coefficient map ``(H, W, R', C)`` of the same footprints at ``coords``
@@ -583,6 +623,14 @@ def view_targets(
             coupling_window=config.coupling_window,
             channel_energy=white[system.pixels[:, 0], system.pixels[:, 1]],
         )
+    if config.background not in ("free", "delta"):
+        raise ValueError(f"data.target_fit.background={config.background!r}: expected 'delta' or 'free'")
+    if config.gain_residual not in ("object", "all"):
+        raise ValueError(f"data.target_fit.gain_residual={config.gain_residual!r}: expected 'object' or 'all'")
+    if config.background == "delta":
+        if object_mask is None:
+            raise ValueError("data.target_fit.background='delta' needs the object mask (object_mask)")
+        kw["background"] = ~np.asarray(object_mask, bool)[system.pixels[:, 0], system.pixels[:, 1]]
     res = fit_footprints(
         data,
         system,
@@ -617,6 +665,7 @@ def view_targets(
                 jnp.asarray(sel),
                 damping=config.gain_damping,
                 iterations=config.gain_iterations,
+                where=None if config.gain_residual == "all" else jnp.asarray(sel),
             )
         )
         fp = fp.copy()

@@ -145,6 +145,7 @@ def energy_gains(
     damping: float = 0.01,
     smoothness: float = 0.0,
     iterations: int = 60,
+    where: jax.Array | None = None,
 ) -> jax.Array:
     """Per-pixel, per-channel gains ``g (H, W, C)`` that make predicted footprints reproduce the
     view's own captures (docs/fidelity.md, "Energy from the view's captures").
@@ -163,18 +164,22 @@ def energy_gains(
       weights: ``(E, H, W, C)`` the captures' patterns at each pixel's correspondence.
       frames: ``(E, H, W, C)`` the captures, black subtracted, in the footprints' units and colour basis.
       mask: ``(H, W)`` bool, the pixels whose gains are solved (others keep 1).
+      where: optional ``(H, W)`` bool, the pixels whose residual counts (default: every pixel).
+        The object mask: outside it the captures hold the background's own light, which no
+        object footprint explains and which the gains of the object's rim would otherwise copy.
 
     Returns ``(H, W, C)`` gains, clipped to ``[0, 4]``.
     """
     m = mask[None, :, :, None].astype(footprints.dtype)
+    w = 1.0 if where is None else where[None, :, :, None].astype(footprints.dtype)
 
     def fwd(g):
-        return splat_lib.splat(footprints, weights * (g[None] * m))
+        return splat_lib.splat(footprints, weights * (g[None] * m)) * w
 
     def adj(r):
-        return jnp.sum(splat_lib.gather(footprints, r) * weights * m, axis=0)
+        return jnp.sum(splat_lib.gather(footprints, r * w) * weights * m, axis=0)
 
-    return _solve_gains(fwd, adj, frames, mask, damping=damping, smoothness=smoothness, iterations=iterations)
+    return _solve_gains(fwd, adj, frames * w, mask, damping=damping, smoothness=smoothness, iterations=iterations)
 
 
 @functools.partial(jax.jit, static_argnames=("iterations",))
@@ -188,6 +193,7 @@ def energy_gains_lowrank(
     damping: float = 0.01,
     smoothness: float = 0.0,
     iterations: int = 60,
+    where: jax.Array | None = None,
 ) -> jax.Array:
     """:func:`energy_gains` of low-rank footprints, coefficients ``(H, W, R', C)`` in ``basis``
     ``(R', K, K, C)``: the same problem with the splat as FFT convolutions
@@ -196,10 +202,11 @@ def energy_gains_lowrank(
     from sssjax.lowrank import splat_planar, to_planar
 
     m = mask[None, :, :, None].astype(coeffs.dtype)
+    w = 1.0 if where is None else where[None, :, :, None].astype(coeffs.dtype)
     a = to_planar(jnp.where(mask[..., None, None], coeffs, 0.0))  # once, not in every CG step
 
     def fwd(g):
-        return splat_planar(a, basis, weights * (g[None] * m))
+        return splat_planar(a, basis, weights * (g[None] * m)) * w
 
     ones = jnp.ones(frames.shape[1:], coeffs.dtype)
     transpose = jax.linear_transpose(fwd, ones)
@@ -207,7 +214,7 @@ def energy_gains_lowrank(
     def adj(r):
         return transpose(r)[0]
 
-    return _solve_gains(fwd, adj, frames, mask, damping=damping, smoothness=smoothness, iterations=iterations)
+    return _solve_gains(fwd, adj, frames * w, mask, damping=damping, smoothness=smoothness, iterations=iterations)
 
 
 def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):

@@ -271,10 +271,15 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
         "psp",
     )
     assert load_config("paper:smoke").data.target_fit.light_frames == "hf"
-    from sssjax.jobs.relight import check_light_frames
+    from sssjax.jobs.relight import gain_options
 
+    assert gain_options(full) == {"frames": "psp", "residual": "object"}
+    full.relight.gain_residual = "outside"
+    with pytest.raises(ValueError, match=r"relight\.gain_residual='outside'"):
+        gain_options(full)
+    full.relight.gain_residual = "all"
     full.relight.light_frames = "every"
     with pytest.raises(ValueError, match=r"relight\.light_frames='every'"):
-        check_light_frames(full)
+        gain_options(full)
     with pytest.raises(FileNotFoundError, match="basis.npy: missing"):
         run_basis(tmp_path)

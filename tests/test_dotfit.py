@@ -306,3 +306,103 @@ def test_view_light_captures_takes_every_psp_frame_on_request(full_dots_session)
     np.testing.assert_array_equal(all_p[0], s.projected_pattern(recs[0]))
     with pytest.raises(ValueError, match="hf"):
         view_light_captures(s, 0.0, mask, frames="all")
+
+
+def test_background_pixels_get_delta_footprints_and_leave_the_object_its_light(ideal_view, ideal_system):
+    """With ``background`` set (the lit pixels outside the object), those pixels' fitted
+    footprints are exactly their centre impulse times an energy, the neighbour term never couples
+    them to the object, and the object's own fitted footprints, relit alone through the object
+    mask, come closer to the truth (every lit pixel's true footprints) than a fit that lets the
+    background hold the whole basis: the rim's light stays with the object."""
+    v, system = ideal_view, ideal_system
+    tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
+    obj_rows = v["obj"][system.pixels[:, 0], system.pixels[:, 1]]
+    b = basis_lib.fit_basis(tiles[obj_rows], 8, deltas=9)
+    free = dotfit.fit_footprints(v["frames"], system, b, iterations=40)
+    delta = dotfit.fit_footprints(v["frames"], system, b, iterations=40, background=~obj_rows)
+    bg = np.asarray(delta.footprints)[~obj_rows]
+    assert bg.sum() > 0
+    off_centre = bg.copy()
+    off_centre[:, 8, 8] = 0.0
+    assert np.abs(off_centre).max() < 1e-5 * np.abs(bg).max()
+    pattern = patterns.relight_test_patterns(48, 48)["stripes_4"]
+    obj = v["obj"]
+    truth = _relight(v["fp"], v["corr"], v["lit"], pattern)
+    scores = {}
+    for name, res in (("free", free), ("delta", delta)):
+        fitted = np.zeros_like(v["fp"])
+        fitted[system.pixels[:, 0], system.pixels[:, 1]] = np.asarray(res.footprints)
+        scores[name] = _psnr(_relight(fitted, v["corr"], obj, pattern), truth, obj)
+    assert scores["delta"] > scores["free"] + 0.5, scores
+
+
+def test_background_needs_a_basis_with_the_centre_impulse(ideal_view, ideal_system):
+    """A background without the centre impulse in the basis, or of the wrong length, is an error
+    that says what to change."""
+    v, system = ideal_view, ideal_system
+    tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
+    n = len(system.pixels)
+    with pytest.raises(ValueError, match="does not span the centre impulse.*deltas >= 1"):
+        dotfit.fit_footprints(v["frames"], system, basis_lib.fit_basis(tiles, 4), iterations=1, background=np.zeros(n, bool))
+    with pytest.raises(ValueError, match=rf"background: expected \({n},\) bool"):
+        dotfit.fit_footprints(
+            v["frames"], system, basis_lib.fit_basis(tiles, 4, deltas=1), iterations=1, background=np.zeros(3, bool)
+        )
+
+
+def test_target_fit_config_rejects_unknown_background_and_gain_residual(ideal_view):
+    """data.target_fit.background / gain_residual outside their choices are errors naming the key,
+    raised before any fitting; 'delta' without an object mask says it needs one."""
+    v = ideal_view
+    kw = dict(
+        dot_frames=v["frames"],
+        dot_shifts=v["shifts"],
+        spacing=M,
+        correspondence=v["corr"],
+        fit_mask=v["lit"],
+        coords=np.argwhere(v["obj"]),
+        basis=basis_lib.fit_basis(v["fp"][v["obj"]], 4, deltas=9),
+        projector_shape=(48, 48),
+        k=16,
+    )
+    with pytest.raises(ValueError, match=r"data\.target_fit\.background='opaque'"):
+        dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(background="opaque"), object_mask=v["obj"])
+    with pytest.raises(ValueError, match=r"data\.target_fit\.gain_residual='mask'"):
+        dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(gain_residual="mask"), object_mask=v["obj"])
+    with pytest.raises(ValueError, match="needs the object mask"):
+        dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(background="delta"))
+
+
+def test_energy_gains_compared_inside_the_object_ignore_the_backgrounds_light(ideal_view):
+    """Captures holding the background's own light (the lit pixels outside the object, which no
+    object footprint explains): gains compared only inside the object mask (``where``) recover
+    the object's true gains (30 % too little light predicted: gains 1/0.7) to 5 % at the object's
+    rim (the background's blur still reaches it) and relight a checker closer to the truth; compared everywhere, the rim's gains copy the
+    background's light and miss by over three times as much."""
+    from sssjax.relight import energy_gains
+
+    v = ideal_view
+    lit, obj = v["lit"], v["obj"]
+    corr = np.where(lit[..., None], v["corr"], np.nan)
+    fringes = [patterns.psp_fringe(48, 48, period=4.0, step=n, steps=3, direction=d) for d in "xy" for n in range(3)]
+    fit_p = np.stack([np.ones((48, 48, 3), np.float32)] + [np.repeat(f[..., None], 3, -1) for f in fringes])
+    w = splat.sample_projector(jnp.asarray(fit_p, jnp.float32), jnp.asarray(corr))
+    everything = jnp.asarray(v["fp"] * lit[..., None, None, None])
+    frames = splat.splat(everything, w)  # the captures: object and background light
+    obj_fp = jnp.asarray(v["fp"] * obj[..., None, None, None])
+    pred = 0.7 * obj_fp
+    m = jnp.asarray(obj)
+    w_obj = w * m[None, ..., None]
+    g_obj = np.asarray(energy_gains(pred, w_obj, frames, m, where=m))
+    g_all = np.asarray(energy_gains(pred, w_obj, frames, m))
+    import scipy.ndimage as ndi
+
+    rim = obj & ~ndi.binary_erosion(obj, iterations=2)
+    err_obj = np.abs(g_obj[rim] * 0.7 - 1).mean()
+    err_all = np.abs(g_all[rim] * 0.7 - 1).mean()
+    assert err_obj < 0.05 and err_all > 3 * err_obj, (err_obj, err_all)
+    test = jnp.asarray(patterns.relight_test_patterns(48, 48)["checker_8"])[None]
+    wt = splat.sample_projector(test, jnp.asarray(corr))
+    ref = np.asarray(splat.splat(everything, wt))[0]
+    got = {n: np.asarray(splat.splat(pred * jnp.asarray(g)[:, :, None, None, :], wt * m[None, ..., None]))[0] for n, g in (("obj", g_obj), ("all", g_all))}
+    assert _psnr(got["obj"], ref, obj) > _psnr(got["all"], ref, obj), {n: _psnr(x, ref, obj) for n, x in got.items()}

@@ -36,7 +36,7 @@ from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.session import Session, SessionError
 from sssjax.jobs.decode import correspondence_preview
 from sssjax.jobs.relight import (
-    check_light_frames,
+    gain_options,
     coefficient_predictor,
     compare_figure,
     load_run,
@@ -483,7 +483,7 @@ def run_evaluate(
     mean_tile = _mean_tile(ds, np.flatnonzero(labels == TRAIN))
     band_rows = int(config.relight.get("band_rows", 16))
     batch = int(config.relight.get("batch", 512))
-    light_frames = check_light_frames(config)  # the captures the energy gains fit
+    gains = gain_options(config)  # how the energy gains fit the view's captures
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
@@ -504,7 +504,7 @@ def run_evaluate(
             maps["unet"] = coeffs
             if "unet_refined" in methods:
                 maps["unet_refined"] = refined_coefficients(
-                    session, view, coeffs, basis, scale=scale, frames=light_frames
+                    session, view, coeffs, basis, scale=scale, **gains
                 )
         dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items() if dense_run or m != "unet"}
         dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
@@ -528,7 +528,7 @@ def run_evaluate(
         )
         if "unet_refined" in methods and "unet" in preds:
             preds["unet_refined"] = dense_preds.get("unet_refined") or refined_predictor(
-                session, view, preds["unet"], k=k, scale=scale, batch=batch, frames=light_frames
+                session, view, preds["unet"], k=k, scale=scale, batch=batch, **gains
             )
         preds = {m: f for m, f in preds.items() if m in methods}
         image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}

@@ -133,6 +133,7 @@ def fit_consistent(
         config=config,
         dense=True,
         cfa=session.cfa,
+        object_mask=dec.object_mask,
     )
     info["crosstalk"] = None if crosstalk is None else np.asarray(crosstalk).round(5).tolist()
     return targets, info, coeff_map

@@ -165,12 +165,18 @@ def view_model_predictor(
     return coefficient_predictor(*dense_coefficients(run_dir, config, params, view, scale=scale))
 
 
-def check_light_frames(config) -> str:
-    """The run config's ``relight.light_frames`` (the PSP captures the energy gains fit beside the
-    white frame: ``"hf"``, the default, or ``"psp"``), or an error naming the key."""
+def gain_options(config) -> dict[str, str]:
+    """The run config's options of the energy gains at inference, as keywords of
+    :func:`refined_coefficients` / :func:`refined_predictor`: ``relight.light_frames`` (the PSP
+    captures fitted beside the white frame: ``"hf"``, the default, or ``"psp"``) and
+    ``relight.gain_residual`` (where the captures are compared: ``"object"``, the default, or
+    ``"all"``); an error names a bad key."""
     from sssjax.jobs.extract import light_frames
 
-    return light_frames(config.relight.get("light_frames", "hf"), "config relight.light_frames")
+    frames = light_frames(config.relight.get("light_frames", "hf"), "config relight.light_frames")
+    residual = config.relight.get("gain_residual", "object")
+    _residual_region(residual, None)
+    return {"frames": frames, "residual": residual}
 
 
 def gain_captures(
@@ -199,16 +205,28 @@ def refined_coefficients(
     *,
     scale: float,
     frames: str = "hf",
+    residual: str = "object",
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
     (:func:`sssjax.relight.energy_gains_lowrank`; the low-rank form of :func:`refined_predictor`,
-    which never builds the ``(H, W, K, K, C)`` footprints)."""
+    which never builds the ``(H, W, K, K, C)`` footprints). ``residual``: where the captures are
+    compared (:func:`_residual_region`)."""
     from sssjax.relight import energy_gains_lowrank
 
     captures, w = gain_captures(session, view, scale=scale, frames=frames)
-    gains = energy_gains_lowrank(coeffs, basis, w, captures, jnp.asarray(view["mask"]))
+    mask = jnp.asarray(view["mask"])
+    gains = energy_gains_lowrank(coeffs, basis, w, captures, mask, where=_residual_region(residual, mask))
     return coeffs * gains[:, :, None, :]
+
+
+def _residual_region(residual: str, mask: jax.Array | None) -> jax.Array | None:
+    """The pixels where the energy gains compare the captures: the object mask (outside it the
+    captures hold the background's own light, which no object footprint explains;
+    docs/fidelity.md, "The object's rim") or, with ``"all"``, every pixel."""
+    if residual not in ("object", "all"):
+        raise ValueError(f"config relight.gain_residual={residual!r}: expected 'object' or 'all'")
+    return mask if residual == "object" else None
 
 
 def lowrank_relighter(
@@ -337,6 +355,7 @@ def refined_predictor(
     batch: int,
     smoothness: float = 0.0,
     frames: str = "hf",
+    residual: str = "object",
 ) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
@@ -347,7 +366,10 @@ def refined_predictor(
     mask = view["mask"]
     captures, w = gain_captures(session, view, scale=scale, frames=frames)
     fp = predict_footprints(fn, **model_inputs(view, scale), k=k, batch=batch)
-    gains = np.asarray(energy_gains(jnp.asarray(fp), w, captures, jnp.asarray(mask), smoothness=smoothness))
+    m = jnp.asarray(mask)
+    gains = np.asarray(
+        energy_gains(jnp.asarray(fp), w, captures, m, smoothness=smoothness, where=_residual_region(residual, m))
+    )
 
     def predict(x_in, e_in, centres):
         out = np.asarray(fn(x_in, e_in, centres))
@@ -390,7 +412,7 @@ def run_relight(
         raise ValueError(f"--band-rows {band_rows}: expected 1 to the camera's {h} rows")
     if not 1 <= batch <= 1 << 16:
         raise ValueError(f"batch {batch}: expected 1 to 65536 tiles")
-    light_frames = check_light_frames(config)
+    gains = gain_options(config)
     pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
     out_dir = Path(out)
     _check_writable(out_dir, "the output folder (--out)")
@@ -405,13 +427,13 @@ def run_relight(
     if mapped is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
         coeffs, basis = mapped
         if refine_energy:
-            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, frames=light_frames)
+            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
         relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
         del coeffs  # the relighter holds its planar copy; a full view's map is 2 GB
     else:
         model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
         if refine_energy:
-            model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch, frames=light_frames)
+            model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch, **gains)
 
         def relight_fn(pats):
             return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
