@@ -464,7 +464,9 @@ def fit_footprints(
         delta = np.asarray(basis_lib.project(jnp.asarray(impulse), basis))[0]
         err = np.abs(np.asarray(basis_lib.reconstruct(jnp.asarray(delta[None]), basis))[0] - impulse[0]).max()
         if err > 1e-4:
-            raise ValueError(f"background: the basis does not span the centre impulse (error {err:.2g}); fit it with deltas >= 1")
+            raise ValueError(
+                f"background: the basis does not span the centre impulse (error {err:.2g}); fit it with deltas >= 1"
+            )
         free[background] = 0.0
         pairs = pairs[background[pairs[:, 0]] == background[pairs[:, 1]]]
     pairs = jnp.asarray(pairs, jnp.int32)

@@ -343,7 +343,9 @@ def test_background_needs_a_basis_with_the_centre_impulse(ideal_view, ideal_syst
     tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
     n = len(system.pixels)
     with pytest.raises(ValueError, match="does not span the centre impulse.*deltas >= 1"):
-        dotfit.fit_footprints(v["frames"], system, basis_lib.fit_basis(tiles, 4), iterations=1, background=np.zeros(n, bool))
+        dotfit.fit_footprints(
+            v["frames"], system, basis_lib.fit_basis(tiles, 4), iterations=1, background=np.zeros(n, bool)
+        )
     with pytest.raises(ValueError, match=rf"background: expected \({n},\) bool"):
         dotfit.fit_footprints(
             v["frames"], system, basis_lib.fit_basis(tiles, 4, deltas=1), iterations=1, background=np.zeros(3, bool)
@@ -377,8 +379,9 @@ def test_energy_gains_compared_inside_the_object_ignore_the_backgrounds_light(id
     """Captures holding the background's own light (the lit pixels outside the object, which no
     object footprint explains): gains compared only inside the object mask (``where``) recover
     the object's true gains (30 % too little light predicted: gains 1/0.7) to 5 % at the object's
-    rim (the background's blur still reaches it) and relight a checker closer to the truth; compared everywhere, the rim's gains copy the
-    background's light and miss by over three times as much."""
+    rim (the background's blur still reaches it) and relight a checker closer to the truth;
+    compared everywhere, the rim's gains copy the background's light and miss by over three times
+    as much."""
     from sssjax.relight import energy_gains
 
     v = ideal_view
@@ -404,5 +407,8 @@ def test_energy_gains_compared_inside_the_object_ignore_the_backgrounds_light(id
     test = jnp.asarray(patterns.relight_test_patterns(48, 48)["checker_8"])[None]
     wt = splat.sample_projector(test, jnp.asarray(corr))
     ref = np.asarray(splat.splat(everything, wt))[0]
-    got = {n: np.asarray(splat.splat(pred * jnp.asarray(g)[:, :, None, None, :], wt * m[None, ..., None]))[0] for n, g in (("obj", g_obj), ("all", g_all))}
+    got = {
+        n: np.asarray(splat.splat(pred * jnp.asarray(g)[:, :, None, None, :], wt * m[None, ..., None]))[0]
+        for n, g in (("obj", g_obj), ("all", g_all))
+    }
     assert _psnr(got["obj"], ref, obj) > _psnr(got["all"], ref, obj), {n: _psnr(x, ref, obj) for n, x in got.items()}

@@ -503,9 +503,7 @@ def run_evaluate(
             coeffs, basis = mapped
             maps["unet"] = coeffs
             if "unet_refined" in methods:
-                maps["unet_refined"] = refined_coefficients(
-                    session, view, coeffs, basis, scale=scale, **gains
-                )
+                maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
         dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items() if dense_run or m != "unet"}
         dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
         model_fn = dense_preds.get("unet") or view_model_predictor(run_dir, config, params, predict, view, scale=scale)
