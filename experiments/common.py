@@ -16,7 +16,7 @@ DEFAULT_FIT = dict(
     light_frames="hf", mosaic=False, coupling=0.0, coupling_window=0, background="delta", gain_residual="object"
 )
 FULL_FIT = dict(light_frames="psp", mosaic=True, coupling=1.0, coupling_window=3)
-# paper.py:fit=full also has the energy gains at inference fit every PSP capture (relight.light_frames).
+# (The energy gains and shape refinement at inference fit every PSP capture by default: relight.light_frames.)
 
 
 def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
@@ -95,7 +95,13 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.eval = ml_collections.ConfigDict(dict(max_samples=256 if smoke else 4096))
 
     c.relight = ml_collections.ConfigDict(
-        dict(band_rows=16 if smoke else 32, batch=256 if smoke else 1024, light_frames="hf", gain_residual="object")
+        dict(
+            band_rows=16 if smoke else 32,
+            batch=256 if smoke else 1024,
+            light_frames="psp",  # the captures the energy gains and the shape refinement fit
+            gain_residual="object",
+            refine_shapes=True,
+        )
     )
     return c
 

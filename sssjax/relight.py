@@ -217,21 +217,69 @@ def energy_gains_lowrank(
     return _solve_gains(fwd, adj, frames * w, mask, damping=damping, smoothness=smoothness, iterations=iterations)
 
 
-def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):
-    """Conjugate gradients on ``(A^T A + lam + mu L) d = A^T (E - A 1)`` for ``g = 1 + d``
-    (:func:`energy_gains`), ``A`` given by ``fwd`` / ``adj``."""
-    m = mask[None, :, :, None].astype(frames.dtype)
-    ones = jnp.ones(frames.shape[1:], frames.dtype)
-    b = frames - fwd(ones)  # solve for d = g - 1, damped towards 0
-    diag = jnp.sum(adj(fwd(ones)) * ones) / jnp.maximum(jnp.sum(m) * frames.shape[-1], 1.0)
-    lam, mu = damping * diag, smoothness * diag
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def refine_coefficients_lowrank(
+    coeffs: jax.Array,
+    basis: jax.Array,
+    weights: jax.Array,
+    frames: jax.Array,
+    mask: jax.Array,
+    *,
+    damping: float = 0.03,
+    iterations: int = 60,
+) -> jax.Array:
+    """Coefficients ``a + d`` whose footprints reproduce the view's own captures, the prediction
+    ``a`` as the prior (docs/fidelity.md, "Shapes from the view's captures"):
+
+        min_d  sum_e || m (splat(a + d, w_e) - E_e) ||^2 + lam ||d||^2
+
+    (``lam`` relative to the mean absolute value of ``A^T A 1`` per coefficient; ``m`` the object mask, the only pixels
+    compared and refined), by conjugate gradients on the normal equations, the splat as FFT
+    convolutions (:func:`sssjax.lowrank.splat_planar`) and its adjoint by ``jax.linear_transpose``.
+    Where :func:`energy_gains_lowrank` fixes how much light each pixel sends, this also moves the
+    split between the basis components (how far the light scatters): the PSP fringes of every
+    period probe each footprint's spectrum at their frequency, which is what a network predicting
+    from the six highest-frequency frames gets least right.
+
+    Args:
+      coeffs: ``(H, W, R', C)`` predicted coefficients in ``basis (R', K, K, C)``.
+      weights: ``(E, H, W, C)`` the captures' patterns at each pixel's correspondence.
+      frames: ``(E, H, W, C)`` the captures, black subtracted, in the coefficients' units and colour basis.
+      mask: ``(H, W)`` bool, the object's pixels.
+
+    Returns ``(H, W, R', C)`` (unchanged off ``mask``).
+    """
+    from sssjax.lowrank import splat_planar, to_planar
+
+    m = mask[None, :, :, None].astype(coeffs.dtype)
+    sel = mask[:, :, None, None].astype(coeffs.dtype)
+    wm = weights * m
+
+    def fwd(d):
+        return splat_planar(to_planar(d * sel), basis, wm) * m
+
+    zero = jnp.zeros_like(coeffs)
+    transpose = jax.linear_transpose(fwd, zero)
+
+    def adj(r):
+        return transpose(r)[0]
+
+    b = frames * m - fwd(coeffs)
+    diag = jnp.sum(jnp.abs(adj(fwd(jnp.ones_like(coeffs) * sel)))) / jnp.maximum(
+        jnp.sum(sel) * coeffs.shape[2] * coeffs.shape[3], 1.0
+    )
+    lam = damping * diag
 
     def normal(x):
-        return adj(fwd(x)) + lam * x + mu * _masked_laplacian(x, m[0])
+        return adj(fwd(x)) + lam * x * sel
 
-    x = jnp.zeros_like(ones)
-    r = adj(b)
-    p, rr = r, jnp.vdot(r, r)
+    return coeffs + _cg(normal, adj(b), iterations) * sel
+
+
+def _cg(normal: Callable, rhs: jax.Array, iterations: int) -> jax.Array:
+    """``iterations`` conjugate-gradient steps on ``normal(x) = rhs`` from ``x = 0``."""
+    x = jnp.zeros_like(rhs)
+    p, rr = rhs, jnp.vdot(rhs, rhs)
 
     def step(state, _):
         x, r, p, rr = state
@@ -244,7 +292,23 @@ def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):
         beta = jnp.where(rr > 0, rr_new / jnp.where(rr > 0, rr, 1.0), 0.0)
         return (x, r, r + beta * p, rr_new), None
 
-    (x, _, _, _), _ = lax.scan(step, (x, r, p, rr), None, length=iterations)
+    (x, _, _, _), _ = lax.scan(step, (x, rhs, p, rr), None, length=iterations)
+    return x
+
+
+def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):
+    """Conjugate gradients on ``(A^T A + lam + mu L) d = A^T (E - A 1)`` for ``g = 1 + d``
+    (:func:`energy_gains`), ``A`` given by ``fwd`` / ``adj``."""
+    m = mask[None, :, :, None].astype(frames.dtype)
+    ones = jnp.ones(frames.shape[1:], frames.dtype)
+    b = frames - fwd(ones)  # solve for d = g - 1, damped towards 0
+    diag = jnp.sum(adj(fwd(ones)) * ones) / jnp.maximum(jnp.sum(m) * frames.shape[-1], 1.0)
+    lam, mu = damping * diag, smoothness * diag
+
+    def normal(x):
+        return adj(fwd(x)) + lam * x + mu * _masked_laplacian(x, m[0])
+
+    x = _cg(normal, adj(b), iterations)
     return jnp.clip(jnp.where(mask[..., None], 1.0 + x, 1.0), 0.0, 4.0)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 
@@ -273,7 +274,10 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
     assert load_config("paper:smoke").data.target_fit.light_frames == "hf"
     from sssjax.jobs.relight import gain_options
 
-    assert gain_options(full) == {"frames": "psp", "residual": "object"}
+    assert gain_options(full) == {"frames": "psp", "residual": "object", "shapes": True}
+    bad = ml_collections.ConfigDict(dict(full.to_dict(), relight=dict(full.relight.to_dict(), refine_shapes="yes")))
+    with pytest.raises(ValueError, match=r"relight\.refine_shapes='yes'"):
+        gain_options(bad)  # a run's config.json can hold any type
     full.relight.gain_residual = "outside"
     with pytest.raises(ValueError, match=r"relight\.gain_residual='outside'"):
         gain_options(full)

@@ -412,3 +412,50 @@ def test_energy_gains_compared_inside_the_object_ignore_the_backgrounds_light(id
         for n, g in (("obj", g_obj), ("all", g_all))
     }
     assert _psnr(got["obj"], ref, obj) > _psnr(got["all"], ref, obj), {n: _psnr(x, ref, obj) for n, x in got.items()}
+
+
+def test_shape_refinement_recovers_footprints_from_the_views_psp_captures(ideal_view):
+    """Coefficients of the right energy but the wrong shape (the principal components' share
+    perturbed by 30 % noise, as a network's prediction), refined from the view's white and PSP
+    captures of three periods (:func:`sssjax.relight.refine_coefficients_lowrank`): a held-out
+    checker relights more than 3 dB closer to the truth (66.8 -> 72.4 dB) while the coefficient
+    error does not grow (much of the perturbation is a split no capture sees); a prediction that
+    already reproduces the captures stays put, and pixels off the mask are not touched."""
+    from sssjax.relight import refine_coefficients_lowrank
+
+    v = ideal_view
+    obj = v["obj"]
+    corr = np.where(obj[..., None], v["corr"], np.nan)
+    tiles = v["fp"][obj]
+    b = jnp.asarray(basis_lib.fit_basis(tiles, 8, deltas=9))
+    truth = np.zeros((64, 64) + tuple(b.shape[:1]) + (3,), np.float32)
+    truth[obj] = np.asarray(basis_lib.project(jnp.asarray(tiles), b))
+    fringes = [
+        patterns.psp_fringe(48, 48, period=p, step=n, steps=3, direction=d)
+        for p in (4.0, 8.0, 16.0)
+        for d in "xy"
+        for n in range(3)
+    ]
+    fit_p = np.stack([np.ones((48, 48, 3), np.float32)] + [np.repeat(f[..., None], 3, -1) for f in fringes])
+    w = splat.sample_projector(jnp.asarray(fit_p, jnp.float32), jnp.asarray(corr))
+    from sssjax.lowrank import splat_lowrank
+
+    frames = splat_lowrank(jnp.asarray(truth), b, w)
+    rng = np.random.default_rng(0)
+    wrong = truth.copy()
+    wrong[:, :, 1:9] *= 1 + 0.3 * rng.standard_normal(wrong[:, :, 1:9].shape).astype(np.float32)
+    wrong[~obj] = 5.0  # off the mask: must come back unchanged
+    m = jnp.asarray(obj)
+    got = np.asarray(refine_coefficients_lowrank(jnp.asarray(wrong), b, w, frames, m))
+    np.testing.assert_array_equal(got[~obj], wrong[~obj])
+    err_before = np.linalg.norm(wrong[obj] - truth[obj])
+    err_after = np.linalg.norm(got[obj] - truth[obj])
+    assert err_after < err_before, (err_after, err_before)  # it moves only what the captures see
+    test = jnp.asarray(patterns.relight_test_patterns(48, 48)["checker_8"])[None]
+    wt = splat.sample_projector(test, jnp.asarray(corr))
+    ref = np.asarray(splat_lowrank(jnp.asarray(truth), b, wt))[0]
+    before = np.asarray(splat_lowrank(jnp.asarray(np.where(obj[..., None, None], wrong, 0)), b, wt))[0]
+    after = np.asarray(splat_lowrank(jnp.asarray(np.where(obj[..., None, None], got, 0)), b, wt))[0]
+    assert _psnr(after, ref, obj) > _psnr(before, ref, obj) + 3.0, (_psnr(after, ref, obj), _psnr(before, ref, obj))
+    same = np.asarray(refine_coefficients_lowrank(jnp.asarray(truth), b, w, frames, m))
+    np.testing.assert_allclose(same[obj], truth[obj], atol=1e-4 * np.abs(truth).max())

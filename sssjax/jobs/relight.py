@@ -170,13 +170,17 @@ def gain_options(config) -> dict[str, str]:
     :func:`refined_coefficients` / :func:`refined_predictor`: ``relight.light_frames`` (the PSP
     captures fitted beside the white frame: ``"hf"``, the default, or ``"psp"``) and
     ``relight.gain_residual`` (where the captures are compared: ``"object"``, the default, or
-    ``"all"``); an error names a bad key."""
+    ``"all"``) and ``relight.refine_shapes`` (then the coefficients too, default True); an error
+    names a bad key."""
     from sssjax.jobs.extract import light_frames
 
     frames = light_frames(config.relight.get("light_frames", "hf"), "config relight.light_frames")
     residual = config.relight.get("gain_residual", "object")
     _residual_region(residual, None)
-    return {"frames": frames, "residual": residual}
+    shapes = config.relight.get("refine_shapes", True)
+    if not isinstance(shapes, bool):
+        raise ValueError(f"config relight.refine_shapes={shapes!r}: expected true or false")
+    return {"frames": frames, "residual": residual, "shapes": shapes}
 
 
 def gain_captures(
@@ -206,18 +210,24 @@ def refined_coefficients(
     scale: float,
     frames: str = "hf",
     residual: str = "object",
+    shapes: bool = True,
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
     (:func:`sssjax.relight.energy_gains_lowrank`; the low-rank form of :func:`refined_predictor`,
     which never builds the ``(H, W, K, K, C)`` footprints). ``residual``: where the captures are
-    compared (:func:`_residual_region`)."""
-    from sssjax.relight import energy_gains_lowrank
+    compared (:func:`_residual_region`). ``shapes`` (config ``relight.refine_shapes``): then the
+    coefficients themselves are refined from the same captures, the gained prediction as the
+    prior (:func:`sssjax.relight.refine_coefficients_lowrank`; inside the object mask)."""
+    from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank
 
     captures, w = gain_captures(session, view, scale=scale, frames=frames)
     mask = jnp.asarray(view["mask"])
     gains = energy_gains_lowrank(coeffs, basis, w, captures, mask, where=_residual_region(residual, mask))
-    return coeffs * gains[:, :, None, :]
+    coeffs = coeffs * gains[:, :, None, :]
+    if shapes:
+        coeffs = refine_coefficients_lowrank(coeffs, basis, w, captures, mask)
+    return coeffs
 
 
 def _residual_region(residual: str, mask: jax.Array | None) -> jax.Array | None:
@@ -356,11 +366,14 @@ def refined_predictor(
     smoothness: float = 0.0,
     frames: str = "hf",
     residual: str = "object",
+    shapes: bool = False,
 ) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
     frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
-    captures (:func:`sssjax.dotfit.crosstalk_estimate`)."""
+    captures (:func:`sssjax.dotfit.crosstalk_estimate`). ``shapes`` is accepted for the keywords
+    of :func:`gain_options` and ignored: refining the shapes needs a coefficient map (a run with a
+    basis, :func:`refined_coefficients`); a footprint run gets the gains only."""
     from sssjax.relight import energy_gains, predict_footprints
 
     mask = view["mask"]
