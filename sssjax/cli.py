@@ -132,8 +132,9 @@ def _add_relight(sub) -> None:
     p.add_argument(
         "--no-refine-energy",
         action="store_true",
-        help="keep the predicted footprints' energies (default: scale them so the view's own "
-        "white and HF PSP captures are reproduced)",
+        help="keep the predicted footprints as they are (default: per-pixel energy gains, then, for a "
+        "run with a basis, the coefficients refined, so the view's own white and PSP captures are "
+        "reproduced; config relight.light_frames / refine_shapes)",
     )
 
     def run(a):
