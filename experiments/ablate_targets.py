@@ -19,6 +19,7 @@ from pathlib import Path
 import common
 from sssjax.config import parse_arg
 
+RIM_FREE = dict(background="free", gain_residual="all")
 VARIANTS = {
     "crop": dict(targets="crop"),
     "r4": dict(targets="consistent", rank=4),
@@ -26,6 +27,9 @@ VARIANTS = {
     "r16": dict(targets="consistent", rank=16),
     "r8_dots": dict(targets="consistent", rank=8, dots=0.5),
     "r8_full": dict(targets="consistent", rank=8, fit="full"),  # common.FULL_FIT: every capture fitted
+    # Session 8's fit: background pixels with the whole basis, gains compared everywhere
+    # (docs/fidelity.md, "The object's rim").
+    "r8_rimfree": dict(targets="consistent", rank=8, fit="rimfree"),
 }
 
 
@@ -96,11 +100,11 @@ def main(argv):
         ds_name = (
             "crop"
             if spec["targets"] == "crop"
-            else f"consistent_r{spec['rank']}" + ("_full" if spec.get("fit") == "full" else "")
+            else f"consistent_r{spec['rank']}" + (f"_{spec['fit']}" if spec.get("fit") else "")
         )
         ds_dir = root / f"dataset_{ds_name}"
         if not (ds_dir / "dataset.json").exists():
-            extra = common.FULL_FIT if spec.get("fit") == "full" else {}
+            extra = {"full": common.FULL_FIT, "rimfree": RIM_FREE}.get(spec.get("fit"), {})
             fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8)), **extra))
             run_extract(
                 sessions,

@@ -548,6 +548,8 @@ class TargetFitConfig(NamedTuple):
     # at the centre) or "free" (the whole basis, as first built); docs/fidelity.md, "The object's rim".
     background: str = "delta"
     gain_residual: str = "object"  # where the gains compare the captures: the "object" mask or "all" pixels
+    refine_shapes: bool = False  # then the coefficients refined from the same captures (the fit as the prior)
+    refine_damping: float = 0.03  # its damping (sssjax.relight.refine_coefficients_lowrank)
 
 
 def view_targets(
@@ -672,19 +674,41 @@ def view_targets(
         )
         fp = fp.copy()
         fp[r[ok]] *= gains[coords[ok, 0], coords[ok, 1]][:, None, None, :]
-    out = np.zeros((len(coords),) + fp.shape[1:], np.float32)
-    out[r >= 0] = fp[r[r >= 0]]
-    hist = np.asarray(res.residual)
+    ok = r >= 0
     coeff_map = None
-    if dense:
+    if dense or (config.refine_shapes and kw):
         # The same footprints as the targets, as coefficients: those of the returned pixels, times
         # the same gains (a gain scales a pixel's coefficients of its channel).
         coeff_map = np.zeros((h, w) + tuple(res.coeffs.shape[1:]), np.float32)
-        ok = r >= 0
         a = np.asarray(res.coeffs)[r[ok]]
         if gains is not None:
             a = a * gains[coords[ok, 0], coords[ok, 1]][:, None, :]
         coeff_map[coords[ok, 0], coords[ok, 1]] = a
+    if config.refine_shapes and kw:
+        # Then the coefficients themselves from the same captures, the fit as the prior, inside
+        # the returned pixels (sssjax.relight.refine_coefficients_lowrank, what inference does).
+        from sssjax.relight import refine_coefficients_lowrank
+
+        sel = np.zeros((h, w), bool)
+        sel[coords[ok, 0], coords[ok, 1]] = True
+        coeff_map = np.asarray(
+            refine_coefficients_lowrank(
+                jnp.asarray(coeff_map),
+                jnp.asarray(basis, jnp.float32),
+                jnp.asarray(kw["extra_weights"]) * sel[None, ..., None],
+                jnp.asarray(kw["extra_frames"], jnp.float32),
+                jnp.asarray(sel),
+                damping=config.refine_damping,
+            )
+        )
+        fp = fp.copy()
+        fp[r[ok]] = np.maximum(
+            np.asarray(basis_lib.reconstruct(jnp.asarray(coeff_map[coords[ok, 0], coords[ok, 1]]), jnp.asarray(basis))),
+            0.0,
+        )
+    out = np.zeros((len(coords),) + fp.shape[1:], np.float32)
+    out[ok] = fp[r[ok]]
+    hist = np.asarray(res.residual)
     info = {
         "dot_residual": float(hist[-1]),
         "dot_residual_start": float(hist[0]),
