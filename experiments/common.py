@@ -98,7 +98,9 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
         dict(
             band_rows=16 if smoke else 32,
             batch=256 if smoke else 1024,
-            light_frames="psp",  # the captures the energy gains and the shape refinement fit
+            # The captures the energy gains and the shape refinement fit: the white and every PSP
+            # frame (smoke: the six HF ones, the same code at an eighth of the cost).
+            light_frames="hf" if smoke else "psp",
             gain_residual="object",
             refine_shapes=True,
         )
