@@ -229,7 +229,7 @@ def refine_coefficients_lowrank(
     iterations: int = 60,
 ) -> jax.Array:
     """Coefficients ``a + d`` whose footprints reproduce the view's own captures, the prediction
-    ``a`` as the prior (docs/fidelity.md, "Shapes from the view's captures"):
+    ``a`` as the prior (docs/fidelity.md, "Energy and shapes from the view's captures"):
 
         min_d  sum_e || m (splat(a + d, w_e) - E_e) ||^2 + lam ||d||^2
 

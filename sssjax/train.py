@@ -747,19 +747,11 @@ def train_and_evaluate(
         r, tile_values = len(basis), ds.k * ds.k * int(ds.meta["channels"])
 
         relative = parameterisation == DENSE_ENERGY
-        beta = float(config.loss.get("lowpass", 0.0))
-        metric = (
-            None
-            if beta <= 0
-            else jnp.asarray(dense_lib.lowpass_metric(basis, float(config.loss.get("lowpass_sigma", 2.0))))
-        )
 
         def footprint_term(params, batch):
             light = batch["light"] if relative else None
             pred = dense_lib.apply_dense(model, params, batch["inputs"], basis_size=r, light=light)
-            return dense_lib.dense_loss(
-                pred, batch["coeffs"], batch["weight"], tile_values=tile_values, metric=metric, metric_weight=beta
-            )
+            return dense_lib.dense_loss(pred, batch["coeffs"], batch["weight"], tile_values=tile_values)
 
         apply_view = jax.jit(
             lambda p, x, light: dense_lib.apply_dense(model, p, x, basis_size=r, light=light if relative else None)

@@ -24,7 +24,6 @@ from typing import Any, Callable
 
 import flax.linen as nn
 import jax
-import numpy as np
 import jax.numpy as jnp
 from jax import lax
 
@@ -126,33 +125,7 @@ def tile_predict(model: nn.Module, basis: Array, *, relative: bool = False) -> C
     return predict
 
 
-def lowpass_metric(basis: np.ndarray, sigma: float) -> np.ndarray:
-    """``G (C, R', R')``: the Gram matrix of the basis blurred by a Gaussian of ``sigma`` pixels
-    (on a canvas padded by ``3 sigma`` so no light is cut), ``G_rs = <g * B_r, g * B_s>`` per
-    channel. ``e^T G e`` is the squared error of a footprint's coefficient error ``e`` seen through
-    the blur: the part of the footprint error a smooth projector pattern relights (a relit pixel
-    sums a footprint times the pattern, so a smooth pattern sees the footprint's low frequencies;
-    docs/fidelity.md, "Where the U-Net's dB go")."""
-    from scipy import ndimage
-
-    b = np.asarray(basis, np.float64)
-    r, k, _, c = b.shape
-    pad = int(np.ceil(3 * sigma))
-    canvas = np.pad(b, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
-    blurred = ndimage.gaussian_filter(canvas, sigma=(0, sigma, sigma, 0), mode="constant")
-    flat = blurred.transpose(3, 0, 1, 2).reshape(c, r, -1)
-    return np.einsum("crd,csd->crs", flat, flat).astype(np.float32)
-
-
-def dense_loss(
-    pred: Array,
-    target: Array,
-    weight: Array,
-    *,
-    tile_values: int,
-    metric: Array | None = None,
-    metric_weight: float = 0.0,
-) -> Array:
+def dense_loss(pred: Array, target: Array, weight: Array, *, tile_values: int) -> Array:
     """Weighted mean squared footprint error of coefficient maps (orthonormal basis: the
     coefficient error equals the footprint error), per footprint value as the tile MSE.
 
@@ -161,16 +134,10 @@ def dense_loss(
       weight: ``(B, S, S)`` per-pixel weights (1 on supervised training pixels, 0 elsewhere).
       tile_values: ``K^2 C``, the values of one footprint.
 
-      metric, metric_weight: optional ``(C, R', R')`` :func:`lowpass_metric` and its weight
-        ``beta``: the error becomes ``||e||^2 + beta e^T G e`` per pixel and channel.
-
     Returns:
       ``sum_x w_x ||a_x - a*_x||^2 / (K^2 C sum_x w_x)``.
     """
-    e = pred - target
-    err = jnp.sum(jnp.square(e), axis=(-2, -1))
-    if metric is not None and metric_weight > 0:
-        err = err + metric_weight * jnp.einsum("...rc,crs,...sc->...", e, metric, e)
+    err = jnp.sum(jnp.square(pred - target), axis=(-2, -1))
     return jnp.sum(weight * err) / (jnp.maximum(jnp.sum(weight), 1.0) * tile_values)
 
 
