@@ -208,12 +208,7 @@ def energy_gains_lowrank(
     def fwd(g):
         return splat_planar(a, basis, weights * (g[None] * m)) * w
 
-    ones = jnp.ones(frames.shape[1:], coeffs.dtype)
-    transpose = jax.linear_transpose(fwd, ones)
-
-    def adj(r):
-        return transpose(r)[0]
-
+    adj = _adjoint(fwd, jnp.ones(frames.shape[1:], coeffs.dtype))
     return _solve_gains(fwd, adj, frames * w, mask, damping=damping, smoothness=smoothness, iterations=iterations)
 
 
@@ -258,12 +253,7 @@ def refine_coefficients_lowrank(
     def fwd(d):
         return splat_planar(to_planar(d * sel), basis, wm) * m
 
-    zero = jnp.zeros_like(coeffs)
-    transpose = jax.linear_transpose(fwd, zero)
-
-    def adj(r):
-        return transpose(r)[0]
-
+    adj = _adjoint(fwd, jnp.zeros_like(coeffs))
     b = frames * m - fwd(coeffs)
     diag = jnp.sum(jnp.abs(adj(fwd(jnp.ones_like(coeffs) * sel)))) / jnp.maximum(
         jnp.sum(sel) * coeffs.shape[2] * coeffs.shape[3], 1.0
@@ -274,6 +264,12 @@ def refine_coefficients_lowrank(
         return adj(fwd(x)) + lam * x * sel
 
     return coeffs + _cg(normal, adj(b), iterations) * sel
+
+
+def _adjoint(fwd: Callable, like: jax.Array) -> Callable:
+    """The adjoint of the linear map ``fwd`` at inputs shaped like ``like`` (``jax.linear_transpose``)."""
+    transpose = jax.linear_transpose(fwd, like)
+    return lambda r: transpose(r)[0]
 
 
 def _cg(normal: Callable, rhs: jax.Array, iterations: int) -> jax.Array:

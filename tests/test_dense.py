@@ -244,6 +244,11 @@ def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
     g1 = energy_gains(jnp.asarray(fp), wts, frames, mask, iterations=20)
     g2 = energy_gains_lowrank(coeffs, jnp.asarray(basis), wts, frames, mask, iterations=20)
     np.testing.assert_allclose(g2, g1, rtol=1e-3, atol=1e-4)
+    # compared inside the mask only (the default at inference), the two forms still agree
+    g3 = energy_gains(jnp.asarray(fp), wts, frames, mask, iterations=20, where=mask)
+    g4 = energy_gains_lowrank(coeffs, jnp.asarray(basis), wts, frames, mask, iterations=20, where=mask)
+    np.testing.assert_allclose(g4, g3, rtol=3e-3, atol=1e-4)  # float32 CG, fewer equations
+    assert not np.allclose(g3, g1, atol=1e-4)  # light outside the mask did move the first gains
 
 
 def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
