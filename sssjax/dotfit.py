@@ -592,8 +592,13 @@ def view_targets(
     targets (:mod:`sssjax.models.dense`).
     """
     from sssjax import splat as splat_lib
-    from sssjax.relight import energy_gains
+    from sssjax.relight import energy_gains, refine_coefficients_lowrank, residual_region
 
+    if config.background not in ("free", "delta"):
+        raise ValueError(f"data.target_fit.background={config.background!r}: expected 'delta' or 'free'")
+    if config.background == "delta" and object_mask is None:
+        raise ValueError("data.target_fit.background='delta' needs the object mask (object_mask)")
+    residual_region(config.gain_residual, None, key="data.target_fit.gain_residual")
     system = dot_system(
         correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing, shifts=dot_shifts, k=k
     )
@@ -627,13 +632,7 @@ def view_targets(
             coupling_window=config.coupling_window,
             channel_energy=white[system.pixels[:, 0], system.pixels[:, 1]],
         )
-    if config.background not in ("free", "delta"):
-        raise ValueError(f"data.target_fit.background={config.background!r}: expected 'delta' or 'free'")
-    if config.gain_residual not in ("object", "all"):
-        raise ValueError(f"data.target_fit.gain_residual={config.gain_residual!r}: expected 'object' or 'all'")
     if config.background == "delta":
-        if object_mask is None:
-            raise ValueError("data.target_fit.background='delta' needs the object mask (object_mask)")
         kw["background"] = ~np.asarray(object_mask, bool)[system.pixels[:, 0], system.pixels[:, 1]]
     res = fit_footprints(
         data,
@@ -651,16 +650,16 @@ def view_targets(
     row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))
     r = row[coords[:, 0], coords[:, 1]]
     fp = np.asarray(res.footprints)
+    ok = r >= 0
+    sel = np.zeros((h, w), bool)  # the returned pixels (the ones relighting will use)
+    sel[coords[ok, 0], coords[ok, 1]] = True
     gains = None
     if config.energy_gains and kw:
         # The low-rank fit leaves per-pixel energy errors the white/HF frames still see; a gain
-        # per pixel and channel of the returned pixels (the ones relighting will use) removes
-        # them (docs/fidelity.md: +3-4 dB on smooth patterns).
-        ok = r >= 0
+        # per pixel and channel of the returned pixels removes them (docs/fidelity.md: +3-4 dB on
+        # smooth patterns).
         full = np.zeros((h, w) + fp.shape[1:], np.float32)
         full[coords[ok, 0], coords[ok, 1]] = fp[r[ok]]
-        sel = np.zeros((h, w), bool)
-        sel[coords[ok, 0], coords[ok, 1]] = True
         gains = np.asarray(
             energy_gains(
                 jnp.asarray(full),
@@ -669,12 +668,11 @@ def view_targets(
                 jnp.asarray(sel),
                 damping=config.gain_damping,
                 iterations=config.gain_iterations,
-                where=None if config.gain_residual == "all" else jnp.asarray(sel),
+                where=residual_region(config.gain_residual, jnp.asarray(sel), key="data.target_fit.gain_residual"),
             )
         )
         fp = fp.copy()
         fp[r[ok]] *= gains[coords[ok, 0], coords[ok, 1]][:, None, None, :]
-    ok = r >= 0
     coeff_map = None
     if dense or (config.refine_shapes and kw):
         # The same footprints as the targets, as coefficients: those of the returned pixels, times
@@ -687,10 +685,6 @@ def view_targets(
     if config.refine_shapes and kw:
         # Then the coefficients themselves from the same captures, the fit as the prior, inside
         # the returned pixels (sssjax.relight.refine_coefficients_lowrank, what inference does).
-        from sssjax.relight import refine_coefficients_lowrank
-
-        sel = np.zeros((h, w), bool)
-        sel[coords[ok, 0], coords[ok, 1]] = True
         coeff_map = np.asarray(
             refine_coefficients_lowrank(
                 jnp.asarray(coeff_map),

@@ -266,6 +266,16 @@ def refine_coefficients_lowrank(
     return coeffs + _cg(normal, adj(b), iterations) * sel
 
 
+def residual_region(choice: str, mask: jax.Array | None, *, key: str) -> jax.Array | None:
+    """The ``where`` of :func:`energy_gains` for a config's ``choice``: ``"object"`` the object
+    ``mask`` (outside it the captures hold the background's own light, which no object footprint
+    explains; docs/fidelity.md, "The object's rim"), ``"all"`` None (every pixel); anything else
+    is an error naming the config ``key``."""
+    if choice not in ("object", "all"):
+        raise ValueError(f"{key}={choice!r}: expected 'object' or 'all'")
+    return mask if choice == "object" else None
+
+
 def _adjoint(fwd: Callable, like: jax.Array) -> Callable:
     """The adjoint of the linear map ``fwd`` at inputs shaped like ``like`` (``jax.linear_transpose``)."""
     transpose = jax.linear_transpose(fwd, like)

@@ -165,6 +165,9 @@ def view_model_predictor(
     return coefficient_predictor(*dense_coefficients(run_dir, config, params, view, scale=scale))
 
 
+GAIN_RESIDUAL_KEY = "config relight.gain_residual"
+
+
 def gain_options(config) -> dict[str, str]:
     """The run config's options of the energy gains at inference, as keywords of
     :func:`refined_coefficients` / :func:`refined_predictor`: ``relight.light_frames`` (the PSP
@@ -175,8 +178,10 @@ def gain_options(config) -> dict[str, str]:
     from sssjax.jobs.extract import light_frames
 
     frames = light_frames(config.relight.get("light_frames", "hf"), "config relight.light_frames")
+    from sssjax.relight import residual_region
+
     residual = config.relight.get("gain_residual", "object")
-    _residual_region(residual, None)
+    residual_region(residual, None, key=GAIN_RESIDUAL_KEY)
     shapes = config.relight.get("refine_shapes", True)
     if not isinstance(shapes, bool):
         raise ValueError(f"config relight.refine_shapes={shapes!r}: expected true or false")
@@ -216,27 +221,20 @@ def refined_coefficients(
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
     (:func:`sssjax.relight.energy_gains_lowrank`; the low-rank form of :func:`refined_predictor`,
     which never builds the ``(H, W, K, K, C)`` footprints). ``residual``: where the captures are
-    compared (:func:`_residual_region`). ``shapes`` (config ``relight.refine_shapes``): then the
+    compared (:func:`sssjax.relight.residual_region`). ``shapes`` (config ``relight.refine_shapes``): then the
     coefficients themselves are refined from the same captures, the gained prediction as the
     prior (:func:`sssjax.relight.refine_coefficients_lowrank`; inside the object mask)."""
-    from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank
+    from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank, residual_region
 
     captures, w = gain_captures(session, view, scale=scale, frames=frames)
     mask = jnp.asarray(view["mask"])
-    gains = energy_gains_lowrank(coeffs, basis, w, captures, mask, where=_residual_region(residual, mask))
+    gains = energy_gains_lowrank(
+        coeffs, basis, w, captures, mask, where=residual_region(residual, mask, key=GAIN_RESIDUAL_KEY)
+    )
     coeffs = coeffs * gains[:, :, None, :]
     if shapes:
         coeffs = refine_coefficients_lowrank(coeffs, basis, w, captures, mask)
     return coeffs
-
-
-def _residual_region(residual: str, mask: jax.Array | None) -> jax.Array | None:
-    """The pixels where the energy gains compare the captures: the object mask (outside it the
-    captures hold the background's own light, which no object footprint explains;
-    docs/fidelity.md, "The object's rim") or, with ``"all"``, every pixel."""
-    if residual not in ("object", "all"):
-        raise ValueError(f"config relight.gain_residual={residual!r}: expected 'object' or 'all'")
-    return mask if residual == "object" else None
 
 
 def lowrank_relighter(
@@ -374,14 +372,21 @@ def refined_predictor(
     captures (:func:`sssjax.dotfit.crosstalk_estimate`). ``shapes`` is accepted for the keywords
     of :func:`gain_options` and ignored: refining the shapes needs a coefficient map (a run with a
     basis, :func:`refined_coefficients`); a footprint run gets the gains only."""
-    from sssjax.relight import energy_gains, predict_footprints
+    from sssjax.relight import energy_gains, predict_footprints, residual_region
 
     mask = view["mask"]
     captures, w = gain_captures(session, view, scale=scale, frames=frames)
     fp = predict_footprints(fn, **model_inputs(view, scale), k=k, batch=batch)
     m = jnp.asarray(mask)
     gains = np.asarray(
-        energy_gains(jnp.asarray(fp), w, captures, m, smoothness=smoothness, where=_residual_region(residual, m))
+        energy_gains(
+            jnp.asarray(fp),
+            w,
+            captures,
+            m,
+            smoothness=smoothness,
+            where=residual_region(residual, m, key=GAIN_RESIDUAL_KEY),
+        )
     )
 
     def predict(x_in, e_in, centres):
