@@ -33,10 +33,12 @@ def relit_terms(config, meta):
     if config.loss.weights.relit <= 0:
         return None
     from sssjax import relit_loss
+    from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs import relit_views
 
+    pipeline = RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json")
     views = [
-        relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"])
+        relit_views.load_relit_view(Session(v["session"], pipeline=pipeline), target_scale=meta["target_scale"])
         for v in meta["views"]
         if v["name"] in config.sim.train_views
     ]

@@ -5,18 +5,24 @@ Same sessions, same model and step budget for every variant; each is scored on t
 view (soap/back) and the unseen object (soap2) against the noiseless expected capture, beside
 the pipeline ceiling (true footprints through the decoded geometry).
 
-    python experiments/ablate_targets.py [size=smoke|default] [steps=N] [only=crop,r8]
+    python experiments/ablate_targets.py [size=smoke|default] [steps=N] [only=crop+r8]
         [data_from=runs/demo]   # reuse the demo's sessions
 
-Writes runs/ablate_targets/table.md (rewritten after every variant).
+Each variant's row is kept in runs/ablate_targets/rows_SIZE.json (a rerun replaces it), and
+runs/ablate_targets/table_SIZE.md is rewritten from every stored row after each variant, so
+variants can be run in separate calls. A run with a relit-term variant (``r8_dots``) trains on
+one XLA CPU device: on two, the replicated relit term's all-reduce exceeds XLA's 40 s
+rendezvous timeout and aborts the process (docs/fidelity.md, "Target ablation").
 """
 
+import hashlib
 import json
 import sys
 import time
 from pathlib import Path
 
 import common
+import ml_collections
 from sssjax.config import parse_arg
 
 RIM_FREE = dict(background="free", gain_residual="all")
@@ -56,14 +62,18 @@ def _means(ev, method, against):
 
 def main(argv):
     opts = parse_arg(",".join(argv))
+    only = str(opts.get("only", "")).split("+") if opts.get("only") else list(VARIANTS)
+    unknown = [n for n in only if n not in VARIANTS]
+    if unknown:
+        raise SystemExit(
+            f"only={opts['only']!r}: unknown variant(s) {unknown}; expected '+'-joined names of {list(VARIANTS)}"
+        )
     if "jax" not in sys.modules:
         from sssjax.hostdevices import configure_host_devices
 
-        configure_host_devices()
+        configure_host_devices(count=1 if any(VARIANTS[n].get("dots") for n in only) else None)
     from hw.simulate import simulate
-    from sssjax import dotfit, relit_loss
-    from sssjax.jobs import relit_views
-    from sssjax.io.dataset import FootprintDataset
+    from sssjax import dotfit
     from sssjax.io.session import RawPipeline
     from sssjax.jobs.evaluate import run_evaluate
     from sssjax.jobs.extract import run_extract
@@ -92,8 +102,8 @@ def main(argv):
         )
         sessions.append(str(p))
     pipeline = RawPipeline(median_size=base.data.median_size, demosaic=base.data.demosaic)
-    only = str(opts.get("only", "")).split("+") if opts.get("only") else list(VARIANTS)
-    rows = []
+    rows_file = root / f"rows_{size}.json"
+    rows = json.loads(rows_file.read_text()) if rows_file.exists() else {}
     for name in only:
         spec = VARIANTS[name]
         t0 = time.time()
@@ -102,10 +112,14 @@ def main(argv):
             if spec["targets"] == "crop"
             else f"consistent_r{spec['rank']}" + (f"_{spec['fit']}" if spec.get("fit") else "")
         )
-        ds_dir = root / f"dataset_{ds_name}"
+        extra = {"full": common.FULL_FIT, "rimfree": RIM_FREE}.get(spec.get("fit"), {})
+        fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8)), **extra))
+        # Folders named by what built them, so a changed default never reuses a stale dataset or run.
+        recipe = {"size": size, "sessions": sessions, "pipeline": pipeline.to_dict(), "targets": spec["targets"]}
+        if spec["targets"] != "crop":
+            recipe["fit"] = fit._asdict()
+        ds_dir = root / f"dataset_{ds_name}_{_digest(recipe)}"
         if not (ds_dir / "dataset.json").exists():
-            extra = {"full": common.FULL_FIT, "rimfree": RIM_FREE}.get(spec.get("fit"), {})
-            fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8)), **extra))
             run_extract(
                 sessions,
                 str(ds_dir),
@@ -121,53 +135,52 @@ def main(argv):
         c.data.targets = spec["targets"]
         c.data.split.heldout_views = list(base.sim.test_views)
         c.data.split.heldout_objects = sorted({v.split("/")[0] for v in base.sim.unseen_views})
-        extra = None
-        if spec.get("dots"):
+        if spec.get("dots"):  # the relit-image loss on the training views' dot frames (sssjax.train.config_terms)
             c.loss.weights.relit = float(spec["dots"])
             c.loss.relit_sequences = ("dots",)
-            meta = FootprintDataset(ds_dir).meta
-            rv = [
-                relit_views.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=("dots",))
-                for v in meta["views"]
-                if v["name"] in base.sim.train_views
-            ]
-            extra = {"relit": relit_loss.make_relit_term(rv, k=int(meta["k"]), patterns_per_step=8)}
-        work = root / name
-        train_and_evaluate(c, work, extra_terms=extra, progress=False)
+            c.loss.relit = ml_collections.ConfigDict(dict(crop=16, patterns_per_step=8))
+        work = root / f"{name}_{_digest([recipe, c.to_dict()])}"  # an interrupted run resumes
+        train_and_evaluate(c, work, progress=False)
         ev = run_evaluate(work, work / "eval", progress=False)
         target_method = "crop" if spec["targets"] == "crop" else "consistent"
-        rows.append(
-            (
-                name,
-                _means(ev, "unet", "noiseless"),
-                _means(ev, target_method, "noiseless"),
-                _means(ev, "ceiling_pipeline", "noiseless"),
-                time.time() - t0,
-            )
-        )
-        (root / "table.md").write_text(table(rows, size, c.train.steps))
+        rows[name] = {
+            "steps": int(c.train.steps),
+            "seconds": time.time() - t0,
+            **{
+                col: {"/".join(k): v for k, v in _means(ev, method, "noiseless").items()}
+                for col, method in (
+                    ("unet", "unet"),
+                    ("unet_gains", "unet_refined"),
+                    ("targets", target_method),
+                    ("ceiling", "ceiling_pipeline"),
+                )
+            },
+        }
+        rows_file.write_text(json.dumps(rows, indent=1))
+        (root / f"table_{size}.md").write_text(table(rows, size))
         print(f"{name}: done in {time.time() - t0:.0f} s", flush=True)
-    print(table(rows, size, c.train.steps))
-    (root / "rows.json").write_text(json.dumps([(r[0], {str(k): v for k, v in r[1].items()}) for r in rows], indent=1))
+    print(table(rows, size))
 
 
-def table(rows, size, steps):
-    keys = [
-        ("heldout_view", "smooth"),
-        ("heldout_view", "fine"),
-        ("heldout_object", "smooth"),
-        ("heldout_object", "fine"),
-    ]
-    head = " | ".join(f"{r.replace('heldout_', '')} {k}" for r, k in keys)
+def _digest(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def table(rows, size):
+    """Markdown of the stored rows (``{variant: {column: {"role/kind": dB}}}``), in VARIANTS order."""
+    keys = ["heldout_view/smooth", "heldout_view/fine", "heldout_object/smooth", "heldout_object/fine"]
+    cols = [("unet", "U-Net"), ("unet_gains", "U-Net + gains"), ("targets", "targets"), ("ceiling", "ceiling")]
+    head = " | ".join(k.replace("heldout_", "").replace("/", " ") for k in keys)
     lines = [
-        f"# Target ablation ({size}, {steps} steps); relit PSNR (dB) vs the noiseless capture, mean per kind",
+        f"# Target ablation ({size}); relit PSNR (dB) vs the noiseless capture, mean per kind",
         "",
-        f"| variant | U-Net: {head} | targets: {head} | ceiling: {head} | s |",
-        "|---|" + "---|" * (3 * len(keys) + 1),
+        "| variant | steps | " + " | ".join(f"{label}: {head}" for _, label in cols) + " | s |",
+        "|---|---|" + "---|" * (len(cols) * len(keys) + 1),
     ]
-    for name, unet, tgt, ceil, sec in rows:
-        cells = [f"{d.get(k, float('nan')):.2f}" for d in (unet, tgt, ceil) for k in keys]
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {sec:.0f} |")
+    for name in [n for n in VARIANTS if n in rows]:
+        r = rows[name]
+        cells = [f"{r.get(col, {}).get(k, float('nan')):.2f}" for col, _ in cols for k in keys]
+        lines.append(f"| {name} | {r['steps']} | " + " | ".join(cells) + f" | {r['seconds']:.0f} |")
     return "\n".join(lines) + "\n"
 
 

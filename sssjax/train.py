@@ -617,12 +617,18 @@ def config_terms(
         crop = int(relit_cfg.get("crop", 16)) if relit_cfg is not None else 16
         pps = int(relit_cfg.get("patterns_per_step", 0) or 0) if relit_cfg is not None else 0
         if relit_views is None:
+            from sssjax.io.session import RawPipeline, Session
             from sssjax.jobs import relit_views as rv
 
+            pipeline = RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json")
             held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
             seqs = tuple(config.loss.get("relit_sequences", ("psp_hf", "relight")))
             relit_views = [
-                rv.load_relit_view(v["session"], target_scale=meta["target_scale"], sequences=seqs)
+                rv.load_relit_view(
+                    Session(v["session"], pipeline=pipeline),
+                    target_scale=meta["target_scale"],
+                    sequences=seqs,
+                )
                 for v in meta["views"]
                 if v["name"] not in held and v["object"] not in held
             ]

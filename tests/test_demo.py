@@ -105,3 +105,59 @@ def test_session_without_pattern_captures_explains(tmp_path, demo):
     session = Session(no_calib)
     with pytest.raises(SessionError, match="no calibration \\(R/G/B/W\\) captures"):
         evaluate_bare(session)
+
+
+def test_later_stages_read_sessions_through_the_datasets_raw_pipeline(tmp_path, demo, monkeypatch):
+    """A dataset extracted with a non-default raw pipeline (its dataset.json ``raw_pipeline``) is
+    evaluated, relit and trained on through that pipeline, not the default one: the decoded
+    geometry and captures are the ones its targets were fitted to. A malformed entry is an error
+    naming the dataset.json."""
+    import shutil
+
+    from sssjax import train as train_lib
+    from sssjax.io import session as session_lib
+    from sssjax.jobs import evaluate as evaluate_lib
+    from sssjax.jobs import relight as relight_lib
+    from sssjax.jobs.adapt import load_run_config
+
+    out, _ = demo
+    ds, run = tmp_path / "dataset", tmp_path / "run"
+    shutil.copytree(out / "dataset", ds)
+    shutil.copytree(out / "run", run)
+    meta = json.loads((ds / "dataset.json").read_text())
+    meta["raw_pipeline"] = {"median_size": 3, "demosaic": "bilinear"}
+    (ds / "dataset.json").write_text(json.dumps(meta))
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["data"]["dataset"] = str(ds)
+    (run / "config.json").write_text(json.dumps(cfg))
+    want = session_lib.RawPipeline(median_size=3, demosaic="bilinear")
+
+    class Opened(Exception):
+        pass
+
+    def spy(root, *, pipeline=session_lib.RawPipeline()):
+        raise Opened(pipeline)
+
+    session = meta["views"][0]["session"]
+    for module, call in (
+        (relight_lib, lambda: relight_lib.run_relight(str(run), session, [], str(tmp_path / "relit"))),
+        (evaluate_lib, lambda: evaluate_lib.run_evaluate(run, tmp_path / "eval", progress=False)),
+    ):
+        monkeypatch.setattr(module, "Session", spy)
+        with pytest.raises(Opened) as e:
+            call()
+        assert e.value.args[0] == want, module.__name__
+    monkeypatch.setattr(session_lib, "Session", spy)
+    c, _ = load_run_config(run)
+    c.loss.weights.relit = 1.0
+    with pytest.raises(Opened) as e:
+        train_lib.config_terms(c, meta)
+    assert e.value.args[0] == want
+
+    assert session_lib.RawPipeline.from_meta({}) == session_lib.RawPipeline()
+    assert session_lib.RawPipeline.from_meta({"raw_pipeline": want.to_dict()}) == want
+    for bad in ({"demosaic": "malvar2004", "gamma": 2.2}, ["malvar2004"]):
+        with pytest.raises(
+            session_lib.SessionError, match="x/dataset.json: raw_pipeline=.*expected an object with keys"
+        ):
+            session_lib.RawPipeline.from_meta({"raw_pipeline": bad}, "x/dataset.json")

@@ -65,6 +65,19 @@ class RawPipeline:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_meta(cls, meta: Mapping[str, Any], source: str = "dataset.json") -> "RawPipeline":
+        """The pipeline a dataset was extracted with (its ``raw_pipeline`` entry; absent: the
+        default). Every later stage that reads the dataset's sessions (evaluate, relight, the
+        relit loss, adapt) opens them through it, so their decoded geometry and captures are the
+        ones the targets were fitted to. A malformed entry is a :class:`SessionError` naming
+        ``source``."""
+        raw = meta.get("raw_pipeline", {})
+        fields = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(raw, Mapping) or set(raw) - fields:
+            raise SessionError(f"{source}: raw_pipeline={raw!r}: expected an object with keys among {sorted(fields)}")
+        return cls(**raw)
+
 
 def _fsync_dir(path: Path) -> None:
     try:

@@ -202,7 +202,7 @@ def run_adapt(
         )
     config, meta = load_run_config(run_dir)
     k, cin, scale = int(meta["k"]), int(meta["in_channels"]), float(meta["target_scale"])
-    session = Session(session_dir, pipeline=RawPipeline(**meta.get("raw_pipeline", {})))
+    session = Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
     holdout = list(holdout)
     seqs = ("psp_hf", "relight", "calib") if session.select("relight") else ("psp_hf", "calib")
     records = relit_views.relit_records(session, sequences=seqs)

@@ -33,7 +33,7 @@ from sssjax import baselines, color, metrics, patterns as pattern_lib
 from sssjax.io import images
 from sssjax.io.ground_truth import has_ground_truth, read_ground_truth
 from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
-from sssjax.io.session import Session, SessionError
+from sssjax.io.session import RawPipeline, Session, SessionError
 from sssjax.jobs.decode import correspondence_preview
 from sssjax.jobs.relight import (
     gain_options,
@@ -491,7 +491,7 @@ def run_evaluate(
     view_ids = np.asarray(ds.arrays["view_id"])
     for vi, v in enumerate(tqdm(ds.meta["views"], desc="evaluate", unit="view", disable=not progress)):
         name = v["name"]
-        session = Session(v["session"])
+        session = Session(v["session"], pipeline=RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json"))
         view = view_inputs(session)
         # A dense run: one pass of the model per view, its maps (and their energy-refined copy) read
         # per pixel for the footprint metrics and relit by FFT convolutions (sssjax.lowrank).

@@ -24,7 +24,7 @@ import numpy as np
 from sssjax import color, footprints as fp_extract, metrics
 from sssjax.io import images
 from sssjax.io.dataset import FootprintDataset
-from sssjax.io.session import Session, SessionError, read_pattern
+from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern
 from sssjax.jobs.decode import DecodeConfig, decode_session
 from sssjax.models import dense as dense_lib
 from sssjax.relight import make_model_predict, relight_streamed
@@ -421,7 +421,7 @@ def run_relight(
             )
         seen[n] = str(p)
     config, meta, params, predict, step = load_run(run_dir)
-    session = Session(session_dir)
+    session = Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
     k, scale = int(meta["k"]), float(meta["target_scale"])
     band_rows = band_rows or int(config.relight.get("band_rows", 16))
     batch = batch or int(config.relight.get("batch", 512))
