@@ -33,7 +33,7 @@ VARIANTS = {
     "r16": dict(targets="consistent", rank=16),
     "r8_dots": dict(targets="consistent", rank=8, dots=0.5),
     "r8_full": dict(targets="consistent", rank=8, fit="full"),  # common.FULL_FIT: every capture fitted
-    # Session 8's fit: background pixels with the whole basis, gains compared everywhere
+    # The fit before the rim changes: background pixels with the whole basis, gains compared everywhere
     # (docs/fidelity.md, "The object's rim").
     "r8_rimfree": dict(targets="consistent", rank=8, fit="rimfree"),
 }
@@ -150,7 +150,7 @@ def main(argv):
                 col: {"/".join(k): v for k, v in _means(ev, method, "noiseless").items()}
                 for col, method in (
                     ("unet", "unet"),
-                    ("unet_gains", "unet_refined"),
+                    ("unet_refined", "unet_refined"),
                     ("targets", target_method),
                     ("ceiling", "ceiling_pipeline"),
                 )
@@ -169,7 +169,7 @@ def _digest(obj) -> str:
 def table(rows, size):
     """Markdown of the stored rows (``{variant: {column: {"role/kind": dB}}}``), in VARIANTS order."""
     keys = ["heldout_view/smooth", "heldout_view/fine", "heldout_object/smooth", "heldout_object/fine"]
-    cols = [("unet", "U-Net"), ("unet_gains", "U-Net + gains"), ("targets", "targets"), ("ceiling", "ceiling")]
+    cols = [("unet", "U-Net"), ("unet_refined", "U-Net refined"), ("targets", "targets"), ("ceiling", "ceiling")]
     head = " | ".join(k.replace("heldout_", "").replace("/", " ") for k in keys)
     lines = [
         f"# Target ablation ({size}); relit PSNR (dB) vs the noiseless capture, mean per kind",
