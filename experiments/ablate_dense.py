@@ -38,12 +38,14 @@ def predict_time(run_dir: Path, session_dir: str) -> float:
     """Seconds to predict every masked pixel's footprint of one view (after a warm-up call)."""
     import numpy as np
 
-    from sssjax.io.session import Session
+    from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.relight import load_run, view_inputs, view_model_predictor
     from sssjax.relight import predict_footprints
 
     config, meta, params, predict, _ = load_run(run_dir)
-    view = view_inputs(Session(session_dir))
+    view = view_inputs(
+        Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
+    )
     k, scale, batch = int(meta["k"]), float(meta["target_scale"]), int(config.relight.batch)
     times = []
     for _ in range(2):

@@ -484,6 +484,7 @@ def run_evaluate(
     band_rows = int(config.relight.get("band_rows", 16))
     batch = int(config.relight.get("batch", 512))
     gains = gain_options(config)  # how the energy gains fit the view's captures
+    pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")  # the one the targets were fitted through
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
@@ -491,7 +492,7 @@ def run_evaluate(
     view_ids = np.asarray(ds.arrays["view_id"])
     for vi, v in enumerate(tqdm(ds.meta["views"], desc="evaluate", unit="view", disable=not progress)):
         name = v["name"]
-        session = Session(v["session"], pipeline=RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json"))
+        session = Session(v["session"], pipeline=pipeline)
         view = view_inputs(session)
         # A dense run: one pass of the model per view, its maps (and their energy-refined copy) read
         # per pixel for the footprint metrics and relit by FFT convolutions (sssjax.lowrank).
