@@ -22,7 +22,11 @@ demo: $(STAMP)
 demo-smoke: $(STAMP)
 	$(BIN)/sssjax demo --smoke --out runs/demo-smoke
 
-PYTEST := $(BIN)/python -m pytest
+# Two worker processes (pytest-xdist): most of the suite's time is XLA compiles, which run on
+# one core each. A test file stays on one worker, so its module fixtures are built once;
+# PYTEST_WORKERS=0 runs everything in this process.
+PYTEST_WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile
 
 test: $(STAMP)
 	$(PYTEST) tests

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -152,3 +155,15 @@ def smoke_train_config(dataset, **overrides):
         section, name = key.split("__")
         c[section][name] = value
     return c
+
+
+def filtered_session(src: Path, dst: Path, drop: tuple[str, ...]) -> Path:
+    """A copy of a session (frames linked, not copied) without the frame lines of ``drop``."""
+    dst.mkdir(parents=True)
+    shutil.copy(src / "session.json", dst / "session.json")
+    lines = [l for l in (src / "frames.jsonl").read_text().splitlines() if json.loads(l)["sequence"] not in drop]
+    (dst / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    for sub in src.iterdir():
+        if sub.is_dir() and sub.name != "gt":
+            (dst / sub.name).symlink_to(sub.resolve(), target_is_directory=True)
+    return dst

@@ -69,18 +69,22 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
         print(json.dumps({{"devices": jax.local_device_count(),
                           "loss": [m["loss"] for m in read_metrics(sys.argv[1]) if m["split"] == "train"]}}))
     """)
-    out = {}
-    for n in (1, 4):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        r = subprocess.run(
+    # Both processes at once: each is mostly single-threaded XLA compiles.
+    procs = {
+        n: subprocess.Popen(
             [sys.executable, "-c", script, str(tmp_path / f"d{n}")],
-            env=env,
-            capture_output=True,
+            env=dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}"),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
             text=True,
-            timeout=600,
         )
-        assert r.returncode == 0, r.stderr[-2000:]
-        out[n] = json.loads(r.stdout.strip().splitlines()[-1])
+        for n in (1, 4)
+    }
+    out = {}
+    for n, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=600)
+        assert proc.returncode == 0, stderr[-2000:]
+        out[n] = json.loads(stdout.strip().splitlines()[-1])
     assert out[4]["devices"] == 4 and out[1]["devices"] == 1
     # The first step's loss is the same forward pass on the same parameters: equal to float32
     # rounding. Sharded gradients are then summed in another order (per-device partial sums,
