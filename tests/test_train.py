@@ -16,13 +16,14 @@ from sssjax.train import NonFiniteLoss, mean_footprint_baseline, read_metrics, t
 
 @pytest.mark.parametrize("parameterisation, bound", [("raw", 0.8), ("energy_shape", 0.9)])
 def test_training_beats_mean_footprint(tmp_path, smoke_dataset, parameterisation, bound):
-    """A short smoke training run (300 steps, the paper's random 85:15 split) brings the
+    """A short smoke training run (150 steps, the paper's random 85:15 split) brings the
     test-split footprint MSE below that of predicting the training mean footprint everywhere:
     under 0.8x for the paper's raw footprints, under 0.9x with the measured energy
-    (energy_shape). Measured here: 0.72x and 0.81x. With the dot-consistent targets, whose
+    (energy_shape). Measured here: 0.64x and 0.68x. With the dot-consistent targets, whose
     energies are fitted to reproduce the white/HF captures (light leaving a pixel), the measured
-    light arriving at the pixel is a worse energy than it was for crop targets (0.68x then)."""
-    config = smoke_train_config(smoke_dataset, train__steps=300, train__eval_every=300)
+    light arriving at the pixel is a worse energy than the network's own (energy_shape behind
+    raw)."""
+    config = smoke_train_config(smoke_dataset, train__steps=150, train__eval_every=150)
     config.data.split.kind = "random"
     config.model.parameterisation = parameterisation
     res = train_and_evaluate(config, tmp_path / "run", progress=False)
