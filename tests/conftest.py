@@ -95,6 +95,7 @@ HEAVY = {
     "tests/test_relit_loss.py::test_ground_truth_footprints_give_zero_loss",
     "tests/test_relit_loss.py::test_relit_term_over_views",
     "tests/test_relit_loss.py::test_sampled_crops_overlap_the_object",
+    "tests/test_relit_loss.py::test_training_with_relit_term_lowers_relit_loss",
     "tests/test_sim.py::test_decoding_recovers_ground_truth_correspondence",
     "tests/test_sim.py::test_noisy_runs_are_deterministic",
     "tests/test_sim.py::test_raw_session_is_mosaiced_12_bit",
