@@ -82,10 +82,16 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
         for n in (1, 4)
     }
     out = {}
-    for n, proc in procs.items():
-        stdout, stderr = proc.communicate(timeout=600)
-        assert proc.returncode == 0, stderr[-2000:]
-        out[n] = json.loads(stdout.strip().splitlines()[-1])
+    try:
+        for n, proc in procs.items():
+            stdout, stderr = proc.communicate(timeout=600)
+            assert proc.returncode == 0, stderr[-2000:]
+            out[n] = json.loads(stdout.strip().splitlines()[-1])
+    finally:  # a timeout or a failed assertion leaves no process behind (as subprocess.run's kill did)
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
     assert out[4]["devices"] == 4 and out[1]["devices"] == 1
     # The first step's loss is the same forward pass on the same parameters: equal to float32
     # rounding. Sharded gradients are then summed in another order (per-device partial sums,
