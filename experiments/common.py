@@ -13,7 +13,13 @@ import ml_collections
 # footprint-centre shape across channels (docs/fidelity.md, "soap/back: where the targets' last dB
 # go": +0.4 dB on average over the demo's test patterns, 1.75x the fit time).
 DEFAULT_FIT = dict(
-    light_frames="hf", mosaic=False, coupling=0.0, coupling_window=0, background="delta", gain_residual="object"
+    light_frames="hf",
+    mosaic=False,
+    coupling=0.0,
+    coupling_window=0,
+    background="delta",
+    gain_residual="object",
+    redemosaic="",
 )
 FULL_FIT = dict(light_frames="psp", mosaic=True, coupling=1.0, coupling_window=3)
 # (The energy gains and shape refinement at inference fit every PSP capture by default: relight.light_frames.)

@@ -468,6 +468,12 @@ def fit_footprints(
                 f"background: the basis does not span the centre impulse (error {err:.2g}); fit it with deltas >= 1"
             )
         free[background] = 0.0
+        if init is not None:  # a background pixel's start is its energy per channel, first coefficient
+            a0 = np.array(a0)
+            energy = np.einsum("nrc,rc->nc", a0[background], delta) / np.maximum(np.sum(delta * delta, 0), 1e-12)
+            a0[background] = 0.0
+            a0[background, 0] = energy
+            a0 = jnp.asarray(a0)
         pairs = pairs[background[pairs[:, 0]] == background[pairs[:, 1]]]
     pairs = jnp.asarray(pairs, jnp.int32)
     dense = None if extra_frames is None else jnp.asarray(extra_frames, jnp.float32)
@@ -550,6 +556,40 @@ class TargetFitConfig(NamedTuple):
     gain_residual: str = "object"  # where the gains compare the captures: the "object" mask or "all" pixels
     refine_shapes: bool = False  # then the coefficients refined from the same captures (the fit as the prior)
     refine_damping: float = 0.03  # its damping (sssjax.relight.refine_coefficients_lowrank)
+    # Model-guided re-demosaicing (residual interpolation, redemosaic_frames): after the fit, the
+    # dot, white and PSP frames are demosaiced again as the fit's render plus this method's demosaic
+    # of the residual at the measured samples, and the fit goes on from there, `redemosaic_passes`
+    # times. "" is off; a Bayer session only (docs/fidelity.md, "The rim's last dB").
+    redemosaic: str = ""
+    redemosaic_passes: int = 1
+
+
+def redemosaic_frames(frames: jax.Array, render: jax.Array, *, cfa: str, method: str = "bilinear") -> jax.Array:
+    """Captures demosaiced again around a model's render: ``render + demosaic(mosaic(frames - render))``.
+
+    Residual interpolation: a demosaic interpolates each unmeasured sample from its neighbours,
+    which is biased where the image has sharp structure (an object's edge, a dot). Where a model
+    ``render`` of the same frame holds that structure, the residual at the measured samples is
+    smooth, and interpolating it instead keeps the samples the sensor measured exactly while the
+    unmeasured ones follow the model.
+
+    Args:
+      frames: ``(F, H, W, 3)`` demosaiced captures (camera colours; a demosaic keeps the measured
+        samples, so ``frames`` at them are the mosaic's values).
+      render: ``(F, H, W, 3)`` the model's expected captures in the same units and colours.
+      cfa: the sensor's Bayer layout; method: the demosaic of the residual (:func:`sssjax.raw.demosaic`).
+
+    Returns ``(F, H, W, 3)``; equals ``frames`` at the measured samples.
+    """
+    from sssjax import raw
+
+    frames = jnp.asarray(frames, jnp.float32)
+    render = jnp.asarray(render, jnp.float32)
+    if frames.shape != render.shape or frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"frames {frames.shape} and render {render.shape}: expected the same (F, H, W, 3)")
+    sampling = raw.cfa_masks(frames.shape[1:3], cfa=cfa).astype(jnp.float32)
+    residual = jnp.sum((frames - render) * sampling, axis=-1)
+    return render + jax.vmap(lambda r: raw.demosaic(r, cfa=cfa, method=method))(residual)
 
 
 def view_targets(
@@ -599,6 +639,17 @@ def view_targets(
     if config.background == "delta" and object_mask is None:
         raise ValueError("data.target_fit.background='delta' needs the object mask (object_mask)")
     residual_region(config.gain_residual, None, key="data.target_fit.gain_residual")
+    if config.redemosaic:
+        from sssjax.raw import DEMOSAIC_METHODS
+
+        if config.redemosaic not in DEMOSAIC_METHODS:
+            raise ValueError(
+                f"data.target_fit.redemosaic={config.redemosaic!r}: expected '' (off) or one of {DEMOSAIC_METHODS}"
+            )
+        if config.mosaic:
+            raise ValueError("data.target_fit.redemosaic needs mosaic=False (a mosaic fit never sees the demosaic)")
+        if not isinstance(config.redemosaic_passes, (int, np.integer)) or config.redemosaic_passes < 1:
+            raise ValueError(f"data.target_fit.redemosaic_passes={config.redemosaic_passes!r}: expected an int >= 1")
     system = dot_system(
         correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing, shifts=dot_shifts, k=k
     )
@@ -623,7 +674,7 @@ def view_targets(
             extra_weight=config.extra_weight,
         )
     if config.coupling > 0:
-        flat = [i for i, p in enumerate(extra_patterns if kw else ()) if np.all(np.asarray(p) == 1)]
+        flat = [i for i, p in enumerate(extra_patterns if "extra_frames" in kw else ()) if np.all(np.asarray(p) == 1)]
         if not flat:
             raise ValueError("the channel coupling needs the white frame (extra_frames) for the pixels' colour")
         white = kw["extra_frames"][flat[-1]]
@@ -645,6 +696,32 @@ def view_targets(
         **kw,
         **kwm,
     )
+    if config.redemosaic and cfa is not None:
+        # Residual interpolation around the fit (docs/fidelity.md, "The rim's last dB"): the render
+        # of every fitted pixel (the table's deltas too), in camera colours, holds the dots' and the
+        # object edge's sharp structure that a demosaic interpolates with a bias.
+        mix_t = (np.eye(3, dtype=np.float32) if crosstalk is None else np.asarray(crosstalk, np.float32)).T
+        b = jnp.asarray(basis, jnp.float32)
+        for _ in range(int(config.redemosaic_passes)):
+            fp_all = basis_lib.reconstruct(res.coeffs, b)
+            render = render_dots(fp_all, **system_arrays(system)) @ mix_t
+            data = np.asarray(redemosaic_frames(dot_frames, render, cfa=cfa, method=config.redemosaic))
+            data = data if unmix is None else data @ unmix
+            if "extra_frames" in kw:
+                px = jnp.asarray(system.pixels, jnp.int32)
+                er = splat_basis(res.coeffs, px, jnp.asarray(kw["extra_weights"]), b, shape=tuple(fit_mask.shape))
+                e = np.asarray(redemosaic_frames(extra_frames, er @ mix_t, cfa=cfa, method=config.redemosaic))
+                kw["extra_frames"] = e if unmix is None else e @ unmix
+            res = fit_footprints(
+                data,
+                system,
+                basis,
+                init=np.asarray(fp_all),
+                damping=config.damping,
+                smoothness=config.smoothness,
+                iterations=config.iterations,
+                **kw,
+            )
     h, w = fit_mask.shape
     row = -np.ones((h, w), np.int64)
     row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))
@@ -654,7 +731,7 @@ def view_targets(
     sel = np.zeros((h, w), bool)  # the returned pixels (the ones relighting will use)
     sel[coords[ok, 0], coords[ok, 1]] = True
     gains = None
-    if config.energy_gains and kw:
+    if config.energy_gains and "extra_frames" in kw:
         # The low-rank fit leaves per-pixel energy errors the white/HF frames still see; a gain
         # per pixel and channel of the returned pixels removes them (docs/fidelity.md: +3-4 dB on
         # smooth patterns).
@@ -674,7 +751,7 @@ def view_targets(
         fp = fp.copy()
         fp[r[ok]] *= gains[coords[ok, 0], coords[ok, 1]][:, None, None, :]
     coeff_map = None
-    if dense or (config.refine_shapes and kw):
+    if dense or (config.refine_shapes and "extra_frames" in kw):
         # The same footprints as the targets, as coefficients: those of the returned pixels, times
         # the same gains (a gain scales a pixel's coefficients of its channel).
         coeff_map = np.zeros((h, w) + tuple(res.coeffs.shape[1:]), np.float32)
@@ -682,7 +759,7 @@ def view_targets(
         if gains is not None:
             a = a * gains[coords[ok, 0], coords[ok, 1]][:, None, :]
         coeff_map[coords[ok, 0], coords[ok, 1]] = a
-    if config.refine_shapes and kw:
+    if config.refine_shapes and "extra_frames" in kw:
         # Then the coefficients themselves from the same captures, the fit as the prior, inside
         # the returned pixels (sssjax.relight.refine_coefficients_lowrank, what inference does).
         coeff_map = np.asarray(

@@ -459,3 +459,80 @@ def test_shape_refinement_recovers_footprints_from_the_views_psp_captures(ideal_
     assert _psnr(after, ref, obj) > _psnr(before, ref, obj) + 3.0, (_psnr(after, ref, obj), _psnr(before, ref, obj))
     same = np.asarray(refine_coefficients_lowrank(jnp.asarray(truth), b, w, frames, m))
     np.testing.assert_allclose(same[obj], truth[obj], atol=1e-4 * np.abs(truth).max())
+
+
+def test_redemosaic_frames_keep_the_samples_and_recover_a_rendered_image():
+    """Residual interpolation keeps every measured sample of the captures; around the image a
+    Bayer sensor saw it returns that image exactly, around a zero render it is the plain demosaic
+    (colour-demosaicing's Malvar, as sssjax.raw implements it)."""
+    from sssjax import raw
+
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(0.0, 1.0, (2, 16, 16, 3)).astype(np.float32)
+    sampling = np.asarray(raw.cfa_masks((16, 16), cfa="RGGB"), np.float32)
+    mosaic = (truth * sampling).sum(-1)
+    frames = np.stack([np.asarray(raw.demosaic(m, cfa="RGGB", method="malvar2004")) for m in mosaic])
+    other = rng.uniform(0.0, 1.0, truth.shape).astype(np.float32)
+    out = np.asarray(dotfit.redemosaic_frames(frames, other, cfa="RGGB", method="bilinear"))
+    np.testing.assert_allclose(out * sampling, frames * sampling, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(dotfit.redemosaic_frames(frames, truth, cfa="RGGB", method="malvar2004")), truth, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        np.asarray(dotfit.redemosaic_frames(frames, np.zeros_like(truth), cfa="RGGB", method="malvar2004")),
+        frames,
+        atol=1e-5,
+    )
+    with pytest.raises(ValueError, match="expected the same"):
+        dotfit.redemosaic_frames(frames, truth[:1], cfa="RGGB")
+
+
+def test_redemosaiced_fit_undoes_part_of_the_demosaics_error(ideal_view):
+    """On an ideal view's dot frames seen through an RGGB sensor and demosaiced (Malvar), the fit
+    with the frames demosaiced again around its render reproduces the true (unmosaiced) dot frames
+    better than the demosaiced frames themselves do, and at least 5 % better than the plain fit
+    given the same number of CGLS iterations."""
+    from sssjax import raw
+
+    v = ideal_view
+    sampling = np.asarray(raw.cfa_masks((64, 64), cfa="RGGB"), np.float32)
+    demosaic = jax.jit(jax.vmap(lambda m: raw.demosaic(m, cfa="RGGB", method="malvar2004")))
+    seen = np.asarray(demosaic(jnp.asarray((v["frames"] * sampling).sum(-1))))
+    coords = np.argwhere(v["lit"])
+    kw = dict(
+        dot_frames=seen,
+        dot_shifts=v["shifts"],
+        spacing=M,
+        correspondence=v["corr"],
+        fit_mask=v["lit"],
+        coords=coords,
+        basis=basis_lib.fit_basis(v["fp"][v["obj"]], 8, deltas=9),
+        projector_shape=(48, 48),
+        k=16,
+        cfa="RGGB",
+        object_mask=v["obj"],
+    )
+    shifts = v["shifts"]
+    dots = np.stack([patterns.dot_grid(48, 48, spacing=M, shift=tuple(s)) for s in shifts])[..., None].repeat(3, -1)
+    w = splat.sample_projector(jnp.asarray(dots), jnp.asarray(np.where(v["lit"][..., None], v["corr"], np.nan)))
+
+    def error(t):
+        full = np.zeros((64, 64) + t.shape[1:], np.float32)
+        full[coords[:, 0], coords[:, 1]] = t
+        out = np.asarray(splat.splat(jnp.asarray(full), w))
+        return float(np.linalg.norm(out - v["frames"]) / np.linalg.norm(v["frames"]))
+
+    base = dict(damping=1e-3, smoothness=0.1)
+    plain, _ = dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(iterations=60, **base))
+    redone, info = dotfit.view_targets(
+        **kw, config=dotfit.TargetFitConfig(iterations=30, redemosaic="malvar2004", **base)
+    )
+    seen_error = float(np.linalg.norm(seen - v["frames"]) / np.linalg.norm(v["frames"]))
+    assert error(redone) < seen_error, (error(redone), seen_error)
+    assert error(redone) < 0.95 * error(plain), (error(redone), error(plain))
+    with pytest.raises(ValueError, match=r"data\.target_fit\.redemosaic='malvar'"):
+        dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(redemosaic="malvar"))
+    with pytest.raises(ValueError, match="needs mosaic=False"):
+        dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(redemosaic="bilinear", mosaic=True))
+    with pytest.raises(ValueError, match="redemosaic_passes=0"):
+        dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(redemosaic="bilinear", redemosaic_passes=0))
