@@ -559,7 +559,7 @@ class TargetFitConfig(NamedTuple):
     # Model-guided re-demosaicing (residual interpolation, redemosaic_frames): after the fit, the
     # dot, white and PSP frames are demosaiced again as the fit's render plus this method's demosaic
     # of the residual at the measured samples, and the fit goes on from there, `redemosaic_passes`
-    # times. "" is off; a Bayer session only (docs/fidelity.md, "The rim's last dB").
+    # times. "" is off; a Bayer session only (docs/fidelity.md, "The rim's error is the demosaic's").
     redemosaic: str = ""
     redemosaic_passes: int = 1
 
@@ -697,7 +697,7 @@ def view_targets(
         **kwm,
     )
     if config.redemosaic and cfa is not None:
-        # Residual interpolation around the fit (docs/fidelity.md, "The rim's last dB"): the render
+        # Residual interpolation around the fit (docs/fidelity.md, "The rim's error is the demosaic's"): the render
         # of every fitted pixel (the table's deltas too), in camera colours, holds the dots' and the
         # object edge's sharp structure that a demosaic interpolates with a bias.
         mix_t = (np.eye(3, dtype=np.float32) if crosstalk is None else np.asarray(crosstalk, np.float32)).T
