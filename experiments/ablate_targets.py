@@ -26,6 +26,7 @@ import ml_collections
 from sssjax.config import parse_arg
 
 RIM_FREE = dict(background="free", gain_residual="all")
+REDEMOSAIC = dict(redemosaic="malvar2004")
 VARIANTS = {
     "crop": dict(targets="crop"),
     "r4": dict(targets="consistent", rank=4),
@@ -36,6 +37,8 @@ VARIANTS = {
     # The fit before the rim changes: background pixels with the whole basis, gains compared everywhere
     # (docs/fidelity.md, "The object's rim").
     "r8_rimfree": dict(targets="consistent", rank=8, fit="rimfree"),
+    # The captures demosaiced again around the fit (docs/fidelity.md, "The rim's error is the demosaic's").
+    "r8_redemosaic": dict(targets="consistent", rank=8, fit="redemosaic"),
 }
 
 
@@ -112,7 +115,7 @@ def main(argv):
             if spec["targets"] == "crop"
             else f"consistent_r{spec['rank']}" + (f"_{spec['fit']}" if spec.get("fit") else "")
         )
-        extra = {"full": common.FULL_FIT, "rimfree": RIM_FREE}.get(spec.get("fit"), {})
+        extra = {"full": common.FULL_FIT, "rimfree": RIM_FREE, "redemosaic": REDEMOSAIC}.get(spec.get("fit"), {})
         fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8)), **extra))
         # Folders named by what built them, so a changed default never reuses a stale dataset or run.
         recipe = {"size": size, "sessions": sessions, "pipeline": pipeline.to_dict(), "targets": spec["targets"]}
