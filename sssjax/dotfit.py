@@ -654,6 +654,10 @@ def view_targets(
         correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing, shifts=dot_shifts, k=k
     )
     unmix = None if crosstalk is None else np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
+
+    def unmixed(frames):
+        return frames if unmix is None else frames @ unmix
+
     kwm = {}
     if config.mosaic and cfa is not None:  # an RGB sensor measures every sample: the usual fit
         from sssjax import raw
@@ -662,12 +666,12 @@ def view_targets(
         data = dot_frames * sampling  # a demosaic keeps the measured samples: these are the raw values
         kwm = dict(sampling=sampling, mixing=crosstalk)
     else:
-        data = dot_frames if unmix is None else dot_frames @ unmix
+        data = unmixed(dot_frames)
     kw = {}
     if config.extra_weight > 0 and extra_frames is not None and len(extra_frames):
         corr = np.where(fit_mask[..., None], correspondence, np.nan)
         kw = dict(
-            extra_frames=extra_frames if unmix is None else extra_frames @ unmix,
+            extra_frames=unmixed(extra_frames),
             extra_weights=np.asarray(
                 splat_lib.sample_projector(jnp.asarray(extra_patterns, jnp.float32), jnp.asarray(corr, jnp.float32))
             ),
@@ -685,43 +689,37 @@ def view_targets(
         )
     if config.background == "delta":
         kw["background"] = ~np.asarray(object_mask, bool)[system.pixels[:, 0], system.pixels[:, 1]]
-    res = fit_footprints(
-        data,
-        system,
-        basis,
-        init=init,
-        damping=config.damping,
-        smoothness=config.smoothness,
-        iterations=config.iterations,
-        **kw,
-        **kwm,
-    )
+
+    def fit(frames, start):  # kw is read at each call: a re-demosaiced pass updates its extra frames
+        return fit_footprints(
+            frames,
+            system,
+            basis,
+            init=start,
+            damping=config.damping,
+            smoothness=config.smoothness,
+            iterations=config.iterations,
+            **kw,
+            **kwm,
+        )
+
+    res = fit(data, init)
     if config.redemosaic and cfa is not None:
-        # Residual interpolation around the fit (docs/fidelity.md, "The rim's error is the demosaic's"): the render
-        # of every fitted pixel (the table's deltas too), in camera colours, holds the dots' and the
-        # object edge's sharp structure that a demosaic interpolates with a bias.
+        # Residual interpolation around the fit (docs/fidelity.md, "The rim's error is the
+        # demosaic's"): the render of every fitted pixel (the table's deltas too), in camera colours,
+        # holds the dots' and the object edge's sharp structure that a demosaic interpolates with a bias.
         mix_t = (np.eye(3, dtype=np.float32) if crosstalk is None else np.asarray(crosstalk, np.float32)).T
         b = jnp.asarray(basis, jnp.float32)
+        px = jnp.asarray(system.pixels, jnp.int32)
         for _ in range(int(config.redemosaic_passes)):
             fp_all = basis_lib.reconstruct(res.coeffs, b)
             render = render_dots(fp_all, **system_arrays(system)) @ mix_t
-            data = np.asarray(redemosaic_frames(dot_frames, render, cfa=cfa, method=config.redemosaic))
-            data = data if unmix is None else data @ unmix
+            data = unmixed(np.asarray(redemosaic_frames(dot_frames, render, cfa=cfa, method=config.redemosaic)))
             if "extra_frames" in kw:
-                px = jnp.asarray(system.pixels, jnp.int32)
                 er = splat_basis(res.coeffs, px, jnp.asarray(kw["extra_weights"]), b, shape=tuple(fit_mask.shape))
-                e = np.asarray(redemosaic_frames(extra_frames, er @ mix_t, cfa=cfa, method=config.redemosaic))
-                kw["extra_frames"] = e if unmix is None else e @ unmix
-            res = fit_footprints(
-                data,
-                system,
-                basis,
-                init=np.asarray(fp_all),
-                damping=config.damping,
-                smoothness=config.smoothness,
-                iterations=config.iterations,
-                **kw,
-            )
+                e = redemosaic_frames(extra_frames, er @ mix_t, cfa=cfa, method=config.redemosaic)
+                kw["extra_frames"] = unmixed(np.asarray(e))
+            res = fit(data, np.asarray(fp_all))
     h, w = fit_mask.shape
     row = -np.ones((h, w), np.int64)
     row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))

@@ -487,7 +487,7 @@ def test_redemosaic_frames_keep_the_samples_and_recover_a_rendered_image():
         dotfit.redemosaic_frames(frames, truth[:1], cfa="RGGB")
 
 
-def test_redemosaiced_fit_undoes_part_of_the_demosaics_error(ideal_view):
+def test_redemosaiced_fit_undoes_part_of_the_demosaics_error(ideal_view, ideal_system):
     """On an ideal view's dot frames seen through an RGGB sensor and demosaiced (Malvar), the fit
     with the frames demosaiced again around its render reproduces the true (unmosaiced) dot frames
     better than the demosaiced frames themselves do, and at least 5 % better than the plain fit
@@ -512,21 +512,19 @@ def test_redemosaiced_fit_undoes_part_of_the_demosaics_error(ideal_view):
         cfa="RGGB",
         object_mask=v["obj"],
     )
-    shifts = v["shifts"]
-    dots = np.stack([patterns.dot_grid(48, 48, spacing=M, shift=tuple(s)) for s in shifts])[..., None].repeat(3, -1)
-    w = splat.sample_projector(jnp.asarray(dots), jnp.asarray(np.where(v["lit"][..., None], v["corr"], np.nan)))
+    px = ideal_system.pixels
 
-    def error(t):
+    def error(t):  # the dot frames the targets render (tested equal to the dense splat above)
         full = np.zeros((64, 64) + t.shape[1:], np.float32)
         full[coords[:, 0], coords[:, 1]] = t
-        out = np.asarray(splat.splat(jnp.asarray(full), w))
+        out = np.asarray(
+            dotfit.render_dots(jnp.asarray(full[px[:, 0], px[:, 1]]), **dotfit.system_arrays(ideal_system))
+        )
         return float(np.linalg.norm(out - v["frames"]) / np.linalg.norm(v["frames"]))
 
     base = dict(damping=1e-3, smoothness=0.1)
     plain, _ = dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(iterations=60, **base))
-    redone, info = dotfit.view_targets(
-        **kw, config=dotfit.TargetFitConfig(iterations=30, redemosaic="malvar2004", **base)
-    )
+    redone, _ = dotfit.view_targets(**kw, config=dotfit.TargetFitConfig(iterations=30, redemosaic="malvar2004", **base))
     seen_error = float(np.linalg.norm(seen - v["frames"]) / np.linalg.norm(v["frames"]))
     assert error(redone) < seen_error, (error(redone), seen_error)
     assert error(redone) < 0.95 * error(plain), (error(redone), error(plain))
