@@ -20,6 +20,7 @@ DEFAULT_FIT = dict(
     background="delta",
     gain_residual="object",
     redemosaic="",
+    light_demosaic="constant_hue",
 )
 FULL_FIT = dict(light_frames="psp", mosaic=True, coupling=1.0, coupling_window=3)
 # (The energy gains and shape refinement at inference fit every PSP capture by default: relight.light_frames.)
@@ -109,6 +110,8 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
             light_frames="hf" if smoke else "psp",
             gain_residual="object",
             refine_shapes=True,
+            # Those captures demosaiced again by constant hue (sssjax.jobs.extract.view_light_captures).
+            light_demosaic="constant_hue",
         )
     )
     return c

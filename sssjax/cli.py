@@ -18,7 +18,11 @@ def _add_simulate(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", default="default", help=f"one of {sorted(sim_job.SIZES)}")
     p.add_argument("--smoke", action="store_true", help="same as --size smoke (seconds)")
-    p.add_argument("--rgb", action="store_true", help="capture demosaiced RGB frames instead of raw RGGB mosaics")
+    p.add_argument(
+        "--rgb",
+        action="store_true",
+        help="an RGB sensor (every channel measured at every pixel) instead of raw RGGB mosaics",
+    )
     p.add_argument("--no-dots", action="store_true", help="leave out the dot grid (an inference-only view)")
     p.add_argument("--noiseless", action="store_true", help="switch the sensor noise off")
     p.add_argument("--relight", nargs="*", default=list(sim_job.DEFAULT_RELIGHT), help="relight patterns to capture")

@@ -550,6 +550,9 @@ class TargetFitConfig(NamedTuple):
     coupling_window: int = 0  # its centred window (0: the whole footprint)
     mosaic: bool = False  # fit the dot frames' measured Bayer samples only (needs the session's cfa)
     light_frames: str = "hf"  # the PSP frames fitted beside the white: "hf" (six) or "psp" (every one)
+    # The PSP and white frames of a Bayer session demosaiced again by constant hue, "" the session's
+    # demosaic (sssjax.jobs.extract.view_light_captures; docs/fidelity.md, "The light frames' demosaic").
+    light_demosaic: str = "constant_hue"
     # Fitted pixels outside the object mask: "delta" (an opaque background: one energy per channel
     # at the centre) or "free" (the whole basis, as first built); docs/fidelity.md, "The object's rim".
     background: str = "delta"

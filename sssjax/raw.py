@@ -604,6 +604,71 @@ def _demosaic_impl(mosaic: jax.Array, *, cfa: str, method: str) -> jax.Array:
 
 
 # ---------------------------------------------------------------------------------------
+# Constant-hue demosaicing of the light frames (docs/fidelity.md, "The light frames' demosaic").
+
+HUE_DEMOSAIC_METHODS = ("constant_hue",)
+_TENT = ((1.0, 2.0, 1.0), (2.0, 4.0, 2.0), (1.0, 2.0, 1.0))
+
+
+def _tent_sum(x: jax.Array) -> jax.Array:
+    """``scipy.ndimage.convolve(x, tent, mode="mirror")`` of ``(H, W)``: the 3x3 bilinear tent."""
+    p = jnp.pad(x, 1, mode="reflect")  # whole-sample mirror: keeps the CFA phase
+    h, w = x.shape
+    return sum(_TENT[i][j] * p[i : i + h, j : j + w] for i in range(3) for j in range(3))
+
+
+def _ratio_fill(mosaic: jax.Array, site: jax.Array, guide: jax.Array, seed: jax.Array, floor: jax.Array) -> jax.Array:
+    """One channel: its samples at ``site``, elsewhere ``guide`` times the bilinear interpolation
+    of ``sample / guide`` from the sites where the guide exceeds ``floor`` (``seed`` where none
+    does, or where the guide itself is below it)."""
+    ok = site & (guide > floor)
+    ratio = jnp.where(ok, mosaic / jnp.where(ok, guide, 1.0), 0.0)
+    den = _tent_sum(ok.astype(mosaic.dtype))
+    filled = guide * _tent_sum(ratio) / jnp.maximum(den, 1e-12)
+    return jnp.where(site, mosaic, jnp.where((den > 0) & (guide > floor), filled, seed))
+
+
+@functools.partial(jax.jit, static_argnames=("cfa", "seed"))
+def demosaic_constant_hue(mosaic: jax.Array, *, cfa: str, seed: str = "malvar2004", floor: float = 0.01) -> jax.Array:
+    """Demosaic by constant hue: the colour ratios R/G and B/G, not the colours, are interpolated
+    (Cok's smooth-hue transition, 1987), iterated once for green.
+
+    A linear demosaic assumes the colour differences are smooth. On a steep intensity ramp, such
+    as an object's rim under flat light where a pixel covers the object only in part, the
+    differences ramp too while the ratios stay nearly constant (the ramp scales every channel).
+    Steps, each keeping the measured samples:
+
+    1. ``seed`` = :func:`demosaic` with ``seed``; R and B = its G times the bilinear interpolation
+       of R/G and B/G from their own sites;
+    2. G at the R/B sites = L times the bilinear interpolation of G/L from the G sites, with
+       L = (R + B) / 2 of step 1;
+    3. R and B again as in step 1, with the G of step 2.
+
+    A ratio is taken only where its guide exceeds ``floor`` times the mosaic's 99th percentile;
+    elsewhere (dark or noisy pixels, whose ratios are noise) the seed's value is kept.
+
+    Args:
+      mosaic: ``(H, W)`` float mosaic, black subtracted (H, W even, >= 4).
+      cfa: Bayer layout (static); seed: a method of `DEMOSAIC_METHODS` (static).
+
+    Returns ``(H, W, 3)``; the measured samples pass through unchanged.
+    """
+    mosaic = jnp.asarray(mosaic, jnp.float32)
+    base = demosaic(mosaic, cfa=cfa, method=seed)
+    sites = cfa_masks(mosaic.shape, cfa=cfa)
+    lo = floor * jnp.maximum(jnp.quantile(mosaic, 0.99), 1e-12)
+    green = base[..., 1]
+
+    def red_blue(g):
+        return [_ratio_fill(mosaic, sites[..., c], g, base[..., c], lo) for c in (0, 2)]
+
+    r, b = red_blue(green)
+    green = _ratio_fill(mosaic, sites[..., 1], 0.5 * (r + b), green, lo)
+    r, b = red_blue(green)
+    return jnp.stack([r, green, b], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------
 # HDR merge and the full pre-processing chain.
 
 

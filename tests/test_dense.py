@@ -279,7 +279,14 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
     assert load_config("paper:smoke").data.target_fit.light_frames == "hf"
     from sssjax.jobs.relight import gain_options
 
-    assert gain_options(full) == {"frames": "psp", "residual": "object", "shapes": True}
+    assert gain_options(full) == {"frames": "psp", "residual": "object", "shapes": True, "demosaic": "constant_hue"}
+    old = ml_collections.ConfigDict(
+        dict(full.to_dict(), relight={k: v for k, v in full.relight.items() if k != "light_demosaic"})
+    )
+    assert gain_options(old)["demosaic"] == ""  # a run configured before the key: the session's demosaic
+    bad = ml_collections.ConfigDict(dict(full.to_dict(), relight=dict(full.relight.to_dict(), light_demosaic="vng")))
+    with pytest.raises(ValueError, match=r"relight\.light_demosaic='vng'.*constant_hue"):
+        gain_options(bad)
     bad = ml_collections.ConfigDict(dict(full.to_dict(), relight=dict(full.relight.to_dict(), refine_shapes="yes")))
     with pytest.raises(ValueError, match=r"relight\.refine_shapes='yes'"):
         gain_options(bad)  # a run's config.json can hold any type

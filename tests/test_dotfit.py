@@ -308,6 +308,38 @@ def test_view_light_captures_takes_every_psp_frame_on_request(full_dots_session)
         view_light_captures(s, 0.0, mask, frames="all")
 
 
+def test_view_light_captures_demosaic_again_by_constant_hue(full_dots_session, rgb_session):
+    """``demosaic="constant_hue"`` re-demosaics the PSP and white frames of a Bayer session from
+    their measured samples: each equals :func:`sssjax.raw.demosaic_constant_hue` of its mosaic,
+    keeps every measured sample of the session's frame, and differs from it elsewhere; the
+    cross-talk (from the flats) is unchanged, an RGB session's frames too, and another value is an
+    error naming the argument, or the config key through the target fit."""
+    from sssjax import raw
+    from sssjax.io.session import Session
+    from sssjax.jobs.extract import fit_consistent, view_light_captures
+
+    s = Session(full_dots_session)
+    mask = np.ones(s.camera_shape, bool)
+    own, pats, m_own = view_light_captures(s, 0.0, mask)
+    hue, pats_h, m_hue = view_light_captures(s, 0.0, mask, demosaic="constant_hue")
+    sites = np.asarray(raw.cfa_masks(s.camera_shape, cfa=s.cfa), np.float32)
+    np.testing.assert_array_equal(hue * sites, own * sites)
+    np.testing.assert_allclose(
+        hue[-1], np.asarray(raw.demosaic_constant_hue((own[-1] * sites).sum(-1), cfa=s.cfa)), atol=1e-6
+    )
+    assert np.abs(hue - own).max() > 1e-3
+    np.testing.assert_array_equal(pats_h, pats)
+    np.testing.assert_array_equal(m_hue, m_own)
+    r = Session(rgb_session)
+    a, _, _ = view_light_captures(r, 0.0, mask)
+    b, _, _ = view_light_captures(r, 0.0, mask, demosaic="constant_hue")
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match=r"demosaic='malvar2004': expected ''"):
+        view_light_captures(s, 0.0, mask, demosaic="malvar2004")
+    with pytest.raises(ValueError, match=r"data\.target_fit\.light_demosaic='hue'"):
+        fit_consistent(s, {}, np.zeros((1, 16, 16, 3)), k=16, config=dotfit.TargetFitConfig(light_demosaic="hue"))
+
+
 def test_background_pixels_get_delta_footprints_and_leave_the_object_its_light(ideal_view, ideal_system):
     """With ``background`` set (the lit pixels outside the object), those pixels' fitted
     footprints are exactly their centre impulse times an energy, the neighbour term never couples

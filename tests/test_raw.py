@@ -357,6 +357,81 @@ def test_black_level_at_or_above_white_raises() -> None:
         raw.normalize_levels(m, cfa="RGGB", black_level=[0, 0, 0], white_level=4095)
 
 
+# --- constant-hue demosaic --------------------------------------------------------------
+
+
+def _constant_hue_loops(mosaic: np.ndarray, cfa: str, floor: float) -> np.ndarray:
+    """The constant-hue demosaic written as loops over pixels and their 3x3 neighbours."""
+    h, w = mosaic.shape
+    seed = np.asarray(raw.demosaic(mosaic.astype(np.float32), cfa=cfa, method="malvar2004"), np.float64)
+    sites = np.asarray(raw.cfa_masks(mosaic.shape, cfa=cfa))
+    lo = floor * np.quantile(mosaic.astype(np.float32), 0.99)
+    tent = {(-1, -1): 1, (-1, 0): 2, (-1, 1): 1, (0, -1): 2, (0, 0): 4, (0, 1): 2, (1, -1): 1, (1, 0): 2, (1, 1): 1}
+
+    def mirror(i, n):
+        return -i if i < 0 else (2 * (n - 1) - i if i >= n else i)
+
+    def fill(c, guide, fallback):
+        out = np.empty((h, w))
+        for y in range(h):
+            for x in range(w):
+                if sites[y, x, c]:
+                    out[y, x] = mosaic[y, x]
+                    continue
+                num = den = 0.0
+                for (dy, dx), wt in tent.items():
+                    yy, xx = mirror(y + dy, h), mirror(x + dx, w)
+                    if sites[yy, xx, c] and guide[yy, xx] > lo:
+                        num += wt * mosaic[yy, xx] / guide[yy, xx]
+                        den += wt
+                out[y, x] = guide[y, x] * num / den if den > 0 and guide[y, x] > lo else fallback[y, x]
+        return out
+
+    r, b = fill(0, seed[..., 1], seed[..., 0]), fill(2, seed[..., 1], seed[..., 2])
+    g = fill(1, 0.5 * (r + b), seed[..., 1])
+    return np.stack([fill(0, g, seed[..., 0]), g, fill(2, g, seed[..., 2])], axis=-1)
+
+
+def test_constant_hue_matches_brute_force_loops(images: dict[str, np.ndarray]) -> None:
+    """demosaic_constant_hue equals the same three steps written as per-pixel loops, dark pixels
+    (below the floor, where the seed is kept) and borders included, for two layouts."""
+    img = images["coffee"][:12, :14].copy()
+    img[:3, :5] = 0.0  # a dark corner: the seed's values are kept there
+    for cfa in ("RGGB", "GBRG"):
+        mosaic = cd.mosaicing_CFA_Bayer(img, cfa).astype(np.float32)
+        ours = np.asarray(raw.demosaic_constant_hue(mosaic, cfa=cfa, floor=0.05))
+        np.testing.assert_allclose(ours, _constant_hue_loops(mosaic, cfa, 0.05), atol=2e-5)
+
+
+def test_constant_hue_holds_on_a_rim_where_malvar_is_biased() -> None:
+    """On a soft rim under flat light like the virtual rig's (the object's intensity rising 3x
+    over about two pixels from a lit background, the colour ratios constant), the constant-hue
+    demosaic is closer to the truth than Malvar's on the rim (0.75x its rms error here), keeps every
+    sample, and reproduces flat colour. (It is not better everywhere: on a hard edge onto a black
+    background it is worse, docs/fidelity.md, "The light frames' demosaic".)"""
+    yy, xx = np.mgrid[0:32, 0:32].astype(np.float64)
+    d = xx - 15.3 - 0.2 * yy  # a slanted rim
+    lum = 0.3 + 0.7 * (1.0 + 0.1 * np.sin(yy / 5.0)) / (1.0 + np.exp(-d / 0.7))
+    img = lum[..., None] * np.array([0.9, 0.6, 0.3])
+    mosaic = cd.mosaicing_CFA_Bayer(img, "RGGB").astype(np.float32)
+    hue = np.asarray(raw.demosaic_constant_hue(mosaic, cfa="RGGB"), np.float64)
+    malvar = np.asarray(raw.demosaic(mosaic, cfa="RGGB", method="malvar2004"), np.float64)
+    rim = (np.abs(d) < 2.5) & (xx > 2) & (xx < 29)
+    err_hue, err_malvar = (np.sqrt(np.mean((out - img)[rim] ** 2)) for out in (hue, malvar))
+    assert err_hue < 0.85 * err_malvar, (err_hue, err_malvar)
+    masks = np.asarray(raw.cfa_masks(mosaic.shape, cfa="RGGB"))
+    np.testing.assert_array_equal((hue * masks).sum(-1).astype(np.float32), mosaic)
+    flat = np.broadcast_to(np.array([0.2, 0.5, 0.8]), (16, 16, 3))
+    out = np.asarray(raw.demosaic_constant_hue(cd.mosaicing_CFA_Bayer(flat, "GRBG"), cfa="GRBG"))
+    np.testing.assert_allclose(out, flat, atol=2e-6)
+
+
+def test_constant_hue_unknown_seed_raises() -> None:
+    """An unknown seed method names `method` and lists the valid ones."""
+    with pytest.raises(ValueError, match=r"method must be one of .*'vng'"):
+        raw.demosaic_constant_hue(np.ones((4, 4)), cfa="RGGB", seed="vng")
+
+
 def test_unknown_method_raises() -> None:
     """An unknown demosaicing method names `method` and lists the valid ones."""
     with pytest.raises(ValueError, match=r"method must be one of .*malvar2004.*'vng'"):

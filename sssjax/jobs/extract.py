@@ -23,7 +23,7 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
-from sssjax import basis as basis_lib, dotfit, footprints
+from sssjax import basis as basis_lib, dotfit, footprints, raw
 from sssjax.io.dataset import DTYPES, write_dataset
 from sssjax.io.session import RawPipeline, Session, SessionError
 from sssjax.jobs.decode import DecodeConfig, decode_session
@@ -64,8 +64,16 @@ def light_frames(value: str, key: str) -> str:
     return str(value)
 
 
+def light_demosaic(value: str, key: str) -> str:
+    """``value`` if it is ``""`` (the session's own demosaic) or a method of
+    :data:`sssjax.raw.HUE_DEMOSAIC_METHODS`, else an error naming ``key``."""
+    if value != "" and value not in raw.HUE_DEMOSAIC_METHODS:
+        raise ValueError(f"{key}={value!r}: expected '' (the session's demosaic) or one of {raw.HUE_DEMOSAIC_METHODS}")
+    return str(value)
+
+
 def view_light_captures(
-    session: Session, black: np.ndarray | float, mask: np.ndarray, *, frames: str = "hf"
+    session: Session, black: np.ndarray | float, mask: np.ndarray, *, frames: str = "hf", demosaic: str = ""
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """What every view captured under known dense patterns: its PSP frames then the white frame
     ``(E, H, W, 3)`` (black subtracted), their projector images ``(E, Hp, Wp, 3)``, and the camera's
@@ -76,8 +84,15 @@ def view_light_captures(
     captures of known patterns average more of the sensor's noise out of what is fitted to them;
     docs/fidelity.md). Memory grows with them: the paper's rig has 54 PSP frames, and each
     ``(E, H, W, 3)`` array of 55 captures is 6.3 GB at 3000 x 3200, against 0.8 GB for ``"hf"``
-    (and the fit and the gains hold several), so ``"psp"`` is for views of demo size."""
+    (and the fit and the gains hold several), so ``"psp"`` is for views of demo size.
+
+    ``demosaic``: ``"constant_hue"`` demosaics the PSP and white frames of a Bayer session again
+    from their measured samples (:func:`sssjax.raw.demosaic_constant_hue`), whose interpolation
+    holds on the object's rim where the session's linear demosaic is biased and every fit to
+    these frames learns that bias (docs/fidelity.md, "The light frames' demosaic"); ``""`` keeps
+    the session's. An RGB session is unchanged."""
     light_frames(frames, "frames")
+    light_demosaic(demosaic, "demosaic")
     flats = {}
     for r in session.select("calib"):
         colour = tuple(float(v) for v in r.get("color", ()))
@@ -89,6 +104,10 @@ def view_light_captures(
     if "white" in flats:
         images.append(flats["white"])
         pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
+    if demosaic and session.cfa is not None:
+        # A demosaic keeps the measured samples, so the black-subtracted mosaic is exact.
+        sites = np.asarray(raw.cfa_masks(images[0].shape[:2], cfa=session.cfa), np.float32)
+        images = [np.asarray(raw.demosaic_constant_hue(np.sum(im * sites, axis=-1), cfa=session.cfa)) for im in images]
     crosstalk = None
     if all(n in flats for n in ("red", "green", "blue")):
         crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], mask)
@@ -109,12 +128,19 @@ def fit_consistent(
     every fitted pixel (:func:`sssjax.dotfit.view_targets`); ``decoded``: the session's
     :func:`decode_session` result if already at hand."""
     light_frames(config.light_frames, "data.target_fit.light_frames")
+    demosaic = light_demosaic(config.light_demosaic, "data.target_fit.light_demosaic")
     dots, spacing, shifts = dot_captures(session)
     dec = decoded if decoded is not None else decode_session(session, decode)
     black = session.black_frame()
     black = 0.0 if black is None else black
     dot_frames = np.stack([session.read(r) for r in dots]) - black
-    extra, extra_pats, crosstalk = view_light_captures(session, black, dec.object_mask, frames=config.light_frames)
+    extra, extra_pats, crosstalk = view_light_captures(
+        session,
+        black,
+        dec.object_mask,
+        frames=config.light_frames,
+        demosaic=demosaic,
+    )
     if not config.unmix:
         crosstalk = None
     targets, info, coeff_map = dotfit.view_targets(

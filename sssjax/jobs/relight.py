@@ -173,11 +173,14 @@ def gain_options(config) -> dict[str, str]:
     :func:`refined_coefficients` / :func:`refined_predictor`: ``relight.light_frames`` (the PSP
     captures fitted beside the white frame: ``"hf"``, the default, or ``"psp"``) and
     ``relight.gain_residual`` (where the captures are compared: ``"object"``, the default, or
-    ``"all"``) and ``relight.refine_shapes`` (then the coefficients too, default True); an error
-    names a bad key."""
-    from sssjax.jobs.extract import light_frames
+    ``"all"``), ``relight.refine_shapes`` (then the coefficients too, default True) and
+    ``relight.light_demosaic`` (those captures demosaiced again by constant hue, ``"constant_hue"``,
+    or as the session demosaics them, ``""``, the default of a run config without the key:
+    :func:`sssjax.jobs.extract.view_light_captures`); an error names a bad key."""
+    from sssjax.jobs.extract import light_demosaic, light_frames
 
     frames = light_frames(config.relight.get("light_frames", "hf"), "config relight.light_frames")
+    demosaic = light_demosaic(config.relight.get("light_demosaic", ""), "config relight.light_demosaic")
     from sssjax.relight import residual_region
 
     residual = config.relight.get("gain_residual", "object")
@@ -185,11 +188,11 @@ def gain_options(config) -> dict[str, str]:
     shapes = config.relight.get("refine_shapes", True)
     if not isinstance(shapes, bool):
         raise ValueError(f"config relight.refine_shapes={shapes!r}: expected true or false")
-    return {"frames": frames, "residual": residual, "shapes": shapes}
+    return {"frames": frames, "residual": residual, "shapes": shapes, "demosaic": demosaic}
 
 
 def gain_captures(
-    session: Session, view: dict[str, np.ndarray], *, scale: float, frames: str = "hf"
+    session: Session, view: dict[str, np.ndarray], *, scale: float, frames: str = "hf", demosaic: str = ""
 ) -> tuple[jax.Array, jax.Array]:
     """What the energy gains fit: the view's light captures (:func:`sssjax.jobs.extract.view_light_captures`)
     ``(E, H, W, 3)`` in the projector's colour basis (the R/G/B cross-talk undone) and target units
@@ -198,7 +201,7 @@ def gain_captures(
     from sssjax.jobs.extract import view_light_captures
 
     mask = view["mask"]
-    captures, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames)
+    captures, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames, demosaic=demosaic)
     if crosstalk is not None:
         captures = captures @ np.linalg.inv(crosstalk).T.astype(np.float32)
     corr = np.where(mask[..., None], view["correspondence"], np.nan)
@@ -216,6 +219,7 @@ def refined_coefficients(
     frames: str = "hf",
     residual: str = "object",
     shapes: bool = True,
+    demosaic: str = "",
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
@@ -223,10 +227,12 @@ def refined_coefficients(
     which never builds the ``(H, W, K, K, C)`` footprints). ``residual``: where the captures are
     compared (:func:`sssjax.relight.residual_region`). ``shapes`` (config ``relight.refine_shapes``): then the
     coefficients themselves are refined from the same captures, the gained prediction as the
-    prior (:func:`sssjax.relight.refine_coefficients_lowrank`; inside the object mask)."""
+    prior (:func:`sssjax.relight.refine_coefficients_lowrank`; inside the object mask).
+    ``demosaic`` (config ``relight.light_demosaic``): how the captures are demosaiced
+    (:func:`sssjax.jobs.extract.view_light_captures`)."""
     from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank, residual_region
 
-    captures, w = gain_captures(session, view, scale=scale, frames=frames)
+    captures, w = gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     mask = jnp.asarray(view["mask"])
     gains = energy_gains_lowrank(
         coeffs, basis, w, captures, mask, where=residual_region(residual, mask, key=GAIN_RESIDUAL_KEY)
@@ -365,6 +371,7 @@ def refined_predictor(
     frames: str = "hf",
     residual: str = "object",
     shapes: bool = False,
+    demosaic: str = "",
 ) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
@@ -375,7 +382,7 @@ def refined_predictor(
     from sssjax.relight import energy_gains, predict_footprints, residual_region
 
     mask = view["mask"]
-    captures, w = gain_captures(session, view, scale=scale, frames=frames)
+    captures, w = gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     fp = predict_footprints(fn, **model_inputs(view, scale), k=k, batch=batch)
     m = jnp.asarray(mask)
     gains = np.asarray(

@@ -1,0 +1,64 @@
+"""experiments/ablate_sensor.py: a session that reads some sequences from a donor session."""
+
+import importlib.util
+import json
+import sys
+
+import numpy as np
+import pytest
+from conftest import filtered_session
+
+from sssjax.config import experiments_dir
+from sssjax.io.session import Session, SessionError
+
+
+@pytest.fixture(scope="module")
+def ablate_sensor():
+    path = experiments_dir() / "ablate_sensor.py"
+    sys.path.insert(0, str(path.parent))  # its `import common`
+    try:
+        spec = importlib.util.spec_from_file_location("ablate_sensor", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.pop(0)
+    return module
+
+
+def test_borrowed_sequences_read_the_donor_and_the_rest_stay_own(ablate_sensor, full_dots_session, rgb_session):
+    """The raw session with its PSP and flat frames lent by the RGB session of the same plan:
+    those frames equal the donor's (RGB, no demosaic) exactly, its dot and black frames equal its
+    own, and the donor is really different from it (so the test can fail)."""
+    own = Session(full_dots_session)
+    donor = Session(rgb_session)
+    mixed = ablate_sensor.BorrowedFrames(full_dots_session, donor, ("psp", "calib"))
+    for seq in ("psp", "calib"):
+        for r_own, r_donor in zip(own.select(seq), donor.select(seq)):
+            np.testing.assert_array_equal(mixed.read(r_own), donor.read(r_donor))
+    hf = own.high_frequency_records()[0]
+    assert np.abs(own.read(hf) - mixed.read(hf)).max() > 1e-3
+    for seq in ("dots", "black"):
+        r = own.select(seq)[0]
+        np.testing.assert_array_equal(mixed.read(r), own.read(r))
+
+
+def test_a_donor_of_another_plan_or_size_is_refused(ablate_sensor, full_dots_session, rgb_session, tmp_path):
+    """A donor without one of the borrowed frames (the RGB session has 4 dot shifts, the raw one
+    the full grid) or with another camera size is an error naming the donor and what was expected."""
+    donor = Session(rgb_session)
+    with pytest.raises(SessionError, match=r"soap-front-rgb: no frame .* of sequence 'dots'.*same capture plan"):
+        ablate_sensor.BorrowedFrames(full_dots_session, donor, ("dots",))
+    other = filtered_session(rgb_session, tmp_path / "other", drop=())
+    meta = json.loads((other / "session.json").read_text())
+    meta["camera"]["height"] += 2
+    (other / "session.json").write_text(json.dumps(meta))
+    with pytest.raises(SessionError, match=r"other: camera_shape .* differs .*expected the same view"):
+        ablate_sensor.BorrowedFrames(full_dots_session, Session(other), ("psp",))
+
+
+def test_unknown_rows_and_views_are_refused_before_any_work(ablate_sensor):
+    """`only=` with an unknown row and a `view=` without OBJECT/VIEW stop with the argument named."""
+    with pytest.raises(SystemExit, match=r"only='rgb_bogus': unknown row\(s\) \['rgb_bogus'\]"):
+        ablate_sensor.main(["only=rgb_bogus"])
+    with pytest.raises(SystemExit, match=r"view='soap': expected OBJECT/VIEW"):
+        ablate_sensor.main(["view=soap"])
