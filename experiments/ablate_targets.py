@@ -27,6 +27,7 @@ from sssjax.config import parse_arg
 
 RIM_FREE = dict(background="free", gain_residual="all")
 REDEMOSAIC = dict(redemosaic="malvar2004")
+MALVAR_LIGHT = dict(light_demosaic="")  # the light frames as the session demosaics them (Malvar)
 VARIANTS = {
     "crop": dict(targets="crop"),
     "r4": dict(targets="consistent", rank=4),
@@ -39,6 +40,8 @@ VARIANTS = {
     "r8_rimfree": dict(targets="consistent", rank=8, fit="rimfree"),
     # The captures demosaiced again around the fit (docs/fidelity.md, "The rim's error is the demosaic's").
     "r8_redemosaic": dict(targets="consistent", rank=8, fit="redemosaic"),
+    # The light frames not demosaiced again by constant hue (docs/fidelity.md, "The light frames' demosaic").
+    "r8_malvar_light": dict(targets="consistent", rank=8, fit="malvar_light"),
 }
 
 
@@ -115,7 +118,8 @@ def main(argv):
             if spec["targets"] == "crop"
             else f"consistent_r{spec['rank']}" + (f"_{spec['fit']}" if spec.get("fit") else "")
         )
-        extra = {"full": common.FULL_FIT, "rimfree": RIM_FREE, "redemosaic": REDEMOSAIC}.get(spec.get("fit"), {})
+        extra = {"full": common.FULL_FIT, "rimfree": RIM_FREE, "redemosaic": REDEMOSAIC, "malvar_light": MALVAR_LIGHT}
+        extra = extra.get(spec.get("fit"), {})
         fit = dotfit.TargetFitConfig(**dict(base.data.target_fit, rank=int(spec.get("rank", 8)), **extra))
         # Folders named by what built them, so a changed default never reuses a stale dataset or run.
         recipe = {"size": size, "sessions": sessions, "pipeline": pipeline.to_dict(), "targets": spec["targets"]}
@@ -138,6 +142,8 @@ def main(argv):
         c.data.targets = spec["targets"]
         c.data.split.heldout_views = list(base.sim.test_views)
         c.data.split.heldout_objects = sorted({v.split("/")[0] for v in base.sim.unseen_views})
+        if spec.get("fit") == "malvar_light":  # and at inference: the refinement's light frames too
+            c.relight.light_demosaic = ""
         if spec.get("dots"):  # the relit-image loss on the training views' dot frames (sssjax.train.config_terms)
             c.loss.weights.relit = float(spec["dots"])
             c.loss.relit_sequences = ("dots",)
