@@ -67,9 +67,13 @@ class BorrowedFrames(Session):
             a, b = tuple(getattr(self, attr)), tuple(getattr(donor, attr))
             if a != b:
                 raise SessionError(f"{donor.root}: {attr} {b} differs from {self.root}'s {a}; expected the same view")
-        theirs = {
-            Path(r["file"]).with_suffix("").as_posix(): r["file"] for s in self.sequences for r in donor.select(s)
-        }
+        theirs = {}
+        for s in self.sequences:
+            for r in donor.select(s):
+                key = Path(r["file"]).with_suffix("").as_posix()
+                if key in theirs:
+                    raise SessionError(f"{donor.root}: two frames named {key!r}; expected one per name")
+                theirs[key] = r
         self._borrowed = {}
         for s in self.sequences:
             for r in self.select(s):
@@ -79,7 +83,14 @@ class BorrowedFrames(Session):
                         f"{donor.root}: no frame {key!r} of sequence {s!r} to lend to {self.root}; "
                         "expected a session of the same capture plan"
                     )
-                self._borrowed[r["file"]] = theirs[key]
+                mine = {k: v for k, v in r.items() if k != "file"}
+                other = {k: v for k, v in theirs[key].items() if k != "file"}
+                if mine != other:
+                    raise SessionError(
+                        f"{donor.root}: frame {key!r} was captured as {other}, {self.root}'s as {mine}; "
+                        "expected a session of the same capture plan"
+                    )
+                self._borrowed[r["file"]] = theirs[key]["file"]
 
     def read_file(self, file):
         if file in self._borrowed:
@@ -87,7 +98,9 @@ class BorrowedFrames(Session):
         return super().read_file(file)
 
 
-def _fit_row(session, part, basis, dec, view, fit, k):
+def _fit_row(session, own, part, basis, dec, view, fit, k):
+    """Targets fitted on ``session``'s captures (some borrowed), relit and scored on ``own``'s:
+    its relight captures, its R/G/B/W flats for the colour matrix, its noiseless images."""
     from sssjax import baselines
     from sssjax.jobs.evaluate import evaluate_view
     from sssjax.jobs.extract import fit_consistent
@@ -95,9 +108,7 @@ def _fit_row(session, part, basis, dec, view, fit, k):
     t = time.time()
     targets, info, _ = fit_consistent(session, part, basis, k=k, decoded=dec, config=fit)
     preds = {"consistent": baselines.measured(part["coords"], targets, view["mask"].shape)}
-    res = evaluate_view(
-        "view", session, predictors=preds, view=view, k=k, scale=1.0, band_rows=16, batch=512, fig_dir=None
-    )
+    res = evaluate_view("view", own, predictors=preds, view=view, k=k, scale=1.0, band_rows=16, batch=512, fig_dir=None)
     return res, time.time() - t
 
 
@@ -146,7 +157,11 @@ def main(argv):
             if donor is None
             else BorrowedFrames(paths["rggb"], Session(paths[donor], pipeline=pipeline), seqs, pipeline=pipeline)
         )
-        res, secs = _fit_row(s, part, basis, dec, view, fit, base.data.k)
+        if light_demosaic and not sensors[donor or "rggb"]["cfa"] and {"psp", "calib"} & set(seqs):
+            raise SystemExit(
+                f"row {row!r}: an RGB sensor's light frames cannot be demosaiced again by {light_demosaic}"
+            )
+        res, secs = _fit_row(s, own, part, basis, dec, view, fit, base.data.k)
         ref = ref or res
         rows[row] = {p: m["noiseless"]["psnr"] for p, m in res["consistent"].items()}
         print(f"{row}: {' '.join(f'{v:.2f}' for v in rows[row].values())} ({secs:.0f} s)", flush=True)

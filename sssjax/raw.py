@@ -10,6 +10,8 @@ jittable JAX functions on single-channel mosaics `(H, W)`:
 - `demosaic`: bilinear (Losson et al. 2010), Malvar, He & Cutler 2004 (gradient-corrected
   linear), and Menon, Andriani & Calvagno 2007 (DDFAPD, with its refining step), written to
   agree with colour-demosaicing's `demosaicing_CFA_Bayer_*` functions.
+- `demosaic_constant_hue`: the colour ratios interpolated instead of the colours (Cok 1987),
+  seeded by one of the methods above; for the light frames of an object's rim.
 - `merge_exposures`: a weighted merge of an exposure bracket (Debevec & Malik 1997 hat weight).
 
 Conventions. The canonical plane order is ``[R, G1, G2, B]`` where G1 is the green on the
@@ -628,7 +630,6 @@ def _ratio_fill(mosaic: jax.Array, site: jax.Array, guide: jax.Array, seed: jax.
     return jnp.where(site, mosaic, jnp.where((den > 0) & (guide > floor), filled, seed))
 
 
-@functools.partial(jax.jit, static_argnames=("cfa", "seed"))
 def demosaic_constant_hue(mosaic: jax.Array, *, cfa: str, seed: str = "malvar2004", floor: float = 0.01) -> jax.Array:
     """Demosaic by constant hue: the colour ratios R/G and B/G, not the colours, are interpolated
     (Cok's smooth-hue transition, 1987), iterated once for green.
@@ -644,16 +645,31 @@ def demosaic_constant_hue(mosaic: jax.Array, *, cfa: str, seed: str = "malvar200
        L = (R + B) / 2 of step 1;
     3. R and B again as in step 1, with the G of step 2.
 
-    A ratio is taken only where its guide exceeds ``floor`` times the mosaic's 99th percentile;
-    elsewhere (dark or noisy pixels, whose ratios are noise) the seed's value is kept.
+    It is not better everywhere: on a hard edge onto a black background, and on fully modulated
+    fringes, the seed's green makes the ratios wrong (docs/fidelity.md, "The light frames'
+    demosaic").
 
     Args:
-      mosaic: ``(H, W)`` float mosaic, black subtracted (H, W even, >= 4).
+      mosaic: ``(H, W)`` mosaic, black subtracted (H, W even, >= 4); computed in float32.
       cfa: Bayer layout (static); seed: a method of `DEMOSAIC_METHODS` (static).
+      floor: a ratio is taken only where its guide exceeds ``floor`` (>= 0) times the mosaic's
+        99th percentile; elsewhere (dark or noisy pixels, whose ratios are noise) the seed's
+        value is kept.
 
-    Returns ``(H, W, 3)``; the measured samples pass through unchanged.
+    Returns ``(H, W, 3)`` float32; the measured samples pass through unchanged.
     """
+    cfa = check_cfa(cfa)
+    if seed not in DEMOSAIC_METHODS:
+        raise ValueError(f"seed must be one of {DEMOSAIC_METHODS}, got {seed!r}")
+    if not np.isfinite(floor) or floor < 0:
+        raise ValueError(f"floor must be a finite number >= 0, got {floor!r}")
     mosaic = jnp.asarray(mosaic, jnp.float32)
+    _check_mosaic_shape(mosaic.shape, "mosaic", min_size=4)
+    return _constant_hue_impl(mosaic, jnp.float32(floor), cfa=cfa, seed=seed)
+
+
+@functools.partial(jax.jit, static_argnames=("cfa", "seed"))
+def _constant_hue_impl(mosaic: jax.Array, floor: jax.Array, *, cfa: str, seed: str) -> jax.Array:
     base = demosaic(mosaic, cfa=cfa, method=seed)
     sites = cfa_masks(mosaic.shape, cfa=cfa)
     lo = floor * jnp.maximum(jnp.quantile(mosaic, 0.99), 1e-12)

@@ -44,10 +44,20 @@ def test_borrowed_sequences_read_the_donor_and_the_rest_stay_own(ablate_sensor, 
 
 def test_a_donor_of_another_plan_or_size_is_refused(ablate_sensor, full_dots_session, rgb_session, tmp_path):
     """A donor without one of the borrowed frames (the RGB session has 4 dot shifts, the raw one
-    the full grid) or with another camera size is an error naming the donor and what was expected."""
+    the full grid), with a frame of the same name captured otherwise, or with another camera size
+    is an error naming the donor and what was expected."""
     donor = Session(rgb_session)
     with pytest.raises(SessionError, match=r"soap-front-rgb: no frame .* of sequence 'dots'.*same capture plan"):
         ablate_sensor.BorrowedFrames(full_dots_session, donor, ("dots",))
+    forged = filtered_session(full_dots_session, tmp_path / "forged", drop=())
+    lines = (forged / "frames.jsonl").read_text().splitlines()
+    first_psp = next(i for i, line in enumerate(lines) if json.loads(line)["sequence"] == "psp")
+    rec = json.loads(lines[first_psp])
+    rec["exposure"] = 0.5  # the same file name, captured otherwise
+    lines[first_psp] = json.dumps(rec)
+    (forged / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    with pytest.raises(SessionError, match=r"forged: frame .* was captured as .*same capture plan"):
+        ablate_sensor.BorrowedFrames(full_dots_session, Session(forged), ("psp",))
     other = filtered_session(rgb_session, tmp_path / "other", drop=())
     meta = json.loads((other / "session.json").read_text())
     meta["camera"]["height"] += 2

@@ -325,7 +325,9 @@ def test_view_light_captures_demosaic_again_by_constant_hue(full_dots_session, r
     sites = np.asarray(raw.cfa_masks(s.camera_shape, cfa=s.cfa), np.float32)
     np.testing.assert_array_equal(hue * sites, own * sites)
     np.testing.assert_allclose(
-        hue[-1], np.asarray(raw.demosaic_constant_hue((own[-1] * sites).sum(-1), cfa=s.cfa)), atol=1e-6
+        hue[-1],
+        np.asarray(raw.demosaic_constant_hue((own[-1] * sites).sum(-1), cfa=s.cfa, seed=s.pipeline.demosaic)),
+        atol=1e-6,
     )
     assert np.abs(hue - own).max() > 1e-3
     np.testing.assert_array_equal(pats_h, pats)

@@ -426,10 +426,28 @@ def test_constant_hue_holds_on_a_rim_where_malvar_is_biased() -> None:
     np.testing.assert_allclose(out, flat, atol=2e-6)
 
 
-def test_constant_hue_unknown_seed_raises() -> None:
-    """An unknown seed method names `method` and lists the valid ones."""
-    with pytest.raises(ValueError, match=r"method must be one of .*'vng'"):
+def test_constant_hue_bad_arguments_raise() -> None:
+    """An unknown seed names `seed` and lists the valid ones; a negative or non-finite floor, an
+    odd-sized mosaic and an unknown layout are errors naming theirs."""
+    with pytest.raises(ValueError, match=r"seed must be one of .*malvar2004.*'vng'"):
         raw.demosaic_constant_hue(np.ones((4, 4)), cfa="RGGB", seed="vng")
+    for floor in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match=r"floor must be a finite number >= 0"):
+            raw.demosaic_constant_hue(np.ones((4, 4)), cfa="RGGB", floor=floor)
+    with pytest.raises(ValueError, match="mosaic"):
+        raw.demosaic_constant_hue(np.ones((5, 4)), cfa="RGGB")
+    with pytest.raises(ValueError, match="XYZW"):
+        raw.demosaic_constant_hue(np.ones((4, 4)), cfa="XYZW")
+
+
+def test_constant_hue_seed_is_the_method_asked() -> None:
+    """The seed matters where no ratio is taken: on a mosaic below the floor everywhere, the
+    output is the seed's demosaic (bilinear and Malvar differ there)."""
+    rng = np.random.default_rng(0)
+    mosaic = rng.uniform(0.0, 1.0, (12, 12)).astype(np.float32)
+    for seed in ("bilinear", "malvar2004"):
+        out = np.asarray(raw.demosaic_constant_hue(mosaic, cfa="RGGB", seed=seed, floor=10.0))
+        np.testing.assert_allclose(out, np.asarray(raw.demosaic(mosaic, cfa="RGGB", method=seed)), atol=1e-6)
 
 
 def test_unknown_method_raises() -> None:

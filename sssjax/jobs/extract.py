@@ -87,9 +87,10 @@ def view_light_captures(
     (and the fit and the gains hold several), so ``"psp"`` is for views of demo size.
 
     ``demosaic``: ``"constant_hue"`` demosaics the PSP and white frames of a Bayer session again
-    from their measured samples (:func:`sssjax.raw.demosaic_constant_hue`), whose interpolation
-    holds on the object's rim where the session's linear demosaic is biased and every fit to
-    these frames learns that bias (docs/fidelity.md, "The light frames' demosaic"); ``""`` keeps
+    from their measured samples (:func:`sssjax.raw.demosaic_constant_hue`, seeded by the
+    session's own demosaic; the R/G/B flats, which only give the cross-talk, stay as they are),
+    whose interpolation holds on the object's rim where the session's linear demosaic is biased
+    and every fit to these frames learns that bias (docs/fidelity.md, "The light frames' demosaic"); ``""`` keeps
     the session's. An RGB session is unchanged."""
     light_frames(frames, "frames")
     light_demosaic(demosaic, "demosaic")
@@ -105,9 +106,13 @@ def view_light_captures(
         images.append(flats["white"])
         pats.append(np.ones(tuple(session.projector_shape) + (3,), np.float32))
     if demosaic and session.cfa is not None:
-        # A demosaic keeps the measured samples, so the black-subtracted mosaic is exact.
+        # A demosaic keeps the measured samples, so the black-subtracted mosaic is exact; the
+        # session's own demosaic seeds the ratios. In place: one frame more in memory, not a list.
         sites = np.asarray(raw.cfa_masks(images[0].shape[:2], cfa=session.cfa), np.float32)
-        images = [np.asarray(raw.demosaic_constant_hue(np.sum(im * sites, axis=-1), cfa=session.cfa)) for im in images]
+        for i, im in enumerate(images):
+            images[i] = np.asarray(
+                raw.demosaic_constant_hue(np.sum(im * sites, axis=-1), cfa=session.cfa, seed=session.pipeline.demosaic)
+            )
     crosstalk = None
     if all(n in flats for n in ("red", "green", "blue")):
         crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], mask)
