@@ -11,6 +11,7 @@ capture-noise floor. The basis is the PCA of the view's own crop targets (rank 8
 the rows differ from the demo dataset's targets by a little but are comparable with each other.
 
     python experiments/ablate_sensor.py [size=smoke|default] [view=soap/back] [only=rggb+rgb_light]
+        [rim=cut]   # the simulator's subsurface light cut at the silhouette (SimConfig.silhouette)
 
 Writes runs/ablate_sensor/table_SIZE_OBJECT-VIEW.md (and .json) and prints the table.
 """
@@ -123,8 +124,13 @@ def main(argv):
     if name.count("/") != 1:
         raise SystemExit(f"view={name!r}: expected OBJECT/VIEW, e.g. soap/back")
     obj, side = name.split("/")
+    rim = str(opts.get("rim", "soft"))
+    if rim not in ("soft", "cut"):
+        raise SystemExit(f"rim={rim!r}: expected 'soft' (the default simulator) or 'cut' (SimConfig.silhouette)")
 
-    from hw.simulate import simulate
+    import dataclasses
+
+    from hw.simulate import sim_config, simulate
     from sssjax import basis as basis_lib
     from sssjax import dotfit
     from sssjax.io.session import RawPipeline
@@ -136,11 +142,13 @@ def main(argv):
     root = Path(__file__).resolve().parent.parent / "runs" / "ablate_sensor"
     sensors = {"rggb": dict(cfa="RGGB"), "rgb": dict(cfa=None), "noiseless": dict(cfa="RGGB", noise=False)}
     paths = {}
+    tag = "" if rim == "soft" else "-cut"
     for sensor, kw in sensors.items():
-        paths[sensor] = root / "sessions" / f"{obj}-{side}-{size}-{sensor}"
+        paths[sensor] = root / "sessions" / f"{obj}-{side}-{size}{tag}-{sensor}"
+        cfg = dataclasses.replace(sim_config(base.sim.size, cfa=kw["cfa"])[0], silhouette=rim == "cut")
         simulate(
             paths[sensor], preset=obj, view=side, seed=base.sim.seed, size=base.sim.size,
-            relight=list(base.sim.relight), progress=False, **kw,
+            relight=list(base.sim.relight), progress=False, config=cfg, **kw,
         )  # fmt: skip
     pipeline = RawPipeline(median_size=base.data.median_size, demosaic=base.data.demosaic)
     own = Session(paths["rggb"], pipeline=pipeline)
@@ -168,7 +176,7 @@ def main(argv):
     pats = list(next(iter(rows.values())))
     extra = {m: {p: ref[m][p]["noiseless"]["psnr"] for p in pats} for m in ("ceiling_pipeline", "noise_floor")}
     lines = [
-        f"# Consistent targets of {name} ({size}) by capture; relit PSNR (dB) vs the noiseless image",
+        f"# Consistent targets of {name} ({size}, rim {rim}) by capture; relit PSNR (dB) vs the noiseless image",
         "",
         "| targets fitted with | " + " | ".join(pats) + " |",
         "|---|" + "---|" * len(pats),
@@ -178,7 +186,7 @@ def main(argv):
     for m, label in (("ceiling_pipeline", "pipeline ceiling"), ("noise_floor", "noise floor (the capture)")):
         lines.append(f"| {label} | " + " | ".join(f"{extra[m][p]:.2f}" for p in pats) + " |")
     text = "\n".join(lines) + "\n"
-    stem = f"table_{size}_{obj}-{side}"
+    stem = f"table_{size}_{obj}-{side}{tag}"
     (root / f"{stem}.md").write_text(text)
     (root / f"{stem}.json").write_text(json.dumps({"rows": rows, **extra}, indent=1))
     print(text)

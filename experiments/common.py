@@ -20,6 +20,10 @@ DEFAULT_FIT = dict(
     background="delta",
     gain_residual="object",
     redemosaic="",
+    # The light frames demosaiced again by constant hue: measured on the virtual rig, whose rim is
+    # soft (its subsurface light spills past the silhouette onto the table), +1.5 dB on soap/back's
+    # gradient; where the rim is hard (SimConfig.silhouette) -2.5 dB, so sssjax's own default, for
+    # a lab's sessions, is off (docs/fidelity.md, "The light frames' demosaic").
     light_demosaic="constant_hue",
 )
 FULL_FIT = dict(light_frames="psp", mosaic=True, coupling=1.0, coupling_window=3)
@@ -110,7 +114,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
             light_frames="hf" if smoke else "psp",
             gain_residual="object",
             refine_shapes=True,
-            # Those captures demosaiced again by constant hue (sssjax.jobs.extract.view_light_captures).
+            # Those captures demosaiced again by constant hue, as the targets' (DEFAULT_FIT above).
             light_demosaic="constant_hue",
         )
     )

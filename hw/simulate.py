@@ -168,6 +168,7 @@ def simulate(
             "size": size,
             "noise": noise,
             "sssjax": __import__("sssjax").__version__,
+            **({"silhouette": True} if cfg.silhouette else {}),
         },
     )
     writer = SessionWriter(out, meta)

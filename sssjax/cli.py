@@ -80,10 +80,17 @@ def _add_extract(sub) -> None:
     )
     p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
     p.add_argument("--demosaic", default="malvar2004")
+    p.add_argument(
+        "--light-demosaic",
+        default="",
+        help="the white and PSP frames the target fit reproduces demosaiced again: 'constant_hue', or '' "
+        '(as --demosaic; the default). Rig-dependent: docs/fidelity.md, "The light frames\' demosaic"',
+    )
 
     def run(a):
+        from sssjax.dotfit import TargetFitConfig
         from sssjax.io.session import RawPipeline
-        from sssjax.jobs.extract import run_extract
+        from sssjax.jobs.extract import light_demosaic, run_extract
 
         run_extract(
             a.session,
@@ -92,6 +99,7 @@ def _add_extract(sub) -> None:
             dtype=a.dtype,
             targets=a.targets,
             pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic),
+            fit=TargetFitConfig(light_demosaic=light_demosaic(a.light_demosaic, "--light-demosaic")),
         )
 
     p.set_defaults(func=run)

@@ -550,9 +550,11 @@ class TargetFitConfig(NamedTuple):
     coupling_window: int = 0  # its centred window (0: the whole footprint)
     mosaic: bool = False  # fit the dot frames' measured Bayer samples only (needs the session's cfa)
     light_frames: str = "hf"  # the PSP frames fitted beside the white: "hf" (six) or "psp" (every one)
-    # The PSP and white frames of a Bayer session demosaiced again by constant hue, "" the session's
-    # demosaic (sssjax.jobs.extract.view_light_captures; docs/fidelity.md, "The light frames' demosaic").
-    light_demosaic: str = "constant_hue"
+    # The PSP and white frames of a Bayer session demosaiced again by constant hue ("constant_hue"),
+    # or as the session demosaics them (""). Rig-dependent: +1.5 dB on the virtual rig's soft rim,
+    # -2.5 dB where the rim is hard (docs/fidelity.md, "The light frames' demosaic"), so off here;
+    # the virtual rig's experiments turn it on (experiments/common.py).
+    light_demosaic: str = ""
     # Fitted pixels outside the object mask: "delta" (an opaque background: one energy per channel
     # at the centre) or "free" (the whole basis, as first built); docs/fidelity.md, "The object's rim".
     background: str = "delta"

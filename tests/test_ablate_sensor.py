@@ -67,8 +67,11 @@ def test_a_donor_of_another_plan_or_size_is_refused(ablate_sensor, full_dots_ses
 
 
 def test_unknown_rows_and_views_are_refused_before_any_work(ablate_sensor):
-    """`only=` with an unknown row and a `view=` without OBJECT/VIEW stop with the argument named."""
+    """`only=` with an unknown row, a `view=` without OBJECT/VIEW and an unknown `rim=` stop with
+    the argument named."""
     with pytest.raises(SystemExit, match=r"only='rgb_bogus': unknown row\(s\) \['rgb_bogus'\]"):
         ablate_sensor.main(["only=rgb_bogus"])
     with pytest.raises(SystemExit, match=r"view='soap': expected OBJECT/VIEW"):
         ablate_sensor.main(["view=soap"])
+    with pytest.raises(SystemExit, match=r"rim='hard': expected 'soft'.*'cut'"):
+        ablate_sensor.main(["rim=hard"])

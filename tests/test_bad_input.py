@@ -608,6 +608,25 @@ def test_extract_with_a_bad_k_names_it(monkeypatch, capsys, full_dots_session, t
         assert code == 2 and f"--k {k}" in err and "tile size K" in err, err
 
 
+def test_extract_with_a_bad_light_demosaic_names_it(monkeypatch, capsys, full_dots_session, tmp_path):
+    """`extract --light-demosaic hue` is an error naming the flag and the choices, and writes no
+    dataset."""
+    out = tmp_path / "ds"
+    code, err = cli(
+        monkeypatch,
+        capsys,
+        "extract",
+        "--session",
+        str(full_dots_session),
+        "--out",
+        str(out),
+        "--light-demosaic",
+        "hue",
+    )
+    assert code != 0 and "--light-demosaic='hue'" in err and "constant_hue" in err, err
+    assert not (out / "dataset.json").exists()
+
+
 def test_decode_is_kept_and_redone_when_a_frame_changes(full_dots_session, tmp_path):
     """decode_session keeps its result in SESSION/decoded/: a second call reads it back equal
     (bit for bit); rewriting a PSP frame or asking another threshold decodes afresh; a damaged

@@ -51,6 +51,31 @@ def test_ground_truth_footprints_conserve_energy(rgb_session):
     assert np.all(f[~gt["lit"]] == 0)
 
 
+def test_silhouette_cuts_the_subsurface_light_outside_the_object():
+    """With ``SimConfig.silhouette``, no object pixel's light lands 3 px or more outside the
+    object (6 % of it does without), no footprint gains light, and the table's footprints are
+    unchanged."""
+    import dataclasses
+
+    from scipy import ndimage
+
+    from sssjax.sim.footprints import exit_mask
+
+    cfg, _ = sim_config("smoke", cfa=None)
+    f = {}
+    for cut in (False, True):
+        scene = sim.build_scene(jax.random.key(0), "soap", "front", dataclasses.replace(cfg, silhouette=cut))
+        f[cut], m = np.asarray(scene.footprints), np.asarray(scene.object_mask)
+    far = np.asarray(exit_mask(jnp.asarray(~ndimage.binary_dilation(m, iterations=3)), f[True].shape[0]))
+
+    def far_fraction(fp):
+        return (fp * far[..., None]).sum((0, 1, 4))[m].sum() / fp.sum((0, 1, 4))[m].sum()
+
+    assert far_fraction(f[False]) > 0.03 and far_fraction(f[True]) < 1e-6
+    assert np.all(f[True] <= f[False] + 1e-9)
+    np.testing.assert_array_equal(f[True][:, :, ~m], f[False][:, :, ~m])
+
+
 @pytest.mark.parametrize("preset", sorted(sim.PRESETS))
 def test_decoding_recovers_ground_truth_correspondence(preset, tmp_path):
     """For every preset (noisy RGB capture, no dots), decoding recovers the simulator's

@@ -41,6 +41,7 @@ def footprints_offset_major(
     *,
     k: int,
     psf_sigma: float = 0.6,
+    exits: jax.Array | None = None,
 ) -> jax.Array:
     """Footprints ``(K, K, H, W, 3)`` from per-pixel parameters.
 
@@ -52,6 +53,9 @@ def footprints_offset_major(
       theta: ``(H, W)`` orientation (radians) of the kernel's long axis, from the +x axis.
       aspect: ``(H, W)`` long/short axis ratio >= 1.
       k: tile size K.
+      exits: optional ``(K, K, H, W)`` bool, where each pixel's subsurface light may leave
+        (:func:`exit_mask`); the kernel is cut elsewhere, after its normalisation over the tile,
+        so the cut light is lost (it leaves through surfaces the camera does not see).
     """
     dy, dx = offsets(k)
     dy = dy[:, :, None, None, None]
@@ -65,11 +69,22 @@ def footprints_offset_major(
     rho = jnp.sqrt((u / (lc * root)) ** 2 + (v * root / lc) ** 2)
     kern = jnp.exp(-rho)
     kern = kern / jnp.sum(kern, axis=(0, 1), keepdims=True)
+    if exits is not None:
+        kern = kern * exits[..., None].astype(kern.dtype)
     psf = jnp.exp(-(dx**2 + dy**2) / (2 * psf_sigma**2))
     psf = psf / jnp.sum(psf, axis=(0, 1), keepdims=True)
     frac = scatter[None, None, :, :, None]
     weight = (energy[..., None] * albedo)[None, None]
     return (weight * ((1 - frac) * psf + frac * kern)).astype(jnp.float32)
+
+
+def exit_mask(allowed: jax.Array, k: int) -> jax.Array:
+    """``(K, K, H, W)`` bool: whether pixel ``x``'s offset ``d`` lands on an ``allowed (H, W)``
+    pixel (``allowed[x + d]``; False past the image)."""
+    h, w = allowed.shape
+    p = jnp.pad(allowed, k)
+    d = [int(v) + k for v in range(-(k // 2), k - k // 2)]
+    return jnp.stack([jnp.stack([p[i : i + h, j : j + w] for j in d]) for i in d])
 
 
 def to_tiles(footprints_om: jax.Array) -> jax.Array:

@@ -14,6 +14,7 @@ is applied by the virtual camera (:mod:`sssjax.sim.sensor`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -48,6 +49,11 @@ class SimConfig:
     sensor: SensorModel = SensorModel()
     psf_sigma: float = 0.6
     exposure_gain: float = 0.9  # irradiance of a white, fully lit, albedo-1 pixel
+    # Subsurface light leaves only through the object's own surface: an object pixel's subsurface
+    # kernel is cut where it would exit outside the silhouette dilated by one pixel (the direct
+    # reflection's lens blur keeps its spill). Off by default: the kernels spill onto the table,
+    # which makes the rim a soft ramp (docs/fidelity.md, "The light frames' demosaic").
+    silhouette: bool = False
 
     def geometry(self) -> geometry.RigGeometry:
         h, w = self.camera_shape
@@ -82,6 +88,13 @@ def _sample_map(m: jax.Array, extent, x: jax.Array, y: jax.Array) -> jax.Array:
     return geometry.sample_height(m, extent, x, y)
 
 
+def _dilate(mask: jax.Array) -> jax.Array:
+    """``(H, W)`` bool dilated by one pixel (3 x 3)."""
+    p = jnp.pad(mask, 1)
+    h, w = mask.shape
+    return functools.reduce(jnp.logical_or, [p[i : i + h, j : j + w] for i in range(3) for j in range(3)])
+
+
 def build_scene(key: jax.Array, preset: str, view: str, config: SimConfig) -> Scene:
     """Simulate one object view: geometry, correspondence, footprints (the ground truth)."""
     geo = config.geometry()
@@ -104,8 +117,9 @@ def build_scene(key: jax.Array, preset: str, view: str, config: SimConfig) -> Sc
     theta = 0.5 * jnp.arctan2(s2, c2)
     aspect = jnp.where(obj, _sample_map(mat.aspect, extent, px, py), 1.0)
     energy = jnp.where(hit.lit, jac, 0.0) * config.exposure_gain / config.projector_density
+    exits = footprints.exit_mask(_dilate(obj), config.k) if config.silhouette else None
     fp = footprints.footprints_offset_major(
-        energy, albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma
+        energy, albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma, exits=exits
     )
     corr = jnp.where(hit.lit[..., None], hit.correspondence, jnp.nan)
     return Scene(fp, corr, hit.lit, hit.lit & obj, jac, albedo, jnp.asarray(config.crosstalk, jnp.float32))
