@@ -612,17 +612,8 @@ def test_extract_with_a_bad_light_demosaic_names_it(monkeypatch, capsys, full_do
     """`extract --light-demosaic hue` is an error naming the flag and the choices, and writes no
     dataset."""
     out = tmp_path / "ds"
-    code, err = cli(
-        monkeypatch,
-        capsys,
-        "extract",
-        "--session",
-        str(full_dots_session),
-        "--out",
-        str(out),
-        "--light-demosaic",
-        "hue",
-    )
+    argv = ["extract", f"--session={full_dots_session}", f"--out={out}", "--light-demosaic=hue"]
+    code, err = cli(monkeypatch, capsys, *argv)
     assert code != 0 and "--light-demosaic='hue'" in err and "constant_hue" in err, err
     assert not (out / "dataset.json").exists()
 
