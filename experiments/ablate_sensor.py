@@ -42,7 +42,7 @@ ROWS = {
 }
 LABELS = {
     "rggb": "as captured (noisy RGGB), the session's demosaic (Malvar)",
-    "rggb_hue": "as captured, the light frames demosaiced by constant hue (the default)",
+    "rggb_hue": "as captured, the light frames demosaiced by constant hue (the experiments' default)",
     "rgb_dots": "dot frames from the RGB sensor",
     "rgb_white": "flat frames (white, R/G/B) from the RGB sensor",
     "rgb_hf": "PSP frames from the RGB sensor",
