@@ -141,6 +141,12 @@ def main(argv):
     base = common.get_base_config(smoke=size == "smoke")
     root = Path(__file__).resolve().parent.parent / "runs" / "ablate_sensor"
     sensors = {"rggb": dict(cfa="RGGB"), "rgb": dict(cfa=None), "noiseless": dict(cfa="RGGB", noise=False)}
+    for row in only:  # a table edit, caught before any work
+        donor, seqs, light_demosaic = ROWS[row]
+        if light_demosaic and not sensors[donor or "rggb"]["cfa"] and {"psp", "calib"} & set(seqs):
+            raise SystemExit(
+                f"row {row!r}: an RGB sensor's light frames cannot be demosaiced again by {light_demosaic}"
+            )
     paths = {}
     tag = "" if rim == "soft" else "-cut"
     for sensor, kw in sensors.items():
@@ -165,10 +171,6 @@ def main(argv):
             if donor is None
             else BorrowedFrames(paths["rggb"], Session(paths[donor], pipeline=pipeline), seqs, pipeline=pipeline)
         )
-        if light_demosaic and not sensors[donor or "rggb"]["cfa"] and {"psp", "calib"} & set(seqs):
-            raise SystemExit(
-                f"row {row!r}: an RGB sensor's light frames cannot be demosaiced again by {light_demosaic}"
-            )
         res, secs = _fit_row(s, own, part, basis, dec, view, fit, base.data.k)
         ref = ref or res
         rows[row] = {p: m["noiseless"]["psnr"] for p, m in res["consistent"].items()}

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from sssjax import basis as basis_lib
+from sssjax import basis as basis_lib, raw
 from sssjax.lowrank import splat_lowrank
 
 
@@ -586,8 +586,6 @@ def redemosaic_frames(frames: jax.Array, render: jax.Array, *, cfa: str, method:
 
     Returns ``(F, H, W, 3)``; equals ``frames`` at the measured samples.
     """
-    from sssjax import raw
-
     frames = jnp.asarray(frames, jnp.float32)
     render = jnp.asarray(render, jnp.float32)
     if frames.shape != render.shape or frames.ndim != 4 or frames.shape[-1] != 3:
@@ -645,11 +643,9 @@ def view_targets(
         raise ValueError("data.target_fit.background='delta' needs the object mask (object_mask)")
     residual_region(config.gain_residual, None, key="data.target_fit.gain_residual")
     if config.redemosaic:
-        from sssjax.raw import DEMOSAIC_METHODS
-
-        if config.redemosaic not in DEMOSAIC_METHODS:
+        if config.redemosaic not in raw.DEMOSAIC_METHODS:
             raise ValueError(
-                f"data.target_fit.redemosaic={config.redemosaic!r}: expected '' (off) or one of {DEMOSAIC_METHODS}"
+                f"data.target_fit.redemosaic={config.redemosaic!r}: expected '' (off) or one of {raw.DEMOSAIC_METHODS}"
             )
         if config.mosaic:
             raise ValueError("data.target_fit.redemosaic needs mosaic=False (a mosaic fit never sees the demosaic)")
@@ -665,8 +661,6 @@ def view_targets(
 
     kwm = {}
     if config.mosaic and cfa is not None:  # an RGB sensor measures every sample: the usual fit
-        from sssjax import raw
-
         sampling = np.asarray(raw.cfa_masks(fit_mask.shape, cfa=cfa), np.float32)
         data = dot_frames * sampling  # a demosaic keeps the measured samples: these are the raw values
         kwm = dict(sampling=sampling, mixing=crosstalk)

@@ -90,8 +90,8 @@ def view_light_captures(
     from their measured samples (:func:`sssjax.raw.demosaic_constant_hue`, seeded by the
     session's own demosaic; the R/G/B flats, which only give the cross-talk, stay as they are),
     whose interpolation holds on the object's rim where the session's linear demosaic is biased
-    and every fit to these frames learns that bias (docs/fidelity.md, "The light frames' demosaic"); ``""`` keeps
-    the session's. An RGB session is unchanged."""
+    and every fit to these frames learns that bias (docs/fidelity.md, "The light frames'
+    demosaic"); ``""`` keeps the session's. An RGB session is unchanged."""
     light_frames(frames, "frames")
     light_demosaic(demosaic, "demosaic")
     flats = {}
