@@ -69,7 +69,7 @@ def noiseless_table(root: Path, variants: list[str]) -> str:
                 continue
             pats = list(info["unet"])
             if not rows:
-                for m in ("noise_floor", "ceiling_pipeline"):
+                for m in ("noise_floor", "truth_decoded_geometry"):
                     if m in info:
                         rows.append((m, [info[m][p].get("noiseless", {}).get("psnr") for p in pats]))
             for m in ("unet", "unet_refined"):

@@ -176,7 +176,7 @@ def main(argv):
         rows[row] = {p: m["noiseless"]["psnr"] for p, m in res["consistent"].items()}
         print(f"{row}: {' '.join(f'{v:.2f}' for v in rows[row].values())} ({secs:.0f} s)", flush=True)
     pats = list(next(iter(rows.values())))
-    extra = {m: {p: ref[m][p]["noiseless"]["psnr"] for p in pats} for m in ("ceiling_pipeline", "noise_floor")}
+    extra = {m: {p: ref[m][p]["noiseless"]["psnr"] for p in pats} for m in ("truth_decoded_geometry", "noise_floor")}
     lines = [
         f"# Consistent targets of {name} ({size}, rim {rim}) by capture; relit PSNR (dB) vs the noiseless image",
         "",
@@ -185,7 +185,7 @@ def main(argv):
     ]
     for row, vals in rows.items():
         lines.append(f"| {LABELS[row]} | " + " | ".join(f"{vals[p]:.2f}" for p in pats) + " |")
-    for m, label in (("ceiling_pipeline", "pipeline ceiling"), ("noise_floor", "noise floor (the capture)")):
+    for m, label in (("truth_decoded_geometry", "true footprints, decoded geometry"), ("noise_floor", "noise floor (the capture)")):
         lines.append(f"| {label} | " + " | ".join(f"{extra[m][p]:.2f}" for p in pats) + " |")
     text = "\n".join(lines) + "\n"
     stem = f"table_{size}_{obj}-{side}{tag}"

@@ -161,7 +161,7 @@ def main(argv):
                     ("unet", "unet"),
                     ("unet_refined", "unet_refined"),
                     ("targets", target_method),
-                    ("ceiling", "ceiling_pipeline"),
+                    ("ceiling", "truth_decoded_geometry"),
                 )
             },
         }

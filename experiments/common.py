@@ -7,6 +7,8 @@ so the whole experiment runs in seconds (tests use it).
 
 import ml_collections
 
+from sssjax.patterns import TEST_PATTERNS
+
 
 # The target fit's options beyond the defaults (sssjax.dotfit.TargetFitConfig): FULL_FIT fits
 # every PSP frame beside the white, the dot frames' measured Bayer samples only, and a prior of one
@@ -38,17 +40,16 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.sim.size = "smoke" if smoke else "default"
     c.sim.seed = 0
     c.sim.cfa = "RGGB"  # raw captures, like the paper's camera
-    # Training views (with dots), test views (held out, with dots for ground truth), unseen object.
-    # smoke: one training object is enough to exercise every role (train, held-out view, unseen object)
+    # Training views (with dots); the validation view (held out like a test view: every default is
+    # chosen on it, never on the test views); test views (held out, with dots for ground truth);
+    # unseen objects: soap2 (the soap family's second member) and printed (another family).
+    # smoke: one training object is enough to exercise the training, held-out view and unseen roles
     c.sim.train_views = ["soap/front"] if smoke else ["soap/front", "orange/front", "leaf/front"]
+    c.sim.val_views = [] if smoke else ["orange/back"]
     c.sim.test_views = ["soap/back"]
-    c.sim.unseen_views = ["soap2/front"]
+    c.sim.unseen_views = ["soap2/front"] if smoke else ["soap2/front", "printed/front"]
     c.sim.dot_stride = 2 if smoke else 1  # capture every n-th dot shift per axis (1 = the full m x m grid)
-    c.sim.relight = (
-        ["red_white", "gradient", "stripes_4"]
-        if smoke
-        else ["red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural"]
-    )
+    c.sim.relight = ["red_white", "gradient", "oblique_5"] if smoke else list(TEST_PATTERNS)
 
     c.data = ml_collections.ConfigDict()
     c.data.dataset = ""  # filled by the pipeline (runs/NAME/dataset) or given by --dataset
@@ -69,7 +70,15 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
         dict(crop=16 if smoke else 48, batch=8 if smoke else 8, margin=0 if smoke else 8)
     )
     c.data.split = ml_collections.ConfigDict(
-        dict(kind="blocked", test_fraction=0.15, block=8 if smoke else 0, seed=0, heldout_views=[], heldout_objects=[])
+        dict(
+            kind="blocked",
+            test_fraction=0.15,
+            block=8 if smoke else 0,
+            seed=0,
+            heldout_views=[],
+            heldout_objects=[],
+            validation_views=[],
+        )
     )
     c.data.median_size = 0  # raw pipeline: median per Bayer plane (paper step i: 3); 0 = off
     c.data.demosaic = "malvar2004"
@@ -103,7 +112,9 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.train.eval_every = 30 if smoke else 500
     c.train.ckpt_every = 30 if smoke else 500
 
-    c.eval = ml_collections.ConfigDict(dict(max_samples=256 if smoke else 4096))
+    # relight_train: relight the training views too (the report's tables show the validation and
+    # test views; the training views' footprint metrics are computed either way)
+    c.eval = ml_collections.ConfigDict(dict(max_samples=256 if smoke else 4096, relight_train=False))
 
     c.relight = ml_collections.ConfigDict(
         dict(
@@ -116,6 +127,10 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
             refine_shapes=True,
             # Those captures demosaiced again by constant hue, as the targets' (DEFAULT_FIT above).
             light_demosaic="constant_hue",
+            # The Tikhonov weights of the energy gains and of the shape refinement, relative to
+            # their normal equations' diagonals (sssjax.relight).
+            gain_damping=0.01,
+            refine_damping=0.03,
         )
     )
     return c

@@ -35,7 +35,8 @@ def run_demo(
     out = Path(out)
     spec = config_spec + (":smoke" if smoke and ":" not in config_spec else "")
     config = apply_overrides(load_config(spec), list(overrides))
-    views = list(config.sim.train_views) + list(config.sim.test_views) + list(config.sim.unseen_views)
+    val_views = list(config.sim.get("val_views", []))
+    views = list(config.sim.train_views) + val_views + list(config.sim.test_views) + list(config.sim.unseen_views)
     sessions = []
     stride = int(config.sim.get("dot_stride", 1))
     m = int(SIZES[str(config.sim.size)]["dot_spacing"])
@@ -54,6 +55,8 @@ def run_demo(
             relight=list(config.sim.relight),
             dot_shifts=shifts,
             progress=progress,
+            # the views the report scores: their noiseless frames give the oracle ceiling
+            noiseless_frames=v not in config.sim.train_views,
         )
         sessions.append(str(path))
     print(f"  ({time.time() - t0:.0f} s)")
@@ -63,6 +66,7 @@ def run_demo(
         out,
         heldout_views=list(config.sim.test_views),
         heldout_objects={v.split("/")[0] for v in config.sim.unseen_views},
+        validation_views=val_views,
         progress=progress,
         t0=t0,
         first_stage=2,

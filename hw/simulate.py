@@ -22,6 +22,10 @@ the frames, ``gt/`` holds what only a simulator knows::
                            ``white``) and the black frame (``black``): projector LUT and response,
                            ambient, cross-talk; normalised camera units, before quantisation. A
                            capture minus the black frame is scored against ``NAME - black``.
+    gt/noiseless_frames.npy  (only with ``noiseless_frames=True``) float32 ``(F, H, W, 3)``: the
+                           noiseless expected capture of every PSP and dot frame, in the order of
+    gt/noiseless_frames.json its list of the frames' session files: what an oracle fit sees
+                           (the evaluation's ``oracle`` ceiling, docs/fidelity.md)
 
 Sizes: ``SIZES`` maps a name to a :class:`sssjax.sim.SimConfig`; ``smoke`` runs in seconds.
 """
@@ -41,7 +45,7 @@ from hw.virtual import VirtualCamera, VirtualProjector
 from sssjax import patterns, plan as plans, sim
 from sssjax.io import images
 from sssjax.io.ground_truth import read_ground_truth  # noqa: F401  (re-exported: notebooks, tests)
-from sssjax.io.session import SessionWriter
+from sssjax.io.session import SessionWriter, pattern_for_record
 from sssjax.sim.scene import SimConfig
 
 SIZES: dict[str, dict[str, Any]] = {
@@ -142,8 +146,10 @@ def simulate(
     fail_after: int | None = None,
     config: SimConfig | None = None,
     dot_spacing: int | None = None,
+    noiseless_frames: bool = False,
 ) -> Path:
-    """Acquire a virtual-rig session of ``preset``/``view`` into ``out`` (resumable) plus ``gt/``."""
+    """Acquire a virtual-rig session of ``preset``/``view`` into ``out`` (resumable) plus ``gt/``;
+    ``noiseless_frames`` also writes the noiseless expected PSP and dot frames (module docstring)."""
     if preset not in sim.PRESETS:
         raise ValueError(f"unknown object preset {preset!r}; choose one of {sorted(sim.PRESETS)}")
     if view not in sim.VIEWS:
@@ -190,4 +196,30 @@ def simulate(
     projector = VirtualProjector(cfg)
     camera = VirtualCamera(scene, projector, cfg, key=k_noise, noise=noise, fail_after=fail_after)
     acquire(Rig(projector, camera), plan, writer, pattern_images=pattern_images, progress=progress)
+    if noiseless_frames:
+        write_noiseless_frames(out, scene, cfg, [r for r in plan if r["sequence"] in ("psp", "dots")])
     return out
+
+
+def write_noiseless_frames(
+    out: Path, scene: sim.Scene, config: SimConfig, records: list[dict], chunk: int = 16
+) -> None:
+    """``gt/noiseless_frames.{npy,json}``: the noiseless expected capture of each frame line in
+    ``records`` (kept when already written for the same lines)."""
+    gt = Path(out) / "gt"
+    listing = gt / "noiseless_frames.json"
+    files = [r["file"] for r in records]
+    if listing.is_file() and json.loads(listing.read_text()).get("files") == files:
+        return
+    proj = VirtualProjector(config)
+    stack = np.zeros((len(records),) + tuple(config.camera_shape) + (3,), np.float32)
+    for s in range(0, len(records), chunk):
+        emitted = []
+        for r in records[s : s + chunk]:
+            proj.show(np.ascontiguousarray(pattern_for_record(r, tuple(config.projector_shape))))
+            emitted.append(proj.emitted)
+        stack[s : s + len(emitted)] = np.asarray(sim.render(scene, np.stack(emitted), ambient=config.ambient))
+    tmp = gt / "noiseless_frames.partial.npy"
+    np.save(tmp, stack)
+    tmp.replace(gt / "noiseless_frames.npy")
+    listing.write_text(json.dumps({"files": files}) + "\n")

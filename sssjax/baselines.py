@@ -13,6 +13,11 @@ Each baseline is a per-pixel predictor with the streamed relighting signature
 - ``light_transport`` (:func:`light_transport_relight`, an image method, not a footprint):
   relight by the linear combination of the captured dot frames, ``sum_j P(j) D_j``
   (dual photography); needs all ``m^2`` dot frames of the view.
+- ``span`` (:func:`span_relight`, an image method): each pattern as the least-squares combination
+  of the projector images of the view's light frames (white and PSP: what the refinement fits),
+  relit as the same combination of their captures, no footprints at all. Any method that reads
+  those captures must beat it; a pattern it relights well is in their span
+  (:func:`sssjax.patterns.span_residual`).
 - ``analytic``: per pixel an axis-aligned Gaussian whose modulation transfer matches the measured
   HF fringe modulation in x and y: a fringe of camera-space wave vector ``k`` keeps the fraction
   ``exp(-k^T S k / 2)`` of its modulation under a Gaussian of covariance ``S``, so
@@ -26,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-from sssjax import footprints as fp_extract, psp
+from sssjax import footprints as fp_extract, patterns as pattern_lib, psp
 
 Predict = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -148,4 +153,43 @@ def light_transport_relight(
         inside = ok & (jx >= 0) & (jx < wp) & (jy >= 0) & (jy < hp)
         val = patterns[:, np.clip(jy, 0, hp - 1), np.clip(jx, 0, wp - 1)] * inside[None, ..., None]
         out += val * frame[None]
+    return out
+
+
+def projector_coverage(correspondence: np.ndarray, mask: np.ndarray, projector_shape: tuple[int, int]) -> np.ndarray:
+    """``(Hp, Wp)`` float32: how many masked camera pixels' bilinear taps reach each projector pixel
+    (``correspondence (H, W, 2)`` = ``(x_p, y_p)``): the projector pixels a view's object sees."""
+    hp, wp = projector_shape
+    corr = correspondence[np.asarray(mask, bool)]
+    corr = corr[np.all(np.isfinite(corr), axis=-1)]
+    out = np.zeros((hp, wp), np.float32)
+    x0, y0 = np.floor(corr[:, 0]).astype(np.int64), np.floor(corr[:, 1]).astype(np.int64)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            x, y = x0 + dx, y0 + dy
+            ok = (x >= 0) & (x < wp) & (y >= 0) & (y < hp)
+            np.add.at(out, (y[ok], x[ok]), 1.0)
+    return out
+
+
+def span_relight(
+    captures: np.ndarray,
+    frame_patterns: np.ndarray,
+    patterns: np.ndarray,
+    *,
+    weights: np.ndarray | None = None,
+    rcond: float = 1e-3,
+) -> np.ndarray:
+    """Relit images ``(P, H, W, C)`` as ``sum_i a_{p,c,i} captures_i[..., c]``, the ``a`` fitting
+    each pattern ``(P, Hp, Wp, C)`` channel by channel as a combination of ``frame_patterns
+    (E, Hp, Wp, C)`` in least squares over the projector pixels (weighted by ``weights (Hp, Wp)``,
+    e.g. :func:`projector_coverage`); ``captures (E, H, W, C)`` black-subtracted. Relighting is
+    linear in the projected light, so this is exact for a pattern in the frames' span. ``rcond``
+    truncates the frames' singular values (relative to the largest): without it the near-dependent
+    frames get coefficients that cancel on the projector but add up the captures' noise."""
+    out = np.zeros((len(patterns),) + captures.shape[1:], np.float32)
+    for p, pat in enumerate(patterns):
+        coeffs, _ = pattern_lib.span_coefficients(pat, frame_patterns, weights=weights, constant=False, rcond=rcond)
+        for c in range(captures.shape[-1]):
+            out[p, ..., c] = np.tensordot(coeffs[c], captures[..., c], axes=1)
     return out

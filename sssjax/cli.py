@@ -81,6 +81,14 @@ def _add_extract(sub) -> None:
     p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
     p.add_argument("--demosaic", default="malvar2004")
     p.add_argument(
+        "--heldout",
+        action="append",
+        default=[],
+        metavar="OBJECT[/VIEW]",
+        help="a view or object the footprint basis and target scale are not fitted on (repeatable): the "
+        "views you will evaluate on; they are projected onto the basis of the others",
+    )
+    p.add_argument(
         "--light-demosaic",
         default="",
         help="the white and PSP frames the target fit reproduces demosaiced again: 'constant_hue', or '' "
@@ -100,6 +108,7 @@ def _add_extract(sub) -> None:
             targets=a.targets,
             pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic),
             fit=TargetFitConfig(light_demosaic=light_demosaic(a.light_demosaic, "--light-demosaic")),
+            heldout=a.heldout,
         )
 
     p.set_defaults(func=run)

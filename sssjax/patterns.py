@@ -231,20 +231,139 @@ def natural(height: int, width: int, *, seed: int = 0) -> np.ndarray:
     return (np.stack(out, -1) @ mix.T).astype(np.float32)
 
 
+def oblique_stripes(
+    height: int,
+    width: int,
+    *,
+    period: float,
+    angle: float,
+    color_a: Sequence[float] = (1, 1, 1),
+    color_b: Sequence[float] = (0, 0, 0),
+) -> np.ndarray:
+    """Square-wave stripes ``(H, W, 3)`` of ``period`` projector px along the direction at ``angle``
+    degrees from the x axis: ``color_a`` where ``(x cos a + y sin a) mod period < period / 2``.
+
+    At an angle that is not a multiple of 90 degrees the pattern is a function of x and y jointly,
+    so no sum of x- and y-fringes reproduces it (:func:`span_residual`)."""
+    _check_size(height, width)
+    if not period >= 2:
+        raise ValueError(f"stripe period must be >= 2 projector px, got {period}")
+    a = np.deg2rad(float(angle))
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    u = x * np.cos(a) + y * np.sin(a)
+    first = (np.mod(u, period) < period / 2)[..., None]
+    return np.where(first, np.asarray(color_a, np.float32), np.asarray(color_b, np.float32)).astype(np.float32)
+
+
+def vignette(height: int, width: int, *, low: float = 0.5) -> np.ndarray:
+    """A smooth radial envelope ``(H, W)``: 1 at the centre, ``low`` at the corners (raised cosine
+    of the distance from the centre). It makes a pattern's flat channels vary in space, jointly in x
+    and y, so that the white frame (a constant) cannot reproduce them."""
+    _check_size(height, width)
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    r = np.hypot((y - (height - 1) / 2) / max(height / 2, 1), (x - (width - 1) / 2) / max(width / 2, 1))
+    r = r / max(float(r.max()), 1e-12)
+    return (low + (1 - low) * 0.5 * (1 + np.cos(np.pi * r))).astype(np.float32)
+
+
 def relight_test_patterns(height: int, width: int, *, stripe_period: int = 16) -> dict[str, np.ndarray]:
-    """Relighting test patterns at any size: the paper's red-white, green-white and gradient, plus
-    fine stripes and checkers of 4 and 8 projector px and a natural-image-like texture."""
+    """Relighting test patterns at any size ``{name: (H, W, 3)}``.
+
+    The paper's red-white and green-white stripes (under :func:`vignette`, so that the channel a
+    stripe keeps lit varies too) and gradient; fine oblique stripes (``oblique_5``: period 5 px at
+    30 degrees, a frequency no fringe has), stripes of 8 px, checkers of 8 px and a natural-image-like
+    texture. Every default test pattern (:data:`TEST_PATTERNS`) keeps at least half of every channel's
+    variation outside the span of the capture plan's PSP, flat and black frames
+    (:func:`span_residual`; docs/fidelity.md, "Test patterns outside every fitted span"). The old
+    ``stripes_4`` (period 4 in x) equals a sum of the three p0 = 4 x-fringes: it is kept for
+    comparisons, not scored by default.
+    """
+    env = vignette(height, width)[..., None]
     return {
-        "red_white": stripes(height, width, period=stripe_period, color_a=(1, 0, 0), color_b=(1, 1, 1)),
-        "green_white": stripes(
-            height, width, period=stripe_period, color_a=(0, 1, 0), color_b=(1, 1, 1), direction="y"
-        ),
+        "red_white": env * stripes(height, width, period=stripe_period, color_a=(1, 0, 0), color_b=(1, 1, 1)),
+        "green_white": env
+        * stripes(height, width, period=stripe_period, color_a=(0, 1, 0), color_b=(1, 1, 1), direction="y"),
         "gradient": gradient(height, width),
+        "oblique_5": oblique_stripes(height, width, period=5.0, angle=30.0),
         "stripes_4": stripes(height, width, period=4),
         "stripes_8": stripes(height, width, period=8, direction="y"),
         "checker_8": checker(height, width, period=8),
         "natural": natural(height, width),
     }
+
+
+def _span_system(
+    frames: np.ndarray, channel: int, weights: np.ndarray | None, constant: bool, rcond: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Columns ``(N, F [+ 1])``: the frames' channel (flattened, times sqrt(weights)) [and a
+    constant], and their pseudo-inverse."""
+    f = frames[..., channel] if frames.ndim == 4 else frames
+    cols = f.reshape(len(f), -1).astype(np.float64).T
+    if constant:
+        cols = np.concatenate([cols, np.ones((cols.shape[0], 1))], axis=1)
+    if weights is not None:
+        cols = cols * np.sqrt(np.asarray(weights, np.float64).reshape(-1, 1))
+    return cols, np.linalg.pinv(cols, rcond=rcond)
+
+
+def span_coefficients(
+    pattern: np.ndarray,
+    frames: np.ndarray,
+    *,
+    weights: np.ndarray | None = None,
+    constant: bool = True,
+    rcond: float = 1e-10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares projection of a pattern onto the span of projected frames and a constant.
+
+    Args:
+      pattern: ``(Hp, Wp, C)`` projector image.
+      frames: ``(F, Hp, Wp, C)`` (or ``(F, Hp, Wp)`` grey) projector images of the captured frames.
+      weights: optional ``(Hp, Wp)`` non-negative weights of the projector pixels (e.g. those the
+        object sees); the least squares is weighted by them.
+      constant: add a constant to the frames (the white frame's image, free in every session); off
+        where the coefficients weight captures and the white frame is among ``frames``.
+      rcond: singular values below ``rcond`` times the largest are dropped (the frames of one
+        period's steps and the white are linearly dependent; near-equal heterodyne periods nearly
+        so). The default finds the exact span; weighting noisy captures needs a larger one.
+
+    Returns:
+      ``(coeffs (C, F [+ 1]), residual (C,))``: per channel ``c`` the coefficients of
+      ``pattern[..., c] ~ sum_i coeffs[c, i] frames[i, ..., c] [+ coeffs[c, F]]`` and the relative
+      residual ``||w^(1/2) r|| / ||w^(1/2) (p - mean_w p)||`` of that fit (0 where the channel is
+      flat: a flat channel is a multiple of the white frame).
+    """
+    pattern = np.asarray(pattern, np.float64)
+    frames = np.asarray(frames)
+    if pattern.ndim != 3 or frames.shape[1:3] != pattern.shape[:2]:
+        raise ValueError(f"pattern (Hp, Wp, C) {pattern.shape} and frames (F, Hp, Wp[, C]) {frames.shape} disagree")
+    w = None if weights is None else np.asarray(weights, np.float64).reshape(-1)
+    coeffs, resid = [], []
+    for c in range(pattern.shape[-1]):
+        channel = min(c, frames.shape[-1] - 1) if frames.ndim == 4 else 0
+        cols, pinv = _span_system(frames, channel, w, constant, rcond)
+        p = pattern[..., c].reshape(-1)
+        sw = np.ones_like(p) if w is None else np.sqrt(w)
+        a = pinv @ (p * sw)
+        r = p * sw - cols @ a
+        mean = np.sum(p * sw**2) / max(np.sum(sw**2), 1e-30)
+        spread = np.linalg.norm((p - mean) * sw)
+        coeffs.append(a)
+        resid.append(float(np.linalg.norm(r) / spread) if spread > 1e-9 * max(np.linalg.norm(p * sw), 1e-30) else 0.0)
+    return np.stack(coeffs).astype(np.float32), np.asarray(resid)
+
+
+def span_residual(pattern: np.ndarray, frames: np.ndarray, *, weights: np.ndarray | None = None) -> np.ndarray:
+    """Per channel ``(C,)``: the fraction of a pattern's variation (its channel mean removed) that no
+    linear combination of ``frames`` reproduces (:func:`span_coefficients`). A test pattern whose
+    residual is small is no test of footprints for a method that reads those frames' captures: a
+    sum of the captures relights it without any footprint. 0 for a flat channel."""
+    return span_coefficients(pattern, frames, weights=weights)[1]
+
+
+# A default test pattern keeps at least this fraction of each channel's variation outside the span of
+# the capture plan (tests/test_patterns.py); below it the evaluation warns.
+MIN_SPAN_RESIDUAL = 0.5
 
 
 # Smooth patterns test a footprint's energy, fine ones its shape (docs/fidelity.md). The flat
@@ -253,6 +372,7 @@ PATTERN_KINDS = {
     "red_white": "smooth",
     "green_white": "smooth",
     "gradient": "smooth",
+    "oblique_5": "fine",
     "stripes_4": "fine",
     "stripes_8": "fine",
     "checker_8": "fine",
@@ -262,7 +382,7 @@ PATTERN_KINDS = {
     "blue": "smooth",
     "white": "smooth",
 }
-TEST_PATTERNS = ("red_white", "green_white", "gradient", "stripes_4", "checker_8", "natural")
+TEST_PATTERNS = ("red_white", "green_white", "gradient", "oblique_5", "checker_8", "natural")
 
 
 CALIBRATION_COLORS = {

@@ -621,7 +621,8 @@ def config_terms(
             from sssjax.jobs import relit_views as rv
 
             pipeline = RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json")
-            held = set(config.data.split.heldout_views) | set(config.data.split.heldout_objects)
+            split = config.data.split
+            held = set(split.heldout_views) | set(split.get("validation_views", [])) | set(split.heldout_objects)
             seqs = tuple(config.loss.get("relit_sequences", ("psp_hf", "relight")))
             relit_views = [
                 rv.load_relit_view(

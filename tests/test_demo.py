@@ -35,7 +35,10 @@ def test_demo_smoke_writes_the_report_with_filled_tables(demo):
             "constant",
             "analytic",
             "ceiling_truth",
-            "ceiling_pipeline",
+            "truth_decoded_geometry",
+            "oracle",
+            "span",
+            "unet_refined",
         ):
             assert all(abs(m["psnr"]) < 1e3 for m in info[method].values()), (view, method)
             # scored on test patterns only, against the capture and the noiseless image

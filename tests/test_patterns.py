@@ -53,14 +53,16 @@ def test_dot_grid_lights_each_pixel_exactly_once_over_all_shifts():
 
 
 def test_relight_patterns_sizes_and_range():
-    """The test patterns exist at any size, are RGB and within [0, 1]; red-white has pure red and
-    white stripes."""
+    """The test patterns exist at any size, are RGB and within [0, 1]; red-white is red and white
+    stripes under the vignette: every pixel is a multiple of (1, 0, 0) or (1, 1, 1)."""
     pats = patterns.relight_test_patterns(30, 50)
-    assert {"red_white", "green_white", "gradient"} <= set(pats)
+    assert set(patterns.TEST_PATTERNS) <= set(pats)
     for p in pats.values():
         assert p.shape == (30, 50, 3) and p.min() >= 0 and p.max() <= 1
-    colours = {tuple(c) for c in pats["red_white"].reshape(-1, 3)}
-    assert colours == {(1.0, 0.0, 0.0), (1.0, 1.0, 1.0)}
+    rw = pats["red_white"].reshape(-1, 3)
+    red = (rw[:, 1] == 0) & (rw[:, 2] == 0)
+    white = (rw[:, 0] == rw[:, 1]) & (rw[:, 1] == rw[:, 2])
+    assert np.all(red | white) and red.any() and white.any()
 
 
 @pytest.mark.parametrize(
@@ -79,3 +81,75 @@ def test_bad_arguments_raise(call, match):
     """Bad pattern arguments are clear errors naming the argument."""
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def _plan_frames(projector_shape):
+    """The projector images of the full capture plan without dots or relight patterns: PSP of every
+    period, R/G/B/W flats and the black frames."""
+    from sssjax import plan
+    from sssjax.io.session import pattern_for_record
+
+    recs = [r for r in plan.paper_plan(projector_shape, dot_spacing=None, relight=()) if r["sequence"] != "relight"]
+    assert {r["sequence"] for r in recs} == {"psp", "calib", "black"}
+    return np.stack([pattern_for_record(r, projector_shape) for r in recs])
+
+
+@pytest.mark.parametrize("shape", [(48, 48), (80, 80), (64, 96)])
+def test_default_test_patterns_vary_outside_the_span_of_the_capture_plan(shape):
+    """Every default test pattern varies in every channel and keeps at least half of each channel's
+    variation outside the span of the capture plan's PSP, flat and black frames (the residual of
+    the least-squares projection, channel mean removed), at the smoke, default and a non-square
+    projector size. The residual table is printed (pytest -s)."""
+    frames = _plan_frames(shape)
+    pats = patterns.relight_test_patterns(*shape)
+    print(f"\nspan residual per channel (R, G, B), projector {shape}, {len(frames)} plan frames")
+    for name in patterns.TEST_PATTERNS:
+        p = pats[name]
+        res = patterns.span_residual(p, frames)
+        print(f"  {name:12s} " + " ".join(f"{v:.3f}" for v in res))
+        assert np.all(np.ptp(p.reshape(-1, 3), axis=0) > 0.1), name
+        assert np.all(res >= patterns.MIN_SPAN_RESIDUAL), (name, res)
+
+
+def test_span_residual_finds_patterns_inside_the_span():
+    """The period-4 stripes equal f0 + (1/sqrt 3)(f1 - f2) of the three p0 = 4 x-fringes on integer
+    projector pixels: their residual is ~0, the coefficients reproduce that identity, and a flat
+    channel counts as in the span (residual 0)."""
+    shape = (40, 48)
+    fr = np.stack([patterns.psp_fringe(*shape, period=4, step=n, steps=3) for n in range(3)])
+    p = patterns.stripes(*shape, period=4, color_a=(1, 1, 1), color_b=(0, 0, 0))
+    coeffs, res = patterns.span_coefficients(p, fr)
+    assert np.all(res < 1e-5)
+    rebuilt = np.tensordot(coeffs[0, :3], fr, axes=1) + coeffs[0, 3]
+    np.testing.assert_allclose(rebuilt, p[..., 0], atol=1e-5)
+    red = patterns.stripes(*shape, period=16, color_a=(1, 0, 0), color_b=(1, 1, 1))
+    res = patterns.span_residual(red, _plan_frames(shape))
+    assert res[0] == 0.0 and res[1] > 0.5 and res[2] > 0.5
+
+
+def test_span_coefficients_match_brute_force_weighted_least_squares():
+    """Weighted span coefficients and residuals agree with numpy's lstsq on the explicitly weighted
+    system (columns: the frames and a constant)."""
+    rng = np.random.default_rng(0)
+    frames = rng.random((5, 9, 11, 3)).astype(np.float32)
+    pat = rng.random((9, 11, 3)).astype(np.float32)
+    w = rng.random((9, 11))
+    coeffs, res = patterns.span_coefficients(pat, frames, weights=w)
+    for c in range(3):
+        a = np.concatenate([frames[..., c].reshape(5, -1).T, np.ones((99, 1))], 1) * np.sqrt(w.reshape(-1, 1))
+        b = pat[..., c].reshape(-1) * np.sqrt(w.reshape(-1))
+        x, *_ = np.linalg.lstsq(a, b, rcond=None)
+        np.testing.assert_allclose(coeffs[c], x, rtol=1e-4, atol=1e-5)
+        mean = np.sum(pat[..., c] * w) / np.sum(w)
+        ref = np.linalg.norm(b - a @ x) / np.linalg.norm((pat[..., c].reshape(-1) - mean) * np.sqrt(w.reshape(-1)))
+        np.testing.assert_allclose(res[c], ref, rtol=1e-6)
+
+
+def test_oblique_stripes_and_vignette():
+    """Oblique stripes at 0 degrees equal the axis-aligned square wave; the vignette is 1 at the
+    centre and ``low`` at the corners."""
+    a = patterns.oblique_stripes(6, 20, period=8, angle=0.0)
+    b = patterns.stripes(6, 20, period=8)
+    np.testing.assert_array_equal(a, b)
+    v = patterns.vignette(21, 21, low=0.4)
+    assert abs(v[10, 10] - 1) < 1e-6 and abs(v[0, 0] - 0.4) < 1e-6 and abs(v[20, 20] - 0.4) < 1e-6

@@ -443,7 +443,7 @@ def test_experiment_configs():
         c = load_config(f"experiments/relit_loss.py:weights={variant},size=smoke")
         assert (c.loss.weights.footprint, c.loss.weights.relit) == (wf, wr)
         assert c.sim.size == "smoke" and c.data.split.heldout_views == ["soap/back"]
-    c = load_config("experiments/adapt.py:size=smoke,holdout=gradient+stripes_4,steps=7")
-    assert c.loss.weights.relit == 0.0 and list(c.adapt.holdout) == ["gradient", "stripes_4"] and c.adapt.steps == 7
+    c = load_config("experiments/adapt.py:size=smoke,holdout=gradient+oblique_5,steps=7")
+    assert c.loss.weights.relit == 0.0 and list(c.adapt.holdout) == ["gradient", "oblique_5"] and c.adapt.steps == 7
     with pytest.raises(ValueError, match="weights must be one of"):
         load_config("experiments/relit_loss.py:weights=bogus")

@@ -196,6 +196,9 @@ class SplitConfig:
     seed: int = 0
     heldout_views: tuple[str, ...] = ()
     heldout_objects: tuple[str, ...] = ()
+    # Held out like heldout_views (label HELDOUT_VIEW); the evaluation reports them apart as the
+    # views every default is chosen on.
+    validation_views: tuple[str, ...] = ()
 
 
 def make_split(
@@ -205,7 +208,7 @@ def make_split(
     if config.kind not in ("random", "blocked"):
         raise DatasetError(f"split kind must be 'random' or 'blocked', got {config.kind!r}")
     names = [v["name"] for v in meta["views"]]
-    for v in config.heldout_views:
+    for v in (*config.heldout_views, *config.validation_views):
         if v not in names:
             raise DatasetError(f"held-out view {v!r} is not in the dataset (views: {names})")
     for o in config.heldout_objects:
@@ -222,7 +225,7 @@ def make_split(
         key = (view_id.astype(np.int64) * 100003 + by) * 100003 + bx
         uniq, inv = np.unique(key, return_inverse=True)
         label[(rng.random(len(uniq)) < config.test_fraction)[inv]] = TEST
-    held_v = np.isin(view_id, [names.index(v) for v in config.heldout_views])
+    held_v = np.isin(view_id, [names.index(v) for v in (*config.heldout_views, *config.validation_views)])
     held_o = np.isin(object_id, [meta["objects"].index(o) for o in config.heldout_objects])
     label[held_v] = HELDOUT_VIEW
     label[held_o] = HELDOUT_OBJECT

@@ -36,3 +36,16 @@ def read_ground_truth(session_dir: str | Path) -> dict[str, Any]:
     out["relit"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "relit").glob("*.exr"))}
     out["expected"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "expected").glob("*.exr"))}
     return out
+
+
+def read_noiseless_frames(session_dir: str | Path) -> dict[str, np.ndarray] | None:
+    """The noiseless expected captures ``{session file: (H, W, 3)}`` of a simulated session's PSP
+    and dot frames (``gt/noiseless_frames.npy``, memory-mapped), or None where it was not written."""
+    gt = Path(session_dir) / "gt"
+    if not (gt / "noiseless_frames.json").is_file() or not (gt / "noiseless_frames.npy").is_file():
+        return None
+    files = json.loads((gt / "noiseless_frames.json").read_text())["files"]
+    stack = np.load(gt / "noiseless_frames.npy", mmap_mode="r")
+    if len(stack) != len(files):
+        raise ValueError(f"{gt / 'noiseless_frames.npy'}: {len(stack)} frames, but its listing names {len(files)}")
+    return dict(zip(files, stack))

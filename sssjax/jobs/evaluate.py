@@ -10,9 +10,15 @@ computes
    captures and its R/G/B/W calibration frames; the calibration frames only fit the method's 3x3
    colour matrix and are never scored. Test patterns are scored inside the object mask against
    the black-subtracted capture and, on the virtual rig, the noiseless expected capture, beside
-   the capture-noise floor and two ceilings (true footprints through the true geometry, and
-   through the decoded geometry: the pipeline ceiling) (:func:`evaluate_view`); patterns are
-   split into smooth (energy) and fine (shape) kinds;
+   the capture-noise floor, the ceiling of the true footprints through the true geometry, the
+   true footprints through the decoded geometry (``truth_decoded_geometry``, not a ceiling: a
+   fit can put back light the decoded mask drops) and the ``oracle`` (footprints in the run's
+   basis fitted to the noiseless dot and light frames through the decoded geometry: what the
+   method's targets would be without noise), and the ``span`` baseline (the pattern as a
+   combination of the light frames the refinement fits) (:func:`evaluate_view`); patterns are
+   split into smooth (energy) and fine (shape) kinds. Views play roles: ``train``,
+   ``validation`` (where defaults are chosen), ``heldout_view`` and ``heldout_object`` (the test
+   views); training views are relit only with ``config.eval.relight_train``;
 
 and writes ``report.md`` (+ ``report.json``) with target/output/error figures, footprint
 galleries, correspondence and direct/global maps and training curves.
@@ -29,12 +35,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sssjax import baselines, color, metrics, patterns as pattern_lib
+from sssjax import baselines, color, dotfit, metrics, patterns as pattern_lib
 from sssjax.io import images
-from sssjax.io.ground_truth import has_ground_truth, read_ground_truth
+from sssjax.io.ground_truth import has_ground_truth, read_ground_truth, read_noiseless_frames
 from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.session import RawPipeline, Session, SessionError
-from sssjax.jobs.decode import correspondence_preview
+from sssjax.jobs.decode import correspondence_preview, decode_session
+from sssjax.jobs.extract import dot_captures, view_light_captures
 from sssjax.jobs.relight import (
     gain_options,
     coefficient_predictor,
@@ -53,6 +60,7 @@ from sssjax.relight import relight_unstreamed
 METHODS = (
     "unet",
     "unet_refined",
+    "span",
     "consistent",
     "crop",
     "light_transport",
@@ -61,7 +69,10 @@ METHODS = (
     "constant",
     "direct_only",
 )
-REFERENCES = ("noise_floor", "ceiling_truth", "ceiling_pipeline")
+REFERENCES = ("noise_floor", "ceiling_truth", "oracle", "truth_decoded_geometry")
+# The roles of views in a report, in its order: the validation views choose every default, the
+# test views (held-out view, unseen objects) are scored once, after the choices.
+ROLE_ORDER = ("validation", "heldout_view", "heldout_object", "train")
 TARGET_METHODS = ("consistent", "crop")  # the dataset's targets (and the crop targets beside consistent ones)
 SPLIT_LABEL = {v: k for k, v in SPLIT_NAMES.items()}
 
@@ -198,6 +209,97 @@ def _mean_tile(ds: FootprintDataset, idx: np.ndarray) -> np.ndarray:
     return (acc / max(len(idx), 1)).astype(np.float32)
 
 
+def pattern_span_residuals(session: Session, names: list[str], pats: np.ndarray) -> dict[str, list[float]]:
+    """``{name: residual per channel}`` of each pattern against the span of the session's PSP, flat
+    and black frames (:func:`sssjax.patterns.span_residual`), warning where a channel that varies
+    keeps less than :data:`sssjax.patterns.MIN_SPAN_RESIDUAL` outside it: such a pattern can be
+    relit from those captures without footprints, so it does not test them."""
+    recs = [r for seq in ("psp", "calib", "black") for r in session.select(seq)]
+    if not recs:
+        return {}
+    frames = np.stack([session.projected_pattern(r) for r in recs])
+    out = {}
+    for name, pat in zip(names, pats):
+        res = pattern_lib.span_residual(pat, frames)
+        out[name] = [round(float(v), 4) for v in res]
+        low = [
+            c
+            for c, (v, ch) in enumerate(zip(res, np.moveaxis(pat, -1, 0)))
+            if np.ptp(ch) > 0 and v < pattern_lib.MIN_SPAN_RESIDUAL
+        ]
+        if low:
+            print(
+                f"sssjax evaluate: warning: test pattern {name!r} of {session.root} lies within the span of the "
+                f"session's PSP and flat frames in channel(s) {low} (residual {[round(float(res[c]), 3) for c in low]} "
+                f"< {pattern_lib.MIN_SPAN_RESIDUAL}): a sum of those captures relights it without footprints"
+            )
+    return out
+
+
+def view_span_method(
+    session: Session, view: dict[str, np.ndarray], *, frames: str, demosaic: str
+) -> dict[str, Callable]:
+    """The ``span`` baseline of one view (:func:`sssjax.baselines.span_relight`) over the light
+    frames its refinement fits (``relight.light_frames`` / ``relight.light_demosaic``), weighted by
+    the projector pixels its object sees."""
+    captures, frame_pats, _ = view_light_captures(
+        session, view["black"], view["mask"], frames=frames, demosaic=demosaic
+    )
+    weights = baselines.projector_coverage(view["correspondence"], view["mask"], tuple(session.projector_shape))
+    return {"span": lambda pats: baselines.span_relight(captures, frame_pats, pats, weights=weights)}
+
+
+def oracle_coefficients(session: Session, basis: np.ndarray, fit_meta: dict[str, Any], *, k: int) -> np.ndarray | None:
+    """The ``oracle`` ceiling's coefficient map ``(H, W, R', C)`` (target units before the dataset's
+    scale): footprints in the run's basis fitted, as the dataset's targets are
+    (:func:`sssjax.dotfit.view_targets` with the dataset's fit options), to the *noiseless* dot and
+    light frames (every PSP frame and the white) of a simulated view through its *decoded*
+    correspondence and masks, on every object pixel. No method that sees the same geometry and
+    basis through noisy captures should beat it. None without the simulator's noiseless frames."""
+    noiseless = read_noiseless_frames(session.root)
+    if noiseless is None or not has_ground_truth(session.root):
+        return None
+    expected = read_ground_truth(session.root)["expected"]
+    if not all(n in expected for n in ("black", "white", "red", "green", "blue")):
+        return None
+    dots, spacing, shifts = dot_captures(session)
+    psp = session.select("psp")
+    if any(r["file"] not in noiseless for r in dots + psp):
+        return None
+    black = expected["black"]
+    dec = decode_session(session)
+    flats = {n: expected[n] - black for n in ("red", "green", "blue")}
+    fields = set(dotfit.TargetFitConfig._fields)
+    fit = dotfit.TargetFitConfig(**{kk: v for kk, v in fit_meta.items() if kk in fields})
+    # every light frame, and the shape refinement the refined U-Net gets, on noiseless RGB frames
+    fit = fit._replace(light_frames="psp", mosaic=False, redemosaic="", light_demosaic="", refine_shapes=True)
+    crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], dec.object_mask)
+    coords = np.argwhere(dec.object_mask & dec.mask)
+    extra = np.stack([np.asarray(noiseless[r["file"]]) - black for r in psp] + [expected["white"] - black])
+    extra_pats = np.stack(
+        [session.projected_pattern(r) for r in psp] + [np.ones(tuple(session.projector_shape) + (3,), np.float32)]
+    )
+    _, _, coeff_map = dotfit.view_targets(
+        dot_frames=np.stack([np.asarray(noiseless[r["file"]]) - black for r in dots]),
+        dot_shifts=shifts,
+        spacing=spacing,
+        correspondence=dec.correspondence,
+        fit_mask=dec.mask,
+        coords=coords,
+        basis=basis,
+        projector_shape=tuple(session.projector_shape),
+        k=k,
+        extra_frames=extra,
+        extra_patterns=extra_pats,
+        crosstalk=crosstalk if fit.unmix else None,
+        config=fit,
+        dense=True,
+        cfa=None,
+        object_mask=dec.object_mask,
+    )
+    return coeff_map
+
+
 def evaluate_view(
     name: str,
     session: Session,
@@ -218,9 +320,11 @@ def evaluate_view(
     test pattern is scored inside the decoded object mask against the black-subtracted capture
     and, on the virtual rig, against the noiseless expected capture (``gt/expected``); the
     ``noise_floor`` entry is the capture itself scored against the noiseless image, and the
-    ``ceiling_truth`` / ``ceiling_pipeline`` entries relight the true footprints through the true
-    geometry (every lit pixel) and through the decoded correspondence and object mask (the best any
-    footprint method can reach through the same pipeline).
+    ``ceiling_truth`` / ``truth_decoded_geometry`` entries relight the true footprints through the
+    true geometry (every lit pixel) and through the decoded correspondence and object mask.
+    Every test pattern's :func:`sssjax.patterns.span_residual` against the session's PSP, flat
+    and black frames is kept (``span_residual``), with a warning where a channel keeps less than
+    :data:`sssjax.patterns.MIN_SPAN_RESIDUAL` of its variation outside that span.
 
     ``image_methods`` adds methods that relight patterns ``(P, Hp, Wp, 3)`` into images
     ``(P, H, W, 3)`` directly (camera units), e.g. the light-transport baseline.
@@ -251,10 +355,10 @@ def evaluate_view(
         relit_all["ceiling_truth"] = np.asarray(
             relight_unstreamed(fp, jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"]), jnp.asarray(pats))
         )
-        relit_all["ceiling_pipeline"] = np.asarray(
+        relit_all["truth_decoded_geometry"] = np.asarray(
             relight_unstreamed(fp, jnp.asarray(view["correspondence"]), jnp.asarray(mask), jnp.asarray(pats))
         )
-    res: dict[str, Any] = {}
+    res: dict[str, Any] = {"span_residual": pattern_span_residuals(session, pat_names, pats[:nt])}
     if noiseless is not None:
         res["noise_floor"] = {}
         for pn, cap, nl in zip(pat_names, captured[:nt], noiseless):
@@ -362,45 +466,53 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
             m = methods.get("unet", {})
             if m:
                 lines.append(f"| {view} | {split} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |")
+    lead = lead_method(result)
     for title, roles in (
-        ("Table 2: relit images per pattern (training and held-out views)", ("train", "heldout_view", "test")),
-        ("Table 3: unseen object", ("heldout_object",)),
+        (
+            "Table 2: relit images per pattern (validation, training and held-out views)",
+            ("validation", "train", "heldout_view", "test"),
+        ),
+        ("Table 3: unseen objects", ("heldout_object",)),
     ):
         lines += [
             "",
             f"## {title}",
             "",
-            "U-Net, colour-corrected, inside the object mask; PSNR against the capture and "
-            "against the noiseless expected capture (nl), and the distance to the pipeline ceiling (nl).",
+            f"{lead}, colour-corrected, inside the object mask; PSNR against the capture and "
+            "against the noiseless expected capture (nl), and the distance to the oracle (nl).",
             "",
-            "| object/view | pattern | kind | MSE | PSNR | SSIM | LPIPS | PSNR nl | SSIM nl "
-            "| ceiling - U-Net (dB, nl) |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| object/view | role | pattern | kind | MSE | PSNR | SSIM | LPIPS | PSNR nl | SSIM nl "
+            "| oracle - method (dB, nl) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for view, info in result["relit"].items():
+        for view, info in _by_role(result):
             if result["roles"].get(view) not in roles:
                 continue
-            for pn, m in info.get("unet", {}).items():
+            for pn, m in info.get(lead, {}).items():
                 nl = m.get("noiseless", {})
-                ceil = info.get("ceiling_pipeline", {}).get(pn, {}).get("noiseless", {})
+                ceil = info.get("oracle", {}).get(pn, {}).get("noiseless", {})
                 gap = f"{ceil['psnr'] - nl['psnr']:.2f}" if nl and ceil else "-"
                 nlc = f"{nl['psnr']:.2f} | {nl['ssim']:.4f}" if nl else "- | -"
-                lines.append(f"| {view} | {pn} | {m['kind']} | {_fmt(m)} | {nlc} | {gap} |")
+                lines.append(f"| {view} | {result['roles'][view]} | {pn} | {m['kind']} | {_fmt(m)} | {nlc} | {gap} |")
     cols = [c for c in (*REFERENCES, *METHODS) if any(c in info for info in result["relit"].values())]
     for against, title in (("noiseless", "against the noiseless expected capture"), ("capture", "against the capture")):
         lines += [
             "",
             f"## Relit PSNR (dB) per test pattern, {title}",
             "",
-            "noise_floor: the capture itself; ceiling_truth: true footprints, true geometry; ceiling_pipeline: "
-            "true footprints through the decoded correspondence and object mask; consistent / crop: the "
-            "dot-consistent and the paper's crop targets; light_transport: sum_j P(j) D_j of the dot frames.",
+            "noise_floor: the capture itself; ceiling_truth: true footprints, true geometry; oracle: footprints "
+            "in the run's basis fitted to the noiseless dot and light frames through the decoded geometry; "
+            "truth_decoded_geometry: true footprints through the decoded correspondence and object mask (not a "
+            "ceiling); span: the pattern as a least-squares combination of the light frames the refinement fits, "
+            "relit as that combination of their captures; consistent / crop: the dot-consistent and the paper's "
+            "crop targets; light_transport: sum_j P(j) D_j of the dot frames. Validation views choose every "
+            "default; the test views (heldout_view, heldout_object) are scored after the choices.",
             "",
-            "| object/view | pattern | " + " | ".join(cols) + " |",
-            "|---|---|" + "---|" * len(cols),
+            "| object/view | role | pattern | " + " | ".join(cols) + " |",
+            "|---|---|---|" + "---|" * len(cols),
         ]
-        for view, info in result["relit"].items():
-            pats = list(info.get("unet", next(iter(info.values()), {})))
+        for view, info in _by_role(result):
+            pats = list(info.get("unet", {}))
             for pn in pats:
                 cells = []
                 for c in cols:
@@ -416,7 +528,21 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
                     )
                     cells.append("-" if v is None else f"{v:.2f}")
                 if any(cc != "-" for cc in cells):
-                    lines.append(f"| {view} | {pn} | " + " | ".join(cells) + " |")
+                    lines.append(f"| {view} | {result['roles'][view]} | {pn} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Test patterns outside the span of the captured light frames",
+        "",
+        "Relative residual per channel (R, G, B) of each test pattern's least-squares projection onto the "
+        f"session's PSP, flat and black frames, the channel's mean removed (>= {pattern_lib.MIN_SPAN_RESIDUAL} "
+        "keeps the pattern a test of footprints; sssjax.patterns.span_residual).",
+        "",
+        "| object/view | pattern | R | G | B |",
+        "|---|---|---|---|---|",
+    ]
+    for view, info in _by_role(result):
+        for pn, r in info.get("span_residual", {}).items():
+            lines.append(f"| {view} | {pn} | " + " | ".join(f"{v:.3f}" for v in r) + " |")
     lines += [
         "",
         "## Baselines: relit PSNR (dB) per view, mean over smooth / fine test patterns, vs capture",
@@ -424,7 +550,7 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
         "| object/view | " + " | ".join(f"{m} smooth | {m} fine" for m in METHODS) + " |",
         "|---|" + "---|" * (2 * len(METHODS)),
     ]
-    for view, info in result["relit"].items():
+    for view, info in _by_role(result):
         cells = []
         for m in METHODS:
             for kind in ("smooth", "fine"):
@@ -490,9 +616,19 @@ def run_evaluate(
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
     result: dict[str, Any] = {"run": str(run_dir), "step": step, "footprints": {}, "relit": {}, "roles": {}}
     view_ids = np.asarray(ds.arrays["view_id"])
+    validation = set(config.data.split.get("validation_views", []))
+    relight_train = bool(config.get("eval", {}).get("relight_train", False))
+    basis_file = Path(ds.root) / "basis.npy"
+    run_basis = np.load(basis_file) if basis_file.is_file() else None
     for vi, v in enumerate(tqdm(ds.meta["views"], desc="evaluate", unit="view", disable=not progress)):
         name = v["name"]
         session = Session(v["session"], pipeline=pipeline)
+        idx_v = np.flatnonzero(view_ids == vi)
+        role_codes = np.unique(labels[idx_v])
+        role = SPLIT_LABEL[int(role_codes.max())] if len(role_codes) else "train"
+        role = "train" if role == "test" else ("validation" if name in validation else role)
+        result["roles"][name] = role
+        relit_here = relight_train or role != "train"
         view = view_inputs(session)
         # A dense run: one pass of the model per view, its maps (and their energy-refined copy) read
         # per pixel for the footprint metrics and relit by FFT convolutions (sssjax.lowrank).
@@ -503,16 +639,11 @@ def run_evaluate(
         if mapped is not None:
             coeffs, basis = mapped
             maps["unet"] = coeffs
-            if "unet_refined" in methods:
+            if "unet_refined" in methods and relit_here:
                 maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
         dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items() if dense_run or m != "unet"}
         dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
         model_fn = dense_preds.get("unet") or view_model_predictor(run_dir, config, params, predict, view, scale=scale)
-        idx_v = np.flatnonzero(view_ids == vi)
-        role_codes = np.unique(labels[idx_v])
-        result["roles"][name] = SPLIT_LABEL[int(role_codes.max())] if len(role_codes) else "train"
-        if result["roles"][name] == "test":
-            result["roles"][name] = "train"
         rows = ds.take(idx_v, ("targets", "coords"))
         preds = view_predictors(
             view,
@@ -525,13 +656,21 @@ def run_evaluate(
             targets=rows["targets"],
             target_kind=str(ds.meta.get("targets", "crop")),
         )
-        if "unet_refined" in methods and "unet" in preds:
+        if "unet_refined" in methods and "unet" in preds and relit_here:
             preds["unet_refined"] = dense_preds.get("unet_refined") or refined_predictor(
                 session, view, preds["unet"], k=k, scale=scale, batch=batch, **gains
             )
         preds = {m: f for m, f in preds.items() if m in methods}
         image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}
         image_methods.update({m: f for m, f in dense_relit.items() if m in methods})
+        if "span" in methods and relit_here:
+            image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))
+        if relit_here and role != "train" and run_basis is not None and "target_fit" in ds.meta:
+            oracle = oracle_coefficients(session, run_basis, ds.meta["target_fit"], k=k)
+            if oracle is not None:
+                image_methods["oracle"] = lowrank_relighter(
+                    jnp.asarray(oracle * scale), jnp.asarray(run_basis), view, scale=scale
+                )
         # Footprint metrics per split on (a deterministic subset of) this view's tiles.
         result["footprints"][name] = {}
         for code in np.unique(labels[idx_v]):
@@ -558,6 +697,16 @@ def run_evaluate(
                 f = fig_dir / f"footprints_{name.replace('/', '_')}_{split}.png"
                 footprint_gallery(f, gallery, f"{name} ({split}): footprints at {len(pick)} pixels")
                 figures["footprints"].append(f"figures/{f.name}")
+        base = name.replace("/", "_")
+        images.write_image(
+            fig_dir / f"corr_{base}.png", correspondence_preview(view["correspondence"], session.projector_shape)
+        )
+        images.write_image(fig_dir / f"direct_{base}.png", images.to_uint8_preview(view["direct"]))
+        images.write_image(fig_dir / f"global_{base}.png", images.to_uint8_preview(view["global"]))
+        images.write_image(fig_dir / f"mask_{base}.png", (view["mask"] * 255).astype(np.uint8))
+        figures["decoding"] += [f"figures/{p}_{base}.png" for p in ("corr", "direct", "global", "mask")]
+        if not relit_here:
+            continue
         result["relit"][name] = evaluate_view(
             name,
             session,
@@ -571,14 +720,6 @@ def run_evaluate(
             image_methods=image_methods,
         )
         figures["relit"] += [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in result["relit"][name]["unet"]]
-        base = name.replace("/", "_")
-        images.write_image(
-            fig_dir / f"corr_{base}.png", correspondence_preview(view["correspondence"], session.projector_shape)
-        )
-        images.write_image(fig_dir / f"direct_{base}.png", images.to_uint8_preview(view["direct"]))
-        images.write_image(fig_dir / f"global_{base}.png", images.to_uint8_preview(view["global"]))
-        images.write_image(fig_dir / f"mask_{base}.png", (view["mask"] * 255).astype(np.uint8))
-        figures["decoding"] += [f"figures/{p}_{base}.png" for p in ("corr", "direct", "global", "mask")]
     if training_curves(fig_dir / "training_curves.png", run_dir):
         figures["training"].append("figures/training_curves.png")
     result["headline"] = headline(result)
@@ -590,6 +731,17 @@ def run_evaluate(
     return result
 
 
+def _by_role(result: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """The relit views in report order: validation, held-out view, unseen objects, training."""
+    order = {r: i for i, r in enumerate(ROLE_ORDER)}
+    return sorted(result["relit"].items(), key=lambda kv: order.get(result["roles"].get(kv[0], "train"), len(order)))
+
+
+def lead_method(result: dict[str, Any]) -> str:
+    """The method a report leads with: the refined U-Net where it was evaluated, else the U-Net."""
+    return "unet_refined" if any("unet_refined" in info for info in result["relit"].values()) else "unet"
+
+
 def _psnr(info: dict[str, Any], method: str, pattern: str, against: str) -> float | None:
     m = info.get(method, {}).get(pattern)
     if m is None:
@@ -598,21 +750,26 @@ def _psnr(info: dict[str, Any], method: str, pattern: str, against: str) -> floa
 
 
 def headline(result: dict[str, Any]) -> dict[str, str]:
-    """Per held-out view: the U-Net's relit PSNR per test pattern against the noiseless image (or
-    the capture on a real rig) beside the pipeline ceiling; and whether the U-Net beats every
-    footprint-free baseline in mean relit PSNR over the held-out views."""
+    """Per validation and test view: the lead method's (:func:`lead_method`) relit PSNR per test
+    pattern against the noiseless image (or the capture on a real rig) beside the oracle, the span
+    baseline and the true footprints through the decoded geometry; the mean relit PSNR of every
+    method over the test views; and how many footprint-free baselines the U-Net beats there."""
     out = {}
-    held = [v for v, r in result["roles"].items() if r in ("heldout_object", "heldout_view")] or list(result["relit"])
-    for v in held:
+    lead = lead_method(result)
+    held = [v for v, r in result["roles"].items() if r in ("heldout_object", "heldout_view") and v in result["relit"]]
+    held = held or list(result["relit"])
+    shown = [v for v, r in result["roles"].items() if r == "validation" and v in result["relit"]] + held
+    for v in shown:
         info = result["relit"][v]
-        if "unet" not in info:
+        if lead not in info:
             continue
-        against = "noiseless" if any("noiseless" in m for m in info["unet"].values()) else "capture"
+        against = "noiseless" if any("noiseless" in m for m in info[lead].values()) else "capture"
         parts = []
-        for p in info["unet"]:
-            u, c = _psnr(info, "unet", p, against), _psnr(info, "ceiling_pipeline", p, against)
-            parts.append(f"{p} {u:.2f}" + (f" (ceiling {c:.2f})" if c is not None else ""))
-        out[f"{result['roles'][v]} {v} U-Net relit PSNR vs {against} (dB)"] = ", ".join(parts)
+        for p in info[lead]:
+            refs = [(r, _psnr(info, r, p, against)) for r in ("oracle", "span", "truth_decoded_geometry")]
+            refs_txt = ", ".join(f"{r} {x:.2f}" for r, x in refs if x is not None)
+            parts.append(f"{p} {_psnr(info, lead, p, against):.2f}" + (f" ({refs_txt})" if refs_txt else ""))
+        out[f"{result['roles'][v]} {v} {lead} relit PSNR vs {against} (dB)"] = "; ".join(parts)
     means = {
         m: np.mean(
             [np.mean([x["psnr"] for x in result["relit"][v][m].values()]) for v in held if m in result["relit"][v]]
@@ -620,10 +777,12 @@ def headline(result: dict[str, Any]) -> dict[str, str]:
         for m in METHODS
         if any(m in result["relit"][v] for v in held)
     }
-    out["mean relit PSNR vs capture on held-out views"] = ", ".join(f"{m} {p:.2f} dB" for m, p in means.items())
+    out["mean relit PSNR vs capture on the test views"] = ", ".join(f"{m} {p:.2f} dB" for m, p in means.items())
     if "unet" not in means:
         return out
-    others = [m for m in means if m not in ("unet", "unet_refined", *TARGET_METHODS, "light_transport")]
+    others = [m for m in means if m not in ("unet", "unet_refined", "span", *TARGET_METHODS, "light_transport")]
     beaten = [m for m in others if means["unet"] > means[m]]
     out["U-Net beats"] = f"{len(beaten)}/{len(others)} footprint baselines ({', '.join(beaten) or 'none'})"
+    if "unet_refined" in means and "span" in means:
+        out["refined U-Net - span (reads the same captures)"] = f"{means['unet_refined'] - means['span']:+.2f} dB"
     return out

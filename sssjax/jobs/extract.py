@@ -6,11 +6,15 @@ frames) and the paper's crop targets (dot frames minus the black frame, times |d
 
 ``targets="consistent"`` (the default, docs/fidelity.md) then replaces the crop targets by
 footprints whose splat reproduces every dot frame (:mod:`sssjax.dotfit`): a low-rank basis is
-fitted by PCA of all views' crop targets (stored as ``basis.npy``), and each view's footprints
-are solved in it, with the white frame and the HF PSP frames as further constraints.
+fitted by PCA of the training views' crop targets (stored as ``basis.npy``), and each view's
+footprints are solved in it, with the white frame and the HF PSP frames as further constraints.
 ``targets="crop"`` keeps the paper's targets (the ablation). One global ``target_scale``
-(:func:`sssjax.footprints.target_scale`) over all sessions puts the targets near [0, 1]; it is
-stored in ``dataset.json``.
+(:func:`sssjax.footprints.target_scale`) over the training views' targets puts them near [0, 1];
+it is stored in ``dataset.json``.
+
+Held-out views and objects (``heldout``: view names ``object/view`` or object names) are projected
+onto that basis and scaled by that scale, never fitted into them, so nothing a training array holds
+depends on a held-out view's captures (docs/fidelity.md, "What the scores may see").
 """
 
 from __future__ import annotations
@@ -191,6 +195,19 @@ def extract_session(
     )
 
 
+def fitted_views(views: Sequence[dict], heldout: Sequence[str]) -> list[int]:
+    """Indices of the views the basis and target scale are fitted on: those neither named in
+    ``heldout`` nor of an object named there; an error if a name matches no view or none is left."""
+    known = {v["name"] for v in views} | {v["object"] for v in views}
+    unknown = sorted(set(heldout) - known)
+    if unknown:
+        raise ValueError(f"held-out {unknown} match no session's object or object/view (have {sorted(known)})")
+    keep = [i for i, v in enumerate(views) if v["name"] not in heldout and v["object"] not in heldout]
+    if not keep:
+        raise ValueError(f"every session is held out ({list(heldout)}): nothing to fit the basis and scale on")
+    return keep
+
+
 def run_extract(
     sessions: Sequence[str],
     out: str,
@@ -201,8 +218,12 @@ def run_extract(
     progress: bool = True,
     targets: str = "consistent",
     fit: dotfit.TargetFitConfig = dotfit.TargetFitConfig(),
+    heldout: Sequence[str] = (),
 ) -> Path:
-    """The extract verb: every session -> one dataset folder ``out`` (see the module docstring)."""
+    """The extract verb: every session -> one dataset folder ``out`` (see the module docstring).
+
+    ``heldout``: views (``object/view``) and objects that the basis and the target scale are not
+    fitted on (the evaluation's validation, held-out and unseen views)."""
     if not sessions:
         raise ValueError("extract needs at least one --session")
     if not (isinstance(k, int) and 1 <= k <= 512):
@@ -211,9 +232,12 @@ def run_extract(
         raise ValueError(f"targets must be one of {TARGET_KINDS}, got {targets!r}")
     if dtype not in DTYPES:  # before any work (write_dataset checks it too)
         raise ValueError(f"--dtype must be one of {DTYPES} (tiles are fractions of 1), got {dtype!r}")
+    opened_sessions = [Session(path, pipeline=pipeline) for path in sessions]  # cheap: metadata only
+    fitted_views([dict(zip(("object", "name"), (o, f"{o}/{v}"))) for o, v in map(view_name, opened_sessions)], heldout)
     parts, views, opened = [], [], []
-    for path in tqdm(sessions, desc="extract (crop)", unit="session", disable=not progress):
-        s = Session(path, pipeline=pipeline)
+    for path, s in tqdm(
+        list(zip(sessions, opened_sessions)), desc="extract (crop)", unit="session", disable=not progress
+    ):
         obj, view = view_name(s)
         dec = decode_session(s) if targets == "consistent" else None  # decoded once for both passes
         part = extract_session(s, k=k, decoded=dec)
@@ -233,11 +257,12 @@ def run_extract(
     names = [v["name"] for v in views]
     if len(set(names)) != len(names):
         raise ValueError(f"two sessions have the same object/view name: {names}")
-    extra = {"raw_pipeline": pipeline.to_dict(), "targets": targets}
+    fit_on = fitted_views(views, heldout)
+    extra = {"raw_pipeline": pipeline.to_dict(), "targets": targets, "basis_views": [names[i] for i in fit_on]}
     basis = None
     dense_maps = []
     if targets == "consistent":
-        crops = np.concatenate([p["targets"] for p in parts])
+        crops = np.concatenate([parts[i]["targets"] for i in fit_on])
         basis = basis_lib.fit_basis(crops, fit.rank, deltas=fit.deltas)
         extra["target_fit"] = dict(fit._asdict(), views={})
         for (s, dec), part, v in tqdm(
@@ -247,7 +272,7 @@ def run_extract(
             extra["target_fit"]["views"][v["name"]] = info
             fitted = np.any(coeff_map != 0, axis=(-2, -1))  # the samples' pixels the fit reached
             dense_maps.append((part["input_image"], coeff_map, fitted, part["light_image"]))
-    scale = footprints.target_scale(np.concatenate([p["targets"] for p in parts]))
+    scale = footprints.target_scale(np.concatenate([parts[i]["targets"] for i in fit_on]))
     files = {} if basis is None else {"basis": basis}
     if dense_maps and len({m[0].shape for m in dense_maps}) == 1:
         # The dense predictor's training data (sssjax.models.dense): every view's HF image and the

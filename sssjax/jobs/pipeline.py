@@ -28,14 +28,17 @@ def run_pipeline(
     *,
     heldout_views: Sequence[str] = (),
     heldout_objects: Sequence[str] = (),
+    validation_views: Sequence[str] = (),
     progress: bool = True,
     t0: float | None = None,
     first_stage: int = 1,
     stages: int = 4,
 ) -> dict[str, Any]:
-    """Decode ``sessions`` into ``out/decoded``, extract ``out/dataset``, train ``out/run`` (held-out
-    views and objects become their own splits), evaluate into ``out/report``; returns the
-    evaluation result. ``first_stage``/``stages`` number the progress lines (the demo's
+    """Decode ``sessions`` into ``out/decoded``, extract ``out/dataset``, train ``out/run``, evaluate
+    into ``out/report``; returns the evaluation result. Held-out views and objects become their own
+    splits, and the basis and target scale are fitted on the other views only;
+    ``validation_views`` are held out like ``heldout_views`` and reported apart (the views every
+    default is chosen on). ``first_stage``/``stages`` number the progress lines (the demo's
     simulation is stage 1 of 5)."""
     t0 = time.time() if t0 is None else t0
     out = Path(out)
@@ -61,10 +64,12 @@ def run_pipeline(
         fit=TargetFitConfig(**config.data.get("target_fit", {})),
         pipeline=pipeline,
         progress=progress,
+        heldout=[*validation_views, *heldout_views, *heldout_objects],
     )
     config.data.dataset = str((out / "dataset").resolve())
     config.data.split.heldout_views = list(heldout_views)
     config.data.split.heldout_objects = sorted(heldout_objects)
+    config.data.split.validation_views = list(validation_views)
     print(f"  ({time.time() - t0:.0f} s)")
     stage(f"training {config.model.name} ({config.model.parameterisation}, loss {config.loss.name}) -> {out / 'run'}")
     train_and_evaluate(config, out / "run", progress=progress)

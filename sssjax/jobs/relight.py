@@ -168,12 +168,13 @@ def view_model_predictor(
 GAIN_RESIDUAL_KEY = "config relight.gain_residual"
 
 
-def gain_options(config) -> dict[str, str]:
+def gain_options(config) -> dict[str, Any]:
     """The run config's options of the energy gains at inference, as keywords of
     :func:`refined_coefficients` / :func:`refined_predictor`: ``relight.light_frames`` (the PSP
     captures fitted beside the white frame: ``"hf"``, the default, or ``"psp"``) and
     ``relight.gain_residual`` (where the captures are compared: ``"object"``, the default, or
-    ``"all"``), ``relight.refine_shapes`` (then the coefficients too, default True) and
+    ``"all"``), ``relight.refine_shapes`` (then the coefficients too, default True),
+    ``relight.gain_damping`` / ``relight.refine_damping`` (0.01 / 0.03) and
     ``relight.light_demosaic`` (those captures demosaiced again by constant hue, ``"constant_hue"``,
     or as the session demosaics them, ``""``, the default of a run config without the key:
     :func:`sssjax.jobs.extract.view_light_captures`); an error names a bad key."""
@@ -188,7 +189,13 @@ def gain_options(config) -> dict[str, str]:
     shapes = config.relight.get("refine_shapes", True)
     if not isinstance(shapes, bool):
         raise ValueError(f"config relight.refine_shapes={shapes!r}: expected true or false")
-    return {"frames": frames, "residual": residual, "shapes": shapes, "demosaic": demosaic}
+    damp = {}
+    for key, default in (("gain_damping", 0.01), ("refine_damping", 0.03)):
+        v = config.relight.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and np.isfinite(v)):
+            raise ValueError(f"config relight.{key}={v!r}: expected a positive number")
+        damp[key] = float(v)
+    return {"frames": frames, "residual": residual, "shapes": shapes, "demosaic": demosaic, **damp}
 
 
 def gain_captures(
@@ -220,6 +227,8 @@ def refined_coefficients(
     residual: str = "object",
     shapes: bool = True,
     demosaic: str = "",
+    gain_damping: float = 0.01,
+    refine_damping: float = 0.03,
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
@@ -229,17 +238,25 @@ def refined_coefficients(
     coefficients themselves are refined from the same captures, the gained prediction as the
     prior (:func:`sssjax.relight.refine_coefficients_lowrank`; inside the object mask).
     ``demosaic`` (config ``relight.light_demosaic``): how the captures are demosaiced
-    (:func:`sssjax.jobs.extract.view_light_captures`)."""
+    (:func:`sssjax.jobs.extract.view_light_captures`). ``gain_damping`` / ``refine_damping``
+    (config ``relight.gain_damping`` / ``relight.refine_damping``): the two solves' Tikhonov weights
+    relative to their normal equations' diagonals."""
     from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank, residual_region
 
     captures, w = gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     mask = jnp.asarray(view["mask"])
     gains = energy_gains_lowrank(
-        coeffs, basis, w, captures, mask, where=residual_region(residual, mask, key=GAIN_RESIDUAL_KEY)
+        coeffs,
+        basis,
+        w,
+        captures,
+        mask,
+        damping=gain_damping,
+        where=residual_region(residual, mask, key=GAIN_RESIDUAL_KEY),
     )
     coeffs = coeffs * gains[:, :, None, :]
     if shapes:
-        coeffs = refine_coefficients_lowrank(coeffs, basis, w, captures, mask)
+        coeffs = refine_coefficients_lowrank(coeffs, basis, w, captures, mask, damping=refine_damping)
     return coeffs
 
 
@@ -372,13 +389,16 @@ def refined_predictor(
     residual: str = "object",
     shapes: bool = False,
     demosaic: str = "",
+    gain_damping: float = 0.01,
+    refine_damping: float = 0.03,
 ) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
     frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
     captures (:func:`sssjax.dotfit.crosstalk_estimate`). ``shapes`` is accepted for the keywords
     of :func:`gain_options` and ignored: refining the shapes needs a coefficient map (a run with a
-    basis, :func:`refined_coefficients`); a footprint run gets the gains only."""
+    basis, :func:`refined_coefficients`); a footprint run gets the gains only (``refine_damping``
+    likewise)."""
     from sssjax.relight import energy_gains, predict_footprints, residual_region
 
     mask = view["mask"]
@@ -391,6 +411,7 @@ def refined_predictor(
             w,
             captures,
             m,
+            damping=gain_damping,
             smoothness=smoothness,
             where=residual_region(residual, m, key=GAIN_RESIDUAL_KEY),
         )
