@@ -185,7 +185,10 @@ def main(argv):
     ]
     for row, vals in rows.items():
         lines.append(f"| {LABELS[row]} | " + " | ".join(f"{vals[p]:.2f}" for p in pats) + " |")
-    for m, label in (("truth_decoded_geometry", "true footprints, decoded geometry"), ("noise_floor", "noise floor (the capture)")):
+    for m, label in (
+        ("truth_decoded_geometry", "true footprints, decoded geometry"),
+        ("noise_floor", "noise floor (the capture)"),
+    ):
         lines.append(f"| {label} | " + " | ".join(f"{extra[m][p]:.2f}" for p in pats) + " |")
     text = "\n".join(lines) + "\n"
     stem = f"table_{size}_{obj}-{side}{tag}"
