@@ -19,6 +19,7 @@ from pathlib import Path
 
 from hw.simulate import SIZES, simulate
 from sssjax.config import apply_overrides, load_config
+from sssjax.io.session import refuse_output_in_session
 from sssjax.jobs.pipeline import run_pipeline
 
 
@@ -32,6 +33,7 @@ def run_demo(
 ) -> dict:
     """Run the main job into ``out``; returns the evaluation result."""
     t0 = time.time()
+    refuse_output_in_session(out, "--out")
     out = Path(out)
     spec = config_spec + (":smoke" if smoke and ":" not in config_spec else "")
     config = apply_overrides(load_config(spec), list(overrides))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+import signal
 import sys
 from typing import Sequence
 
@@ -272,8 +273,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.overrides = overrides
     from sssjax.train import NonFiniteLoss
 
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends a verb as Ctrl-C does
     try:
         args.func(args)
+    except KeyboardInterrupt:
+        print(f"sssjax {args.verb}: interrupted; {INTERRUPTED.get(args.verb, INTERRUPTED[''])}", file=sys.stderr)
+        return 130
     except (ValueError, NonFiniteLoss) as e:
         print(f"sssjax {args.verb}: error: {e}", file=sys.stderr)
         return 2
@@ -281,7 +286,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{e.filename}: " if getattr(e, "filename", None) else ""
         print(f"sssjax {args.verb}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+# What an interrupted verb kept, and how to go on (every verb writes its outputs whole or resumes).
+INTERRUPTED = {
+    "": "what finished is kept; rerun the same command to go on",
+    "simulate": "every finished frame is kept in the session; rerun the same command to resume the acquisition",
+    "acquire": "every finished frame is kept in the session; rerun the same command to resume the acquisition",
+    "decode": "rerun the same command to decode again (a decode is redone, not resumed)",
+    "extract": "a previous dataset there is kept as it was (a dataset is swapped in whole); rerun the same command",
+    "train": "the run keeps its last checkpoint; rerun the same command to resume from it",
+    "adapt": "the adapted run keeps its last checkpoint; rerun the same command to resume from it",
+    "relight": "relit images already written are kept; rerun the same command to redo the rest",
+    "evaluate": "report.md is written at the end; rerun the same command",
+    "demo": "finished sessions, decodes, the dataset and the last checkpoint are kept; rerun `sssjax demo` to resume",
+}
 
 
 if __name__ == "__main__":

@@ -41,6 +41,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from sssjax import losses, metrics
 from sssjax.io.dataset import TEST, TRAIN, FootprintDataset, SplitConfig
+from sssjax.io.session import refuse_output_in_session
 from sssjax.models import DENSE_MODELS, dense as dense_lib, footprint as fp_param, get_model
 
 BATCH_KEYS = ("inputs", "targets", "light")
@@ -258,11 +259,25 @@ def _means(sums: dict[str, list[float]]) -> dict[str, float]:
 class MetricLog:
     """TensorBoard (tensorboardX) and a JSONL copy of every logged scalar."""
 
-    def __init__(self, workdir: Path):
+    def __init__(self, workdir: Path, *, resume_step: int | None = None):
         from tensorboardX import SummaryWriter
 
         self.tb = SummaryWriter(str(workdir / "tb"))
         self.path = workdir / "metrics.jsonl"
+        if resume_step is not None:
+            self.drop_after(resume_step)
+
+    def drop_after(self, step: int) -> None:
+        """Remove the JSONL rows of steps after ``step``: a run resumed from its checkpoint at
+        ``step`` replays those steps and logs them again (an interrupt left them behind)."""
+        if not self.path.is_file():
+            return
+        lines = [l for l in self.path.read_text().splitlines() if l.strip()]
+        keep = [l for l in lines if json.loads(l).get("step", 0) <= step]
+        if len(keep) != len(lines):
+            tmp = self.path.with_name("metrics.partial.jsonl")
+            tmp.write_text("".join(l + "\n" for l in keep))
+            tmp.replace(self.path)
 
     def write(self, step: int, prefix: str, values: Mapping[str, float]) -> None:
         rec = {"step": int(step), "split": prefix}
@@ -339,7 +354,7 @@ def fit(
 
     if start < steps:
         check_ckpt_space()
-    log = MetricLog(workdir)
+    log = MetricLog(workdir, resume_step=start)
     bar = tqdm(total=steps, initial=min(start, steps), desc=desc, unit="step", disable=not progress)
     results: dict[str, Any] = {}
     try:
@@ -373,6 +388,18 @@ def fit(
         mngr.wait_until_finished()
         log.close()
     return state, results
+
+
+def clear_partial_checkpoints(workdir: Path) -> list[str]:
+    """Remove the temporary folders (``N.orbax-checkpoint-tmp*``) a save cut short by an interrupt
+    leaves in ``workdir/checkpoints``, before a run resumes there; returns their names."""
+    import shutil
+
+    gone = []
+    for p in sorted((Path(workdir) / "checkpoints").glob("*.orbax-checkpoint-tmp*")):
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        gone.append(p.name)
+    return gone
 
 
 def checkpoint_manager(workdir: Path, every: int):
@@ -653,6 +680,20 @@ def config_terms(
     return terms
 
 
+def check_dataset_agrees(config: ml_collections.ConfigDict, ds: FootprintDataset) -> None:
+    """An error naming both where a config key that the dataset fixes disagrees with it: a run must
+    not record a tile size it did not train at. (``data.targets`` only tells the pipeline what to
+    extract; the dataset's own kind is what the report reads.)"""
+    fixed = {"k": ds.k}
+    for key, have in fixed.items():
+        want = config.data.get(key)
+        if want is not None and want != have:
+            raise ValueError(
+                f"config data.{key}={want!r} but the dataset {ds.root} was extracted with {key}={have!r}; "
+                f"set --config.data.{key}={have!r} or extract a dataset with {key}={want!r}"
+            )
+
+
 def train_and_evaluate(
     config: ml_collections.ConfigDict,
     workdir: str | os.PathLike,
@@ -666,10 +707,12 @@ def train_and_evaluate(
     import orbax.checkpoint as ocp
 
     validate_config(config)
+    refuse_output_in_session(workdir, "--workdir")
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     check_resume(workdir, config)  # before config.json is rewritten: a refused resume leaves the run as it was
     ds = FootprintDataset(config.data.dataset)
+    check_dataset_agrees(config, ds)
     split_cfg = SplitConfig(
         **{k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in config.data.split.to_dict().items()}
     )
@@ -740,6 +783,7 @@ def train_and_evaluate(
     tmp = workdir / "config.partial.json"
     tmp.write_text(config.to_json_best_effort(indent=2) + "\n")
     tmp.replace(workdir / "config.json")
+    clear_partial_checkpoints(workdir)
     mngr = checkpoint_manager(workdir, int(config.train.ckpt_every))
     start = mngr.latest_step()
     if start is not None:

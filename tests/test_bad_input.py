@@ -655,3 +655,178 @@ def test_dense_model_on_crop_targets_is_a_clear_error(tmp_path, crop_dataset):
     with pytest.raises(DatasetError, match=r"dense_inputs\.npy: missing.*crop targets.*attention_unet"):
         train_and_evaluate(cfg, tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "config.json").exists()
+
+
+# --- outputs never inside a session; one file per frame line ---------------------------------
+
+
+def test_relight_into_the_session_folder_is_refused_and_keeps_its_frames(
+    monkeypatch, capsys, short_run, full_dots_session, tmp_path
+):
+    """``relight --out S/relight`` (where the session keeps its raw relight captures, which share
+    the relit images' names) is refused before any work and the session is byte-identical; so is
+    every other verb's output inside a session, except decode's ``S/decoded``."""
+    from sssjax.io.session import refuse_output_in_session
+
+    work, _ = short_run
+    s, _ = _copy_session(full_dots_session, tmp_path / "s")
+    before = digest(s)
+    pattern = s / "patterns" / "gradient.exr"
+    assert pattern.is_file()
+    code, err = relight_cli(monkeypatch, capsys, work, s, [pattern], s / "relight")
+    assert code == 2 and "--out" in err and "inside the capture session" in err, err
+    assert digest(s) == before
+    for argv in (
+        ["evaluate", "--run", str(work), "--out", str(s / "eval")],
+        ["extract", "--session", str(s), "--out", str(s / "dataset")],
+        ["decode", str(s), "--out", str(s / "relight")],
+    ):
+        code, err = cli(monkeypatch, capsys, *argv)
+        assert code == 2 and "inside the capture session" in err, (argv, err)
+    assert digest(s) == before
+    refuse_output_in_session(s / "decoded" / "x", "--out", allow="decoded")  # decode's own folder
+    refuse_output_in_session(tmp_path / "elsewhere", "--out")
+    with pytest.raises(ValueError, match="--workdir .*inside the capture session"):
+        refuse_output_in_session(s / "gt" / "run", "--workdir")
+
+
+def test_relight_never_overwrites_a_file_it_did_not_write(monkeypatch, capsys, short_run, full_dots_session, tmp_path):
+    """A file of the relit images' names that an earlier relight did not write (listed in its
+    relight.json) is refused, naming the file, and kept; a folder a relight wrote is relit again."""
+    from sssjax.io import images
+
+    work, _ = short_run
+    pat = tmp_path / "gradient.exr"
+    images.write_image(pat, np.full((48, 48, 3), 0.5, np.float32))
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "gradient.png").write_bytes(b"mine")
+    code, err = relight_cli(monkeypatch, capsys, work, full_dots_session, [pat], out)
+    assert code == 2 and "gradient.png exists and was not written by sssjax relight" in err, err
+    assert (out / "gradient.png").read_bytes() == b"mine"
+    (out / "gradient.png").unlink()
+    for _ in range(2):  # the second relight overwrites only what the first wrote
+        code, err = relight_cli(monkeypatch, capsys, work, full_dots_session, [pat], out)
+        assert code == 0, err
+    listed = json.loads((out / "relight.json").read_text())["files"]
+    assert {"gradient.exr", "gradient.png", "relight.json", "color_matrix.json"} <= set(listed)
+
+
+def test_two_frame_lines_naming_one_file_or_a_line_without_sequence_are_refused(full_dots_session, tmp_path):
+    """A PSP step-1 line pointing at step 0's image file is an error naming both lines (it used to
+    decode to 42.7 % valid with no reason given); a line without ``sequence`` is an error naming the
+    line and the missing key, not a complaint about the PSP schedule."""
+    from sssjax.io.session import Session, SessionError
+
+    s, recs = _copy_session(full_dots_session, tmp_path / "dup")
+    i0 = next(n for n, r in enumerate(recs) if r["sequence"] == "psp" and r["step"] == 0)
+    i1 = next(n for n, r in enumerate(recs) if r["sequence"] == "psp" and r["step"] == 1)
+    bad = [dict(r) for r in recs]
+    bad[i1]["file"] = "./" + bad[i0]["file"]
+    (s / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in bad))
+    with pytest.raises(SessionError, match=rf"lines {i0 + 1} and {i1 + 1} name the same image file"):
+        Session(s)
+    bad = [dict(r) for r in recs]
+    del bad[i1]["sequence"]
+    (s / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in bad))
+    with pytest.raises(SessionError, match=rf"frames\.jsonl:{i1 + 1}: frame .* has no 'sequence'"):
+        Session(s)
+
+
+@pytest.mark.parametrize("value", ["nan", "-0.1", "2"])
+def test_decode_with_a_bad_min_modulation_names_it_before_decoding(
+    monkeypatch, capsys, full_dots_session, tmp_path, value
+):
+    """``decode --min-modulation nan`` (or outside [0, 1]) is an error naming the flag before any
+    decoding (it used to be reported after decoding as 'no projector light reaches the object'),
+    and nothing is written."""
+    code, err = cli(
+        monkeypatch, capsys, "decode", str(full_dots_session), "--out", str(tmp_path / "d"), "--min-modulation", value
+    )
+    assert code == 2 and f"--min-modulation {float(value)!r}" in err and "expected a number from 0 to 1" in err, err
+    assert not (tmp_path / "d").exists()
+
+
+def test_extract_without_colour_flats_warns_that_unmixing_is_off(full_dots_session, tmp_path, capsys):
+    """A session without the R/G/B calibration frames cannot have its cross-talk undone although
+    ``target_fit.unmix`` is true: the fit says so on stderr, naming the session (it used to turn
+    unmixing off silently)."""
+    from conftest import filtered_session
+    from sssjax.dotfit import TargetFitConfig
+    from sssjax.io.session import Session
+    from sssjax.jobs.extract import extract_session, fit_consistent
+
+    s = Session(filtered_session(Path(full_dots_session), tmp_path / "nocalib", drop=("calib",)))
+    from sssjax.basis import fit_basis
+
+    part = extract_session(s, k=16)
+    basis = fit_basis(part["targets"], 2, deltas=1)
+    capsys.readouterr()
+    fit_consistent(s, part, basis, k=16, config=TargetFitConfig(iterations=1, gain_iterations=1))
+    err = capsys.readouterr().err
+    assert "no red, green and blue calibration frames" in err and str(s.root) in err, err
+
+
+def test_a_config_k_that_disagrees_with_the_dataset_is_an_error_naming_both(smoke_dataset, tmp_path):
+    """``--config.data.k=7`` on a K = 16 dataset is refused before training, naming the key, both
+    values and the dataset (it used to train at 16 and record 7); nothing is checkpointed."""
+    from sssjax.train import train_and_evaluate
+
+    cfg = smoke_train_config(smoke_dataset, train__steps=1)
+    cfg.data.k = 7
+    with pytest.raises(ValueError, match=r"config data.k=7 but the dataset .* was extracted with k=16"):
+        train_and_evaluate(cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+# --- interrupts -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("how", ["keyboard", "sigterm"])
+def test_an_interrupted_verb_says_what_was_kept_and_exits_130(monkeypatch, capsys, how):
+    """Ctrl-C (KeyboardInterrupt) or SIGTERM during a verb ends it with one line saying what was
+    kept and how to resume, exit code 130 and no traceback."""
+    from sssjax import cli as cli_lib
+
+    def interrupted(args):
+        if how == "keyboard":
+            raise KeyboardInterrupt
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises before this ends
+        raise AssertionError("SIGTERM did not interrupt the verb")
+
+    def add_train(sub):  # the train verb's arguments, running `interrupted`
+        p = sub.add_parser("train")
+        p.add_argument("--config")
+        p.add_argument("--workdir")
+        p.set_defaults(func=interrupted)
+
+    monkeypatch.setattr(cli_lib, "_add_train", add_train)
+    code, err = cli(monkeypatch, capsys, "train", "--config", "paper:smoke", "--workdir", "x")
+    assert code == 130, err
+    assert err.strip().splitlines() == [
+        "sssjax train: interrupted; the run keeps its last checkpoint; rerun the same command to resume from it"
+    ]
+    assert signal.getsignal(signal.SIGTERM) is not cli_lib._raise_interrupt  # restored after the verb
+
+
+def test_a_resumed_run_drops_the_interrupted_save_and_the_replayed_metric_rows(short_run, tmp_path):
+    """After an interrupt, a run folder may hold a half-written checkpoint folder
+    (``N.orbax-checkpoint-tmp-*``) and metric rows of steps after its last checkpoint; resuming
+    removes the former and replaces the latter, so every (step, split) row appears once."""
+    from sssjax.train import read_metrics, train_and_evaluate
+
+    work, cfg = short_run
+    run = tmp_path / "run"
+    shutil.copytree(work, run)
+    (run / "checkpoints" / "4.orbax-checkpoint-tmp-1234").mkdir()
+    with open(run / "metrics.jsonl", "a") as f:  # what steps 4-5 logged before the interrupt
+        for step in (4, 5):
+            f.write(json.dumps({"step": step, "split": "train", "loss": 1.0}) + "\n")
+    more = smoke_train_config(cfg.data.dataset, train__steps=5, train__ckpt_every=2, train__eval_every=3)
+    more.train.log_every = 1
+    train_and_evaluate(more, run, progress=False)
+    assert not list((run / "checkpoints").glob("*orbax-checkpoint-tmp*"))
+    rows = [(r["step"], r["split"]) for r in read_metrics(run)]
+    assert len(rows) == len(set(rows)), rows
+    assert all(r["loss"] != 1.0 for r in read_metrics(run) if r["split"] == "train" and r["step"] in (4, 5))

@@ -168,6 +168,11 @@ def validate_record(rec: Mapping[str, Any], where: str) -> None:
         if key in rec and (not isinstance(val, str) or Path(val).is_absolute() or ".." in Path(val).parts):
             raise SessionError(f"{where}: {key} {rec[key]!r} must be a relative path inside the session")
     seq = rec.get("sequence")
+    if not isinstance(seq, str) or not seq:
+        raise SessionError(
+            f"{where}: frame {rec['file']} has no 'sequence' "
+            f"(expected one of {sorted(SEQUENCE_KEYS)} or a name of your own)"
+        )
     if seq not in SEQUENCE_KEYS:
         return  # unknown sequences are kept, not interpreted
     missing = [k for k in SEQUENCE_KEYS[seq] if k not in rec]
@@ -227,10 +232,18 @@ class Session:
         validate_meta(self.meta, meta_path)
         frames_path = self.root / "frames.jsonl"
         self.frames, _ = _read_jsonl(frames_path)
+        files: dict[str, int] = {}
         for i, rec in enumerate(self.frames):
             validate_record(rec, f"{frames_path}:{i + 1}")
             if not (self.root / rec["file"]).is_file():
                 raise SessionError(f"{self.root / rec['file']}: missing frame listed in {frames_path} line {i + 1}")
+            key = os.path.normpath(rec["file"])
+            if key in files:
+                raise SessionError(
+                    f"{frames_path}: lines {files[key]} and {i + 1} name the same image file {rec['file']!r}; "
+                    "each frame line has its own file"
+                )
+            files[key] = i + 1
         self._check_psp_schedule()
         shifts: dict[tuple[int, int], str] = {}
         for rec in self.select("dots"):
@@ -464,6 +477,33 @@ def read_pattern(path: str | os.PathLike, projector_shape: tuple[int, int]) -> n
             f"{path}: pattern holds negative values (min {float(img.min()):.3g}); a projector emits light in [0, 1]"
         )
     return img.astype(np.float32)
+
+
+def enclosing_session(path: str | os.PathLike) -> Path | None:
+    """The capture session folder (one holding ``session.json``) that ``path`` is or lies inside,
+    or None; ``path`` need not exist."""
+    p = Path(os.path.abspath(path))
+    for d in (p, *p.parents):
+        if (d / "session.json").is_file():
+            return d
+    return None
+
+
+def refuse_output_in_session(path: str | os.PathLike, flag: str, *, allow: str | None = None) -> None:
+    """An error if the output folder ``path`` (the verb's ``flag``) is or lies inside a capture
+    session: a verb's outputs would mix with, or overwrite, the session's frames (its relight/
+    captures share names with relit images). ``allow``: a subfolder of the session that a verb
+    owns (decode's ``decoded``)."""
+    root = enclosing_session(path)
+    if root is None:
+        return
+    p = Path(os.path.abspath(path))
+    if allow is not None and (p == root / allow or root / allow in p.parents):
+        return
+    raise ValueError(
+        f"{flag} {path}: inside the capture session {root}; sssjax writes no output into a session "
+        f"folder{f' (except its {allow}/)' if allow else ''}, so choose a folder outside it"
+    )
 
 
 def temp_path(root: Path, path: Path) -> Path:

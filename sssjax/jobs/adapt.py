@@ -41,6 +41,7 @@ import ml_collections
 import numpy as np
 
 from sssjax import color, relit_loss as rl
+from sssjax.io.session import refuse_output_in_session
 from sssjax.jobs import relit_views
 
 CALIB = ("calib_red", "calib_green", "calib_blue")
@@ -195,6 +196,7 @@ def run_adapt(
         raise ValueError(f"lr: expected a positive learning rate, got {lr}")
     t0 = time.time()
     run_dir, out = Path(run_dir), Path(out)
+    refuse_output_in_session(out, "--out")
     if out.resolve() == run_dir.resolve():
         raise ValueError(
             f"out: {out} is the source run folder; adapt into another folder (the source's config "
@@ -254,6 +256,7 @@ def run_adapt(
     tmp.write_text(acfg.to_json_best_effort(indent=2) + "\n")
     tmp.replace(out / "config.json")
     state = tr.create_state(None, model, tr.make_optimizer(acfg.optim), k=k, in_channels=cin, params=params)
+    tr.clear_partial_checkpoints(out)
     mngr = tr.checkpoint_manager(out, ckpt_every)
     resumed = mngr.latest_step()
     if resumed is not None:

@@ -32,7 +32,7 @@ import numpy as np
 
 from sssjax import mask as masks, psp
 from sssjax.io import images
-from sssjax.io.session import RawPipeline, Session, SessionError
+from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +44,20 @@ class DecodeConfig:
     order_tolerance: float = 0.3
     max_ratio: float = 8.0
     mask: masks.MaskConfig = masks.MaskConfig()
+
+    def __post_init__(self):
+        # Checked where the thresholds are set, before any frame is read: a NaN threshold used
+        # to decode nothing and be blamed on the projector's light.
+        for name, flag, lo, hi in (
+            ("min_modulation", "--min-modulation", 0.0, 1.0),
+            ("saturation", "saturation", 0.0, 1.0),
+            ("order_tolerance", "order_tolerance", 0.0, 0.5),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                raise ValueError(
+                    f"{flag} {v!r}: expected a number from {lo:g} to {hi:g} (camera units of the sensor range)"
+                )
 
 
 @dataclasses.dataclass
@@ -241,6 +255,7 @@ def run_decode(
     the pixels decode is a warning saying why (:func:`decode_failure_reasons`), and an error
     (nothing usable, nothing written) under 1 % or where the fringe periods disagree at most pixels."""
     session = Session(session_dir, pipeline=pipeline)
+    refuse_output_in_session(out, "--out", allow="decoded")
     result = decode_session(session, config)
     s = result.summary
     if s["valid_fraction"] < WARN_FRACTION:

@@ -39,7 +39,7 @@ from sssjax import baselines, color, dotfit, metrics, patterns as pattern_lib
 from sssjax.io import images
 from sssjax.io.ground_truth import has_ground_truth, read_ground_truth, read_noiseless_frames
 from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
-from sssjax.io.session import RawPipeline, Session, SessionError
+from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 from sssjax.jobs.decode import correspondence_preview, decode_session
 from sssjax.jobs.extract import dot_captures, view_light_captures
 from sssjax.jobs.relight import (
@@ -598,6 +598,7 @@ def run_evaluate(
     from sssjax.train import is_dense
 
     run_dir, out = Path(run_dir), Path(out)
+    refuse_output_in_session(out, "--out")
     config, meta, params, predict, step = load_run(run_dir)
     dense_run = is_dense(config)
     ds = FootprintDataset(config.data.dataset)

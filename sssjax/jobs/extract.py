@@ -20,6 +20,7 @@ depends on a held-out view's captures (docs/fidelity.md, "What the scores may se
 from __future__ import annotations
 
 import os
+import sys
 
 from pathlib import Path
 from typing import Sequence
@@ -29,7 +30,7 @@ from tqdm import tqdm
 
 from sssjax import basis as basis_lib, dotfit, footprints, raw
 from sssjax.io.dataset import DTYPES, write_dataset
-from sssjax.io.session import RawPipeline, Session, SessionError
+from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 from sssjax.jobs.decode import DecodeConfig, decode_session
 
 
@@ -152,6 +153,13 @@ def fit_consistent(
     )
     if not config.unmix:
         crosstalk = None
+    elif crosstalk is None:
+        print(
+            f"sssjax extract: warning: {session.root} has no red, green and blue calibration frames "
+            "(sequence 'calib'); its targets are fitted without undoing the camera's colour cross-talk "
+            "(data.target_fit.unmix is true; capture the R/G/B flats, or set it false to silence this)",
+            file=sys.stderr,
+        )
     targets, info, coeff_map = dotfit.view_targets(
         dot_frames=dot_frames,
         dot_shifts=shifts,
@@ -226,6 +234,7 @@ def run_extract(
     fitted on (the evaluation's validation, held-out and unseen views)."""
     if not sessions:
         raise ValueError("extract needs at least one --session")
+    refuse_output_in_session(out, "--out")
     if not (isinstance(k, int) and 1 <= k <= 512):
         raise ValueError(f"--k {k}: the footprint tile size K must be a whole number of pixels from 1 to 512")
     if targets not in TARGET_KINDS:

@@ -24,7 +24,7 @@ import numpy as np
 from sssjax import color, footprints as fp_extract, metrics
 from sssjax.io import images
 from sssjax.io.dataset import FootprintDataset
-from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern
+from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern, refuse_output_in_session
 from sssjax.jobs.decode import DecodeConfig, decode_session
 from sssjax.models import dense as dense_lib
 from sssjax.relight import make_model_predict, relight_streamed
@@ -427,6 +427,36 @@ def refined_predictor(
     return predict
 
 
+def relight_outputs(names: Sequence[str], captured: set[str]) -> list[str]:
+    """The files ``run_relight`` writes into its output folder for patterns ``names`` (the
+    comparison figure where the session captured the pattern)."""
+    files = ["color_matrix.json", "relight.json"]
+    for n in names:
+        files += [f"{n}.exr", f"{n}.png"] + ([f"{n}_compare.png"] if n in captured else [])
+    return files
+
+
+def _own_files(out_dir: Path) -> list[str]:
+    """The files an earlier relight into ``out_dir`` wrote (its ``relight.json`` lists them)."""
+    try:
+        listed = json.loads((out_dir / "relight.json").read_text()).get("files", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    return [str(f) for f in listed] if isinstance(listed, list) else []
+
+
+def refuse_foreign_files(out_dir: Path, files: Sequence[str]) -> None:
+    """An error naming the first of ``files`` that exists in ``out_dir`` but was not written by an
+    earlier relight there: relighting never overwrites a file it did not write itself."""
+    own = set(_own_files(out_dir))
+    for f in files:
+        if (out_dir / f).exists() and f not in own:
+            raise ValueError(
+                f"--out {out_dir}: {out_dir / f} exists and was not written by sssjax relight; "
+                "choose an empty folder (or one an earlier relight wrote)"
+            )
+
+
 def run_relight(
     run_dir: str,
     session_dir: str,
@@ -439,6 +469,7 @@ def run_relight(
 ) -> dict[str, Any]:
     """The relight verb. ``refine_energy``: scale each pixel's predicted footprint so the view's
     own white and HF PSP captures are reproduced (:func:`refined_predictor`)."""
+    refuse_output_in_session(out, "--out")
     names = [Path(p).stem for p in pattern_files]
     seen: dict[str, str] = {}
     for p, n in zip(pattern_files, names):
@@ -461,6 +492,8 @@ def run_relight(
     gains = gain_options(config)
     pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
     out_dir = Path(out)
+    written = relight_outputs(names, {Path(r["pattern"]).stem for r in session.select("relight")})
+    refuse_foreign_files(out_dir, written)
     _check_writable(out_dir, "the output folder (--out)")
     color_dir = Path(run_dir) / "color"
     try:
@@ -490,7 +523,13 @@ def run_relight(
     if color_dir is not None:
         (color_dir / f"{session.root.name}.json").write_text(json.dumps({"X": x.tolist()}, indent=2))
     captures = {Path(r["pattern"]).stem: r for r in session.select("relight")}
-    report: dict[str, Any] = {"run": str(run_dir), "step": step, "session": str(session_dir), "patterns": {}}
+    report: dict[str, Any] = {
+        "run": str(run_dir),
+        "step": step,
+        "session": str(session_dir),
+        "patterns": {},
+        "files": sorted(set(written) | set(_own_files(out_dir))),
+    }
     for name, img in zip(names, relit):
         images.write_image(out_dir / f"{name}.exr", img)
         images.write_image(out_dir / f"{name}.png", images.to_uint8_preview(img))
