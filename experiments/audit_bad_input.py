@@ -576,6 +576,98 @@ def c_planted_symlink(ctx, d):
     )
 
 
+# --- round three (issue 33; items numbered 31 onwards) ----------------------------------------
+
+
+def c_relight_into_session(ctx, d):
+    """``relight --out S/relight`` with the session's own pattern file: the session must stay intact."""
+    s = copy(ctx.session, d / "S")
+    before = digest(s)
+    argv = ["relight", "--run", str(ctx.run), "--session", str(s), "--out", str(s / "relight")]
+    code, out = ctx.cli(argv + ["--pattern", str(sorted((s / "patterns").glob("*.exr"))[0])], d)
+    return dict(code=code, out=out, names=["--out", "inside the capture session"], intact=kept(before, digest(s)))
+
+
+def c_duplicate_frame_file(ctx, d):
+    s = copy(ctx.session, d / "S")
+    recs = records(s)
+    i0 = next(i for i, r in enumerate(recs) if r["sequence"] == "psp" and r["step"] == 0)
+    i1 = next(i for i, r in enumerate(recs) if r["sequence"] == "psp" and r["step"] == 1)
+    recs[i1]["file"] = recs[i0]["file"]
+    write_records(s, recs)
+    code, out = decode(ctx, s, d)
+    return dict(code=code, out=out, names=[f"lines {i0 + 1} and {i1 + 1}", "same image file"])
+
+
+def c_line_without_sequence(ctx, d):
+    s = copy(ctx.session, d / "S")
+    recs = records(s)
+    i = next(i for i, r in enumerate(recs) if r["sequence"] == "psp")
+    del recs[i]["sequence"]
+    write_records(s, recs)
+    code, out = decode(ctx, s, d)
+    return dict(code=code, out=out, names=[f"frames.jsonl:{i + 1}", "'sequence'"])
+
+
+def c_decode_min_modulation_nan(ctx, d):
+    code, out = ctx.cli(["decode", str(ctx.session), "--out", str(d / "dec"), "--min-modulation", "nan"], d)
+    return dict(code=code, out=out, names=["--min-modulation"])
+
+
+def c_train_k_mismatch(ctx, d):
+    argv = ["train", "--config", ctx.config("smoke,steps=2"), "--workdir", str(d / "R"), "--dataset", str(ctx.dataset)]
+    code, out = ctx.cli(argv + ["--config.data.k=7"], d)
+    return dict(code=code, out=out, names=["data.k=7", "k=16"])
+
+
+def c_resume_edited_config(ctx, d):
+    """Edit the run's config.json learning rate, then resume with a matching override."""
+    run = copy(ctx.run, d / "R")
+    edit_json(run / "config.json", lambda c: {**c, "optim": {**c["optim"], "lr": 0.5}})
+    before = digest(run / "checkpoints")
+    argv = ["train", "--config", ctx.config("smoke,steps=8"), "--workdir", str(run), "--dataset", str(ctx.dataset)]
+    code, out = ctx.cli(argv + ["--config.optim.lr=0.5"], d)
+    intact = kept(before, digest(run / "checkpoints"))
+    return dict(code=code, out=out, names=["checkpoint", "config.json"], intact=intact)
+
+
+def c_dataset_nan_inputs(ctx, d):
+    ds = copy(ctx.dataset, d / "D")
+    arr = np.load(ds / "inputs.npy")
+    arr[0, 0, 0, 0] = np.nan
+    np.save(ds / "inputs.npy", arr)
+    argv = ["train", "--config", ctx.config("smoke,steps=12"), "--workdir", str(d / "R"), "--dataset", str(ds)]
+    code, out = ctx.cli(argv, d)
+    return dict(code=code, out=out, names=["inputs.npy", "NaN"])
+
+
+def c_relight_pattern_directory(ctx, d):
+    (d / "pats").mkdir()
+    code, out = relight(ctx, d, [d / "pats"])
+    return dict(code=code, out=out, names=["a directory"])
+
+
+def c_train_interrupted(ctx, d):
+    """SIGINT 25 s into a resumed training run: one line, exit 130, no checkpoint temp left, and
+    the resumed run's metrics hold each step once."""
+    run = copy(ctx.run, d / "R")
+    argv = ["train", "--config", ctx.config("smoke,steps=400"), "--workdir", str(run), "--dataset", str(ctx.dataset)]
+    env = dict(os.environ, PYTHONPATH=str(ctx.repo), PYTHONDONTWRITEBYTECODE="1")
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.Popen(
+        [ctx.python, "-m", "sssjax.cli", *argv], cwd=d, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    time.sleep(25)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=120)
+    text = out.decode(errors="replace")
+    temps = list((run / "checkpoints").glob("*orbax-checkpoint-tmp*"))
+    code2, out2 = ctx.cli(argv[:2] + [ctx.config("smoke,steps=6")] + argv[3:], d)  # resume to a done state
+    rows = [(r["step"], r["split"]) for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if r]
+    right = proc.returncode == 130 and "Traceback" not in text and len(rows) == len(set(rows))
+    return dict(code=0 if right else proc.returncode, out=text, names=["interrupted"], right=right and not temps)
+
+
 CASES = [
     Case(
         "extract-bad-dtype-keeps-dataset", 1, "re-extract into a dataset with --dtype int8", c_extract_bad_dtype_keeps
@@ -673,6 +765,15 @@ CASES = [
         c_planted_symlink,
         expect="works",
     ),
+    Case("relight-out-inside-session", 31, "relight --out S/relight (its raw captures)", c_relight_into_session),
+    Case("frames-duplicate-file", 32, "a PSP step-1 line naming step 0's file", c_duplicate_frame_file),
+    Case("frames-no-sequence", 33, "a frames.jsonl line without sequence", c_line_without_sequence),
+    Case("decode-min-modulation-nan", 34, "decode --min-modulation nan", c_decode_min_modulation_nan),
+    Case("train-k-mismatch", 35, "--config.data.k=7 on a K = 16 dataset", c_train_k_mismatch),
+    Case("resume-edited-config", 36, "config.json's lr edited, resumed to match it", c_resume_edited_config),
+    Case("dataset-nan-inputs", 37, "a NaN in the dataset's inputs.npy", c_dataset_nan_inputs),
+    Case("relight-pattern-directory", 38, "a directory as --pattern", c_relight_pattern_directory),
+    Case("train-interrupted", 39, "SIGINT during training, then resume", c_train_interrupted, expect="works"),
 ]
 
 

@@ -327,8 +327,12 @@ def fit(
     log_first: bool = False,
     progress: bool = True,
     desc: str = "train",
+    fingerprint: str | None = None,
 ) -> tuple[TrainState, dict[str, Any]]:
     """The training loop of a run folder (training and adaptation alike).
+
+    ``fingerprint`` (:func:`config_fingerprint`) is recorded beside every checkpoint it saves
+    (``checkpoints/provenance.json``), so a resume can prove what the steps were trained with.
 
     Steps ``state, metrics = train_step(state, batch_at(step), key)`` from ``state.step`` up to
     ``steps`` (:func:`make_train_step`; the state may be donated). Every ``log_every`` steps and at
@@ -379,6 +383,8 @@ def fit(
             # checkpoint and final_metrics.json describes the last step.
             if done == steps or mngr.should_save(done):
                 check_ckpt_space()
+                if fingerprint is not None:
+                    record_provenance(ckpt_dir, done, fingerprint)
             mngr.save(done, args=ocp.args.StandardSave(state), force=done == steps)
             bar.update(1)
         if evaluate is not None and start >= steps:  # nothing to train: still report the evaluation
@@ -491,20 +497,73 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config train.epochs={epochs!r}: expected an integer >= 1 (or unset)")
 
 
+def _resolved_flat(config: ml_collections.ConfigDict | dict) -> dict[str, Any]:
+    """The flattened config as JSON values, the dataset path resolved (one dataset however spelled)."""
+    d = json.loads(config.to_json_best_effort()) if isinstance(config, ml_collections.ConfigDict) else config
+    flat = _flatten(d)
+    if isinstance(flat.get("data.dataset"), str) and flat["data.dataset"]:
+        flat["data.dataset"] = str(Path(flat["data.dataset"]).resolve())
+    return flat
+
+
+def config_fingerprint(config: ml_collections.ConfigDict) -> str:
+    """SHA-256 of the config's fields that a resume may not change (all but :data:`RESUMABLE_FIELDS`)."""
+    import hashlib
+
+    flat = {k: v for k, v in _resolved_flat(config).items() if k not in RESUMABLE_FIELDS}
+    return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def record_provenance(ckpt_dir: Path, step: int, fingerprint: str) -> None:
+    """Record that checkpoint ``step`` was trained with the config ``fingerprint``
+    (``ckpt_dir/provenance.json``: ``{step: fingerprint}``, written before the checkpoint)."""
+    path = ckpt_dir / "provenance.json"
+    try:
+        rec = json.loads(path.read_text()) if path.is_file() else {}
+    except ValueError:
+        rec = {}
+    rec[str(int(step))] = fingerprint
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    tmp = ckpt_dir / "provenance.partial.json"
+    tmp.write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
+    tmp.replace(path)
+
+
+def _check_provenance(workdir: Path, config: ml_collections.ConfigDict) -> None:
+    """The newest checkpoint's recorded fingerprint must be the config's: config.json can be edited,
+    the record beside the checkpoints is what they were trained with."""
+    ckpt = workdir / "checkpoints"
+    steps = [int(p.name) for p in ckpt.iterdir() if p.is_dir() and p.name.isdigit()]
+    path = ckpt / "provenance.json"
+    if not steps or not path.is_file():
+        return
+    try:
+        rec = json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path}: unreadable ({e}); the run's checkpoints cannot be resumed") from e
+    latest = max(steps)
+    have, want = rec.get(str(latest)), config_fingerprint(config)
+    if have is not None and have != want:
+        raise ValueError(
+            f"{workdir}: checkpoint {latest} was trained with another config (fingerprint {have}, recorded in "
+            f"{path}) than this one ({want}), although config.json agrees with it: was config.json edited? "
+            "Resume with the config the run was trained with, or use a new --workdir"
+        )
+
+
 def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
     """Refuse to resume a run folder whose checkpoints were trained with another config: a clear
-    error naming the fields that differ (those in :data:`RESUMABLE_FIELDS` may change)."""
+    error naming the fields that differ (those in :data:`RESUMABLE_FIELDS` may change), and one
+    when the config agrees with an edited config.json but not with the fingerprint recorded beside
+    the newest checkpoint (:func:`record_provenance`)."""
     path = workdir / "config.json"
     if not path.is_file() or not (workdir / "checkpoints").is_dir() or not any((workdir / "checkpoints").iterdir()):
         return
     try:
-        old = _flatten(json.loads(path.read_text()))
+        old = json.loads(path.read_text())
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: unreadable ({e}); the run folder's checkpoints cannot be resumed") from e
-    new = _flatten(json.loads(config.to_json_best_effort()))
-    for flat in (old, new):  # a dataset path is the same dataset however it was spelled
-        if isinstance(flat.get("data.dataset"), str) and flat["data.dataset"]:
-            flat["data.dataset"] = str(Path(flat["data.dataset"]).resolve())
+    old, new = _resolved_flat(old), _resolved_flat(config)  # a dataset is the same however spelled
     diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)
     if diff:
         shown = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff[:8])
@@ -513,6 +572,7 @@ def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
             f"{', ...' if len(diff) > 8 else ''}); resume with the same config "
             "(only the step count and logging intervals may change) or use a new --workdir"
         )
+    _check_provenance(workdir, config)
 
 
 class DenseData:
@@ -867,6 +927,7 @@ def train_and_evaluate(
         evaluate=evaluate_all,
         progress=progress,
         desc=f"train {workdir.name}",
+        fingerprint=config_fingerprint(config),
     )
     results["train_samples"] = int(len(dense_data.pixels) if dense else len(train_idx))
     (workdir / "final_metrics.json").write_text(json.dumps(results, indent=2) + "\n")

@@ -830,3 +830,63 @@ def test_a_resumed_run_drops_the_interrupted_save_and_the_replayed_metric_rows(s
     rows = [(r["step"], r["split"]) for r in read_metrics(run)]
     assert len(rows) == len(set(rows)), rows
     assert all(r["loss"] != 1.0 for r in read_metrics(run) if r["split"] == "train" and r["step"] in (4, 5))
+
+
+def test_a_resume_after_editing_config_json_is_refused_by_the_checkpoints_record(short_run, tmp_path):
+    """Editing the run's config.json (the learning rate) and resuming with a matching
+    ``--config.optim.lr`` used to pass the check against config.json; the fingerprint recorded
+    beside each checkpoint (checkpoints/provenance.json) refuses it, naming the checkpoint, and
+    the unedited config still resumes."""
+    from sssjax.train import config_fingerprint, train_and_evaluate
+
+    work, cfg = short_run
+    run = tmp_path / "run"
+    shutil.copytree(work, run)
+    rec = json.loads((run / "checkpoints" / "provenance.json").read_text())
+    assert rec["3"] == config_fingerprint(cfg)
+    edited = json.loads((run / "config.json").read_text())
+    edited["optim"]["lr"] = 0.5
+    (run / "config.json").write_text(json.dumps(edited))
+    other = smoke_train_config(cfg.data.dataset, train__steps=4, train__ckpt_every=2, optim__lr=0.5)
+    other.train.eval_every, other.train.log_every = cfg.train.eval_every, cfg.train.log_every
+    with pytest.raises(ValueError, match=r"checkpoint 3 was trained with another config .* was config.json edited"):
+        train_and_evaluate(other, run, progress=False)
+    (run / "config.json").write_text((work / "config.json").read_text())
+    same = smoke_train_config(cfg.data.dataset, train__steps=4, train__ckpt_every=2)
+    same.train.eval_every, same.train.log_every = cfg.train.eval_every, cfg.train.log_every
+    train_and_evaluate(same, run, progress=False)
+    assert "4" in json.loads((run / "checkpoints" / "provenance.json").read_text())
+
+
+def test_nan_in_a_datasets_arrays_is_found_when_it_is_opened(crop_dataset, tmp_path):
+    """A NaN in a dataset's inputs (or targets) is an error naming the array's file and NaN when the
+    dataset is opened (it used to surface ten training steps in without naming either)."""
+    from sssjax.io.dataset import DatasetError, FootprintDataset
+
+    for name in ("inputs", "targets"):
+        ds = tmp_path / name
+        shutil.copytree(crop_dataset, ds)
+        arr = np.load(ds / f"{name}.npy")
+        arr[len(arr) - 1, 0, 0, 0] = np.nan
+        np.save(ds / f"{name}.npy", arr)
+        with pytest.raises(DatasetError, match=rf"{name}\.npy: NaN values \(row {len(arr) - 1} among them\)"):
+            FootprintDataset(ds)
+
+
+def test_relight_checks_its_patterns_before_loading_the_run(
+    monkeypatch, capsys, short_run, full_dots_session, tmp_path
+):
+    """A directory or a missing file given as ``--pattern`` is named as such before the run's
+    checkpoint is restored (the checkpoints are removed from a copy of the run, so a later check
+    would fail on them instead)."""
+    work, _ = short_run
+    run = tmp_path / "run"
+    shutil.copytree(work, run, ignore=shutil.ignore_patterns("checkpoints"))
+    (tmp_path / "pats").mkdir()
+    for pattern, match in (
+        (tmp_path / "pats", "a directory; a pattern is an image file"),
+        (tmp_path / "no.exr", "no such pattern file"),
+    ):
+        code, err = relight_cli(monkeypatch, capsys, run, full_dots_session, [pattern], tmp_path / "out")
+        assert code == 2 and str(pattern) in err and match in err, err
+    assert not (tmp_path / "out").exists()

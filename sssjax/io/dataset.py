@@ -232,6 +232,21 @@ def make_split(
     return label
 
 
+def _check_finite_sample(arr: np.ndarray, path: Path, rows: int = 512) -> None:
+    """An error naming the file if a sample of ``rows`` rows (evenly spaced, the first and the last
+    included) of a float array holds NaN or infinity: found when the dataset is opened, not steps
+    into training. Cheap on a memory-mapped array (reads ``rows`` rows)."""
+    if not np.issubdtype(arr.dtype, np.floating) or len(arr) == 0:
+        return
+    idx = np.unique(np.linspace(0, len(arr) - 1, min(rows, len(arr))).astype(np.int64))
+    sample = np.asarray(arr[idx])
+    bad = ~np.isfinite(sample)
+    if bad.any():
+        row = int(idx[np.argmax(bad.reshape(len(idx), -1).any(axis=1))])
+        kind = "NaN" if np.isnan(sample).any() else "infinite"
+        raise DatasetError(f"{path}: {kind} values (row {row} among them); re-extract the dataset")
+
+
 class FootprintDataset:
     """A memory-mapped footprint dataset folder."""
 
@@ -273,6 +288,7 @@ class FootprintDataset:
                 raise DatasetError(
                     f"{path}: tiles of {arr.shape[1]}x{arr.shape[2]}, dataset.json says k={self.meta['k']}"
                 )
+            _check_finite_sample(arr, path)
             self.arrays[name] = arr
 
     def __len__(self) -> int:
@@ -312,6 +328,7 @@ class FootprintDataset:
             out[name] = np.load(path, mmap_mode="r")
             if len(out[name]) != len(self.meta["views"]):
                 raise DatasetError(f"{path}: {len(out[name])} views, dataset.json lists {len(self.meta['views'])}")
+            _check_finite_sample(out[name], path, rows=len(out[name]))
         return out
 
     @property

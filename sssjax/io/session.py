@@ -461,6 +461,10 @@ def read_pattern(path: str | os.PathLike, projector_shape: tuple[int, int]) -> n
     """A pattern image file as linear projector values ``(Hp, Wp, 3)`` float32: integer images are
     scaled by their type's maximum, grey images repeated over RGB; the size must be the
     projector's and the values finite and non-negative (SessionError naming the file)."""
+    if Path(path).is_dir():
+        raise SessionError(f"{path}: a directory; a pattern is an image file (PNG, EXR, TIFF, .npy)")
+    if not Path(path).is_file():
+        raise SessionError(f"{path}: no such pattern file")
     img = images.read_image(path)
     if np.issubdtype(img.dtype, np.integer):
         img = img.astype(np.float32) / np.iinfo(img.dtype).max

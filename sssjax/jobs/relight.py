@@ -48,21 +48,32 @@ def find_dataset(run_dir: Path, recorded: str) -> Path:
 
 def load_run(run_dir: str | os.PathLike):
     """A run folder's config, dataset metadata, params and predict function."""
-    from sssjax.train import is_dense, make_predict, restore_params, run_basis
+    config, meta = load_run_meta(run_dir)
+    return (config, meta) + restore_run(run_dir, config, meta)
 
+
+def load_run_meta(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
+    """A run folder's config and its dataset's metadata: what checks a verb's inputs, before the
+    checkpoint is restored (:func:`restore_run`)."""
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{cfg_path}: missing; {run_dir} is not a training run folder")
     config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
     config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
-    meta = FootprintDataset(config.data.dataset).meta
+    return config, FootprintDataset(config.data.dataset).meta
+
+
+def restore_run(run_dir: str | os.PathLike, config, meta: dict[str, Any]):
+    """``(params, predict, step)`` of a run's newest checkpoint."""
+    from sssjax.train import is_dense, make_predict, restore_params, run_basis
+
     params, model, parameterisation, step = restore_params(
         run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"])
     )
     basis = run_basis(run_dir) if is_dense(config) else None
     predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
-    return config, meta, params, predict, step
+    return params, predict, step
 
 
 def dense_coefficients(
@@ -479,8 +490,10 @@ def run_relight(
                 f"would overwrite each other in {out}; rename one"
             )
         seen[n] = str(p)
-    config, meta, params, predict, step = load_run(run_dir)
+    # Every input is checked before the run's checkpoint is restored and the view decoded.
+    config, meta = load_run_meta(run_dir)
     session = Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
+    pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
     k, scale = int(meta["k"]), float(meta["target_scale"])
     band_rows = band_rows or int(config.relight.get("band_rows", 16))
     batch = batch or int(config.relight.get("batch", 512))
@@ -490,11 +503,11 @@ def run_relight(
     if not 1 <= batch <= 1 << 16:
         raise ValueError(f"batch {batch}: expected 1 to 65536 tiles")
     gains = gain_options(config)
-    pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
     out_dir = Path(out)
     written = relight_outputs(names, {Path(r["pattern"]).stem for r in session.select("relight")})
     refuse_foreign_files(out_dir, written)
     _check_writable(out_dir, "the output folder (--out)")
+    params, predict, step = restore_run(run_dir, config, meta)
     color_dir = Path(run_dir) / "color"
     try:
         _check_writable(color_dir, "the run's colour-matrix cache")
