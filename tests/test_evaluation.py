@@ -67,11 +67,15 @@ def test_changing_a_heldout_views_dots_changes_no_training_array(tmp_path, full_
     """With soap/back held out, the basis, the target scale and every array of the training view
     (its targets, its dense coefficient map) are the same whatever soap/back's dot frames hold,
     while soap/back's own targets follow its dots; holding out an unknown name is an error."""
+    from conftest import SMOKE_SHIFTS
     from hw.simulate import simulate
+    from sssjax.dotfit import TargetFitConfig
     from sssjax.io.dataset import FootprintDataset
     from sssjax.jobs.extract import run_extract
 
-    back = simulate(tmp_path / "soap-back", preset="soap", view="back", size="smoke", progress=False)
+    back = simulate(
+        tmp_path / "soap-back", preset="soap", view="back", size="smoke", dot_shifts=SMOKE_SHIFTS, progress=False
+    )
     changed = _scaled_dots(back, tmp_path / "soap-back-changed", 0.6)
     dsets = []
     for i, test_view in enumerate((back, changed)):
@@ -82,6 +86,7 @@ def test_changing_a_heldout_views_dots_changes_no_training_array(tmp_path, full_
             dtype="float32",
             progress=False,
             heldout=["soap/back"],
+            fit=TargetFitConfig(iterations=3, gain_iterations=3),  # a short fit: the property is exact
         )
         dsets.append(FootprintDataset(out))
     a, b = dsets

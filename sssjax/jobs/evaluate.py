@@ -249,13 +249,17 @@ def view_span_method(
     return {"span": lambda pats: baselines.span_relight(captures, frame_pats, pats, weights=weights)}
 
 
-def oracle_coefficients(session: Session, basis: np.ndarray, fit_meta: dict[str, Any], *, k: int) -> np.ndarray | None:
+def oracle_coefficients(
+    session: Session, basis: np.ndarray, fit_meta: dict[str, Any], *, k: int, light_frames: str = "psp"
+) -> np.ndarray | None:
     """The ``oracle`` ceiling's coefficient map ``(H, W, R', C)`` (target units before the dataset's
     scale): footprints in the run's basis fitted, as the dataset's targets are
     (:func:`sssjax.dotfit.view_targets` with the dataset's fit options), to the *noiseless* dot and
-    light frames (every PSP frame and the white) of a simulated view through its *decoded*
-    correspondence and masks, on every object pixel. No method that sees the same geometry and
-    basis through noisy captures should beat it. None without the simulator's noiseless frames."""
+    light frames (the PSP frames ``light_frames`` names, as the run's refinement reads them:
+    ``"psp"`` every one, ``"hf"`` the six HF ones, and the white) of a simulated view through its
+    *decoded* correspondence and masks, on every object pixel, then refined from those frames as the
+    refined U-Net is. No method that sees the same geometry and basis through noisy captures should
+    beat it. None without the simulator's noiseless frames."""
     noiseless = read_noiseless_frames(session.root)
     if noiseless is None or not has_ground_truth(session.root):
         return None
@@ -263,7 +267,7 @@ def oracle_coefficients(session: Session, basis: np.ndarray, fit_meta: dict[str,
     if not all(n in expected for n in ("black", "white", "red", "green", "blue")):
         return None
     dots, spacing, shifts = dot_captures(session)
-    psp = session.select("psp")
+    psp = session.high_frequency_records() if light_frames == "hf" else session.select("psp")
     if any(r["file"] not in noiseless for r in dots + psp):
         return None
     black = expected["black"]
@@ -271,8 +275,8 @@ def oracle_coefficients(session: Session, basis: np.ndarray, fit_meta: dict[str,
     flats = {n: expected[n] - black for n in ("red", "green", "blue")}
     fields = set(dotfit.TargetFitConfig._fields)
     fit = dotfit.TargetFitConfig(**{kk: v for kk, v in fit_meta.items() if kk in fields})
-    # every light frame, and the shape refinement the refined U-Net gets, on noiseless RGB frames
-    fit = fit._replace(light_frames="psp", mosaic=False, redemosaic="", light_demosaic="", refine_shapes=True)
+    # the light frames and the shape refinement the refined U-Net gets, on noiseless RGB frames
+    fit = fit._replace(light_frames=light_frames, mosaic=False, redemosaic="", light_demosaic="", refine_shapes=True)
     crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], dec.object_mask)
     coords = np.argwhere(dec.object_mask & dec.mask)
     extra = np.stack([np.asarray(noiseless[r["file"]]) - black for r in psp] + [expected["white"] - black])
@@ -667,7 +671,7 @@ def run_evaluate(
         if "span" in methods and relit_here:
             image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))
         if relit_here and role != "train" and run_basis is not None and "target_fit" in ds.meta:
-            oracle = oracle_coefficients(session, run_basis, ds.meta["target_fit"], k=k)
+            oracle = oracle_coefficients(session, run_basis, ds.meta["target_fit"], k=k, light_frames=gains["frames"])
             if oracle is not None:
                 image_methods["oracle"] = lowrank_relighter(
                     jnp.asarray(oracle * scale), jnp.asarray(run_basis), view, scale=scale
