@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+import os
 import signal
 import sys
 from typing import Sequence
@@ -278,6 +279,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.func(args)
     except KeyboardInterrupt:
         print(f"sssjax {args.verb}: interrupted; {INTERRUPTED.get(args.verb, INTERRUPTED[''])}", file=sys.stderr)
+        if argv is None:
+            # The command line's process: leave at once. Interpreter teardown while XLA's threads are
+            # still compiling what the interrupt cut short has crashed (SIGSEGV, exit 139).
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
     except (ValueError, NonFiniteLoss) as e:
         print(f"sssjax {args.verb}: error: {e}", file=sys.stderr)
