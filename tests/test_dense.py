@@ -279,7 +279,14 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
     assert load_config("paper:smoke").data.target_fit.light_frames == "hf"
     from sssjax.jobs.relight import gain_options
 
-    assert gain_options(full) == {"frames": "psp", "residual": "object", "shapes": True, "demosaic": "constant_hue"}
+    assert gain_options(full) == {
+        "frames": "psp",
+        "residual": "object",
+        "shapes": True,
+        "demosaic": "constant_hue",
+        "gain_damping": 0.01,
+        "refine_damping": 0.03,
+    }
     old = ml_collections.ConfigDict(
         dict(full.to_dict(), relight={k: v for k, v in full.relight.items() if k != "light_demosaic"})
     )

@@ -105,7 +105,9 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
 
 
 def test_non_finite_loss_stops_loudly(tmp_path):
-    """A dataset whose targets hold NaN makes training stop with NonFiniteLoss naming the step."""
+    """A dataset whose targets overflow the loss (a finite float32 whose square is infinite) makes
+    training stop with NonFiniteLoss naming the step. (A NaN in a dataset is refused when it is
+    opened: tests/test_bad_input.py.)"""
     rng = np.random.default_rng(0)
     n, k = 64, 16
     part = {
@@ -115,7 +117,7 @@ def test_non_finite_loss_stops_loudly(tmp_path):
         "jacobian": np.ones(n, np.float32),
         "light": np.ones((n, 3), np.float32),
     }
-    part["targets"][3, 2, 2, 1] = np.nan
+    part["targets"][3, 2, 2, 1] = 3e38
     ds = write_dataset(
         tmp_path / "ds",
         [part],
@@ -126,7 +128,7 @@ def test_non_finite_loss_stops_loudly(tmp_path):
     )
     config = smoke_train_config(ds, train__steps=20, train__log_every=5)
     config.data.split.test_fraction = 0.0
-    with pytest.raises(NonFiniteLoss, match="non-finite training metrics at step 5"):
+    with pytest.raises(NonFiniteLoss, match=r"non-finite training metrics at step (5|10): .*'loss': inf"):
         train_and_evaluate(config, tmp_path / "run", progress=False)
 
 
