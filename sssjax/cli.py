@@ -7,7 +7,48 @@ from pathlib import Path
 import os
 import signal
 import sys
-from typing import Sequence
+from typing import Callable, Sequence
+
+
+# Argument types: a bad value is reported by argparse as ``argument --flag: ...`` before any work.
+def _median(text: str) -> int:
+    """``--median``: 0 (off) or an odd size (3, 5, ...)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 0 (off) or an odd size such as 3 or 5, got {text!r}") from None
+    if v != 0 and (v < 1 or v % 2 == 0):
+        raise argparse.ArgumentTypeError(f"expected 0 (off) or an odd size such as 3 or 5, got {v}")
+    return v
+
+
+def _int_at_least(low: int) -> "Callable[[str], int]":
+    """An integer flag of at least ``low``."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {v}")
+        return v
+
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    """A finite float flag above 0 (a learning rate)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
+    return v
+
+
+DEMOSAICS = ("bilinear", "malvar2004", "menon2007")
 
 
 def _add_simulate(sub) -> None:
@@ -51,8 +92,10 @@ def _add_decode(sub) -> None:
     p.add_argument("session")
     p.add_argument("--out", required=True)
     p.add_argument("--min-modulation", type=float, default=0.01)
-    p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
-    p.add_argument("--demosaic", default="malvar2004", help="raw sessions: bilinear, malvar2004 or menon2007")
+    p.add_argument(
+        "--median", type=_median, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)"
+    )
+    p.add_argument("--demosaic", default="malvar2004", choices=DEMOSAICS, help="raw sessions: the demosaic")
 
     def run(a):
         from sssjax.io.session import RawPipeline
@@ -80,8 +123,10 @@ def _add_extract(sub) -> None:
         choices=("consistent", "crop"),
         help="footprints fitted to reproduce the dot frames (default) or the paper's crop targets",
     )
-    p.add_argument("--median", type=int, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
-    p.add_argument("--demosaic", default="malvar2004")
+    p.add_argument(
+        "--median", type=_median, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)"
+    )
+    p.add_argument("--demosaic", default="malvar2004", choices=DEMOSAICS, help="raw sessions: the demosaic")
     p.add_argument(
         "--heldout",
         action="append",
@@ -150,7 +195,7 @@ def _add_relight(sub) -> None:
     p.add_argument("--session", required=True)
     p.add_argument("--pattern", action="append", required=True, help="pattern image (projector size), repeatable")
     p.add_argument("--out", required=True)
-    p.add_argument("--band-rows", type=int, help="rows per streamed band (memory bound)")
+    p.add_argument("--band-rows", type=_int_at_least(1), help="rows per streamed band (memory bound)")
 
     p.add_argument(
         "--no-refine-energy",
@@ -189,13 +234,17 @@ def _add_adapt(sub) -> None:
     p.add_argument("--run", required=True, help="the trained run folder to adapt")
     p.add_argument("--session", required=True, help="the new view's session (PSP, calibration and relight captures)")
     p.add_argument("--out", required=True, help="the adapted run folder (adapt.json, checkpoints; resumed if rerun)")
-    p.add_argument("--steps", type=int, default=200, help="Adam steps")
-    p.add_argument("--lr", type=float, default=1e-4, help="learning rate")
+    p.add_argument("--steps", type=_int_at_least(0), default=200, help="Adam steps")
+    p.add_argument("--lr", type=_positive_float, default=1e-4, help="learning rate")
     p.add_argument(
         "--holdout", nargs="*", default=["gradient"], help="relight patterns kept out of the loss and evaluated"
     )
-    p.add_argument("--crop", type=int, help="relit-loss crop size (default: the run's loss.relit.crop, or 16)")
-    p.add_argument("--patterns-per-step", type=int, help="random patterns compared per step (default: all)")
+    p.add_argument(
+        "--crop", type=_int_at_least(1), help="relit-loss crop size (default: the run's loss.relit.crop, or 16)"
+    )
+    p.add_argument(
+        "--patterns-per-step", type=_int_at_least(1), help="random patterns compared per step (default: all)"
+    )
     p.add_argument("--seed", type=int, default=0)
 
     def run(a):

@@ -41,6 +41,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from sssjax import losses, metrics
 from sssjax.io.dataset import TEST, TRAIN, FootprintDataset, SplitConfig
+from sssjax.io.outputs import claim_outputs, json_has
 from sssjax.io.session import refuse_output_in_session
 from sssjax.models import DENSE_MODELS, dense as dense_lib, footprint as fp_param, get_model
 
@@ -551,6 +552,25 @@ def _check_provenance(workdir: Path, config: ml_collections.ConfigDict) -> None:
         )
 
 
+RUN_FILES = ("config.json", "basis.npy", "checkpoints", "metrics.jsonl", "final_metrics.json", "tb")
+
+
+def claim_run_outputs(
+    workdir: str | os.PathLike, verb: str, flag: str, extra: Sequence[str] = (), *, record: bool = True
+) -> Path:
+    """Claim a run folder's :data:`RUN_FILES` (and ``extra``) for ``sssjax verb``
+    (:func:`sssjax.io.outputs.claim_outputs`): a folder holding a ``config.json`` or
+    ``checkpoints`` that no earlier run of the verb wrote is refused, not overwritten."""
+    return claim_outputs(
+        workdir,
+        RUN_FILES + tuple(extra),
+        verb=verb,
+        flag=flag,
+        legacy=lambda d: json_has(d / "config.json", "data", "model"),
+        record=record,
+    )
+
+
 def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
     """Refuse to resume a run folder whose checkpoints were trained with another config: a clear
     error naming the fields that differ (those in :data:`RESUMABLE_FIELDS` may change), and one
@@ -566,7 +586,7 @@ def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
     old, new = _resolved_flat(old), _resolved_flat(config)  # a dataset is the same however spelled
     diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)
     if diff:
-        shown = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diff[:8])
+        shown = "; ".join(f"{k}: trained with {old.get(k)!r}, now given {new.get(k)!r}" for k in diff[:8])
         raise ValueError(
             f"{workdir}: holds checkpoints trained with another config ({shown}"
             f"{', ...' if len(diff) > 8 else ''}); resume with the same config "
@@ -768,8 +788,7 @@ def train_and_evaluate(
 
     validate_config(config)
     refuse_output_in_session(workdir, "--workdir")
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    workdir = claim_run_outputs(workdir, "train", "--workdir")  # never a file another program wrote
     check_resume(workdir, config)  # before config.json is rewritten: a refused resume leaves the run as it was
     ds = FootprintDataset(config.data.dataset)
     check_dataset_agrees(config, ds)

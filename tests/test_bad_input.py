@@ -890,3 +890,111 @@ def test_relight_checks_its_patterns_before_loading_the_run(
         code, err = relight_cli(monkeypatch, capsys, run, full_dots_session, [pattern], tmp_path / "out")
         assert code == 2 and str(pattern) in err and match in err, err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["decode", "S", "--out", "O", "--median", "4"], "--median"),
+        (["decode", "S", "--out", "O", "--demosaic", "foo"], "--demosaic"),
+        (["extract", "--session", "S", "--out", "O", "--median", "-1"], "--median"),
+        (["extract", "--session", "S", "--out", "O", "--demosaic", "menon"], "--demosaic"),
+        (["adapt", "--run", "R", "--session", "S", "--out", "O", "--steps", "-3"], "--steps"),
+        (["adapt", "--run", "R", "--session", "S", "--out", "O", "--lr", "nan"], "--lr"),
+        (["adapt", "--run", "R", "--session", "S", "--out", "O", "--crop", "0"], "--crop"),
+        (
+            ["relight", "--run", "R", "--session", "S", "--pattern", "p.png", "--out", "O", "--band-rows", "0"],
+            "--band-rows",
+        ),
+    ],
+)
+def test_a_bad_flag_value_is_named_as_the_flag_before_any_work(monkeypatch, capsys, tmp_path, argv, flag):
+    """A bad value of a flag is reported as ``argument --flag`` (not an internal parameter such as
+    ``median_size``), by the parser, before any folder is read or written (the folders named
+    here do not exist)."""
+    monkeypatch.chdir(tmp_path)
+    code, err = cli(monkeypatch, capsys, *argv)
+    assert code == 2 and f"argument {flag}:" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_decode_never_overwrites_a_file_it_did_not_write(monkeypatch, capsys, full_dots_session, tmp_path):
+    """``decode --out`` into a folder holding a file of the name decode writes (here a
+    ``decode.json`` and a ``mask.png`` of the user's) is an error naming that file, raised before
+    decoding, and the file is unchanged; decoding twice into a folder decode wrote works (its
+    manifest lists the files), and other files there are kept."""
+    from sssjax.io.outputs import MANIFEST
+
+    for name in ("decode.json", "mask.png"):
+        out = tmp_path / name.replace(".", "_")
+        out.mkdir()
+        (out / name).write_bytes(b"precious")
+        code, err = cli(monkeypatch, capsys, "decode", str(full_dots_session), "--out", str(out))
+        assert code == 2 and f"{out / name} exists and was not written by `sssjax decode`" in err, err
+        assert (out / name).read_bytes() == b"precious" and sorted(p.name for p in out.iterdir()) == [name]
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    for _ in range(2):
+        code, err = cli(monkeypatch, capsys, "decode", str(full_dots_session), "--out", str(out))
+        assert code == 0, err
+    assert (out / "notes.txt").read_text() == "mine"
+    assert "decode.json" in json.loads((out / MANIFEST).read_text())["files"]
+
+
+def test_train_evaluate_and_adapt_never_overwrite_files_they_did_not_write(smoke_dataset, tmp_path):
+    """A train ``--workdir``, an evaluate ``--out`` or an adapt ``--out`` holding a file of a name
+    the verb writes (config.json, report.json, adapt.json), not written by that verb, is an error
+    naming the file, before any work; the file is unchanged. A folder another verb wrote (a
+    training run as evaluate's ``--out``) is refused naming that verb."""
+    from sssjax.io.outputs import OutputError
+    from sssjax.jobs.adapt import run_adapt
+    from sssjax.jobs.evaluate import run_evaluate
+    from sssjax.train import train_and_evaluate
+
+    cases = [
+        ("config.json", lambda out: train_and_evaluate(smoke_train_config(smoke_dataset), out, progress=False)),
+        ("report.json", lambda out: run_evaluate(tmp_path / "no-run", out, progress=False)),
+        (
+            "adapt.json",
+            lambda out: run_adapt(str(tmp_path / "no-run"), str(tmp_path / "no-session"), str(out), steps=1, lr=1e-4),
+        ),
+    ]
+    for name, verb in cases:
+        out = tmp_path / f"out_{name}"
+        out.mkdir()
+        (out / name).write_text("precious")
+        with pytest.raises(OutputError, match=f"{out / name} exists and was not written by"):
+            verb(out)
+        assert (out / name).read_text() == "precious" and [p.name for p in out.iterdir()] == [name]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".sssjax-outputs.json").write_text(json.dumps({"verb": "train", "files": ["config.json"]}))
+    with pytest.raises(OutputError, match="written by `sssjax train`"):
+        run_evaluate(tmp_path / "no-run", run, progress=False)
+
+
+def test_extract_never_replaces_a_folder_whose_dataset_json_it_did_not_write(full_dots_session, tmp_path):
+    """Extracting into a folder whose only file is a ``dataset.json`` of the user's (a dataset
+    file name, but not an sssjax dataset) is refused before the fit, and the file is kept (the
+    swap used to replace the folder whole)."""
+    from sssjax.io.dataset import DatasetError
+    from sssjax.jobs.extract import run_extract
+
+    (tmp_path / "dataset.json").write_text('{"mine": 1}')
+    with pytest.raises(DatasetError, match="no sssjax-footprints/1 dataset.json"):
+        run_extract([str(full_dots_session)], str(tmp_path), k=16, targets="crop", progress=False)
+    assert (tmp_path / "dataset.json").read_text() == '{"mine": 1}'
+
+
+def test_the_resume_refusal_says_which_value_was_trained_and_which_is_given(tmp_path):
+    """A refused resume names each changed key as 'trained with OLD, now given NEW' (it used to
+    print 'old -> new', read by users as the change to make)."""
+    from sssjax.train import check_resume
+
+    old = smoke_train_config(str(tmp_path / "ds"), optim__lr=1e-3)
+    (tmp_path / "config.json").write_text(old.to_json_best_effort())
+    (tmp_path / "checkpoints" / "3").mkdir(parents=True)
+    new = smoke_train_config(str(tmp_path / "ds"), optim__lr=1e-4)
+    with pytest.raises(ValueError, match=r"optim\.lr: trained with 0\.001, now given 0\.0001"):
+        check_resume(tmp_path, new)

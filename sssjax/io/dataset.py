@@ -30,6 +30,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from sssjax.io.outputs import json_has
 from sssjax.io.space import DiskSpaceError, check_space
 
 FORMAT = "sssjax-footprints/1"
@@ -122,6 +123,31 @@ def _write_stage(stage: Path, parts, views, *, k: int, dtype: str, target_scale:
             os.fsync(fh.fileno())
 
 
+def check_dataset_folder(out: str | os.PathLike) -> None:
+    """Refuse ``out`` as an extraction's destination unless it is absent, empty or a dataset an
+    earlier extraction wrote (a ``dataset.json`` of this format and only dataset files): the swap
+    replaces the folder whole, so anything else in it would be lost. Cheap: called before the fit."""
+    out = Path(out)
+    if out.exists():
+        if not out.is_dir():
+            raise DatasetError(f"{out}: exists and is not a folder; give a dataset folder")
+        other = sorted(p.name for p in out.iterdir() if p.name not in DATASET_FILES)
+        if other:
+            raise DatasetError(
+                f"{out}: not a dataset folder (holds {other[:5]}); extract into a new or empty "
+                "folder, or into an earlier dataset to replace it"
+            )
+        held = sorted(p.name for p in out.iterdir())
+        ours = json_has(out / "dataset.json", "format") and (
+            json.loads((out / "dataset.json").read_text())["format"] == FORMAT
+        )
+        if held and not ours:
+            raise DatasetError(
+                f"{out}: holds {held[:5]} but no {FORMAT} dataset.json, so sssjax did not write it; extract "
+                "into a new or empty folder, or into an earlier dataset to replace it"
+            )
+
+
 def write_dataset(
     out: str | os.PathLike,
     parts: Sequence[dict[str, np.ndarray]],
@@ -145,15 +171,7 @@ def write_dataset(
     out = Path(out)
     if dtype not in DTYPES:
         raise DatasetError(f"dtype (--dtype) must be one of {DTYPES}, got {dtype!r}")
-    if out.exists():
-        if not out.is_dir():
-            raise DatasetError(f"{out}: exists and is not a folder; give a dataset folder")
-        other = sorted(p.name for p in out.iterdir() if p.name not in DATASET_FILES)
-        if other:
-            raise DatasetError(
-                f"{out}: not a dataset folder (holds {other[:5]}); extract into a new or empty "
-                "folder, or into an earlier dataset to replace it"
-            )
+    check_dataset_folder(out)
     n = sum(len(p["coords"]) for p in parts)
     if n == 0:
         raise DatasetError(f"{out}: no pixel has both a valid correspondence and a dot capture; nothing to write")

@@ -199,9 +199,10 @@ def run_adapt(
     refuse_output_in_session(out, "--out")
     if out.resolve() == run_dir.resolve():
         raise ValueError(
-            f"out: {out} is the source run folder; adapt into another folder (the source's config "
+            f"--out {out}: is the source run folder; adapt into another folder (the source's config "
             "and checkpoints would be overwritten)"
         )
+    tr.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",), record=False)  # before any work
     config, meta = load_run_config(run_dir)
     k, cin, scale = int(meta["k"]), int(meta["in_channels"]), float(meta["target_scale"])
     session = Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
@@ -238,7 +239,7 @@ def run_adapt(
         ckpt_every=ckpt_every,
     )
     tr.validate_config(acfg)
-    out.mkdir(parents=True, exist_ok=True)
+    tr.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",))
     tr.check_resume(out, acfg)  # before config.json is rewritten: a refused resume leaves OUT as it was
 
     basis = tr.run_basis(run_dir) if tr.is_dense(config) else None  # a dense model, read at each tile's centre

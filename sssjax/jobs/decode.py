@@ -32,6 +32,7 @@ import numpy as np
 
 from sssjax import mask as masks, psp
 from sssjax.io import images
+from sssjax.io.outputs import claim_outputs, json_has
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 
 
@@ -184,10 +185,35 @@ def correspondence_preview(corr: np.ndarray, projector_shape: tuple[int, int]) -
     return (rgb * 255 + 0.5).astype(np.uint8)
 
 
+DECODE_FILES = (
+    "correspondence.exr",
+    "mask.png",
+    "object_mask.png",
+    "direct.exr",
+    "global.exr",
+    "correspondence.png",
+    "direct.png",
+    "global.png",
+    "decode.json",
+)
+
+
+def claim_decode_outputs(out: str | os.PathLike, *, record: bool = True) -> Path:
+    """Refuse an ``--out`` holding a file of :data:`DECODE_FILES` that no earlier decode wrote
+    (:func:`sssjax.io.outputs.claim_outputs`); returns ``Path(out)``."""
+    return claim_outputs(
+        out,
+        DECODE_FILES,
+        verb="decode",
+        legacy=lambda d: json_has(d / "decode.json", "camera", "valid_fraction"),
+        record=record,
+    )
+
+
 def write_decode(result: DecodeResult, out: str | os.PathLike) -> Path:
-    """Write a :class:`DecodeResult` into ``out`` (see the module docstring)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Write a :class:`DecodeResult` into ``out`` (see the module docstring); refuses to overwrite
+    files it did not write (:func:`claim_decode_outputs`)."""
+    out = claim_decode_outputs(out)
     images.write_image(
         out / "correspondence.exr", result.correspondence.astype(np.float32), channel_names=("x_p", "y_p")
     )
@@ -256,6 +282,7 @@ def run_decode(
     (nothing usable, nothing written) under 1 % or where the fringe periods disagree at most pixels."""
     session = Session(session_dir, pipeline=pipeline)
     refuse_output_in_session(out, "--out", allow="decoded")
+    claim_decode_outputs(out, record=False)  # before the decode: a refused folder costs nothing
     result = decode_session(session, config)
     s = result.summary
     if s["valid_fraction"] < WARN_FRACTION:

@@ -39,6 +39,7 @@ from sssjax import baselines, color, dotfit, metrics, patterns as pattern_lib
 from sssjax.io import images
 from sssjax.io.ground_truth import has_ground_truth, read_ground_truth, read_noiseless_frames
 from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
+from sssjax.io.outputs import claim_outputs, json_has
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 from sssjax.jobs.decode import correspondence_preview, decode_session
 from sssjax.jobs.extract import dot_captures, view_light_captures
@@ -588,6 +589,11 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
     return path
 
 
+def _legacy_report(out: Path) -> bool:
+    """An evaluation folder written before output manifests: its report.json is an sssjax report."""
+    return json_has(out / "report.json", "run", "step", "relit")
+
+
 def run_evaluate(
     run_dir: str | os.PathLike,
     out: str | os.PathLike,
@@ -603,6 +609,7 @@ def run_evaluate(
 
     run_dir, out = Path(run_dir), Path(out)
     refuse_output_in_session(out, "--out")
+    claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report, record=False)
     config, meta, params, predict, step = load_run(run_dir)
     dense_run = is_dense(config)
     ds = FootprintDataset(config.data.dataset)
@@ -616,6 +623,7 @@ def run_evaluate(
     batch = int(config.relight.get("batch", 512))
     gains = gain_options(config)  # how the energy gains fit the view's captures
     pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")  # the one the targets were fitted through
+    claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}

@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sssjax import basis as basis_lib, dotfit, footprints, raw
-from sssjax.io.dataset import DTYPES, write_dataset
+from sssjax.io.dataset import DTYPES, check_dataset_folder, write_dataset
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 from sssjax.jobs.decode import DecodeConfig, decode_session
 
@@ -235,6 +235,7 @@ def run_extract(
     if not sessions:
         raise ValueError("extract needs at least one --session")
     refuse_output_in_session(out, "--out")
+    check_dataset_folder(out)  # before the fit: a folder the swap would empty is refused at once
     if not (isinstance(k, int) and 1 <= k <= 512):
         raise ValueError(f"--k {k}: the footprint tile size K must be a whole number of pixels from 1 to 512")
     if targets not in TARGET_KINDS:
