@@ -182,7 +182,7 @@ def energy_gains(
     return _solve_gains(fwd, adj, frames * w, mask, damping=damping, smoothness=smoothness, iterations=iterations)
 
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
+@functools.partial(jax.jit, static_argnames=("iterations", "solver"))
 def energy_gains_lowrank(
     coeffs: jax.Array,
     basis: jax.Array,
@@ -194,11 +194,15 @@ def energy_gains_lowrank(
     smoothness: float = 0.0,
     iterations: int = 60,
     where: jax.Array | None = None,
+    solver: str = "cg",
 ) -> jax.Array:
     """:func:`energy_gains` of low-rank footprints, coefficients ``(H, W, R', C)`` in ``basis``
     ``(R', K, K, C)``: the same problem with the splat as FFT convolutions
     (:func:`sssjax.lowrank.splat_lowrank`) and its adjoint by ``jax.linear_transpose``, so no
-    ``(H, W, K, K, C)`` footprint array exists (a full-resolution view). Returns ``(H, W, C)``."""
+    ``(H, W, K, K, C)`` footprint array exists (a full-resolution view). ``solver``: ``"cg"``
+    (the reference) or ``"pcg"``, conjugate gradients preconditioned by the normal operator's
+    diagonal ``sum_e w_e(x)^2 ||a(x)||^2 + lam + mu deg(x)`` (the basis is orthonormal; Jacobi):
+    pixels whose footprints carry more light converge as fast as dim ones. Returns ``(H, W, C)``."""
     from sssjax.lowrank import splat_planar, to_planar
 
     m = mask[None, :, :, None].astype(coeffs.dtype)
@@ -209,10 +213,23 @@ def energy_gains_lowrank(
         return splat_planar(a, basis, weights * (g[None] * m)) * w
 
     adj = _adjoint(fwd, jnp.ones(frames.shape[1:], coeffs.dtype))
-    return _solve_gains(fwd, adj, frames * w, mask, damping=damping, smoothness=smoothness, iterations=iterations)
+    if solver not in ("cg", "pcg"):
+        raise ValueError(f"solver={solver!r}: expected 'cg' or 'pcg'")
+    # The normal operator's diagonal without the damping terms (added in _solve_gains).
+    diag = jnp.sum(weights**2, axis=0) * jnp.sum(jnp.transpose(a, (2, 3, 0, 1)) ** 2, axis=2) * m[0]
+    return _solve_gains(
+        fwd,
+        adj,
+        frames * w,
+        mask,
+        damping=damping,
+        smoothness=smoothness,
+        iterations=iterations,
+        diagonal=diag if solver == "pcg" else None,
+    )
 
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
+@functools.partial(jax.jit, static_argnames=("iterations", "solver"))
 def refine_coefficients_lowrank(
     coeffs: jax.Array,
     basis: jax.Array,
@@ -222,6 +239,7 @@ def refine_coefficients_lowrank(
     *,
     damping: float = 0.03,
     iterations: int = 60,
+    solver: str = "cg",
 ) -> jax.Array:
     """Coefficients ``a + d`` whose footprints reproduce the view's own captures, the prediction
     ``a`` as the prior (docs/fidelity.md, "Energy and shapes from the view's captures"):
@@ -241,6 +259,9 @@ def refine_coefficients_lowrank(
       weights: ``(E, H, W, C)`` the captures' patterns at each pixel's correspondence.
       frames: ``(E, H, W, C)`` the captures, black subtracted, in the coefficients' units and colour basis.
       mask: ``(H, W)`` bool, the object's pixels.
+      solver: ``"cg"`` plain conjugate gradients (the reference), ``"pcg"`` preconditioned by the
+        normal operator's stationary part (:func:`fringe_preconditioner`): the same minimiser,
+        reached in fewer iterations (docs/fidelity.md, "A faster refinement").
 
     Returns ``(H, W, R', C)`` (unchanged off ``mask``).
     """
@@ -263,7 +284,62 @@ def refine_coefficients_lowrank(
     def normal(x):
         return adj(fwd(x)) + lam * x * sel
 
-    return coeffs + _cg(normal, adj(b), iterations) * sel
+    if solver == "cg":
+        return coeffs + _cg(normal, adj(b), iterations) * sel
+    if solver != "pcg":
+        raise ValueError(f"solver={solver!r}: expected 'cg' or 'pcg'")
+    precond = fringe_preconditioner(basis, weights, mask, lam)
+    return coeffs + _pcg(normal, adj(b), lambda r: precond(r * sel) * sel, iterations) * sel
+
+
+def fringe_preconditioner(basis: jax.Array, weights: jax.Array, mask: jax.Array, lam: jax.Array) -> Callable:
+    """An approximate inverse of :func:`refine_coefficients_lowrank`'s normal operator
+    ``N = sum_e W_e B^T M B W_e + lam`` (``W_e`` the pattern's weights at each pixel, ``B`` the
+    basis convolutions, ``M`` the mask), by FFT.
+
+    Split each capture's weights over the mask into their mean and the rest: the mean's part is
+    ``mu_e^2 B^T B``, a convolution, diagonal in frequency as the rank-one ``b(k) b(k)^H`` over the
+    basis terms (``b_r(k)`` the basis tile's spectrum); the fringes' part moves the spectrum by the
+    fringe frequency, and, over the many periods and both directions, is taken as flat, the
+    weights' variance ``s_e^2`` times the (orthonormal) basis's identity. Per channel and frequency
+
+        P(k) = alpha b(k) b(k)^H + (beta + lam) I,   alpha = sum_e mu_e^2,  beta = sum_e s_e^2,
+
+    inverted in closed form (Sherman-Morrison). Symmetric positive definite, so conjugate gradients
+    preconditioned by it minimise the same objective; it costs ``2 R'`` FFTs per channel, against
+    the operator's ``2 E (R' + 1)``.
+
+    Args:
+      basis: ``(R', K, K, C)`` the footprint basis.
+      weights: ``(E, H, W, C)`` the captures' patterns at each pixel's correspondence.
+      mask: ``(H, W)`` bool, the pixels solved for.
+      lam: the Tikhonov weight of the normal operator.
+
+    Returns ``apply(v (H, W, R', C)) -> (H, W, R', C)``.
+    """
+    from sssjax.lowrank import _spectra, fft_size
+
+    h, w = mask.shape
+    k = basis.shape[1]
+    shape = (fft_size(h + k), fft_size(w + k))
+    spec = _spectra(basis, shape)  # (R', C, Hp, Wf)
+    m = mask[None, :, :, None].astype(weights.dtype)
+    n = jnp.maximum(jnp.sum(m), 1.0)
+    mean = jnp.sum(weights * m, axis=(1, 2)) / n  # (E, C)
+    var = jnp.maximum(jnp.sum(weights**2 * m, axis=(1, 2)) / n - mean**2, 0.0)
+    alpha = jnp.sum(mean**2, axis=0)[:, None, None]  # (C, 1, 1)
+    gamma = jnp.sum(var, axis=0)[:, None, None] + lam
+    power = jnp.sum(jnp.abs(spec) ** 2, axis=0)  # (C, Hp, Wf)
+    denom = gamma + alpha * power
+
+    def apply(v):
+        vf = jnp.fft.rfft2(jnp.transpose(v, (2, 3, 0, 1)), s=shape)  # (R', C, Hp, Wf)
+        t = jnp.sum(spec * vf, axis=0) / denom
+        uf = (vf - alpha * jnp.conj(spec) * t) / gamma
+        u = jnp.fft.irfft2(uf, s=shape)[..., :h, :w]
+        return jnp.transpose(u, (2, 3, 0, 1)).astype(v.dtype)
+
+    return apply
 
 
 def residual_region(choice: str, mask: jax.Array | None, *, key: str) -> jax.Array | None:
@@ -280,6 +356,29 @@ def _adjoint(fwd: Callable, like: jax.Array) -> Callable:
     """The adjoint of the linear map ``fwd`` at inputs shaped like ``like`` (``jax.linear_transpose``)."""
     transpose = jax.linear_transpose(fwd, like)
     return lambda r: transpose(r)[0]
+
+
+def _pcg(normal: Callable, rhs: jax.Array, precond: Callable, iterations: int) -> jax.Array:
+    """``iterations`` preconditioned conjugate-gradient steps on ``normal(x) = rhs`` from ``x = 0``
+    (``precond`` symmetric positive definite, an approximate inverse of ``normal``)."""
+    x = jnp.zeros_like(rhs)
+    z = precond(rhs)
+    rz = jnp.vdot(rhs, z)
+
+    def step(state, _):
+        x, r, p, rz = state
+        q = normal(p)
+        pq = jnp.vdot(p, q)
+        alpha = jnp.where(pq > 0, rz / jnp.where(pq > 0, pq, 1.0), 0.0)
+        x = x + alpha * p
+        r = r - alpha * q
+        z = precond(r)
+        rz_new = jnp.vdot(r, z)
+        beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
+        return (x, r, z + beta * p, rz_new), None
+
+    (x, _, _, _), _ = lax.scan(step, (x, rhs, z, rz), None, length=iterations)
+    return x
 
 
 def _cg(normal: Callable, rhs: jax.Array, iterations: int) -> jax.Array:
@@ -302,9 +401,10 @@ def _cg(normal: Callable, rhs: jax.Array, iterations: int) -> jax.Array:
     return x
 
 
-def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):
+def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations, diagonal=None):
     """Conjugate gradients on ``(A^T A + lam + mu L) d = A^T (E - A 1)`` for ``g = 1 + d``
-    (:func:`energy_gains`), ``A`` given by ``fwd`` / ``adj``."""
+    (:func:`energy_gains`), ``A`` given by ``fwd`` / ``adj``; ``diagonal`` ``(H, W, C)``, that of
+    ``A^T A``: preconditioned by the whole operator's diagonal (Jacobi)."""
     m = mask[None, :, :, None].astype(frames.dtype)
     ones = jnp.ones(frames.shape[1:], frames.dtype)
     b = frames - fwd(ones)  # solve for d = g - 1, damped towards 0
@@ -314,8 +414,21 @@ def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations):
     def normal(x):
         return adj(fwd(x)) + lam * x + mu * _masked_laplacian(x, m[0])
 
-    x = _cg(normal, adj(b), iterations)
+    if diagonal is None:
+        x = _cg(normal, adj(b), iterations)
+    else:
+        degree = _degree(m[0])
+        inv = 1.0 / (diagonal + lam + mu * degree)
+        x = _pcg(normal, adj(b), lambda r: r * inv, iterations)
     return jnp.clip(jnp.where(mask[..., None], 1.0 + x, 1.0), 0.0, 4.0)
+
+
+def _degree(m: jax.Array) -> jax.Array:
+    """The diagonal of :func:`_masked_laplacian`'s operator: each pixel's count of 4-neighbours
+    both in ``m`` ``(H, W, 1)``."""
+    pad = jnp.pad(m, ((1, 1), (1, 1), (0, 0)))
+    n = pad[:-2, 1:-1] + pad[2:, 1:-1] + pad[1:-1, :-2] + pad[1:-1, 2:]
+    return n * m
 
 
 def predict_footprints(

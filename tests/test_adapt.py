@@ -131,7 +131,7 @@ def test_adaptation_resumes_and_refuses_other_settings(tmp_path, adapt_source, a
     keep = {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()}
     with pytest.raises(ValueError, match="holds checkpoints trained with another config.*optim.lr"):
         run_adapt(run, nodots, tmp_path / "b", steps=STEPS, **dict(ADAPT, lr=3e-4))
-    with pytest.raises(ValueError, match="out: .* is the source run folder"):
+    with pytest.raises(ValueError, match="--out .*: is the source run folder"):
         run_adapt(run, nodots, run, steps=1, lr=1e-4)
     assert {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()} == keep
 

@@ -331,7 +331,7 @@ def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(
     code, err = relight_cli(monkeypatch, capsys, work, full_dots_session, same, out)
     assert code == 2 and "same name" in err and "a/same.exr" in err and "b/same.exr" in err
     code, err = relight_cli(monkeypatch, capsys, work, full_dots_session, same[:1], out, "--band-rows", "-3")
-    assert code == 2 and "--band-rows -3" in err
+    assert code == 2 and "argument --band-rows: expected an integer >= 1, got -3" in err
     assert not out.exists() and not (work / "color").exists()
 
 
@@ -401,8 +401,8 @@ def test_adapt_cli_names_the_bad_argument(monkeypatch, capsys, tmp_path):
     base = ["adapt", "--run", str(run), "--session", str(tmp_path / "s"), "--out", str(out)]
     for extra, pat in (
         ((), f"{run / 'config.json'}: missing"),
-        (("--steps", "-1"), "steps: expected an integer >= 0, got -1"),
-        (("--lr", "0"), "lr: expected a positive learning rate"),
+        (("--steps", "-1"), "argument --steps: expected an integer >= 0, got -1"),
+        (("--lr", "0"), "argument --lr: expected a positive finite number"),
     ):
         code, err = cli(monkeypatch, capsys, *base, *extra)
         assert code == 2 and f"sssjax adapt: error: {pat}" in err, err
