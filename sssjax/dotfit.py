@@ -545,7 +545,7 @@ class TargetFitConfig(NamedTuple):
     unmix: bool = True  # fit on M^-1 (dot frames), M from the R/G/B captures
     energy_gains: bool = True  # then per-pixel gains so the footprints reproduce the white/HF frames
     gain_damping: float = 0.01  # the gains' damping towards 1 (sssjax.relight.energy_gains)
-    gain_iterations: int = 60
+    gain_iterations: int = 15  # preconditioned CG (sssjax.relight.energy_gains)
     coupling: float = 0.0  # prior of one shape across channels (fit_footprints; 0: off)
     coupling_window: int = 0  # its centred window (0: the whole footprint)
     mosaic: bool = False  # fit the dot frames' measured Bayer samples only (needs the session's cfa)

@@ -135,7 +135,7 @@ def _masked_laplacian(x: jax.Array, m: jax.Array) -> jax.Array:
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
+@functools.partial(jax.jit, static_argnames=("iterations", "solver"))
 def energy_gains(
     footprints: jax.Array,
     weights: jax.Array,
@@ -144,8 +144,9 @@ def energy_gains(
     *,
     damping: float = 0.01,
     smoothness: float = 0.0,
-    iterations: int = 60,
+    iterations: int = 15,
     where: jax.Array | None = None,
+    solver: str = "pcg",
 ) -> jax.Array:
     """Per-pixel, per-channel gains ``g (H, W, C)`` that make predicted footprints reproduce the
     view's own captures (docs/fidelity.md, "Energy from the view's captures").
@@ -167,6 +168,9 @@ def energy_gains(
       where: optional ``(H, W)`` bool, the pixels whose residual counts (default: every pixel).
         The object mask: outside it the captures hold the background's own light, which no
         object footprint explains and which the gains of the object's rim would otherwise copy.
+      solver: ``"pcg"`` conjugate gradients preconditioned by the normal operator's diagonal
+        (Jacobi: bright and dim pixels converge alike; 15 iterations are within 0.05 dB of 60
+        plain ones, docs/fidelity.md "A faster refinement"), or ``"cg"`` (the reference).
 
     Returns ``(H, W, C)`` gains, clipped to ``[0, 4]``.
     """
@@ -179,7 +183,17 @@ def energy_gains(
     def adj(r):
         return jnp.sum(splat_lib.gather(footprints, r * w) * weights * m, axis=0)
 
-    return _solve_gains(fwd, adj, frames * w, mask, damping=damping, smoothness=smoothness, iterations=iterations)
+    diag = jnp.sum(weights**2, axis=0) * jnp.sum(footprints**2, axis=(2, 3)) * m[0]
+    return _solve_gains(
+        fwd,
+        adj,
+        frames * w,
+        mask,
+        damping=damping,
+        smoothness=smoothness,
+        iterations=iterations,
+        diagonal=_solver_diagonal(solver, diag),
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("iterations", "solver"))
@@ -192,17 +206,16 @@ def energy_gains_lowrank(
     *,
     damping: float = 0.01,
     smoothness: float = 0.0,
-    iterations: int = 60,
+    iterations: int = 15,
     where: jax.Array | None = None,
-    solver: str = "cg",
+    solver: str = "pcg",
 ) -> jax.Array:
     """:func:`energy_gains` of low-rank footprints, coefficients ``(H, W, R', C)`` in ``basis``
     ``(R', K, K, C)``: the same problem with the splat as FFT convolutions
     (:func:`sssjax.lowrank.splat_lowrank`) and its adjoint by ``jax.linear_transpose``, so no
-    ``(H, W, K, K, C)`` footprint array exists (a full-resolution view). ``solver``: ``"cg"``
-    (the reference) or ``"pcg"``, conjugate gradients preconditioned by the normal operator's
-    diagonal ``sum_e w_e(x)^2 ||a(x)||^2 + lam + mu deg(x)`` (the basis is orthonormal; Jacobi):
-    pixels whose footprints carry more light converge as fast as dim ones. Returns ``(H, W, C)``."""
+    ``(H, W, K, K, C)`` footprint array exists (a full-resolution view). ``solver`` as there: the
+    diagonal is ``sum_e w_e(x)^2 ||a(x)||^2 + lam + mu deg(x)`` (the basis is orthonormal).
+    Returns ``(H, W, C)``."""
     from sssjax.lowrank import splat_planar, to_planar
 
     m = mask[None, :, :, None].astype(coeffs.dtype)
@@ -213,8 +226,6 @@ def energy_gains_lowrank(
         return splat_planar(a, basis, weights * (g[None] * m)) * w
 
     adj = _adjoint(fwd, jnp.ones(frames.shape[1:], coeffs.dtype))
-    if solver not in ("cg", "pcg"):
-        raise ValueError(f"solver={solver!r}: expected 'cg' or 'pcg'")
     # The normal operator's diagonal without the damping terms (added in _solve_gains).
     diag = jnp.sum(weights**2, axis=0) * jnp.sum(jnp.transpose(a, (2, 3, 0, 1)) ** 2, axis=2) * m[0]
     return _solve_gains(
@@ -225,7 +236,7 @@ def energy_gains_lowrank(
         damping=damping,
         smoothness=smoothness,
         iterations=iterations,
-        diagonal=diag if solver == "pcg" else None,
+        diagonal=_solver_diagonal(solver, diag),
     )
 
 
@@ -238,8 +249,8 @@ def refine_coefficients_lowrank(
     mask: jax.Array,
     *,
     damping: float = 0.03,
-    iterations: int = 60,
-    solver: str = "cg",
+    iterations: int = 15,
+    solver: str = "pcg",
 ) -> jax.Array:
     """Coefficients ``a + d`` whose footprints reproduce the view's own captures, the prediction
     ``a`` as the prior (docs/fidelity.md, "Energy and shapes from the view's captures"):
@@ -259,9 +270,11 @@ def refine_coefficients_lowrank(
       weights: ``(E, H, W, C)`` the captures' patterns at each pixel's correspondence.
       frames: ``(E, H, W, C)`` the captures, black subtracted, in the coefficients' units and colour basis.
       mask: ``(H, W)`` bool, the object's pixels.
-      solver: ``"cg"`` plain conjugate gradients (the reference), ``"pcg"`` preconditioned by the
-        normal operator's stationary part (:func:`fringe_preconditioner`): the same minimiser,
-        reached in fewer iterations (docs/fidelity.md, "A faster refinement").
+      solver: ``"pcg"`` conjugate gradients preconditioned by the normal operator's stationary
+        part (:func:`fringe_preconditioner`): the same minimiser in fewer iterations (15 are within
+        0.01 dB of 60 plain ones on the demo's size; docs/fidelity.md, "A faster refinement"), or
+        ``"cg"`` plain conjugate gradients (the reference).
+      iterations: (preconditioned) conjugate-gradient steps.
 
     Returns ``(H, W, R', C)`` (unchanged off ``mask``).
     """
@@ -399,6 +412,13 @@ def _cg(normal: Callable, rhs: jax.Array, iterations: int) -> jax.Array:
 
     (x, _, _, _), _ = lax.scan(step, (x, rhs, p, rr), None, length=iterations)
     return x
+
+
+def _solver_diagonal(solver: str, diag: jax.Array) -> jax.Array | None:
+    """The gains' Jacobi diagonal for ``solver="pcg"``, None (plain CG) for ``"cg"``."""
+    if solver not in ("cg", "pcg"):
+        raise ValueError(f"solver={solver!r}: expected 'cg' or 'pcg'")
+    return diag if solver == "pcg" else None
 
 
 def _solve_gains(fwd, adj, frames, mask, *, damping, smoothness, iterations, diagonal=None):

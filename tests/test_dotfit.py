@@ -495,6 +495,57 @@ def test_shape_refinement_recovers_footprints_from_the_views_psp_captures(ideal_
     np.testing.assert_allclose(same[obj], truth[obj], atol=1e-4 * np.abs(truth).max())
 
 
+def test_the_preconditioned_solvers_agree_with_sixty_plain_cg_iterations(ideal_view):
+    """The default solvers (``solver="pcg"``, 15 iterations: Jacobi for the energy gains, the
+    fringes' stationary part for the shape refinement) land within 0.1 dB of the reference (plain
+    CG, 60 iterations) on every test pattern's relit image, from noisy captures (1 % of the peak)
+    and a prior 30 % off, on the white frame and every PSP frame of three periods; 15 plain CG
+    iterations do not (the preconditioners are what buys the fourfold cut)."""
+    from sssjax.lowrank import splat_lowrank
+    from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank
+
+    v = ideal_view
+    obj = v["obj"] & v["lit"]
+    corr = np.where(obj[..., None], v["corr"], np.nan)
+    tiles = v["fp"][obj]
+    b = jnp.asarray(basis_lib.fit_basis(tiles, 8, deltas=9))
+    truth = np.zeros((64, 64) + tuple(b.shape[:1]) + (3,), np.float32)
+    truth[obj] = np.asarray(basis_lib.project(jnp.asarray(tiles), b))
+    light = [np.ones((48, 48, 3), np.float32)] + [
+        np.repeat(patterns.psp_fringe(48, 48, period=p, step=n, steps=3, direction=d)[..., None], 3, -1)
+        for p in (4.0, 4.8, 6.0)
+        for d in "xy"
+        for n in range(3)
+    ]
+    w = splat.sample_projector(jnp.asarray(np.stack(light)), jnp.asarray(corr))
+    full = jnp.asarray(v["fp"] * obj[..., None, None, None])
+    clean = np.asarray(splat.splat(full, w))
+    rng = np.random.default_rng(1)
+    frames = jnp.asarray(clean + 0.01 * clean.max() * rng.standard_normal(clean.shape).astype(np.float32))
+    m = jnp.asarray(obj)
+    names = list(patterns.TEST_PATTERNS)
+    tests = patterns.relight_test_patterns(48, 48)
+    tw = splat.sample_projector(jnp.asarray(np.stack([tests[n] for n in names]), jnp.float32), jnp.asarray(corr))
+    ref_img = np.asarray(splat.splat(full, tw))
+
+    def scores(a):
+        img = np.asarray(splat_lowrank(jnp.where(m[..., None, None], a, 0.0), b, tw))
+        return np.array([_psnr(img[i], ref_img[i], obj) for i in range(len(names))])
+
+    dim = jnp.asarray(truth * (1 + 0.3 * rng.standard_normal((64, 64, 1, 3))).astype(np.float32))
+    wrong = jnp.asarray(truth * (1 + 0.3 * rng.standard_normal(truth.shape)).astype(np.float32))
+    steps = {
+        "gains": (dim, lambda a, **kw: a * energy_gains_lowrank(a, b, w, frames, m, where=m, **kw)[:, :, None]),
+        "shapes": (wrong, lambda a, **kw: refine_coefficients_lowrank(a, b, w, frames, m, **kw)),
+    }
+    for name, (start, solve) in steps.items():
+        ref = scores(solve(start, solver="cg", iterations=60))
+        fast = scores(solve(start))  # the defaults
+        plain = scores(solve(start, solver="cg", iterations=15))
+        assert np.all(np.abs(fast - ref) < 0.1), (name, fast - ref)
+        assert np.min(plain - ref) < np.min(fast - ref) - 0.05, (name, plain - ref, fast - ref)
+
+
 def test_redemosaic_frames_keep_the_samples_and_recover_a_rendered_image():
     """Residual interpolation keeps every measured sample of the captures; around the image a
     Bayer sensor saw it returns that image exactly, around a zero render it is the plain demosaic
