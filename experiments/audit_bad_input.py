@@ -668,6 +668,38 @@ def c_train_interrupted(ctx, d):
     return dict(code=0 if right else proc.returncode, out=text, names=["interrupted"], right=right and not temps)
 
 
+def c_foreign_file(verb: str, name: str):
+    """``verb`` into a folder holding the user's file of a name the verb writes: refused, kept."""
+
+    def run(ctx, d):
+        out = d / "O"
+        out.mkdir()
+        (out / name).write_bytes(b"precious")
+        argv = {
+            "decode": ["decode", str(ctx.session), "--out", str(out)],
+            "extract": ["extract", "--session", str(ctx.session), "--out", str(out)],
+            "train": ["train", "--config", ctx.config("smoke,steps=2"), "--workdir", str(out)]
+            + ["--dataset", str(ctx.dataset)],
+            "evaluate": ["evaluate", "--run", str(ctx.run), "--out", str(out)],
+            "adapt": ["adapt", "--run", str(ctx.run), "--session", str(ctx.session), "--out", str(out)],
+        }[verb]
+        code, out_text = ctx.cli(argv, d)
+        intact = (out / name).read_bytes() == b"precious"
+        return dict(code=code, out=out_text, names=[str(out / name), name], intact=intact)
+
+    return run
+
+
+def c_flag(argv_tail: list[str], flag: str):
+    """A bad flag value: named as the flag (``argument --flag``), not an internal parameter."""
+
+    def run(ctx, d):
+        code, out = ctx.cli([a.replace("SESSION", str(ctx.session)).replace("RUN", str(ctx.run)) for a in argv_tail], d)
+        return dict(code=code, out=out, names=[f"argument {flag}"])
+
+    return run
+
+
 CASES = [
     Case(
         "extract-bad-dtype-keeps-dataset", 1, "re-extract into a dataset with --dtype int8", c_extract_bad_dtype_keeps
@@ -774,6 +806,54 @@ CASES = [
     Case("dataset-nan-inputs", 37, "a NaN in the dataset's inputs.npy", c_dataset_nan_inputs),
     Case("relight-pattern-directory", 38, "a directory as --pattern", c_relight_pattern_directory),
     Case("train-interrupted", 39, "SIGINT during training, then resume", c_train_interrupted, expect="works"),
+    Case(
+        "decode-foreign-file",
+        40,
+        "decode --out a folder holding the user's decode.json",
+        c_foreign_file("decode", "decode.json"),
+    ),
+    Case(
+        "extract-foreign-file",
+        40,
+        "extract --out a folder holding only the user's dataset.json",
+        c_foreign_file("extract", "dataset.json"),
+    ),
+    Case(
+        "train-foreign-file",
+        40,
+        "train --workdir a folder holding the user's config.json",
+        c_foreign_file("train", "config.json"),
+    ),
+    Case(
+        "evaluate-foreign-file",
+        40,
+        "evaluate --out a folder holding the user's report.json",
+        c_foreign_file("evaluate", "report.json"),
+    ),
+    Case(
+        "adapt-foreign-file",
+        40,
+        "adapt --out a folder holding the user's adapt.json",
+        c_foreign_file("adapt", "adapt.json"),
+    ),
+    Case(
+        "decode-median-even",
+        41,
+        "decode --median 4",
+        c_flag(["decode", "SESSION", "--out", "O", "--median", "4"], "--median"),
+    ),
+    Case(
+        "extract-demosaic-unknown",
+        41,
+        "extract --demosaic menon",
+        c_flag(["extract", "--session", "SESSION", "--out", "O", "--demosaic", "menon"], "--demosaic"),
+    ),
+    Case(
+        "adapt-steps-negative",
+        41,
+        "adapt --steps -3",
+        c_flag(["adapt", "--run", "RUN", "--session", "SESSION", "--out", "O", "--steps", "-3"], "--steps"),
+    ),
 ]
 
 

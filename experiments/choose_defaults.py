@@ -38,7 +38,7 @@ def main(argv: list[str]) -> str:
     from sssjax.config import parse_arg
 
     args = parse_arg(argv[0] if argv else "")
-    run = Path(str(args.get("run", "runs/demo/run"))).resolve()
+    run = Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()
     only = [v for v in str(args.get("only", "")).split("+") if v]
     unknown = [v for v in only if v not in VARIANTS]
     if unknown:

@@ -6,7 +6,10 @@ geometry, the span baseline (the captures the refinement reads, no footprints) a
 that read the dot frames (the consistent targets, light transport); then the refined U-Net's margin
 over each of them, per view (min / max over its patterns).
 
-    python experiments/results_table.py [runs/demo/report/report.json]
+    python experiments/results_table.py [REPORT]              # docs/results.md's full table
+    python experiments/results_table.py --headline [REPORT]   # the README's: one row per view
+
+REPORT defaults to the demo's (``runs/demo/report/report.json`` under the repository root).
 """
 
 from __future__ import annotations
@@ -62,6 +65,31 @@ def table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+HEADLINE = ("noise_floor", "unet_refined", "oracle", "span", "light_transport")
+
+
+def headline(result: dict) -> str:
+    """One row per validation / test view: each method's relit PSNR, mean over the view's patterns."""
+    lines = [
+        "| view | role | " + " | ".join(HEADLINE) + " |",
+        "|---|---|" + "---|" * len(HEADLINE),
+    ]
+    for role, label in ROLES:
+        for v, r in result["roles"].items():
+            if r != role or v not in result["relit"]:
+                continue
+            info = result["relit"][v]
+            cells = []
+            for c in HEADLINE:
+                vals = [psnr(info, c, p) for p in info.get("unet_refined", {})]
+                cells.append("-" if not vals or None in vals else f"{sum(vals) / len(vals):.1f}")
+            lines.append(f"| {v} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 if __name__ == "__main__":
-    path = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/demo/report/report.json")
-    print(table(json.loads(path.read_text())))
+    args = [a for a in sys.argv[1:] if a != "--headline"]
+    default = Path(__file__).resolve().parents[1] / "runs" / "demo" / "report" / "report.json"
+    path = Path(args[0]) if args else default
+    result = json.loads(path.read_text())
+    print(headline(result) if "--headline" in sys.argv[1:] else table(result))

@@ -12,7 +12,9 @@ Plans (:data:`PLANS`, from :func:`sssjax.plan.paper_plan`):
 - ``paper``: black frames, R/G/B/W calibration, PSP (54 frames on the paper's projector), the
   full dot grid (m = 55: 3025 frames; on a virtual rig the simulated size's spacing), relight
   captures (red_white, green_white, gradient);
-- ``psp``: PSP only (a view for inference);
+- ``view``: the paper plan without the dot grid (black, calibration, PSP, relight captures): a
+  view to relight, with its colour matrix and captures to compare against;
+- ``psp``: PSP only (a scan);
 - ``quick``: one black frame, calibration, PSP, four dot shifts ``(0|m/2, 0|m/2)`` and the first
   relight pattern: a minutes-long check that the rig and the pipeline work end to end.
 """
@@ -38,7 +40,7 @@ from hw.rigconfig import RigConfig, RigConfigError, load_rig_config
 from hw.runner import AcquisitionAborted, Rig, acquire
 from sssjax.io.space import DiskSpaceError, check_space
 
-PLANS = ("paper", "psp", "quick")
+PLANS = ("paper", "view", "psp", "quick")
 PAPER_DOT_SPACING = 55
 MARGIN_FRACTION = 0.10
 MARGIN_BYTES = 64 * 2**20
@@ -97,7 +99,7 @@ def build_plan(
         relight = list(p.relight)
         plan = plans.paper_plan(
             projector_shape,
-            dot_spacing=spacing,
+            dot_spacing=None if name == "view" else spacing,
             dot_shifts=p.dot_shifts,
             relight=relight,
             p0=p.p0,
