@@ -58,9 +58,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     # Training targets: "consistent" (footprints whose splat reproduces every dot frame,
     # docs/fidelity.md) or "crop" (the paper's dot-frame crops x |det J|, the ablation).
     c.data.targets = "consistent"
-    c.data.target_fit = ml_collections.ConfigDict(
-        dict(rank=8, iterations=10 if smoke else 40)
-    )
+    c.data.target_fit = ml_collections.ConfigDict(dict(rank=8, iterations=10 if smoke else 40))
     c.data.target_fit.update(DEFAULT_FIT)
     c.data.batch_size = 32 if smoke else 64
     # The dense predictor (model.name = "dense_attention_unet") trains on `batch` crops of

@@ -177,8 +177,8 @@ def test_check_disk_space_margin(tmp_path, monkeypatch):
 
 def test_plans_from_the_paper_rig_file():
     """On the paper's rig (1920x1080): 'paper' is 2 black, 4 calibration, 54 PSP, 55 x 55 dots
-    and 3 relight frames; 'view' the same without the dots; 'psp' only the 54 PSP; 'quick' 1 black, 4 calib, 54 PSP, 4 dots, 1
-    relight; the relight patterns are projector-sized."""
+    and 3 relight frames; 'view' the same without the dots; 'psp' only the 54 PSP; 'quick' 1
+    black, 4 calib, 54 PSP, 4 dots, 1 relight; the relight patterns are projector-sized."""
     cfg = load_rig_config(RIGS / "example_rig.yaml")
     shape = cfg.projector.shape
     assert shape == (1080, 1920)
@@ -193,7 +193,9 @@ def test_plans_from_the_paper_rig_file():
     assert counts(plan) == {"black": 32, "calib": 4, "psp": 54, "dots": 3025, "relight": 3}
     assert sorted(pats) == ["gradient", "green_white", "red_white"] and pats["gradient"].shape == (1080, 1920, 3)
     plan, pats = build_plan("view", cfg, shape)
-    assert counts(plan) == {"black": 32, "calib": 4, "psp": 54, "relight": 3} and sorted(pats) == sorted(cfg.plan.relight)
+    assert counts(plan) == {"black": 32, "calib": 4, "psp": 54, "relight": 3} and sorted(pats) == sorted(
+        cfg.plan.relight
+    )
     plan, pats = build_plan("psp", cfg, shape)
     assert counts(plan) == {"psp": 54} and pats == {}
     plan, pats = build_plan("quick", cfg, shape)

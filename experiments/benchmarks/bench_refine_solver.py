@@ -56,7 +56,11 @@ def main() -> None:
     truth = np.zeros((h, w, b.shape[0], 3), np.float32)
     truth[obj] = np.asarray(basis_lib.project(jnp.asarray(fp[obj]), b))
     light = [np.ones((hp, wp, 3), np.float32)] + [
-        np.repeat(patterns.psp_fringe(hp, wp, period=f.period, step=f.step, steps=f.steps, direction=f.direction)[..., None], 3, -1)
+        np.repeat(
+            patterns.psp_fringe(hp, wp, period=f.period, step=f.step, steps=f.steps, direction=f.direction)[..., None],
+            3,
+            -1,
+        )
         for f in patterns.psp_schedule((hp, wp))
     ]
     wts = splat.sample_projector(jnp.asarray(np.stack(light)), jnp.asarray(corr))
@@ -85,7 +89,8 @@ def main() -> None:
         r = (splat_lowrank(jnp.where(m[..., None, None], a, 0.0), b, wts) - frames) * m[None, ..., None]
         return float(jnp.sum(r**2))
 
-    print(f"device: {jax.devices()[0].device_kind}; {args.object} at {args.size} ({h}x{w}, K = {cfg.k}), {len(light)} light frames")
+    where = f"{args.object} at {args.size} ({h}x{w}, K = {cfg.k}), {len(light)} light frames"
+    print(f"device: {jax.devices()[0].device_kind}; {where}")
     # The gains step: a prior of the right shapes but each pixel's energy off by --prior-error.
     dim = truth * (1 + args.prior_error * rng.standard_normal(truth.shape[:2] + (1, 3))).astype(np.float32)
     steps = {
@@ -95,7 +100,10 @@ def main() -> None:
         ),
         "shapes": (prior, lambda a, s, n: refine_coefficients_lowrank(a, b, wts, frames, m, iterations=n, solver=s)),
     }
-    print("| step | solver | iterations | seconds | relit PSNR (dB, mean of 6) | worst pattern minus reference (dB) | data residual / reference's |")
+    print(
+        "| step | solver | iterations | seconds | relit PSNR (dB, mean of 6) | worst pattern minus reference (dB) "
+        "| data residual / reference's |"
+    )
     print("|---|---|---|---|---|---|---|")
     for step, (start, solve) in steps.items():
         ref = solve(start, "cg", 60)
@@ -109,8 +117,9 @@ def main() -> None:
                 dt = time.perf_counter() - t
                 sc = score(got)
                 worst = min(g - r for g, r in zip(sc, ref_scores))
+                ratio = objective(got) / ref_obj
                 print(
-                    f"| {step} | {solver} | {it} | {dt:.2f} | {np.mean(sc):.2f} | {worst:+.2f} | {objective(got) / ref_obj:.3f} |",
+                    f"| {step} | {solver} | {it} | {dt:.2f} | {np.mean(sc):.2f} | {worst:+.2f} | {ratio:.3f} |",
                     flush=True,
                 )
         print(f"(reference: {step} by CG, 60 iterations: {np.mean(ref_scores):.2f} dB)")
