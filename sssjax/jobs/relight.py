@@ -240,6 +240,8 @@ def refined_coefficients(
     demosaic: str = "",
     gain_damping: float = 0.01,
     refine_damping: float = 0.03,
+    solver: str = "pcg",
+    iterations: int = 15,
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
@@ -251,7 +253,8 @@ def refined_coefficients(
     ``demosaic`` (config ``relight.light_demosaic``): how the captures are demosaiced
     (:func:`sssjax.jobs.extract.view_light_captures`). ``gain_damping`` / ``refine_damping``
     (config ``relight.gain_damping`` / ``relight.refine_damping``): the two solves' Tikhonov weights
-    relative to their normal equations' diagonals."""
+    relative to their normal equations' diagonals. ``solver`` / ``iterations``: both solves'
+    (``"pcg"``, 15, the default; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement")."""
     from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank, residual_region
 
     captures, w = gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
@@ -264,10 +267,14 @@ def refined_coefficients(
         mask,
         damping=gain_damping,
         where=residual_region(residual, mask, key=GAIN_RESIDUAL_KEY),
+        solver=solver,
+        iterations=iterations,
     )
     coeffs = coeffs * gains[:, :, None, :]
     if shapes:
-        coeffs = refine_coefficients_lowrank(coeffs, basis, w, captures, mask, damping=refine_damping)
+        coeffs = refine_coefficients_lowrank(
+            coeffs, basis, w, captures, mask, damping=refine_damping, solver=solver, iterations=iterations
+        )
     return coeffs
 
 
