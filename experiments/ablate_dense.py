@@ -39,7 +39,8 @@ def predict_time(run_dir: Path, session_dir: str) -> float:
     import numpy as np
 
     from sssjax.io.session import RawPipeline, Session
-    from sssjax.jobs.relight import load_run, view_inputs, view_model_predictor
+    from sssjax.io.run import load_run
+    from sssjax.jobs.relight import view_inputs, view_model_predictor
     from sssjax.relight import predict_footprints
 
     config, meta, params, predict, _ = load_run(run_dir)

@@ -83,7 +83,7 @@ def main(argv):
     from sssjax.io.session import RawPipeline
     from sssjax.jobs.evaluate import run_evaluate
     from sssjax.jobs.extract import run_extract
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     size = opts.get("size", "default")
     smoke = size == "smoke"
@@ -144,7 +144,7 @@ def main(argv):
         c.data.split.heldout_objects = sorted({v.split("/")[0] for v in base.sim.unseen_views})
         if spec.get("fit") == "malvar_light":  # and at inference: the refinement's light frames too
             c.relight.light_demosaic = ""
-        if spec.get("dots"):  # the relit-image loss on the training views' dot frames (sssjax.train.config_terms)
+        if spec.get("dots"):  # the relit-image loss on the training views' dot frames (sssjax.jobs.train.config_terms)
             c.loss.weights.relit = float(spec["dots"])
             c.loss.relit_sequences = ("dots",)
             c.loss.relit = ml_collections.ConfigDict(dict(crop=16, patterns_per_step=8))

@@ -51,14 +51,8 @@ def main(argv: list[str]) -> str:
     from sssjax.io.dataset import FootprintDataset
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.evaluate import evaluate_view
-    from sssjax.jobs.relight import (
-        gain_options,
-        load_run,
-        lowrank_relighter,
-        refined_coefficients,
-        run_coefficients,
-        view_inputs,
-    )
+    from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, run_coefficients, view_inputs
+    from sssjax.io.run import load_run
 
     config, meta, params, predict, step = load_run(run)
     views = list(config.data.split.get("validation_views", []))

@@ -106,6 +106,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0
     c.train.steps = 60 if smoke else 2000
+    c.train.epochs = 0  # > 0: train this many epochs of the tile dataset instead of `steps`
     c.train.log_every = 10 if smoke else 50
     c.train.eval_every = 30 if smoke else 500
     c.train.ckpt_every = 30 if smoke else 500
@@ -179,7 +180,7 @@ def run_sweep(
     from sssjax.io.session import RawPipeline
     from sssjax.jobs.evaluate import run_evaluate
     from sssjax.jobs.extract import run_extract
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     root = Path("runs") / name
     smoke = size == "smoke"

@@ -148,7 +148,8 @@ def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> di
     from sssjax.jobs import relit_views
     from sssjax.io.session import Session
     from sssjax.jobs.adapt import view_relit_metrics
-    from sssjax.train import make_predict, restore_params
+    from sssjax.train import make_predict
+    from sssjax.io.run import restore_params
 
     k, scale = int(meta["k"]), float(meta["target_scale"])
     params, model, parameterisation, _ = restore_params(run, config, k=k, in_channels=int(meta["in_channels"]))
@@ -198,7 +199,7 @@ def main(argv=None) -> str:
     args = ap.parse_args(argv)
     from sssjax.io.session import RawPipeline
     from sssjax.jobs.extract import run_extract
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     t0 = time.time()
     arg = f"size={args.size}" + (f",{args.arg}" if args.arg else "")

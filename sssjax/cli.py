@@ -169,7 +169,7 @@ def _add_train(sub) -> None:
 
     def run(a):
         from sssjax.config import load_config
-        from sssjax.train import train_and_evaluate
+        from sssjax.jobs.train import train_and_evaluate
 
         from sssjax.config import apply_overrides
 

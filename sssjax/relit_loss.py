@@ -331,7 +331,7 @@ def make_relit_term(
     dense: DenseRelit | None = None,
 ) -> Callable[[Any, Predict, Any, jax.Array], jax.Array]:
     """The relit-image loss as a training term: ``term(params, predict, batch, key) -> scalar``
-    for ``sssjax.train.train_and_evaluate(extra_terms={"relit": term})`` (``batch`` is unused).
+    for ``sssjax.jobs.train.train_and_evaluate(extra_terms={"relit": term})`` (``batch`` is unused).
 
     Each call picks one view uniformly at random (from ``key``) and returns
     :func:`relit_loss` on a random crop of it. Views of equal shapes are stacked and indexed

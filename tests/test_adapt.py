@@ -30,7 +30,7 @@ STEPS = 6
 def adapt_source(tmp_path_factory, full_dots_session, smoke_dataset):
     """A 5-step training run of the smoke dataset (tile model) and a copy of its session without
     the dot captures: ``(run folder, no-dots session)``."""
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     root = tmp_path_factory.mktemp("adapt")
     config = smoke_train_config(smoke_dataset, train__steps=5, train__eval_every=1000, train__ckpt_every=5)
@@ -50,7 +50,7 @@ def adapted(tmp_path_factory, adapt_source):
 
 def _run_config(run):
     """A run folder's config with its dataset found (as relight/evaluate read it)."""
-    from sssjax.jobs.adapt import load_run_config
+    from sssjax.io.run import load_run_meta as load_run_config
 
     return load_run_config(run)[0]
 
@@ -65,8 +65,8 @@ def test_adaptation_writes_a_complete_report(tmp_path, adapt_source, adapted):
     source run's (same tree), and relight's load_run reads the same params; no params.msgpack. An
     unknown held-out pattern is an error naming the session, before anything is written."""
     from sssjax.jobs.adapt import run_adapt
-    from sssjax.jobs.relight import load_run
-    from sssjax.train import read_metrics, restore_params
+    from sssjax.io.run import load_run
+    from sssjax.io.run import read_metrics, restore_params
 
     run, nodots = adapt_source
     with pytest.raises(ValueError, match="nodots.*holdout names \\['checker'\\]"):
@@ -114,7 +114,7 @@ def test_adaptation_resumes_and_refuses_other_settings(tmp_path, adapt_source, a
     output are clear errors that leave the folder as it was; and the adaptation's steps lower the
     relit loss of the training patterns on fixed crops."""
     from sssjax.jobs.adapt import run_adapt
-    from sssjax.jobs.relight import load_run
+    from sssjax.io.run import load_run
 
     run, nodots = adapt_source
     a, _ = adapted

@@ -67,7 +67,7 @@ def crop_dataset(tmp_path_factory, full_dots_session):
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory, smoke_dataset):
     """A 3-step training run saved every 2 steps (the last step is not a multiple of it)."""
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     work = tmp_path_factory.mktemp("bad_input") / "run"
     cfg = smoke_train_config(
@@ -178,7 +178,7 @@ def test_full_disk_before_a_checkpoint_stops_training_by_name(monkeypatch, short
     tracebacks); the checkpoints and logs stay bit-identical (config.json records the new step
     count, as every resume does)."""
     from sssjax.io.space import DiskSpaceError
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     work, cfg = short_run
     run = tmp_path / "run"
@@ -260,7 +260,7 @@ def test_sigkill_during_reextract_never_loses_the_dataset(crop_dataset, full_dot
 def test_resume_with_another_config_is_refused_and_keeps_the_run(short_run, tmp_path):
     """Resuming a run folder with another config is an error naming the differing field, and
     the run's config.json stays as it was (a later relight still loads it)."""
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     work, cfg = short_run
     before = (work / "config.json").read_bytes()
@@ -272,7 +272,7 @@ def test_resume_with_another_config_is_refused_and_keeps_the_run(short_run, tmp_
 
 def test_last_step_is_always_checkpointed(short_run):
     """3 steps with ckpt_every=2: the newest checkpoint is step 3, the step final_metrics.json reports."""
-    from sssjax.train import checkpoint_manager
+    from sssjax.io.run import checkpoint_manager
 
     work, _ = short_run
     assert checkpoint_manager(work, 1).latest_step() == 3
@@ -648,7 +648,7 @@ def test_dense_model_on_crop_targets_is_a_clear_error(tmp_path, crop_dataset):
     """Training the dense predictor on a crop-target dataset (no coefficient maps) stops before
     anything is written, naming the missing file and the tile model that trains on crop targets."""
     from sssjax.io.dataset import DatasetError
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     cfg = smoke_train_config(crop_dataset, train__steps=2)
     cfg.model.name, cfg.model.norm = "dense_attention_unet", "layer"
@@ -770,7 +770,7 @@ def test_extract_without_colour_flats_warns_that_unmixing_is_off(full_dots_sessi
 def test_a_config_k_that_disagrees_with_the_dataset_is_an_error_naming_both(smoke_dataset, tmp_path):
     """``--config.data.k=7`` on a K = 16 dataset is refused before training, naming the key, both
     values and the dataset (it used to train at 16 and record 7); nothing is checkpointed."""
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     cfg = smoke_train_config(smoke_dataset, train__steps=1)
     cfg.data.k = 7
@@ -814,7 +814,8 @@ def test_a_resumed_run_drops_the_interrupted_save_and_the_replayed_metric_rows(s
     """After an interrupt, a run folder may hold a half-written checkpoint folder
     (``N.orbax-checkpoint-tmp-*``) and metric rows of steps after its last checkpoint; resuming
     removes the former and replaces the latter, so every (step, split) row appears once."""
-    from sssjax.train import read_metrics, train_and_evaluate
+    from sssjax.io.run import read_metrics
+    from sssjax.jobs.train import train_and_evaluate
 
     work, cfg = short_run
     run = tmp_path / "run"
@@ -837,7 +838,8 @@ def test_a_resume_after_editing_config_json_is_refused_by_the_checkpoints_record
     ``--config.optim.lr`` used to pass the check against config.json; the fingerprint recorded
     beside each checkpoint (checkpoints/provenance.json) refuses it, naming the checkpoint, and
     the unedited config still resumes."""
-    from sssjax.train import config_fingerprint, train_and_evaluate
+    from sssjax.io.run import config_fingerprint
+    from sssjax.jobs.train import train_and_evaluate
 
     work, cfg = short_run
     run = tmp_path / "run"
@@ -950,7 +952,7 @@ def test_train_evaluate_and_adapt_never_overwrite_files_they_did_not_write(smoke
     from sssjax.io.outputs import OutputError
     from sssjax.jobs.adapt import run_adapt
     from sssjax.jobs.evaluate import run_evaluate
-    from sssjax.train import train_and_evaluate
+    from sssjax.jobs.train import train_and_evaluate
 
     cases = [
         ("config.json", lambda out: train_and_evaluate(smoke_train_config(smoke_dataset), out, progress=False)),
@@ -990,7 +992,7 @@ def test_extract_never_replaces_a_folder_whose_dataset_json_it_did_not_write(ful
 def test_the_resume_refusal_says_which_value_was_trained_and_which_is_given(tmp_path):
     """A refused resume names each changed key as 'trained with OLD, now given NEW' (it used to
     print 'old -> new', read by users as the change to make)."""
-    from sssjax.train import check_resume
+    from sssjax.io.run import check_resume
 
     old = smoke_train_config(str(tmp_path / "ds"), optim__lr=1e-3)
     (tmp_path / "config.json").write_text(old.to_json_best_effort())

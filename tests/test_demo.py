@@ -117,11 +117,11 @@ def test_later_stages_read_sessions_through_the_datasets_raw_pipeline(tmp_path, 
     naming the dataset.json."""
     import shutil
 
-    from sssjax import train as train_lib
+    from sssjax.jobs import train as train_lib
     from sssjax.io import session as session_lib
     from sssjax.jobs import evaluate as evaluate_lib
     from sssjax.jobs import relight as relight_lib
-    from sssjax.jobs.adapt import load_run_config
+    from sssjax.io.run import load_run_meta as load_run_config
 
     out, _ = demo
     ds, run = tmp_path / "dataset", tmp_path / "run"

@@ -12,7 +12,7 @@ from conftest import smoke_train_config
 from sssjax import basis as basis_lib
 from sssjax.io.dataset import HELDOUT_VIEW, TEST, FootprintDataset, SplitConfig
 from sssjax.models import dense as dense_lib, get_model
-from sssjax.train import DenseData, mean_footprint_baseline, train_and_evaluate
+from sssjax.jobs.train import DenseData, mean_footprint_baseline, train_and_evaluate
 
 R, C, K = 5, 3, 8
 
@@ -175,7 +175,8 @@ def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
     test samples' footprint MSE, predicted from whole views, under 0.7x that of the training mean
     footprint (measured 0.45x; the tile U-Net reaches 0.74x in the same test); the run keeps its
     basis, and relighting's view predictor gives finite, non-negative footprints, zero for padding."""
-    from sssjax.jobs.relight import load_run, view_model_predictor, view_inputs
+    from sssjax.io.run import load_run
+    from sssjax.jobs.relight import view_inputs, view_model_predictor
     from sssjax.io.session import Session
     from sssjax.io.dataset import TRAIN
 
@@ -257,7 +258,7 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
     fit's options, and a bad relight.light_frames is an error naming the key); a dense run folder
     without its basis names the missing file."""
     from sssjax.config import load_config
-    from sssjax.train import run_basis
+    from sssjax.io.run import run_basis
 
     ds = FootprintDataset(smoke_dataset)
     split = SplitConfig(kind="random")

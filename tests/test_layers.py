@@ -7,9 +7,10 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "sssjax"
-# Orchestration, allowed to read and write: the verbs, the trainer (a run folder), the CLI.
-ORCHESTRATION = {"cli", "train"}
-UPPER = ("sssjax.io", "sssjax.jobs", "sssjax.cli", "sssjax.train", "hw")
+# Orchestration, allowed to read and write: the CLI (the composition root). The verbs are jobs/;
+# the trainer's pure loop (sssjax.train) is numerics, its run folder io/run.py.
+ORCHESTRATION = {"cli"}
+UPPER = ("sssjax.io", "sssjax.jobs", "sssjax.cli", "hw")
 
 
 def _imports(path: Path) -> set[str]:
@@ -31,8 +32,9 @@ def _layer(path: Path) -> str:
 
 
 def test_numerics_import_no_io_jobs_or_hw():
-    """Every numerics module (sssjax/*.py but the CLI and trainer, models/, sim/, kernels/) imports
-    nothing from sssjax.io, sssjax.jobs, the CLI, the trainer or hw; io imports no jobs or hw."""
+    """Every numerics module (sssjax/*.py but the CLI, models/, sim/, kernels/; the trainer
+    sssjax.train among them) imports nothing from sssjax.io, sssjax.jobs, the CLI or hw; io
+    imports no jobs or hw. The trainer used to be an exception (it wrote the run folder)."""
     upward = []
     for path in sorted(ROOT.rglob("*.py")):
         layer = _layer(path)

@@ -25,7 +25,7 @@ def test_a_run_moved_with_its_dataset_finds_it(tmp_path):
     """A run whose recorded (absolute) dataset path is gone finds the dataset folder of the same
     name beside it (the demo's runs/demo/{run,dataset} copied elsewhere); a run whose dataset is
     nowhere is an error naming config.json and every place looked in."""
-    from sssjax.jobs.relight import find_dataset
+    from sssjax.io.run import find_dataset
 
     moved = tmp_path / "moved"
     (moved / "run").mkdir(parents=True)

@@ -299,7 +299,8 @@ def test_config_terms_build_the_dense_relit_term(smoke_dataset, full_dots_sessio
     finite, positive and has a non-zero gradient in the net's parameters; a negative
     ``loss.relit.halo`` is an error naming the key."""
     from sssjax.config import load_config
-    from sssjax.train import build_model, config_terms
+    from sssjax.train import build_model
+    from sssjax.jobs.train import config_terms
 
     config = load_config("paper:smoke")
     config.data.dataset = str(smoke_dataset)
@@ -327,7 +328,9 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     """train_and_evaluate with extra_terms={"relit": make_relit_term(...)} and only the relit
     weight > 0 trains through splat: it logs loss/relit, and the relit loss on fixed crops of
     the session (mean of 8) ends below 0.7x its value for the initial parameters."""
-    from sssjax.train import create_state, make_optimizer, read_metrics, restore_params, train_and_evaluate
+    from sssjax.train import create_state, make_optimizer
+    from sssjax.io.run import read_metrics, restore_params
+    from sssjax.jobs.train import train_and_evaluate
 
     scale = json.loads((Path(smoke_dataset) / "dataset.json").read_text())["target_scale"]
     view = relit_views.load_relit_view(full_dots_session, target_scale=scale)
@@ -363,7 +366,8 @@ def test_adaptation_step_lowers_the_relit_loss(tiny, view):
     below 0.9x its start in 30 steps, logging loss/relit and no loss/footprint."""
     import ml_collections
 
-    from sssjax.train import config_terms, create_state, make_optimizer, make_train_step
+    from sssjax.jobs.train import config_terms
+    from sssjax.train import create_state, make_optimizer, make_train_step
 
     predict, params, model = tiny
     config = ml_collections.ConfigDict(

@@ -11,7 +11,9 @@ import pytest
 
 from conftest import smoke_train_config
 from sssjax.io.dataset import TEST, TRAIN, FootprintDataset, SplitConfig, write_dataset
-from sssjax.train import NonFiniteLoss, mean_footprint_baseline, read_metrics, train_and_evaluate
+from sssjax.train import NonFiniteLoss
+from sssjax.jobs.train import mean_footprint_baseline, train_and_evaluate
+from sssjax.io.run import read_metrics
 
 
 @pytest.mark.parametrize("parameterisation, bound", [("raw", 0.8), ("energy_shape", 0.9)])
@@ -64,7 +66,8 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
         sys.path.insert(0, "tests")
         import jax
         from conftest import smoke_train_config
-        from sssjax.train import train_and_evaluate, read_metrics
+        from sssjax.jobs.train import train_and_evaluate
+        from sssjax.io.run import read_metrics
         c = smoke_train_config({str(smoke_dataset)!r}, train__steps=20, train__eval_every=1000, train__log_every=1)
         train_and_evaluate(c, sys.argv[1], progress=False)
         print(json.dumps({{"devices": jax.local_device_count(),

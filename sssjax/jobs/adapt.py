@@ -9,7 +9,7 @@ after in ``OUT/adapt.json``.
 
 Adaptation is training, through the trainer's own parts (:mod:`sssjax.train`): the adapted run's
 config (:func:`adapt_config`: the source run's model and dataset, ``loss.weights`` footprint 0 and
-relit 1, Adam at the given learning rate) builds the relit term (:func:`sssjax.train.config_terms`
+relit 1, Adam at the given learning rate) builds the relit term (:func:`sssjax.jobs.train.config_terms`
 on the new view), the optimiser (``make_optimizer``), a ``TrainState`` holding the source's
 params (``create_state``), the donated ``make_train_step`` and the loop :func:`sssjax.train.fit`
 (``metrics.jsonl``, TensorBoard, orbax checkpoints). ``OUT`` is therefore a run folder
@@ -40,9 +40,10 @@ import jax
 import ml_collections
 import numpy as np
 
-from sssjax import color, relit_loss as rl
+from sssjax import color, relit_loss as rl, train as tr
+from sssjax.io import run as run_folder
 from sssjax.io.session import refuse_output_in_session
-from sssjax.jobs import relit_views
+from sssjax.jobs import relit_views, train as jobs_train
 
 CALIB = ("calib_red", "calib_green", "calib_blue")
 
@@ -89,19 +90,6 @@ def view_relit_metrics(
     return out
 
 
-def load_run_config(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
-    """A run folder's resolved config and its dataset's ``dataset.json``."""
-    run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.is_file():
-        raise FileNotFoundError(f"{cfg_path}: missing; {run_dir} is not a training run folder")
-    config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
-    from sssjax.jobs.relight import find_dataset
-
-    config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
-    return config, json.loads((Path(config.data.dataset) / "dataset.json").read_text())
-
-
 def adapt_config(
     config: ml_collections.ConfigDict,
     *,
@@ -126,7 +114,7 @@ def adapt_config(
     optimiser is Adam at ``lr`` without clipping; ``train`` holds ``steps``, ``seed`` and the
     log/checkpoint intervals; a new ``adapt`` section names the source (``run`` resolved,
     ``checkpoint_step``), the ``session`` (resolved), ``holdout`` and ``train_patterns``, so a
-    rerun into the same folder resumes only the same adaptation (:func:`sssjax.train.check_resume`).
+    rerun into the same folder resumes only the same adaptation (:func:`sssjax.io.run.check_resume`).
     """
     c = config.copy_and_resolve_references()
     c.loss.weights = ml_collections.ConfigDict({"footprint": 0.0, "relit": 1.0})
@@ -183,9 +171,7 @@ def run_adapt(
     Returns the report written to ``OUT/adapt.json``; its ``loss`` is the logged relit loss
     ``[{"step", "loss"}]``. Stops with :class:`sssjax.train.NonFiniteLoss` on a non-finite loss.
     """
-    import orbax.checkpoint as ocp
 
-    from sssjax import train as tr
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.decode import decode_session
 
@@ -202,8 +188,8 @@ def run_adapt(
             f"--out {out}: is the source run folder; adapt into another folder (the source's config "
             "and checkpoints would be overwritten)"
         )
-    tr.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",), record=False)  # before any work
-    config, meta = load_run_config(run_dir)
+    run_folder.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",), record=False)  # before any work
+    config, meta = run_folder.load_run_meta(run_dir)
     k, cin, scale = int(meta["k"]), int(meta["in_channels"]), float(meta["target_scale"])
     session = Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
     holdout = list(holdout)
@@ -222,7 +208,7 @@ def run_adapt(
     relit_cfg = config.loss.get("relit", {}) or {}
     crop = int(crop or relit_cfg.get("crop", 16) or 16)
     crop = min(crop, h, w)
-    params, model, parameterisation, ckpt_step = tr.restore_params(run_dir, config, k=k, in_channels=cin)
+    params, model, parameterisation, ckpt_step = run_folder.restore_params(run_dir, config, k=k, in_channels=cin)
     acfg = adapt_config(
         config,
         run=run_dir,
@@ -239,29 +225,26 @@ def run_adapt(
         ckpt_every=ckpt_every,
     )
     tr.validate_config(acfg)
-    tr.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",))
-    tr.check_resume(out, acfg)  # before config.json is rewritten: a refused resume leaves OUT as it was
+    run_folder.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",))
+    run_folder.check_resume(out, acfg)  # before config.json is rewritten: a refused resume leaves OUT as it was
 
-    basis = tr.run_basis(run_dir) if tr.is_dense(config) else None  # a dense model, read at each tile's centre
+    basis = run_folder.run_basis(run_dir) if tr.is_dense(config) else None  # a dense model, read at each tile's centre
     predict = tr.make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
     dec = decode_session(session)
     view = relit_views.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=dec)
     train_view = rl.take_patterns(view, [names.index(n) for n in train_names])
-    terms = tr.config_terms(acfg, meta, relit_views=[train_view])  # the relit term; bad crop/subset raise here
+    terms = jobs_train.config_terms(acfg, meta, relit_views=[train_view])  # the relit term; bad crop/subset raise here
     before = view_relit_metrics(params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
 
     if (Path(run_dir) / "basis.npy").is_file():  # restore_params / relight of OUT read it beside the checkpoints
-        np.save(out / "basis.partial.npy", tr.run_basis(run_dir))
-        (out / "basis.partial.npy").replace(out / "basis.npy")
-    tmp = out / "config.partial.json"
-    tmp.write_text(acfg.to_json_best_effort(indent=2) + "\n")
-    tmp.replace(out / "config.json")
+        run_folder.write_basis(out, run_folder.run_basis(run_dir))
+    run_folder.write_config(out, acfg)
     state = tr.create_state(None, model, tr.make_optimizer(acfg.optim), k=k, in_channels=cin, params=params)
-    tr.clear_partial_checkpoints(out)
-    mngr = tr.checkpoint_manager(out, ckpt_every)
-    resumed = mngr.latest_step()
+    run_folder.clear_partial_checkpoints(out)
+    ckpts = run_folder.Checkpoints(out, ckpt_every)
+    resumed = ckpts.latest_step()
     if resumed is not None:
-        state = mngr.restore(resumed, args=ocp.args.StandardRestore(state))
+        state = ckpts.restore(resumed, state)
     train_step = jax.jit(tr.make_train_step(predict, acfg.loss, terms), donate_argnums=0)
     _, train_key = jax.random.split(jax.random.key(int(seed)))  # as train_and_evaluate's
 
@@ -274,21 +257,21 @@ def run_adapt(
         train_key,
         no_batch,
         steps=steps,
-        workdir=out,
-        mngr=mngr,
+        log=run_folder.MetricLog(out, resume_step=int(state.step)),
+        checkpoints=ckpts,
         log_every=log_every,
         log_first=True,
         progress=progress,
         desc=f"adapt {out.name}",
     )
-    if mngr.latest_step() is None:  # steps == 0: the source's params, still a run folder
-        mngr.save(int(state.step), args=ocp.args.StandardSave(state), force=True)
-        mngr.wait_until_finished()
+    if ckpts.latest_step() is None:  # steps == 0: the source's params, still a run folder
+        ckpts.save(int(state.step), state, last=True)
+        ckpts.close()
     adapted_step = int(state.step)
     after = view_relit_metrics(state.params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
     logged = {
         int(m["step"]): float(m["loss"])
-        for m in tr.read_metrics(out)
+        for m in run_folder.read_metrics(out)
         if m["split"] == "train" and int(m["step"]) <= adapted_step
     }  # by step, the latest record of each (a resumed run may log a step twice)
 

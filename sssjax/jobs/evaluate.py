@@ -44,10 +44,9 @@ from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_
 from sssjax.jobs.decode import correspondence_preview, decode_session
 from sssjax.jobs.extract import dot_captures, view_light_captures
 from sssjax.jobs.relight import (
-    gain_options,
     coefficient_predictor,
     compare_figure,
-    load_run,
+    gain_options,
     lowrank_relighter,
     refined_coefficients,
     refined_predictor,
@@ -56,6 +55,7 @@ from sssjax.jobs.relight import (
     view_inputs,
     view_model_predictor,
 )
+from sssjax.io.run import load_run
 from sssjax.relight import relight_unstreamed
 
 METHODS = (
@@ -418,7 +418,7 @@ def footprint_gallery(path: Path, rows: list[tuple[str, np.ndarray]], title: str
 
 
 def training_curves(path: Path, run_dir: Path) -> bool:
-    from sssjax.train import read_metrics
+    from sssjax.io.run import read_metrics
 
     rows = read_metrics(run_dir)
     if not rows:

@@ -18,7 +18,7 @@ from sssjax.io.session import RawPipeline
 from sssjax.jobs.decode import run_decode
 from sssjax.jobs.evaluate import run_evaluate
 from sssjax.jobs.extract import run_extract
-from sssjax.train import train_and_evaluate
+from sssjax.jobs.train import train_and_evaluate
 
 
 def run_pipeline(

@@ -18,62 +18,16 @@ from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 
 from sssjax import color, footprints as fp_extract, metrics
 from sssjax.io import images
-from sssjax.io.dataset import FootprintDataset
 from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern, refuse_output_in_session
+from sssjax.io.run import load_run_meta, restore_run, run_basis
 from sssjax.jobs.decode import DecodeConfig, decode_session
+from sssjax.train import DENSE_ENERGY, build_model, is_dense
 from sssjax.models import dense as dense_lib
 from sssjax.relight import make_model_predict, relight_streamed
-
-
-def find_dataset(run_dir: Path, recorded: str) -> Path:
-    """The dataset of a run: the recorded path (absolute, or relative to the run folder for runs
-    recorded so), else a folder of the same name beside the run (a run moved with its dataset,
-    e.g. ``runs/demo/{run,dataset}`` copied elsewhere); errors name every place looked at."""
-    rec = Path(recorded)
-    cands = [rec] if rec.is_absolute() else [run_dir / rec, rec]
-    cands.append(run_dir.parent / rec.name)
-    for c in cands:
-        if (c / "dataset.json").is_file():
-            return c
-    raise FileNotFoundError(
-        f"{run_dir / 'config.json'}: the run's dataset {recorded} was not found "
-        f"(looked in: {', '.join(str(c) for c in cands)})"
-    )
-
-
-def load_run(run_dir: str | os.PathLike):
-    """A run folder's config, dataset metadata, params and predict function."""
-    config, meta = load_run_meta(run_dir)
-    return (config, meta) + restore_run(run_dir, config, meta)
-
-
-def load_run_meta(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
-    """A run folder's config and its dataset's metadata: what checks a verb's inputs, before the
-    checkpoint is restored (:func:`restore_run`)."""
-    run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.is_file():
-        raise FileNotFoundError(f"{cfg_path}: missing; {run_dir} is not a training run folder")
-    config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
-    config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
-    return config, FootprintDataset(config.data.dataset).meta
-
-
-def restore_run(run_dir: str | os.PathLike, config, meta: dict[str, Any]):
-    """``(params, predict, step)`` of a run's newest checkpoint."""
-    from sssjax.train import is_dense, make_predict, restore_params, run_basis
-
-    params, model, parameterisation, step = restore_params(
-        run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"])
-    )
-    basis = run_basis(run_dir) if is_dense(config) else None
-    predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
-    return params, predict, step
 
 
 def dense_coefficients(
@@ -82,8 +36,6 @@ def dense_coefficients(
     """A dense run's coefficient map ``(H, W, R', C)`` of one view (one banded pass of the model
     over ``view["inputs"]``, :func:`sssjax.models.dense.apply_dense_banded`; target units, the
     dataset's ``target_scale`` being ``scale``) and its basis ``(R', K, K, C)``."""
-    from sssjax.train import DENSE_ENERGY, build_model, run_basis
-
     basis = jnp.asarray(run_basis(run_dir), jnp.float32)
     model, parameterisation = build_model(config.model, basis_size=len(basis))
     image = jnp.asarray(view["inputs"], jnp.float32)
@@ -104,8 +56,6 @@ def tile_basis(run_dir: str | os.PathLike, config) -> np.ndarray | None:
     consistent targets), or None: a dense run, a run without one (crop targets, runs trained before
     it was stored), or config ``relight.tile_basis`` false (then :func:`relight_view` streams the
     K x K footprints through :func:`sssjax.splat.splat_rows`)."""
-    from sssjax.train import is_dense, run_basis
-
     if is_dense(config) or not config.relight.get("tile_basis", True):
         return None
     return run_basis(run_dir) if (Path(run_dir) / "basis.npy").is_file() else None
@@ -131,8 +81,6 @@ def run_coefficients(
     convolutions (:func:`lowrank_relighter`): a dense run's one pass (:func:`dense_coefficients`),
     or a tile run's predictions projected onto its basis (:func:`tile_basis`,
     :func:`tile_coefficients`). None for a tile run without a basis (streamed instead)."""
-    from sssjax.train import is_dense
-
     if is_dense(config):
         return dense_coefficients(run_dir, config, params, view, scale=scale)
     basis = tile_basis(run_dir, config)
@@ -169,8 +117,6 @@ def view_model_predictor(
     predicts each tile; a dense model (:mod:`sssjax.models.dense`) predicts the view's whole
     coefficient map once, from ``view["inputs"]``, and reads it at ``centres`` (``scale``: the
     dataset's ``target_scale``)."""
-    from sssjax.train import is_dense
-
     if not is_dense(config):
         return make_model_predict(predict, params)
     return coefficient_predictor(*dense_coefficients(run_dir, config, params, view, scale=scale))

@@ -1,0 +1,377 @@
+"""A training run's folder (docs/design.md, "Footprint dataset and runs"): ``config.json`` (the
+resolved config), ``basis.npy`` (the dataset's footprint basis, for dense runs and tile runs
+relit through it), ``checkpoints/`` (orbax, with ``provenance.json``: the config fingerprint each
+checkpoint was trained with), ``metrics.jsonl`` (and TensorBoard's ``tb/``), ``final_metrics.json``.
+
+Train, adapt, relight and evaluate share it: :class:`Checkpoints` and :class:`MetricLog` are what
+the pure loop (:func:`sssjax.train.fit`) writes through, :func:`check_resume` refuses a resume with
+another config, :func:`load_run` restores a run's predictor. A folder a verb writes into is
+claimed first (:func:`claim_run_outputs`, :mod:`sssjax.io.outputs`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import jax
+import ml_collections
+import numpy as np
+
+from sssjax.io.dataset import FootprintDataset
+from sssjax.io.outputs import claim_outputs, json_has
+from sssjax.train import build_model, create_state, is_dense, make_optimizer, make_predict
+
+
+RUN_FILES = ("config.json", "basis.npy", "checkpoints", "metrics.jsonl", "final_metrics.json", "tb")
+
+
+def claim_run_outputs(
+    workdir: str | os.PathLike, verb: str, flag: str, extra: Sequence[str] = (), *, record: bool = True
+) -> Path:
+    """Claim a run folder's :data:`RUN_FILES` (and ``extra``) for ``sssjax verb``
+    (:func:`sssjax.io.outputs.claim_outputs`): a folder holding a ``config.json`` or
+    ``checkpoints`` that no earlier run of the verb wrote is refused, not overwritten."""
+    return claim_outputs(
+        workdir,
+        RUN_FILES + tuple(extra),
+        verb=verb,
+        flag=flag,
+        legacy=lambda d: json_has(d / "config.json", "data", "model"),
+        record=record,
+    )
+
+
+class MetricLog:
+    """TensorBoard (tensorboardX) and a JSONL copy of every logged scalar."""
+
+    def __init__(self, workdir: Path, *, resume_step: int | None = None):
+        self.workdir = Path(workdir)
+        self.tb = None  # opened at the first write: a run stopped before its first step writes nothing
+        self.path = self.workdir / "metrics.jsonl"
+        if resume_step is not None:
+            self.drop_after(resume_step)
+
+    def drop_after(self, step: int) -> None:
+        """Remove the JSONL rows of steps after ``step``: a run resumed from its checkpoint at
+        ``step`` replays those steps and logs them again (an interrupt left them behind)."""
+        if not self.path.is_file():
+            return
+        lines = [l for l in self.path.read_text().splitlines() if l.strip()]
+        keep = [l for l in lines if json.loads(l).get("step", 0) <= step]
+        if len(keep) != len(lines):
+            tmp = self.path.with_name("metrics.partial.jsonl")
+            tmp.write_text("".join(l + "\n" for l in keep))
+            tmp.replace(self.path)
+
+    def write(self, step: int, prefix: str, values: Mapping[str, float]) -> None:
+        if self.tb is None:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(str(self.workdir / "tb"))
+        rec = {"step": int(step), "split": prefix}
+        for k, v in values.items():
+            self.tb.add_scalar(f"{prefix}/{k}", float(v), int(step))
+            rec[k] = float(v)
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.flush()
+            self.tb.close()
+
+
+def read_metrics(workdir: str | os.PathLike) -> list[dict[str, Any]]:
+    path = Path(workdir) / "metrics.jsonl"
+    return [json.loads(l) for l in path.read_text().splitlines() if l.strip()] if path.exists() else []
+
+
+def clear_partial_checkpoints(workdir: Path) -> list[str]:
+    """Remove the temporary folders (``N.orbax-checkpoint-tmp*``) a save cut short by an interrupt
+    leaves in ``workdir/checkpoints``, before a run resumes there; returns their names."""
+    import shutil
+
+    gone = []
+    for p in sorted((Path(workdir) / "checkpoints").glob("*.orbax-checkpoint-tmp*")):
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        gone.append(p.name)
+    return gone
+
+
+def checkpoint_manager(workdir: Path, every: int):
+    import orbax.checkpoint as ocp
+
+    # Synchronous saves: a failed write (a full disk) is one error in the training loop, not a
+    # storm of tracebacks from orbax's writer threads after the loop has gone on.
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=2, save_interval_steps=max(1, every), create=True, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager((workdir / "checkpoints").absolute(), options=options)
+
+
+def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict, *, k: int, in_channels: int):
+    """The newest checkpoint's params of a run folder (for relighting and evaluation)."""
+    import orbax.checkpoint as ocp
+
+    workdir = Path(workdir)
+    mngr = checkpoint_manager(workdir, 1)
+    step = mngr.latest_step()
+    if step is None:
+        raise FileNotFoundError(
+            f"{workdir / 'checkpoints'}: no checkpoint; train the run first "
+            f"(`sssjax train --config ... --workdir {workdir}`)"
+        )
+    basis = run_basis(workdir) if is_dense(config) else None
+    model, parameterisation = build_model(config.model, basis_size=None if basis is None else len(basis))
+    state = create_state(jax.random.key(0), model, make_optimizer(config.optim), k=k, in_channels=in_channels)
+    state = mngr.restore(step, args=ocp.args.StandardRestore(state))
+    return state.params, model, parameterisation, step
+
+
+def run_basis(workdir: str | os.PathLike) -> np.ndarray:
+    """The footprint basis ``(R', K, K, C)`` a dense run predicts coefficients in, and a tile run's
+    footprints are relit through (``RUN/basis.npy``, copied from the dataset when training starts;
+    a tile run on a dataset without a basis has none)."""
+    path = Path(workdir) / "basis.npy"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing; a dense run stores its dataset's basis there when it trains")
+    return np.load(path)
+
+
+# Fields a resumed run may change: how long it trains and how often it logs, evaluates, saves.
+RESUMABLE_FIELDS = (
+    "train.steps",
+    "train.epochs",
+    "train.log_every",
+    "train.eval_every",
+    "train.ckpt_every",
+    "eval.max_samples",
+)
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def _resolved_flat(config: ml_collections.ConfigDict | dict) -> dict[str, Any]:
+    """The flattened config as JSON values, the dataset path resolved (one dataset however spelled)."""
+    d = json.loads(config.to_json_best_effort()) if isinstance(config, ml_collections.ConfigDict) else config
+    flat = _flatten(d)
+    if isinstance(flat.get("data.dataset"), str) and flat["data.dataset"]:
+        flat["data.dataset"] = str(Path(flat["data.dataset"]).resolve())
+    return flat
+
+
+def config_fingerprint(config: ml_collections.ConfigDict) -> str:
+    """SHA-256 of the config's fields that a resume may not change (all but :data:`RESUMABLE_FIELDS`)."""
+    import hashlib
+
+    flat = {k: v for k, v in _resolved_flat(config).items() if k not in RESUMABLE_FIELDS}
+    return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def record_provenance(ckpt_dir: Path, step: int, fingerprint: str) -> None:
+    """Record that checkpoint ``step`` was trained with the config ``fingerprint``
+    (``ckpt_dir/provenance.json``: ``{step: fingerprint}``, written before the checkpoint)."""
+    path = ckpt_dir / "provenance.json"
+    try:
+        rec = json.loads(path.read_text()) if path.is_file() else {}
+    except ValueError:
+        rec = {}
+    rec[str(int(step))] = fingerprint
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    tmp = ckpt_dir / "provenance.partial.json"
+    tmp.write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
+    tmp.replace(path)
+
+
+def _check_provenance(workdir: Path, config: ml_collections.ConfigDict) -> None:
+    """The newest checkpoint's recorded fingerprint must be the config's: config.json can be edited,
+    the record beside the checkpoints is what they were trained with."""
+    ckpt = workdir / "checkpoints"
+    steps = [int(p.name) for p in ckpt.iterdir() if p.is_dir() and p.name.isdigit()]
+    path = ckpt / "provenance.json"
+    if not steps or not path.is_file():
+        return
+    try:
+        rec = json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path}: unreadable ({e}); the run's checkpoints cannot be resumed") from e
+    latest = max(steps)
+    have, want = rec.get(str(latest)), config_fingerprint(config)
+    if have is not None and have != want:
+        raise ValueError(
+            f"{workdir}: checkpoint {latest} was trained with another config (fingerprint {have}, recorded in "
+            f"{path}) than this one ({want}), although config.json agrees with it: was config.json edited? "
+            "Resume with the config the run was trained with, or use a new --workdir"
+        )
+
+
+def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
+    """Refuse to resume a run folder whose checkpoints were trained with another config: a clear
+    error naming the fields that differ (those in :data:`RESUMABLE_FIELDS` may change), and one
+    when the config agrees with an edited config.json but not with the fingerprint recorded beside
+    the newest checkpoint (:func:`record_provenance`)."""
+    path = workdir / "config.json"
+    if not path.is_file() or not (workdir / "checkpoints").is_dir() or not any((workdir / "checkpoints").iterdir()):
+        return
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: unreadable ({e}); the run folder's checkpoints cannot be resumed") from e
+    old, new = _resolved_flat(old), _resolved_flat(config)  # a dataset is the same however spelled
+    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)
+    if diff:
+        shown = "; ".join(f"{k}: trained with {old.get(k)!r}, now given {new.get(k)!r}" for k in diff[:8])
+        raise ValueError(
+            f"{workdir}: holds checkpoints trained with another config ({shown}"
+            f"{', ...' if len(diff) > 8 else ''}); resume with the same config "
+            "(only the step count and logging intervals may change) or use a new --workdir"
+        )
+    _check_provenance(workdir, config)
+
+
+def find_dataset(run_dir: Path, recorded: str) -> Path:
+    """The dataset of a run: the recorded path (absolute, or relative to the run folder for runs
+    recorded so), else a folder of the same name beside the run (a run moved with its dataset,
+    e.g. ``runs/demo/{run,dataset}`` copied elsewhere); errors name every place looked at."""
+    rec = Path(recorded)
+    cands = [rec] if rec.is_absolute() else [run_dir / rec, rec]
+    cands.append(run_dir.parent / rec.name)
+    for c in cands:
+        if (c / "dataset.json").is_file():
+            return c
+    raise FileNotFoundError(
+        f"{run_dir / 'config.json'}: the run's dataset {recorded} was not found "
+        f"(looked in: {', '.join(str(c) for c in cands)})"
+    )
+
+
+def load_run(run_dir: str | os.PathLike):
+    """A run folder's config, dataset metadata, params and predict function."""
+    config, meta = load_run_meta(run_dir)
+    return (config, meta) + restore_run(run_dir, config, meta)
+
+
+def load_run_meta(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
+    """A run folder's config and its dataset's metadata: what checks a verb's inputs, before the
+    checkpoint is restored (:func:`restore_run`)."""
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"{cfg_path}: missing; {run_dir} is not a training run folder")
+    config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
+    config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
+    return config, FootprintDataset(config.data.dataset).meta
+
+
+def restore_run(run_dir: str | os.PathLike, config, meta: dict[str, Any]):
+    """``(params, predict, step)`` of a run's newest checkpoint."""
+    params, model, parameterisation, step = restore_params(
+        run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"])
+    )
+    basis = run_basis(run_dir) if is_dense(config) else None
+    predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
+    return params, predict, step
+
+
+class Checkpoints:
+    """A run folder's orbax checkpoints as :func:`sssjax.train.fit` saves them: at ``every`` steps
+    and always at the last; before each save the disk is checked for room (a full disk stops the
+    run there, by name) and the config ``fingerprint`` is recorded beside the checkpoint
+    (:func:`record_provenance`)."""
+
+    def __init__(self, workdir: str | os.PathLike, every: int, *, fingerprint: str | None = None):
+        self.path = Path(workdir) / "checkpoints"
+        self.mngr = checkpoint_manager(Path(workdir), every)
+        self.fingerprint = fingerprint
+
+    def latest_step(self) -> int | None:
+        return self.mngr.latest_step()
+
+    def restore(self, step: int, like: Any) -> Any:
+        import orbax.checkpoint as ocp
+
+        return self.mngr.restore(step, args=ocp.args.StandardRestore(like))
+
+    def check_space(self, state: Any) -> None:
+        from sssjax.io.space import check_space
+
+        nbytes = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree.leaves(state))
+        check_space(self.path, 2 * nbytes, what="a checkpoint", largest_file=nbytes)
+
+    def save(self, step: int, state: Any, *, last: bool) -> None:
+        import orbax.checkpoint as ocp
+
+        if last or self.mngr.should_save(step):
+            self.check_space(state)
+            if self.fingerprint is not None:
+                record_provenance(self.path, step, self.fingerprint)
+        self.mngr.save(step, args=ocp.args.StandardSave(state), force=last)
+
+    def close(self) -> None:
+        self.mngr.wait_until_finished()
+
+
+def write_config(workdir: Path, config: ml_collections.ConfigDict) -> None:
+    """``workdir/config.json``, replaced whole (a partial file never stands in for it)."""
+    tmp = workdir / "config.partial.json"
+    tmp.write_text(config.to_json_best_effort(indent=2) + "\n")
+    tmp.replace(workdir / "config.json")
+
+
+def write_basis(workdir: Path, basis: np.ndarray) -> None:
+    """``workdir/basis.npy``, replaced whole."""
+    tmp = workdir / "basis.partial.npy"
+    np.save(tmp, basis)
+    tmp.replace(workdir / "basis.npy")
+
+
+class RunFolder:
+    """One run folder, the module's functions bound to its path: what train, adapt, relight and
+    evaluate read and write there."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    def claim(self, verb: str, flag: str, extra: Sequence[str] = (), *, record: bool = True) -> "RunFolder":
+        """:func:`claim_run_outputs`: refuse a folder holding files ``verb`` did not write."""
+        claim_run_outputs(self.path, verb, flag, extra, record=record)
+        return self
+
+    def meta(self) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
+        """The run's config and its dataset's metadata (:func:`load_run_meta`)."""
+        return load_run_meta(self.path)
+
+    def restore(self, config: ml_collections.ConfigDict, meta: Mapping[str, Any]):
+        """``(params, predict, step)`` of the newest checkpoint (:func:`restore_run`)."""
+        return restore_run(self.path, config, dict(meta))
+
+    def basis(self) -> np.ndarray:
+        return run_basis(self.path)
+
+    def metrics(self) -> list[dict[str, Any]]:
+        return read_metrics(self.path)
+
+    def checkpoints(self, every: int, *, fingerprint: str | None = None) -> Checkpoints:
+        return Checkpoints(self.path, every, fingerprint=fingerprint)
+
+    def metric_log(self, *, resume_step: int | None = None) -> "MetricLog":
+        return MetricLog(self.path, resume_step=resume_step)
+
+    def check_resume(self, config: ml_collections.ConfigDict) -> None:
+        check_resume(self.path, config)
+
+    def write_config(self, config: ml_collections.ConfigDict) -> None:
+        write_config(self.path, config)
+
+    def write_basis(self, basis: np.ndarray) -> None:
+        write_basis(self.path, basis)
