@@ -78,7 +78,7 @@ def main(argv):
         from sssjax.hostdevices import configure_host_devices
 
         configure_host_devices(count=1 if any(VARIANTS[n].get("dots") for n in only) else None)
-    from hw.simulate import simulate
+    from hw.simulate import simulate_views
     from sssjax import dotfit
     from sssjax.io.session import RawPipeline
     from sssjax.jobs.evaluate import run_evaluate
@@ -92,21 +92,7 @@ def main(argv):
     base = get_config("smoke" if smoke else None)
     views = list(base.sim.train_views) + list(base.sim.test_views) + list(base.sim.unseen_views)
     src = Path(opts["data_from"]) / "sessions" if "data_from" in opts else root / "sessions"
-    sessions = []
-    for v in views:
-        obj, view = v.split("/")
-        p = src / f"{obj}-{view}"
-        simulate(
-            p,
-            preset=obj,
-            view=view,
-            seed=base.sim.seed,
-            size=base.sim.size,
-            cfa=base.sim.cfa,
-            relight=list(base.sim.relight),
-            progress=False,
-        )
-        sessions.append(str(p))
+    sessions = simulate_views(base, src, views=views, noiseless=False, dot_stride=1)
     pipeline = RawPipeline(median_size=base.data.median_size, demosaic=base.data.demosaic)
     rows_file = root / f"rows_{size}.json"
     rows = json.loads(rows_file.read_text()) if rows_file.exists() else {}

@@ -174,7 +174,7 @@ def run_sweep(
 
     import numpy as np
 
-    from hw.simulate import simulate
+    from hw.simulate import simulate_views
     from sssjax.config import load_config
     from sssjax.io.dataset import FootprintDataset
     from sssjax.io.session import RawPipeline
@@ -187,26 +187,12 @@ def run_sweep(
     base = get_base_config(smoke=smoke)
     base.sim.size = size
     views = list(base.sim.train_views) + list(base.sim.test_views) + list(base.sim.unseen_views)
-    sessions = []
     if data_from:  # reuse another job's sessions (e.g. the demo's runs/demo/sessions) and dataset
         root.mkdir(parents=True, exist_ok=True)
         for sub in ("sessions", "dataset"):
             if not (root / sub).exists() and (Path(data_from) / sub).exists():
                 (root / sub).symlink_to((Path(data_from) / sub).resolve())
-    for v in views:
-        obj, view = v.split("/")
-        p = root / "sessions" / f"{obj}-{view}"
-        simulate(
-            p,
-            preset=obj,
-            view=view,
-            seed=base.sim.seed,
-            size=size,
-            cfa=base.sim.cfa,
-            relight=list(base.sim.relight),
-            progress=False,
-        )
-        sessions.append(str(p))
+    sessions = simulate_views(base, root / "sessions", views=views, noiseless=False, dot_stride=1)
     ds_dir = root / "dataset"
     if not (ds_dir / "dataset.json").exists():
         from sssjax.dotfit import TargetFitConfig

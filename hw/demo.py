@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from hw.simulate import SIZES, simulate
+from hw.simulate import config_views, simulate_views
 from sssjax.config import apply_overrides, load_config
 from sssjax.io.session import refuse_output_in_session
 from sssjax.jobs.pipeline import run_pipeline
@@ -37,30 +37,10 @@ def run_demo(
     out = Path(out)
     spec = config_spec + (":smoke" if smoke and ":" not in config_spec else "")
     config = apply_overrides(load_config(spec), list(overrides))
-    val_views = list(config.sim.get("val_views", []))
-    views = list(config.sim.train_views) + val_views + list(config.sim.test_views) + list(config.sim.unseen_views)
-    sessions = []
-    stride = int(config.sim.get("dot_stride", 1))
-    m = int(SIZES[str(config.sim.size)]["dot_spacing"])
-    shifts = None if stride == 1 else [(y, x) for y in range(0, m, stride) for x in range(0, m, stride)]
+    val_views = list(config.sim.val_views)
+    views = config_views(config)
     print(f"[1/5] simulating {len(views)} sessions ({config.sim.size}, cfa {config.sim.cfa}) in {out / 'sessions'}")
-    for v in views:
-        obj, view = v.split("/")
-        path = out / "sessions" / f"{obj}-{view}"
-        simulate(
-            path,
-            preset=obj,
-            view=view,
-            seed=int(config.sim.seed),
-            size=str(config.sim.size),
-            cfa=config.sim.cfa,
-            relight=list(config.sim.relight),
-            dot_shifts=shifts,
-            progress=progress,
-            # the views the report scores: their noiseless frames give the oracle ceiling
-            noiseless_frames=v not in config.sim.train_views,
-        )
-        sessions.append(str(path))
+    sessions = simulate_views(config, out / "sessions", progress=progress)
     print(f"  ({time.time() - t0:.0f} s)")
     result = run_pipeline(
         config,

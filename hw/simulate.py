@@ -130,6 +130,52 @@ def session_meta(cfg: SimConfig, *, rig: dict) -> dict:
     }
 
 
+def config_views(config: Any) -> list[str]:
+    """A config's views (``object/view``) in order: training, validation, test, unseen (``config.sim``)."""
+    sim_cfg = config.sim
+    return list(sim_cfg.train_views) + list(sim_cfg.val_views) + list(sim_cfg.test_views) + list(sim_cfg.unseen_views)
+
+
+def simulate_views(
+    config: Any,
+    root: str | Path,
+    *,
+    views: Sequence[str] | None = None,
+    noiseless: bool | None = None,
+    dot_stride: int | None = None,
+    progress: bool = False,
+) -> list[str]:
+    """Simulate a config's views (``config.sim``: size, seed, cfa, relight patterns, dot stride)
+    into ``root/OBJECT-VIEW`` (resumable); returns the session paths in order.
+
+    ``views``: default :func:`config_views`. ``noiseless``: write the noiseless expected frames (the
+    oracle's input) for every view (True), none (False) or, by default, the views the report scores
+    (all but the training views). ``dot_stride`` (default ``config.sim.dot_stride``): every n-th
+    dot shift per axis (1: the full m x m grid)."""
+    root = Path(root)
+    stride = int(config.sim.dot_stride if dot_stride is None else dot_stride)
+    m = int(SIZES[str(config.sim.size)]["dot_spacing"])
+    shifts = None if stride == 1 else [(y, x) for y in range(0, m, stride) for x in range(0, m, stride)]
+    paths = []
+    for v in config_views(config) if views is None else views:
+        obj, view = v.split("/")
+        path = root / f"{obj}-{view}"
+        simulate(
+            path,
+            preset=obj,
+            view=view,
+            seed=int(config.sim.seed),
+            size=str(config.sim.size),
+            cfa=config.sim.cfa,
+            relight=list(config.sim.relight),
+            dot_shifts=shifts,
+            progress=progress,
+            noiseless_frames=(v not in config.sim.train_views) if noiseless is None else noiseless,
+        )
+        paths.append(str(path))
+    return paths
+
+
 def simulate(
     out: str | Path,
     *,
