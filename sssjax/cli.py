@@ -37,6 +37,19 @@ def _int_at_least(low: int) -> "Callable[[str], int]":
     return parse
 
 
+def _tile_size(text: str) -> int:
+    """``--k``: the footprint tile size K, 1 to 512 pixels."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = None
+    if v is None or not 1 <= v <= 512:
+        raise argparse.ArgumentTypeError(
+            f"the footprint tile size K must be a whole number of pixels from 1 to 512, got {text!r}"
+        )
+    return v
+
+
 def _positive_float(text: str) -> float:
     """A finite float flag above 0 (a learning rate)."""
     try:
@@ -115,18 +128,20 @@ def _add_extract(sub) -> None:
     p = sub.add_parser("extract", help="sessions with dot captures -> a footprint dataset")
     p.add_argument("--session", action="append", required=True, help="a session folder (repeatable)")
     p.add_argument("--out", required=True, help="dataset folder")
-    p.add_argument("--k", type=int, default=16, help="footprint tile size K")
-    p.add_argument("--dtype", default="float16", choices=("float16", "float32"), help="tile storage type")
+    p.add_argument(
+        "--config",
+        help="NAME[:ARG] of experiments/NAME.py, or a config file: its data.k, dtype, targets, target_fit, "
+        "median_size and demosaic are the defaults of the flags below (--config.data.x=... overrides)",
+    )
+    p.add_argument("--k", type=_tile_size, help="footprint tile size K (default 16)")
+    p.add_argument("--dtype", choices=("float16", "float32"), help="tile storage type (default float16)")
     p.add_argument(
         "--targets",
-        default="consistent",
         choices=("consistent", "crop"),
         help="footprints fitted to reproduce the dot frames (default) or the paper's crop targets",
     )
-    p.add_argument(
-        "--median", type=_median, default=0, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)"
-    )
-    p.add_argument("--demosaic", default="malvar2004", choices=DEMOSAICS, help="raw sessions: the demosaic")
+    p.add_argument("--median", type=_median, help="raw sessions: median size per Bayer plane (0 = off, 3, 5)")
+    p.add_argument("--demosaic", choices=DEMOSAICS, help="raw sessions: the demosaic (default malvar2004)")
     p.add_argument(
         "--heldout",
         action="append",
@@ -137,7 +152,6 @@ def _add_extract(sub) -> None:
     )
     p.add_argument(
         "--light-demosaic",
-        default="",
         help="the white and PSP frames the target fit reproduces demosaiced again: 'constant_hue', or '' "
         '(as --demosaic; the default). Rig-dependent: docs/fidelity.md, "The light frames\' demosaic"',
     )
@@ -147,14 +161,30 @@ def _add_extract(sub) -> None:
         from sssjax.io.session import RawPipeline
         from sssjax.jobs.extract import light_demosaic, run_extract
 
+        settings = dict(k=16, dtype="float16", targets="consistent", median=0, demosaic="malvar2004")
+        fit = TargetFitConfig()
+        if a.config:
+            from sssjax.config import apply_overrides, load_config
+
+            d = apply_overrides(load_config(a.config), a.overrides).data
+            settings = dict(
+                k=int(d.k), dtype=str(d.dtype), targets=str(d.targets), median=int(d.median_size), demosaic=d.demosaic
+            )
+            fit = TargetFitConfig(**d.target_fit.to_dict())
+        elif a.overrides:
+            raise ValueError(f"{a.overrides[0]}: a config override needs --config NAME (the config it changes)")
+        given = {n: getattr(a, n) for n in settings if getattr(a, n) is not None}
+        settings.update(given)  # a flag wins over the config
+        if a.light_demosaic is not None:
+            fit = fit._replace(light_demosaic=light_demosaic(a.light_demosaic, "--light-demosaic"))
         run_extract(
             a.session,
             a.out,
-            k=a.k,
-            dtype=a.dtype,
-            targets=a.targets,
-            pipeline=RawPipeline(median_size=a.median, demosaic=a.demosaic),
-            fit=TargetFitConfig(light_demosaic=light_demosaic(a.light_demosaic, "--light-demosaic")),
+            k=settings["k"],
+            dtype=settings["dtype"],
+            targets=settings["targets"],
+            pipeline=RawPipeline(median_size=settings["median"], demosaic=settings["demosaic"]),
+            fit=fit,
             heldout=a.heldout,
         )
 
@@ -318,8 +348,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     overrides = [e for e in extra if e.startswith("--config.")]
     if len(overrides) != len(extra):
         parser.parse_args(argv)  # argparse's own error for what is neither an option nor an override
-    if overrides and args.verb not in ("train", "demo"):
-        parser.error(f"{overrides[0]}: config overrides apply to the train and demo verbs")
+    if overrides and args.verb not in ("train", "demo", "extract"):
+        parser.error(f"{overrides[0]}: config overrides apply to the verbs that take --config (train, extract, demo)")
     args.overrides = overrides
     from sssjax.train import NonFiniteLoss
 

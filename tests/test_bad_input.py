@@ -605,7 +605,7 @@ def test_extract_with_a_bad_k_names_it(monkeypatch, capsys, full_dots_session, t
         code, err = cli(
             monkeypatch, capsys, "extract", "--session", str(full_dots_session), "--out", str(tmp_path / "ds"), "--k", k
         )
-        assert code == 2 and f"--k {k}" in err and "tile size K" in err, err
+        assert code == 2 and "argument --k" in err and "tile size K" in err and repr(k) in err, err
 
 
 def test_extract_with_a_bad_light_demosaic_names_it(monkeypatch, capsys, full_dots_session, tmp_path):
@@ -1000,3 +1000,28 @@ def test_the_resume_refusal_says_which_value_was_trained_and_which_is_given(tmp_
     new = smoke_train_config(str(tmp_path / "ds"), optim__lr=1e-4)
     with pytest.raises(ValueError, match=r"optim\.lr: trained with 0\.001, now given 0\.0001"):
         check_resume(tmp_path, new)
+
+
+def test_extract_takes_a_config_and_its_overrides(monkeypatch, capsys, full_dots_session, tmp_path):
+    """``sssjax extract --config NAME --config.data.x=...`` takes its tile size, storage type,
+    targets and fit options from the config (here the paper's smoke config with K = 12 and float32
+    crop targets, by override), a flag wins over the config (``--k 14``), and an override without
+    ``--config`` is an error saying so."""
+    import json as json_lib
+
+    base = ["extract", "--session", str(full_dots_session)]
+    over = [
+        "--config",
+        "paper:smoke",
+        "--config.data.k=12",
+        "--config.data.dtype=float32",
+        "--config.data.targets=crop",
+    ]
+    code, err = cli(monkeypatch, capsys, *base, "--out", str(tmp_path / "a"), *over)
+    assert code == 0, err
+    meta = json_lib.loads((tmp_path / "a" / "dataset.json").read_text())
+    assert (meta["k"], meta["dtype"], meta["targets"]) == (12, "float32", "crop"), meta
+    code, err = cli(monkeypatch, capsys, *base, "--out", str(tmp_path / "b"), *over, "--k", "14")
+    assert code == 0 and json_lib.loads((tmp_path / "b" / "dataset.json").read_text())["k"] == 14, err
+    code, err = cli(monkeypatch, capsys, *base, "--out", str(tmp_path / "c"), "--config.data.k=12")
+    assert code == 2 and "needs --config" in err, err
