@@ -80,6 +80,7 @@ def short_run(tmp_path_factory, smoke_dataset):
 # --- data loss ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_reextract_with_a_bad_dtype_keeps_the_dataset(monkeypatch, capsys, crop_dataset, full_dots_session):
     """`extract --dtype int8` into an existing dataset is refused by the argument parser and the
     dataset stays bit-identical."""
@@ -99,6 +100,7 @@ def test_reextract_with_a_bad_dtype_keeps_the_dataset(monkeypatch, capsys, crop_
     assert digest(crop_dataset) == before
 
 
+@pytest.mark.slow
 def test_failed_reextract_keeps_the_dataset(monkeypatch, capsys, crop_dataset, tmp_path):
     """A re-extraction that fails part way (a session without dot frames) leaves the previous
     dataset loadable and bit-identical."""
@@ -257,6 +259,7 @@ def test_sigkill_during_reextract_never_loses_the_dataset(crop_dataset, full_dot
         assert now == before or set(now) == set(before), delay
 
 
+@pytest.mark.slow
 def test_resume_with_another_config_is_refused_and_keeps_the_run(short_run, tmp_path):
     """Resuming a run folder with another config is an error naming the differing field, and
     the run's config.json stays as it was (a later relight still loads it)."""
@@ -270,6 +273,7 @@ def test_resume_with_another_config_is_refused_and_keeps_the_run(short_run, tmp_
     assert (work / "config.json").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_last_step_is_always_checkpointed(short_run):
     """3 steps with ckpt_every=2: the newest checkpoint is step 3, the step final_metrics.json reports."""
     from sssjax.io.run import checkpoint_manager
@@ -335,6 +339,7 @@ def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(
     assert not out.exists() and not (work / "color").exists()
 
 
+@pytest.mark.slow
 def test_relight_refuses_non_finite_or_negative_patterns(monkeypatch, capsys, short_run, full_dots_session, tmp_path):
     """A pattern with NaN or negative values is an error naming the file."""
     from sssjax.io import images
@@ -353,6 +358,7 @@ def test_relight_refuses_non_finite_or_negative_patterns(monkeypatch, capsys, sh
 # --- silently wrong -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_simulate_refuses_to_resume_into_another_object(tmp_path, monkeypatch, capsys):
     """Resuming `simulate` into a folder holding another object's session is refused, naming
     session.json and the differing setting."""

@@ -26,6 +26,7 @@ def net():
     return model, params
 
 
+@pytest.mark.slow
 def test_apply_dense_any_size_and_tile_centre(net) -> None:
     """apply_dense maps (B, H, W, Cin) images of sizes the U-Net cannot take directly (13 x 10) to
     (B, H, W, R', C) coefficients equal to the net's output on the zero-padded image; tile_predict
@@ -43,6 +44,7 @@ def test_apply_dense_any_size_and_tile_centre(net) -> None:
     np.testing.assert_allclose(got, np.maximum(basis_lib.reconstruct(centre, basis), 0), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_dense_model_is_local(net) -> None:
     """With a per-pixel norm the dense model's coefficients at a pixel depend only on the image
     near it: the same 24 x 24 patch inside two different 32 x 32 images gives the same output at
@@ -61,6 +63,7 @@ def test_dense_model_is_local(net) -> None:
         build_model({"name": "dense_attention_unet", "norm": "group", "features": (8, 16)}, basis_size=R)
 
 
+@pytest.mark.slow
 def test_banded_pass_equals_the_whole_image(net) -> None:
     """apply_dense_banded (bands of 16 rows with 24 rows of context, a height that is not a
     multiple of the band) equals the whole-image pass of a per-pixel-norm model, light scaling
@@ -91,6 +94,7 @@ def test_dense_loss_is_the_footprint_mse() -> None:
     np.testing.assert_allclose(got, (w * err).sum() / w.sum(), rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_dense_data_respects_the_split(smoke_dataset) -> None:
     """The dense training data leaves out every block holding a test sample and keeps the other
     fitted pixels; a dataset whose every view is held out is a clear error; its crops are slices
@@ -170,6 +174,7 @@ def test_consistent_dense_maps_match_the_targets(smoke_dataset) -> None:
     np.testing.assert_array_equal(np.asarray(dense["dense_mask"][0]), mask)
 
 
+@pytest.mark.slow
 def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
     """A short dense training (300 steps on 16 x 16 crops, the paper's random split) brings the
     test samples' footprint MSE, predicted from whole views, under 0.7x that of the training mean

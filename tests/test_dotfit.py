@@ -36,6 +36,7 @@ def ideal_system(ideal_view):
     return dotfit.dot_system(v["corr"], v["lit"], projector_shape=(48, 48), spacing=M, shifts=v["shifts"], k=16)
 
 
+@pytest.mark.slow
 def test_render_dots_equals_the_dense_splat(ideal_view, ideal_system):
     """The sparse dot operator equals sssjax.splat of every dot pattern (bilinear weights,
     projector border clamping, several patches per dot) to float32 rounding."""
@@ -48,6 +49,7 @@ def test_render_dots_equals_the_dense_splat(ideal_view, ideal_system):
     np.testing.assert_allclose(got, v["frames"], atol=1e-6 * v["frames"].max())
 
 
+@pytest.mark.slow
 def test_render_dots_adjoint_identity(ideal_system):
     """<A f, c> == <f, A^T c> for the dot operator's transpose (what CGLS uses)."""
     arr = dotfit.system_arrays(ideal_system)
@@ -59,6 +61,7 @@ def test_render_dots_adjoint_identity(ideal_system):
     np.testing.assert_allclose(float(jnp.vdot(fwd(f), c)), float(jnp.vdot(f, adj)), rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_splat_basis_equals_splat_of_reconstructed_footprints(ideal_view, ideal_system):
     """The FFT form of the low-rank splat equals sssjax.splat on the reconstructed footprints."""
     v, system = ideal_view, ideal_system
@@ -96,6 +99,7 @@ def _psnr(a, b, mask):
     return 10 * np.log10(np.percentile(b[mask], 99.9) ** 2 / np.mean((a[mask] - b[mask]) ** 2))
 
 
+@pytest.mark.slow
 def test_fit_reproduces_the_dot_frames_and_beats_crop_targets(ideal_view, ideal_system):
     """On a noiseless view whose footprints the basis holds, the fitted footprints reproduce every
     dot frame to 1e-3 relative error and relight a fine pattern (4 px stripes) more than 5 dB
@@ -127,6 +131,7 @@ def test_fit_reproduces_the_dot_frames_and_beats_crop_targets(ideal_view, ideal_
     assert p_fit > p_crop + 5.0, (p_fit, p_crop, p_true)
 
 
+@pytest.mark.slow
 def test_fit_of_pure_noise_stays_near_zero(ideal_view, ideal_system):
     """Dot frames of pure noise (no light) give footprints near zero: the regularised fit does not
     turn noise at the virtual rig's dark-frame level into light (energy below 5 % of the real
@@ -172,6 +177,7 @@ def test_dot_system_rejects_repeated_shifts(ideal_view):
         )
 
 
+@pytest.mark.slow
 def test_energy_gains_restore_the_light_a_view_captured(ideal_view):
     """Footprints of the right shape but 30 % too little light (and 20 % too much on the right
     half) get gains that make them reproduce the view's white and fringe captures: the relit
@@ -220,6 +226,7 @@ def test_masked_laplacian_is_the_neighbour_difference_normal_operator():
     np.testing.assert_allclose(got, ref, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_smooth_gains_average_the_noise_of_the_captures(ideal_view):
     """When the true energy error is smooth (a ramp) and the captures are noisy, the neighbour term
     makes the solved gains closer to the truth than per-pixel gains, which copy the noise."""
@@ -244,6 +251,7 @@ def test_smooth_gains_average_the_noise_of_the_captures(ideal_view):
     assert err[3.0] < 0.7 * err[0.0], err
 
 
+@pytest.mark.slow
 def test_mosaic_fit_reproduces_the_measured_samples_and_ignores_the_rest(ideal_view, ideal_system):
     """With ``sampling`` (an RGGB sensor's samples) and a colour mixing ``M``, the fit reproduces the
     measured samples of every dot frame to 1e-2 relative error, and what the data holds at the
@@ -265,6 +273,7 @@ def test_mosaic_fit_reproduces_the_measured_samples_and_ignores_the_rest(ideal_v
     )
 
 
+@pytest.mark.slow
 def test_channel_coupling_lends_red_and_blue_the_green_shape(ideal_view, ideal_system):
     """The coupling prior at a large weight makes each pixel's red and blue footprint centre (3 x 3)
     the green one's shape scaled by the pixels' colour (relative difference below 5 %, against

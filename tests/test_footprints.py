@@ -35,6 +35,7 @@ def test_crop_tiles_matches_loop():
                     np.testing.assert_array_equal(got[n, dy, dx], want)
 
 
+@pytest.mark.slow
 def test_targets_equal_rendered_dot_response_exactly(rgb_session):
     """With the true correspondence and Jacobian, each target tile equals |det J| times the crop of
     the noiseless render of its dot (black frame subtracted) to 12-bit quantisation: the
@@ -154,6 +155,7 @@ def test_dataset_roundtrip_batches_and_splits(tmp_path, rgb_session):
         make_split(meta, coords, view, obj, SplitConfig(heldout_views=("c/back",)))
 
 
+@pytest.mark.slow
 def test_extract_errors(tmp_path, rgb_session):
     """A session without dots, a folder without dataset.json, a truncated array and an unknown
     target kind are clear errors naming the file or argument."""
@@ -174,6 +176,7 @@ def test_extract_errors(tmp_path, rgb_session):
         FootprintDataset(ds)
 
 
+@pytest.mark.slow
 def test_consistent_dataset_stores_its_basis_and_fit_record(tmp_path, full_dots_session):
     """A consistent-target dataset (the default) records its target kind, stores the basis it was
     fitted in (orthonormal per channel) and each view's fit (residual below the starting one),

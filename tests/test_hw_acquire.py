@@ -83,6 +83,7 @@ def acquired(tmp_path_factory):
     return rig, res
 
 
+@pytest.mark.slow
 def test_virtual_rig_session_equals_sssjax_simulate(acquired, tmp_path):
     """`acquire` on the virtual rig file writes a valid session identical, frame for frame, to
     `sssjax simulate` with the same object, seed and plan; session.json records the rig."""
@@ -175,6 +176,7 @@ def test_check_disk_space_margin(tmp_path, monkeypatch):
                 check_disk_space(tmp_path / "a" / "b", need)
 
 
+@pytest.mark.slow
 def test_plans_from_the_paper_rig_file():
     """On the paper's rig (1920x1080): 'paper' is 2 black, 4 calibration, 54 PSP, 55 x 55 dots
     and 3 relight frames; 'view' the same without the dots; 'psp' only the 54 PSP; 'quick' 1

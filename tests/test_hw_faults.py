@@ -129,6 +129,7 @@ class Faulty:
         self.camera.close()
 
 
+@pytest.mark.slow
 def test_each_fault_kind_is_retried_to_an_identical_session(world, reference, tmp_path):
     """Stale, dropped, truncated and flagged-incomplete frames, alone and right after another
     fault's retry, are each detected and retried, and the session equals the uninterrupted one

@@ -26,6 +26,7 @@ def _rel(a, b) -> float:
     return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "shape",
     [
@@ -69,6 +70,7 @@ def test_conv3x3_brute_force_border() -> None:
     np.testing.assert_allclose(np.asarray(ops.conv3x3(jnp.asarray(x), jnp.asarray(w))), want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_conv3x3_cat_equals_conv_of_concatenation() -> None:
     """conv3x3_cat(x1, x2, w) equals XLA's conv of concatenate([x1, x2], -1), and its VJP gives
     the concatenation's gradient split back into (dx1, dx2) and the same dw, within 1e-5."""
@@ -84,6 +86,7 @@ def test_conv3x3_cat_equals_conv_of_concatenation() -> None:
         assert got.shape == want.shape and _rel(got, want) < 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", [(2, 4, 6, 16), (3, 2, 8, 5)])
 def test_max_pool_matches_jnp_max_with_ties(shape) -> None:
     """max_pool_2x2 equals the 2x2 max of a reshape, and its gradient equals jnp.max's exactly,
@@ -104,6 +107,7 @@ def test_max_pool_matches_jnp_max_with_ties(shape) -> None:
     assert float(got[0, 0, 0, 0]) == pytest.approx(0.5)  # the tie split in two
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", [(2, 3, 5, 8), (3, 1, 2, 17), (2, 16, 16, 32)])
 def test_upsample_matches_jax_image_resize(shape) -> None:
     """upsample_2x_bilinear equals jax.image.resize(..., 'bilinear') at exactly twice the size
@@ -122,6 +126,7 @@ def test_upsample_matches_jax_image_resize(shape) -> None:
     assert _rel(got, want) < 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("c", [32, 20])  # vector path (C a multiple of 16) and scalar path
 def test_scale_shift_relu_matches_xla_and_grads(c: int) -> None:
     """scale_shift_relu(x, a, s) equals max(x a + s, 0) with per-sample, per-channel a and s,
@@ -142,6 +147,7 @@ def test_scale_shift_relu_matches_xla_and_grads(c: int) -> None:
         assert _rel(g, r) < 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("k,m", [(8, 1), (16, 3), (18, 16), (32, 40)])
 def test_dense_matches_dot_and_grads(k: int, m: int) -> None:
     """dense(x, w) equals x @ w, and its gradients equal jnp.dot's (the kernel gradient in the
@@ -160,6 +166,7 @@ def test_dense_matches_dot_and_grads(k: int, m: int) -> None:
         assert _rel(g, r) < 1e-5
 
 
+@pytest.mark.slow
 def test_ops_under_vmap() -> None:
     """Under jax.vmap the native ops equal XLA's: a mapped input with a shared kernel (folded
     into the batch axis), mapped kernels and per-example kernel gradients (one call per mapped
@@ -236,6 +243,7 @@ _SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_over_four_host_devices() -> None:
     """Under jit with the batch sharded over 4 XLA host devices, the native conv, concatenating
     conv, max-pool, scale-shift-ReLU and dense ops give their unsharded gradients (1e-5) and XLA's
@@ -293,6 +301,7 @@ def test_load_never_compiles(tmp_path, monkeypatch) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_auto_ops_are_resolved_at_construction() -> None:
     """get_model resolves conv_impl once: with the kernels built, 'auto' on the CPU gives the
     native ops (falling back to the 'cpu' XLA ops for float64), 'xla' gives XLA's, and off the

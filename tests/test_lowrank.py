@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,6 +30,7 @@ def test_equals_the_splat_of_reconstructed_footprints():
     np.testing.assert_allclose(got, ref, atol=2e-5 * np.abs(ref).max())
 
 
+@pytest.mark.slow
 def test_gradients_equal_those_through_the_splat():
     """d<out, c>/da and d<out, c>/dw through the FFTs equal those through the dense splat."""
     a, b, w = _case(1)
@@ -46,6 +49,7 @@ def test_gradients_equal_those_through_the_splat():
         np.testing.assert_allclose(g, g_ref, atol=5e-5 * np.abs(g_ref).max())
 
 
+@pytest.mark.slow
 def test_relight_lowrank_samples_the_patterns_through_the_mask():
     """relight_lowrank equals splat_lowrank of the masked coefficients with the patterns sampled
     at the correspondence (sssjax.splat.sample_projector), and a zero mask relights nothing."""

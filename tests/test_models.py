@@ -35,6 +35,7 @@ def apply_jit(attn):
     return jax.jit(lambda p, x: model.apply({"params": p}, x))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("k", [16, 32])
 def test_output_shape_and_nonnegative(attn, apply_jit, k: int) -> None:
     """The model maps (B, K, K, 18) tiles to (B, K, K, 3) finite, non-negative footprints
@@ -45,6 +46,7 @@ def test_output_shape_and_nonnegative(attn, apply_jit, k: int) -> None:
     assert np.all(np.isfinite(y)) and np.all(y >= 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("activation", ["relu", "exp"])
 def test_other_output_activations_nonnegative(activation: str) -> None:
     """relu and exp outputs are non-negative too; 'none' can go negative (it is linear)."""
@@ -87,6 +89,7 @@ def test_attention_gates_are_not_identity(attn) -> None:
     assert np.abs(np.asarray(y0) - np.asarray(y)).max() > 1e-4
 
 
+@pytest.mark.slow
 def test_attention_gate_matches_oktay_equations() -> None:
     """AttentionGate equals x * sigmoid(psi^T relu(W_x^T x + W_g^T g + b_g) + b_psi)
     (Oktay et al. 2018, eq. 1-2) in NumPy float64 when g has x's resolution, and with a
@@ -138,6 +141,7 @@ def test_vanilla_and_attention_param_trees(attn) -> None:
 _IMPLS = ("im2col", "xla", "cpu") + (("native",) if native_ops.available() else ())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", [2, 4, 9])
 def test_im2col_conv_equals_nn_conv(size: int) -> None:
     """Conv3x3 with the 'im2col', 'xla', 'cpu' and 'native' ops has nn.Conv's parameter tree and,
@@ -154,6 +158,7 @@ def test_im2col_conv_equals_nn_conv(size: int) -> None:
         np.testing.assert_allclose(np.asarray(mine.apply(p, x)), want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_matmul_upconv_equals_nn_conv_transpose() -> None:
     """UpConv2x2's matmul + depth-to-space form equals nn.ConvTranspose((2, 2), strides 2)
     with the same parameters within 1e-5."""
@@ -170,6 +175,7 @@ def test_matmul_upconv_equals_nn_conv_transpose() -> None:
         np.testing.assert_allclose(np.asarray(mine.apply(p_mine, x)), want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_conv_impls_share_checkpoints(attn, apply_jit) -> None:
     """The whole net has one parameter tree for conv_impl 'xla', 'im2col', 'cpu', 'native' and 'auto',
     and the same parameters give the same footprints (checkpoints are interchangeable)."""
@@ -210,6 +216,7 @@ def test_jit_equals_eager(attn, apply_jit) -> None:
     )
 
 
+@pytest.mark.slow
 def test_adam_overfits_fixed_batch(attn) -> None:
     """Thirty Adam steps on one fixed batch cut the MSE to under 60% of its initial value
     (the net can fit its data; about 37% is reached)."""
@@ -234,6 +241,7 @@ def test_adam_overfits_fixed_batch(attn) -> None:
     assert np.isfinite(final) and final < 0.6 * first, (first, final)
 
 
+@pytest.mark.slow
 def test_batch_norm_train_and_eval() -> None:
     """norm='batch': train=True updates batch_stats (mutable) with momentum 0.9 towards the
     batch mean of the first conv's output; train=False uses them without mutation."""
@@ -263,6 +271,7 @@ def test_other_norms(norm: str) -> None:
     assert y.shape == (2, 16, 16, 3) and np.all(np.isfinite(np.asarray(y)))
 
 
+@pytest.mark.slow
 def test_bfloat16_dtype_keeps_float32_params() -> None:
     """dtype=bfloat16 computes in bfloat16 while the parameters stay float32."""
     x = _tiles(16)
@@ -277,6 +286,7 @@ def test_group_count() -> None:
     assert [group_count(c) for c in (1, 3, 6, 8, 12, 16, 128)] == [1, 3, 6, 8, 6, 8, 8]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("groups", [1, 4, 16])
 def test_group_norm_equals_flax_group_norm(groups: int) -> None:
     """sssjax's GroupNorm (statistics from per-channel sums) has nn.GroupNorm's parameter
@@ -295,6 +305,7 @@ def test_group_norm_equals_flax_group_norm(groups: int) -> None:
         GroupNorm(num_groups=3).init(jax.random.key(1), x)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("impl", ["xla"] + (["native"] if native_ops.available() else []))
 def test_group_norm_relu_equals_relu_of_flax_group_norm(impl: str) -> None:
     """GroupNorm(relu=True) (the conv block's fused norm + ReLU; one native kernel with

@@ -22,6 +22,7 @@ def nets():
     return x, out
 
 
+@pytest.mark.slow
 def test_energy_shape_sums_to_measured_energy_exactly(nets):
     """energy_shape footprints sum, per tile and channel, to the measured energy (float32 exact up
     to rounding), and are non-negative."""
@@ -33,6 +34,7 @@ def test_energy_shape_sums_to_measured_energy_exactly(nets):
     assert float(f.min()) >= 0
 
 
+@pytest.mark.slow
 def test_energy_correction_is_bounded(nets):
     """energy_correction footprints sum to the measured energy times a factor within
     [2^-max_log2, 2^max_log2]."""
@@ -45,6 +47,7 @@ def test_energy_correction_is_bounded(nets):
     assert np.all(s >= 0.5 - 1e-5) and np.all(s <= 2.0 + 1e-5)
 
 
+@pytest.mark.slow
 def test_gradients_flow_through_normalisation(nets):
     """The loss gradient with respect to every parameter leaf is finite, and non-zero for the
     head, through the softmax normalisation of energy_shape and energy_correction."""
@@ -59,6 +62,7 @@ def test_gradients_flow_through_normalisation(nets):
         assert float(jnp.abs(g["head"]["kernel"]).sum()) > 0
 
 
+@pytest.mark.slow
 def test_raw_is_the_network_output_bit_for_bit(nets):
     """raw returns the network's (softplus) output unchanged: the paper's behaviour, bit for bit."""
     x, out = nets

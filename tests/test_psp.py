@@ -160,6 +160,7 @@ def test_direct_global_split():
     assert abs(float(d) - ld) < 1e-6 and abs(float(g) - lg) < 1e-6
 
 
+@pytest.mark.slow
 def test_decode_jit_vmap_over_batch():
     """wrapped_phase works under vmap over a batch of views and equals the per-view result."""
     frames = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (2, 3, 5, 6)), jnp.float32)

@@ -222,6 +222,7 @@ def test_sampled_values_pass_through(method: str, images: dict[str, np.ndarray])
     np.testing.assert_array_equal((ours * masks).sum(-1), mosaic)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["bilinear", "malvar2004"])
 def test_demosaic_jit_equals_eager(method: str, images: dict[str, np.ndarray]) -> None:
     """jax.jit(demosaic) equals op-by-op eager evaluation (jax.disable_jit).
@@ -233,6 +234,7 @@ def test_demosaic_jit_equals_eager(method: str, images: dict[str, np.ndarray]) -
     np.testing.assert_allclose(np.asarray(jitted), np.asarray(eager), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_menon_float64_equals_colour_demosaicing_bit_for_bit(images: dict[str, np.ndarray]) -> None:
     """In float64, eager Menon 2007 equals colour-demosaicing's output exactly, borders
     included, for every layout; jitted float64 differs from eager only where XLA's fused

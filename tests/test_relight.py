@@ -27,6 +27,7 @@ def index_image(h, w):
     return np.stack([yy, xx], -1).astype(np.float32)
 
 
+@pytest.mark.slow
 def test_streamed_equals_unstreamed():
     """Relighting in bands (band height not dividing H, partial last batch) equals splatting all
     footprints at once through the public splat, to float tolerance."""
@@ -51,6 +52,7 @@ def test_streamed_equals_unstreamed():
     np.testing.assert_allclose(got, np.asarray(want), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_ground_truth_footprints_reproduce_simulator(rgb_session):
     """Relighting with the simulator's ground-truth footprints (streamed) reproduces its noiseless
     relit images of the test patterns: PSNR > 60 dB inside the lit area (measured ~ float32 exact)."""

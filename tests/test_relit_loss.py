@@ -83,6 +83,7 @@ def brute_force_loss(params, predict, view, origin, crop):
     return (d * m[None, :, :, None]).sum() / (crop * crop * d.shape[0] * 3), full
 
 
+@pytest.mark.slow
 def test_crop_loss_equals_brute_force(tiny, view):
     """For fixed crops (inside the image and at each border, where the region is zero padded),
     the crop loss equals predicting all pixels, splatting the full image with the public splat,
@@ -104,6 +105,7 @@ def test_crop_loss_equals_brute_force(tiny, view):
     np.testing.assert_allclose(float(got), want, rtol=2e-5)
 
 
+@pytest.mark.slow
 def test_sampled_crops_overlap_the_object(view):
     """Sampled crops always lie inside the image and contain object pixels, and they vary."""
     keys = jax.random.split(jax.random.key(0), 200)
@@ -114,6 +116,7 @@ def test_sampled_crops_overlap_the_object(view):
     assert len({tuple(o) for o in origins}) > 50
 
 
+@pytest.mark.slow
 def test_ground_truth_footprints_give_zero_loss(view):
     """With a predict that returns the true footprint of each pixel (identified by its input
     tile's centre), captures rendered from those footprints give a relit loss ~0 on any crop and
@@ -144,6 +147,7 @@ def test_ground_truth_footprints_give_zero_loss(view):
     assert float(loss(wrong, jax.random.key(0), None)) > 1e-5 * scale
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences(tiny, view, tmp_path):
     """In float64, the relit loss's gradient (through the U-Net and splat's custom VJP) matches
     central finite differences for a random direction in parameter space and for single
@@ -202,6 +206,7 @@ def test_gradient_matches_finite_differences(tiny, view, tmp_path):
         assert abs(analytic - numeric) <= 1e-4 * abs(analytic), pairs
 
 
+@pytest.mark.slow
 def test_relit_term_over_views(tiny, view):
     """make_relit_term picks one view per call: with two identical views it equals relit_loss
     on the view; with views of different shapes (lax.switch) it equals relit_loss on the view
@@ -293,6 +298,7 @@ def test_dense_relit_loss_renders_what_the_tile_path_splats(view):
         rl.make_relit_term([view], k=K + 1, crop=CROP, dense=rl.DenseRelit(model, basis))
 
 
+@pytest.mark.slow
 def test_config_terms_build_the_dense_relit_term(smoke_dataset, full_dots_session):
     """For a dense config (the default model) with ``loss.weights.relit > 0``, config_terms builds
     the relit term on coefficient maps (no tile predictor needed): on the session's view it is
@@ -324,6 +330,7 @@ def optax_norm(tree) -> jax.Array:
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
 
 
+@pytest.mark.slow
 def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session, smoke_dataset):
     """train_and_evaluate with extra_terms={"relit": make_relit_term(...)} and only the relit
     weight > 0 trains through splat: it logs loss/relit, and the relit loss on fixed crops of
@@ -358,6 +365,7 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     assert after < 0.7 * before
 
 
+@pytest.mark.slow
 def test_adaptation_step_lowers_the_relit_loss(tiny, view):
     """Adaptation's training pieces are the trainer's: the relit term that config_terms builds from
     relit_views and config.loss.relit (crop, patterns_per_step) equals make_relit_term's, and

@@ -76,6 +76,7 @@ def test_silhouette_cuts_the_subsurface_light_outside_the_object():
     np.testing.assert_array_equal(f[True][:, :, ~m], f[False][:, :, ~m])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", sorted(sim.PRESETS))
 def test_decoding_recovers_ground_truth_correspondence(preset, tmp_path):
     """For every preset (noisy RGB capture, no dots), decoding recovers the simulator's
@@ -99,6 +100,7 @@ def test_decoding_recovers_ground_truth_correspondence(preset, tmp_path):
     assert not np.any(dec.mask & ~gt["lit"] & gt["mask"])
 
 
+@pytest.mark.slow
 def test_presets_differ():
     """The presets' footprints differ: mean tail fraction (light outside the central 3x3) and
     red/blue spread are distinct between materials."""
@@ -124,6 +126,7 @@ def _session_files(root):
     )
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_and_is_deterministic(tmp_path, rgb_session):
     """An acquisition whose camera fails after 20 frames aborts resumably; rerunning it yields a
     session identical byte for byte to an uninterrupted one (same seed), with no duplicate line
@@ -145,6 +148,7 @@ def test_resume_equals_uninterrupted_and_is_deterministic(tmp_path, rgb_session)
     assert not list(b.rglob("*.partial.*"))
 
 
+@pytest.mark.slow
 def test_noisy_runs_are_deterministic(tmp_path):
     """With sensor noise on, the same seed gives byte-identical frames; another seed does not."""
     kw = dict(preset="leaf", view="back", size="smoke", cfa="RGGB", dots=False, relight=(), progress=False)
@@ -156,6 +160,7 @@ def test_noisy_runs_are_deterministic(tmp_path):
     assert not filecmp.cmp(a / f, c / f, shallow=False)
 
 
+@pytest.mark.slow
 def test_raw_session_is_mosaiced_12_bit():
     """Raw frames are single-channel uint16 mosaics within the 12-bit range with the black level
     as floor (shot + read noise around it)."""

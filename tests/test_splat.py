@@ -110,6 +110,7 @@ def test_adjoint_identity(k):
         assert abs(lhs - rhs) <= 1e-6 * scale
 
 
+@pytest.mark.slow
 def test_linear_in_pattern():
     """splat(F, a w1 + b w2) == a splat(F, w1) + b splat(F, w2); a batch equals its singles and
     jax.vmap over the patterns."""
@@ -167,6 +168,7 @@ def test_ragged_row_blocks(monkeypatch):
         np.testing.assert_allclose(np.asarray(got_g)[2], _gather_loop(f, imgb[2]), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("k", KS)
 def test_gradients_are_the_analytic_ones(k):
     """grad_w <splat(F, w), c> = gather(F, c); grad_F = c[x + d - K//2] w[x]; grad_c <gather(F, c), w>
@@ -302,6 +304,7 @@ _SHARDED_CHECK = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_equals_unsharded():
     """On 4 fake XLA host devices (1-D and 2x2 meshes) the row-sharded splat, gather and their
     gradients equal the single-device results, in both layouts; too few rows per device for the

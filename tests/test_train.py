@@ -16,6 +16,7 @@ from sssjax.jobs.train import mean_footprint_baseline, train_and_evaluate
 from sssjax.io.run import read_metrics
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("parameterisation, bound", [("raw", 0.8), ("energy_shape", 0.9)])
 def test_training_beats_mean_footprint(tmp_path, smoke_dataset, parameterisation, bound):
     """A short smoke training run (150 steps, the paper's random 85:15 split) brings the
