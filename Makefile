@@ -26,7 +26,7 @@ demo-smoke: $(STAMP)
 # one core each. A test file stays on one worker, so its module fixtures are built once;
 # PYTEST_WORKERS=0 runs everything in this process.
 PYTEST_WORKERS ?= 2
-PYTEST := $(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile
+PYTEST := $(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile --durations=15
 
 test: $(STAMP)
 	$(PYTEST) tests
