@@ -150,7 +150,7 @@ def test_later_stages_read_sessions_through_the_datasets_raw_pipeline(tmp_path, 
         with pytest.raises(Opened) as e:
             call()
         assert e.value.args[0] == want, module.__name__
-    monkeypatch.setattr(session_lib, "Session", spy)
+    monkeypatch.setattr(train_lib, "Session", spy)  # the train job's relit term opens the sessions
     c, _ = load_run_config(run)
     c.loss.weights.relit = 1.0
     with pytest.raises(Opened) as e:

@@ -247,12 +247,15 @@ def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
     wts = splat_lib.sample_projector(jnp.asarray(pats), jnp.asarray(corr, jnp.float32))
     frames = jnp.asarray(np.asarray(splat_lib.splat(jnp.asarray(fp), wts)) * rng.uniform(0.8, 1.2, (3, h, w, C)))
     mask = jnp.asarray(view["mask"])
-    g1 = energy_gains(jnp.asarray(fp), wts, frames, mask, iterations=20)
-    g2 = energy_gains_lowrank(coeffs, jnp.asarray(basis), wts, frames, mask, iterations=20)
+    # The same plain CG iterations on both forms of the operator (the default Jacobi preconditioner
+    # reads each form's own diagonal, which differ for this non-orthonormal random basis).
+    cg = dict(iterations=20, solver="cg")
+    g1 = energy_gains(jnp.asarray(fp), wts, frames, mask, **cg)
+    g2 = energy_gains_lowrank(coeffs, jnp.asarray(basis), wts, frames, mask, **cg)
     np.testing.assert_allclose(g2, g1, rtol=1e-3, atol=1e-4)
     # compared inside the mask only (the default at inference), the two forms still agree
-    g3 = energy_gains(jnp.asarray(fp), wts, frames, mask, iterations=20, where=mask)
-    g4 = energy_gains_lowrank(coeffs, jnp.asarray(basis), wts, frames, mask, iterations=20, where=mask)
+    g3 = energy_gains(jnp.asarray(fp), wts, frames, mask, where=mask, **cg)
+    g4 = energy_gains_lowrank(coeffs, jnp.asarray(basis), wts, frames, mask, where=mask, **cg)
     np.testing.assert_allclose(g4, g3, rtol=3e-3, atol=1e-4)  # float32 CG, fewer equations
     assert not np.allclose(g3, g1, atol=1e-4)  # light outside the mask did move the first gains
 
