@@ -395,23 +395,9 @@ def _pcg(normal: Callable, rhs: jax.Array, precond: Callable, iterations: int) -
 
 
 def _cg(normal: Callable, rhs: jax.Array, iterations: int) -> jax.Array:
-    """``iterations`` conjugate-gradient steps on ``normal(x) = rhs`` from ``x = 0``."""
-    x = jnp.zeros_like(rhs)
-    p, rr = rhs, jnp.vdot(rhs, rhs)
-
-    def step(state, _):
-        x, r, p, rr = state
-        q = normal(p)
-        pq = jnp.vdot(p, q)
-        alpha = jnp.where(pq > 0, rr / jnp.where(pq > 0, pq, 1.0), 0.0)
-        x = x + alpha * p
-        r = r - alpha * q
-        rr_new = jnp.vdot(r, r)
-        beta = jnp.where(rr > 0, rr_new / jnp.where(rr > 0, rr, 1.0), 0.0)
-        return (x, r, r + beta * p, rr_new), None
-
-    (x, _, _, _), _ = lax.scan(step, (x, rhs, p, rr), None, length=iterations)
-    return x
+    """``iterations`` conjugate-gradient steps on ``normal(x) = rhs`` from ``x = 0``: :func:`_pcg`
+    with the identity as preconditioner (the same arithmetic, step for step)."""
+    return _pcg(normal, rhs, lambda r: r, iterations)
 
 
 def _solver_diagonal(solver: str, diag: jax.Array) -> jax.Array | None:

@@ -30,7 +30,6 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from sssjax.io.outputs import json_has
 from sssjax.io.space import DiskSpaceError, check_space
 
 FORMAT = "sssjax-footprints/1"
@@ -138,9 +137,10 @@ def check_dataset_folder(out: str | os.PathLike) -> None:
                 "folder, or into an earlier dataset to replace it"
             )
         held = sorted(p.name for p in out.iterdir())
-        ours = json_has(out / "dataset.json", "format") and (
-            json.loads((out / "dataset.json").read_text())["format"] == FORMAT
-        )
+        try:
+            ours = json.loads((out / "dataset.json").read_text()).get("format") == FORMAT
+        except (OSError, ValueError, AttributeError):  # absent, not JSON, or not an object
+            ours = False
         if held and not ours:
             raise DatasetError(
                 f"{out}: holds {held[:5]} but no {FORMAT} dataset.json, so sssjax did not write it; extract "
