@@ -136,6 +136,11 @@ def config_views(config: Any) -> list[str]:
     return list(sim_cfg.train_views) + list(sim_cfg.val_views) + list(sim_cfg.test_views) + list(sim_cfg.unseen_views)
 
 
+def strided_shifts(spacing: int, stride: int) -> list[tuple[int, int]]:
+    """Every ``stride``-th dot shift per axis of a grid of ``spacing`` (``(s_y, s_x)`` pairs)."""
+    return [(y, x) for y in range(0, spacing, stride) for x in range(0, spacing, stride)]
+
+
 def simulate_views(
     config: Any,
     root: str | Path,
@@ -155,7 +160,7 @@ def simulate_views(
     root = Path(root)
     stride = int(config.sim.dot_stride if dot_stride is None else dot_stride)
     m = int(SIZES[str(config.sim.size)]["dot_spacing"])
-    shifts = None if stride == 1 else [(y, x) for y in range(0, m, stride) for x in range(0, m, stride)]
+    shifts = None if stride == 1 else strided_shifts(m, stride)
     paths = []
     for v in config_views(config) if views is None else views:
         obj, view = v.split("/")

@@ -68,8 +68,23 @@ def _add_simulate(sub) -> None:
     from hw import simulate as sim_job
 
     p = sub.add_parser("simulate", help="acquire a session on the virtual rig (with ground truth in gt/)")
-    p.add_argument("--object", required=True, help="object preset: soap, soap2, orange, leaf, marble, printed")
-    p.add_argument("--view", default="front", help="front or back")
+    p.add_argument(
+        "--renderer",
+        choices=("virtual", "mitsuba"),
+        default="virtual",
+        help="virtual: sssjax's own light-transport model; mitsuba: volumetric path tracing in Mitsuba 3"
+        " (pip install 'sssjax[mitsuba]'; docs/capturing.md)",
+    )
+    p.add_argument(
+        "--object",
+        required=True,
+        help="virtual: object preset (soap, soap2, orange, leaf, marble, printed); mitsuba: scene name"
+        " (pair, duo, trio, marble) or a scene .json file",
+    )
+    p.add_argument("--view", default="front", help="virtual: front or back; mitsuba: front, side or back")
+    p.add_argument("--spp", type=_int_at_least(1), default=None, help="mitsuba: samples per pixel per capture")
+    p.add_argument("--truth-spp", type=_int_at_least(1), default=None, help="mitsuba: samples per pixel of gt/expected")
+    p.add_argument("--dot-stride", type=_int_at_least(1), default=1, help="every n-th dot shift per axis")
     p.add_argument("--out", required=True, help="session folder to create or resume")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", default="default", help=f"one of {sorted(sim_job.SIZES)}")
@@ -84,8 +99,34 @@ def _add_simulate(sub) -> None:
     p.add_argument("--relight", nargs="*", default=list(sim_job.DEFAULT_RELIGHT), help="relight patterns to capture")
 
     def run(a):
+        if a.renderer == "mitsuba":
+            from hw import mitsuba_rig
+
+            size = "smoke" if a.smoke else a.size
+            _, spacing = sim_job.sim_config(size)
+            shifts = None if a.dot_stride == 1 else sim_job.strided_shifts(spacing, a.dot_stride)
+            out = mitsuba_rig.simulate_mitsuba(
+                a.out,
+                scene=a.object,
+                view=a.view,
+                seed=a.seed,
+                size=size,
+                cfa=None if a.rgb else "RGGB",
+                dots=not a.no_dots,
+                dot_shifts=shifts,
+                relight=a.relight,
+                noise=not a.noiseless,
+                spp=a.spp,
+                truth_spp=a.truth_spp,
+            )
+            print(f"rendered {a.object}/{a.view} with Mitsuba -> {out} (ground truth in {out / 'gt'})")
+            return
+        if a.spp is not None or a.truth_spp is not None:
+            raise SystemExit("sssjax simulate: --spp and --truth-spp apply to --renderer mitsuba only")
+        _, spacing = sim_job.sim_config("smoke" if a.smoke else a.size)
         out = sim_job.simulate(
             a.out,
+            dot_shifts=None if a.dot_stride == 1 else sim_job.strided_shifts(spacing, a.dot_stride),
             preset=a.object,
             view=a.view,
             seed=a.seed,

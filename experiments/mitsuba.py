@@ -1,0 +1,121 @@
+"""The main job on captures sssjax did not render: Mitsuba 3 scenes (hw/mitsuba_rig.py).
+
+    python experiments/mitsuba.py                    # render, decode, extract, train, evaluate
+    python experiments/mitsuba.py --render-only      # the sessions only (resumable)
+    python experiments/mitsuba.py --smoke            # a few minutes: tiny sample counts, few steps
+
+Views and their roles (scenes in ``hw.mitsuba_rig.SCENES``): training ``pair/front`` and
+``duo/front``; validation ``duo/side`` (every default is chosen on it); test ``pair/back`` (a
+held-out view of trained objects) and ``trio/front`` (held-out objects: a ketchup blob and a
+skin2 soap behind a rough dielectric boundary, neither shape-medium pair trained on). Each session
+is rendered at the virtual rig's ``smoke`` size (64 x 64 camera, 48 x 48 projector, K = 16, dot
+spacing 10) with every second dot shift per axis, ``--spp`` samples per pixel per capture and
+``--truth-spp`` for ``gt/expected``. The pipeline is the demo's (``sssjax.jobs.pipeline``) with the
+base config; the report lands in ``OUT/report`` with the truth columns (noise floor, every method
+against the expected capture). docs/fidelity.md ("Physically based captures") has the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+
+ROLES = {
+    "pair/front": "train",
+    "duo/front": "train",
+    "duo/side": "validation",
+    "pair/back": "heldout_view",
+    "trio/front": "heldout_object",
+}
+
+
+def get_config(smoke: bool = False):
+    import common
+
+    c = common.get_base_config(smoke=smoke)
+    c.sim.size = "smoke"  # 64 x 64 camera: what 2 CPU cores render in minutes per view
+    c.sim.dot_stride = 2
+    c.relight.light_frames = "psp"
+    return c
+
+
+def render(out: Path, *, spp: int, truth_spp: int, relight, progress: bool = True) -> list[str]:
+    from hw.mitsuba_rig import simulate_mitsuba
+    from hw.simulate import sim_config, strided_shifts
+
+    _, spacing = sim_config("smoke")
+    paths = []
+    for v in ROLES:
+        scene, view = v.split("/")
+        t = time.time()
+        path = out / "sessions" / f"{scene}-{view}"
+        simulate_mitsuba(
+            path,
+            scene=scene,
+            view=view,
+            size="smoke",
+            dot_shifts=strided_shifts(spacing, 2),
+            relight=relight,
+            spp=spp,
+            truth_spp=truth_spp,
+            progress=progress,
+        )
+        print(f"  {v}: {time.time() - t:.0f} s -> {path}", flush=True)
+        paths.append(str(path))
+    return paths
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=str(HERE.parent / "runs" / "mitsuba"))
+    ap.add_argument("--spp", type=int, default=256)
+    ap.add_argument("--truth-spp", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=None, help="training steps (default: the base config's)")
+    ap.add_argument("--render-only", action="store_true")
+    ap.add_argument("--smoke", action="store_true", help="4 / 16 spp, the smoke config: minutes")
+    a = ap.parse_args(argv)
+    from sssjax.hostdevices import configure_host_devices
+
+    configure_host_devices()
+    from sssjax.patterns import TEST_PATTERNS
+
+    out = Path(a.out).resolve()
+    config = get_config(smoke=a.smoke)
+    if a.steps is not None:
+        config.train.steps = a.steps
+    spp, truth = (4, 16) if a.smoke else (a.spp, a.truth_spp)
+    t0 = time.time()
+    print(f"[1/5] rendering {len(ROLES)} Mitsuba sessions ({spp} spp, truth {truth} spp) in {out / 'sessions'}")
+    sessions = render(out, spp=spp, truth_spp=truth, relight=list(config.sim.relight if a.smoke else TEST_PATTERNS))
+    print(f"  ({time.time() - t0:.0f} s)")
+    if a.render_only:
+        return
+    from sssjax.jobs.pipeline import run_pipeline
+
+    result = run_pipeline(
+        config,
+        sessions,
+        out,
+        heldout_views=[v for v, r in ROLES.items() if r == "heldout_view"],
+        heldout_objects=sorted({v.split("/")[0] for v, r in ROLES.items() if r == "heldout_object"}),
+        validation_views=[v for v, r in ROLES.items() if r == "validation"],
+        progress=True,
+        t0=t0,
+        first_stage=2,
+        stages=5,
+    )
+    (out / "timing.json").write_text(json.dumps({"seconds": time.time() - t0, "spp": spp, "truth_spp": truth}) + "\n")
+    print(
+        f"report: {out / 'report' / 'report.md'} ({time.time() - t0:.0f} s); roles: {sorted(result['roles'].items())}"
+    )
+
+
+if __name__ == "__main__":
+    main()
