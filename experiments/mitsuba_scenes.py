@@ -1,8 +1,8 @@
 """The main job on captures sssjax did not render: Mitsuba 3 scenes (hw/mitsuba_rig.py).
 
-    python experiments/mitsuba.py                    # render, decode, extract, train, evaluate
-    python experiments/mitsuba.py --render-only      # the sessions only (resumable)
-    python experiments/mitsuba.py --smoke            # a few minutes: tiny sample counts, few steps
+    python experiments/mitsuba_scenes.py                    # render, decode, extract, train, evaluate
+    python experiments/mitsuba_scenes.py --render-only      # the sessions only (resumable)
+    python experiments/mitsuba_scenes.py --smoke            # a few minutes: tiny sample counts, few steps
 
 Views and their roles (scenes in ``hw.mitsuba_rig.SCENES``): training ``pair/front`` and
 ``duo/front``; validation ``duo/side`` (every default is chosen on it); test ``pair/back`` (a
