@@ -606,24 +606,29 @@ def simulate_mitsuba(
     pattern_images = relight_pattern_images(relight, cfg.projector_shape)
     rig = {"backend": "mitsuba", "object": name, "view": view, "seed": seed, "size": size, "noise": noise,
            "sssjax": __import__("sssjax").__version__}  # fmt: skip
-    writer = SessionWriter(out, session_meta(cfg, rig=rig))
     gt = out / "gt"
+    info_path = gt / "gt.json"
+    info = json.loads(info_path.read_text()) if info_path.is_file() else None
+    if info is not None:  # before anything is written: the meshes and frames there are that scene's
+        was = {"view": info.get("view"), "size": info.get("size"), **(info.get("scene") or {})}
+        now = {"view": view, "size": size, **spec.to_dict()}
+        diff = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+        if diff:
+            raise ValueError(
+                f"{info_path}: this session was rendered from another scene ({', '.join(diff)} differ);"
+                " use another --out"
+            )
+    writer = SessionWriter(out, session_meta(cfg, rig=rig))
     meshes = write_meshes(gt, spec, view)
     renderer = MitsubaRenderer(spec, meshes, cfg.camera_shape, cfg.projector_shape)
-    info_path = gt / "gt.json"
-    if info_path.is_file():
-        info = json.loads(info_path.read_text())
-        if info.get("scene") != spec.to_dict() or info.get("view") != view or info.get("size") != size:
-            raise ValueError(
-                f"{info_path}: this session was rendered from another scene, view or size; use another --out"
-            )
+    if info is not None:
         gain = float(info["exposure_gain"])
     else:
         hits = renderer.first_hits()
         gain = exposure_gain(renderer, cfg, hits["lit"], spp=max(16, spec.spp))
     proj = VirtualProjector(cfg)
     camera = MitsubaCamera(renderer, proj, cfg, key=key, gain=gain, spp=spec.spp, noise=noise)
-    if not info_path.is_file():
+    if info is None:
         info = {
             "renderer": "mitsuba",
             "mitsuba_variant": renderer.mi.variant(),

@@ -22,7 +22,11 @@ def has_ground_truth(session_dir: str | Path) -> bool:
 
 
 def read_ground_truth(session_dir: str | Path) -> dict[str, Any]:
-    """Read a simulated session's ``gt/`` back (footprints memory-mapped)."""
+    """Read a simulated session's ``gt/`` back (footprints memory-mapped).
+
+    ``jacobian``, ``albedo`` and ``footprints`` are None where the renderer does not know them (a
+    physically based render, ``hw/mitsuba_rig.py``, has no per-pixel footprints); ``relit`` is then
+    empty."""
     gt = Path(session_dir) / "gt"
     if not (gt / "gt.json").is_file():
         raise FileNotFoundError(f"{gt / 'gt.json'}: missing; this session has no simulator ground truth")
@@ -30,9 +34,11 @@ def read_ground_truth(session_dir: str | Path) -> dict[str, Any]:
     out["correspondence"] = images.read_image(gt / "correspondence.exr").astype(np.float32)
     out["mask"] = images.read_image(gt / "mask.png") > 127
     out["lit"] = images.read_image(gt / "lit.png") > 127
-    out["jacobian"] = images.read_image(gt / "jacobian.exr").astype(np.float32)
-    out["albedo"] = images.read_image(gt / "albedo.exr").astype(np.float32)
-    out["footprints"] = np.load(gt / "footprints.npy", mmap_mode="r")
+    for name in ("jacobian", "albedo"):
+        path = gt / f"{name}.exr"
+        out[name] = images.read_image(path).astype(np.float32) if path.is_file() else None
+    path = gt / "footprints.npy"
+    out["footprints"] = np.load(path, mmap_mode="r") if path.is_file() else None
     out["relit"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "relit").glob("*.exr"))}
     out["expected"] = {p.stem: images.read_image(p).astype(np.float32) for p in sorted((gt / "expected").glob("*.exr"))}
     return out

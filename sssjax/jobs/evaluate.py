@@ -355,7 +355,7 @@ def evaluate_view(
     relit_all: dict[str, np.ndarray] = {m: np.asarray(fn(pats), np.float32) for m, fn in (image_methods or {}).items()}
     for method, fn in predictors.items():
         relit_all[method] = relight_view(fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
-    if gt is not None and gt["footprints"].shape[2] == k:
+    if gt is not None and gt["footprints"] is not None and gt["footprints"].shape[2] == k:
         fp = jnp.asarray(np.asarray(gt["footprints"], np.float32))
         relit_all["ceiling_truth"] = np.asarray(
             relight_unstreamed(fp, jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"]), jnp.asarray(pats))
