@@ -14,7 +14,9 @@ ordinary ``sssjax-session/1`` folder, resumable frame by frame (docs/capturing.m
 Geometry (millimetres): the table is the plane ``z = 0``; the camera looks straight down from
 ``distance_mm`` with a field of ``field_mm`` across its width; the projector sits ``baseline``
 times the distance to the side (+x) and looks at the field's centre, its field ``projector_margin``
-times wider than the camera's. Objects sit on the table.
+times wider than the camera's (1.5: a projector pixel covers about two camera pixels, as on the
+paper's rig and the virtual one, so a dot grid of spacing 10 keeps dots 20 px apart). Objects sit
+on the table.
 
 ``gt/`` holds what the renderer knows (read by :mod:`sssjax.io.ground_truth`):
 
@@ -78,6 +80,10 @@ MEDIA: dict[str, dict[str, Any]] = {
 }
 BOUNDARIES = ("matched", "smooth", "rough")
 SHAPES = ("blob", "soap", "slab", "sphere")
+# The object mask of a scene on a lit table (session.json's "mask"): the global-fraction floor
+# chosen on the validation view duo/side against gt/mask (docs/fidelity.md, "Physically based
+# captures").
+LIT_TABLE_MASK = {"min_global_fraction": 0.2}
 # The camera's yaw of every object about its own vertical axis, per view (degrees).
 VIEWS = {"front": 0.0, "side": 90.0, "back": 180.0}
 
@@ -133,7 +139,7 @@ class MitsubaScene:
     distance_mm: float = 300.0
     field_mm: float = 60.0
     baseline: float = 0.2
-    projector_margin: float = 1.1
+    projector_margin: float = 1.5
     defocus: float = 0.0
     spp: int = 64
     truth_spp: int = 512
@@ -618,7 +624,10 @@ def simulate_mitsuba(
                 f"{info_path}: this session was rendered from another scene ({', '.join(diff)} differ);"
                 " use another --out"
             )
-    writer = SessionWriter(out, session_meta(cfg, rig=rig))
+    meta = session_meta(cfg, rig=rig)
+    if spec.table > 0:  # a lit table: the object mask needs the global light (docs/design.md, session.json)
+        meta["mask"] = dict(LIT_TABLE_MASK)
+    writer = SessionWriter(out, meta)
     meshes = write_meshes(gt, spec, view)
     renderer = MitsubaRenderer(spec, meshes, cfg.camera_shape, cfg.projector_shape)
     if info is not None:

@@ -4,8 +4,10 @@ projector illumination").
 
 The built-in mask thresholds the projector light a pixel received, ``2A - black`` (direct +
 global of the high-frequency fringes minus what the black frames show), against a fraction of
-its high percentile, requires modulation ``B`` above a floor, cleans the result with a
-morphological opening and closing, and keeps the largest connected components. It is NumPy +
+its high percentile, requires modulation ``B`` above a floor, optionally a global fraction
+``G / (D + G)`` above a floor (a lit background: ``MaskConfig.min_global_fraction``, set per
+session in ``session.json``'s ``mask``), cleans the result with a morphological opening and
+closing, and keeps the largest connected components. It is NumPy +
 OpenCV on small boolean maps (not differentiated, not jitted).
 
 The paper uses Segment Anything instead; :func:`sam_mask` is an optional adapter that runs only
@@ -16,8 +18,10 @@ downloaded.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -34,6 +38,35 @@ class MaskConfig:
     close_px: int = 2  # radius of the closing (fills pinholes)
     keep_components: int = 1  # largest connected components kept
     min_component_fraction: float = 0.01  # components smaller than this share of the image are dropped
+    # A lit background (a real table is not dark) receives as much light as the object; what sets a
+    # scattering object apart is its global light. > 0: a pixel must have at least this global
+    # fraction G / (D + G) = 1 - B / A (both averaged over `global_window` px) to be on the object.
+    min_global_fraction: float = 0.0
+    global_window: int = 5
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str) -> "MaskConfig":
+        """A MaskConfig from a JSON object of its fields (e.g. ``session.json``'s ``mask``), each
+        checked; an unknown key or a bad value is an error naming ``where`` and the key."""
+        if not isinstance(d, dict):
+            raise ValueError(f"{where}: expected an object of mask settings, got {type(d).__name__}")
+        fields = {f.name: f.type for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(fields))
+        if unknown:
+            raise ValueError(f"{where}: unknown mask settings {unknown}; known: {sorted(fields)}")
+        for key, v in d.items():
+            integer = key in ("open_px", "close_px", "keep_components", "global_window")
+            ok = isinstance(v, int) if integer else isinstance(v, (int, float)) and math.isfinite(v)
+            if isinstance(v, bool) or not ok or v < 0 or (key.endswith("fraction") and v > 1):
+                want = (
+                    "an integer >= 0"
+                    if integer
+                    else "a number from 0 to 1"
+                    if key.endswith("fraction")
+                    else "a number >= 0"
+                )
+                raise ValueError(f"{where}.{key}: expected {want}, got {v!r}")
+        return cls(**d)
 
 
 def _disk(r: int) -> np.ndarray:
@@ -74,6 +107,11 @@ def object_mask(
     high = float(np.percentile(light, 99)) if light.size else 0.0
     thresh = max(config.min_light, config.light_fraction * high)
     m = (light > thresh) & (mod > config.min_modulation)
+    if config.min_global_fraction > 0:
+        win = (max(1, config.global_window),) * 2
+        a = cv2.blur(0.5 * light, win)  # A less the black frame's share
+        frac = 1.0 - cv2.blur(mod, win) / np.maximum(a, 1e-9)
+        m &= frac >= config.min_global_fraction
     m8 = m.astype(np.uint8)
     if config.open_px > 0:
         m8 = cv2.morphologyEx(m8, cv2.MORPH_OPEN, _disk(config.open_px))

@@ -157,6 +157,13 @@ def validate_meta(meta: Mapping[str, Any], path: Path) -> None:
             )
     if any(float(b) >= float(white) for b in blacks):
         raise SessionError(f"{path}: camera.black_level {black} must be below white_level {white}")
+    if "mask" in meta:
+        from sssjax.mask import MaskConfig
+
+        try:
+            MaskConfig.from_dict(meta["mask"], f"{path}: mask")
+        except ValueError as e:
+            raise SessionError(str(e)) from None
 
 
 def validate_record(rec: Mapping[str, Any], where: str) -> None:
@@ -367,6 +374,14 @@ class Session:
             method=self.pipeline.demosaic,
         )
         return np.asarray(out, np.float32)
+
+    def mask_config(self):
+        """The object mask's settings for this session (:class:`sssjax.mask.MaskConfig`): the
+        defaults, with ``session.json``'s optional ``mask`` object over them (e.g.
+        ``{"min_global_fraction": 0.2}`` where the background is lit)."""
+        from sssjax.mask import MaskConfig
+
+        return MaskConfig.from_dict(self.meta.get("mask", {}), f"{self.root / 'session.json'}: mask")
 
     def black_frame(self) -> np.ndarray | None:
         """The mean of the session's black frames ``(H, W, 3)`` (ambient light), or None when it has

@@ -44,7 +44,8 @@ class DecodeConfig:
     saturation: float = 0.98
     order_tolerance: float = 0.3
     max_ratio: float = 8.0
-    mask: masks.MaskConfig = masks.MaskConfig()
+    # None: the session's (``session.json``'s ``mask`` over the MaskConfig defaults, Session.mask_config)
+    mask: masks.MaskConfig | None = None
 
     def __post_init__(self):
         # Checked where the thresholds are set, before any frame is read: a NaN threshold used
@@ -148,14 +149,15 @@ def _decode(session: Session, config: DecodeConfig) -> DecodeResult:
     glob = np.asarray(0.5 * (glob[0] + glob[1]))
     mask = np.asarray(dec.mask)
     black = session.black_frame()
-    obj = masks.object_mask(0.5 * (direct + glob), 0.5 * direct, black=black, valid=mask, config=config.mask)
+    mask_cfg = config.mask if config.mask is not None else session.mask_config()
+    obj = masks.object_mask(0.5 * (direct + glob), 0.5 * direct, black=black, valid=mask, config=mask_cfg)
     h, w = session.camera_shape
     summary = {
         "session": str(session.root),
         "camera": {"height": h, "width": w, "cfa": session.cfa},
         "projector": {"height": hp, "width": wp},
         "levels": {d: [dataclasses.asdict(lv) for lv in levels[d]] for d in levels},
-        "config": dataclasses.asdict(config),
+        "config": dataclasses.asdict(dataclasses.replace(config, mask=mask_cfg)),
         "valid_fraction": float(mask.mean()),
         "object_fraction": float(obj.mean()),
         "order_errors": int(np.asarray(dec.order_error).sum()),
