@@ -80,10 +80,11 @@ MEDIA: dict[str, dict[str, Any]] = {
 }
 BOUNDARIES = ("matched", "smooth", "rough")
 SHAPES = ("blob", "soap", "slab", "sphere")
-# The object mask of a scene on a lit table (session.json's "mask"): the global-fraction floor
-# chosen on the validation view duo/side against gt/mask (docs/fidelity.md, "Physically based
-# captures").
-LIT_TABLE_MASK = {"min_global_fraction": 0.2}
+# The object mask of a scene on a lit table (session.json's "mask", with keep_components = the
+# number of objects): a global-fraction floor and a low light floor (a strongly absorbing object,
+# chicken1, is darker than the table), chosen on the validation view duo/side against gt/mask:
+# IoU 0.92, against 0.20 with the defaults (docs/fidelity.md, "Physically based captures").
+LIT_TABLE_MASK = {"min_global_fraction": 0.2, "light_fraction": 0.1}
 # The camera's yaw of every object about its own vertical axis, per view (degrees).
 VIEWS = {"front": 0.0, "side": 90.0, "back": 180.0}
 
@@ -626,7 +627,7 @@ def simulate_mitsuba(
             )
     meta = session_meta(cfg, rig=rig)
     if spec.table > 0:  # a lit table: the object mask needs the global light (docs/design.md, session.json)
-        meta["mask"] = dict(LIT_TABLE_MASK)
+        meta["mask"] = dict(LIT_TABLE_MASK, keep_components=len(spec.objects))
     writer = SessionWriter(out, meta)
     meshes = write_meshes(gt, spec, view)
     renderer = MitsubaRenderer(spec, meshes, cfg.camera_shape, cfg.projector_shape)
