@@ -626,6 +626,7 @@ def simulate_mitsuba(
                 " use another --out"
             )
     meta = session_meta(cfg, rig=rig)
+    meta["projector"]["pixels"] = "box"  # the emitter's texture is looked up nearest (docs/design.md)
     if spec.table > 0:  # a lit table: the object mask needs the global light (docs/design.md, session.json)
         meta["mask"] = dict(LIT_TABLE_MASK, keep_components=len(spec.objects))
     writer = SessionWriter(out, meta)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from sssjax.splat import sample_projector
+from sssjax.splat import projector_light
 
 
 def fft_size(n: int) -> int:
@@ -112,14 +112,20 @@ def splat_lowrank(coeffs: jax.Array, basis: jax.Array, weights: jax.Array) -> ja
 
 @jax.jit
 def relight_planar(
-    coeffs_p: jax.Array, basis: jax.Array, correspondence: jax.Array, mask: jax.Array, patterns: jax.Array
+    coeffs_p: jax.Array,
+    basis: jax.Array,
+    correspondence: jax.Array,
+    mask: jax.Array,
+    patterns: jax.Array,
+    extent: jax.Array | None = None,
 ) -> jax.Array:
     """:func:`relight_lowrank` of planar coefficients ``(R + 1, C, H, W)``, each pattern sampled
     and masked inside the loop: the memory of a full-resolution view is the coefficients, the
-    basis' spectra, the output and one pattern's transforms. Returns ``(P, H, W, C)``."""
+    basis' spectra, the output and one pattern's transforms. Returns ``(P, H, W, C)``.
+    ``extent``: box projector pixels (:func:`sssjax.splat.projector_light`); None: bilinear."""
     corr = jnp.where(mask[..., None], correspondence, jnp.nan)
     return _splat_planar(
-        coeffs_p, basis, lambda i: sample_projector(patterns[i][None], corr)[0], patterns.shape[0], mask
+        coeffs_p, basis, lambda i: projector_light(patterns[i][None], corr, extent)[0], patterns.shape[0], mask
     )
 
 

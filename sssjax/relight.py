@@ -60,6 +60,7 @@ def relight_streamed(
     band_rows: int = 16,
     batch: int = 512,
     progress: Callable[[int, int], None] | None = None,
+    extent: jax.Array | None = None,
 ) -> np.ndarray:
     """Relight a view with ``P`` patterns, streaming footprints band by band.
 
@@ -71,6 +72,8 @@ def relight_streamed(
       energy: ``(H, W, C)`` measured energy per pixel in model units, or None (raw models).
       correspondence: ``(H, W, 2)``; mask: ``(H, W)`` the pixels to relight.
       patterns: ``(P, Hp, Wp, C)`` linear projector images.
+      extent: ``(H, W)`` camera pixel sides in projector px for box projector pixels
+        (:func:`sssjax.splat.projector_light`), or None (bilinear).
 
     Returns ``(P, H, W, C)`` float32 relit images (in the model's units).
     """
@@ -96,7 +99,10 @@ def relight_streamed(
             out = _predict_batch(predict, inputs, energy, chunk + [r0, 0], k=k, batch=batch, channels=c)
             tiles[chunk[:, 0] * w + chunk[:, 1]] = out
         band_corr = jnp.full((band_rows, w, 2), jnp.nan).at[:rows].set(corr[r0 : r0 + rows])
-        weights = splat_lib.sample_projector(patterns, band_corr, fill=0.0)
+        band_ext = (
+            None if extent is None else jnp.ones((band_rows, w)).at[:rows].set(jnp.asarray(extent)[r0 : r0 + rows])
+        )
+        weights = splat_lib.projector_light(patterns, band_corr, band_ext, fill=0.0)
         strip = splat_lib.splat_rows(jnp.asarray(tiles.reshape(band_rows, w, k, k, c)), weights)
         frame[:, r0 : r0 + band_rows + k - 1] += np.asarray(strip)[:, : min(band_rows + k - 1, h + k - 1 - r0)]
         if progress is not None:

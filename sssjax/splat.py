@@ -50,6 +50,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -638,4 +639,86 @@ def sample_projector(pattern: jax.Array, correspondence: jax.Array, *, fill: flo
     top = at(y0, x0) * (1 - fx) + at(y0, x1) * fx
     bottom = at(y1, x0) * (1 - fx) + at(y1, x1) * fx
     value = top * (1 - fy) + bottom * fy
+    return jnp.where(inside[..., None], value, jnp.asarray(fill, dtype))
+
+
+def projector_light(
+    pattern: jax.Array, correspondence: jax.Array, extent: jax.Array | None = None, *, fill: float = 0.0
+) -> jax.Array:
+    """``w_x``: :func:`sample_projector` (bilinear, the paper's) where ``extent`` is None, else
+    :func:`sample_projector_box` (a projector of box pixels seen by camera pixels ``extent``
+    projector px wide; docs/fidelity.md, "Physically based captures")."""
+    if extent is None:
+        return sample_projector(pattern, correspondence, fill=fill)
+    return sample_projector_box(pattern, correspondence, extent, fill=fill)
+
+
+def pixel_extent(correspondence: np.ndarray, mask: np.ndarray, window: int = 5) -> np.ndarray:
+    """Each camera pixel's side in projector px, ``sqrt|det d pi / d x|`` ``(H, W)``, from a
+    decoded correspondence ``(H, W, 2)`` averaged over ``window`` px inside ``mask`` (the decode's
+    noise would otherwise dominate the finite differences); the median elsewhere."""
+    import cv2
+
+    m = (np.asarray(mask, bool) & np.all(np.isfinite(correspondence), -1)).astype(np.float32)
+    c = np.where(m[..., None] > 0, correspondence, 0.0).astype(np.float32)
+    wsum = cv2.blur(m, (window, window))
+    smooth = (
+        np.stack([cv2.blur(c[..., i] * m, (window, window)) for i in range(2)], -1) / np.maximum(wsum, 1e-6)[..., None]
+    )
+    gy, gx = np.gradient(smooth, axis=0), np.gradient(smooth, axis=1)
+    ext = np.sqrt(np.abs(gx[..., 0] * gy[..., 1] - gx[..., 1] * gy[..., 0]))
+    ok = (wsum > 0.99) & np.isfinite(ext) & (ext > 0)
+    med = float(np.median(ext[ok])) if ok.any() else 1.0
+    return np.where(ok, ext, med).astype(np.float32)
+
+
+def _box_taps(x: jax.Array, a: jax.Array, n: int) -> tuple[list[jax.Array], list[jax.Array]]:
+    """Indices and weights of the projector pixels (boxes ``[j - 1/2, j + 1/2)``) that the interval
+    ``[x - a/2, x + a/2]`` covers, per unit length, for ``0 < a <= 1``: the centre pixel and its
+    neighbours (at most one of the two has weight), clamped to ``[0, n)``."""
+    j = jnp.floor(x + 0.5)
+    c = x - j  # in [-1/2, 1/2)
+    right = jnp.maximum(0.0, c + 0.5 * a - 0.5) / a
+    left = jnp.maximum(0.0, 0.5 * a - 0.5 - c) / a
+    ji = j.astype(jnp.int32)
+    idx = [jnp.clip(ji + d, 0, n - 1) for d in (-1, 0, 1)]
+    return idx, [left, 1.0 - left - right, right]
+
+
+def sample_projector_box(
+    pattern: jax.Array, correspondence: jax.Array, extent: jax.Array | float, *, fill: float = 0.0
+) -> jax.Array:
+    """Projector light over each camera pixel's patch, for a projector of box pixels (a DLP's):
+    ``w_x`` is the mean of the piecewise-constant pattern over the square of side ``extent``
+    (projector px) centred at ``pi(x)``, taken per axis. ``extent = 1`` is exactly
+    :func:`sample_projector` (bilinear interpolation is the box pixel averaged over one projector
+    pixel); where the camera is finer than the projector (``extent < 1``, e.g.
+    ``sqrt|det d pi / d x|``, 0.5 on the paper's rig) edges are sharper than bilinear makes them.
+    Extents above 1 are clamped to 1.
+
+    Args:
+      pattern: ``(Hp, Wp, C)`` or ``(P, Hp, Wp, C)``.
+      correspondence: ``(H, W, 2)`` ``(x_p, y_p)``; NaN or outside the projector gets ``fill``.
+      extent: a scalar or ``(H, W)``: the camera pixel's side in projector px.
+
+    Returns:
+      ``(H, W, C)`` or ``(P, H, W, C)``. Differentiable in ``pattern``.
+    """
+    if pattern.ndim not in (3, 4):
+        raise ValueError(f"pattern: expected (Hp, Wp, C) or (P, Hp, Wp, C), got shape {tuple(pattern.shape)}")
+    if correspondence.ndim != 3 or correspondence.shape[-1] != 2:
+        raise ValueError(f"correspondence: expected (H, W, 2), got shape {tuple(correspondence.shape)}")
+    hp, wp = pattern.shape[-3], pattern.shape[-2]
+    dtype = jnp.result_type(pattern.dtype, jnp.float32)
+    xp = correspondence[..., 0].astype(jnp.float32)
+    yp = correspondence[..., 1].astype(jnp.float32)
+    inside = (xp >= -0.5) & (xp < wp - 0.5) & (yp >= -0.5) & (yp < hp - 0.5)  # False for NaN
+    a = jnp.clip(jnp.broadcast_to(jnp.asarray(extent, jnp.float32), xp.shape), 1e-3, 1.0)
+    a = jnp.where(jnp.isfinite(a), a, 1.0)
+    xi, wx = _box_taps(jnp.where(inside, xp, 0.0), a, wp)
+    yi, wy = _box_taps(jnp.where(inside, yp, 0.0), a, hp)
+    pat = jnp.asarray(pattern, dtype)
+    value = sum(
+        pat[..., yi[r], xi[q], :] * (wy[r] * wx[q])[..., None].astype(dtype) for r in range(3) for q in range(3)
+    )
     return jnp.where(inside[..., None], value, jnp.asarray(fill, dtype))

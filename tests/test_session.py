@@ -180,3 +180,21 @@ def test_black_above_white_refused(tmp_path):
     meta["camera"].update(black_level=5000, white_level=4095)
     with pytest.raises(SessionError, match="black_level 5000 must be below white_level 4095"):
         SessionWriter(tmp_path / "s", meta)
+
+
+def test_projector_pixels_are_bilinear_or_box(tmp_path):
+    """session.json's projector.pixels is read back ("bilinear" when absent, "box" when said) and
+    any other value is refused naming the key and the choices, before the folder is created."""
+    meta = json.loads(json.dumps(META))
+    assert Session(_write_empty(tmp_path / "a", meta)).projector_pixels == "bilinear"
+    meta["projector"]["pixels"] = "box"
+    assert Session(_write_empty(tmp_path / "b", meta)).projector_pixels == "box"
+    meta["projector"]["pixels"] = "gaussian"
+    with pytest.raises(SessionError, match=r"projector.pixels: expected one of \('bilinear', 'box'\), got 'gaussian'"):
+        SessionWriter(tmp_path / "c", meta)
+    assert not (tmp_path / "c").exists()
+
+
+def _write_empty(root, meta):
+    SessionWriter(root, meta)
+    return root

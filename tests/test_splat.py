@@ -365,3 +365,29 @@ def test_splat_rows_keeps_the_light_leaving_the_rows():
                     if 0 <= col < w:
                         want[:, y + dy, col] += f[y, x, dy, dx] * wts[:, y, x]
     np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def test_box_pixel_sampling_is_the_mean_of_the_box_pixels_over_the_camera_pixel():
+    """sample_projector_box equals a brute-force mean of the piecewise-constant projector image
+    (pixel j covers [j - 1/2, j + 1/2), edges replicated) over a square of side ``extent`` around
+    each correspondence, 201 x 201 points; at extent 1 it is the bilinear sample_projector."""
+    from sssjax.splat import sample_projector, sample_projector_box
+
+    rng = np.random.default_rng(3)
+    pat = rng.uniform(size=(6, 7, 3)).astype(np.float32)
+    corr = np.stack([rng.uniform(-0.5, 6.49, (4, 5)), rng.uniform(-0.5, 5.49, (4, 5))], -1).astype(np.float32)
+    ext = rng.uniform(0.2, 1.0, (4, 5)).astype(np.float32)
+    got = np.asarray(sample_projector_box(jnp.asarray(pat), jnp.asarray(corr), jnp.asarray(ext)))
+    t = (np.arange(201) / 200.0 - 0.5)[:, None]
+    for y in range(4):
+        for x in range(5):
+            xs = corr[y, x, 0] + ext[y, x] * t
+            ys = corr[y, x, 1] + ext[y, x] * t
+            ix = np.clip(np.floor(xs + 0.5).astype(int), 0, 6)[:, 0]
+            iy = np.clip(np.floor(ys + 0.5).astype(int), 0, 5)[:, 0]
+            want = pat[iy][:, ix].mean((0, 1))
+            np.testing.assert_allclose(got[y, x], want, atol=6e-3)
+    bil = np.asarray(sample_projector(jnp.asarray(pat), jnp.asarray(corr)))
+    np.testing.assert_allclose(
+        np.asarray(sample_projector_box(jnp.asarray(pat), jnp.asarray(corr), 1.0)), bil, atol=1e-6
+    )

@@ -128,6 +128,11 @@ def _check_dims(meta: Mapping[str, Any], key: str, path: Path) -> tuple[int, int
     return h, w
 
 
+# How a projector pixel's light reaches a camera pixel: "bilinear" (the paper's interpolation, the
+# virtual rig's model) or "box" (a DLP's square pixels averaged over the camera pixel's patch).
+PROJECTOR_PIXELS = ("bilinear", "box")
+
+
 def validate_meta(meta: Mapping[str, Any], path: Path) -> None:
     """Check a session.json object: format version, camera and projector sizes, levels, cfa."""
     if not isinstance(meta, Mapping):
@@ -137,6 +142,9 @@ def validate_meta(meta: Mapping[str, Any], path: Path) -> None:
         raise SessionError(f"{path}: unknown format version {fmt!r}, expected {FORMAT!r}")
     _check_dims(meta, "camera", path)
     _check_dims(meta, "projector", path)
+    pixels = meta["projector"].get("pixels", "bilinear")
+    if pixels not in PROJECTOR_PIXELS:
+        raise SessionError(f"{path}: projector.pixels: expected one of {PROJECTOR_PIXELS}, got {pixels!r}")
     cam = meta["camera"]
     cfa = cam.get("cfa")
     if cfa is not None:
@@ -374,6 +382,11 @@ class Session:
             method=self.pipeline.demosaic,
         )
         return np.asarray(out, np.float32)
+
+    @property
+    def projector_pixels(self) -> str:
+        """``session.json``'s ``projector.pixels``: ``"bilinear"`` (default) or ``"box"``."""
+        return str(self.meta["projector"].get("pixels", "bilinear"))
 
     def mask_config(self):
         """The object mask's settings for this session (:class:`sssjax.mask.MaskConfig`): the

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sssjax import color, footprints as fp_extract, metrics
+from sssjax import color, footprints as fp_extract, metrics, splat as splat_lib
 from sssjax.io import images
 from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern, refuse_output_in_session
 from sssjax.io.run import load_run_meta, restore_run, run_basis
@@ -161,7 +161,6 @@ def gain_captures(
     """What the energy gains fit: the view's light captures (:func:`sssjax.jobs.extract.view_light_captures`)
     ``(E, H, W, 3)`` in the projector's colour basis (the R/G/B cross-talk undone) and target units
     (``scale``), and their patterns sampled at each masked pixel's correspondence ``(E, H, W, 3)``."""
-    from sssjax import splat as splat_lib
     from sssjax.jobs.extract import view_light_captures
 
     mask = view["mask"]
@@ -169,8 +168,15 @@ def gain_captures(
     if crosstalk is not None:
         captures = captures @ np.linalg.inv(crosstalk).T.astype(np.float32)
     corr = np.where(mask[..., None], view["correspondence"], np.nan)
-    w = splat_lib.sample_projector(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32))
+    w = splat_lib.projector_light(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32), view_extent(view))
     return jnp.asarray(captures * scale, jnp.float32), w
+
+
+def view_extent(view: dict[str, Any]) -> jax.Array | None:
+    """The view's camera-pixel extent in projector px where its projector has box pixels
+    (``view["extent"]``, :func:`view_inputs`), else None (bilinear sampling)."""
+    ext = view.get("extent")
+    return None if ext is None else jnp.asarray(ext, jnp.float32)
 
 
 def refined_coefficients(
@@ -235,6 +241,7 @@ def lowrank_relighter(
     planar = jax.jit(to_planar)(coeffs)
     corr = jnp.asarray(view["correspondence"], jnp.float32)
     mask = jnp.asarray(view["mask"])
+    extent = view_extent(view)
 
     def relight_fn(patterns):
         pats = np.asarray(patterns, np.float32)
@@ -244,16 +251,21 @@ def lowrank_relighter(
             n = len(part)
             if n < chunk:
                 part = np.concatenate([part, np.zeros((chunk - n,) + part.shape[1:], np.float32)])
-            out.append(np.asarray(relight_planar(planar, basis, corr, mask, jnp.asarray(part)))[:n])
+            out.append(np.asarray(relight_planar(planar, basis, corr, mask, jnp.asarray(part), extent))[:n])
         return np.concatenate(out) / scale
 
     return relight_fn
 
 
-def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> dict[str, np.ndarray]:
+def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> dict[str, Any]:
     """What relighting needs of a view: HF input image, measured light, correspondence, mask,
-    the black frame."""
+    the black frame; ``extent`` (each camera pixel's side in projector px,
+    :func:`sssjax.splat.pixel_extent`) where the session's projector has box pixels
+    (``session.json``: ``projector.pixels = "box"``), else None."""
     dec = decode_session(session, decode_cfg)
+    extent = None
+    if session.projector_pixels == "box":
+        extent = splat_lib.pixel_extent(dec.correspondence, dec.mask)
     hf = session.high_frequency_frames()
     black = session.black_frame()
     black = np.zeros_like(hf[0]) if black is None else black
@@ -265,6 +277,7 @@ def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> 
         "black": black,
         "direct": dec.direct,
         "global": dec.global_,
+        "extent": extent,
     }
 
 
@@ -287,6 +300,7 @@ def relight_view(
         k=k,
         band_rows=band_rows,
         batch=batch,
+        extent=view_extent(view),
     )
     return out / target_scale
 
