@@ -7,12 +7,14 @@
 Views and their roles (scenes in ``hw.mitsuba_rig.SCENES``): training ``pair/front`` and
 ``duo/front``; validation ``duo/side`` (every default is chosen on it); test ``pair/back`` (a
 held-out view of trained objects) and ``trio/front`` (held-out objects: a ketchup blob and a
-skin2 soap behind a rough dielectric boundary, neither shape-medium pair trained on). Each session
-is rendered at the virtual rig's ``smoke`` size (64 x 64 camera, 48 x 48 projector, K = 16, dot
-spacing 10) with every second dot shift per axis, ``--spp`` samples per pixel per capture and
-``--truth-spp`` for ``gt/expected``. The pipeline is the demo's (``sssjax.jobs.pipeline``) with the
-base config; the report lands in ``OUT/report`` with the truth columns (noise floor, every method
-against the expected capture). docs/fidelity.md ("Physically based captures") has the numbers.
+skin2 soap behind a rough dielectric boundary, neither shape-medium pair trained on). Each
+session is rendered at the virtual rig's ``smoke`` size (64 x 64 camera, 48 x 48 projector,
+K = 16) with dot spacing 12, not the smoke size's 10 (dots 10 projector px apart land only 15.4
+camera px apart on the object sides that face the projector, less than K), every second dot
+shift per axis, ``--spp`` samples per pixel per capture and ``--truth-spp`` for ``gt/expected``.
+The pipeline is the demo's (``sssjax.jobs.pipeline``) with the base config; the report lands in
+``OUT/report`` with the truth columns (noise floor, every method against the expected capture).
+docs/fidelity.md ("Physically based captures") has the numbers.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
+DOT_SPACING = 12
 ROLES = {
     "pair/front": "train",
     "duo/front": "train",
@@ -48,9 +51,9 @@ def get_config(smoke: bool = False):
 
 def render(out: Path, *, spp: int, truth_spp: int, relight, progress: bool = True) -> list[str]:
     from hw.mitsuba_rig import simulate_mitsuba
-    from hw.simulate import sim_config, strided_shifts
+    from hw.simulate import strided_shifts
 
-    _, spacing = sim_config("smoke")
+    spacing = DOT_SPACING
     paths = []
     for v in ROLES:
         scene, view = v.split("/")
@@ -61,6 +64,7 @@ def render(out: Path, *, spp: int, truth_spp: int, relight, progress: bool = Tru
             scene=scene,
             view=view,
             size="smoke",
+            dot_spacing=spacing,
             dot_shifts=strided_shifts(spacing, 2),
             relight=relight,
             spp=spp,
@@ -72,6 +76,73 @@ def render(out: Path, *, spp: int, truth_spp: int, relight, progress: bool = Tru
     return paths
 
 
+def box_pixel_table(out: Path) -> str:
+    """Where bilinear projector sampling loses dB: on the lit table around the objects (diffuse,
+    direct light only, away from the objects' spill), each relight pattern's expected capture
+    against the white one times the pattern sampled at the true correspondence, bilinearly
+    (:func:`sssjax.splat.sample_projector`) and as box pixels averaged over the camera pixel
+    (:func:`sssjax.splat.sample_projector_box`, extent ``sqrt|det J|`` of the true correspondence)."""
+    import cv2
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sssjax import patterns
+    from sssjax.io.ground_truth import read_ground_truth
+    from sssjax.splat import pixel_extent, sample_projector, sample_projector_box
+
+    rows = ["| view | pattern | table px | bilinear (dB) | box (dB) |", "|---|---|---|---|---|"]
+    for v in ROLES:
+        gt = read_ground_truth(out / "sessions" / v.replace("/", "-"))
+        corr, lit, obj = gt["correspondence"], gt["lit"], gt["mask"]
+        ext = pixel_extent(corr, lit)
+        near = cv2.dilate(obj.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        table = lit & ~near
+        e = gt["expected"]
+        white = e["white"] - e["black"]
+        hp, wp = gt["info"]["config"]["projector_shape"]
+        pats = patterns.relight_test_patterns(hp, wp)
+        for n in [k for k in e if k in pats]:
+            want = (e[n] - e["black"])[table]
+            peak = float(np.percentile(want, 99.5))
+            db = []
+            for w in (
+                sample_projector(jnp.asarray(pats[n]), jnp.asarray(corr)),
+                sample_projector_box(jnp.asarray(pats[n]), jnp.asarray(corr), jnp.asarray(ext)),
+            ):
+                err = (white * np.asarray(w))[table] - want
+                db.append(10 * np.log10(peak**2 / np.mean(err**2)))
+            rows.append(f"| {v} | {n} | {int(table.sum())} | {db[0]:.2f} | {db[1]:.2f} |")
+    return "\n".join(rows) + "\n"
+
+
+def mask_table(out: Path, view: str = "duo/side") -> str:
+    """The decoded object mask against ``gt/mask`` on ``view`` (the validation view) for the
+    defaults and for global-fraction floors: what ``hw.mitsuba_rig.LIT_TABLE_MASK`` was chosen by."""
+
+    from sssjax.io import images
+    from sssjax.io.session import RawPipeline, Session
+    from sssjax.jobs.decode import DecodeConfig, decode_session
+    from sssjax.mask import MaskConfig
+
+    root = out / "sessions" / view.replace("/", "-")
+    s = Session(root, pipeline=RawPipeline(demosaic="malvar2004"))
+    gm = images.read_image(root / "gt" / "mask.png") > 127
+    rows = ["| mask settings | IoU | table in mask | object missed |", "|---|---|---|---|"]
+    variants = [("defaults", MaskConfig())] + [
+        (f"global >= {g}, light >= {lf} x p99, 2 components",
+         MaskConfig(min_global_fraction=g, light_fraction=lf, keep_components=2))
+        for lf in (0.4, 0.1)
+        for g in (0.1, 0.15, 0.2, 0.25)
+    ]  # fmt: skip
+    for label, cfg in variants:
+        m = decode_session(s, DecodeConfig(mask=cfg), cache=False).object_mask
+        iou = (m & gm).sum() / (m | gm).sum()
+        rows.append(
+            f"| {label} | {iou:.3f} | {(m & ~gm).sum() / max(m.sum(), 1):.3f} | {(gm & ~m).sum() / gm.sum():.3f} |"
+        )
+    return "\n".join(rows) + "\n"
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(HERE.parent / "runs" / "mitsuba"))
@@ -79,6 +150,9 @@ def main(argv=None) -> None:
     ap.add_argument("--truth-spp", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=None, help="training steps (default: the base config's)")
     ap.add_argument("--render-only", action="store_true")
+    ap.add_argument(
+        "--tables", action="store_true", help="only the analyses of rendered sessions: box pixels, the mask"
+    )
     ap.add_argument("--smoke", action="store_true", help="4 / 16 spp, the smoke config: minutes")
     a = ap.parse_args(argv)
     from sssjax.hostdevices import configure_host_devices
@@ -87,6 +161,11 @@ def main(argv=None) -> None:
     from sssjax.patterns import TEST_PATTERNS
 
     out = Path(a.out).resolve()
+    if a.tables:
+        text = "## Box pixels\n\n" + box_pixel_table(out) + "\n## Object mask (validation view)\n\n" + mask_table(out)
+        (out / "analysis.md").write_text(text)
+        print(text)
+        return
     config = get_config(smoke=a.smoke)
     if a.steps is not None:
         config.train.steps = a.steps

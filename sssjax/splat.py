@@ -655,21 +655,18 @@ def projector_light(
 
 def pixel_extent(correspondence: np.ndarray, mask: np.ndarray, window: int = 5) -> np.ndarray:
     """Each camera pixel's side in projector px, ``sqrt|det d pi / d x|`` ``(H, W)``, from a
-    decoded correspondence ``(H, W, 2)`` averaged over ``window`` px inside ``mask`` (the decode's
-    noise would otherwise dominate the finite differences); the median elsewhere."""
+    correspondence ``(H, W, 2)``: central differences, then the median over ``window`` x ``window``
+    px (robust to the decode's noise and to the jumps at depth edges, where a mean would mix the
+    two sides); the median of ``mask`` where the differences are undefined."""
     import cv2
 
-    m = (np.asarray(mask, bool) & np.all(np.isfinite(correspondence), -1)).astype(np.float32)
-    c = np.where(m[..., None] > 0, correspondence, 0.0).astype(np.float32)
-    wsum = cv2.blur(m, (window, window))
-    smooth = (
-        np.stack([cv2.blur(c[..., i] * m, (window, window)) for i in range(2)], -1) / np.maximum(wsum, 1e-6)[..., None]
-    )
-    gy, gx = np.gradient(smooth, axis=0), np.gradient(smooth, axis=1)
-    ext = np.sqrt(np.abs(gx[..., 0] * gy[..., 1] - gx[..., 1] * gy[..., 0]))
-    ok = (wsum > 0.99) & np.isfinite(ext) & (ext > 0)
-    med = float(np.median(ext[ok])) if ok.any() else 1.0
-    return np.where(ok, ext, med).astype(np.float32)
+    corr = np.asarray(correspondence, np.float32)
+    gy, gx = np.gradient(corr, axis=0), np.gradient(corr, axis=1)
+    raw = np.sqrt(np.abs(gx[..., 0] * gy[..., 1] - gx[..., 1] * gy[..., 0]))
+    ok = np.asarray(mask, bool) & np.isfinite(raw) & (raw > 0)
+    med = float(np.median(raw[ok])) if ok.any() else 1.0
+    filled = np.where(ok, raw, med).astype(np.float32)
+    return cv2.medianBlur(filled, window if window in (3, 5) else 5).astype(np.float32)
 
 
 def _box_taps(x: jax.Array, a: jax.Array, n: int) -> tuple[list[jax.Array], list[jax.Array]]:

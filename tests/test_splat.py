@@ -391,3 +391,19 @@ def test_box_pixel_sampling_is_the_mean_of_the_box_pixels_over_the_camera_pixel(
     np.testing.assert_allclose(
         np.asarray(sample_projector_box(jnp.asarray(pat), jnp.asarray(corr), 1.0)), bil, atol=1e-6
     )
+
+
+def test_pixel_extent_is_the_square_root_of_the_jacobian_away_from_depth_edges():
+    """pixel_extent of an affine correspondence x_p = A x + b is sqrt|det A| at every pixel; with a
+    jump (another object's surface over half the view, a different A), each side keeps its own
+    value two pixels from the edge: the window's median does not mix the sides."""
+    from sssjax.splat import pixel_extent
+
+    yy, xx = np.mgrid[:32, :40].astype(np.float32)
+    a1, a2 = np.array([[0.5, 0.1], [0.0, 0.45]]), np.array([[0.3, 0.0], [0.05, 0.35]])
+    c1 = np.stack([a1[0, 0] * xx + a1[0, 1] * yy, a1[1, 0] * xx + a1[1, 1] * yy], -1) + 3.0
+    c2 = np.stack([a2[0, 0] * xx + a2[0, 1] * yy, a2[1, 0] * xx + a2[1, 1] * yy], -1) + 11.0
+    corr = np.where((xx < 20)[..., None], c1, c2).astype(np.float32)
+    ext = pixel_extent(corr, np.ones((32, 40), bool))
+    np.testing.assert_allclose(ext[:, :17], np.sqrt(abs(np.linalg.det(a1))), rtol=1e-4)
+    np.testing.assert_allclose(ext[:, 23:], np.sqrt(abs(np.linalg.det(a2))), rtol=1e-4)
