@@ -143,6 +143,25 @@ def mask_table(out: Path, view: str = "duo/side") -> str:
     return "\n".join(rows) + "\n"
 
 
+def evaluate_as(out: Path, pixels: str) -> Path:
+    """The ablation of the projector's pixel model: the sessions' ``projector.pixels`` set to
+    ``pixels`` (``bilinear``: the paper's sampling) for one evaluation of the same run into
+    ``OUT/report-PIXELS``, then restored. Returns the report folder."""
+    from sssjax.jobs.evaluate import run_evaluate
+
+    metas = {p: p.read_text() for p in sorted((out / "sessions").glob("*/session.json"))}
+    try:
+        for p, text in metas.items():
+            meta = json.loads(text)
+            meta["projector"]["pixels"] = pixels
+            p.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        run_evaluate(out / "run", out / f"report-{pixels}", progress=True)
+    finally:
+        for p, text in metas.items():
+            p.write_text(text)
+    return out / f"report-{pixels}"
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(HERE.parent / "runs" / "mitsuba"))
@@ -150,6 +169,12 @@ def main(argv=None) -> None:
     ap.add_argument("--truth-spp", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=None, help="training steps (default: the base config's)")
     ap.add_argument("--render-only", action="store_true")
+    ap.add_argument(
+        "--pixels",
+        choices=("bilinear", "box"),
+        default=None,
+        help="only evaluate the trained run again with the sessions' projector pixels set so (an ablation)",
+    )
     ap.add_argument(
         "--tables", action="store_true", help="only the analyses of rendered sessions: box pixels, the mask"
     )
@@ -161,6 +186,9 @@ def main(argv=None) -> None:
     from sssjax.patterns import TEST_PATTERNS
 
     out = Path(a.out).resolve()
+    if a.pixels:
+        print(f"report: {evaluate_as(out, a.pixels) / 'report.md'}")
+        return
     if a.tables:
         text = "## Box pixels\n\n" + box_pixel_table(out) + "\n## Object mask (validation view)\n\n" + mask_table(out)
         (out / "analysis.md").write_text(text)

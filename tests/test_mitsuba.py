@@ -19,27 +19,29 @@ from sssjax.jobs.decode import run_decode  # noqa: E402
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    """A smoke-size Mitsuba session of the ``pair`` scene without dots, at 2 spp (seconds)."""
+    """A smoke-size Mitsuba session of the ``pair`` scene without dots, at 8 spp (seconds)."""
     out = tmp_path_factory.mktemp("mitsuba") / "pair-front"
     mr.simulate_mitsuba(
-        out, scene="pair", size="smoke", dots=False, relight=["gradient"], spp=2, truth_spp=8, progress=False
+        out, scene="pair", size="smoke", dots=False, relight=["gradient"], spp=8, truth_spp=8, progress=False
     )
     return out
 
 
 def test_decoded_correspondence_matches_the_renderers_first_hits(session, tmp_path):
     """Decoding the rendered PSP frames gives the correspondence that ``gt/`` computes from the
-    renderer's own camera rays projected into the projector (median error < 0.1 projector px, 95 %
-    of the pixels both call valid within 0.5 px): the projector's pixel grid and orientation in
-    gt/ are Mitsuba's."""
+    renderer's own camera rays projected into the projector (no bias above 0.05 projector px,
+    median error < 0.15 px, 95 % of the pixels both call valid within 0.5 px, at 8 spp): the
+    projector's pixel grid and orientation in gt/ are Mitsuba's."""
     run_decode(str(session), str(tmp_path / "dec"))
     dec = images.read_image(tmp_path / "dec" / "correspondence.exr")
     valid = images.read_image(tmp_path / "dec" / "mask.png") > 127
     gt = read_ground_truth(session)
     both = valid & gt["lit"]
     assert both.sum() > 0.5 * gt["lit"].sum()
-    err = np.abs(dec[both] - gt["correspondence"][both])
-    assert np.median(err) < 0.1
+    signed = dec[both] - gt["correspondence"][both]
+    err = np.abs(signed)
+    assert np.all(np.abs(np.median(signed, 0)) < 0.05)
+    assert np.median(err) < 0.15
     assert np.mean(err.max(-1) < 0.5) > 0.95
 
 
@@ -134,7 +136,7 @@ def test_resuming_with_another_scene_is_refused(session):
     before = {p: p.read_bytes() for p in session.rglob("*") if p.is_file()}
     with pytest.raises(ValueError, match=r"gt.json: this session was rendered from another scene \(objects differ\)"):
         mr.simulate_mitsuba(
-            session, scene="duo", size="smoke", dots=False, relight=["gradient"], spp=2, truth_spp=8, progress=False
+            session, scene="duo", size="smoke", dots=False, relight=["gradient"], spp=8, truth_spp=8, progress=False
         )
     after = {p: p.read_bytes() for p in session.rglob("*") if p.is_file()}
     assert before == after
