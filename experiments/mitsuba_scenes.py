@@ -6,8 +6,9 @@
 
 Views and their roles (scenes in ``hw.mitsuba_rig.SCENES``): training ``pair/front`` and
 ``duo/front``; validation ``duo/side`` (every default is chosen on it); test ``pair/back`` (a
-held-out view of trained objects) and ``trio/front`` (held-out objects: a ketchup blob and a
-skin2 soap behind a rough dielectric boundary, neither shape-medium pair trained on). Each
+held-out view of trained objects), ``trio/front`` (held-out objects: a ketchup blob and a skin2
+soap, neither shape-medium pair trained on) and ``gloss/front`` (trio with the soap behind a
+rough dielectric boundary: highlights, and the renderer's hardest case). Each
 session is rendered at the virtual rig's ``smoke`` size (64 x 64 camera, 48 x 48 projector,
 K = 16) with dot spacing 12, not the smoke size's 10 (dots 10 projector px apart land only 15.4
 camera px apart on the object sides that face the projector, less than K), every second dot
@@ -36,6 +37,7 @@ ROLES = {
     "duo/side": "validation",
     "pair/back": "heldout_view",
     "trio/front": "heldout_object",
+    "gloss/front": "heldout_object",
 }
 
 
@@ -143,6 +145,57 @@ def mask_table(out: Path, view: str = "duo/side") -> str:
     return "\n".join(rows) + "\n"
 
 
+def footprint_k_table(out: Path, views=("pair/front", "duo/front", "trio/front"), spp: int = 1024) -> str:
+    """How much of a footprint a K x K tile holds: one projector pixel lit at the centre of each
+    object (a connected part of ``gt/mask``), rendered at ``spp``; the share of the image's light
+    per channel inside a K x K window centred on it, K = 16, 24, 32."""
+    import cv2
+    import numpy as np
+
+    from hw import mitsuba_rig as mr
+
+    rows = ["| view | object (medium) | K = 16 (R, G, B) | K = 24 | K = 32 |", "|---|---|---|---|---|"]
+    for v in views:
+        root = out / "sessions" / v.replace("/", "-")
+        info = json.loads((root / "gt" / "gt.json").read_text())
+        spec = mr.MitsubaScene.from_dict(info["scene"])
+        cfg = info["config"]
+        r = mr.MitsubaRenderer(
+            spec, sorted((root / "gt" / "scene").glob("*.ply")), cfg["camera_shape"], cfg["projector_shape"]
+        )
+        hits = r.first_hits()
+        n, lab = cv2.connectedComponents(hits["mask"].astype(np.uint8))
+        for i in range(1, n):
+            ys, xs = np.nonzero(lab == i)
+            if len(ys) < 50:
+                continue
+            cy, cx = int(np.median(ys)), int(np.median(xs))
+            xp, yp = np.round(hits["correspondence"][cy, cx]).astype(int)
+            img = np.zeros(tuple(cfg["projector_shape"]) + (3,), np.float32)
+            img[yp, xp] = 1.0
+            light = r.render(img, spp=spp, seed=5)
+            total = light.sum((0, 1))
+            shares = []
+            for k in (16, 24, 32):
+                win = light[max(cy - k // 2, 0) : cy + k - k // 2, max(cx - k // 2, 0) : cx + k - k // 2]
+                shares.append(", ".join(f"{x:.3f}" for x in win.sum((0, 1)) / total))
+            x, y = cx, cy
+            obj = min(range(len(spec.objects)), key=lambda j: _distance_to(spec.objects[j], info, x, y))
+            rows.append(
+                f"| {v} | {spec.objects[obj].shape} ({spec.objects[obj].medium}) | " + " | ".join(shares) + " |"
+            )
+    return "\n".join(rows) + "\n"
+
+
+def _distance_to(obj, info, x: int, y: int) -> float:
+    """Image distance of pixel (y, x) to an object's centre (camera looking down: image x along
+    world x, image y against world y)."""
+    h, w = info["config"]["camera_shape"]
+    mm = info["scene"]["field_mm"] / w
+    cx, cy = w / 2 - 0.5 + obj.center[0] / mm, h / 2 - 0.5 - obj.center[1] / mm
+    return (x - cx) ** 2 + (y - cy) ** 2
+
+
 def evaluate_as(out: Path, pixels: str) -> Path:
     """The ablation of the projector's pixel model: the sessions' ``projector.pixels`` set to
     ``pixels`` (``bilinear``: the paper's sampling) for one evaluation of the same run into
@@ -190,7 +243,10 @@ def main(argv=None) -> None:
         print(f"report: {evaluate_as(out, a.pixels) / 'report.md'}")
         return
     if a.tables:
-        text = "## Box pixels\n\n" + box_pixel_table(out) + "\n## Object mask (validation view)\n\n" + mask_table(out)
+        text = (
+            "## Box pixels\n\n" + box_pixel_table(out) + "\n## Object mask (validation view)\n\n" + mask_table(out)
+            + "\n## Footprints against K\n\n" + footprint_k_table(out)
+        )  # fmt: skip
         (out / "analysis.md").write_text(text)
         print(text)
         return

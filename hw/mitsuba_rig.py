@@ -4,7 +4,7 @@ The virtual rig (:mod:`hw.simulate`) renders every capture with ``sssjax.splat``
 the pipeline inverts. This rig renders them by volumetric path tracing instead (Mitsuba 3's
 ``volpath`` integrator): light from a ``projector`` emitter with box pixels enters the objects
 through their boundary, scatters in a homogeneous medium with measured coefficients, leaves
-through the boundary (index-matched, smooth or rough dielectric), shadows and lights the table
+through the boundary (index-matched or a rough dielectric), shadows and lights the table
 and the other object. The camera is a pinhole with box pixels; its radiance goes through the
 same sensor model as the virtual rig's (:func:`sssjax.sim.sensor.expose`: cross-talk, shot and
 read noise, 12 bits, RGGB mosaic), and the projector through the same LUT and response
@@ -98,7 +98,8 @@ class ObjectSpec:
     ``radii``: half-extents ``(x, y, z)``; ``bumps``: relative amplitude of the surface's random
     undulation (a fraction of the smallest radius), ``bump_freq``: its spatial frequency
     (cycles/mm); ``seed``: the bumps' phases. ``boundary``: ``matched`` (index-matched, no
-    reflection), ``smooth`` or ``rough`` dielectric (GGX ``roughness``) at the medium's IOR.
+    reflection) or ``rough`` dielectric (GGX ``roughness``) at the medium's IOR; ``smooth`` is
+    refused: no path tracer carries a pinhole projector's light through a smooth interface.
     ``density``: a factor on the medium's coefficients (1 = the measured material)."""
 
     shape: str
@@ -120,6 +121,13 @@ class ObjectSpec:
             raise ValueError(f"{where}.medium: expected one of {sorted(MEDIA)}, got {self.medium!r}")
         if self.boundary not in BOUNDARIES:
             raise ValueError(f"{where}.boundary: expected one of {BOUNDARIES}, got {self.boundary!r}")
+        if self.boundary == "smooth":
+            # a pinhole projector is a delta light and a smooth dielectric a delta interface: no
+            # path tracer connects the two, so the medium would receive no projector light at all
+            raise ValueError(
+                f"{where}.boundary: 'smooth' cannot be rendered (the projector's light cannot be traced"
+                " through a smooth dielectric to the medium); use 'rough' with a small roughness, or 'matched'"
+            )
         if len(self.radii) != 3 or min(self.radii) <= 0:
             raise ValueError(f"{where}.radii: expected three positive half-extents in mm, got {self.radii}")
         if not self.density > 0 or not 0 < self.roughness <= 1:
@@ -176,8 +184,8 @@ class MitsubaScene:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
-# Scenes: two media per scene, different shapes. Training scenes `pair` and `duo`; `trio` and
-# `marble` are for testing (shapes, media and boundaries that no training scene has).
+# Scenes: two media per scene, different shapes. Training scenes `pair` and `duo`; `trio`, `gloss`
+# and `marble` are for testing (shapes, media and boundaries that no training scene has).
 SCENES: dict[str, dict[str, Any]] = {
     "pair": dict(
         objects=[
@@ -192,6 +200,14 @@ SCENES: dict[str, dict[str, Any]] = {
         ]
     ),
     "trio": dict(
+        objects=[
+            dict(shape="blob", medium="ketchup", center=(-12, -6), radii=(11, 13, 8), bumps=0.15, seed=5),
+            dict(shape="soap", medium="skin2", center=(12, 8), radii=(13, 9, 6), yaw=-30, seed=6),
+        ]
+    ),
+    # trio with the soap behind a rough dielectric: highlights, and the path tracer's hardest case
+    # (light reaches the medium only through the rough boundary's lobe; docs/fidelity.md)
+    "gloss": dict(
         objects=[
             dict(shape="blob", medium="ketchup", center=(-12, -6), radii=(11, 13, 8), bumps=0.15, seed=5),
             dict(shape="soap", medium="skin2", center=(12, 8), radii=(13, 9, 6), yaw=-30, seed=6, boundary="rough"),
@@ -354,8 +370,6 @@ def scene_dict(mi, scene: MitsubaScene, meshes: Sequence[Path], camera_shape, pr
         scale = float(sigma_t.max())
         if spec.boundary == "matched":
             bsdf = {"type": "null"}
-        elif spec.boundary == "smooth":
-            bsdf = {"type": "dielectric", "int_ior": float(med["ior"]), "ext_ior": 1.0}
         else:
             bsdf = {"type": "roughdielectric", "distribution": "ggx", "alpha": float(spec.roughness),
                     "int_ior": float(med["ior"]), "ext_ior": 1.0}  # fmt: skip

@@ -116,14 +116,19 @@ def test_projector_pixels_are_boxes(tmp_path):
         ("bad.json", "bad.json: not JSON"),
         ("medium.json", "objects[0].medium: expected one of"),
         ("keys.json", "unknown keys ['colour']"),
+        ("smooth.json", "objects[0].boundary: 'smooth' cannot be rendered"),
     ],
 )
 def test_a_bad_scene_is_named_with_what_was_expected(tmp_path, monkeypatch, scene, message):
-    """A scene that is not a known name, not a readable JSON file, or names an unknown medium or
-    key fails with an error naming the file or key and what was expected, before anything is written."""
+    """A scene that is not a known name, not a readable JSON file, names an unknown medium or key,
+    or a boundary the path tracer cannot carry the projector's light through (smooth) fails with an
+    error naming the file or key and what was expected, before anything is written."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "bad.json").write_text("{objects: ")
     (tmp_path / "medium.json").write_text(json.dumps({"objects": [{"shape": "blob", "medium": "jelly"}]}))
+    (tmp_path / "smooth.json").write_text(
+        json.dumps({"objects": [{"shape": "blob", "medium": "skin1", "boundary": "smooth"}]})
+    )
     (tmp_path / "keys.json").write_text(json.dumps({"objects": [{"shape": "blob", "medium": "skin1"}], "colour": 1}))
     with pytest.raises((ValueError, FileNotFoundError), match=message.replace("[", r"\[").replace("]", r"\]")):
         mr.simulate_mitsuba(tmp_path / "out", scene=scene, size="smoke", progress=False)
