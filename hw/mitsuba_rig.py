@@ -640,7 +640,9 @@ def simulate_mitsuba(
                 " use another --out"
             )
     meta = session_meta(cfg, rig=rig)
-    meta["projector"]["pixels"] = "box"  # the emitter's texture is looked up nearest (docs/design.md)
+    # The emitter's pixels are boxes, but the session does not say projector.pixels = "box": box
+    # sampling at inference alone (the targets' fit samples bilinearly) lost 0.5-0.7 dB on the fine
+    # patterns of the validation view (docs/fidelity.md, "Physically based captures").
     if spec.table > 0:  # a lit table: the object mask needs the global light (docs/design.md, session.json)
         meta["mask"] = dict(LIT_TABLE_MASK, keep_components=len(spec.objects))
     writer = SessionWriter(out, meta)
