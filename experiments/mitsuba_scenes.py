@@ -51,7 +51,9 @@ def get_config(smoke: bool = False):
     return c
 
 
-def render(out: Path, *, spp: int, truth_spp: int, relight, progress: bool = True) -> list[str]:
+def render(
+    out: Path, *, spp: int, truth_spp: int, relight, progress: bool = True, pixels: str = "bilinear"
+) -> list[str]:
     from hw.mitsuba_rig import simulate_mitsuba
     from hw.simulate import strided_shifts
 
@@ -72,6 +74,7 @@ def render(out: Path, *, spp: int, truth_spp: int, relight, progress: bool = Tru
             spp=spp,
             truth_spp=truth_spp,
             progress=progress,
+            projector_pixels=pixels,
         )
         print(f"  {v}: {time.time() - t:.0f} s -> {path}", flush=True)
         paths.append(str(path))
@@ -223,6 +226,9 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=None, help="training steps (default: the base config's)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument(
+        "--box", action="store_true", help="sessions declare box projector pixels (targets, relighting, refinement)"
+    )
+    ap.add_argument(
         "--pixels",
         choices=("bilinear", "box"),
         default=None,
@@ -256,7 +262,8 @@ def main(argv=None) -> None:
     spp, truth = (4, 16) if a.smoke else (a.spp, a.truth_spp)
     t0 = time.time()
     print(f"[1/5] rendering {len(ROLES)} Mitsuba sessions ({spp} spp, truth {truth} spp) in {out / 'sessions'}")
-    sessions = render(out, spp=spp, truth_spp=truth, relight=list(config.sim.relight if a.smoke else TEST_PATTERNS))
+    relight = list(config.sim.relight if a.smoke else TEST_PATTERNS)
+    sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels="box" if a.box else "bilinear")
     print(f"  ({time.time() - t0:.0f} s)")
     if a.render_only:
         return

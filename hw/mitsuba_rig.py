@@ -609,10 +609,12 @@ def simulate_mitsuba(
     truth_spp: int | None = None,
     config: SimConfig | None = None,
     dot_spacing: int | None = None,
+    projector_pixels: str = "bilinear",
 ) -> Path:
     """Acquire a session of a Mitsuba ``scene`` (:data:`SCENES` or a JSON file) in ``view`` into
     ``out`` (resumable), with ``gt/`` (module docstring). Sizes are the virtual rig's
-    (``hw.simulate.SIZES``: camera and projector shape, K, dot spacing)."""
+    (``hw.simulate.SIZES``: camera and projector shape, K, dot spacing). ``projector_pixels``: what
+    ``session.json`` declares (``"box"``: the pipeline samples box pixels, docs/design.md)."""
     from hw.simulate import relight_pattern_images, session_meta, sim_config
 
     if view not in VIEWS:
@@ -640,9 +642,10 @@ def simulate_mitsuba(
                 " use another --out"
             )
     meta = session_meta(cfg, rig=rig)
-    # The emitter's pixels are boxes, but the session does not say projector.pixels = "box": box
-    # sampling at inference alone (the targets' fit samples bilinearly) lost 0.5-0.7 dB on the fine
-    # patterns of the validation view (docs/fidelity.md, "Physically based captures").
+    # The emitter's pixels are boxes; whether the session says so (and the pipeline samples box
+    # pixels) is the caller's choice (docs/fidelity.md, "Physically based captures").
+    if projector_pixels != "bilinear":
+        meta["projector"]["pixels"] = projector_pixels
     if spec.table > 0:  # a lit table: the object mask needs the global light (docs/design.md, session.json)
         meta["mask"] = dict(LIT_TABLE_MASK, keep_components=len(spec.objects))
     writer = SessionWriter(out, meta)

@@ -89,6 +89,35 @@ def bilinear_corners(
     return jy, jx, np.where(inside[..., None], beta, 0.0).astype(np.float32)
 
 
+def box_corners(
+    correspondence: np.ndarray, projector_shape: tuple[int, int], extent: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nine projector pixels and weights :func:`sssjax.splat.sample_projector_box` uses
+    (box pixels averaged over a camera pixel ``extent`` projector px wide, ``(...)``): ``jy, jx
+    (..., 9)`` int and ``beta (..., 9)`` float, 0 outside the projector or for NaN."""
+    hp, wp = projector_shape
+    xp = correspondence[..., 0].astype(np.float32)
+    yp = correspondence[..., 1].astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        inside = (xp >= -0.5) & (xp < wp - 0.5) & (yp >= -0.5) & (yp < hp - 0.5)
+    a = np.clip(np.where(np.isfinite(extent), extent, 1.0), 1e-3, 1.0).astype(np.float32)
+
+    def taps(x, n):
+        j = np.floor(x + 0.5)
+        c = x - j
+        right = np.maximum(0.0, c + 0.5 * a - 0.5) / a
+        left = np.maximum(0.0, 0.5 * a - 0.5 - c) / a
+        ji = j.astype(np.int64)
+        return [np.clip(ji + d, 0, n - 1) for d in (-1, 0, 1)], [left, 1.0 - left - right, right]
+
+    xi, wx = taps(np.where(inside, xp, 0.0), wp)
+    yi, wy = taps(np.where(inside, yp, 0.0), hp)
+    jy = np.stack([yi[r] for r in range(3) for _ in range(3)], -1)
+    jx = np.stack([xi[q] for _ in range(3) for q in range(3)], -1)
+    beta = np.stack([wy[r] * wx[q] for r in range(3) for q in range(3)], -1)
+    return jy, jx, np.where(inside[..., None], beta, 0.0).astype(np.float32)
+
+
 def dot_system(
     correspondence: np.ndarray,
     pixel_mask: np.ndarray,
@@ -98,8 +127,10 @@ def dot_system(
     shifts: np.ndarray,
     k: int,
     max_radius: int = 4,
+    extent: np.ndarray | None = None,
 ) -> DotSystem:
-    """Which fitted pixel reaches which captured dot, and with what bilinear weight.
+    """Which fitted pixel reaches which captured dot, and with what bilinear weight (with
+    ``extent (H, W)``: box projector pixels, :func:`box_corners`).
 
     Args:
       correspondence: ``(H, W, 2)`` decoded ``(x_p, y_p)``, NaN where invalid.
@@ -119,7 +150,10 @@ def dot_system(
         frame_of[sy, sx] = i
     sel = pixel_mask & np.isfinite(correspondence).all(-1)
     pixels = np.argwhere(sel)
-    jy, jx, beta = bilinear_corners(correspondence[sel], projector_shape)  # (N, 4)
+    if extent is None:
+        jy, jx, beta = bilinear_corners(correspondence[sel], projector_shape)  # (N, 4)
+    else:
+        jy, jx, beta = box_corners(correspondence[sel], projector_shape, np.asarray(extent)[sel])  # (N, 9)
     fr = frame_of[jy % spacing, jx % spacing]
     keep = (beta > 0) & (fr >= 0)
     pix = np.broadcast_to(np.arange(len(pixels))[:, None], beta.shape)[keep]
@@ -614,6 +648,7 @@ def view_targets(
     dense: bool = False,
     cfa: str | None = None,
     object_mask: np.ndarray | None = None,
+    extent: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict] | tuple[np.ndarray, dict, np.ndarray]:
     """Dot-consistent footprints of one view at ``coords (N, 2)`` (its dataset pixels).
 
@@ -628,6 +663,8 @@ def view_targets(
       init: optional ``(N_fit, K, K, C)`` start.
       object_mask: ``(H, W)`` the object; with ``config.background = "delta"`` the fitted pixels
         outside it get delta footprints (:func:`fit_footprints`'s ``background``).
+      extent: ``(H, W)`` camera pixel sides in projector px where the projector has box pixels
+        (dots and light frames sampled as :func:`sssjax.splat.sample_projector_box`), or None.
 
     Returns ``(targets (N, K, K, C), info)``; ``info`` holds the relative dot residual. With
     ``dense``, also the coefficient map ``(H, W, R', C)`` of the same footprints at ``coords``
@@ -652,7 +689,13 @@ def view_targets(
         if not isinstance(config.redemosaic_passes, (int, np.integer)) or config.redemosaic_passes < 1:
             raise ValueError(f"data.target_fit.redemosaic_passes={config.redemosaic_passes!r}: expected an int >= 1")
     system = dot_system(
-        correspondence, fit_mask, projector_shape=projector_shape, spacing=spacing, shifts=dot_shifts, k=k
+        correspondence,
+        fit_mask,
+        projector_shape=projector_shape,
+        spacing=spacing,
+        shifts=dot_shifts,
+        k=k,
+        extent=extent,
     )
     unmix = None if crosstalk is None else np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
 
@@ -672,7 +715,11 @@ def view_targets(
         kw = dict(
             extra_frames=unmixed(extra_frames),
             extra_weights=np.asarray(
-                splat_lib.sample_projector(jnp.asarray(extra_patterns, jnp.float32), jnp.asarray(corr, jnp.float32))
+                splat_lib.projector_light(
+                    jnp.asarray(extra_patterns, jnp.float32),
+                    jnp.asarray(corr, jnp.float32),
+                    None if extent is None else jnp.asarray(extent, jnp.float32),
+                )
             ),
             extra_weight=config.extra_weight,
         )

@@ -50,6 +50,30 @@ def test_render_dots_equals_the_dense_splat(ideal_view, ideal_system):
 
 
 @pytest.mark.slow
+def test_render_dots_with_box_pixels_equals_the_dense_splat_of_box_sampled_dots(ideal_view):
+    """With box projector pixels (a per-pixel extent, as sssjax.splat.pixel_extent gives) the
+    sparse dot operator equals sssjax.splat of every dot pattern sampled by
+    sssjax.splat.sample_projector_box (up to nine projector pixels per camera pixel)."""
+    v = ideal_view
+    extent = splat.pixel_extent(v["corr"], v["lit"])
+    system = dotfit.dot_system(
+        v["corr"], v["lit"], projector_shape=(48, 48), spacing=M, shifts=v["shifts"], k=16, extent=extent
+    )
+    dots = np.stack([patterns.dot_grid(48, 48, spacing=M, shift=tuple(s)) for s in v["shifts"]])[..., None].repeat(
+        3, -1
+    )
+    corr = jnp.asarray(np.where(v["lit"][..., None], v["corr"], np.nan))
+    w = splat.sample_projector_box(jnp.asarray(dots), corr, jnp.asarray(extent))
+    want = np.asarray(splat.splat(jnp.asarray(v["fp"] * v["lit"][..., None, None, None]), w))
+    got = np.asarray(
+        dotfit.render_dots(
+            jnp.asarray(v["fp"][system.pixels[:, 0], system.pixels[:, 1]]), **dotfit.system_arrays(system)
+        )
+    )
+    np.testing.assert_allclose(got, want, atol=1e-6 * want.max())
+
+
+@pytest.mark.slow
 def test_render_dots_adjoint_identity(ideal_system):
     """<A f, c> == <f, A^T c> for the dot operator's transpose (what CGLS uses)."""
     arr = dotfit.system_arrays(ideal_system)

@@ -124,6 +124,14 @@ def view_light_captures(
     return np.stack(images), np.stack(pats), crosstalk
 
 
+def session_extent(session: Session, dec) -> np.ndarray | None:
+    """Each camera pixel's side in projector px (:func:`sssjax.splat.pixel_extent` of the decoded
+    correspondence) where the session's projector has box pixels (``projector.pixels``), else None."""
+    from sssjax.splat import pixel_extent
+
+    return pixel_extent(dec.correspondence, dec.mask) if session.projector_pixels == "box" else None
+
+
 def fit_consistent(
     session: Session,
     part: dict[str, np.ndarray],
@@ -177,6 +185,7 @@ def fit_consistent(
         dense=True,
         cfa=session.cfa,
         object_mask=dec.object_mask,
+        extent=session_extent(session, dec),
     )
     info["crosstalk"] = None if crosstalk is None else np.asarray(crosstalk).round(5).tolist()
     return targets, info, coeff_map
