@@ -42,7 +42,7 @@ from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
 from sssjax.io.outputs import claim_outputs, json_has
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 from sssjax.jobs.decode import correspondence_preview, decode_session
-from sssjax.jobs.extract import dot_captures, view_light_captures
+from sssjax.jobs.extract import dot_captures, session_extent, view_light_captures
 from sssjax.jobs.relight import (
     coefficient_predictor,
     compare_figure,
@@ -301,6 +301,7 @@ def oracle_coefficients(
         dense=True,
         cfa=None,
         object_mask=dec.object_mask,
+        extent=session_extent(session, dec),
     )
     return coeff_map
 
