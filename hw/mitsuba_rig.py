@@ -643,7 +643,8 @@ def simulate_mitsuba(
             )
     meta = session_meta(cfg, rig=rig)
     # The emitter's pixels are boxes; whether the session says so (and the pipeline samples box
-    # pixels) is the caller's choice (docs/fidelity.md, "Physically based captures").
+    # pixels) is the caller's choice. Declared throughout, the raw U-Net gained 0.7-2.2 dB and the
+    # refined one +0.03 dB on the validation view (docs/fidelity.md, "Physically based captures").
     if projector_pixels != "bilinear":
         meta["projector"]["pixels"] = projector_pixels
     if spec.table > 0:  # a lit table: the object mask needs the global light (docs/design.md, session.json)
