@@ -2,7 +2,7 @@
 
 The virtual rig (:mod:`hw.simulate`) renders every capture with ``sssjax.splat``, the operator
 the pipeline inverts. This rig renders them by volumetric path tracing instead (Mitsuba 3's
-``volpath`` integrator): light from a ``projector`` emitter with box pixels enters the objects
+``volpathmis`` integrator, spectral MIS): light from a ``projector`` emitter with box pixels enters the objects
 through their boundary, scatters in a homogeneous medium with measured coefficients, leaves
 through the boundary (index-matched or a rough dielectric), shadows and lights the table
 and the other object. The camera is a pinhole with box pixels; its radiance goes through the
@@ -15,8 +15,8 @@ Geometry (millimetres): the table is the plane ``z = 0``; the camera looks strai
 ``distance_mm`` with a field of ``field_mm`` across its width; the projector sits ``baseline``
 times the distance to the side (+x) and looks at the field's centre, its field ``projector_margin``
 times wider than the camera's (1.5: a projector pixel covers about two camera pixels, as on the
-paper's rig and the virtual one, so a dot grid of spacing 10 keeps dots 20 px apart). Objects sit
-on the table.
+paper's rig and the virtual one; a dot grid of spacing 12 keeps dots >= K = 16 px apart even on
+the object sides that face the projector). Objects sit on the table.
 
 ``gt/`` holds what the renderer knows (read by :mod:`sssjax.io.ground_truth`):
 
@@ -454,7 +454,6 @@ class MitsubaRenderer:
             1e4,
         )
         origin = np.asarray(place.projector_origin)
-        ids = {id(sh): sh.id() for sh in s.shapes()}
         h, w = self.camera_shape
         corr = np.full((h, w, 2), np.nan, np.float32)
         on_object = np.zeros((h, w), bool)
@@ -467,7 +466,7 @@ class MitsubaRenderer:
                 if not si.is_valid():
                     continue
                 p = np.asarray(si.p, np.float64)
-                on_object[y, x] = ids.get(id(si.shape), si.shape.id()).startswith("object")
+                on_object[y, x] = si.shape.id().startswith("object")
                 # the projector sees p: its ray towards p hits nothing before p
                 to_p = p - origin
                 dist = float(np.linalg.norm(to_p))
