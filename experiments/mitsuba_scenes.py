@@ -2,7 +2,7 @@
 
     python experiments/mitsuba_scenes.py                    # render, decode, extract, train, evaluate
     python experiments/mitsuba_scenes.py --render-only      # the sessions only (resumable)
-    python experiments/mitsuba_scenes.py --smoke            # a few minutes: tiny sample counts, few steps
+    python experiments/mitsuba_scenes.py --smoke            # about 10 minutes: 32 spp, few steps
 
 Views and their roles (scenes in ``hw.mitsuba_rig.SCENES``): training ``pair/front`` and
 ``duo/front``; validation ``duo/side`` (every default is chosen on it); test ``pair/back`` (a
@@ -237,7 +237,7 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--tables", action="store_true", help="only the analyses of rendered sessions: box pixels, the mask"
     )
-    ap.add_argument("--smoke", action="store_true", help="4 / 16 spp, the smoke config: minutes")
+    ap.add_argument("--smoke", action="store_true", help="32 / 64 spp, the smoke config: about 10 minutes")
     a = ap.parse_args(argv)
     from sssjax.hostdevices import configure_host_devices
 
@@ -259,7 +259,7 @@ def main(argv=None) -> None:
     config = get_config(smoke=a.smoke)
     if a.steps is not None:
         config.train.steps = a.steps
-    spp, truth = (4, 16) if a.smoke else (a.spp, a.truth_spp)
+    spp, truth = (32, 64) if a.smoke else (a.spp, a.truth_spp)  # below 32 spp the lit-table mask fails
     t0 = time.time()
     print(f"[1/5] rendering {len(ROLES)} Mitsuba sessions ({spp} spp, truth {truth} spp) in {out / 'sessions'}")
     relight = list(config.sim.relight if a.smoke else TEST_PATTERNS)
