@@ -51,15 +51,28 @@ def get_config(smoke: bool = False):
     return c
 
 
+def smoke_roles() -> dict[str, str]:
+    """The smoke run's views: all but ``gloss``, whose rough-dielectric soap decodes to an empty
+    object mask below about 256 spp."""
+    return {v: r for v, r in ROLES.items() if not v.startswith("gloss/")}
+
+
 def render(
-    out: Path, *, spp: int, truth_spp: int, relight, progress: bool = True, pixels: str = "bilinear"
+    out: Path,
+    *,
+    spp: int,
+    truth_spp: int,
+    relight,
+    progress: bool = True,
+    pixels: str = "bilinear",
+    roles: dict[str, str] | None = None,
 ) -> list[str]:
     from hw.mitsuba_rig import simulate_mitsuba
     from hw.simulate import strided_shifts
 
     spacing = DOT_SPACING
     paths = []
-    for v in ROLES:
+    for v in ROLES if roles is None else roles:
         scene, view = v.split("/")
         t = time.time()
         path = out / "sessions" / f"{scene}-{view}"
@@ -260,10 +273,12 @@ def main(argv=None) -> None:
     if a.steps is not None:
         config.train.steps = a.steps
     spp, truth = (32, 64) if a.smoke else (a.spp, a.truth_spp)  # below 32 spp the lit-table mask fails
+    roles = smoke_roles() if a.smoke else ROLES
     t0 = time.time()
-    print(f"[1/5] rendering {len(ROLES)} Mitsuba sessions ({spp} spp, truth {truth} spp) in {out / 'sessions'}")
+    print(f"[1/5] rendering {len(roles)} Mitsuba sessions ({spp} spp, truth {truth} spp) in {out / 'sessions'}")
     relight = list(config.sim.relight if a.smoke else TEST_PATTERNS)
-    sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels="box" if a.box else "bilinear")
+    pixels = "box" if a.box else "bilinear"
+    sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels=pixels, roles=roles)
     print(f"  ({time.time() - t0:.0f} s)")
     if a.render_only:
         return
@@ -273,9 +288,9 @@ def main(argv=None) -> None:
         config,
         sessions,
         out,
-        heldout_views=[v for v, r in ROLES.items() if r == "heldout_view"],
-        heldout_objects=sorted({v.split("/")[0] for v, r in ROLES.items() if r == "heldout_object"}),
-        validation_views=[v for v, r in ROLES.items() if r == "validation"],
+        heldout_views=[v for v, r in roles.items() if r == "heldout_view"],
+        heldout_objects=sorted({v.split("/")[0] for v, r in roles.items() if r == "heldout_object"}),
+        validation_views=[v for v, r in roles.items() if r == "validation"],
         progress=True,
         t0=t0,
         first_stage=2,

@@ -55,3 +55,20 @@ def test_bad_mask_settings_in_session_json_are_named_before_anything_is_written(
     with pytest.raises(SessionError, match=message):
         SessionWriter(tmp_path / "s", meta)
     assert not (tmp_path / "s").exists()
+
+
+def test_an_empty_object_mask_is_named_before_extraction(rgb_session, tmp_path):
+    """A session whose mask settings leave no object pixel (a global-fraction floor of 1) stops
+    extraction with an error naming the session and its decode's object mask, and writes no dataset."""
+    import json
+
+    from conftest import filtered_session
+    from sssjax.jobs.extract import run_extract
+
+    s = filtered_session(rgb_session, tmp_path / "s", drop=())
+    meta = json.loads((s / "session.json").read_text())
+    meta["mask"] = {"min_global_fraction": 1.0}
+    (s / "session.json").write_text(json.dumps(meta))
+    with pytest.raises(SessionError, match=r"s: the decoded object mask is empty .*object_mask.png"):
+        run_extract([str(s)], str(tmp_path / "ds"), k=16, progress=False)
+    assert not (tmp_path / "ds").exists()

@@ -198,6 +198,11 @@ def extract_session(
     session if it has no dots. ``decoded``: its :func:`decode_session` result if at hand."""
     dots, spacing, shifts = dot_captures(session)
     dec = decoded if decoded is not None else decode_session(session, decode)
+    if not dec.object_mask.any():
+        raise SessionError(
+            f"{session.root}: the decoded object mask is empty (no pixel received enough light or, with"
+            " session.json's mask settings, enough global light); see its decode's object_mask.png"
+        )
     black = session.black_frame()
     dot_frames = np.stack([session.read(r) for r in dots])
     return footprints.extract_view(
