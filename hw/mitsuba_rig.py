@@ -56,7 +56,7 @@ import numpy as np
 
 from hw.devices import Frame
 from hw.runner import Rig, acquire
-from hw.virtual import VirtualProjector
+from hw.virtual import VirtualProjector, sensor_frame
 from sssjax import patterns, plan as plans
 from sssjax.io import images
 from sssjax.io.session import SessionWriter
@@ -331,10 +331,14 @@ class RigPlacement:
         return cls((0.0, 0.0, d), (b, 0.0, d), fov, 2 * math.degrees(half))
 
 
+def look_at(mi, origin: Sequence[float]):
+    """The camera-to-world transform of an eye at ``origin`` looking at the field's centre, y up."""
+    return mi.ScalarTransform4f().look_at(origin=list(origin), target=[0, 0, 0], up=[0, 1, 0])
+
+
 def scene_dict(mi, scene: MitsubaScene, meshes: Sequence[Path], camera_shape, projector_shape, spp: int) -> dict:
     """The Mitsuba scene description (``mi.load_dict``) of a scene's objects, table and rig."""
     place = RigPlacement.of(scene)
-    look = lambda o: mi.ScalarTransform4f().look_at(origin=list(o), target=[0, 0, 0], up=[0, 1, 0])  # noqa: E731
     h, w = camera_shape
     d: dict[str, Any] = {
         "type": "scene",
@@ -343,7 +347,7 @@ def scene_dict(mi, scene: MitsubaScene, meshes: Sequence[Path], camera_shape, pr
             "type": "perspective",
             "fov": place.camera_fov,
             "fov_axis": "x",
-            "to_world": look(place.camera_origin),
+            "to_world": look_at(mi, place.camera_origin),
             "film": {"type": "hdrfilm", "width": int(w), "height": int(h), "rfilter": {"type": "box"}},
             "sampler": {"type": "independent", "sample_count": int(spp)},
         },
@@ -351,7 +355,7 @@ def scene_dict(mi, scene: MitsubaScene, meshes: Sequence[Path], camera_shape, pr
             "type": "projector",
             "fov": place.projector_fov,
             "fov_axis": "x",
-            "to_world": look(place.projector_origin),
+            "to_world": look_at(mi, place.projector_origin),
             # irradiance 1 at the table for a unit pixel value (the projector's 1/z^2 is physical)
             "scale": float(np.sum(np.square(place.projector_origin))),
             "irradiance": projector_texture(mi, np.zeros(tuple(projector_shape) + (3,), np.float32), scene.defocus),
@@ -439,11 +443,7 @@ class MitsubaRenderer:
         s = self._scene(1)
         sensor = s.sensors()[0]
         place = RigPlacement.of(self.scene)
-        to_proj = (
-            mi.ScalarTransform4f()
-            .look_at(origin=list(place.projector_origin), target=[0, 0, 0], up=[0, 1, 0])
-            .inverse()
-        )
+        to_proj = look_at(mi, place.projector_origin).inverse()
         hp, wp = self.projector_shape
         to_uv = mi.perspective_projection(
             mi.ScalarVector2i(wp, hp),
@@ -517,18 +517,7 @@ class MitsubaCamera:
             irr = self.irradiance(emitted, spp=self.spp, seed=index)
             self._cache = {digest: irr}  # consecutive repeats only (the black frames)
         raw = self._expose(jax.random.fold_in(self.key, index), irr)
-        s = self.config.sensor
-        return Frame(
-            np.asarray(raw),
-            {
-                "frame_id": self.count,
-                "index": index,
-                "exposure": s.exposure,
-                "gain": 1.0,
-                "bit_depth": s.bits,
-                "backend": "mitsuba",
-            },  # fmt: skip
-        )
+        return sensor_frame(raw, self.config.sensor, frame_id=self.count, index=index, backend="mitsuba")
 
     def close(self) -> None:
         pass
@@ -551,15 +540,16 @@ def write_ground_truth(
     pattern_images: Mapping[str, np.ndarray],
     info: dict[str, Any],
     *,
+    hits: Mapping[str, np.ndarray],
     truth_spp: int,
     progress: bool = False,
 ) -> None:
-    """``gt/`` (module docstring): the first hits, then the expected images."""
+    """``gt/`` (module docstring): the first hits (:meth:`MitsubaRenderer.first_hits`), then the
+    expected images."""
     from tqdm import tqdm
 
     gt = out / "gt"
     (gt / "expected").mkdir(parents=True, exist_ok=True)
-    hits = camera.renderer.first_hits()
     images.write_image(gt / "correspondence.exr", hits["correspondence"], channel_names=("x_p", "y_p"))
     images.write_image(gt / "lit.png", (hits["lit"] * 255).astype(np.uint8))
     images.write_image(gt / "mask.png", (hits["mask"] * 255).astype(np.uint8))
@@ -673,7 +663,9 @@ def simulate_mitsuba(
             "config": json.loads(json.dumps(dataclasses.asdict(cfg))),
             "expected_units": "camera irradiance (1 = full range), before noise and quantisation",
         }
-        write_ground_truth(out, camera, cfg, pattern_images, info, truth_spp=spec.truth_spp, progress=progress)
+        write_ground_truth(
+            out, camera, cfg, pattern_images, info, hits=hits, truth_spp=spec.truth_spp, progress=progress
+        )
     plan = plans.paper_plan(
         cfg.projector_shape, dot_spacing=spacing if dots else None, dot_shifts=dot_shifts, relight=relight
     )

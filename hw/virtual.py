@@ -42,6 +42,22 @@ def _render_one(scene: Scene, emitted: jax.Array, ambient: float) -> jax.Array:
     return sim.render(scene, emitted[None], ambient=ambient)[0]
 
 
+def sensor_frame(raw, sensor, *, frame_id: int, index: int, backend: str) -> Frame:
+    """A simulated camera's :class:`hw.devices.Frame` of raw sensor values, with the metadata a
+    real camera reports (exposure, gain, bit depth)."""
+    return Frame(
+        np.asarray(raw),
+        {
+            "frame_id": frame_id,
+            "index": index,
+            "exposure": sensor.exposure,
+            "gain": 1.0,
+            "bit_depth": sensor.bits,
+            "backend": backend,
+        },
+    )
+
+
 class VirtualCamera:
     """Renders what the virtual projector shows. ``fail_after`` makes it raise after n captures
     (fault injection for resume tests); ``noise=False`` gives the noiseless expected value."""
@@ -67,18 +83,7 @@ class VirtualCamera:
         self.count += 1
         irr = _render_one(self.scene, self.projector.emitted, self.config.ambient)
         raw = self._expose(jax.random.fold_in(self.key, index), irr)
-        s = self.config.sensor
-        return Frame(
-            np.asarray(raw),
-            {
-                "frame_id": self.count,
-                "index": index,
-                "exposure": s.exposure,
-                "gain": 1.0,
-                "bit_depth": s.bits,
-                "backend": "virtual",
-            },
-        )
+        return sensor_frame(raw, self.config.sensor, frame_id=self.count, index=index, backend="virtual")
 
     def close(self) -> None:
         pass

@@ -79,7 +79,7 @@ def _add_simulate(sub) -> None:
         "--object",
         required=True,
         help="virtual: object preset (soap, soap2, orange, leaf, marble, printed); mitsuba: scene name"
-        " (pair, duo, trio, marble) or a scene .json file",
+        " (pair, duo, trio, gloss, marble) or a scene .json file",
     )
     p.add_argument("--view", default="front", help="virtual: front or back; mitsuba: front, side or back")
     p.add_argument("--spp", type=_int_at_least(1), default=None, help="mitsuba: samples per pixel per capture")
@@ -99,12 +99,12 @@ def _add_simulate(sub) -> None:
     p.add_argument("--relight", nargs="*", default=list(sim_job.DEFAULT_RELIGHT), help="relight patterns to capture")
 
     def run(a):
+        size = "smoke" if a.smoke else a.size
+        _, spacing = sim_job.sim_config(size)
+        shifts = None if a.dot_stride == 1 else sim_job.strided_shifts(spacing, a.dot_stride)
         if a.renderer == "mitsuba":
             from hw import mitsuba_rig
 
-            size = "smoke" if a.smoke else a.size
-            _, spacing = sim_job.sim_config(size)
-            shifts = None if a.dot_stride == 1 else sim_job.strided_shifts(spacing, a.dot_stride)
             out = mitsuba_rig.simulate_mitsuba(
                 a.out,
                 scene=a.object,
@@ -123,14 +123,13 @@ def _add_simulate(sub) -> None:
             return
         if a.spp is not None or a.truth_spp is not None:
             raise SystemExit("sssjax simulate: --spp and --truth-spp apply to --renderer mitsuba only")
-        _, spacing = sim_job.sim_config("smoke" if a.smoke else a.size)
         out = sim_job.simulate(
             a.out,
-            dot_shifts=None if a.dot_stride == 1 else sim_job.strided_shifts(spacing, a.dot_stride),
+            dot_shifts=shifts,
             preset=a.object,
             view=a.view,
             seed=a.seed,
-            size="smoke" if a.smoke else a.size,
+            size=size,
             cfa=None if a.rgb else "RGGB",
             dots=not a.no_dots,
             relight=a.relight,

@@ -36,6 +36,7 @@ from jax import lax
 
 from sssjax import basis as basis_lib, raw
 from sssjax.lowrank import splat_lowrank
+from sssjax.splat import box_taps
 
 
 class DotSystem(NamedTuple):
@@ -101,20 +102,11 @@ def box_corners(
     with np.errstate(invalid="ignore"):
         inside = (xp >= -0.5) & (xp < wp - 0.5) & (yp >= -0.5) & (yp < hp - 0.5)
     a = np.clip(np.where(np.isfinite(extent), extent, 1.0), 1e-3, 1.0).astype(np.float32)
-
-    def taps(x, n):
-        j = np.floor(x + 0.5)
-        c = x - j
-        right = np.maximum(0.0, c + 0.5 * a - 0.5) / a
-        left = np.maximum(0.0, 0.5 * a - 0.5 - c) / a
-        ji = j.astype(np.int64)
-        return [np.clip(ji + d, 0, n - 1) for d in (-1, 0, 1)], [left, 1.0 - left - right, right]
-
-    xi, wx = taps(np.where(inside, xp, 0.0), wp)
-    yi, wy = taps(np.where(inside, yp, 0.0), hp)
-    jy = np.stack([yi[r] for r in range(3) for _ in range(3)], -1)
-    jx = np.stack([xi[q] for _ in range(3) for q in range(3)], -1)
-    beta = np.stack([wy[r] * wx[q] for r in range(3) for q in range(3)], -1)
+    xi, wx = box_taps(np.where(inside, xp, 0.0), a, wp)
+    yi, wy = box_taps(np.where(inside, yp, 0.0), a, hp)
+    jy = np.stack([np.asarray(yi[r], np.int64) for r in range(3) for _ in range(3)], -1)
+    jx = np.stack([np.asarray(xi[q], np.int64) for _ in range(3) for q in range(3)], -1)
+    beta = np.stack([np.asarray(wy[r] * wx[q]) for r in range(3) for q in range(3)], -1)
     return jy, jx, np.where(inside[..., None], beta, 0.0).astype(np.float32)
 
 

@@ -669,7 +669,7 @@ def pixel_extent(correspondence: np.ndarray, mask: np.ndarray, window: int = 5) 
     return cv2.medianBlur(filled, window if window in (3, 5) else 5).astype(np.float32)
 
 
-def _box_taps(x: jax.Array, a: jax.Array, n: int) -> tuple[list[jax.Array], list[jax.Array]]:
+def box_taps(x: jax.Array, a: jax.Array, n: int) -> tuple[list[jax.Array], list[jax.Array]]:
     """Indices and weights of the projector pixels (boxes ``[j - 1/2, j + 1/2)``) that the interval
     ``[x - a/2, x + a/2]`` covers, per unit length, for ``0 < a <= 1``: the centre pixel and its
     neighbours (at most one of the two has weight), clamped to ``[0, n)``."""
@@ -712,8 +712,8 @@ def sample_projector_box(
     inside = (xp >= -0.5) & (xp < wp - 0.5) & (yp >= -0.5) & (yp < hp - 0.5)  # False for NaN
     a = jnp.clip(jnp.broadcast_to(jnp.asarray(extent, jnp.float32), xp.shape), 1e-3, 1.0)
     a = jnp.where(jnp.isfinite(a), a, 1.0)
-    xi, wx = _box_taps(jnp.where(inside, xp, 0.0), a, wp)
-    yi, wy = _box_taps(jnp.where(inside, yp, 0.0), a, hp)
+    xi, wx = box_taps(jnp.where(inside, xp, 0.0), a, wp)
+    yi, wy = box_taps(jnp.where(inside, yp, 0.0), a, hp)
     pat = jnp.asarray(pattern, dtype)
     value = sum(
         pat[..., yi[r], xi[q], :] * (wy[r] * wx[q])[..., None].astype(dtype) for r in range(3) for q in range(3)

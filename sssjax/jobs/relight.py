@@ -262,10 +262,9 @@ def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> 
     the black frame; ``extent`` (each camera pixel's side in projector px,
     :func:`sssjax.splat.pixel_extent`) where the session's projector has box pixels
     (``session.json``: ``projector.pixels = "box"``), else None."""
+    from sssjax.jobs.extract import session_extent
+
     dec = decode_session(session, decode_cfg)
-    extent = None
-    if session.projector_pixels == "box":
-        extent = splat_lib.pixel_extent(dec.correspondence, dec.mask)
     hf = session.high_frequency_frames()
     black = session.black_frame()
     black = np.zeros_like(hf[0]) if black is None else black
@@ -277,7 +276,7 @@ def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> 
         "black": black,
         "direct": dec.direct,
         "global": dec.global_,
-        "extent": extent,
+        "extent": session_extent(session, dec),
     }
 
 
