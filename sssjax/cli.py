@@ -122,7 +122,7 @@ def _add_simulate(sub) -> None:
             print(f"rendered {a.object}/{a.view} with Mitsuba -> {out} (ground truth in {out / 'gt'})")
             return
         if a.spp is not None or a.truth_spp is not None:
-            raise SystemExit("sssjax simulate: --spp and --truth-spp apply to --renderer mitsuba only")
+            p.error("--spp and --truth-spp apply to --renderer mitsuba only")
         out = sim_job.simulate(
             a.out,
             dot_shifts=shifts,

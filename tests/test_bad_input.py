@@ -914,6 +914,9 @@ def test_relight_checks_its_patterns_before_loading_the_run(
             ["relight", "--run", "R", "--session", "S", "--pattern", "p.png", "--out", "O", "--band-rows", "0"],
             "--band-rows",
         ),
+        (["simulate", "--object", "soap", "--out", "O", "--spp", "0"], "--spp"),
+        (["simulate", "--object", "soap", "--out", "O", "--dot-stride", "0"], "--dot-stride"),
+        (["simulate", "--renderer", "blender", "--object", "soap", "--out", "O"], "--renderer"),
     ],
 )
 def test_a_bad_flag_value_is_named_as_the_flag_before_any_work(monkeypatch, capsys, tmp_path, argv, flag):
@@ -923,6 +926,15 @@ def test_a_bad_flag_value_is_named_as_the_flag_before_any_work(monkeypatch, caps
     monkeypatch.chdir(tmp_path)
     code, err = cli(monkeypatch, capsys, *argv)
     assert code == 2 and f"argument {flag}:" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sample_counts_on_the_virtual_renderer_are_refused_before_any_work(monkeypatch, capsys, tmp_path):
+    """``--spp`` / ``--truth-spp`` belong to ``--renderer mitsuba``; given to the virtual rig they
+    are an error naming both flags, and no session folder is created."""
+    monkeypatch.chdir(tmp_path)
+    code, err = cli(monkeypatch, capsys, "simulate", "--object", "soap", "--out", "S", "--smoke", "--spp", "8")
+    assert code == 2 and "--spp and --truth-spp apply to --renderer mitsuba only" in err, err
     assert list(tmp_path.iterdir()) == []
 
 
