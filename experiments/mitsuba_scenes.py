@@ -2,7 +2,7 @@
 
     python experiments/mitsuba_scenes.py                    # render, decode, extract, train, evaluate
     python experiments/mitsuba_scenes.py --render-only      # the sessions only (resumable)
-    python experiments/mitsuba_scenes.py --smoke            # about 10 minutes: 32 spp, few steps
+    python experiments/mitsuba_scenes.py --smoke            # 32 spp, no gloss, the smoke config
 
 Views and their roles (scenes in ``hw.mitsuba_rig.SCENES``): training ``pair/front`` and
 ``duo/front``; validation ``duo/side`` (every default is chosen on it); test ``pair/back`` (a
@@ -45,7 +45,7 @@ def get_config(smoke: bool = False):
     import common
 
     c = common.get_base_config(smoke=smoke)
-    c.sim.size = "smoke"  # 64 x 64 camera: what 2 CPU cores render in minutes per view
+    c.sim.size = "smoke"  # 64 x 64 camera (docs/fidelity.md has the rendering cost)
     c.sim.dot_stride = 2
     c.relight.light_frames = "psp"
     return c
@@ -250,7 +250,7 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--tables", action="store_true", help="only the analyses of rendered sessions: box pixels, the mask"
     )
-    ap.add_argument("--smoke", action="store_true", help="32 / 64 spp, the smoke config: about 10 minutes")
+    ap.add_argument("--smoke", action="store_true", help="32 / 64 spp, no gloss, the smoke config")
     a = ap.parse_args(argv)
     from sssjax.hostdevices import configure_host_devices
 
