@@ -425,6 +425,13 @@ def _apply(op, f: jax.Array, x: jax.Array, mesh: Mesh | None, layout: str) -> ja
     if mesh is not None and mesh.size > 1:
         f = _place(f, NamedSharding(mesh, _row_spec(mesh, 2 if layout == "om" else 0, 5)))
         x = _place(x, NamedSharding(mesh, PartitionSpec()))
+    return _apply_jit(op, f, x, mesh, layout)
+
+
+# Jitted, so an eager call compiles once per shape: the kernels' loops and custom VJPs, run eagerly,
+# would be traced and compiled again at every call (about 1 s per 64 x 64 render).
+@functools.partial(jax.jit, static_argnums=(0, 3, 4))
+def _apply_jit(op, f: jax.Array, x: jax.Array, mesh: Mesh | None, layout: str) -> jax.Array:
     batched = x.ndim == 4
     xb = x if batched else x[None]
     p, h, w, c = xb.shape
@@ -592,6 +599,7 @@ def gather(footprints: jax.Array, image: jax.Array, *, mesh: Mesh | None = None)
     return _apply(_gather_folded, footprints, image, mesh, "hw")
 
 
+@functools.partial(jax.jit, static_argnames=("fill",))
 def sample_projector(pattern: jax.Array, correspondence: jax.Array, *, fill: float = 0.0) -> jax.Array:
     """Projector colour at each camera pixel's correspondence, ``w_x = P(pi(x))``, bilinearly
     interpolated (paper "Inference and Relighting": "the bilinearly interpolated projector

@@ -137,7 +137,7 @@ def surface_hit(
     height: jax.Array, extent, geo: RigGeometry, *, object_threshold: float = 0.5, shadow_steps: int = 64
 ) -> SurfaceHit:
     """Cast every camera pixel's ray into the height field; see the module docstring."""
-    h_max = float(jnp.max(height)) + 1.0
+    h_max = jnp.max(height) + 1.0
     rays = camera_rays(geo.camera)
     t = intersect(height, extent, rays, table_depth=geo.table_depth, h_max=h_max)
     point = rays * t[..., None]
@@ -191,7 +191,7 @@ def projector_jacobian_det(height: jax.Array, extent, geo: RigGeometry) -> jax.A
     camera pixel is its inverse (docs/design.md, ground-truth footprints). Evaluated on the pixel's
     own surface (not across a depth edge): each offset ray intersects the height field locally.
     """
-    h_max = float(jnp.max(height)) + 1.0
+    h_max = jnp.max(height) + 1.0
 
     def corr_at(dy, dx):
         rays = camera_rays(geo.camera, offset=(dy, dx))

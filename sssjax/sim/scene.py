@@ -97,13 +97,21 @@ def _dilate(mask: jax.Array) -> jax.Array:
 
 def build_scene(key: jax.Array, preset: str, view: str, config: SimConfig) -> Scene:
     """Simulate one object view: geometry, correspondence, footprints (the ground truth)."""
-    geo = config.geometry()
     h, w = config.camera_shape
     half_x = 0.5 * w * config.object_fill
     half_y = 0.5 * h * config.object_fill
     extent = (-half_x, half_x, -half_y, half_y)
     gshape = (config.grid, max(8, int(round(config.grid * w / h))))
     mat = objects.make_material(key, preset, gshape, view=view, size=config.object_size * min(h, w) / 64.0)
+    return _scene_of_material(mat, extent, config)
+
+
+# One compile per configuration: run eagerly, the ray casting and footprint model are a few hundred
+# small XLA programs, each compiled at every first call (most of a smoke session's simulation time).
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _scene_of_material(mat: objects.Material, extent: tuple[float, ...], config: SimConfig) -> Scene:
+    """The scene of a material's maps: geometry, correspondence and footprints (:func:`build_scene`)."""
+    geo = config.geometry()
     hit = geometry.surface_hit(mat.height, extent, geo)
     jac = geometry.projector_jacobian_det(mat.height, extent, geo)
     px, py = hit.point[..., 0], hit.point[..., 1]
