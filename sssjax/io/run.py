@@ -126,8 +126,16 @@ def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict
         )
     basis = run_basis(workdir) if is_dense(config) else None
     model, parameterisation = build_model(config.model, basis_size=None if basis is None else len(basis))
-    state = create_state(jax.random.key(0), model, make_optimizer(config.optim), k=k, in_channels=in_channels)
-    state = mngr.restore(step, args=ocp.args.StandardRestore(state))
+    # The checkpoint's structure, shapes and dtypes only: traced, never compiled or run (compiling
+    # the model's init costs seconds per process, and its values would be overwritten anyway).
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    template = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+        jax.eval_shape(
+            lambda: create_state(jax.random.key(0), model, make_optimizer(config.optim), k=k, in_channels=in_channels)
+        ),
+    )
+    state = mngr.restore(step, args=ocp.args.StandardRestore(template))
     return state.params, model, parameterisation, step
 
 
