@@ -21,6 +21,11 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 
 SMOKE_SHIFTS = [(0, 0), (0, 6), (6, 0), (6, 6)]
 
+# A child process's limit (CLI, device-count and layer checks): a guard against a hung child, not a
+# speed test, so generous enough that a busy machine never fails a test (one took over 300 s on a
+# loaded 2-core machine). SSSJAX_TEST_CHILD_TIMEOUT overrides it (seconds).
+CHILD_TIMEOUT = float(os.environ.get("SSSJAX_TEST_CHILD_TIMEOUT", "1800"))
+
 
 @pytest.fixture(scope="session")
 def rgb_session(tmp_path_factory):

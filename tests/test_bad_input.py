@@ -17,7 +17,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from conftest import smoke_train_config
+from conftest import CHILD_TIMEOUT, smoke_train_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -141,7 +141,12 @@ def test_full_disk_during_reextract_keeps_the_dataset(crop_dataset, full_dots_se
     argv = [sys.executable, "-m", "sssjax.cli", "extract", "--session", str(full_dots_session), "--out", str(ds)]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     r = subprocess.run(
-        argv + ["--targets", "crop"], env=env, capture_output=True, text=True, timeout=300, preexec_fn=_limited(1 << 18)
+        argv + ["--targets", "crop"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=CHILD_TIMEOUT,
+        preexec_fn=_limited(1 << 18),
     )
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert str(ds) in r.stderr and "file-size limit" in r.stderr and "unchanged" in r.stderr, r.stderr
@@ -243,7 +248,7 @@ def test_sigkill_during_reextract_never_loses_the_dataset(crop_dataset, full_dot
     ]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     t0 = time.time()
-    subprocess.run(argv, env=env, check=True, capture_output=True, cwd=REPO, timeout=300)
+    subprocess.run(argv, env=env, check=True, capture_output=True, cwd=REPO, timeout=CHILD_TIMEOUT)
     full = time.time() - t0
     shutil.rmtree(ds)
     shutil.copytree(crop_dataset, ds)

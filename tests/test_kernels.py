@@ -14,6 +14,7 @@ import pytest
 from jax import lax
 
 from sssjax.kernels import build, ops
+from conftest import CHILD_TIMEOUT
 
 pytestmark = pytest.mark.skipif(not ops.available(), reason="native kernels unavailable (no C++ compiler)")
 
@@ -250,7 +251,9 @@ def test_sharded_over_four_host_devices() -> None:
     (1e-4), keep the batch sharding, gather no operand (each device convolves its
     own shard) and all-reduce the kernel gradients."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
 
 
@@ -341,5 +344,5 @@ def test_switched_off_models_use_xla() -> None:
         print("OK")
     """)
     env = dict(os.environ, SSSJAX_NATIVE_KERNELS="0", JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=CHILD_TIMEOUT)
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 from pathlib import Path
+from conftest import CHILD_TIMEOUT
 
 ROOT = Path(__file__).resolve().parents[1] / "sssjax"
 # Orchestration, allowed to read and write: the CLI (the composition root). The verbs are jobs/;
@@ -59,5 +60,5 @@ def test_the_package_exposes_its_modules_lazily():
         "assert all(m.__name__ == 'sssjax.' + n for m, n in zip(mods, sssjax.__all__))\n"
         "print('OK')\n"
     )
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=CHILD_TIMEOUT)
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-2000:]

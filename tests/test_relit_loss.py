@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import filtered_session, smoke_train_config
+from conftest import CHILD_TIMEOUT, filtered_session, smoke_train_config
 from sssjax import relit_loss as rl
 from sssjax.jobs import relit_views
 from sssjax.footprints import crop_tiles
@@ -196,7 +196,7 @@ def test_gradient_matches_finite_differences(tiny, view, tmp_path):
         [sys.executable, "-c", script, str(tmp_path)],
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=CHILD_TIMEOUT,
         env=dict(os.environ, JAX_PLATFORMS="cpu"),
     )
     assert r.returncode == 0, r.stderr[-3000:]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from sssjax import splat as sp
+from conftest import CHILD_TIMEOUT
 
 H, W, C, P = 12, 10, 3, 3
 KS = (5, 4)  # odd and even tiles
@@ -310,7 +311,9 @@ def test_sharded_equals_unsharded():
     gradients equal the single-device results, in both layouts; too few rows per device for the
     halo raises."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, "-c", _SHARDED_CHECK], env=env, capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [sys.executable, "-c", _SHARDED_CHECK], env=env, capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
     assert res.returncode == 0 and "SHARDED-OK" in res.stdout, res.stdout + res.stderr
 
 

@@ -9,7 +9,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from conftest import smoke_train_config
+from conftest import CHILD_TIMEOUT, smoke_train_config
 from sssjax.io.dataset import TEST, TRAIN, FootprintDataset, SplitConfig, write_dataset
 from sssjax.train import NonFiniteLoss
 from sssjax.jobs.train import mean_footprint_baseline, train_and_evaluate
@@ -88,7 +88,7 @@ def test_four_fake_devices_match_one(tmp_path, smoke_dataset):
     out = {}
     try:
         for n, proc in procs.items():
-            stdout, stderr = proc.communicate(timeout=600)
+            stdout, stderr = proc.communicate(timeout=CHILD_TIMEOUT)
             assert proc.returncode == 0, stderr[-2000:]
             out[n] = json.loads(stdout.strip().splitlines()[-1])
     finally:  # a timeout or a failed assertion leaves no process behind (as subprocess.run's kill did)
