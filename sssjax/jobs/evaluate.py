@@ -606,13 +606,10 @@ def run_evaluate(
     """The evaluate verb: see the module docstring."""
     from tqdm import tqdm
 
-    from sssjax.train import is_dense
-
     run_dir, out = Path(run_dir), Path(out)
     refuse_output_in_session(out, "--out")
     claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report, record=False)
     config, meta, params, predict, step = load_run(run_dir)
-    dense_run = is_dense(config)
     ds = FootprintDataset(config.data.dataset)
     k, scale = ds.k, float(meta["target_scale"])
     split_cfg = SplitConfig(
@@ -638,103 +635,43 @@ def run_evaluate(
         name = v["name"]
         session = Session(v["session"], pipeline=pipeline)
         idx_v = np.flatnonzero(view_ids == vi)
-        role_codes = np.unique(labels[idx_v])
-        role = SPLIT_LABEL[int(role_codes.max())] if len(role_codes) else "train"
-        role = "train" if role == "test" else ("validation" if name in validation else role)
-        result["roles"][name] = role
+        result["roles"][name] = role = _view_role(name, labels[idx_v], validation)
         relit_here = relight_train or role != "train"
         view = view_inputs(session)
-        # A dense run: one pass of the model per view, its maps (and their energy-refined copy) read
-        # per pixel for the footprint metrics and relit by FFT convolutions (sssjax.lowrank).
-        # A tile run with a basis: each pixel's tile prediction projected onto it, relit the same
-        # way (its footprint metrics still score the model's own K x K outputs).
-        maps: dict[str, Any] = {}
-        mapped = run_coefficients(run_dir, config, params, predict, view, k=k, scale=scale, batch=batch)
-        if mapped is not None:
-            coeffs, basis = mapped
-            maps["unet"] = coeffs
-            if "unet_refined" in methods and relit_here:
-                maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
-        dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items() if dense_run or m != "unet"}
-        dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
-        model_fn = dense_preds.get("unet") or view_model_predictor(run_dir, config, params, predict, view, scale=scale)
-        rows = ds.take(idx_v, ("targets", "coords"))
-        preds = view_predictors(
-            view,
+        preds, image_methods, dense_relit = _view_methods(
+            run_dir,
+            config,
+            (params, predict),
             session,
-            model_fn=model_fn,
-            k=k,
-            scale=scale,
+            view,
+            ds=ds,
+            rows=ds.take(idx_v, ("targets", "coords")),
             mean_tile=mean_tile,
-            coords=np.asarray(rows["coords"], np.int64),
-            targets=rows["targets"],
-            target_kind=str(ds.meta.get("targets", "crop")),
+            relit_here=relit_here,
+            scored=relit_here and role != "train",
+            run_basis=run_basis,
+            methods=methods,
+            gains=gains,
+            batch=batch,
         )
-        if "unet_refined" in methods and "unet" in preds and relit_here:
-            preds["unet_refined"] = dense_preds.get("unet_refined") or refined_predictor(
-                session, view, preds["unet"], k=k, scale=scale, batch=batch, **gains
-            )
-        preds = {m: f for m, f in preds.items() if m in methods}
-        image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}
-        image_methods.update({m: f for m, f in dense_relit.items() if m in methods})
-        if "span" in methods and relit_here:
-            image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))
-        if relit_here and role != "train" and run_basis is not None and "target_fit" in ds.meta:
-            oracle = oracle_coefficients(session, run_basis, ds.meta["target_fit"], k=k, light_frames=gains["frames"])
-            if oracle is not None:
-                image_methods["oracle"] = lowrank_relighter(
-                    jnp.asarray(oracle * scale), jnp.asarray(run_basis), view, scale=scale
-                )
-        # Footprint metrics per split on (a deterministic subset of) this view's tiles.
-        result["footprints"][name] = {}
-        for code in np.unique(labels[idx_v]):
-            idx = idx_v[labels[idx_v] == code]
-            if len(idx) > max_tiles:
-                idx = idx[np.linspace(0, len(idx) - 1, max_tiles).astype(int)]
-            d = ds.take(idx, ("inputs", "targets", "light", "coords"))
-            centres = np.asarray(d["coords"], np.int64)
-            energy = d["light"] * scale
-            split = SPLIT_LABEL[int(code)]
-            result["footprints"][name][split] = {}
-            for meth, fn in preds.items():
-                if meth in TARGET_METHODS:
-                    continue
-                p = _predict_tiles(fn, d["inputs"], energy, centres, batch=batch)
-                result["footprints"][name][split][meth] = footprint_metrics(p, d["targets"])
-            if split != "train":
-                pick = np.linspace(0, len(idx) - 1, min(8, len(idx))).astype(int)
-                gallery = [("target", d["targets"][pick])]
-                for meth in [m for m in ("unet", "analytic", "constant") if m in preds]:
-                    gallery.append(
-                        (meth, _predict_tiles(preds[meth], d["inputs"][pick], energy[pick], centres[pick], batch=batch))
-                    )
-                f = fig_dir / f"footprints_{name.replace('/', '_')}_{split}.png"
-                footprint_gallery(f, gallery, f"{name} ({split}): footprints at {len(pick)} pixels")
-                figures["footprints"].append(f"figures/{f.name}")
-        base = name.replace("/", "_")
-        images.write_image(
-            fig_dir / f"corr_{base}.png", correspondence_preview(view["correspondence"], session.projector_shape)
+        result["footprints"][name], figs = _footprint_metrics_by_split(
+            name, ds, labels, idx_v, preds, scale=scale, batch=batch, max_tiles=max_tiles, fig_dir=fig_dir
         )
-        images.write_image(fig_dir / f"direct_{base}.png", images.to_uint8_preview(view["direct"]))
-        images.write_image(fig_dir / f"global_{base}.png", images.to_uint8_preview(view["global"]))
-        images.write_image(fig_dir / f"mask_{base}.png", (view["mask"] * 255).astype(np.uint8))
-        figures["decoding"] += [f"figures/{p}_{base}.png" for p in ("corr", "direct", "global", "mask")]
+        figures["footprints"] += figs
+        figures["decoding"] += _decoding_figures(fig_dir, name, view, session)
         if not relit_here:
             continue
-        result["relit"][name] = evaluate_view(
-            name,
-            session,
-            predictors={m: f for m, f in preds.items() if m not in dense_relit},
-            view=view,
-            k=k,
-            scale=scale,
-            band_rows=band_rows,
-            batch=batch,
-            fig_dir=fig_dir,
-            image_methods=image_methods,
-        )
+        predictors = {m: f for m, f in preds.items() if m not in dense_relit}
+        kw = dict(view=view, k=k, scale=scale, band_rows=band_rows, batch=batch, fig_dir=fig_dir)
+        result["relit"][name] = evaluate_view(name, session, predictors=predictors, image_methods=image_methods, **kw)
         figures["relit"] += [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in result["relit"][name]["unet"]]
-    if training_curves(fig_dir / "training_curves.png", run_dir):
+    return _write_outputs(out, run_dir, result, figures)
+
+
+def _write_outputs(out: Path, run_dir: Path, result: dict[str, Any], figures: dict[str, list[str]]) -> dict[str, Any]:
+    """The training curves, ``report.json`` (with the headline) and ``report.md``; prints the
+    headline and returns ``result``."""
+    if training_curves(out / "figures" / "training_curves.png", run_dir):
         figures["training"].append("figures/training_curves.png")
     result["headline"] = headline(result)
     (out / "report.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -743,6 +680,141 @@ def run_evaluate(
     for key, val in result["headline"].items():
         print(f"  {key}: {val}")
     return result
+
+
+def _view_role(name: str, view_labels: np.ndarray, validation: set[str]) -> str:
+    """A view's role in the report from its tiles' split labels: ``train`` (its held-out tiles
+    are a within-view test split), ``validation`` (named in ``validation``), ``heldout_view`` or
+    ``heldout_object``."""
+    codes = np.unique(view_labels)
+    role = SPLIT_LABEL[int(codes.max())] if len(codes) else "train"
+    return "train" if role == "test" else ("validation" if name in validation else role)
+
+
+def _view_methods(
+    run_dir: Path,
+    config,
+    model: tuple,
+    session: Session,
+    view: dict[str, np.ndarray],
+    *,
+    ds: FootprintDataset,
+    rows: dict[str, np.ndarray],
+    mean_tile: np.ndarray,
+    relit_here: bool,
+    scored: bool,
+    run_basis: np.ndarray | None,
+    methods: tuple[str, ...],
+    gains: dict[str, Any],
+    batch: int,
+) -> tuple[dict[str, Callable], dict[str, Callable], dict[str, Callable]]:
+    """The methods :func:`run_evaluate` scores on one view: ``(per-pixel footprint predictors,
+    whole-image relighters, the relighters of coefficient maps)``. ``model``: the run's
+    ``(params, predict)``; ``rows``: the view's dataset targets and coords; ``relit_here``: the
+    view is relit (the refinement and the span baseline are built); ``scored``: a validation or
+    test view (the oracle ceiling is fitted)."""
+    from sssjax.train import is_dense
+
+    params, predict = model
+    k, scale = ds.k, float(ds.meta["target_scale"])
+    # A dense run: one pass of the model per view, its maps (and their energy-refined copy) read
+    # per pixel for the footprint metrics and relit by FFT convolutions (sssjax.lowrank).
+    # A tile run with a basis: each pixel's tile prediction projected onto it, relit the same
+    # way (its footprint metrics still score the model's own K x K outputs).
+    maps: dict[str, Any] = {}
+    basis = None
+    mapped = run_coefficients(run_dir, config, params, predict, view, k=k, scale=scale, batch=batch)
+    if mapped is not None:
+        coeffs, basis = mapped
+        maps["unet"] = coeffs
+        if "unet_refined" in methods and relit_here:
+            maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
+    dense_run = is_dense(config)
+    dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items() if dense_run or m != "unet"}
+    dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
+    model_fn = dense_preds.get("unet") or view_model_predictor(run_dir, config, params, predict, view, scale=scale)
+    preds = view_predictors(
+        view,
+        session,
+        model_fn=model_fn,
+        k=k,
+        scale=scale,
+        mean_tile=mean_tile,
+        coords=np.asarray(rows["coords"], np.int64),
+        targets=rows["targets"],
+        target_kind=str(ds.meta.get("targets", "crop")),
+    )
+    if "unet_refined" in methods and "unet" in preds and relit_here:
+        preds["unet_refined"] = dense_preds.get("unet_refined") or refined_predictor(
+            session, view, preds["unet"], k=k, scale=scale, batch=batch, **gains
+        )
+    preds = {m: f for m, f in preds.items() if m in methods}
+    image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}
+    image_methods.update({m: f for m, f in dense_relit.items() if m in methods})
+    if "span" in methods and relit_here:
+        image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))
+    if scored and run_basis is not None and "target_fit" in ds.meta:
+        oracle = oracle_coefficients(session, run_basis, ds.meta["target_fit"], k=k, light_frames=gains["frames"])
+        if oracle is not None:
+            image_methods["oracle"] = lowrank_relighter(
+                jnp.asarray(oracle * scale), jnp.asarray(run_basis), view, scale=scale
+            )
+    return preds, image_methods, dense_relit
+
+
+def _footprint_metrics_by_split(
+    name: str,
+    ds: FootprintDataset,
+    labels: np.ndarray,
+    idx_v: np.ndarray,
+    preds: dict[str, Callable],
+    *,
+    scale: float,
+    batch: int,
+    max_tiles: int,
+    fig_dir: Path,
+) -> tuple[dict[str, dict], list[str]]:
+    """Footprint metrics of every predictor per split on (a deterministic subset of) one view's
+    tiles, and a gallery figure per held-out split: ``({split: {method: metrics}}, figures)``."""
+    out: dict[str, dict] = {}
+    figs: list[str] = []
+    for code in np.unique(labels[idx_v]):
+        idx = idx_v[labels[idx_v] == code]
+        if len(idx) > max_tiles:
+            idx = idx[np.linspace(0, len(idx) - 1, max_tiles).astype(int)]
+        d = ds.take(idx, ("inputs", "targets", "light", "coords"))
+        centres = np.asarray(d["coords"], np.int64)
+        energy = d["light"] * scale
+        split = SPLIT_LABEL[int(code)]
+        out[split] = {}
+        for meth, fn in preds.items():
+            if meth in TARGET_METHODS:
+                continue
+            p = _predict_tiles(fn, d["inputs"], energy, centres, batch=batch)
+            out[split][meth] = footprint_metrics(p, d["targets"])
+        if split != "train":
+            pick = np.linspace(0, len(idx) - 1, min(8, len(idx))).astype(int)
+            gallery = [("target", d["targets"][pick])]
+            for meth in [m for m in ("unet", "analytic", "constant") if m in preds]:
+                gallery.append(
+                    (meth, _predict_tiles(preds[meth], d["inputs"][pick], energy[pick], centres[pick], batch=batch))
+                )
+            f = fig_dir / f"footprints_{name.replace('/', '_')}_{split}.png"
+            footprint_gallery(f, gallery, f"{name} ({split}): footprints at {len(pick)} pixels")
+            figs.append(f"figures/{f.name}")
+    return out, figs
+
+
+def _decoding_figures(fig_dir: Path, name: str, view: dict[str, np.ndarray], session: Session) -> list[str]:
+    """The view's correspondence, direct, global and mask pictures; returns their report paths."""
+    base = name.replace("/", "_")
+    images.write_image(
+        fig_dir / f"corr_{base}.png", correspondence_preview(view["correspondence"], session.projector_shape)
+    )
+    images.write_image(fig_dir / f"direct_{base}.png", images.to_uint8_preview(view["direct"]))
+    images.write_image(fig_dir / f"global_{base}.png", images.to_uint8_preview(view["global"]))
+    images.write_image(fig_dir / f"mask_{base}.png", (view["mask"] * 255).astype(np.uint8))
+    return [f"figures/{p}_{base}.png" for p in ("corr", "direct", "global", "mask")]
 
 
 def _by_role(result: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
