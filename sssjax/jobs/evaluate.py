@@ -461,7 +461,25 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
         "object mask, data range = the reference's 99.9th percentile.",
         "",
     ]
-    lines += [
+    lines += _footprint_table(result)
+    lines += _relit_tables(result)
+    lines += _psnr_tables(result)
+    lines += _span_table(result)
+    lines += _baseline_tables(result)
+    lines += ["", "## Headline", ""]
+    for k, v in result["headline"].items():
+        lines.append(f"- {k}: {v}")
+    lines += ["", "## Figures", ""]
+    for section, files in figures.items():
+        lines += [f"### {section}", ""] + [f"![{Path(f).stem}]({f})" for f in files] + [""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _footprint_table(result: dict[str, Any]) -> list[str]:
+    """Table 1: the U-Net's footprints against the dot-grid targets, per view and split."""
+    lines = [
         "## Table 1: footprints (U-Net vs dot-grid targets)",
         "",
         "| object/view | split | MSE | PSNR | SSIM | LPIPS | tail err | energy err |",
@@ -472,7 +490,14 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
             m = methods.get("unet", {})
             if m:
                 lines.append(f"| {view} | {split} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |")
+    return lines
+
+
+def _relit_tables(result: dict[str, Any]) -> list[str]:
+    """Tables 2 and 3: the lead method's relit images per pattern, against the capture and the
+    noiseless image, beside its distance to the oracle."""
     lead = lead_method(result)
+    lines: list[str] = []
     for title, roles in (
         (
             "Table 2: relit images per pattern (validation, training and held-out views)",
@@ -500,7 +525,26 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
                 gap = f"{ceil['psnr'] - nl['psnr']:.2f}" if nl and ceil else "-"
                 nlc = f"{nl['psnr']:.2f} | {nl['ssim']:.4f}" if nl else "- | -"
                 lines.append(f"| {view} | {result['roles'][view]} | {pn} | {m['kind']} | {_fmt(m)} | {nlc} | {gap} |")
+    return lines
+
+
+def _psnr_cell(m: dict[str, Any] | None, column: str, against: str) -> str:
+    """One cell of :func:`_psnr_tables`: a method's PSNR on a pattern (``-`` where it has none; a
+    capture scored against itself has none)."""
+    if m is None:
+        return "-"
+    if against == "noiseless":
+        v = m.get("noiseless", {}).get("psnr")
+    else:
+        v = None if column == "noise_floor" else m.get("psnr")
+    return "-" if v is None else f"{v:.2f}"
+
+
+def _psnr_tables(result: dict[str, Any]) -> list[str]:
+    """Relit PSNR of every reference and method per test pattern, against the noiseless image and
+    against the capture."""
     cols = [c for c in (*REFERENCES, *METHODS) if any(c in info for info in result["relit"].values())]
+    lines: list[str] = []
     for against, title in (("noiseless", "against the noiseless expected capture"), ("capture", "against the capture")):
         lines += [
             "",
@@ -518,24 +562,16 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
             "|---|---|---|" + "---|" * len(cols),
         ]
         for view, info in _by_role(result):
-            pats = list(info.get("unet", {}))
-            for pn in pats:
-                cells = []
-                for c in cols:
-                    m = info.get(c, {}).get(pn)
-                    v = (
-                        None
-                        if m is None
-                        else (
-                            m.get("noiseless", {}).get("psnr")
-                            if against == "noiseless"
-                            else (None if c == "noise_floor" else m.get("psnr"))
-                        )
-                    )
-                    cells.append("-" if v is None else f"{v:.2f}")
+            for pn in info.get("unet", {}):
+                cells = [_psnr_cell(info.get(c, {}).get(pn), c, against) for c in cols]
                 if any(cc != "-" for cc in cells):
                     lines.append(f"| {view} | {result['roles'][view]} | {pn} | " + " | ".join(cells) + " |")
-    lines += [
+    return lines
+
+
+def _span_table(result: dict[str, Any]) -> list[str]:
+    """Each test pattern's residual outside the span of the view's captured light frames."""
+    lines = [
         "",
         "## Test patterns outside the span of the captured light frames",
         "",
@@ -549,7 +585,13 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
     for view, info in _by_role(result):
         for pn, r in info.get("span_residual", {}).items():
             lines.append(f"| {view} | {pn} | " + " | ".join(f"{v:.3f}" for v in r) + " |")
-    lines += [
+    return lines
+
+
+def _baseline_tables(result: dict[str, Any]) -> list[str]:
+    """The baselines' relit PSNR per view (smooth / fine means) and their footprint metrics on
+    held-out pixels."""
+    lines = [
         "",
         "## Baselines: relit PSNR (dB) per view, mean over smooth / fine test patterns, vs capture",
         "",
@@ -579,15 +621,7 @@ def write_report(out: Path, result: dict[str, Any], figures: dict[str, list[str]
                     lines.append(
                         f"| {view} | {split} | {meth} | {_fmt(m)} | {m['tail_error']:.3f} | {m['energy_error']:.3f} |"
                     )
-    lines += ["", "## Headline", ""]
-    for k, v in result["headline"].items():
-        lines.append(f"- {k}: {v}")
-    lines += ["", "## Figures", ""]
-    for section, files in figures.items():
-        lines += [f"### {section}", ""] + [f"![{Path(f).stem}]({f})" for f in files] + [""]
-    path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return lines
 
 
 def _legacy_report(out: Path) -> bool:
