@@ -335,6 +335,45 @@ def evaluate_view(
     ``image_methods`` adds methods that relight patterns ``(P, Hp, Wp, 3)`` into images
     ``(P, H, W, 3)`` directly (camera units), e.g. the light-transport baseline.
     """
+    pat_names, pats, captured, noiseless, gt = _relight_captures(session, view)
+    nt, mask = len(pat_names), view["mask"]
+    relit_all: dict[str, np.ndarray] = {m: np.asarray(fn(pats), np.float32) for m, fn in (image_methods or {}).items()}
+    for method, fn in predictors.items():
+        relit_all[method] = relight_view(fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
+    relit_all.update(_truth_relights(gt, view, pats, k))
+    res: dict[str, Any] = {"span_residual": pattern_span_residuals(session, pat_names, pats[:nt])}
+    if noiseless is not None:
+        res["noise_floor"] = {
+            pn: {"kind": pattern_lib.PATTERN_KINDS.get(pn, "fine"), "noiseless": relit_metrics(c, t, mask, lpips=False)}
+            for pn, c, t in zip(pat_names, captured[:nt], noiseless)
+        }
+    for method, relit in relit_all.items():
+        x = color.fit_color_matrix(relit[nt:][:, mask].reshape(-1, 3), captured[nt:][:, mask].reshape(-1, 3))
+        relit = color.apply_color_matrix(relit[:nt], x)
+        res[method] = {}
+        for i, (pn, out, tgt) in enumerate(zip(pat_names, relit, captured[:nt])):
+            m = relit_metrics(out, tgt, mask, lpips=method == "unet")
+            m["kind"] = pattern_lib.PATTERN_KINDS.get(pn, "fine")
+            if noiseless is not None:
+                m["noiseless"] = relit_metrics(out, noiseless[i], mask, lpips=False)
+            res[method][pn] = m
+            if fig_dir is not None and method == "unet":
+                compare_figure(
+                    fig_dir / f"relit_{name.replace('/', '_')}_{pn}.png",
+                    tgt if noiseless is None else noiseless[i],
+                    out,
+                    mask,
+                    f"{name} {pn}: U-Net PSNR {m['psnr']:.2f} dB vs capture"
+                    + ("" if noiseless is None else f", {m['noiseless']['psnr']:.2f} dB vs noiseless"),
+                )
+    return res
+
+
+def _relight_captures(session: Session, view: dict[str, np.ndarray]) -> tuple:
+    """What :func:`evaluate_view` scores against: ``(test pattern names, projected patterns
+    (T + F, Hp, Wp, 3) of the T test patterns then the F calibration frames, their
+    black-subtracted captures (T + F, H, W, 3), the noiseless expected captures (T, H, W, 3) or
+    None, the ground truth or None)``. Raises :class:`SessionError` naming what is missing."""
     tests = session.select("relight")
     calib = session.select("calib")
     if not tests and not calib:
@@ -347,53 +386,29 @@ def evaluate_view(
     pat_names = [Path(r["pattern"]).stem for r in tests]
     pats = np.stack([session.projected_pattern(r) for r in recs])
     captured = np.stack([session.read(r) - view["black"] for r in recs])
-    nt = len(tests)
-    mask = view["mask"]
     gt = read_ground_truth(session.root) if has_ground_truth(session.root) else None
     noiseless = None
     if gt is not None and "black" in gt["expected"] and all(n in gt["expected"] for n in pat_names):
         noiseless = np.stack([gt["expected"][n] - gt["expected"]["black"] for n in pat_names])
-    relit_all: dict[str, np.ndarray] = {m: np.asarray(fn(pats), np.float32) for m, fn in (image_methods or {}).items()}
-    for method, fn in predictors.items():
-        relit_all[method] = relight_view(fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
-    if gt is not None and gt["footprints"] is not None and gt["footprints"].shape[2] == k:
-        fp = jnp.asarray(np.asarray(gt["footprints"], np.float32))
-        relit_all["ceiling_truth"] = np.asarray(
-            relight_unstreamed(fp, jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"]), jnp.asarray(pats))
-        )
-        relit_all["truth_decoded_geometry"] = np.asarray(
-            relight_unstreamed(fp, jnp.asarray(view["correspondence"]), jnp.asarray(mask), jnp.asarray(pats))
-        )
-    res: dict[str, Any] = {"span_residual": pattern_span_residuals(session, pat_names, pats[:nt])}
-    if noiseless is not None:
-        res["noise_floor"] = {}
-        for pn, cap, nl in zip(pat_names, captured[:nt], noiseless):
-            m = {
-                "kind": pattern_lib.PATTERN_KINDS.get(pn, "fine"),
-                "noiseless": relit_metrics(cap, nl, mask, lpips=False),
-            }
-            res["noise_floor"][pn] = m
-    for method, relit in relit_all.items():
-        x = color.fit_color_matrix(relit[nt:][:, mask].reshape(-1, 3), captured[nt:][:, mask].reshape(-1, 3))
-        relit = color.apply_color_matrix(relit[:nt], x)
-        res[method] = {}
-        for i, (pn, out, tgt) in enumerate(zip(pat_names, relit, captured[:nt])):
-            m = relit_metrics(out, tgt, mask, lpips=method == "unet")
-            m["kind"] = pattern_lib.PATTERN_KINDS.get(pn, "fine")
-            if noiseless is not None:
-                m["noiseless"] = relit_metrics(out, noiseless[i], mask, lpips=False)
-            res[method][pn] = m
-            if fig_dir is not None and method == "unet":
-                ref = tgt if noiseless is None else noiseless[i]
-                compare_figure(
-                    fig_dir / f"relit_{name.replace('/', '_')}_{pn}.png",
-                    ref,
-                    out,
-                    mask,
-                    f"{name} {pn}: U-Net PSNR {m['psnr']:.2f} dB vs capture"
-                    + ("" if noiseless is None else f", {m['noiseless']['psnr']:.2f} dB vs noiseless"),
-                )
-    return res
+    return pat_names, pats, captured, noiseless, gt
+
+
+def _truth_relights(gt: dict | None, view: dict[str, np.ndarray], pats: np.ndarray, k: int) -> dict[str, np.ndarray]:
+    """``ceiling_truth`` (the true footprints through the true geometry) and
+    ``truth_decoded_geometry`` (through the decoded correspondence and object mask), where the
+    ground truth has footprints of size ``k``; else nothing."""
+    if gt is None or gt["footprints"] is None or gt["footprints"].shape[2] != k:
+        return {}
+    fp = jnp.asarray(np.asarray(gt["footprints"], np.float32))
+    p = jnp.asarray(pats)
+    return {
+        "ceiling_truth": np.asarray(
+            relight_unstreamed(fp, jnp.asarray(gt["correspondence"]), jnp.asarray(gt["lit"]), p)
+        ),
+        "truth_decoded_geometry": np.asarray(
+            relight_unstreamed(fp, jnp.asarray(view["correspondence"]), jnp.asarray(view["mask"]), p)
+        ),
+    }
 
 
 def footprint_gallery(path: Path, rows: list[tuple[str, np.ndarray]], title: str) -> None:
