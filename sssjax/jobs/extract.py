@@ -246,38 +246,12 @@ def run_extract(
 
     ``heldout``: views (``object/view``) and objects that the basis and the target scale are not
     fitted on (the evaluation's validation, held-out and unseen views)."""
-    if not sessions:
-        raise ValueError("extract needs at least one --session")
-    refuse_output_in_session(out, "--out")
-    check_dataset_folder(out)  # before the fit: a folder the swap would empty is refused at once
-    if not (isinstance(k, int) and 1 <= k <= 512):
-        raise ValueError(f"--k {k}: the footprint tile size K must be a whole number of pixels from 1 to 512")
-    if targets not in TARGET_KINDS:
-        raise ValueError(f"targets must be one of {TARGET_KINDS}, got {targets!r}")
-    if dtype not in DTYPES:  # before any work (write_dataset checks it too)
-        raise ValueError(f"--dtype must be one of {DTYPES} (tiles are fractions of 1), got {dtype!r}")
+    _check_arguments(sessions, out, k=k, targets=targets, dtype=dtype)
     opened_sessions = [Session(path, pipeline=pipeline) for path in sessions]  # cheap: metadata only
     fitted_views([dict(zip(("object", "name"), (o, f"{o}/{v}"))) for o, v in map(view_name, opened_sessions)], heldout)
-    parts, views, opened = [], [], []
-    for path, s in tqdm(
-        list(zip(sessions, opened_sessions)), desc="extract (crop)", unit="session", disable=not progress
-    ):
-        obj, view = view_name(s)
-        dec = decode_session(s) if targets == "consistent" else None  # decoded once for both passes
-        part = extract_session(s, k=k, decoded=dec)
-        parts.append(part)
-        opened.append((s, dec))
-        session_abs = Path(path).resolve()
-        views.append(
-            {
-                "name": f"{obj}/{view}",
-                "object": obj,
-                "view": view,
-                "session": str(session_abs),
-                # found again when the dataset moves together with its sessions
-                "session_relative": os.path.relpath(session_abs, Path(out).resolve()),
-            }
-        )
+    parts, views, opened = _crop_views(
+        sessions, opened_sessions, out, k=k, decode=targets == "consistent", progress=progress
+    )
     names = [v["name"] for v in views]
     if len(set(names)) != len(names):
         raise ValueError(f"two sessions have the same object/view name: {names}")
@@ -298,27 +272,66 @@ def run_extract(
             dense_maps.append((part["input_image"], coeff_map, fitted, part["light_image"]))
     scale = footprints.target_scale(np.concatenate([parts[i]["targets"] for i in fit_on]))
     files = {} if basis is None else {"basis": basis}
-    if dense_maps and len({m[0].shape for m in dense_maps}) == 1:
-        # The dense predictor's training data (sssjax.models.dense): every view's HF image and the
-        # targets of its samples as coefficients; views of one camera share a shape.
-        files["dense_inputs"] = np.stack([m[0] for m in dense_maps]).astype(dtype)
-        files["dense_coeffs"] = (np.stack([m[1] for m in dense_maps]) * scale).astype(np.float32)
-        files["dense_mask"] = np.stack([m[2] for m in dense_maps]).astype(bool)
-        files["dense_light"] = (np.stack([m[3] for m in dense_maps]) * scale).astype(np.float32)
-    elif dense_maps:
-        print("sssjax extract: views of different image sizes; no dense maps written (the dense predictor needs them)")
-    write_dataset(
-        out,
-        parts,
-        views,
-        k=k,
-        target_scale=scale,
-        dtype=dtype,
-        extra=extra,
-        files=files,
-    )
+    files.update(_dense_files(dense_maps, scale, dtype))
+    write_dataset(out, parts, views, k=k, target_scale=scale, dtype=dtype, extra=extra, files=files)
     n = sum(len(p["coords"]) for p in parts)
     print(
         f"extracted {n} tiles (K={k}, {targets} targets) from {len(parts)} sessions -> {out} (target_scale {scale:.4g})"
     )
     return Path(out)
+
+
+def _check_arguments(sessions: Sequence[str], out: str, *, k: int, targets: str, dtype: str) -> None:
+    """:func:`run_extract`'s arguments, checked before any work (a refused folder, a bad K,
+    target kind or dtype), each error naming its argument."""
+    if not sessions:
+        raise ValueError("extract needs at least one --session")
+    refuse_output_in_session(out, "--out")
+    check_dataset_folder(out)  # before the fit: a folder the swap would empty is refused at once
+    if not (isinstance(k, int) and 1 <= k <= 512):
+        raise ValueError(f"--k {k}: the footprint tile size K must be a whole number of pixels from 1 to 512")
+    if targets not in TARGET_KINDS:
+        raise ValueError(f"targets must be one of {TARGET_KINDS}, got {targets!r}")
+    if dtype not in DTYPES:  # before any work (write_dataset checks it too)
+        raise ValueError(f"--dtype must be one of {DTYPES} (tiles are fractions of 1), got {dtype!r}")
+
+
+def _crop_views(
+    paths: Sequence[str], sessions: Sequence[Session], out: str, *, k: int, decode: bool, progress: bool
+) -> tuple[list[dict], list[dict], list[tuple]]:
+    """Every session's crop samples (:func:`extract_session`): ``(parts, view records, (session,
+    decoded or None) pairs)``; ``decode``: decode each session once, for the target fit too."""
+    parts, views, opened = [], [], []
+    for path, s in tqdm(list(zip(paths, sessions)), desc="extract (crop)", unit="session", disable=not progress):
+        obj, view = view_name(s)
+        dec = decode_session(s) if decode else None  # decoded once for both passes
+        parts.append(extract_session(s, k=k, decoded=dec))
+        opened.append((s, dec))
+        session_abs = Path(path).resolve()
+        views.append(
+            {
+                "name": f"{obj}/{view}",
+                "object": obj,
+                "view": view,
+                "session": str(session_abs),
+                # found again when the dataset moves together with its sessions
+                "session_relative": os.path.relpath(session_abs, Path(out).resolve()),
+            }
+        )
+    return parts, views, opened
+
+
+def _dense_files(dense_maps: list[tuple], scale: float, dtype: str) -> dict[str, np.ndarray]:
+    """The dense predictor's training data (sssjax.models.dense): every view's HF image and the
+    targets of its samples as coefficients, where the views share one image size (else none)."""
+    if not dense_maps:
+        return {}
+    if len({m[0].shape for m in dense_maps}) != 1:
+        print("sssjax extract: views of different image sizes; no dense maps written (the dense predictor needs them)")
+        return {}
+    return {
+        "dense_inputs": np.stack([m[0] for m in dense_maps]).astype(dtype),
+        "dense_coeffs": (np.stack([m[1] for m in dense_maps]) * scale).astype(np.float32),
+        "dense_mask": np.stack([m[2] for m in dense_maps]).astype(bool),
+        "dense_light": (np.stack([m[3] for m in dense_maps]) * scale).astype(np.float32),
+    }
