@@ -447,15 +447,7 @@ def run_relight(
     """The relight verb. ``refine_energy``: scale each pixel's predicted footprint so the view's
     own white and HF PSP captures are reproduced (:func:`refined_predictor`)."""
     refuse_output_in_session(out, "--out")
-    names = [Path(p).stem for p in pattern_files]
-    seen: dict[str, str] = {}
-    for p, n in zip(pattern_files, names):
-        if n in seen:
-            raise ValueError(
-                f"patterns {seen[n]} and {p} have the same name {n!r}: their relit images "
-                f"would overwrite each other in {out}; rename one"
-            )
-        seen[n] = str(p)
+    names = _pattern_names(pattern_files, out)
     # Every input is checked before the run's checkpoint is restored and the view decoded.
     config, meta = load_run_meta(run_dir)
     session = Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
@@ -468,7 +460,6 @@ def run_relight(
         raise ValueError(f"--band-rows {band_rows}: expected 1 to the camera's {h} rows")
     if not 1 <= batch <= 1 << 16:
         raise ValueError(f"batch {batch}: expected 1 to 65536 tiles")
-    gains = gain_options(config)
     out_dir = Path(out)
     written = relight_outputs(names, {Path(r["pattern"]).stem for r in session.select("relight")})
     refuse_foreign_files(out_dir, written)
@@ -481,41 +472,90 @@ def run_relight(
         print(f"sssjax relight: {e}; the colour matrix is written to {out_dir} only", file=sys.stderr)
         color_dir = None
     view = view_inputs(session)
-    mapped = run_coefficients(run_dir, config, params, predict, view, k=k, scale=scale, batch=batch)
-    if mapped is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
-        coeffs, basis = mapped
-        if refine_energy:
-            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
-        relight_fn = lowrank_relighter(coeffs, basis, view, scale=scale)
-        del coeffs  # the relighter holds its planar copy; a full view's map is 2 GB
-    else:
-        model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
-        if refine_energy:
-            model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch, **gains)
-
-        def relight_fn(pats):
-            return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
-
+    kw = dict(k=k, scale=scale, band_rows=band_rows, batch=batch, refine_energy=refine_energy)
+    relight_fn = _view_relighter(run_dir, config, (params, predict), session, view, **kw)
     x = fit_session_color(session, view, relight_fn)
     relit = color.apply_color_matrix(relight_fn(pats), x)
     (out_dir / "color_matrix.json").write_text(json.dumps({"X": x.tolist(), "session": str(session_dir)}, indent=2))
     if color_dir is not None:
         (color_dir / f"{session.root.name}.json").write_text(json.dumps({"X": x.tolist()}, indent=2))
-    captures = {Path(r["pattern"]).stem: r for r in session.select("relight")}
     report: dict[str, Any] = {
         "run": str(run_dir),
         "step": step,
         "session": str(session_dir),
-        "patterns": {},
+        "patterns": _write_relit(out_dir, names, relit, session, view),
         "files": sorted(set(written) | set(_own_files(out_dir))),
     }
+    (out_dir / "relight.json").write_text(json.dumps(report, indent=2) + "\n")
+    parts = [f"{n} {m['psnr']:.2f} dB" for n, m in report["patterns"].items()]
+    print(f"relit {len(names)} patterns -> {out_dir}" + (f" (vs captures: {', '.join(parts)})" if parts else ""))
+    return report
+
+
+def _pattern_names(pattern_files: Sequence[str], out: str) -> list[str]:
+    """The relit images' names (the patterns' file stems); two patterns of one name are refused
+    (their images would overwrite each other in ``out``)."""
+    names = [Path(p).stem for p in pattern_files]
+    seen: dict[str, str] = {}
+    for p, n in zip(pattern_files, names):
+        if n in seen:
+            raise ValueError(
+                f"patterns {seen[n]} and {p} have the same name {n!r}: their relit images "
+                f"would overwrite each other in {out}; rename one"
+            )
+        seen[n] = str(p)
+    return names
+
+
+def _view_relighter(
+    run_dir: str,
+    config,
+    model: tuple,
+    session: Session,
+    view: dict[str, np.ndarray],
+    *,
+    k: int,
+    scale: float,
+    band_rows: int,
+    batch: int,
+    refine_energy: bool,
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The run's relighter of one view, patterns ``(P, Hp, Wp, 3)`` -> images ``(P, H, W, 3)``:
+    a coefficient map (refined from the view's captures with ``refine_energy``) relit by FFT
+    convolutions, or a tile model's footprints splatted band by band. ``model``: ``(params,
+    predict)``."""
+    params, predict = model
+    gains = gain_options(config)
+    mapped = run_coefficients(run_dir, config, params, predict, view, k=k, scale=scale, batch=batch)
+    if mapped is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
+        coeffs, basis = mapped
+        if refine_energy:
+            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
+        return lowrank_relighter(coeffs, basis, view, scale=scale)  # it holds its planar copy of the map
+    model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
+    if refine_energy:
+        model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch, **gains)
+
+    def relight_fn(pats):
+        return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
+
+    return relight_fn
+
+
+def _write_relit(
+    out_dir: Path, names: list[str], relit: np.ndarray, session: Session, view: dict[str, np.ndarray]
+) -> dict[str, dict]:
+    """Each relit image as EXR and PNG preview; where the session captured the same pattern, its
+    metrics against that capture and a comparison figure. Returns ``{name: metrics}``."""
+    captures = {Path(r["pattern"]).stem: r for r in session.select("relight")}
+    scores: dict[str, dict] = {}
     for name, img in zip(names, relit):
         images.write_image(out_dir / f"{name}.exr", img)
         images.write_image(out_dir / f"{name}.png", images.to_uint8_preview(img))
         if name in captures:
             target = session.read(captures[name]) - view["black"]
             m = metrics.relit_image_metrics(img, target, view["mask"])
-            report["patterns"][name] = m
+            scores[name] = m
             compare_figure(
                 out_dir / f"{name}_compare.png",
                 target,
@@ -523,7 +563,4 @@ def run_relight(
                 view["mask"],
                 f"{name}: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}",
             )
-    (out_dir / "relight.json").write_text(json.dumps(report, indent=2) + "\n")
-    parts = [f"{n} {m['psnr']:.2f} dB" for n, m in report["patterns"].items()]
-    print(f"relit {len(names)} patterns -> {out_dir}" + (f" (vs captures: {', '.join(parts)})" if parts else ""))
-    return report
+    return scores
