@@ -543,15 +543,10 @@ def _relit_tables(result: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _psnr_cell(m: dict[str, Any] | None, column: str, against: str) -> str:
-    """One cell of :func:`_psnr_tables`: a method's PSNR on a pattern (``-`` where it has none; a
+def _psnr_cell(info: dict[str, Any], column: str, pattern: str, against: str) -> str:
+    """One cell of :func:`_psnr_tables`: :func:`_psnr` formatted, ``-`` where there is none (a
     capture scored against itself has none)."""
-    if m is None:
-        return "-"
-    if against == "noiseless":
-        v = m.get("noiseless", {}).get("psnr")
-    else:
-        v = None if column == "noise_floor" else m.get("psnr")
+    v = None if against != "noiseless" and column == "noise_floor" else _psnr(info, column, pattern, against)
     return "-" if v is None else f"{v:.2f}"
 
 
@@ -578,7 +573,7 @@ def _psnr_tables(result: dict[str, Any]) -> list[str]:
         ]
         for view, info in _by_role(result):
             for pn in info.get("unet", {}):
-                cells = [_psnr_cell(info.get(c, {}).get(pn), c, against) for c in cols]
+                cells = [_psnr_cell(info, c, pn, against) for c in cols]
                 if any(cc != "-" for cc in cells):
                     lines.append(f"| {view} | {result['roles'][view]} | {pn} | " + " | ".join(cells) + " |")
     return lines

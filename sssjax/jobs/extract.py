@@ -29,6 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sssjax import basis as basis_lib, dotfit, footprints, raw
+from sssjax.splat import pixel_extent
 from sssjax.io.dataset import DTYPES, check_dataset_folder, write_dataset
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 from sssjax.jobs.decode import DecodeConfig, decode_session
@@ -127,8 +128,6 @@ def view_light_captures(
 def session_extent(session: Session, dec) -> np.ndarray | None:
     """Each camera pixel's side in projector px (:func:`sssjax.splat.pixel_extent` of the decoded
     correspondence) where the session's projector has box pixels (``projector.pixels``), else None."""
-    from sssjax.splat import pixel_extent
-
     return pixel_extent(dec.correspondence, dec.mask) if session.projector_pixels == "box" else None
 
 
