@@ -39,11 +39,11 @@ def predict_time(run_dir: Path, session_dir: str) -> float:
     import numpy as np
 
     from sssjax.io.session import RawPipeline, Session
-    from sssjax.io.run import load_run
-    from sssjax.jobs.relight import view_inputs, view_model_predictor
+    from sssjax.jobs.relight import view_inputs
+    from sssjax.predictors import load_run
     from sssjax.relight import predict_footprints
 
-    config, meta, params, predict, _ = load_run(run_dir)
+    config, meta, params, predictor, _ = load_run(run_dir)
     view = view_inputs(
         Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
     )
@@ -51,7 +51,7 @@ def predict_time(run_dir: Path, session_dir: str) -> float:
     times = []
     for _ in range(2):
         t0 = time.perf_counter()
-        fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
+        fn = predictor.pixel_fn(params, view, scale=scale)
         energy = view["light"] * scale
         fp = predict_footprints(fn, inputs=view["inputs"], energy=energy, mask=view["mask"], k=k, batch=batch)
         np.asarray(fp)

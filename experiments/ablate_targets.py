@@ -22,7 +22,6 @@ import time
 from pathlib import Path
 
 import common
-import ml_collections
 from sssjax.config import parse_arg
 
 RIM_FREE = dict(background="free", gain_residual="all")
@@ -133,7 +132,7 @@ def main(argv):
         if spec.get("dots"):  # the relit-image loss on the training views' dot frames (sssjax.jobs.train.config_terms)
             c.loss.weights.relit = float(spec["dots"])
             c.loss.relit_sequences = ("dots",)
-            c.loss.relit = ml_collections.ConfigDict(dict(crop=16, patterns_per_step=8))
+            c.loss.relit.update(dict(crop=16, patterns_per_step=8))
         work = root / f"{name}_{_digest([recipe, c.to_dict()])}"  # an interrupted run resumes
         train_and_evaluate(c, work, progress=False)
         ev = run_evaluate(work, work / "eval", progress=False)

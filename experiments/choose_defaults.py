@@ -51,11 +51,11 @@ def main(argv: list[str]) -> str:
     from sssjax.io.dataset import FootprintDataset
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.evaluate import evaluate_view
-    from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, run_coefficients, view_inputs
-    from sssjax.io.run import load_run
+    from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, view_inputs
+    from sssjax.predictors import load_run
 
-    config, meta, params, predict, step = load_run(run)
-    views = list(config.data.split.get("validation_views", []))
+    config, meta, params, predictor, step = load_run(run)
+    views = list(config.data.split.validation_views)
     if not views:
         raise SystemExit(f"run={run}: its config names no validation view (data.split.validation_views)")
     ds = FootprintDataset(config.data.dataset)
@@ -67,7 +67,7 @@ def main(argv: list[str]) -> str:
     for name in views:
         session = Session(by_name[name]["session"], pipeline=pipeline)
         view = view_inputs(session)
-        coeffs, basis = run_coefficients(run, config, params, predict, view, k=ds.k, scale=scale, batch=256)
+        coeffs, basis = predictor.coefficients(params, view, scale=scale, batch=256), predictor.basis
         for variant, change in variants.items():
             t0 = time.time()
             c = config.copy_and_resolve_references()

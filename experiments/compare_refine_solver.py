@@ -26,12 +26,12 @@ def main(argv: list[str]) -> str:
     from sssjax.io.dataset import FootprintDataset
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.evaluate import evaluate_view
-    from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, run_coefficients, view_inputs
-    from sssjax.io.run import load_run
+    from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, view_inputs
+    from sssjax.predictors import load_run
 
     args = parse_arg(argv[0] if argv else "")
     run = Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()
-    config, meta, params, predict, step = load_run(run)
+    config, meta, params, predictor, step = load_run(run)
     split = config.data.split
     ds = FootprintDataset(config.data.dataset)
     held = set(split.validation_views) | set(split.heldout_views)
@@ -51,7 +51,7 @@ def main(argv: list[str]) -> str:
     for v in views:
         session = Session(v["session"], pipeline=pipeline)
         view = view_inputs(session)
-        coeffs, basis = run_coefficients(run, config, params, predict, view, k=ds.k, scale=scale, batch=256)
+        coeffs, basis = predictor.coefficients(params, view, scale=scale, batch=256), predictor.basis
         psnr = {}
         for name, opts in SOLVERS.items():
             t0 = time.time()

@@ -68,14 +68,10 @@ def get_config(arg=None):
             "relit": {"footprint": 0.0, "relit": 1.0, "both": rw}[weights],
         }
     )
-    c.loss.relit = ml_collections.ConfigDict(
-        dict(
-            crop=int(a.get("crop", 8)),
-            patterns_per_step=0,  # 0: every pattern each step
-            sequences=["psp_hf", "relight"],  # relit images of the training views
-            views=list(c.sim.train_views),
-        )
-    )
+    # this experiment's own term (relit_terms below) also reads the views and their captures
+    c.loss.relit.update(dict(crop=int(a.get("crop", 8)), patterns_per_step=0))  # 0: every pattern each step
+    c.loss.relit.sequences = ["psp_hf", "relight"]  # relit images of the training views
+    c.loss.relit.views = list(c.sim.train_views)
     # Same steps for every variant; a relit step costs ~(crop + K - 1)^2 / batch footprint steps
     # (every pixel reaching the crop is predicted), so budgets are small on 2 CPU cores.
     c.train.steps = int(a.get("steps", 60 if smoke else 100))
@@ -148,12 +144,10 @@ def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> di
     from sssjax.jobs import relit_views
     from sssjax.io.session import Session
     from sssjax.jobs.adapt import view_relit_metrics
-    from sssjax.train import make_predict
-    from sssjax.io.run import restore_params
+    from sssjax.predictors import restore
 
     k, scale = int(meta["k"]), float(meta["target_scale"])
-    params, model, parameterisation, _ = restore_params(run, config, k=k, in_channels=int(meta["in_channels"]))
-    predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)))
+    params, predict, _ = restore(run, config, meta)
     s = Session(session, pipeline=pipeline)
     seqs = ("relight", "calib")
     names = [n for n, _ in relit_views.relit_records(s, sequences=seqs)]

@@ -12,7 +12,9 @@ The numerics take arrays and return arrays (docs/design.md, "Layers"):
     sssjax.relight    relighting with a model, energy gains; sssjax.color the 3x3 colour matrix
     sssjax.sim        the virtual rig's scenes and sensor
 
-``sssjax.io`` reads and writes, ``sssjax.jobs`` runs the CLI's verbs. Submodules load on first
+``sssjax.base_config`` holds every knob's default. ``sssjax.io`` reads and writes,
+``sssjax.predictors`` are the tile and dense models behind one interface (they read datasets and
+run folders), ``sssjax.jobs`` runs the CLI's verbs. Submodules load on first
 use (``import sssjax; sssjax.psp.decode(...)``), so importing the package starts no JAX backend
 (``sssjax.hostdevices`` must configure XLA's CPU devices first).
 """
@@ -25,8 +27,8 @@ from typing import Any
 __version__ = "0.1.0"
 
 __all__ = [
-    "basis", "baselines", "color", "dotfit", "footprints", "io", "jobs", "losses", "lowrank", "metrics",
-    "models", "patterns", "psp", "raw", "relight", "relit_loss", "sim", "splat", "train",
+    "base_config", "basis", "baselines", "color", "dotfit", "footprints", "io", "jobs", "losses", "lowrank",
+    "metrics", "models", "patterns", "predictors", "psp", "raw", "relight", "relit_loss", "sim", "splat", "train",
 ]  # fmt: skip
 
 

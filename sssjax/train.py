@@ -28,7 +28,10 @@ from flax.training import train_state
 from jax.sharding import Mesh, NamedSharding
 
 from sssjax import losses, metrics
-from sssjax.models import DENSE_MODELS, dense as dense_lib, footprint as fp_param, get_model
+from sssjax.models import DENSE_MODELS, UNet, dense as dense_lib, footprint as fp_param, get_model
+
+# Output colour channels of a footprint (RGB).
+FOOTPRINT_CHANNELS = 3
 
 
 BATCH_KEYS = ("inputs", "targets", "light")
@@ -47,30 +50,27 @@ class NonFiniteLoss(FloatingPointError):
 DENSE, DENSE_ENERGY = "dense", "dense_energy"
 
 
-def is_dense(config: ml_collections.ConfigDict) -> bool:
-    """The config trains a dense predictor (``model.name`` in :data:`sssjax.models.DENSE_MODELS`)."""
-    model = config.get("model", None) or {}
-    return model.get("name", "attention_unet") in DENSE_MODELS
-
-
 def build_model(model_cfg: Mapping[str, Any], *, basis_size: int | None = None):
-    """The network of ``config.model`` and its parameterisation. Dense models' ``R' C`` output
-    channels are coefficients in a basis of ``basis_size`` functions: ``"dense"`` (absolute, for
-    ``parameterisation = "raw"``) or ``"dense_energy"`` (per unit of the measured light, for the
-    energy parameterisations)."""
+    """The network of ``config.model`` and its parameterisation. ``model_cfg`` holds ``name`` and
+    ``parameterisation`` (:mod:`sssjax.models.footprint`) and any :class:`sssjax.models.UNet`
+    fields (the others take the module's defaults; ``max_log2`` is the parameterisation's, read
+    by :func:`make_predict`). Dense models' ``R' C`` output channels are coefficients in a basis of
+    ``basis_size`` functions: ``"dense"`` (absolute, for ``parameterisation = "raw"``) or
+    ``"dense_energy"`` (per unit of the measured light, for the energy parameterisations)."""
     cfg = dict(model_cfg)
-    name = cfg.pop("name", "attention_unet")
-    parameterisation = fp_param.check(cfg.pop("parameterisation", "raw"))
+    name = cfg.pop("name")
+    parameterisation = fp_param.check(cfg.pop("parameterisation"))
     cfg.pop("max_log2", None)
-    channels = cfg.pop("channels", 3)
+    channels = cfg.pop("channels", FOOTPRINT_CHANNELS)
     if "features" in cfg:
         cfg["features"] = tuple(cfg["features"])
+    norm = cfg.setdefault("norm", UNet.norm)
     if name in DENSE_MODELS:
         if not basis_size:
             raise ValueError(f"model.name={name!r} predicts basis coefficients: it needs the dataset's basis size")
-        if cfg.get("norm", "group") in ("group", "batch"):
+        if norm in ("group", "batch"):
             raise ValueError(
-                f"model.norm={cfg.get('norm', 'group')!r} with model.name={name!r}: its statistics span the whole "
+                f"model.norm={norm!r} with model.name={name!r}: its statistics span the whole "
                 "image, so a pixel's coefficients would depend on the crop or view around it; use a per-pixel "
                 "norm, model.norm='layer' (or 'none')"
             )
@@ -78,7 +78,8 @@ def build_model(model_cfg: Mapping[str, Any], *, basis_size: int | None = None):
         cfg["output_activation"] = "none"  # coefficients take either sign
         return get_model(name, **cfg), DENSE if parameterisation == "raw" else DENSE_ENERGY
     cfg["out_channels"] = fp_param.network_channels(parameterisation, channels)
-    cfg["output_activation"] = fp_param.network_activation(parameterisation, cfg.get("output_activation", "softplus"))
+    activation = cfg.setdefault("output_activation", UNet.output_activation)
+    cfg["output_activation"] = fp_param.network_activation(parameterisation, activation)
     return get_model(name, **cfg), parameterisation
 
 
@@ -97,12 +98,10 @@ def make_predict(model, parameterisation: str, *, max_log2: float = 1.0, basis: 
 
 def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation:
     """optax optimiser by name (``adam``, ``adamw``, ``sgd``) with an optional grad-norm clip."""
-    name = optim_cfg.get("name", "adam")
-    lr = float(optim_cfg.get("lr", 1e-4))
+    name, lr, clip = optim_cfg["name"], float(optim_cfg["lr"]), optim_cfg["clip_norm"]
     if not hasattr(optax, name):
         raise ValueError(f"optim.name {name!r} is not an optax optimiser")
     opt = getattr(optax, name)(lr)
-    clip = optim_cfg.get("clip_norm", 0.0)
     return optax.chain(optax.clip_by_global_norm(clip), opt) if clip else opt
 
 
@@ -133,9 +132,7 @@ def make_train_step(
     :func:`sssjax.models.dense.dense_loss` on crops). With the footprint weight 0 the batch may be
     empty (``{}``: adaptation's relit term reads its view, :mod:`sssjax.jobs.adapt`).
     """
-    weights = dict(loss_cfg.get("weights", {"footprint": 1.0}))
-    name = loss_cfg.get("name", "mse")
-    kwargs = dict(loss_cfg.get("kwargs", {}))
+    weights, name, kwargs = dict(loss_cfg["weights"]), loss_cfg["name"], dict(loss_cfg["kwargs"])
     extra_terms = dict(extra_terms or {})
     for term, w in weights.items():
         if w > 0 and term != "footprint" and term not in extra_terms:
@@ -146,9 +143,9 @@ def make_train_step(
 
     def loss_fn(params, batch, key):
         terms = {}
-        if weights.get("footprint", 0) > 0 and footprint_term is not None:
+        if weights["footprint"] > 0 and footprint_term is not None:
             terms["footprint"] = footprint_term(params, batch)
-        elif weights.get("footprint", 0) > 0:
+        elif weights["footprint"] > 0:
             pred = predict(params, batch["inputs"], batch["energy"])
             terms["footprint"] = losses.footprint_loss(pred, batch["targets"], name=name, **kwargs)
         for i, (term, fn) in enumerate(extra_terms.items()):

@@ -61,12 +61,12 @@ def test_adaptation_writes_a_complete_report(tmp_path, adapt_source, adapted):
     (equal to what it returns) with finite before/after relit PSNR for every relight pattern (the
     held-out one marked) and the logged relit loss of steps 1, 3 and 6. The output folder is a run
     folder: its config trains the relit term alone (footprint weight 0) with Adam at the given lr
-    and names the source; restore_params reads its step-6 checkpoint, whose params differ from the
+    and names the source; predictors.restore reads its step-6 checkpoint, whose params differ from the
     source run's (same tree), and relight's load_run reads the same params; no params.msgpack. An
     unknown held-out pattern is an error naming the session, before anything is written."""
     from sssjax.jobs.adapt import run_adapt
-    from sssjax.io.run import load_run
-    from sssjax.io.run import read_metrics, restore_params
+    from sssjax.io.run import read_metrics
+    from sssjax.predictors import load_run, restore
 
     run, nodots = adapt_source
     with pytest.raises(ValueError, match="nodots.*holdout names \\['checker'\\]"):
@@ -95,8 +95,9 @@ def test_adaptation_writes_a_complete_report(tmp_path, adapt_source, adapted):
     assert config.data.dataset == _run_config(run).data.dataset
     logged = [m for m in read_metrics(out) if m["split"] == "train"]
     assert "loss/relit" in logged[0] and "loss/footprint" not in logged[0]
-    params, _, _, step = restore_params(out, config, k=16, in_channels=18)
-    src, _, _, src_step = restore_params(run, _run_config(run), k=16, in_channels=18)
+    meta = {"k": 16, "in_channels": 18}
+    params, _, step = restore(out, config, meta)
+    src, _, src_step = restore(run, _run_config(run), meta)
     assert (step, src_step) == (STEPS, 5)
     assert jax.tree.structure(params) == jax.tree.structure(src)
     diffs = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(src))]
@@ -114,7 +115,7 @@ def test_adaptation_resumes_and_refuses_other_settings(tmp_path, adapt_source, a
     output are clear errors that leave the folder as it was; and the adaptation's steps lower the
     relit loss of the training patterns on fixed crops."""
     from sssjax.jobs.adapt import run_adapt
-    from sssjax.io.run import load_run
+    from sssjax.predictors import load_run
 
     run, nodots = adapt_source
     a, _ = adapted

@@ -287,19 +287,25 @@ def test_last_step_is_always_checkpointed(short_run):
     assert checkpoint_manager(work, 1).latest_step() == 3
 
 
-def test_a_tile_run_keeps_its_datasets_basis(short_run, smoke_dataset):
-    """A tile run on consistent targets stores the dataset's basis beside its checkpoints, so
-    relight/evaluate relight it through the FFT operator even if the dataset is re-extracted
-    (jobs.relight.tile_basis); config relight.tile_basis false switches that off."""
+def test_a_tile_run_keeps_its_datasets_basis(short_run, smoke_dataset, tmp_path):
+    """A tile run on consistent targets stores the dataset's basis beside its checkpoints, so its
+    predictor (sssjax.predictors.for_run) relights it through the FFT operator even if the dataset
+    is re-extracted; a tile run without basis.npy (crop targets, older runs) has no coefficient
+    map and is streamed; a dense run without it is refused naming the file."""
     from sssjax.io.dataset import FootprintDataset
-    from sssjax.jobs.relight import tile_basis
+    from sssjax.predictors import for_run
 
     work, cfg = short_run
     np.testing.assert_array_equal(np.load(work / "basis.npy"), FootprintDataset(smoke_dataset).basis())
-    np.testing.assert_array_equal(tile_basis(work, cfg), np.load(work / "basis.npy"))
-    off = ml_collections.ConfigDict(cfg.to_dict())
-    off.relight.tile_basis = False
-    assert tile_basis(work, off) is None
+    np.testing.assert_array_equal(for_run(work, cfg).basis, np.load(work / "basis.npy"))
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    assert for_run(bare, cfg).basis is None
+    assert for_run(bare, cfg).coefficients(None, {}, scale=1.0, batch=1) is None
+    dense = ml_collections.ConfigDict(cfg.to_dict())
+    dense.model.name, dense.model.norm = "dense_attention_unet", "layer"
+    with pytest.raises(FileNotFoundError, match=r"bare/basis\.npy: missing"):
+        for_run(bare, dense)
 
 
 def test_a_tile_run_relights_through_its_basis(short_run, full_dots_session, tmp_path):

@@ -12,7 +12,8 @@ from conftest import smoke_train_config
 from sssjax import basis as basis_lib
 from sssjax.io.dataset import HELDOUT_VIEW, TEST, FootprintDataset, SplitConfig
 from sssjax.models import dense as dense_lib, get_model
-from sssjax.jobs.train import DenseData, mean_footprint_baseline, train_and_evaluate
+from sssjax.jobs.train import mean_footprint_baseline, train_and_evaluate
+from sssjax.predictors.dense import DenseData
 
 R, C, K = 5, 3, 8
 
@@ -60,7 +61,10 @@ def test_dense_model_is_local(net) -> None:
     from sssjax.train import build_model
 
     with pytest.raises(ValueError, match="model.norm='group'"):
-        build_model({"name": "dense_attention_unet", "norm": "group", "features": (8, 16)}, basis_size=R)
+        build_model(
+            {"name": "dense_attention_unet", "norm": "group", "features": (8, 16), "parameterisation": "raw"},
+            basis_size=R,
+        )
 
 
 @pytest.mark.slow
@@ -180,8 +184,8 @@ def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
     test samples' footprint MSE, predicted from whole views, under 0.7x that of the training mean
     footprint (measured 0.45x; the tile U-Net reaches 0.74x in the same test); the run keeps its
     basis, and relighting's view predictor gives finite, non-negative footprints, zero for padding."""
-    from sssjax.io.run import load_run
-    from sssjax.jobs.relight import view_inputs, view_model_predictor
+    from sssjax.jobs.relight import view_inputs
+    from sssjax.predictors import load_run
     from sssjax.io.session import Session
     from sssjax.io.dataset import TRAIN
 
@@ -199,7 +203,7 @@ def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
     cfg, _, params, predict, _ = load_run(tmp_path / "run")
     session = Session(ds.meta["views"][0]["session"])
     view = view_inputs(session)
-    fn = view_model_predictor(tmp_path / "run", cfg, params, predict, view, scale=float(ds.meta["target_scale"]))
+    fn = predict.pixel_fn(params, view, scale=float(ds.meta["target_scale"]))
     idx = np.flatnonzero(np.asarray(ds.arrays["view_id"]) == 0)[:5]
     centres = np.concatenate([np.asarray(ds.arrays["coords"])[idx], -np.ones((1, 2), np.int64)])
     got = np.asarray(fn(None, None, centres))
@@ -212,7 +216,8 @@ def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
     coefficients), the dense run's relighting operator (FFT convolutions of the map) equals
     relight_streamed of the same footprints read per pixel, and energy_gains_lowrank equals
     energy_gains on those footprints (the low-rank path changes the cost, not the answer)."""
-    from sssjax.jobs.relight import coefficient_predictor, lowrank_relighter
+    from sssjax.jobs.relight import lowrank_relighter
+    from sssjax.predictors.base import coefficient_predictor
     from sssjax.relight import energy_gains, energy_gains_lowrank, predict_footprints, relight_streamed
     from sssjax import splat as splat_lib
 
@@ -296,10 +301,13 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
         "gain_damping": 0.01,
         "refine_damping": 0.03,
     }
-    old = ml_collections.ConfigDict(
+    from sssjax.base_config import complete_config
+
+    old = complete_config(
         dict(full.to_dict(), relight={k: v for k, v in full.relight.items() if k != "light_demosaic"})
     )
-    assert gain_options(old)["demosaic"] == ""  # a run configured before the key: the session's demosaic
+    # a run configured before the key reads its one default (the base config's), not a second one
+    assert gain_options(old)["demosaic"] == "constant_hue"
     bad = ml_collections.ConfigDict(dict(full.to_dict(), relight=dict(full.relight.to_dict(), light_demosaic="vng")))
     with pytest.raises(ValueError, match=r"relight\.light_demosaic='vng'.*constant_hue"):
         gain_options(bad)

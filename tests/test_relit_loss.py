@@ -59,7 +59,7 @@ def synthetic_view(seed: int = 0) -> rl.RelitView:
 
 @pytest.fixture(scope="module")
 def tiny():
-    model, parameterisation = build_model({"name": "attention_unet", "features": (4, 8)})
+    model, parameterisation = build_model({"name": "attention_unet", "features": (4, 8), "parameterisation": "raw"})
     return make_predict(model, parameterisation), cheap_params(model, K, CIN), model
 
 
@@ -164,7 +164,8 @@ def test_gradient_matches_finite_differences(tiny, view, tmp_path):
         import flax.serialization, jax.numpy as jnp, numpy as np
         from sssjax import relit_loss as rl
         from sssjax.train import build_model, make_predict
-        model, parameterisation = build_model({{"name": "attention_unet", "features": (4, 8)}})
+        spec = {{"name": "attention_unet", "features": (4, 8), "parameterisation": "raw"}}
+        model, parameterisation = build_model(spec)
         predict = make_predict(model, parameterisation)
         params = flax.serialization.msgpack_restore(open(sys.argv[1] + "/params.msgpack", "rb").read())
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
@@ -305,25 +306,25 @@ def test_config_terms_build_the_dense_relit_term(smoke_dataset, full_dots_sessio
     finite, positive and has a non-zero gradient in the net's parameters; a negative
     ``loss.relit.halo`` is an error naming the key."""
     from sssjax.config import load_config
-    from sssjax.train import build_model
+    from sssjax.io.dataset import FootprintDataset
     from sssjax.jobs.train import config_terms
+    from sssjax.predictors import for_dataset
 
     config = load_config("paper:smoke")
     config.data.dataset = str(smoke_dataset)
     config.loss.weights.relit = 0.5
-    config.loss.relit = {"crop": 8, "patterns_per_step": 2}
+    config.loss.relit.update({"crop": 8, "patterns_per_step": 2})
     meta = json.loads((Path(smoke_dataset) / "dataset.json").read_text())
     view = relit_views.load_relit_view(full_dots_session, target_scale=meta["target_scale"])
-    term = config_terms(config, meta, relit_views=[view])["relit"]
-    basis = np.load(Path(smoke_dataset) / "basis.npy")
-    model, _ = build_model(config.model, basis_size=len(basis))
-    params = cheap_params(model, 16, CIN)
+    predictor = for_dataset(config, FootprintDataset(smoke_dataset))
+    term = config_terms(config, meta, predictor, relit_views=[view])["relit"]
+    params = cheap_params(predictor.model, 16, CIN)
     value, grads = jax.jit(jax.value_and_grad(lambda p: term(p, None, {}, jax.random.key(1))))(params)
     assert math.isfinite(float(value)) and float(value) > 0
     assert float(optax_norm(grads)) > 0
     config.loss.relit.halo = -1
     with pytest.raises(ValueError, match=r"loss\.relit\.halo=-1"):
-        config_terms(config, meta, relit_views=[view])
+        config_terms(config, meta, predictor, relit_views=[view])
 
 
 def optax_norm(tree) -> jax.Array:
@@ -336,8 +337,9 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     weight > 0 trains through splat: it logs loss/relit, and the relit loss on fixed crops of
     the session (mean of 8) ends below 0.7x its value for the initial parameters."""
     from sssjax.train import create_state, make_optimizer
-    from sssjax.io.run import read_metrics, restore_params
+    from sssjax.io.run import read_metrics
     from sssjax.jobs.train import train_and_evaluate
+    from sssjax.predictors import restore
 
     scale = json.loads((Path(smoke_dataset) / "dataset.json").read_text())["target_scale"]
     view = relit_views.load_relit_view(full_dots_session, target_scale=scale)
@@ -352,8 +354,8 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     )
     logged = [m for m in read_metrics(tmp_path / "run") if m["split"] == "train"]
     assert "loss/relit" in logged[0] and "loss/footprint" not in logged[0]
-    params, model, parameterisation, _ = restore_params(tmp_path / "run", config, k=16, in_channels=18)
-    predict = make_predict(model, parameterisation)
+    params, predict, _ = restore(tmp_path / "run", config, {"k": 16, "in_channels": 18})
+    model = predict.model
     init_key = jax.random.split(jax.random.key(int(config.train.seed)))[0]
     init = create_state(init_key, model, make_optimizer(config.optim), k=16, in_channels=18).params
     origins = jnp.stack([rl.sample_crop(jax.random.key(i), view.mask, crop=8) for i in range(8)])
@@ -378,13 +380,21 @@ def test_adaptation_step_lowers_the_relit_loss(tiny, view):
     from sssjax.train import create_state, make_optimizer, make_train_step
 
     predict, params, model = tiny
+    from sssjax.predictors import get_predictor
+
     config = ml_collections.ConfigDict(
         {
-            "loss": {"weights": {"footprint": 0.0, "relit": 1.0}, "relit": {"crop": CROP, "patterns_per_step": 2}},
-            "optim": {"name": "adam", "lr": 3e-3},
+            "model": {"name": "attention_unet", "features": (4, 8), "parameterisation": "raw", "max_log2": 1.0},
+            "loss": {
+                "name": "mse",
+                "kwargs": {},
+                "weights": {"footprint": 0.0, "relit": 1.0},
+                "relit": {"crop": CROP, "patterns_per_step": 2, "halo": 8},
+            },
+            "optim": {"name": "adam", "lr": 3e-3, "clip_norm": 0.0},
         }
     )
-    terms = config_terms(config, {"k": K}, relit_views=[view])
+    terms = config_terms(config, {"k": K}, get_predictor(config, None), relit_views=[view])
     assert set(terms) == {"relit"}
     ref = rl.make_relit_term([view], k=K, crop=CROP, patterns_per_step=2)
     key = jax.random.key(5)

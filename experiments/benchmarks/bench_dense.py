@@ -50,7 +50,8 @@ def main() -> None:
     h, w, hp, wp, k, r1, p = (512, 512, 256, 256, 32, 17, 8) if args.quick else (3000, 3200, 1080, 1920, 64, 17, 8)
     features = (16, 32, 64)
     key = jax.random.key(0)
-    model, _ = build_model({"name": "dense_attention_unet", "features": features, "norm": "layer"}, basis_size=r1)
+    spec = {"name": "dense_attention_unet", "features": features, "norm": "layer", "parameterisation": "raw"}
+    model, _ = build_model(spec, basis_size=r1)
     params = jax.jit(model.init)(key, jnp.zeros((1, 16, 16, 18)))["params"]
     image = jax.random.uniform(key, (h, w, 18), jnp.float32)
     predict = jax.jit(

@@ -29,7 +29,7 @@ def make_raw_predict(k: int, features, cin: int = 18):
     """``(predict(params, tiles, energy), params)`` of an untrained tile Attention U-Net."""
     from sssjax.train import build_model, make_predict as mp
 
-    model, parameterisation = build_model({"name": "attention_unet", "features": features})
+    model, parameterisation = build_model({"name": "attention_unet", "features": features, "parameterisation": "raw"})
     params = model.init(jax.random.key(0), jnp.zeros((1, k, k, cin)))["params"]
     return mp(model, parameterisation), params
 

@@ -5,7 +5,8 @@ checkpoint was trained with), ``metrics.jsonl`` (and TensorBoard's ``tb/``), ``f
 
 Train, adapt, relight and evaluate share it: :class:`Checkpoints` and :class:`MetricLog` are what
 the pure loop (:func:`sssjax.train.fit`) writes through, :func:`check_resume` refuses a resume with
-another config, :func:`load_run` restores a run's predictor. A folder a verb writes into is
+another config, :func:`restore_params` restores a checkpoint's params (a run's predictor:
+:func:`sssjax.predictors.restore`). A folder a verb writes into is
 claimed first (:func:`claim_run_outputs`, :mod:`sssjax.io.outputs`).
 """
 
@@ -20,9 +21,10 @@ import jax
 import ml_collections
 import numpy as np
 
+from sssjax.base_config import complete_config
 from sssjax.io.dataset import FootprintDataset
 from sssjax.io.outputs import claim_outputs, json_has
-from sssjax.train import build_model, create_state, is_dense, make_optimizer, make_predict
+from sssjax.train import create_state, make_optimizer
 
 
 RUN_FILES = ("config.json", "basis.npy", "checkpoints", "metrics.jsonl", "final_metrics.json", "tb")
@@ -112,8 +114,12 @@ def checkpoint_manager(workdir: Path, every: int):
     return ocp.CheckpointManager((workdir / "checkpoints").absolute(), options=options)
 
 
-def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict, *, k: int, in_channels: int):
-    """The newest checkpoint's params of a run folder (for relighting and evaluation)."""
+def restore_params(
+    workdir: str | os.PathLike, model, optim_cfg: Mapping[str, Any], *, k: int, in_channels: int
+) -> tuple[Any, int]:
+    """``(params, step)`` of a run folder's newest checkpoint of ``model`` (trained with the
+    optimiser of ``optim_cfg``, whose state the checkpoint holds beside the params); the
+    predictor a run restores is :func:`sssjax.predictors.restore`."""
     import orbax.checkpoint as ocp
 
     workdir = Path(workdir)
@@ -124,19 +130,17 @@ def restore_params(workdir: str | os.PathLike, config: ml_collections.ConfigDict
             f"{workdir / 'checkpoints'}: no checkpoint; train the run first "
             f"(`sssjax train --config ... --workdir {workdir}`)"
         )
-    basis = run_basis(workdir) if is_dense(config) else None
-    model, parameterisation = build_model(config.model, basis_size=None if basis is None else len(basis))
     # The checkpoint's structure, shapes and dtypes only: traced, never compiled or run (compiling
     # the model's init costs seconds per process, and its values would be overwritten anyway).
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     template = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
         jax.eval_shape(
-            lambda: create_state(jax.random.key(0), model, make_optimizer(config.optim), k=k, in_channels=in_channels)
+            lambda: create_state(jax.random.key(0), model, make_optimizer(optim_cfg), k=k, in_channels=in_channels)
         ),
     )
     state = mngr.restore(step, args=ocp.args.StandardRestore(template))
-    return state.params, model, parameterisation, step
+    return state.params, step
 
 
 def run_basis(workdir: str | os.PathLike) -> np.ndarray:
@@ -263,32 +267,22 @@ def find_dataset(run_dir: Path, recorded: str) -> Path:
     )
 
 
-def load_run(run_dir: str | os.PathLike):
-    """A run folder's config, dataset metadata, params and predict function."""
-    config, meta = load_run_meta(run_dir)
-    return (config, meta) + restore_run(run_dir, config, meta)
-
-
 def load_run_meta(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
     """A run folder's config and its dataset's metadata: what checks a verb's inputs, before the
-    checkpoint is restored (:func:`restore_run`)."""
+    checkpoint is restored (:func:`sssjax.predictors.restore`)."""
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{cfg_path}: missing; {run_dir} is not a training run folder")
-    config = ml_collections.ConfigDict(json.loads(cfg_path.read_text()))
+    try:
+        stored = json.loads(cfg_path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{cfg_path}: not a JSON config ({e})") from e
+    if not isinstance(stored, dict) or not isinstance(stored.get("data"), dict):
+        raise ValueError(f"{cfg_path}: expected a run's config (a JSON object with a 'data' section)")
+    config = complete_config(stored)  # keys added after the run was trained read their one default
     config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
     return config, FootprintDataset(config.data.dataset).meta
-
-
-def restore_run(run_dir: str | os.PathLike, config, meta: dict[str, Any]):
-    """``(params, predict, step)`` of a run's newest checkpoint."""
-    params, model, parameterisation, step = restore_params(
-        run_dir, config, k=int(meta["k"]), in_channels=int(meta["in_channels"])
-    )
-    basis = run_basis(run_dir) if is_dense(config) else None
-    predict = make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
-    return params, predict, step
 
 
 class Checkpoints:
@@ -358,10 +352,6 @@ class RunFolder:
     def meta(self) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
         """The run's config and its dataset's metadata (:func:`load_run_meta`)."""
         return load_run_meta(self.path)
-
-    def restore(self, config: ml_collections.ConfigDict, meta: Mapping[str, Any]):
-        """``(params, predict, step)`` of the newest checkpoint (:func:`restore_run`)."""
-        return restore_run(self.path, config, dict(meta))
 
     def basis(self) -> np.ndarray:
         return run_basis(self.path)

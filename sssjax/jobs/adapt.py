@@ -13,7 +13,7 @@ relit 1, Adam at the given learning rate) builds the relit term (:func:`sssjax.j
 on the new view), the optimiser (``make_optimizer``), a ``TrainState`` holding the source's
 params (``create_state``), the donated ``make_train_step`` and the loop :func:`sssjax.train.fit`
 (``metrics.jsonl``, TensorBoard, orbax checkpoints). ``OUT`` is therefore a run folder
-(``config.json``, ``checkpoints/``, ``basis.npy`` where the source has one) that ``restore_params``,
+(``config.json``, ``checkpoints/``, ``basis.npy`` where the source has one) that ``sssjax.predictors.restore``,
 ``sssjax relight --run OUT`` and ``sssjax evaluate --run OUT`` load like any trained run. Rerunning
 into ``OUT`` resumes from its newest checkpoint when the adaptation's settings are the same (only
 the step count and the log/checkpoint intervals may change) and refuses otherwise; ``OUT`` may not
@@ -29,6 +29,7 @@ inside the decoded object mask: MSE and PSNR (peak 1, the sensor range).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -40,10 +41,11 @@ import jax
 import ml_collections
 import numpy as np
 
-from sssjax import color, relit_loss as rl, train as tr
+from sssjax import color, predictors, relit_loss as rl, train as tr
 from sssjax.io import run as run_folder
-from sssjax.io.session import refuse_output_in_session
+from sssjax.io.session import RawPipeline, Session, refuse_output_in_session
 from sssjax.jobs import relit_views, train as jobs_train
+from sssjax.jobs.decode import decode_session
 
 CALIB = ("calib_red", "calib_green", "calib_blue")
 
@@ -118,7 +120,8 @@ def adapt_config(
     """
     c = config.copy_and_resolve_references()
     c.loss.weights = ml_collections.ConfigDict({"footprint": 0.0, "relit": 1.0})
-    c.loss.relit = ml_collections.ConfigDict({"crop": int(crop), "patterns_per_step": int(patterns_per_step or 0)})
+    c.loss.relit.crop = int(crop)
+    c.loss.relit.patterns_per_step = int(patterns_per_step or 0)
     c.optim = ml_collections.ConfigDict({"name": "adam", "lr": float(lr), "clip_norm": 0.0})
     c.train.steps = int(steps)
     c.train.seed = int(seed)
@@ -162,7 +165,7 @@ def run_adapt(
         existing adaptation of the same settings there is resumed.
       steps, lr: Adam steps and learning rate of the fine-tuning.
       holdout: relight pattern names kept out of the loss and evaluated.
-      crop: relit-loss crop size (default the run's ``loss.relit.crop`` or 16, at most the image).
+      crop: relit-loss crop size (default the run's ``loss.relit.crop``; at most the image).
       patterns_per_step: optional random subset of patterns per step (None or 0: all).
       seed: the training key's seed (crops and pattern subsets).
       log_every, ckpt_every: steps between logged losses and between checkpoints (the first and
@@ -171,15 +174,7 @@ def run_adapt(
     Returns the report written to ``OUT/adapt.json``; its ``loss`` is the logged relit loss
     ``[{"step", "loss"}]``. Stops with :class:`sssjax.train.NonFiniteLoss` on a non-finite loss.
     """
-
-    from sssjax.io.session import RawPipeline, Session
-    from sssjax.jobs.decode import decode_session
-
-    for name, v, least in (("steps", steps, 0), ("log_every", log_every, 1), ("ckpt_every", ckpt_every, 1)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
-            raise ValueError(f"{name}: expected an integer >= {least}, got {v!r}")
-    if isinstance(lr, bool) or not (isinstance(lr, (int, float, np.number)) and math.isfinite(lr) and lr > 0):
-        raise ValueError(f"lr: expected a positive learning rate, got {lr}")
+    _check_numbers(steps=steps, lr=lr, log_every=log_every, ckpt_every=ckpt_every)
     t0 = time.time()
     run_dir, out = Path(run_dir), Path(out)
     refuse_output_in_session(out, "--out")
@@ -190,25 +185,12 @@ def run_adapt(
         )
     run_folder.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",), record=False)  # before any work
     config, meta = run_folder.load_run_meta(run_dir)
-    k, cin, scale = int(meta["k"]), int(meta["in_channels"]), float(meta["target_scale"])
+    k, scale = int(meta["k"]), float(meta["target_scale"])
     session = Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
     holdout = list(holdout)
-    seqs = ("psp_hf", "relight", "calib") if session.select("relight") else ("psp_hf", "calib")
-    records = relit_views.relit_records(session, sequences=seqs)
-    names = [n for n, _ in records]
-    relight = [n for n, r in records if r.get("sequence") == "relight"]
-    unknown = [n for n in holdout if n not in relight]
-    if unknown:
-        raise ValueError(
-            f"{session.root}: holdout names {unknown}, which are not relight captures of this "
-            f"session (it has {relight})"
-        )
-    train_names = [n for n in names if n.startswith("psp_") or (n in relight and n not in holdout)]
-    h, w = session.camera_shape
-    relit_cfg = config.loss.get("relit", {}) or {}
-    crop = int(crop or relit_cfg.get("crop", 16) or 16)
-    crop = min(crop, h, w)
-    params, model, parameterisation, ckpt_step = run_folder.restore_params(run_dir, config, k=k, in_channels=cin)
+    seqs, names, relight, train_names = _adapt_patterns(session, holdout)
+    crop = min(int(crop or config.loss.relit.crop), *session.camera_shape)
+    params, predictor, ckpt_step = predictors.restore(run_dir, config, meta)
     acfg = adapt_config(
         config,
         run=run_dir,
@@ -228,58 +210,18 @@ def run_adapt(
     run_folder.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",))
     run_folder.check_resume(out, acfg)  # before config.json is rewritten: a refused resume leaves OUT as it was
 
-    basis = run_folder.run_basis(run_dir) if tr.is_dense(config) else None  # a dense model, read at each tile's centre
-    predict = tr.make_predict(model, parameterisation, max_log2=float(config.model.get("max_log2", 1.0)), basis=basis)
-    dec = decode_session(session)
-    view = relit_views.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=dec)
+    view = relit_views.load_relit_view(session, target_scale=scale, sequences=seqs, decoded=decode_session(session))
     train_view = rl.take_patterns(view, [names.index(n) for n in train_names])
-    terms = jobs_train.config_terms(acfg, meta, relit_views=[train_view])  # the relit term; bad crop/subset raise here
-    before = view_relit_metrics(params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
-
-    if (Path(run_dir) / "basis.npy").is_file():  # restore_params / relight of OUT read it beside the checkpoints
-        run_folder.write_basis(out, run_folder.run_basis(run_dir))
+    # the relit term; a bad crop or pattern subset raises here, before anything is written
+    terms = jobs_train.config_terms(acfg, meta, predictor, relit_views=[train_view])
+    metrics_of = functools.partial(view_relit_metrics, predict=predictor, view=view, names=names, k=k,
+                                   target_scale=scale, evaluate=relight)  # fmt: skip
+    before = metrics_of(params)
+    if predictor.basis is not None:  # predictors.restore and relight of OUT read it beside the checkpoints
+        run_folder.write_basis(out, predictor.basis)
     run_folder.write_config(out, acfg)
-    state = tr.create_state(None, model, tr.make_optimizer(acfg.optim), k=k, in_channels=cin, params=params)
-    run_folder.clear_partial_checkpoints(out)
-    ckpts = run_folder.Checkpoints(out, ckpt_every)
-    resumed = ckpts.latest_step()
-    if resumed is not None:
-        state = ckpts.restore(resumed, state)
-    train_step = jax.jit(tr.make_train_step(predict, acfg.loss, terms), donate_argnums=0)
-    _, train_key = jax.random.split(jax.random.key(int(seed)))  # as train_and_evaluate's
-
-    def no_batch(step: int) -> dict:  # the relit term reads the view, not a batch; no footprint term
-        return {}
-
-    state, _ = tr.fit(
-        state,
-        train_step,
-        train_key,
-        no_batch,
-        steps=steps,
-        log=run_folder.MetricLog(out, resume_step=int(state.step)),
-        checkpoints=ckpts,
-        log_every=log_every,
-        log_first=True,
-        progress=progress,
-        desc=f"adapt {out.name}",
-    )
-    if ckpts.latest_step() is None:  # steps == 0: the source's params, still a run folder
-        ckpts.save(int(state.step), state, last=True)
-        ckpts.close()
-    adapted_step = int(state.step)
-    after = view_relit_metrics(state.params, predict, view, names, k=k, target_scale=scale, evaluate=relight)
-    logged = {
-        int(m["step"]): float(m["loss"])
-        for m in run_folder.read_metrics(out)
-        if m["split"] == "train" and int(m["step"]) <= adapted_step
-    }  # by step, the latest record of each (a resumed run may log a step twice)
-
-    def mean_of(res, which):
-        v = [res["patterns"][n]["psnr"] for n in which]
-        return float(np.mean(v)) if v else float("nan")
-
-    seen = [n for n in relight if n not in holdout]
+    state, resumed = _fine_tune(acfg, predictor, params, terms, out, k=k, in_channels=int(meta["in_channels"]),
+                                progress=progress)  # fmt: skip
     report = {
         "run": str(run_dir),
         "checkpoint_step": int(ckpt_step),
@@ -287,7 +229,7 @@ def run_adapt(
         "session_has_dots": bool(session.select("dots")),
         "object_pixels": int(np.asarray(view.mask).sum()),
         "steps": int(steps),
-        "adapted_step": adapted_step,
+        "adapted_step": int(state.step),
         "resumed_from": resumed,
         "lr": float(lr),
         "crop": crop,
@@ -298,14 +240,98 @@ def run_adapt(
         "k": k,
         "target_scale": scale,
         "before": before,
-        "after": after,
-        "heldout_psnr_before": mean_of(before, holdout),
-        "heldout_psnr_after": mean_of(after, holdout),
-        "seen_psnr_before": mean_of(before, seen),
-        "seen_psnr_after": mean_of(after, seen),
-        "loss": [{"step": s, "loss": v} for s, v in sorted(logged.items())],
-        "seconds": time.time() - t0,
+        "after": metrics_of(state.params),
+        "loss": _logged_loss(out, int(state.step)),
     }
+    return _write_report(out, report, relight, t0)
+
+
+def _check_numbers(*, steps: int, lr: float, log_every: int, ckpt_every: int) -> None:
+    """Errors naming a non-integer step count or interval, or a learning rate that is not positive."""
+    for name, v, least in (("steps", steps, 0), ("log_every", log_every, 1), ("ckpt_every", ckpt_every, 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+            raise ValueError(f"{name}: expected an integer >= {least}, got {v!r}")
+    if isinstance(lr, bool) or not (isinstance(lr, (int, float, np.number)) and math.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr: expected a positive learning rate, got {lr}")
+
+
+def _adapt_patterns(session: Session, holdout: Sequence[str]):
+    """``(sequences, names, relight names, training names)`` of a session's relit captures: the
+    HF PSP frames, the calibration frames and the relight captures (:func:`sssjax.jobs.relit_views.relit_records`);
+    the loss fits the PSP frames and the relight captures not in ``holdout``. An error names a
+    held-out name the session did not capture."""
+    seqs = ("psp_hf", "relight", "calib") if session.select("relight") else ("psp_hf", "calib")
+    records = relit_views.relit_records(session, sequences=seqs)
+    names = [n for n, _ in records]
+    relight = [n for n, r in records if r.get("sequence") == "relight"]
+    unknown = [n for n in holdout if n not in relight]
+    if unknown:
+        raise ValueError(
+            f"{session.root}: holdout names {unknown}, which are not relight captures of this "
+            f"session (it has {relight})"
+        )
+    train_names = [n for n in names if n.startswith("psp_") or (n in relight and n not in holdout)]
+    return seqs, names, relight, train_names
+
+
+def _fine_tune(acfg, predictor, params, terms, out: Path, *, k: int, in_channels: int, progress: bool):
+    """The source's params fine-tuned on ``terms`` into ``out`` (resumed from its newest
+    checkpoint): ``(state, the step resumed from or None)``."""
+    state = tr.create_state(None, predictor.model, tr.make_optimizer(acfg.optim), k=k, in_channels=in_channels,
+                            params=params)  # fmt: skip
+    run_folder.clear_partial_checkpoints(out)
+    ckpts = run_folder.Checkpoints(out, int(acfg.train.ckpt_every))
+    resumed = ckpts.latest_step()
+    if resumed is not None:
+        state = ckpts.restore(resumed, state)
+    train_step = jax.jit(tr.make_train_step(predictor, acfg.loss, terms), donate_argnums=0)
+    _, train_key = jax.random.split(jax.random.key(int(acfg.train.seed)))  # as train_and_evaluate's
+
+    def no_batch(step: int) -> dict:  # the relit term reads the view, not a batch; no footprint term
+        return {}
+
+    state, _ = tr.fit(
+        state,
+        train_step,
+        train_key,
+        no_batch,
+        steps=int(acfg.train.steps),
+        log=run_folder.MetricLog(out, resume_step=int(state.step)),
+        checkpoints=ckpts,
+        log_every=int(acfg.train.log_every),
+        log_first=True,
+        progress=progress,
+        desc=f"adapt {out.name}",
+    )
+    if ckpts.latest_step() is None:  # steps == 0: the source's params, still a run folder
+        ckpts.save(int(state.step), state, last=True)
+        ckpts.close()
+    return state, resumed
+
+
+def _logged_loss(out: Path, adapted_step: int) -> list[dict[str, float]]:
+    """The logged training loss by step, the latest record of each (a resumed run may log a step twice)."""
+    logged = {
+        int(m["step"]): float(m["loss"])
+        for m in run_folder.read_metrics(out)
+        if m["split"] == "train" and int(m["step"]) <= adapted_step
+    }
+    return [{"step": s, "loss": v} for s, v in sorted(logged.items())]
+
+
+def _write_report(out: Path, report: dict[str, Any], relight: Sequence[str], t0: float) -> dict[str, Any]:
+    """The held-out and seen means added to ``report``, written to ``OUT/adapt.json`` (atomically) and printed."""
+
+    def mean_of(res, which):
+        v = [res["patterns"][n]["psnr"] for n in which]
+        return float(np.mean(v)) if v else float("nan")
+
+    holdout = report["holdout"]
+    seen = [n for n in relight if n not in holdout]
+    for when in ("before", "after"):
+        report[f"heldout_psnr_{when}"] = mean_of(report[when], holdout)
+        report[f"seen_psnr_{when}"] = mean_of(report[when], seen)
+    report["seconds"] = time.time() - t0
     report["heldout_improved"] = bool(report["heldout_psnr_after"] > report["heldout_psnr_before"])
     tmp = out / "adapt.partial.json"
     tmp.write_text(json.dumps(report, indent=2) + "\n")

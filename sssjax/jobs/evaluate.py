@@ -44,18 +44,17 @@ from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_
 from sssjax.jobs.decode import correspondence_preview, decode_session
 from sssjax.jobs.extract import dot_captures, session_extent, view_light_captures
 from sssjax.jobs.relight import (
-    coefficient_predictor,
     compare_figure,
+    gain_only_options,
     gain_options,
     lowrank_relighter,
     refined_coefficients,
     refined_predictor,
     relight_view,
-    run_coefficients,
     view_inputs,
-    view_model_predictor,
 )
-from sssjax.io.run import load_run
+from sssjax.predictors import Predictor, load_run
+from sssjax.predictors.base import coefficient_predictor
 from sssjax.relight import relight_unstreamed
 
 METHODS = (
@@ -653,7 +652,7 @@ def run_evaluate(
     run_dir, out = Path(run_dir), Path(out)
     refuse_output_in_session(out, "--out")
     claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report, record=False)
-    config, meta, params, predict, step = load_run(run_dir)
+    config, meta, params, predictor, step = load_run(run_dir)
     ds = FootprintDataset(config.data.dataset)
     k, scale = ds.k, float(meta["target_scale"])
     split_cfg = SplitConfig(
@@ -661,8 +660,8 @@ def run_evaluate(
     )
     labels = ds.split(split_cfg)
     mean_tile = _mean_tile(ds, np.flatnonzero(labels == TRAIN))
-    band_rows = int(config.relight.get("band_rows", 16))
-    batch = int(config.relight.get("batch", 512))
+    band_rows = int(config.relight.band_rows)
+    batch = int(config.relight.batch)
     gains = gain_options(config)  # how the energy gains fit the view's captures
     pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")  # the one the targets were fitted through
     claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report)
@@ -671,8 +670,8 @@ def run_evaluate(
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
     result: dict[str, Any] = {"run": str(run_dir), "step": step, "footprints": {}, "relit": {}, "roles": {}}
     view_ids = np.asarray(ds.arrays["view_id"])
-    validation = set(config.data.split.get("validation_views", []))
-    relight_train = bool(config.get("eval", {}).get("relight_train", False))
+    validation = set(config.data.split.validation_views)
+    relight_train = bool(config.eval.relight_train)
     basis_file = Path(ds.root) / "basis.npy"
     run_basis = np.load(basis_file) if basis_file.is_file() else None
     for vi, v in enumerate(tqdm(ds.meta["views"], desc="evaluate", unit="view", disable=not progress)):
@@ -683,9 +682,7 @@ def run_evaluate(
         relit_here = relight_train or role != "train"
         view = view_inputs(session)
         preds, image_methods, dense_relit = _view_methods(
-            run_dir,
-            config,
-            (params, predict),
+            (predictor, params),
             session,
             view,
             ds=ds,
@@ -705,9 +702,9 @@ def run_evaluate(
         figures["decoding"] += _decoding_figures(fig_dir, name, view, session)
         if not relit_here:
             continue
-        predictors = {m: f for m, f in preds.items() if m not in dense_relit}
+        streamed = {m: f for m, f in preds.items() if m not in dense_relit}
         kw = dict(view=view, k=k, scale=scale, band_rows=band_rows, batch=batch, fig_dir=fig_dir)
-        result["relit"][name] = evaluate_view(name, session, predictors=predictors, image_methods=image_methods, **kw)
+        result["relit"][name] = evaluate_view(name, session, predictors=streamed, image_methods=image_methods, **kw)
         figures["relit"] += [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in result["relit"][name]["unet"]]
     return _write_outputs(out, run_dir, result, figures)
 
@@ -736,9 +733,7 @@ def _view_role(name: str, view_labels: np.ndarray, validation: set[str]) -> str:
 
 
 def _view_methods(
-    run_dir: Path,
-    config,
-    model: tuple,
+    model: tuple[Predictor, Any],
     session: Session,
     view: dict[str, np.ndarray],
     *,
@@ -754,29 +749,23 @@ def _view_methods(
 ) -> tuple[dict[str, Callable], dict[str, Callable], dict[str, Callable]]:
     """The methods :func:`run_evaluate` scores on one view: ``(per-pixel footprint predictors,
     whole-image relighters, the relighters of coefficient maps)``. ``model``: the run's
-    ``(params, predict)``; ``rows``: the view's dataset targets and coords; ``relit_here``: the
+    ``(predictor, params)``; ``rows``: the view's dataset targets and coords; ``relit_here``: the
     view is relit (the refinement and the span baseline are built); ``scored``: a validation or
     test view (the oracle ceiling is fitted)."""
-    from sssjax.train import is_dense
-
-    params, predict = model
+    predictor, params = model
     k, scale = ds.k, float(ds.meta["target_scale"])
-    # A dense run: one pass of the model per view, its maps (and their energy-refined copy) read
-    # per pixel for the footprint metrics and relit by FFT convolutions (sssjax.lowrank).
-    # A tile run with a basis: each pixel's tile prediction projected onto it, relit the same
-    # way (its footprint metrics still score the model's own K x K outputs).
+    # The predictor's coefficient map (and its refined copy) is read per pixel for the footprint
+    # metrics and relit by FFT convolutions (sssjax.lowrank); the ``unet`` footprint metrics score
+    # the predictor's own footprints (a tile model's K x K outputs, not their projection).
     maps: dict[str, Any] = {}
-    basis = None
-    mapped = run_coefficients(run_dir, config, params, predict, view, k=k, scale=scale, batch=batch)
-    if mapped is not None:
-        coeffs, basis = mapped
+    coeffs = predictor.coefficients(params, view, scale=scale, batch=batch)
+    if coeffs is not None:
         maps["unet"] = coeffs
         if "unet_refined" in methods and relit_here:
+            basis = jnp.asarray(predictor.basis)
             maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
-    dense_run = is_dense(config)
-    dense_preds = {m: coefficient_predictor(a, basis) for m, a in maps.items() if dense_run or m != "unet"}
-    dense_relit = {m: lowrank_relighter(a, basis, view, scale=scale) for m, a in maps.items()}
-    model_fn = dense_preds.get("unet") or view_model_predictor(run_dir, config, params, predict, view, scale=scale)
+    dense_relit = {m: lowrank_relighter(a, jnp.asarray(predictor.basis), view, scale=scale) for m, a in maps.items()}
+    model_fn = predictor.pixel_fn(params, view, scale=scale, coefficients=coeffs)
     preds = view_predictors(
         view,
         session,
@@ -789,9 +778,12 @@ def _view_methods(
         target_kind=str(ds.meta.get("targets", "crop")),
     )
     if "unet_refined" in methods and "unet" in preds and relit_here:
-        preds["unet_refined"] = dense_preds.get("unet_refined") or refined_predictor(
-            session, view, preds["unet"], k=k, scale=scale, batch=batch, **gains
-        )
+        if "unet_refined" in maps:
+            preds["unet_refined"] = coefficient_predictor(maps["unet_refined"], jnp.asarray(predictor.basis))
+        else:  # a predictor without a basis: the energy gains only
+            preds["unet_refined"] = refined_predictor(
+                session, view, preds["unet"], k=k, scale=scale, batch=batch, **gain_only_options(gains)
+            )
     preds = {m: f for m, f in preds.items() if m in methods}
     image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}
     image_methods.update({m: f for m, f in dense_relit.items() if m in methods})

@@ -9,7 +9,6 @@ matrix is also stored with the run (``RUN/color/<session name>.json``).
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import sys
@@ -23,136 +22,46 @@ import numpy as np
 from sssjax import color, footprints as fp_extract, metrics, splat as splat_lib
 from sssjax.io import images
 from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern, refuse_output_in_session
-from sssjax.io.run import load_run_meta, restore_run, run_basis
+from sssjax.io.run import load_run_meta
 from sssjax.jobs.decode import DecodeConfig, decode_session
-from sssjax.train import DENSE_ENERGY, build_model, is_dense
-from sssjax.models import dense as dense_lib
-from sssjax.relight import make_model_predict, relight_streamed
-
-
-def dense_coefficients(
-    run_dir: str | os.PathLike, config, params, view: dict, *, scale: float
-) -> tuple[jax.Array, jax.Array]:
-    """A dense run's coefficient map ``(H, W, R', C)`` of one view (one banded pass of the model
-    over ``view["inputs"]``, :func:`sssjax.models.dense.apply_dense_banded`; target units, the
-    dataset's ``target_scale`` being ``scale``) and its basis ``(R', K, K, C)``."""
-    basis = jnp.asarray(run_basis(run_dir), jnp.float32)
-    model, parameterisation = build_model(config.model, basis_size=len(basis))
-    image = jnp.asarray(view["inputs"], jnp.float32)
-    light = jnp.asarray(view["light"] * scale, jnp.float32) if parameterisation == DENSE_ENERGY else None
-    band = int(config.relight.get("dense_band_rows", 256))
-    coeffs = _banded(model, params, image, basis_size=len(basis), band_rows=band, light=light)
-    return coeffs, basis
-
-
-@functools.partial(jax.jit, static_argnums=0, static_argnames=("basis_size", "band_rows"))
-def _banded(model, params, image, *, basis_size: int, band_rows: int, light):
-    # One compile per model and shape, shared by every view and call (the module is static).
-    return dense_lib.apply_dense_banded(model, params, image, basis_size=basis_size, band_rows=band_rows, light=light)
-
-
-def tile_basis(run_dir: str | os.PathLike, config) -> np.ndarray | None:
-    """The basis a tile run's footprints are relit through (``RUN/basis.npy``, from a dataset of
-    consistent targets), or None: a dense run, a run without one (crop targets, runs trained before
-    it was stored), or config ``relight.tile_basis`` false (then :func:`relight_view` streams the
-    K x K footprints through :func:`sssjax.splat.splat_rows`)."""
-    if is_dense(config) or not config.relight.get("tile_basis", True):
-        return None
-    return run_basis(run_dir) if (Path(run_dir) / "basis.npy").is_file() else None
-
-
-def tile_coefficients(
-    predict: Callable, params, view: dict, basis: np.ndarray, *, k: int, scale: float, batch: int
-) -> tuple[jax.Array, jax.Array]:
-    """A tile run's coefficient map ``(H, W, R', C)`` of one view: every masked pixel's predicted
-    footprint projected onto ``basis``, on the device (:func:`sssjax.relight.tile_coefficient_map`;
-    ``predict`` from :func:`sssjax.train.make_predict`), so it is relit by the same FFT operator as
-    a dense run's (:func:`lowrank_relighter`); and the basis."""
-    from sssjax.relight import tile_coefficient_map
-
-    basis = jnp.asarray(basis, jnp.float32)
-    return tile_coefficient_map(predict, params, basis, **model_inputs(view, scale), k=k, batch=batch), basis
-
-
-def run_coefficients(
-    run_dir: str | os.PathLike, config, params, predict: Callable, view: dict, *, k: int, scale: float, batch: int
-) -> tuple[jax.Array, jax.Array] | None:
-    """A run's coefficient map ``(H, W, R', C)`` of one view and its basis, relit by FFT
-    convolutions (:func:`lowrank_relighter`): a dense run's one pass (:func:`dense_coefficients`),
-    or a tile run's predictions projected onto its basis (:func:`tile_basis`,
-    :func:`tile_coefficients`). None for a tile run without a basis (streamed instead)."""
-    if is_dense(config):
-        return dense_coefficients(run_dir, config, params, view, scale=scale)
-    basis = tile_basis(run_dir, config)
-    if basis is None:
-        return None
-    return tile_coefficients(predict, params, view, basis, k=k, scale=scale, batch=batch)
-
-
-def model_inputs(view: dict, scale: float) -> dict[str, np.ndarray]:
-    """What a model predicts a view's footprints from, in target units (``scale``: the dataset's
-    ``target_scale``): the HF input image, the measured light and the mask of pixels to predict."""
-    return {"inputs": view["inputs"], "energy": view["light"] * scale, "mask": view["mask"]}
-
-
-def coefficient_predictor(coeffs: jax.Array, basis: jax.Array) -> Callable:
-    """``fn(x_in, e_in, centres (B, 2)) -> (B, K, K, C)``: the footprints of a coefficient map at
-    ``centres`` (:func:`sssjax.relight.relight_streamed`'s interface; rows with ``centres = -1``,
-    the padding, get zero footprints; the inputs are not used)."""
-
-    @jax.jit
-    def at(centres):
-        ok = centres[:, 0] >= 0
-        fp = dense_lib.footprints_at(coeffs, jnp.where(ok[:, None], centres, 0), basis)
-        return fp * ok[:, None, None, None]
-
-    return lambda x_in, e_in, centres: at(jnp.asarray(centres, jnp.int32))
-
-
-def view_model_predictor(
-    run_dir: str | os.PathLike, config, params, predict: Callable, view: dict, *, scale: float
-) -> Callable:
-    """The run's model as ``fn(x_in (B, K, K, Cin), e_in (B, C), centres (B, 2)) -> (B, K, K, C)``
-    footprints for one view (:func:`sssjax.relight.relight_streamed`'s interface). A tile model
-    predicts each tile; a dense model (:mod:`sssjax.models.dense`) predicts the view's whole
-    coefficient map once, from ``view["inputs"]``, and reads it at ``centres`` (``scale``: the
-    dataset's ``target_scale``)."""
-    if not is_dense(config):
-        return make_model_predict(predict, params)
-    return coefficient_predictor(*dense_coefficients(run_dir, config, params, view, scale=scale))
+from sssjax.predictors import Predictor, restore
+from sssjax.predictors.base import model_inputs
+from sssjax.relight import relight_streamed
 
 
 GAIN_RESIDUAL_KEY = "config relight.gain_residual"
 
 
 def gain_options(config) -> dict[str, Any]:
-    """The run config's options of the energy gains at inference, as keywords of
-    :func:`refined_coefficients` / :func:`refined_predictor`: ``relight.light_frames`` (the PSP
-    captures fitted beside the white frame: ``"hf"``, the default, or ``"psp"``) and
-    ``relight.gain_residual`` (where the captures are compared: ``"object"``, the default, or
-    ``"all"``), ``relight.refine_shapes`` (then the coefficients too, default True),
-    ``relight.gain_damping`` / ``relight.refine_damping`` (0.01 / 0.03) and
-    ``relight.light_demosaic`` (those captures demosaiced again by constant hue, ``"constant_hue"``,
-    or as the session demosaics them, ``""``, the default of a run config without the key:
-    :func:`sssjax.jobs.extract.view_light_captures`); an error names a bad key."""
+    """The run config's options of the energy gains and shape refinement at inference, as
+    keywords of :func:`refined_coefficients`: ``relight.light_frames`` (the PSP captures fitted
+    beside the white frame: ``"hf"`` or ``"psp"``), ``relight.gain_residual`` (where the captures
+    are compared: ``"object"`` or ``"all"``), ``relight.refine_shapes`` (then the coefficients
+    too), ``relight.gain_damping`` / ``relight.refine_damping`` and ``relight.light_demosaic``
+    (those captures demosaiced again by constant hue, ``"constant_hue"``, or as the session
+    demosaics them, ``""``: :func:`sssjax.jobs.extract.view_light_captures`). Their defaults are
+    the base config's (:mod:`sssjax.base_config`); an error names a bad value."""
     from sssjax.jobs.extract import light_demosaic, light_frames
-
-    frames = light_frames(config.relight.get("light_frames", "hf"), "config relight.light_frames")
-    demosaic = light_demosaic(config.relight.get("light_demosaic", ""), "config relight.light_demosaic")
     from sssjax.relight import residual_region
 
-    residual = config.relight.get("gain_residual", "object")
-    residual_region(residual, None, key=GAIN_RESIDUAL_KEY)
-    shapes = config.relight.get("refine_shapes", True)
-    if not isinstance(shapes, bool):
-        raise ValueError(f"config relight.refine_shapes={shapes!r}: expected true or false")
+    rc = config.relight
+    frames = light_frames(rc.light_frames, "config relight.light_frames")
+    demosaic = light_demosaic(rc.light_demosaic, "config relight.light_demosaic")
+    residual_region(rc.gain_residual, None, key=GAIN_RESIDUAL_KEY)
+    if not isinstance(rc.refine_shapes, bool):
+        raise ValueError(f"config relight.refine_shapes={rc.refine_shapes!r}: expected true or false")
     damp = {}
-    for key, default in (("gain_damping", 0.01), ("refine_damping", 0.03)):
-        v = config.relight.get(key, default)
+    for key in ("gain_damping", "refine_damping"):
+        v = rc[key]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and np.isfinite(v)):
             raise ValueError(f"config relight.{key}={v!r}: expected a positive number")
         damp[key] = float(v)
-    return {"frames": frames, "residual": residual, "shapes": shapes, "demosaic": demosaic, **damp}
+    return {"frames": frames, "residual": rc.gain_residual, "shapes": rc.refine_shapes, "demosaic": demosaic, **damp}
+
+
+def gain_only_options(options: dict[str, Any]) -> dict[str, Any]:
+    """:func:`gain_options` without the shape refinement's keywords (:func:`refined_predictor`)."""
+    return {k: v for k, v in options.items() if k not in ("shapes", "refine_damping")}
 
 
 def gain_captures(
@@ -364,18 +273,15 @@ def refined_predictor(
     smoothness: float = 0.0,
     frames: str = "hf",
     residual: str = "object",
-    shapes: bool = False,
     demosaic: str = "",
     gain_damping: float = 0.01,
-    refine_damping: float = 0.03,
 ) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
     frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
     frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
-    captures (:func:`sssjax.dotfit.crosstalk_estimate`). ``shapes`` is accepted for the keywords
-    of :func:`gain_options` and ignored: refining the shapes needs a coefficient map (a run with a
-    basis, :func:`refined_coefficients`); a footprint run gets the gains only (``refine_damping``
-    likewise)."""
+    captures (:func:`sssjax.dotfit.crosstalk_estimate`): what a predictor without a basis gets
+    (refining the shapes needs a coefficient map, :func:`refined_coefficients`; the keywords are
+    :func:`gain_only_options`)."""
     from sssjax.relight import energy_gains, predict_footprints, residual_region
 
     mask = view["mask"]
@@ -453,8 +359,8 @@ def run_relight(
     session = Session(session_dir, pipeline=RawPipeline.from_meta(meta, f"{config.data.dataset}/dataset.json"))
     pats = np.stack([read_pattern(p, session.projector_shape) for p in pattern_files])
     k, scale = int(meta["k"]), float(meta["target_scale"])
-    band_rows = band_rows or int(config.relight.get("band_rows", 16))
-    batch = batch or int(config.relight.get("batch", 512))
+    band_rows = band_rows or int(config.relight.band_rows)
+    batch = batch or int(config.relight.batch)
     h = int(session.meta["camera"]["height"])
     if not 1 <= band_rows <= h:
         raise ValueError(f"--band-rows {band_rows}: expected 1 to the camera's {h} rows")
@@ -464,7 +370,7 @@ def run_relight(
     written = relight_outputs(names, {Path(r["pattern"]).stem for r in session.select("relight")})
     refuse_foreign_files(out_dir, written)
     _check_writable(out_dir, "the output folder (--out)")
-    params, predict, step = restore_run(run_dir, config, meta)
+    params, predictor, step = restore(run_dir, config, meta)
     color_dir = Path(run_dir) / "color"
     try:
         _check_writable(color_dir, "the run's colour-matrix cache")
@@ -473,7 +379,7 @@ def run_relight(
         color_dir = None
     view = view_inputs(session)
     kw = dict(k=k, scale=scale, band_rows=band_rows, batch=batch, refine_energy=refine_energy)
-    relight_fn = _view_relighter(run_dir, config, (params, predict), session, view, **kw)
+    relight_fn = _view_relighter(config, predictor, params, session, view, **kw)
     x = fit_session_color(session, view, relight_fn)
     relit = color.apply_color_matrix(relight_fn(pats), x)
     (out_dir / "color_matrix.json").write_text(json.dumps({"X": x.tolist(), "session": str(session_dir)}, indent=2))
@@ -508,9 +414,9 @@ def _pattern_names(pattern_files: Sequence[str], out: str) -> list[str]:
 
 
 def _view_relighter(
-    run_dir: str,
     config,
-    model: tuple,
+    predictor: Predictor,
+    params,
     session: Session,
     view: dict[str, np.ndarray],
     *,
@@ -521,20 +427,19 @@ def _view_relighter(
     refine_energy: bool,
 ) -> Callable[[np.ndarray], np.ndarray]:
     """The run's relighter of one view, patterns ``(P, Hp, Wp, 3)`` -> images ``(P, H, W, 3)``:
-    a coefficient map (refined from the view's captures with ``refine_energy``) relit by FFT
-    convolutions, or a tile model's footprints splatted band by band. ``model``: ``(params,
-    predict)``."""
-    params, predict = model
+    the predictor's coefficient map (refined from the view's captures with ``refine_energy``)
+    relit by FFT convolutions; a predictor without a basis has its footprints splatted band by
+    band instead."""
     gains = gain_options(config)
-    mapped = run_coefficients(run_dir, config, params, predict, view, k=k, scale=scale, batch=batch)
-    if mapped is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
-        coeffs, basis = mapped
+    coeffs = predictor.coefficients(params, view, scale=scale, batch=batch)
+    if coeffs is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
+        basis = jnp.asarray(predictor.basis)
         if refine_energy:
             coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
         return lowrank_relighter(coeffs, basis, view, scale=scale)  # it holds its planar copy of the map
-    model_fn = view_model_predictor(run_dir, config, params, predict, view, scale=scale)
+    model_fn = predictor.pixel_fn(params, view, scale=scale)
     if refine_energy:
-        model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch, **gains)
+        model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch, **gain_only_options(gains))
 
     def relight_fn(pats):
         return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)

@@ -1,0 +1,239 @@
+"""The dense predictor: the U-Net over whole views to per-pixel coefficients in the dataset's
+footprint basis (:mod:`sssjax.models.dense`; ``config.model.name = "dense_attention_unet"``).
+
+Trained on crops of the training views' coefficient maps (:class:`DenseData`,
+:func:`sssjax.models.dense.dense_loss`), its head started at the training pixels' mean
+coefficients; a view is predicted in one banded pass (``config.relight.dense_band_rows`` rows a
+band, :func:`sssjax.models.dense.apply_dense_banded`) and relit by FFT convolutions.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from sssjax import metrics, relit_loss, train as tr
+from sssjax.io.dataset import TEST
+from sssjax.models import dense as dense_lib
+from sssjax.predictors import base
+
+DENSE_ENERGY = tr.DENSE_ENERGY
+
+
+def dataset_basis(ds) -> np.ndarray:
+    """The basis a dense run predicts coefficients in: the dataset's. Its coefficient maps are
+    checked first (:meth:`sssjax.io.dataset.FootprintDataset.dense`: a crop-target dataset has
+    neither, and that error names the tile model that trains on one)."""
+    ds.dense()
+    return ds.basis()
+
+
+def run_basis(run_dir: Path) -> np.ndarray:
+    """``RUN/basis.npy``, which every dense run stores when it trains."""
+    basis = base.stored_basis(run_dir / "basis.npy")
+    if basis is None:
+        raise FileNotFoundError(
+            f"{run_dir / 'basis.npy'}: missing; a dense run stores its dataset's basis there when it trains"
+        )
+    return basis
+
+
+class DenseData:
+    """The dense predictor's training data: crops of the training views' HF images and
+    coefficient maps (:meth:`sssjax.io.dataset.FootprintDataset.dense`), with a weight of 1 on
+    every fitted pixel outside the test blocks (the split of the tile samples, carried over: a
+    block holding a test sample is left out whole) and 0 elsewhere; held-out views take no part.
+
+    ``batch(step)`` is a pure function of ``(seed, step)``: a resumed run sees the same crops.
+    """
+
+    def __init__(self, ds, labels: np.ndarray, split, *, crop: int, seed: int, margin: int = 0):
+        dense = ds.dense()
+        self.inputs = np.asarray(dense["dense_inputs"], np.float32)
+        self.coeffs = np.asarray(dense["dense_coeffs"], np.float32)
+        self.light = np.asarray(dense["dense_light"], np.float32)
+        weight = np.asarray(dense["dense_mask"], bool).copy()
+        v, h, w = weight.shape
+        if not 1 <= crop <= min(h, w):
+            raise ValueError(f"config data.dense.crop={crop}: expected 1 to the views' {min(h, w)} pixels")
+        coords = np.asarray(ds.arrays["coords"], np.int64)
+        view_id = np.asarray(ds.arrays["view_id"], np.int64)
+        block = split.block or 2 * ds.k
+        for vi in range(v):
+            mine = view_id == vi
+            if np.any(labels[mine] > TEST):  # a held-out view or object
+                weight[vi] = False
+                continue
+            test = coords[mine & (labels == TEST)]
+            if split.kind == "blocked":
+                for by, bx in {(int(y) // block, int(x) // block) for y, x in test}:
+                    weight[vi, by * block : (by + 1) * block, bx * block : (bx + 1) * block] = False
+            else:
+                weight[vi, test[:, 0], test[:, 1]] = False
+        self.weight = weight.astype(np.float32)
+        self.pixels = np.argwhere(weight)  # (N, 3) [view, y, x]
+        if len(self.pixels) == 0:
+            raise ValueError("the dense predictor has no training pixel (every view held out or in the test split)")
+        if not 0 <= margin < (crop + 1) // 2:
+            raise ValueError(f"config data.dense.margin={margin}: expected 0 to less than half the crop ({crop})")
+        self.crop, self.seed, self.margin = int(crop), int(seed), int(margin)
+
+    def mean_coeffs(self, *, relative: bool = False) -> np.ndarray:
+        """``(R', C)`` mean coefficients of the training pixels (``relative``: per unit of the
+        measured light, over pixels that received light)."""
+        v, y, x = self.pixels.T
+        a = self.coeffs[v, y, x]
+        if not relative:
+            return a.mean(axis=0)
+        light = self.light[v, y, x][:, None, :]  # (N, 1, C)
+        lit = light > 1e-3 * max(float(light.max()), 1e-30)
+        return np.where(lit, a / np.where(lit, light, 1.0), 0.0).sum(0) / np.maximum(lit.sum(0), 1)
+
+    def batch(self, step: int, size: int) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng([self.seed, step])
+        _, h, w = self.weight.shape
+        s = self.crop
+        m = self.margin
+        pick = self.pixels[rng.integers(0, len(self.pixels), size)]
+        off = rng.integers(m, s - m, (size, 2))
+        y0 = np.clip(pick[:, 1] - off[:, 0], 0, h - s)
+        x0 = np.clip(pick[:, 2] - off[:, 1], 0, w - s)
+        iy = y0[:, None] + np.arange(s)  # (B, S)
+        ix = x0[:, None] + np.arange(s)
+        v = pick[:, 0, None, None]
+        yy, xx = iy[:, :, None], ix[:, None, :]
+        weight = self.weight[v, yy, xx]
+        if m:
+            # Pixels within `margin` of a crop edge that cuts the image saw less context than they
+            # will in a whole view: not supervised (at the image's own edges the context is the same).
+            r = np.arange(s)
+            cut_y = ((r[None] < m) & (y0[:, None] > 0)) | ((r[None] >= s - m) & (y0[:, None] + s < h))
+            cut_x = ((r[None] < m) & (x0[:, None] > 0)) | ((r[None] >= s - m) & (x0[:, None] + s < w))
+            weight = weight * ~(cut_y[:, :, None] | cut_x[:, None, :])
+        return {
+            "inputs": self.inputs[v, yy, xx],
+            "coeffs": self.coeffs[v, yy, xx],
+            "weight": weight,
+            "light": self.light[v, yy, xx],
+        }
+
+
+def evaluate_dense(
+    view_map: Callable[[int], jax.Array],
+    ds,
+    indices: np.ndarray,
+    *,
+    basis: np.ndarray,
+    max_samples: int = 0,
+) -> dict[str, float]:
+    """Mean footprint metrics of a dense model over (a deterministic subset of) ``indices``, read
+    at the samples' pixels of their views' coefficient maps ``view_map(view_id) -> (H, W, R', C)``
+    (each predicted in one pass)."""
+    idx = tr._eval_indices(indices, max_samples)
+    if not len(idx):
+        return {}
+    d = ds.take(idx, ("targets", "coords", "view_id"))
+    sums: dict[str, list[float]] = {}
+    for vi in np.unique(d["view_id"]):
+        sel = d["view_id"] == vi
+        pred = dense_lib.footprints_at(view_map(int(vi)), jnp.asarray(d["coords"][sel], jnp.int32), jnp.asarray(basis))
+        tr._add_finite(sums, jax.device_get(metrics.footprint_metrics(pred, jnp.asarray(d["targets"][sel]))))
+    return tr._means(sums)
+
+
+@functools.partial(jax.jit, static_argnums=0, static_argnames=("basis_size", "band_rows"))
+def _banded(model, params, image, *, basis_size: int, band_rows: int, light):
+    # One compile per model and shape, shared by every view and call (the module is static).
+    return dense_lib.apply_dense_banded(model, params, image, basis_size=basis_size, band_rows=band_rows, light=light)
+
+
+class Predictor(base.Predictor):
+    kind = "dense"
+
+    def __init__(self, config: ml_collections.ConfigDict, basis: np.ndarray):
+        if basis is None:
+            raise ValueError(f"model.name={config.model.name!r} predicts basis coefficients: it needs a basis")
+        super().__init__(config, basis)
+        self.relative = self.parameterisation == DENSE_ENERGY
+        self.band_rows = int(config.relight.dense_band_rows)
+
+    def coefficients(self, params, view: Mapping[str, Any], *, scale: float, batch: int = 0) -> jax.Array:
+        """One banded pass of the model over ``view["inputs"]`` (``batch`` is not used)."""
+        image = jnp.asarray(view["inputs"], jnp.float32)
+        light = jnp.asarray(view["light"] * scale, jnp.float32) if self.relative else None
+        return _banded(self.model, params, image, basis_size=len(self.basis), band_rows=self.band_rows, light=light)
+
+    def pixel_fn(self, params, view, *, scale: float, coefficients=None) -> base.PixelFn:
+        """The view's coefficient map (predicted once) read at each pixel."""
+        coeffs = self.coefficients(params, view, scale=scale) if coefficients is None else coefficients
+        return base.coefficient_predictor(coeffs, jnp.asarray(self.basis))
+
+    def relit_renderer(self, halo: int) -> relit_loss.DenseRelit:
+        """The crop's region predicted in one pass with ``halo`` pixels of context and relit by
+        FFT convolutions in the basis, as ``sssjax relight`` renders a view."""
+        if halo < 0:
+            raise ValueError(f"loss.relit.halo={halo}: expected pixels of context >= 0")
+        return relit_loss.DenseRelit(self.model, jnp.asarray(self.basis), relative=self.relative, halo=int(halo))
+
+    def training(self, config: ml_collections.ConfigDict, ds, labels, split_cfg, train_idx) -> base.Training:
+        """Crops of ``config.data.dense.crop`` pixels, ``config.data.dense.batch`` a step; the
+        evaluation reads each view's one-pass map at the samples' pixels."""
+        dc = config.data.dense
+        seed = int(config.train.seed)
+        data = DenseData(ds, labels, split_cfg, crop=int(dc.crop), margin=int(dc.margin), seed=seed)
+        bs = int(dc.batch)
+        r, tile_values = len(self.basis), ds.k * ds.k * int(ds.meta["channels"])
+        model, relative = self.model, self.relative
+
+        def footprint_term(params, batch):
+            light = batch["light"] if relative else None
+            pred = dense_lib.apply_dense(model, params, batch["inputs"], basis_size=r, light=light)
+            return dense_lib.dense_loss(pred, batch["coeffs"], batch["weight"], tile_values=tile_values)
+
+        apply_view = jax.jit(
+            lambda p, x, light: dense_lib.apply_dense(model, p, x, basis_size=r, light=light if relative else None)
+        )
+
+        def start(state):
+            # The head's bias at the training pixels' mean coefficients, its kernel zero (a random
+            # head adds O(1) noise to coefficients of order 0.01-0.1).
+            params = dict(state.params)
+            mean = data.mean_coeffs(relative=relative)
+            params["head"] = dict(
+                params["head"],
+                bias=jnp.asarray(mean.reshape(-1), jnp.float32),
+                kernel=jnp.zeros_like(params["head"]["kernel"]),
+            )
+            return state.replace(params=params)
+
+        def evaluator(eval_splits, eval_step, sharding, max_samples: int):
+            def evaluate(params) -> dict[str, Any]:
+                maps: dict[int, jax.Array] = {}  # each view predicted once per evaluation, for every split
+
+                def view_map(vi: int) -> jax.Array:
+                    if vi not in maps:
+                        x, e = data.inputs[vi : vi + 1], data.light[vi : vi + 1]
+                        maps[vi] = apply_view(params, jnp.asarray(x), jnp.asarray(e))[0]
+                    return maps[vi]
+
+                return {
+                    name: evaluate_dense(view_map, ds, idx, basis=self.basis, max_samples=max_samples)
+                    for name, idx in eval_splits.items()
+                }
+
+            return evaluate
+
+        return base.Training(
+            batch_size=bs,
+            samples=int(len(data.pixels)),
+            start=start,
+            footprint_term=footprint_term,
+            batch_source=lambda start_step, sharding: lambda step: jax.device_put(data.batch(step, bs), sharding),
+            evaluator=evaluator,
+        )
