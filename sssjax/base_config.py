@@ -37,9 +37,22 @@ FULL_FIT = dict(light_frames="psp", mosaic=True, coupling=1.0, coupling_window=3
 
 
 def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
+    """The base config; ``smoke``: everything shrunk so the whole experiment runs in seconds."""
     c = ml_collections.ConfigDict()
     c.smoke = smoke
+    c.sim = _sim(smoke)
+    c.data = _data(smoke)
+    c.model = _model(smoke)
+    c.loss = _loss(smoke)
+    c.optim = _optim(smoke)
+    c.train = _train(smoke)
+    c.eval = _eval(smoke)
+    c.relight = _relight(smoke)
+    return c
 
+
+def _sim(smoke: bool) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
     c.sim = ml_collections.ConfigDict()
     c.sim.size = "smoke" if smoke else "default"
     c.sim.seed = 0
@@ -54,7 +67,11 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.sim.unseen_views = ["soap2/front"] if smoke else ["soap2/front", "printed/front"]
     c.sim.dot_stride = 2 if smoke else 1  # capture every n-th dot shift per axis (1 = the full m x m grid)
     c.sim.relight = ["red_white", "gradient", "oblique_5"] if smoke else list(TEST_PATTERNS)
+    return c.sim
 
+
+def _data(smoke: bool) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
     c.data = ml_collections.ConfigDict()
     c.data.dataset = ""  # filled by the pipeline (runs/NAME/dataset) or given by --dataset
     c.data.k = 16
@@ -85,7 +102,11 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     )
     c.data.median_size = 0  # raw pipeline: median per Bayer plane (paper step i: 3); 0 = off
     c.data.demosaic = "malvar2004"
+    return c.data
 
+
+def _model(smoke: bool) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
     c.model = ml_collections.ConfigDict()
     # The dense predictor (the Attention U-Net over whole views to basis coefficients) won the
     # ablation against the paper's tile model (experiments/ablate_dense.py, README): the tile
@@ -97,7 +118,11 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.model.conv_impl = "auto"
     c.model.parameterisation = "energy_correction"  # won the ablation (experiments/ablate_parameterisation.py)
     c.model.max_log2 = 1.0
+    return c.model
 
+
+def _loss(smoke: bool) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
     c.loss = ml_collections.ConfigDict()
     c.loss.name = "mse"  # mse | msle | weighted_mse (the paper's inverse-Gaussian weighted MSE)
     c.loss.kwargs = ml_collections.ConfigDict()
@@ -108,9 +133,17 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     # The relit-image term's crops (pixels a side), random patterns per step (0: all) and, for a
     # dense model, pixels of context around a crop's region (sssjax.jobs.train.config_terms).
     c.loss.relit = ml_collections.ConfigDict(dict(crop=16, patterns_per_step=0, halo=8))
+    return c.loss
 
+
+def _optim(smoke: bool) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
     c.optim = ml_collections.ConfigDict(dict(name="adam", lr=2e-3 if smoke else 1e-3, clip_norm=0.0))
+    return c.optim
 
+
+def _train(smoke: bool) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0
     c.train.steps = 60 if smoke else 2000
@@ -118,11 +151,19 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
     c.train.log_every = 10 if smoke else 50
     c.train.eval_every = 30 if smoke else 500
     c.train.ckpt_every = 30 if smoke else 500
+    return c.train
 
+
+def _eval(smoke: bool) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
     # relight_train: relight the training views too (the report's tables show the validation and
     # test views; the training views' footprint metrics are computed either way)
     c.eval = ml_collections.ConfigDict(dict(max_samples=256 if smoke else 4096, relight_train=False))
+    return c.eval
 
+
+def _relight(smoke: bool) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
     c.relight = ml_collections.ConfigDict(
         dict(
             band_rows=16 if smoke else 32,  # a streamed relight's rows a band (a predictor without a basis)
@@ -141,7 +182,7 @@ def get_base_config(smoke: bool = False) -> ml_collections.ConfigDict:
             refine_damping=0.03,
         )
     )
-    return c
+    return c.relight
 
 
 def use_tile_model(c: ml_collections.ConfigDict, name: str = "attention_unet") -> ml_collections.ConfigDict:

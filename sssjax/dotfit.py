@@ -27,7 +27,7 @@ with what weight) is bookkeeping done once on the host (:func:`dot_system`).
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -110,6 +110,38 @@ def box_corners(
     return jy, jx, np.where(inside[..., None], beta, 0.0).astype(np.float32)
 
 
+def _frame_of(shifts: np.ndarray, spacing: int) -> np.ndarray:
+    """``(m, m)`` the index of the frame of each dot shift, -1 where none was captured; an error
+    names a shift captured twice."""
+    frame_of = -np.ones((spacing, spacing), np.int64)
+    for i, (sy, sx) in enumerate(shifts):
+        if frame_of[sy, sx] >= 0:
+            raise ValueError(f"dot shift {(int(sy), int(sx))} appears twice among the dot frames")
+        frame_of[sy, sx] = i
+    return frame_of
+
+
+def _patches(dot_id: np.ndarray, b: np.ndarray, py: np.ndarray, px: np.ndarray, max_radius: int):
+    """Each (pixel, dot) pair's patch ``ginv`` and the patches' anchors ``(ay, ax)``: one patch per
+    dot around the weighted mean position of its pixels; pixels farther than ``max_radius`` from
+    it (decoding outliers, surfaces that see the same projector pixel) form further patches of the
+    same dot, so the operator stays exact."""
+    group = np.unique(dot_id, return_inverse=True)[1]
+    for _ in range(16):
+        _, ginv = np.unique(group, return_inverse=True)
+        wsum = np.bincount(ginv, weights=b)
+        ay = np.rint(np.bincount(ginv, weights=b * py) / wsum).astype(np.int64)
+        ax = np.rint(np.bincount(ginv, weights=b * px) / wsum).astype(np.int64)
+        far = np.maximum(np.abs(py - ay[ginv]), np.abs(px - ax[ginv])) > max_radius
+        if not far.any():
+            return ginv, ay, ax
+        group = np.where(far, ginv + (ginv.max() + 1) * (1 + (py - ay[ginv] > 0) + 2 * (px - ax[ginv] > 0)), ginv)
+    raise ValueError(
+        f"the pixels of some dot spread more than max_radius={max_radius} camera px around "
+        "every grouping tried: the correspondence is too noisy"
+    )
+
+
 def dot_system(
     correspondence: np.ndarray,
     pixel_mask: np.ndarray,
@@ -135,11 +167,7 @@ def dot_system(
     """
     h, w = pixel_mask.shape
     shifts = np.asarray(shifts, np.int64).reshape(-1, 2)
-    frame_of = -np.ones((spacing, spacing), np.int64)
-    for i, (sy, sx) in enumerate(shifts):
-        if frame_of[sy, sx] >= 0:
-            raise ValueError(f"dot shift {(int(sy), int(sx))} appears twice among the dot frames")
-        frame_of[sy, sx] = i
+    frame_of = _frame_of(shifts, spacing)
     sel = pixel_mask & np.isfinite(correspondence).all(-1)
     pixels = np.argwhere(sel)
     if extent is None:
@@ -152,17 +180,9 @@ def dot_system(
     dot_id = (jy * projector_shape[1] + jx)[keep]
     b, fr = beta[keep], fr[keep]
     if len(pix) == 0:
+        none = np.zeros((0, 2), np.int64)
         return DotSystem(
-            pixels,
-            np.zeros(0, np.int64),
-            np.zeros((0, 2), np.int64),
-            np.zeros((0, 2), np.int64),
-            np.zeros((0,), np.float32),
-            0,
-            k,
-            (h, w),
-            len(shifts),
-            (0,),
+            pixels, np.zeros(0, np.int64), none, none, np.zeros(0, np.float32), 0, k, (h, w), len(shifts), (0,)
         )
     # Duplicate (pixel, dot) pairs happen at the projector's border (clamped corners): merge them.
     pair = pix * (projector_shape[0] * projector_shape[1]) + dot_id
@@ -171,25 +191,8 @@ def dot_system(
     pix = upair // (projector_shape[0] * projector_shape[1])
     dot_id = upair % (projector_shape[0] * projector_shape[1])
     fr = frame_of[(dot_id // projector_shape[1]) % spacing, (dot_id % projector_shape[1]) % spacing]
-    # One patch per dot around the weighted mean position of its pixels; pixels farther than
-    # ``max_radius`` from it (decoding outliers, surfaces that see the same projector pixel)
-    # form further patches of the same dot, so the operator stays exact.
-    group = np.unique(dot_id, return_inverse=True)[1]
     py, px = pixels[pix, 0], pixels[pix, 1]
-    for _ in range(16):
-        _, ginv = np.unique(group, return_inverse=True)
-        wsum = np.bincount(ginv, weights=b)
-        ay = np.rint(np.bincount(ginv, weights=b * py) / wsum).astype(np.int64)
-        ax = np.rint(np.bincount(ginv, weights=b * px) / wsum).astype(np.int64)
-        far = np.maximum(np.abs(py - ay[ginv]), np.abs(px - ax[ginv])) > max_radius
-        if not far.any():
-            break
-        group = np.where(far, ginv + (ginv.max() + 1) * (1 + (py - ay[ginv] > 0) + 2 * (px - ax[ginv] > 0)), ginv)
-    else:
-        raise ValueError(
-            f"the pixels of some dot spread more than max_radius={max_radius} camera px around "
-            "every grouping tried: the correspondence is too noisy"
-        )
+    ginv, ay, ax = _patches(dot_id, b, py, px, max_radius)
     dinv = ginv
     oy, ox = py - ay[dinv], px - ax[dinv]
     radius = int(max(np.abs(oy).max(), np.abs(ox).max()))
@@ -293,6 +296,8 @@ def neighbour_pairs(pixels: np.ndarray) -> np.ndarray:
     return pairs
 
 
+# Transcription: damped CGLS (conjugate gradients on the normal equations of a least-squares
+# problem, Bjorck 1996, "Numerical Methods for Least Squares Problems", Algorithm 7.4.1).
 @functools.partial(
     jax.jit,
     static_argnames=("radius", "shape", "frames", "counts", "patches", "iterations", "window"),
@@ -401,6 +406,56 @@ def _cgls(
     return effective(x), jnp.concatenate([r0[None], hist])
 
 
+def _background_prior(background, basis: jax.Array, a0: jax.Array, pairs: np.ndarray, *, init):
+    """What :func:`fit_footprints`' ``background`` pixels change. They are an opaque background
+    (valid pixels outside the object mask): left the whole basis, a background pixel beside the
+    object takes part of the object's light (its neighbours see nearly the same dots), and
+    relighting through the object mask then loses it (docs/fidelity.md, "The object's rim"). The
+    neighbour term couples only pixels of the same kind; the basis must span the centre impulse
+    (``deltas >= 1``). Returns ``(free (N, 1, 1)`` 1 where a
+    pixel has the whole basis, 0 where its footprint is the centre delta; ``delta (R', C)`` that
+    delta's coefficients; the start ``a0`` with a background pixel's energy per channel in its
+    first coefficient; the neighbour ``pairs`` between pixels of the same kind)."""
+    n, c = a0.shape[0], a0.shape[-1]
+    free = np.ones((n, 1, 1), np.float32)
+    delta = np.zeros(basis.shape[:1] + (c,), np.float32)
+    if background is None:
+        return free, delta, a0, pairs
+    background = np.asarray(background, bool)
+    if background.shape != (n,):
+        raise ValueError(f"background: expected ({n},) bool, one per fitted pixel, got {background.shape}")
+    k_ = basis.shape[1]
+    impulse = np.zeros((1,) + tuple(basis.shape[1:]), np.float32)
+    impulse[0, k_ // 2, k_ // 2] = 1.0
+    delta = np.asarray(basis_lib.project(jnp.asarray(impulse), basis))[0]
+    err = np.abs(np.asarray(basis_lib.reconstruct(jnp.asarray(delta[None]), basis))[0] - impulse[0]).max()
+    if err > 1e-4:
+        raise ValueError(
+            f"background: the basis does not span the centre impulse (error {err:.2g}); fit it with deltas >= 1"
+        )
+    free[background] = 0.0
+    if init is not None:  # a background pixel's start is its energy per channel, first coefficient
+        a0 = np.array(a0)
+        energy = np.einsum("nrc,rc->nc", a0[background], delta) / np.maximum(np.sum(delta * delta, 0), 1e-12)
+        a0[background] = 0.0
+        a0[background, 0] = energy
+        a0 = jnp.asarray(a0)
+    return free, delta, a0, pairs[background[pairs[:, 0]] == background[pairs[:, 1]]]
+
+
+def _coupling_ratio(coupling: float, channel_energy, window, *, k: int, channels: int) -> jax.Array | None:
+    """The red/green and blue/green energy ratios ``(N, 2)`` of :func:`fit_footprints`' channel
+    coupling prior (clipped to 1/400 .. 400), or None when it is off; errors name a bad window."""
+    if not isinstance(window, (int, np.integer)) or not 0 <= window <= k:
+        raise ValueError(f"coupling_window={window!r}: expected 0 (the whole footprint) to K = {k}")
+    if coupling <= 0:
+        return None
+    if channel_energy is None or channels != 3:
+        raise ValueError("coupling needs three channels and channel_energy (N, 3)")
+    e = np.maximum(np.asarray(channel_energy, np.float64), 1e-12)
+    return jnp.asarray(np.clip(e[:, 0::2] / e[:, 1:2], 1 / 400, 400), jnp.float32)
+
+
 def fit_footprints(
     dot_frames: np.ndarray,
     system: DotSystem,
@@ -420,7 +475,7 @@ def fit_footprints(
     mixing: np.ndarray | None = None,
     background: np.ndarray | None = None,
 ) -> FitResult:
-    """Footprints of ``system.pixels`` whose splat reproduces ``dot_frames``.
+    """Footprints of ``system.pixels`` whose splat reproduces ``dot_frames`` (a :class:`FitResult`).
 
     Args:
       dot_frames: ``(S, H, W, C)`` dot frames with the black (ambient) frame subtracted, frame
@@ -451,89 +506,34 @@ def fit_footprints(
         after the colour mixing ``mixing (C, C)`` (``M``; default identity) is applied to the
         footprints' render, so demosaicing's interpolation of each dot's sharp image is not fitted.
       background: optional ``(N,)`` bool, pixels whose footprint is a delta at its centre (one
-        energy per channel): an opaque background (valid pixels outside the object mask). Left
-        the whole basis, a background pixel beside the object takes part of the object's light
-        (its neighbours see nearly the same dots), and relighting through the object mask then
-        loses it (docs/fidelity.md, "The object's rim"). The neighbour term couples only pixels
-        of the same kind. The basis must span the centre impulse (``deltas >= 1``).
-
-    Returns a :class:`FitResult`.
+        energy per channel; :func:`_background_prior` says why).
     """
     dot_frames = jnp.asarray(dot_frames, jnp.float32)
     if dot_frames.shape[:3] != (system.frames,) + tuple(system.shape):
-        raise ValueError(
-            f"dot_frames: expected ({system.frames}, {system.shape[0]}, {system.shape[1]}, C), "
-            f"got {tuple(dot_frames.shape)}"
-        )
+        want = f"({system.frames}, {system.shape[0]}, {system.shape[1]}, C)"
+        raise ValueError(f"dot_frames: expected {want}, got {tuple(dot_frames.shape)}")
     n = len(system.pixels)
     basis = jnp.asarray(basis, jnp.float32)
     c = dot_frames.shape[-1]
     if n == 0:
         z = jnp.zeros((0, basis.shape[0], c))
         return FitResult(z, jnp.zeros((0,) + basis.shape[1:3] + (c,)), jnp.zeros((iterations + 1,)))
-    a0 = (
-        jnp.zeros((n, basis.shape[0], c), jnp.float32)
-        if init is None
-        else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
-    )
+    a0 = jnp.zeros((n, basis.shape[0], c), jnp.float32)
+    a0 = a0 if init is None else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
     diag = float(np.sum(system.weight**2)) / max(n, 1)
-    pairs = neighbour_pairs(system.pixels)
-    free = np.ones((n, 1, 1), np.float32)
-    delta = np.zeros(basis.shape[:1] + (c,), np.float32)
-    if background is not None:
-        background = np.asarray(background, bool)
-        if background.shape != (n,):
-            raise ValueError(f"background: expected ({n},) bool, one per fitted pixel, got {background.shape}")
-        k_ = basis.shape[1]
-        impulse = np.zeros((1,) + tuple(basis.shape[1:]), np.float32)
-        impulse[0, k_ // 2, k_ // 2] = 1.0
-        delta = np.asarray(basis_lib.project(jnp.asarray(impulse), basis))[0]
-        err = np.abs(np.asarray(basis_lib.reconstruct(jnp.asarray(delta[None]), basis))[0] - impulse[0]).max()
-        if err > 1e-4:
-            raise ValueError(
-                f"background: the basis does not span the centre impulse (error {err:.2g}); fit it with deltas >= 1"
-            )
-        free[background] = 0.0
-        if init is not None:  # a background pixel's start is its energy per channel, first coefficient
-            a0 = np.array(a0)
-            energy = np.einsum("nrc,rc->nc", a0[background], delta) / np.maximum(np.sum(delta * delta, 0), 1e-12)
-            a0[background] = 0.0
-            a0[background, 0] = energy
-            a0 = jnp.asarray(a0)
-        pairs = pairs[background[pairs[:, 0]] == background[pairs[:, 1]]]
+    free, delta, a0, pairs = _background_prior(background, basis, a0, neighbour_pairs(system.pixels), init=init)
     pairs = jnp.asarray(pairs, jnp.int32)
-    dense = None if extra_frames is None else jnp.asarray(extra_frames, jnp.float32)
-    dense_w = None if extra_frames is None else jnp.asarray(extra_weights, jnp.float32)
-    k = basis.shape[1]
-    if not isinstance(coupling_window, (int, np.integer)) or not 0 <= coupling_window <= k:
-        raise ValueError(f"coupling_window={coupling_window!r}: expected 0 (the whole footprint) to K = {k}")
-    ratio = None
-    if coupling > 0:
-        if channel_energy is None or c != 3:
-            raise ValueError("coupling needs three channels and channel_energy (N, 3)")
-        e = np.maximum(np.asarray(channel_energy, np.float64), 1e-12)
-        ratio = jnp.asarray(np.clip(e[:, 0::2] / e[:, 1:2], 1 / 400, 400), jnp.float32)
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    light = (None, None) if extra_frames is None else (f32(extra_frames), f32(extra_weights))
+    ratio = _coupling_ratio(coupling, channel_energy, coupling_window, k=basis.shape[1], channels=c)
+    mix_t = np.eye(c) if mixing is None else np.asarray(mixing).T
+    sensor = (None, None) if sampling is None else (f32(sampling), f32(mix_t))
+    weights = tuple(jnp.float32(v * diag) for v in (damping, smoothness)) + (pairs, jnp.float32(coupling * diag), ratio)
     a, hist = _cgls(
-        dot_frames,
-        basis,
-        a0,
-        jnp.float32(damping * diag),
-        jnp.float32(smoothness * diag),
-        pairs,
-        jnp.float32(coupling * diag),
-        ratio,
-        None if sampling is None else jnp.asarray(sampling, jnp.float32),
-        None if sampling is None else jnp.asarray(np.eye(c) if mixing is None else np.asarray(mixing).T, jnp.float32),
-        dense,
-        dense_w,
-        jnp.float32(extra_weight),
-        jnp.asarray(free),
-        jnp.asarray(delta),
-        jnp.asarray(system.pixels, jnp.int32),
-        **system_arrays(system),
-        iterations=int(iterations),
-        window=int(coupling_window),
-    )
+        dot_frames, basis, a0, *weights, *sensor, *light, jnp.float32(extra_weight), jnp.asarray(free),
+        jnp.asarray(delta), jnp.asarray(system.pixels, jnp.int32), **system_arrays(system),
+        iterations=int(iterations), window=int(coupling_window),
+    )  # fmt: skip
     fp = jnp.maximum(basis_lib.reconstruct(a, basis), 0.0)
     return FitResult(a, fp, hist)
 
@@ -663,8 +663,101 @@ def view_targets(
     (zero elsewhere; the targets are its reconstruction clipped at 0): the dense predictor's
     targets (:mod:`sssjax.models.dense`).
     """
-    from sssjax import splat as splat_lib
-    from sssjax.relight import energy_gains, refine_coefficients_lowrank, residual_region
+    _check_fit_config(config, object_mask)
+    system = dot_system(
+        correspondence,
+        fit_mask,
+        projector_shape=projector_shape,
+        spacing=spacing,
+        shifts=dot_shifts,
+        k=k,
+        extent=extent,
+    )
+    unmixed = _unmixer(crosstalk)
+    data, kwm = _dot_data(config, dot_frames, unmixed, crosstalk=crosstalk, cfa=cfa)
+    kw = _light_constraints(
+        config, system, unmixed(extra_frames) if extra_frames is not None else None, extra_patterns,
+        correspondence=correspondence, fit_mask=fit_mask, object_mask=object_mask, extent=extent,
+    )  # fmt: skip
+
+    def fit(frames, start):  # kw is read at each call: a re-demosaiced pass updates its extra frames
+        return fit_footprints(frames, system, basis, init=start, damping=config.damping,
+                              smoothness=config.smoothness, iterations=config.iterations, **kw, **kwm)  # fmt: skip
+
+    res = fit(data, init)
+    if config.redemosaic and cfa is not None:
+        res = _redemosaiced_fit(
+            fit, res, config, system, basis, kw, dot_frames, extra_frames, unmixed, crosstalk=crosstalk, cfa=cfa
+        )
+    out, coeff_map, ok = _returned(res, system, coords, fit_mask.shape)
+    if "extra_frames" in kw:
+        coeff_map, out = _from_light_frames(config, coeff_map, out, basis, kw, coords=coords, ok=ok)
+    hist = np.asarray(res.residual)
+    info = dict(dot_residual=float(hist[-1]), dot_residual_start=float(hist[0]),
+                fitted_pixels=int(len(system.pixels)), patches=int(len(system.frame)))  # fmt: skip
+    return (out, info, coeff_map) if dense else (out, info)
+
+
+def _unmixer(crosstalk: np.ndarray | None) -> Callable[[np.ndarray], np.ndarray]:
+    """``frames (..., 3) -> frames @ M^-T``: the R/G/B cross-talk ``M`` undone (identity for None)."""
+    if crosstalk is None:
+        return lambda frames: frames
+    unmix = np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
+    return lambda frames: frames @ unmix
+
+
+def _dot_data(config: TargetFitConfig, dot_frames: np.ndarray, unmixed, *, crosstalk, cfa: str | None):
+    """The dot frames as fitted and :func:`fit_footprints`' sensor keywords: with
+    ``config.mosaic`` on a Bayer session the measured samples only (a demosaic keeps them: these
+    are the raw values), compared after the colour mixing; else the unmixed frames (an RGB sensor
+    measures every sample: the usual fit)."""
+    if config.mosaic and cfa is not None:
+        sampling = np.asarray(raw.cfa_masks(dot_frames.shape[1:3], cfa=cfa), np.float32)
+        return dot_frames * sampling, dict(sampling=sampling, mixing=crosstalk)
+    return unmixed(dot_frames), {}
+
+
+def _returned(res: FitResult, system: DotSystem, coords: np.ndarray, shape: tuple[int, int]):
+    """The fit's footprints ``(N, K, K, C)`` at ``coords`` (zero where a pixel was not fitted),
+    the coefficient map ``(H, W, R', C)`` of those pixels (zero elsewhere) and ``ok (N,)``, which
+    of ``coords`` were fitted."""
+    row = -np.ones(shape, np.int64)
+    row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))
+    r = row[coords[:, 0], coords[:, 1]]
+    ok = r >= 0
+    coeff_map = np.zeros(tuple(shape) + tuple(res.coeffs.shape[1:]), np.float32)
+    coeff_map[coords[ok, 0], coords[ok, 1]] = np.asarray(res.coeffs)[r[ok]]
+    out = np.zeros((len(coords),) + tuple(res.footprints.shape[1:]), np.float32)
+    out[ok] = np.asarray(res.footprints)[r[ok]]
+    return out, coeff_map, ok
+
+
+def _redemosaiced_fit(fit, res, config, system, basis, kw, dot_frames, extra_frames, unmixed, *, crosstalk, cfa):
+    """Residual interpolation around the fit (docs/fidelity.md, "The rim's error is the
+    demosaic's"), ``config.redemosaic_passes`` times: the render of every fitted pixel (the
+    table's deltas too), in camera colours, holds the dots' and the object edge's sharp structure
+    that a demosaic interpolates with a bias; the dot and light frames are demosaiced again around
+    it (:func:`redemosaic_frames`) and ``fit(frames, start)`` goes on from the last fit. Updates
+    ``kw["extra_frames"]`` (the light constraints) in place."""
+    mix_t = (np.eye(3, dtype=np.float32) if crosstalk is None else np.asarray(crosstalk, np.float32)).T
+    b = jnp.asarray(basis, jnp.float32)
+    px = jnp.asarray(system.pixels, jnp.int32)
+    shape = tuple(system.shape)
+    for _ in range(int(config.redemosaic_passes)):
+        fp_all = basis_lib.reconstruct(res.coeffs, b)
+        render = render_dots(fp_all, **system_arrays(system)) @ mix_t
+        data = unmixed(np.asarray(redemosaic_frames(dot_frames, render, cfa=cfa, method=config.redemosaic)))
+        if "extra_frames" in kw:
+            er = splat_basis(res.coeffs, px, jnp.asarray(kw["extra_weights"]), b, shape=shape)
+            e = redemosaic_frames(extra_frames, er @ mix_t, cfa=cfa, method=config.redemosaic)
+            kw["extra_frames"] = unmixed(np.asarray(e))
+        res = fit(data, np.asarray(fp_all))
+    return res
+
+
+def _check_fit_config(config: TargetFitConfig, object_mask: np.ndarray | None) -> None:
+    """Errors naming a bad ``data.target_fit`` value (before any work)."""
+    from sssjax.relight import residual_region
 
     if config.background not in ("free", "delta"):
         raise ValueError(f"data.target_fit.background={config.background!r}: expected 'delta' or 'free'")
@@ -680,32 +773,29 @@ def view_targets(
             raise ValueError("data.target_fit.redemosaic needs mosaic=False (a mosaic fit never sees the demosaic)")
         if not isinstance(config.redemosaic_passes, (int, np.integer)) or config.redemosaic_passes < 1:
             raise ValueError(f"data.target_fit.redemosaic_passes={config.redemosaic_passes!r}: expected an int >= 1")
-    system = dot_system(
-        correspondence,
-        fit_mask,
-        projector_shape=projector_shape,
-        spacing=spacing,
-        shifts=dot_shifts,
-        k=k,
-        extent=extent,
-    )
-    unmix = None if crosstalk is None else np.linalg.inv(np.asarray(crosstalk, np.float64)).T.astype(np.float32)
 
-    def unmixed(frames):
-        return frames if unmix is None else frames @ unmix
 
-    kwm = {}
-    if config.mosaic and cfa is not None:  # an RGB sensor measures every sample: the usual fit
-        sampling = np.asarray(raw.cfa_masks(fit_mask.shape, cfa=cfa), np.float32)
-        data = dot_frames * sampling  # a demosaic keeps the measured samples: these are the raw values
-        kwm = dict(sampling=sampling, mixing=crosstalk)
-    else:
-        data = unmixed(dot_frames)
-    kw = {}
+def _light_constraints(
+    config: TargetFitConfig,
+    system: DotSystem,
+    extra_frames: np.ndarray | None,
+    extra_patterns: np.ndarray | None,
+    *,
+    correspondence: np.ndarray,
+    fit_mask: np.ndarray,
+    object_mask: np.ndarray | None,
+    extent: np.ndarray | None,
+) -> dict[str, Any]:
+    """:func:`fit_footprints`' keywords beyond the dot frames: the light frames as constraints
+    (``extra_frames`` unmixed, their patterns sampled at each fitted pixel), the channel coupling
+    prior (its pixels' colour from the white frame) and the background pixels."""
+    from sssjax import splat as splat_lib
+
+    kw: dict[str, Any] = {}
     if config.extra_weight > 0 and extra_frames is not None and len(extra_frames):
         corr = np.where(fit_mask[..., None], correspondence, np.nan)
         kw = dict(
-            extra_frames=unmixed(extra_frames),
+            extra_frames=extra_frames,
             extra_weights=np.asarray(
                 splat_lib.projector_light(
                     jnp.asarray(extra_patterns, jnp.float32),
@@ -727,99 +817,59 @@ def view_targets(
         )
     if config.background == "delta":
         kw["background"] = ~np.asarray(object_mask, bool)[system.pixels[:, 0], system.pixels[:, 1]]
+    return kw
 
-    def fit(frames, start):  # kw is read at each call: a re-demosaiced pass updates its extra frames
-        return fit_footprints(
-            frames,
-            system,
-            basis,
-            init=start,
-            damping=config.damping,
-            smoothness=config.smoothness,
-            iterations=config.iterations,
-            **kw,
-            **kwm,
-        )
 
-    res = fit(data, init)
-    if config.redemosaic and cfa is not None:
-        # Residual interpolation around the fit (docs/fidelity.md, "The rim's error is the
-        # demosaic's"): the render of every fitted pixel (the table's deltas too), in camera colours,
-        # holds the dots' and the object edge's sharp structure that a demosaic interpolates with a bias.
-        mix_t = (np.eye(3, dtype=np.float32) if crosstalk is None else np.asarray(crosstalk, np.float32)).T
-        b = jnp.asarray(basis, jnp.float32)
-        px = jnp.asarray(system.pixels, jnp.int32)
-        for _ in range(int(config.redemosaic_passes)):
-            fp_all = basis_lib.reconstruct(res.coeffs, b)
-            render = render_dots(fp_all, **system_arrays(system)) @ mix_t
-            data = unmixed(np.asarray(redemosaic_frames(dot_frames, render, cfa=cfa, method=config.redemosaic)))
-            if "extra_frames" in kw:
-                er = splat_basis(res.coeffs, px, jnp.asarray(kw["extra_weights"]), b, shape=tuple(fit_mask.shape))
-                e = redemosaic_frames(extra_frames, er @ mix_t, cfa=cfa, method=config.redemosaic)
-                kw["extra_frames"] = unmixed(np.asarray(e))
-            res = fit(data, np.asarray(fp_all))
-    h, w = fit_mask.shape
-    row = -np.ones((h, w), np.int64)
-    row[system.pixels[:, 0], system.pixels[:, 1]] = np.arange(len(system.pixels))
-    r = row[coords[:, 0], coords[:, 1]]
-    fp = np.asarray(res.footprints)
-    ok = r >= 0
-    sel = np.zeros((h, w), bool)  # the returned pixels (the ones relighting will use)
+def _from_light_frames(
+    config: TargetFitConfig,
+    coeff_map: np.ndarray,
+    out: np.ndarray,
+    basis: np.ndarray,
+    kw: dict,
+    *,
+    coords: np.ndarray,
+    ok: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The returned pixels' coefficient map ``(H, W, R', C)`` and footprints ``out (N, K, K, C)``
+    at ``coords (N, 2)``, of which ``ok (N,)`` were fitted (:func:`_returned`), corrected by the
+    light frames the fit saw: per-pixel energy gains (``config.energy_gains``), then the
+    coefficients refined from the same captures (``config.refine_shapes``), as inference does
+    (:mod:`sssjax.relight`)."""
+    from sssjax.relight import energy_gains, refine_coefficients_lowrank, residual_region
+
+    sel = np.zeros(coeff_map.shape[:2], bool)  # the returned pixels (the ones relighting will use)
     sel[coords[ok, 0], coords[ok, 1]] = True
-    gains = None
-    if config.energy_gains and "extra_frames" in kw:
+    at = (coords[:, 0], coords[:, 1])
+    weights = jnp.asarray(kw["extra_weights"]) * sel[None, ..., None]
+    frames = jnp.asarray(kw["extra_frames"], jnp.float32)
+    if config.energy_gains:
         # The low-rank fit leaves per-pixel energy errors the white/HF frames still see; a gain
         # per pixel and channel of the returned pixels removes them (docs/fidelity.md: +3-4 dB on
-        # smooth patterns).
-        full = np.zeros((h, w) + fp.shape[1:], np.float32)
-        full[coords[ok, 0], coords[ok, 1]] = fp[r[ok]]
+        # smooth patterns). A gain scales a pixel's coefficients of its channel too.
+        full = np.zeros(coeff_map.shape[:2] + out.shape[1:], np.float32)
+        full[coords[ok, 0], coords[ok, 1]] = out[ok]
         gains = np.asarray(
             energy_gains(
                 jnp.asarray(full),
-                jnp.asarray(kw["extra_weights"]) * sel[None, ..., None],
-                jnp.asarray(kw["extra_frames"], jnp.float32),
+                weights,
+                frames,
                 jnp.asarray(sel),
                 damping=config.gain_damping,
                 iterations=config.gain_iterations,
                 where=residual_region(config.gain_residual, jnp.asarray(sel), key="data.target_fit.gain_residual"),
             )
         )
-        fp = fp.copy()
-        fp[r[ok]] *= gains[coords[ok, 0], coords[ok, 1]][:, None, None, :]
-    coeff_map = None
-    if dense or (config.refine_shapes and "extra_frames" in kw):
-        # The same footprints as the targets, as coefficients: those of the returned pixels, times
-        # the same gains (a gain scales a pixel's coefficients of its channel).
-        coeff_map = np.zeros((h, w) + tuple(res.coeffs.shape[1:]), np.float32)
-        a = np.asarray(res.coeffs)[r[ok]]
-        if gains is not None:
-            a = a * gains[coords[ok, 0], coords[ok, 1]][:, None, :]
-        coeff_map[coords[ok, 0], coords[ok, 1]] = a
-    if config.refine_shapes and "extra_frames" in kw:
+        out = out * gains[at][:, None, None, :]
+        coeff_map = coeff_map * gains[:, :, None, :]
+    if config.refine_shapes:
         # Then the coefficients themselves from the same captures, the fit as the prior, inside
         # the returned pixels (sssjax.relight.refine_coefficients_lowrank, what inference does).
+        b = jnp.asarray(basis, jnp.float32)
         coeff_map = np.asarray(
             refine_coefficients_lowrank(
-                jnp.asarray(coeff_map),
-                jnp.asarray(basis, jnp.float32),
-                jnp.asarray(kw["extra_weights"]) * sel[None, ..., None],
-                jnp.asarray(kw["extra_frames"], jnp.float32),
-                jnp.asarray(sel),
-                damping=config.refine_damping,
+                jnp.asarray(coeff_map), b, weights, frames, jnp.asarray(sel), damping=config.refine_damping
             )
         )
-        fp = fp.copy()
-        fp[r[ok]] = np.maximum(
-            np.asarray(basis_lib.reconstruct(jnp.asarray(coeff_map[coords[ok, 0], coords[ok, 1]]), jnp.asarray(basis))),
-            0.0,
-        )
-    out = np.zeros((len(coords),) + fp.shape[1:], np.float32)
-    out[ok] = fp[r[ok]]
-    hist = np.asarray(res.residual)
-    info = {
-        "dot_residual": float(hist[-1]),
-        "dot_residual_start": float(hist[0]),
-        "fitted_pixels": int(len(system.pixels)),
-        "patches": int(len(system.frame)),
-    }
-    return (out, info, coeff_map) if dense else (out, info)
+        out = out.copy()
+        out[ok] = np.maximum(np.asarray(basis_lib.reconstruct(jnp.asarray(coeff_map[at][ok]), b)), 0.0)
+    return coeff_map, out

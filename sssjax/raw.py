@@ -455,6 +455,8 @@ _AVG2 = (0.5, 0.0, 0.5)
 _AVG3 = (1 / 3, 1 / 3, 1 / 3)
 
 
+# Transcription: Menon, Andriani and Calvagno 2007, "Demosaicing With Directional Filtering and
+# a posteriori Decision" (DDFAPD with its refining step).
 def _demosaic_menon(cfa_img: jax.Array, cfa: str) -> jax.Array:
     """DDFAPD (Menon et al. 2007) with the refining step, value for value the algorithm of
     colour-demosaicing's `demosaicing_CFA_Bayer_Menon2007(..., refining_step=True)`.

@@ -66,3 +66,26 @@ def test_the_package_exposes_its_modules_lazily():
     )
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=CHILD_TIMEOUT)
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-2000:]
+
+
+def test_no_function_over_80_lines_but_named_transcriptions():
+    """No function in sssjax/ is longer than 80 lines (docstring included) unless the comment just
+    above it (and its decorators) names the paper's algorithm it transcribes ("# Transcription:")."""
+    long = []
+    for path in sorted(ROOT.rglob("*.py")):
+        lines = path.read_text().splitlines()
+        for node in ast.walk(ast.parse("\n".join(lines))):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            if node.end_lineno - node.lineno + 1 <= 80:
+                continue
+            first = min([node.lineno] + [d.lineno for d in node.decorator_list]) - 1  # 0-based
+            above = []
+            i = first - 1
+            while i >= 0 and lines[i].lstrip().startswith("#"):
+                above.insert(0, lines[i].strip())
+                i -= 1
+            if not any(c.startswith("# Transcription:") for c in above):
+                n = node.end_lineno - node.lineno + 1
+                long.append(f"{path.relative_to(ROOT.parent)}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, "\n".join(long)

@@ -191,21 +191,10 @@ def run_adapt(
     seqs, names, relight, train_names = _adapt_patterns(session, holdout)
     crop = min(int(crop or config.loss.relit.crop), *session.camera_shape)
     params, predictor, ckpt_step = predictors.restore(run_dir, config, meta)
-    acfg = adapt_config(
-        config,
-        run=run_dir,
-        checkpoint_step=ckpt_step,
-        session=session_dir,
-        steps=steps,
-        lr=lr,
-        holdout=holdout,
-        train_patterns=train_names,
-        crop=crop,
-        patterns_per_step=patterns_per_step,
-        seed=seed,
-        log_every=log_every,
-        ckpt_every=ckpt_every,
-    )
+    settings = dict(steps=int(steps), lr=float(lr), holdout=holdout, train_patterns=train_names, crop=crop,
+                    patterns_per_step=patterns_per_step, seed=seed)  # fmt: skip
+    acfg = adapt_config(config, run=run_dir, checkpoint_step=ckpt_step, session=session_dir, **settings,
+                        log_every=log_every, ckpt_every=ckpt_every)  # fmt: skip
     tr.validate_config(acfg)
     run_folder.claim_run_outputs(out, "adapt", "--out", extra=("adapt.json",))
     run_folder.check_resume(out, acfg)  # before config.json is rewritten: a refused resume leaves OUT as it was
@@ -222,27 +211,12 @@ def run_adapt(
     run_folder.write_config(out, acfg)
     state, resumed = _fine_tune(acfg, predictor, params, terms, out, k=k, in_channels=int(meta["in_channels"]),
                                 progress=progress)  # fmt: skip
-    report = {
-        "run": str(run_dir),
-        "checkpoint_step": int(ckpt_step),
-        "session": str(session_dir),
-        "session_has_dots": bool(session.select("dots")),
-        "object_pixels": int(np.asarray(view.mask).sum()),
-        "steps": int(steps),
-        "adapted_step": int(state.step),
-        "resumed_from": resumed,
-        "lr": float(lr),
-        "crop": crop,
-        "patterns_per_step": patterns_per_step,
-        "seed": seed,
-        "holdout": holdout,
-        "train_patterns": train_names,
-        "k": k,
-        "target_scale": scale,
-        "before": before,
-        "after": metrics_of(state.params),
-        "loss": _logged_loss(out, int(state.step)),
-    }
+    report = dict(
+        run=str(run_dir), checkpoint_step=int(ckpt_step), session=str(session_dir),
+        session_has_dots=bool(session.select("dots")), object_pixels=int(np.asarray(view.mask).sum()), **settings,
+        adapted_step=int(state.step), resumed_from=resumed, k=k, target_scale=scale,
+        before=before, after=metrics_of(state.params), loss=_logged_loss(out, int(state.step)),
+    )  # fmt: skip
     return _write_report(out, report, relight, t0)
 
 
