@@ -41,7 +41,7 @@ def predict_time(run_dir: Path, session_dir: str) -> float:
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.relight import view_inputs
     from sssjax.predictors import load_run
-    from sssjax.relight import predict_footprints
+    from sssjax.inference import predict_footprints
 
     config, meta, params, predictor, _ = load_run(run_dir)
     view = view_inputs(

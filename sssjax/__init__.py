@@ -9,7 +9,8 @@ The numerics take arrays and return arrays (docs/design.md, "Layers"):
     sssjax.lowrank    relighting from low-rank footprints by FFT
     sssjax.basis      low-rank footprint bases; sssjax.dotfit footprints that reproduce dot frames
     sssjax.models     the Attention U-Net; sssjax.losses, sssjax.metrics
-    sssjax.relight    relighting with a model, energy gains; sssjax.color the 3x3 colour matrix
+    sssjax.tiles      the footprint dataset's input and target tiles
+    sssjax.inference  relighting with a model, energy gains, refinement; sssjax.color the 3x3 colour matrix
     sssjax.sim        the virtual rig's scenes and sensor
 
 ``sssjax.base_config`` holds every knob's default. ``sssjax.io`` reads and writes,
@@ -27,8 +28,8 @@ from typing import Any
 __version__ = "0.1.0"
 
 __all__ = [
-    "base_config", "basis", "baselines", "color", "dotfit", "footprints", "io", "jobs", "losses", "lowrank",
-    "metrics", "models", "patterns", "predictors", "psp", "raw", "relight", "relit_loss", "sim", "splat", "train",
+    "base_config", "basis", "baselines", "color", "dotfit", "inference", "io", "jobs", "losses", "lowrank",
+    "metrics", "models", "patterns", "predictors", "psp", "raw", "relit_loss", "sim", "splat", "tiles", "train",
 ]  # fmt: skip
 
 

@@ -177,7 +177,7 @@ def _relight(smoke: bool) -> ml_collections.ConfigDict:
             # Those captures demosaiced again by constant hue, as the targets' (VIRTUAL_RIG_FIT above).
             light_demosaic="constant_hue",
             # The Tikhonov weights of the energy gains and of the shape refinement, relative to
-            # their normal equations' diagonals (sssjax.relight).
+            # their normal equations' diagonals (sssjax.inference).
             gain_damping=0.01,
             refine_damping=0.03,
         )

@@ -31,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-from sssjax import footprints as fp_extract, patterns as pattern_lib, psp
+from sssjax import tiles as fp_extract, patterns as pattern_lib, psp
 
 Predict = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 

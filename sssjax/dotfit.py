@@ -34,9 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from sssjax import basis as basis_lib, raw
+from sssjax import basis as basis_lib, raw, splat as splat_lib
 from sssjax.lowrank import splat_lowrank
 from sssjax.splat import box_taps
+from sssjax.inference import energy_gains, refine_coefficients_lowrank, residual_region
 
 
 class DotSystem(NamedTuple):
@@ -570,8 +571,8 @@ class TargetFitConfig(NamedTuple):
     iterations: int = 40
     unmix: bool = True  # fit on M^-1 (dot frames), M from the R/G/B captures
     energy_gains: bool = True  # then per-pixel gains so the footprints reproduce the white/HF frames
-    gain_damping: float = 0.01  # the gains' damping towards 1 (sssjax.relight.energy_gains)
-    gain_iterations: int = 15  # preconditioned CG (sssjax.relight.energy_gains)
+    gain_damping: float = 0.01  # the gains' damping towards 1 (sssjax.inference.energy_gains)
+    gain_iterations: int = 15  # preconditioned CG (sssjax.inference.energy_gains)
     coupling: float = 0.0  # prior of one shape across channels (fit_footprints; 0: off)
     coupling_window: int = 0  # its centred window (0: the whole footprint)
     mosaic: bool = False  # fit the dot frames' measured Bayer samples only (needs the session's cfa)
@@ -586,7 +587,7 @@ class TargetFitConfig(NamedTuple):
     background: str = "delta"
     gain_residual: str = "object"  # where the gains compare the captures: the "object" mask or "all" pixels
     refine_shapes: bool = False  # then the coefficients refined from the same captures (the fit as the prior)
-    refine_damping: float = 0.03  # its damping (sssjax.relight.refine_coefficients_lowrank)
+    refine_damping: float = 0.03  # its damping (sssjax.inference.refine_coefficients_lowrank)
     # Model-guided re-demosaicing (residual interpolation, redemosaic_frames): after the fit, the
     # dot, white and PSP frames are demosaiced again as the fit's render plus this method's demosaic
     # of the residual at the measured samples, and the fit goes on from there, `redemosaic_passes`
@@ -757,7 +758,6 @@ def _redemosaiced_fit(fit, res, config, system, basis, kw, dot_frames, extra_fra
 
 def _check_fit_config(config: TargetFitConfig, object_mask: np.ndarray | None) -> None:
     """Errors naming a bad ``data.target_fit`` value (before any work)."""
-    from sssjax.relight import residual_region
 
     if config.background not in ("free", "delta"):
         raise ValueError(f"data.target_fit.background={config.background!r}: expected 'delta' or 'free'")
@@ -789,7 +789,6 @@ def _light_constraints(
     """:func:`fit_footprints`' keywords beyond the dot frames: the light frames as constraints
     (``extra_frames`` unmixed, their patterns sampled at each fitted pixel), the channel coupling
     prior (its pixels' colour from the white frame) and the background pixels."""
-    from sssjax import splat as splat_lib
 
     kw: dict[str, Any] = {}
     if config.extra_weight > 0 and extra_frames is not None and len(extra_frames):
@@ -834,8 +833,7 @@ def _from_light_frames(
     at ``coords (N, 2)``, of which ``ok (N,)`` were fitted (:func:`_returned`), corrected by the
     light frames the fit saw: per-pixel energy gains (``config.energy_gains``), then the
     coefficients refined from the same captures (``config.refine_shapes``), as inference does
-    (:mod:`sssjax.relight`)."""
-    from sssjax.relight import energy_gains, refine_coefficients_lowrank, residual_region
+    (:mod:`sssjax.inference`)."""
 
     sel = np.zeros(coeff_map.shape[:2], bool)  # the returned pixels (the ones relighting will use)
     sel[coords[ok, 0], coords[ok, 1]] = True
@@ -863,7 +861,7 @@ def _from_light_frames(
         coeff_map = coeff_map * gains[:, :, None, :]
     if config.refine_shapes:
         # Then the coefficients themselves from the same captures, the fit as the prior, inside
-        # the returned pixels (sssjax.relight.refine_coefficients_lowrank, what inference does).
+        # the returned pixels (sssjax.inference.refine_coefficients_lowrank, what inference does).
         b = jnp.asarray(basis, jnp.float32)
         coeff_map = np.asarray(
             refine_coefficients_lowrank(

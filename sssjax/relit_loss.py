@@ -18,7 +18,7 @@ Geometry of one crop with top-left ``(y0, x0)``: pixel ``x`` sends light to rows
 by ``lo = K-1-K//2`` rows/columns before and ``hi = K//2`` after (``R = crop + K - 1`` pixels a
 side; zero padded, i.e. masked out, beyond the image). Splatting the region's footprints gives
 the crop's complete rendering (every contributing pixel is inside the region). Each region
-pixel's ``K x K`` input tile (centre ``K//2``, the convention of :func:`sssjax.footprints.crop_tiles`)
+pixel's ``K x K`` input tile (centre ``K//2``, the convention of :func:`sssjax.tiles.crop_tiles`)
 is cut inside jit from the input image zero padded by ``K-1``.
 
 The loss is a squared error summed over the crop's *object* pixels (decoded object mask),
@@ -47,7 +47,7 @@ import numpy as np
 from jax import lax
 
 from sssjax.lowrank import splat_lowrank
-from sssjax.models.dense import apply_dense
+from sssjax.models.dense import apply_dense, depth_factor
 from sssjax.splat import splat
 
 SEQUENCES = ("psp_hf", "relight", "calib", "dots")
@@ -74,7 +74,7 @@ class RelitView(NamedTuple):
 
     Fields:
       inputs: ``(H, W, Cin)`` the six HF PSP frames as one image
-        (:func:`sssjax.footprints.hf_input_image`), camera units: the network input.
+        (:func:`sssjax.tiles.hf_input_image`), camera units: the network input.
       energy: ``(H, W, C)`` the light measured at each pixel in the HF frames
         (``2A - black``) times ``target_scale``: the energy the ``energy_*`` parameterisations use.
       mask: ``(H, W)`` bool, the decoded object mask; other pixels have zero footprints.
@@ -206,7 +206,6 @@ def region_coefficients(
     side (zero beyond the image). The window starts at a multiple of the U-Net's pooling factor in
     camera coordinates, as every band of the whole-view pass does
     (:func:`sssjax.models.dense.apply_dense_banded`): the net is not shift-equivariant by less."""
-    from sssjax.models.dense import depth_factor
 
     p, h, w, cin, c = check_view(view)
     _check_crop(crop, k, h, w, "view")
@@ -389,7 +388,7 @@ def make_relit_term(
 
 def pixel_tiles(inputs: jax.Array, coords: jax.Array, *, k: int) -> jax.Array:
     """``K x K`` tiles of ``inputs (H, W, Cin)`` centred (at ``K//2``) on ``coords (N, 2) [y, x]``,
-    zero outside the image: ``(N, K, K, Cin)``, as :func:`sssjax.footprints.crop_tiles`."""
+    zero outside the image: ``(N, K, K, Cin)``, as :func:`sssjax.tiles.crop_tiles`."""
     lo, hi = k // 2, k - 1 - k // 2
     padded = jnp.pad(jnp.asarray(inputs), ((lo, hi), (lo, hi), (0, 0)))
     ar = jnp.arange(k)

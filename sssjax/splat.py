@@ -564,7 +564,7 @@ def splat_rows(footprints: jax.Array, weights: jax.Array) -> jax.Array:
     """:func:`splat` keeping the light that leaves the image's rows: ``(P, H + K - 1, W, C)``, row
     ``i`` being image row ``i - K//2`` (columns cropped to the image as in :func:`splat`). A band of
     rows splatted this way is added into its place in a larger framebuffer
-    (:func:`sssjax.relight.relight_streamed`): rows ``K//2 .. K//2 + H`` equal :func:`splat`.
+    (:func:`sssjax.inference.relight_streamed`): rows ``K//2 .. K//2 + H`` equal :func:`splat`.
 
     Args: ``footprints (H, W, K, K, C)``, ``weights (P, H, W, C)``. Forward only (inference).
     """

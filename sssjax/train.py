@@ -28,7 +28,7 @@ from flax.training import train_state
 from jax.sharding import Mesh, NamedSharding
 
 from sssjax import losses, metrics
-from sssjax.models import DENSE_MODELS, UNet, dense as dense_lib, footprint as fp_param, get_model
+from sssjax.models import DENSE_MODELS, UNet, dense as dense_lib, parameterisation as fp_param, get_model
 
 # Output colour channels of a footprint (RGB).
 FOOTPRINT_CHANNELS = 3
@@ -52,7 +52,7 @@ DENSE, DENSE_ENERGY = "dense", "dense_energy"
 
 def build_model(model_cfg: Mapping[str, Any], *, basis_size: int | None = None):
     """The network of ``config.model`` and its parameterisation. ``model_cfg`` holds ``name`` and
-    ``parameterisation`` (:mod:`sssjax.models.footprint`) and any :class:`sssjax.models.UNet`
+    ``parameterisation`` (:mod:`sssjax.models.parameterisation`) and any :class:`sssjax.models.UNet`
     fields (the others take the module's defaults; ``max_log2`` is the parameterisation's, read
     by :func:`make_predict`). Dense models' ``R' C`` output channels are coefficients in a basis of
     ``basis_size`` functions: ``"dense"`` (absolute, for ``parameterisation = "raw"``) or

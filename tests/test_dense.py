@@ -218,7 +218,7 @@ def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
     energy_gains on those footprints (the low-rank path changes the cost, not the answer)."""
     from sssjax.jobs.relight import lowrank_relighter
     from sssjax.predictors.base import coefficient_predictor
-    from sssjax.relight import energy_gains, energy_gains_lowrank, predict_footprints, relight_streamed
+    from sssjax.inference import energy_gains, energy_gains_lowrank, predict_footprints, relight_streamed
     from sssjax import splat as splat_lib
 
     rng = np.random.default_rng(7)

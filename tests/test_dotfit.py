@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sssjax import baselines, basis as basis_lib, dotfit, footprints as fpx, patterns, sim, splat
+from sssjax import baselines, basis as basis_lib, dotfit, patterns, sim, splat, tiles as fpx
 from sssjax.sim.scene import SimConfig
 
 M = 10  # dot spacing of the smoke size
@@ -206,7 +206,7 @@ def test_energy_gains_restore_the_light_a_view_captured(ideal_view):
     """Footprints of the right shape but 30 % too little light (and 20 % too much on the right
     half) get gains that make them reproduce the view's white and fringe captures: the relit
     error of a held-out pattern (checker) drops by more than 10 dB."""
-    from sssjax.relight import energy_gains
+    from sssjax.inference import energy_gains
 
     v = ideal_view
     lit = v["lit"]
@@ -232,7 +232,7 @@ def test_energy_gains_restore_the_light_a_view_captured(ideal_view):
 def test_masked_laplacian_is_the_neighbour_difference_normal_operator():
     """_masked_laplacian(x, m) equals G^T G x for G the 4-neighbour differences between pixels both
     in the mask, built by brute-force loops."""
-    from sssjax.relight import _masked_laplacian
+    from sssjax.inference import _masked_laplacian
 
     rng = np.random.default_rng(4)
     x = rng.standard_normal((7, 9, 2)).astype(np.float32)
@@ -254,7 +254,7 @@ def test_masked_laplacian_is_the_neighbour_difference_normal_operator():
 def test_smooth_gains_average_the_noise_of_the_captures(ideal_view):
     """When the true energy error is smooth (a ramp) and the captures are noisy, the neighbour term
     makes the solved gains closer to the truth than per-pixel gains, which copy the noise."""
-    from sssjax.relight import energy_gains
+    from sssjax.inference import energy_gains
 
     v = ideal_view
     lit = v["lit"]
@@ -449,7 +449,7 @@ def test_energy_gains_compared_inside_the_object_ignore_the_backgrounds_light(id
     rim (the background's blur still reaches it) and relight a checker closer to the truth;
     compared everywhere, the rim's gains copy the background's light and miss by over three times
     as much."""
-    from sssjax.relight import energy_gains
+    from sssjax.inference import energy_gains
 
     v = ideal_view
     lit, obj = v["lit"], v["obj"]
@@ -484,11 +484,11 @@ def test_energy_gains_compared_inside_the_object_ignore_the_backgrounds_light(id
 def test_shape_refinement_recovers_footprints_from_the_views_psp_captures(ideal_view):
     """Coefficients of the right energy but the wrong shape (the principal components' share
     perturbed by 30 % noise, as a network's prediction), refined from the view's white and PSP
-    captures of three periods (:func:`sssjax.relight.refine_coefficients_lowrank`): a held-out
+    captures of three periods (:func:`sssjax.inference.refine_coefficients_lowrank`): a held-out
     checker relights more than 3 dB closer to the truth (66.8 -> 72.4 dB) while the coefficient
     error does not grow (much of the perturbation is a split no capture sees); a prediction that
     already reproduces the captures stays put, and pixels off the mask are not touched."""
-    from sssjax.relight import refine_coefficients_lowrank
+    from sssjax.inference import refine_coefficients_lowrank
 
     v = ideal_view
     obj = v["obj"]
@@ -535,7 +535,7 @@ def test_the_preconditioned_solvers_agree_with_sixty_plain_cg_iterations(ideal_v
     and a prior 30 % off, on the white frame and every PSP frame of three periods; 15 plain CG
     iterations do not (the preconditioners are what buys the fourfold cut)."""
     from sssjax.lowrank import splat_lowrank
-    from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank
+    from sssjax.inference import energy_gains_lowrank, refine_coefficients_lowrank
 
     v = ideal_view
     obj = v["obj"] & v["lit"]

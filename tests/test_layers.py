@@ -89,3 +89,19 @@ def test_no_function_over_80_lines_but_named_transcriptions():
                 n = node.end_lineno - node.lineno + 1
                 long.append(f"{path.relative_to(ROOT.parent)}:{node.lineno} {node.name} ({n} lines)")
     assert not long, "\n".join(long)
+
+
+def test_the_import_graph_document_is_current():
+    """docs/imports.md is what experiments/import_graph.py draws from today's imports, and that
+    graph has no upward arrow and no import cycle (function-level imports included)."""
+    import importlib.util
+
+    path = ROOT.parent / "experiments" / "import_graph.py"
+    spec = importlib.util.spec_from_file_location("import_graph", path)
+    graph = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(graph)
+    es = graph.edges()
+    assert ("sssjax.jobs.evaluate", "sssjax.predictors") in es  # edges are read from the code
+    assert not graph.upward(es) and not graph.cycles(es)
+    doc = ROOT.parent / "docs" / "imports.md"
+    assert doc.read_text() == graph.graph_markdown(), "docs/imports.md is stale: run python experiments/import_graph.py"

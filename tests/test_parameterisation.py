@@ -1,11 +1,11 @@
-"""Footprint parameterisations (sssjax.models.footprint): raw, energy_shape, energy_correction."""
+"""Footprint parameterisations (sssjax.models.parameterisation): raw, energy_shape, energy_correction."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sssjax.models import footprint as fp
+from sssjax.models import parameterisation as fp
 from sssjax.train import build_model, make_predict
 
 K = 16

@@ -18,7 +18,7 @@ import pytest
 from conftest import CHILD_TIMEOUT, filtered_session, smoke_train_config
 from sssjax import relit_loss as rl
 from sssjax.jobs import relit_views
-from sssjax.footprints import crop_tiles
+from sssjax.tiles import crop_tiles
 from sssjax.splat import splat
 from sssjax.train import build_model, make_predict
 

@@ -1,4 +1,4 @@
-"""The inference refinement's cost (sssjax.relight): energy gains alone (the step before session 9)
+"""The inference refinement's cost (sssjax.inference): energy gains alone (the step before session 9)
 beside gains + shape refinement, on the white frame and every PSP capture (55 frames), rank 8 +
 mean + 9 impulses, K = 16 (the demo's basis size), at growing image sizes.
 
@@ -33,7 +33,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank
+    from sssjax.inference import energy_gains_lowrank, refine_coefficients_lowrank
 
     print(f"device: {jax.devices()[0].device_kind}; {args.frames} captures, R' = 18, K = 16, C = 3")
     print("| size | gains (s) | gains + shapes (s) | ratio | shapes per Mpixel (s) |")

@@ -1,4 +1,4 @@
-"""The shape refinement's solvers side by side (sssjax.relight.refine_coefficients_lowrank): plain
+"""The shape refinement's solvers side by side (sssjax.inference.refine_coefficients_lowrank): plain
 conjugate gradients (the reference, 60 iterations) against CG preconditioned by the fringes'
 stationary part (``solver="pcg"``), at equal iteration counts, on a virtual-rig view.
 
@@ -43,7 +43,7 @@ def main() -> None:
     from hw.simulate import sim_config
     from sssjax import basis as basis_lib, patterns, sim, splat
     from sssjax.lowrank import splat_lowrank
-    from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank
+    from sssjax.inference import energy_gains_lowrank, refine_coefficients_lowrank
 
     cfg, _ = sim_config(args.size)
     scene = sim.build_scene(jax.random.key(3), args.object, "front", cfg)

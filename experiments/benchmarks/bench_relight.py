@@ -8,7 +8,7 @@
    between prediction and splatting (measured by running each alone).
 2. Memory: the paper's camera (3000 x 3200) with K = 64, streamed in bands; the first
    ``--bands`` bands are run in a subprocess (all bands cost the same) and its peak RSS is
-   reported beside the budget formula of :mod:`sssjax.relight`; the full time is extrapolated.
+   reported beside the budget formula of :mod:`sssjax.inference`; the full time is extrapolated.
 """
 
 from __future__ import annotations
@@ -35,13 +35,13 @@ def make_raw_predict(k: int, features, cin: int = 18):
 
 
 def make_predict(k: int, features, cin: int = 18):
-    from sssjax.relight import make_model_predict
+    from sssjax.inference import make_model_predict
 
     return make_model_predict(*make_raw_predict(k, features, cin))
 
 
 def _relight(predict, inputs, corr, mask, pats, *, k: int, band: int, batch: int) -> np.ndarray:
-    from sssjax.relight import relight_streamed
+    from sssjax.inference import relight_streamed
 
     return relight_streamed(
         predict,
@@ -97,10 +97,10 @@ def throughput(h: int, w: int, k: int, batch: int, band: int) -> None:
 
 def tile_basis_path(inputs, corr, mask, pats, *, k: int, batch: int, streamed: float, rank: int = 16) -> None:
     """The same model and patterns through a run's basis (rank + mean): the coefficient map on the
-    device (sssjax.relight.tile_coefficient_map) and FFT convolutions (sssjax.lowrank), beside
+    device (sssjax.inference.tile_coefficient_map) and FFT convolutions (sssjax.lowrank), beside
     the streamed host loop's time measured above."""
     from sssjax.lowrank import relight_lowrank
-    from sssjax.relight import tile_coefficient_map
+    from sssjax.inference import tile_coefficient_map
 
     rng = np.random.default_rng(1)
     q = [np.linalg.qr(rng.normal(size=(k * k, rank + 1)))[0].T.reshape(rank + 1, k, k) for _ in range(3)]

@@ -159,7 +159,7 @@ def write_dataset(
     extra: dict[str, Any] | None = None,
     files: dict[str, np.ndarray] | None = None,
 ) -> Path:
-    """Write views' extracted arrays (see :func:`sssjax.footprints.extract_view`) as one dataset.
+    """Write views' extracted arrays (see :func:`sssjax.tiles.extract_view`) as one dataset.
 
     ``views[i]`` describes ``parts[i]`` (name, object, view, session); ``files`` are further
     arrays stored as ``NAME.npy`` (the target basis). The dataset is built in a sibling folder

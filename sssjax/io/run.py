@@ -25,6 +25,7 @@ from sssjax.base_config import complete_config
 from sssjax.io.dataset import FootprintDataset
 from sssjax.io.outputs import claim_outputs, json_has
 from sssjax.train import create_state, make_optimizer
+from sssjax.io.space import check_space
 
 
 RUN_FILES = ("config.json", "basis.npy", "checkpoints", "metrics.jsonl", "final_metrics.json", "tb")
@@ -305,7 +306,6 @@ class Checkpoints:
         return self.mngr.restore(step, args=ocp.args.StandardRestore(like))
 
     def check_space(self, state: Any) -> None:
-        from sssjax.io.space import check_space
 
         nbytes = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree.leaves(state))
         check_space(self.path, 2 * nbytes, what="a checkpoint", largest_file=nbytes)

@@ -29,8 +29,9 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from sssjax import patterns
+from sssjax import patterns, raw
 from sssjax.io import images
+from sssjax.mask import MaskConfig
 
 FORMAT = "sssjax-session/1"
 
@@ -104,9 +105,9 @@ def _read_jsonl(path: Path) -> tuple[list[dict[str, Any]], int]:
     data = path.read_bytes()
     good = data.rfind(b"\n") + 1
     records = []
-    for i, raw in enumerate(data[:good].split(b"\n")[:-1]):
+    for i, line in enumerate(data[:good].split(b"\n")[:-1]):
         try:
-            rec = json.loads(raw)
+            rec = json.loads(line)
             if not isinstance(rec, dict):
                 raise ValueError("not an object")
         except ValueError as e:
@@ -148,8 +149,6 @@ def validate_meta(meta: Mapping[str, Any], path: Path) -> None:
     cam = meta["camera"]
     cfa = cam.get("cfa")
     if cfa is not None:
-        from sssjax import raw
-
         try:
             raw.check_cfa(cfa)
         except ValueError as e:
@@ -166,8 +165,6 @@ def validate_meta(meta: Mapping[str, Any], path: Path) -> None:
     if any(float(b) >= float(white) for b in blacks):
         raise SessionError(f"{path}: camera.black_level {black} must be below white_level {white}")
     if "mask" in meta:
-        from sssjax.mask import MaskConfig
-
         try:
             MaskConfig.from_dict(meta["mask"], f"{path}: mask")
         except ValueError as e:
@@ -366,7 +363,6 @@ class Session:
         return self._demosaic(arr)
 
     def _demosaic(self, mosaic: np.ndarray) -> np.ndarray:
-        from sssjax import raw
 
         cam = self.meta["camera"]
         if np.issubdtype(mosaic.dtype, np.integer):
@@ -392,7 +388,6 @@ class Session:
         """The object mask's settings for this session (:class:`sssjax.mask.MaskConfig`): the
         defaults, with ``session.json``'s optional ``mask`` object over them (e.g.
         ``{"min_global_fraction": 0.2}`` where the background is lit)."""
-        from sssjax.mask import MaskConfig
 
         return MaskConfig.from_dict(self.meta.get("mask", {}), f"{self.root / 'session.json'}: mask")
 

@@ -38,11 +38,11 @@ import numpy as np
 from sssjax import baselines, color, dotfit, metrics, patterns as pattern_lib
 from sssjax.io import images
 from sssjax.io.ground_truth import has_ground_truth, read_ground_truth, read_noiseless_frames
-from sssjax.io.dataset import SPLIT_NAMES, TRAIN, FootprintDataset, SplitConfig
+from sssjax.io.dataset import FootprintDataset, SPLIT_NAMES, SplitConfig, TRAIN
 from sssjax.io.outputs import claim_outputs, json_has
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 from sssjax.jobs.decode import correspondence_preview, decode_session
-from sssjax.jobs.extract import dot_captures, session_extent, view_light_captures
+from sssjax.jobs.extract import dot_captures, extract_session, session_extent, view_light_captures
 from sssjax.jobs.relight import (
     compare_figure,
     gain_only_options,
@@ -55,7 +55,8 @@ from sssjax.jobs.relight import (
 )
 from sssjax.predictors import Predictor, load_run
 from sssjax.predictors.base import coefficient_predictor
-from sssjax.relight import relight_unstreamed
+from sssjax.inference import relight_unstreamed
+from sssjax.io.run import read_metrics
 
 METHODS = (
     "unet",
@@ -179,8 +180,6 @@ def view_predictors(
     if len(coords):
         preds[target_kind] = baselines.measured(coords, targets, view["mask"].shape)
     if target_kind != "crop" and session.select("dots"):
-        from sssjax.jobs.extract import extract_session
-
         part = extract_session(session, k=k)
         if len(part["coords"]):
             preds["crop"] = baselines.measured(part["coords"], part["targets"] * scale, view["mask"].shape)
@@ -433,7 +432,6 @@ def footprint_gallery(path: Path, rows: list[tuple[str, np.ndarray]], title: str
 
 
 def training_curves(path: Path, run_dir: Path) -> bool:
-    from sssjax.io.run import read_metrics
 
     rows = read_metrics(run_dir)
     if not rows:

@@ -1,7 +1,7 @@
 """``sssjax extract``: sessions with dot captures -> a footprint dataset (inputs, targets, ids).
 
 Each session is decoded (:mod:`sssjax.jobs.decode`), its object mask and valid correspondence
-select the pixels, and :func:`sssjax.footprints.extract_view` cuts the input tiles (six HF PSP
+select the pixels, and :func:`sssjax.tiles.extract_view` cuts the input tiles (six HF PSP
 frames) and the paper's crop targets (dot frames minus the black frame, times |det J|).
 
 ``targets="consistent"`` (the default, docs/fidelity.md) then replaces the crop targets by
@@ -9,7 +9,7 @@ footprints whose splat reproduces every dot frame (:mod:`sssjax.dotfit`): a low-
 fitted by PCA of the training views' crop targets (stored as ``basis.npy``), and each view's
 footprints are solved in it, with the white frame and the HF PSP frames as further constraints.
 ``targets="crop"`` keeps the paper's targets (the ablation). One global ``target_scale``
-(:func:`sssjax.footprints.target_scale`) over the training views' targets puts them near [0, 1];
+(:func:`sssjax.tiles.target_scale`) over the training views' targets puts them near [0, 1];
 it is stored in ``dataset.json``.
 
 Held-out views and objects (``heldout``: view names ``object/view`` or object names) are projected
@@ -28,7 +28,7 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
-from sssjax import basis as basis_lib, dotfit, footprints, raw
+from sssjax import basis as basis_lib, dotfit, raw, tiles
 from sssjax.splat import pixel_extent
 from sssjax.io.dataset import DTYPES, check_dataset_folder, write_dataset
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
@@ -204,7 +204,7 @@ def extract_session(
         )
     black = session.black_frame()
     dot_frames = np.stack([session.read(r) for r in dots])
-    return footprints.extract_view(
+    return tiles.extract_view(
         correspondence=dec.correspondence,
         valid=dec.object_mask,
         hf_frames=session.high_frequency_frames(),
@@ -269,7 +269,7 @@ def run_extract(
             extra["target_fit"]["views"][v["name"]] = info
             fitted = np.any(coeff_map != 0, axis=(-2, -1))  # the samples' pixels the fit reached
             dense_maps.append((part["input_image"], coeff_map, fitted, part["light_image"]))
-    scale = footprints.target_scale(np.concatenate([parts[i]["targets"] for i in fit_on]))
+    scale = tiles.target_scale(np.concatenate([parts[i]["targets"] for i in fit_on]))
     files = {} if basis is None else {"basis": basis}
     files.update(_dense_files(dense_maps, scale, dtype))
     write_dataset(out, parts, views, k=k, target_scale=scale, dtype=dtype, extra=extra, files=files)

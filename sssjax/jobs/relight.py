@@ -19,14 +19,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sssjax import color, footprints as fp_extract, metrics, splat as splat_lib
+from sssjax import color, metrics, splat as splat_lib, tiles as fp_extract
 from sssjax.io import images
 from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern, refuse_output_in_session
 from sssjax.io.run import load_run_meta
 from sssjax.jobs.decode import DecodeConfig, decode_session
 from sssjax.predictors import Predictor, restore
 from sssjax.predictors.base import model_inputs
-from sssjax.relight import relight_streamed
+from sssjax.inference import (
+    energy_gains,
+    energy_gains_lowrank,
+    predict_footprints,
+    refine_coefficients_lowrank,
+    relight_streamed,
+    residual_region,
+)
+from sssjax.jobs.extract import light_demosaic, light_frames, session_extent, view_light_captures
+from sssjax.lowrank import relight_planar, to_planar
 
 
 GAIN_RESIDUAL_KEY = "config relight.gain_residual"
@@ -41,8 +50,6 @@ def gain_options(config) -> dict[str, Any]:
     (those captures demosaiced again by constant hue, ``"constant_hue"``, or as the session
     demosaics them, ``""``: :func:`sssjax.jobs.extract.view_light_captures`). Their defaults are
     the base config's (:mod:`sssjax.base_config`); an error names a bad value."""
-    from sssjax.jobs.extract import light_demosaic, light_frames
-    from sssjax.relight import residual_region
 
     rc = config.relight
     frames = light_frames(rc.light_frames, "config relight.light_frames")
@@ -70,7 +77,6 @@ def gain_captures(
     """What the energy gains fit: the view's light captures (:func:`sssjax.jobs.extract.view_light_captures`)
     ``(E, H, W, 3)`` in the projector's colour basis (the R/G/B cross-talk undone) and target units
     (``scale``), and their patterns sampled at each masked pixel's correspondence ``(E, H, W, 3)``."""
-    from sssjax.jobs.extract import view_light_captures
 
     mask = view["mask"]
     captures, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames, demosaic=demosaic)
@@ -106,17 +112,16 @@ def refined_coefficients(
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
-    (:func:`sssjax.relight.energy_gains_lowrank`; the low-rank form of :func:`refined_predictor`,
+    (:func:`sssjax.inference.energy_gains_lowrank`; the low-rank form of :func:`refined_predictor`,
     which never builds the ``(H, W, K, K, C)`` footprints). ``residual``: where the captures are
-    compared (:func:`sssjax.relight.residual_region`). ``shapes`` (config ``relight.refine_shapes``): then the
+    compared (:func:`sssjax.inference.residual_region`). ``shapes`` (config ``relight.refine_shapes``): then the
     coefficients themselves are refined from the same captures, the gained prediction as the
-    prior (:func:`sssjax.relight.refine_coefficients_lowrank`; inside the object mask).
+    prior (:func:`sssjax.inference.refine_coefficients_lowrank`; inside the object mask).
     ``demosaic`` (config ``relight.light_demosaic``): how the captures are demosaiced
     (:func:`sssjax.jobs.extract.view_light_captures`). ``gain_damping`` / ``refine_damping``
     (config ``relight.gain_damping`` / ``relight.refine_damping``): the two solves' Tikhonov weights
     relative to their normal equations' diagonals. ``solver`` / ``iterations``: both solves'
     (``"pcg"``, 15, the default; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement")."""
-    from sssjax.relight import energy_gains_lowrank, refine_coefficients_lowrank, residual_region
 
     captures, w = gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     mask = jnp.asarray(view["mask"])
@@ -145,7 +150,6 @@ def lowrank_relighter(
     """``relight_fn(patterns (P, Hp, Wp, 3)) -> (P, H, W, 3)`` camera units (before colour
     correction): :func:`sssjax.lowrank.relight_planar` of the coefficient map inside the view's
     mask (taken to the planar layout once), ``chunk`` patterns per call (one compiled shape)."""
-    from sssjax.lowrank import relight_planar, to_planar
 
     planar = jax.jit(to_planar)(coeffs)
     corr = jnp.asarray(view["correspondence"], jnp.float32)
@@ -171,7 +175,6 @@ def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> 
     the black frame; ``extent`` (each camera pixel's side in projector px,
     :func:`sssjax.splat.pixel_extent`) where the session's projector has box pixels
     (``session.json``: ``projector.pixels = "box"``), else None."""
-    from sssjax.jobs.extract import session_extent
 
     dec = decode_session(session, decode_cfg)
     hf = session.high_frequency_frames()
@@ -277,12 +280,11 @@ def refined_predictor(
     gain_damping: float = 0.01,
 ) -> Callable:
     """``fn`` with per-pixel energy gains solved so its footprints reproduce the view's own white
-    frame and HF PSP frames (:func:`sssjax.relight.energy_gains`; captures every view has), the
+    frame and HF PSP frames (:func:`sssjax.inference.energy_gains`; captures every view has), the
     frames taken to the projector's colour basis with the cross-talk estimated from the R/G/B
     captures (:func:`sssjax.dotfit.crosstalk_estimate`): what a predictor without a basis gets
     (refining the shapes needs a coefficient map, :func:`refined_coefficients`; the keywords are
     :func:`gain_only_options`)."""
-    from sssjax.relight import energy_gains, predict_footprints, residual_region
 
     mask = view["mask"]
     captures, w = gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)

@@ -10,7 +10,7 @@ from typing import Any, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from sssjax.footprints import hf_input_image, measured_light
+from sssjax.tiles import hf_input_image, measured_light
 from sssjax.io.session import Session
 from sssjax.jobs.decode import decode_session
 from sssjax.relit_loss import SEQUENCES, RelitView

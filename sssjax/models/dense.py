@@ -47,7 +47,7 @@ def apply_dense(model: nn.Module, params: Any, images: Array, *, basis_size: int
       basis_size: ``R'``, the basis functions per channel.
       light: ``(B, H, W, C)`` measured light (2A - black, target units) for a model that predicts
         coefficients per unit of it (``a = E_meas * g``, the dense analogue of the energy
-        parameterisations, :mod:`sssjax.models.footprint`); ``None``: the output is ``a``.
+        parameterisations, :mod:`sssjax.models.parameterisation`); ``None``: the output is ``a``.
 
     Returns:
       ``(B, H, W, R', C)`` coefficients in target units.

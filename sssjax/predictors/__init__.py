@@ -19,7 +19,7 @@ refinement, evaluation, the relit-image loss, adaptation) sees the interface of
   units (what the train and eval steps call);
 - ``coefficients(params, view, scale=, batch=) -> (H, W, R', C)`` the view's coefficient map in the
   predictor's basis, relit by FFT convolutions (:mod:`sssjax.lowrank`), or None for a tile model
-  without a basis (its footprints are streamed, :func:`sssjax.relight.relight_streamed`);
+  without a basis (its footprints are streamed, :func:`sssjax.inference.relight_streamed`);
 - ``pixel_fn(params, view, scale=)`` the footprints at given pixels;
 - ``relit_renderer(halo)`` and ``training(...)``, what the trainer needs.
 

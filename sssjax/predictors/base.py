@@ -14,7 +14,7 @@ from sssjax import relit_loss, train as tr
 from sssjax.models import dense as dense_lib
 
 # ``fn(x_in (B, K, K, Cin), e_in (B, C), centres (B, 2)) -> (B, K, K, C)``: footprints at pixels
-# (the interface of :func:`sssjax.relight.relight_streamed`).
+# (the interface of :func:`sssjax.inference.relight_streamed`).
 PixelFn = Callable[[np.ndarray, np.ndarray, np.ndarray], Any]
 
 
@@ -69,7 +69,7 @@ def stored_basis(path: Path) -> np.ndarray | None:
 class Predictor:
     """A run's network and what turns its outputs into footprints (:mod:`sssjax.predictors`).
 
-    Attributes: ``model`` (the Flax module), ``parameterisation`` (:mod:`sssjax.models.footprint`,
+    Attributes: ``model`` (the Flax module), ``parameterisation`` (:mod:`sssjax.models.parameterisation`,
     or the dense ``"dense"`` / ``"dense_energy"``), ``basis`` ``(R', K, K, C)`` float32 or None,
     ``predict`` (:func:`sssjax.train.make_predict`'s tile interface, also ``self.__call__``).
     """

@@ -4,8 +4,8 @@ Method, "Learning Footprint Prediction"; ``config.model.name`` ``"attention_unet
 Trained on the dataset's tiles (:meth:`sssjax.io.dataset.FootprintDataset.batches`) with the
 configured footprint loss. Where the dataset has a footprint basis (consistent targets), the
 run stores it and each pixel's predicted footprint is projected onto it, so the view is relit by
-the same FFT operator as a dense model's (:func:`sssjax.relight.tile_coefficient_map`); without
-one its footprints are streamed (:func:`sssjax.relight.relight_streamed`).
+the same FFT operator as a dense model's (:func:`sssjax.inference.tile_coefficient_map`); without
+one its footprints are streamed (:func:`sssjax.inference.relight_streamed`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 
 from sssjax import train as tr
 from sssjax.predictors import base
-from sssjax.relight import make_model_predict, tile_coefficient_map
+from sssjax.inference import make_model_predict, tile_coefficient_map
 
 
 def dataset_basis(ds) -> np.ndarray | None:

@@ -1,11 +1,11 @@
-"""Relighting (sssjax.relight, sssjax.color, sssjax relight)."""
+"""Relighting (sssjax.inference, sssjax.color, sssjax relight)."""
 
 import numpy as np
 import jax.numpy as jnp
 import pytest
 
 from hw.simulate import read_ground_truth
-from sssjax import color, metrics, relight
+from sssjax import color, inference, metrics
 
 
 def lookup_predict(table):
@@ -37,7 +37,7 @@ def test_streamed_equals_unstreamed():
     corr = np.stack(np.meshgrid(np.linspace(0, 9, w), np.linspace(0, 7, h)), -1).astype(np.float32)
     mask = rng.random((h, w)) > 0.3
     pats = rng.random((2, 8, 10, 3)).astype(np.float32)
-    got = relight.relight_streamed(
+    got = inference.relight_streamed(
         lookup_predict(table),
         inputs=index_image(h, w),
         energy=None,
@@ -48,7 +48,7 @@ def test_streamed_equals_unstreamed():
         band_rows=4,
         batch=7,
     )
-    want = relight.relight_unstreamed(jnp.asarray(table), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
+    want = inference.relight_unstreamed(jnp.asarray(table), jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
     np.testing.assert_allclose(got, np.asarray(want), atol=1e-5)
 
 
@@ -64,7 +64,7 @@ def test_ground_truth_footprints_reproduce_simulator(rgb_session):
     h, w = table.shape[:2]
     names = sorted(gt["relit"])
     pats = np.stack([s.projected_pattern({"sequence": "relight", "pattern": f"patterns/{n}.exr"}) for n in names])
-    got = relight.relight_streamed(
+    got = inference.relight_streamed(
         lookup_predict(table),
         inputs=index_image(h, w),
         energy=None,
@@ -109,7 +109,7 @@ def test_color_matrix_improves_relit_psnr_on_virtual_rig(rgb_session):
     calib = s.select("calib")
     black = np.mean([s.read(r) for r in s.select("black")], 0)
     relit_cal = np.asarray(
-        relight.relight_unstreamed(table, corr, lit, jnp.asarray(np.stack([s.projected_pattern(r) for r in calib])))
+        inference.relight_unstreamed(table, corr, lit, jnp.asarray(np.stack([s.projected_pattern(r) for r in calib])))
     )
     cap_cal = np.stack([s.read(r) - black for r in calib])
     m = gt["mask"]
@@ -117,7 +117,7 @@ def test_color_matrix_improves_relit_psnr_on_virtual_rig(rgb_session):
     names = sorted(gt["relit"])
     for n in names:
         pat = s.projected_pattern({"sequence": "relight", "pattern": f"patterns/{n}.exr"})
-        rel = np.asarray(relight.relight_unstreamed(table, corr, lit, jnp.asarray(pat[None])))[0]
+        rel = np.asarray(inference.relight_unstreamed(table, corr, lit, jnp.asarray(pat[None])))[0]
         target = gt["expected"][n] - black
         before = float(metrics.psnr(rel, target, mask=m))
         after = float(metrics.psnr(color.apply_color_matrix(rel, x), target, mask=m))
@@ -132,7 +132,7 @@ def test_tile_coefficient_map_equals_the_projection_of_host_cut_tiles_and_religh
     elsewhere; relit by FFT (relight_lowrank) the map gives the splat of the projected footprints
     to 1e-5, and only the off-basis part of the raw footprints is lost."""
     from sssjax import basis as basis_lib
-    from sssjax import footprints as fp_extract
+    from sssjax import tiles as fp_extract
     from sssjax.lowrank import relight_lowrank
 
     rng = np.random.default_rng(1)
@@ -149,7 +149,7 @@ def test_tile_coefficient_map_equals_the_projection_of_host_cut_tiles_and_religh
     mask = rng.random((h, w)) > 0.3
     pats = rng.random((2, 8, 10, 3)).astype(np.float32)
     got = np.asarray(
-        relight.tile_coefficient_map(
+        inference.tile_coefficient_map(
             predict, jnp.float32(2.0), basis, inputs=inputs, energy=energy, mask=mask, k=k, batch=7
         )
     )
@@ -162,7 +162,7 @@ def test_tile_coefficient_map_equals_the_projection_of_host_cut_tiles_and_religh
     args = (jnp.asarray(corr), jnp.asarray(mask), jnp.asarray(pats))
     relit = relight_lowrank(jnp.asarray(got), jnp.asarray(basis), *args)
     np.testing.assert_allclose(
-        np.asarray(relit), np.asarray(relight.relight_unstreamed(jnp.asarray(projected), *args)), atol=1e-5
+        np.asarray(relit), np.asarray(inference.relight_unstreamed(jnp.asarray(projected), *args)), atol=1e-5
     )
-    raw = relight.relight_unstreamed(jnp.asarray(table), *args)
+    raw = inference.relight_unstreamed(jnp.asarray(table), *args)
     assert float(np.abs(np.asarray(raw) - np.asarray(relit)).max()) > 1e-3  # the off-basis part is what differs

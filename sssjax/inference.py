@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from sssjax import footprints as fp_extract
-from sssjax import splat as splat_lib
+from sssjax import splat as splat_lib, tiles as fp_extract
+from sssjax.basis import project
+from sssjax.lowrank import _spectra, fft_size, splat_planar, to_planar
 
 
 def _predict_batch(
@@ -68,7 +69,7 @@ def relight_streamed(
       predict: ``(inputs (N, K, K, Cin), energy (N, C), centres (N, 2)) -> footprints (N, K, K, C)``
         (a jitted model call, or a baseline that uses the pixel coordinates ``[y, x]``; N is always
         ``batch``: the last chunk is zero-padded, centres with -1, so shapes never change).
-      inputs: ``(H, W, Cin)`` the HF input image (:func:`sssjax.footprints.hf_input_image`).
+      inputs: ``(H, W, Cin)`` the HF input image (:func:`sssjax.tiles.hf_input_image`).
       energy: ``(H, W, C)`` measured energy per pixel in model units, or None (raw models).
       correspondence: ``(H, W, 2)``; mask: ``(H, W)`` the pixels to relight.
       patterns: ``(P, Hp, Wp, C)`` linear projector images.
@@ -222,7 +223,6 @@ def energy_gains_lowrank(
     ``(H, W, K, K, C)`` footprint array exists (a full-resolution view). ``solver`` as there: the
     diagonal is ``sum_e w_e(x)^2 ||a(x)||^2 + lam + mu deg(x)`` (the basis is orthonormal).
     Returns ``(H, W, C)``."""
-    from sssjax.lowrank import splat_planar, to_planar
 
     m = mask[None, :, :, None].astype(coeffs.dtype)
     w = 1.0 if where is None else where[None, :, :, None].astype(coeffs.dtype)
@@ -284,7 +284,6 @@ def refine_coefficients_lowrank(
 
     Returns ``(H, W, R', C)`` (unchanged off ``mask``).
     """
-    from sssjax.lowrank import splat_planar, to_planar
 
     m = mask[None, :, :, None].astype(coeffs.dtype)
     sel = mask[:, :, None, None].astype(coeffs.dtype)
@@ -336,7 +335,6 @@ def fringe_preconditioner(basis: jax.Array, weights: jax.Array, mask: jax.Array,
 
     Returns ``apply(v (H, W, R', C)) -> (H, W, R', C)``.
     """
-    from sssjax.lowrank import _spectra, fft_size
 
     h, w = mask.shape
     k = basis.shape[1]
@@ -483,7 +481,7 @@ def tile_coefficient_map(
 
     All on the device, in one jitted call: the masked pixels in fixed-size chunks of ``batch``
     (``lax.map``), each chunk's ``K x K`` crops of ``inputs (H, W, Cin)`` cut with
-    ``dynamic_slice`` (as :func:`sssjax.footprints.crop_tiles`: centred at ``K // 2``, zero
+    ``dynamic_slice`` (as :func:`sssjax.tiles.crop_tiles`: centred at ``K // 2``, zero
     outside), predicted by ``predict(params, crops, energy at the pixels)``
     (:func:`sssjax.train.make_predict`), projected and scattered into the map. The host sends the
     image and the pixel list; no ``(H, W, K, K, C)`` array exists.
@@ -507,7 +505,6 @@ def tile_coefficient_map(
 
 @functools.partial(jax.jit, static_argnums=0, static_argnames="k")
 def _tile_map(predict, params, basis, inputs, energy, centres, valid, *, k: int):
-    from sssjax.basis import project
 
     c = k // 2
     padded = jnp.pad(inputs, ((c, k - c - 1), (c, k - c - 1), (0, 0)))

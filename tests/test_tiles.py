@@ -1,11 +1,11 @@
-"""Footprint extraction and datasets (sssjax.footprints, sssjax.io.dataset, sssjax extract)."""
+"""Footprint extraction and datasets (sssjax.tiles, sssjax.io.dataset, sssjax extract)."""
 
 import numpy as np
 import pytest
 import scipy.ndimage as ndi
 
 from hw.virtual import VirtualProjector
-from sssjax import footprints, patterns
+from sssjax import patterns, tiles
 from sssjax.io.dataset import (
     HELDOUT_OBJECT,
     HELDOUT_VIEW,
@@ -26,7 +26,7 @@ def test_crop_tiles_matches_loop():
     img = rng.random((9, 11, 2)).astype(np.float32)
     centres = np.array([[0, 0], [4, 5], [8, 10], [2, 9]])
     for k in (4, 5):
-        got = footprints.crop_tiles(img, centres, k)
+        got = tiles.crop_tiles(img, centres, k)
         for n, (y, x) in enumerate(centres):
             for dy in range(k):
                 for dx in range(k):
@@ -45,7 +45,7 @@ def test_targets_equal_rendered_dot_response_exactly(rgb_session):
     s = Session(rgb_session)
     dots = s.select("dots")
     black = np.mean([s.read(r) for r in s.select("black")], axis=0)
-    part = footprints.extract_view(
+    part = tiles.extract_view(
         correspondence=gt["correspondence"],
         valid=gt["mask"],
         hf_frames=s.high_frequency_frames(),
@@ -70,11 +70,11 @@ def test_targets_equal_rendered_dot_response_exactly(rgb_session):
         emitted = vp.emitted - cfg.projector.black  # the black frame holds the leakage
         img = splat.splat(scene_f, splat.sample_projector(jnp.asarray(emitted), corr))
         expected[tuple(r["shift"])] = np.asarray(img @ jnp.asarray(cfg.crosstalk).T)
-    owner = footprints.dot_shift_of(gt["correspondence"], spacing=dots[0]["spacing"])
+    owner = tiles.dot_shift_of(gt["correspondence"], spacing=dots[0]["spacing"])
     lsb = 1.0 / (cfg.sensor.white_level - cfg.sensor.black_level)
     for n, (y, x) in enumerate(part["coords"]):
         frame = expected[tuple(owner[y, x])]
-        want = footprints.crop_tiles(frame, np.array([[y, x]]), cfg.k)[0] * gt["jacobian"][y, x]
+        want = tiles.crop_tiles(frame, np.array([[y, x]]), cfg.k)[0] * gt["jacobian"][y, x]
         assert np.abs(part["targets"][n] - want).max() <= 1.5 * lsb
 
 
@@ -101,8 +101,8 @@ def test_dot_spacing_too_small_is_an_error():
     """Dots closer than K camera px would overlap in a target tile: a clear error with the fix."""
     det = np.full((8, 8), 0.5, np.float32)
     with pytest.raises(ValueError, match="dot spacing m=8 .* less than the footprint size K=16"):
-        footprints.check_spacing(8, 16, det)
-    assert footprints.check_spacing(12, 16, det) == pytest.approx(12 / np.sqrt(0.5))
+        tiles.check_spacing(8, 16, det)
+    assert tiles.check_spacing(12, 16, det) == pytest.approx(12 / np.sqrt(0.5))
 
 
 def test_local_jacobian_of_affine_map_with_holes():
@@ -111,7 +111,7 @@ def test_local_jacobian_of_affine_map_with_holes():
     corr = np.stack([0.6 * xx + 0.1 * yy + 3, -0.2 * xx + 0.7 * yy], -1)
     valid = np.ones((20, 24), bool)
     valid[5:9, 5:9] = False
-    det = footprints.local_jacobian_det(corr, valid)
+    det = tiles.local_jacobian_det(corr, valid)
     np.testing.assert_allclose(det[valid], 0.6 * 0.7 + 0.1 * 0.2, rtol=1e-5)
     assert np.all(np.isnan(det[~valid]))
 
