@@ -63,7 +63,9 @@ def main(argv: list[str]) -> str:
                 session, basis, ds.meta["target_fit"], k=ds.k, light_frames=frames, init=start, iterations=n
             )
             seconds[f"warm_{n}"].append(time.perf_counter() - t0)
-        methods = {m: lowrank_relighter(jnp.asarray(a * scale), jnp.asarray(basis), view, scale=scale) for m, a in fits.items()}
+        methods = {
+            m: lowrank_relighter(jnp.asarray(a * scale), jnp.asarray(basis), view, scale=scale) for m, a in fits.items()
+        }
         res = evaluate_view(
             v["name"], session, predictors={}, view=view, k=ds.k, scale=scale, band_rows=32, batch=512,
             fig_dir=None, image_methods=methods,
@@ -89,7 +91,11 @@ def main(argv: list[str]) -> str:
             f"| {view} | {pn} | " + " | ".join(f"{p[n]:.2f}" for n in names) + " | "
             + " | ".join(f"{p[n] - p['reference']:+.2f}" for n in names[1:]) + " |"
         )  # fmt: skip
-    lines += ["", "| fit | seconds per view (mean) | largest drop below the reference (dB) | mean change (dB) |", "|---|---|---|---|"]
+    lines += [
+        "",
+        "| fit | seconds per view (mean) | largest drop below the reference (dB) | mean change (dB) |",
+        "|---|---|---|---|",
+    ]
     for n in names:
         g = gaps.get(n, [0.0])
         lines.append(f"| {n} | {np.mean(seconds[n]):.1f} | {max(0.0, -min(g)):.2f} | {np.mean(g):+.2f} |")

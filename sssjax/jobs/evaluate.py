@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sssjax import baselines, color, dotfit, metrics, patterns as pattern_lib
+from sssjax import baselines, basis as basis_lib, color, dotfit, metrics, patterns as pattern_lib
 from sssjax.io import images
 from sssjax.io.ground_truth import has_ground_truth, read_ground_truth, read_noiseless_frames
 from sssjax.io.dataset import FootprintDataset, SPLIT_NAMES, SplitConfig, TRAIN
@@ -249,7 +249,14 @@ def view_span_method(
 
 
 def oracle_coefficients(
-    session: Session, basis: np.ndarray, fit_meta: dict[str, Any], *, k: int, light_frames: str = "psp"
+    session: Session,
+    basis: np.ndarray,
+    fit_meta: dict[str, Any],
+    *,
+    k: int,
+    light_frames: str = "psp",
+    init: np.ndarray | None = None,
+    iterations: int | None = None,
 ) -> np.ndarray | None:
     """The ``oracle`` ceiling's coefficient map ``(H, W, R', C)`` (target units before the dataset's
     scale): footprints in the run's basis fitted, as the dataset's targets are
@@ -258,7 +265,9 @@ def oracle_coefficients(
     ``"psp"`` every one, ``"hf"`` the six HF ones, and the white) of a simulated view through its
     *decoded* correspondence and masks, on every object pixel, then refined from those frames as the
     refined U-Net is. No method that sees the same geometry and basis through noisy captures should
-    beat it. None without the simulator's noiseless frames."""
+    beat it. None without the simulator's noiseless frames. ``init``: an ``(H, W, R', C)``
+    coefficient map (the same units) to start the fit from, e.g. the view's dataset targets;
+    ``iterations``: the fit's CGLS iterations (default the dataset's)."""
     noiseless = read_noiseless_frames(session.root)
     if noiseless is None or not has_ground_truth(session.root):
         return None
@@ -276,6 +285,13 @@ def oracle_coefficients(
     fit = dotfit.TargetFitConfig(**{kk: v for kk, v in fit_meta.items() if kk in fields})
     # the light frames and the shape refinement the refined U-Net gets, on noiseless RGB frames
     fit = fit._replace(light_frames=light_frames, mosaic=False, redemosaic="", light_demosaic="", refine_shapes=True)
+    if iterations is not None:
+        fit = fit._replace(iterations=int(iterations))
+    start = None
+    if init is not None:  # footprints of the fitted pixels (dotfit.dot_system's order), from the map
+        pixels = np.argwhere(dec.mask & np.isfinite(dec.correspondence).all(-1))
+        a = jnp.asarray(np.asarray(init, np.float32)[pixels[:, 0], pixels[:, 1]])
+        start = np.asarray(basis_lib.reconstruct(a, jnp.asarray(basis, jnp.float32)))
     crosstalk = dotfit.crosstalk_estimate(flats["red"], flats["green"], flats["blue"], dec.object_mask)
     coords = np.argwhere(dec.object_mask & dec.mask)
     extra = np.stack([np.asarray(noiseless[r["file"]]) - black for r in psp] + [expected["white"] - black])
@@ -295,6 +311,7 @@ def oracle_coefficients(
         extra_frames=extra,
         extra_patterns=extra_pats,
         crosstalk=crosstalk if fit.unmix else None,
+        init=start,
         config=fit,
         dense=True,
         cfa=None,
