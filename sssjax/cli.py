@@ -376,10 +376,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from sssjax.hostdevices import configure_host_devices
+    from sssjax.hostdevices import configure_compile_cache, configure_host_devices
 
     try:
         configure_host_devices()  # before any verb imports JAX (sssjax.hostdevices)
+        configure_compile_cache()  # compiles paid once per machine, not once per process
     except ValueError as e:
         print(f"sssjax: error: {e}", file=sys.stderr)
         return 2

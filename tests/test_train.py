@@ -180,3 +180,45 @@ def test_configure_host_devices_respects_the_user() -> None:
     assert configure_host_devices(env, count=2) == 2 and env["XLA_FLAGS"] == f"{FLAG}=2"
     with pytest.raises(ValueError, match="count=0"):
         configure_host_devices({}, count=0)
+
+
+def test_configure_compile_cache_respects_the_user(tmp_path) -> None:
+    """The CLI's persistent XLA compilation cache: sssjax's per-user folder under XDG_CACHE_HOME
+    by default, SSSJAX_XLA_CACHE when set, off for SSSJAX_XLA_CACHE=0, and never over a
+    JAX_COMPILATION_CACHE_DIR the user set; and a fresh process's second compile of the same
+    program is read from that folder (JAX's cache counts the hit)."""
+    import subprocess
+    import sys
+
+    from conftest import CHILD_TIMEOUT
+    from sssjax.hostdevices import configure_compile_cache
+
+    env = {"XDG_CACHE_HOME": str(tmp_path)}
+    assert configure_compile_cache(env) == str(tmp_path / "sssjax" / "xla") == env["JAX_COMPILATION_CACHE_DIR"]
+    env = {"SSSJAX_XLA_CACHE": str(tmp_path / "mine")}
+    assert configure_compile_cache(env) == str(tmp_path / "mine")
+    env = {"SSSJAX_XLA_CACHE": "0"}
+    assert configure_compile_cache(env) is None and "JAX_COMPILATION_CACHE_DIR" not in env
+    env = {"JAX_COMPILATION_CACHE_DIR": "/elsewhere", "SSSJAX_XLA_CACHE": str(tmp_path)}
+    assert configure_compile_cache(env) is None and env["JAX_COMPILATION_CACHE_DIR"] == "/elsewhere"
+
+    script = (
+        "import os, sys\n"
+        "from sssjax.hostdevices import configure_compile_cache\n"
+        "os.environ.pop('JAX_COMPILATION_CACHE_DIR', None)\n"
+        "os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = '0'\n"
+        "configure_compile_cache()\n"
+        "import jax, jax.numpy as jnp\n"
+        "from jax._src import monitoring\n"
+        "hits = []\n"
+        "monitoring.register_event_listener(lambda e, **kw: hits.append(e) if 'cache_hits' in e else None)\n"
+        "jax.jit(lambda x: jnp.sin(x) * 3 + x ** 2)(jnp.arange(7.0)).block_until_ready()\n"
+        "print('HITS', len(hits))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["SSSJAX_XLA_CACHE"] = str(tmp_path / "shared")
+    runs = [subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                           timeout=CHILD_TIMEOUT) for _ in range(2)]  # fmt: skip
+    assert all(r.returncode == 0 for r in runs), runs[-1].stderr[-2000:]
+    assert "HITS 0" in runs[0].stdout and "HITS 0" not in runs[1].stdout, (runs[0].stdout, runs[1].stdout)
+    assert any((tmp_path / "shared").iterdir())

@@ -115,6 +115,18 @@ def checkpoint_manager(workdir: Path, every: int):
     return ocp.CheckpointManager((workdir / "checkpoints").absolute(), options=options)
 
 
+def latest_checkpoint(workdir: str | os.PathLike, mngr=None) -> int:
+    """The newest checkpoint's step of a run folder; an error naming the folder where it has none."""
+    workdir = Path(workdir)
+    step = (mngr or checkpoint_manager(workdir, 1)).latest_step() if (workdir / "checkpoints").is_dir() else None
+    if step is None:
+        raise FileNotFoundError(
+            f"{workdir / 'checkpoints'}: no checkpoint; train the run first "
+            f"(`sssjax train --config ... --workdir {workdir}`)"
+        )
+    return step
+
+
 def restore_params(
     workdir: str | os.PathLike, model, optim_cfg: Mapping[str, Any], *, k: int, in_channels: int
 ) -> tuple[Any, int]:
@@ -125,12 +137,7 @@ def restore_params(
 
     workdir = Path(workdir)
     mngr = checkpoint_manager(workdir, 1)
-    step = mngr.latest_step()
-    if step is None:
-        raise FileNotFoundError(
-            f"{workdir / 'checkpoints'}: no checkpoint; train the run first "
-            f"(`sssjax train --config ... --workdir {workdir}`)"
-        )
+    step = latest_checkpoint(workdir, mngr)
     # The checkpoint's structure, shapes and dtypes only: traced, never compiled or run (compiling
     # the model's init costs seconds per process, and its values would be overwritten anyway).
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])

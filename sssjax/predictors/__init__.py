@@ -70,7 +70,9 @@ def for_run(run_dir: str | os.PathLike, config: ml_collections.ConfigDict) -> Pr
 
 
 def restore(run_dir: str | os.PathLike, config: ml_collections.ConfigDict, meta: Mapping[str, Any]):
-    """``(params, predictor, step)`` of a run folder's newest checkpoint."""
+    """``(params, predictor, step)`` of a run folder's newest checkpoint (a run without one is an
+    error saying so before anything else of the run is read)."""
+    run_folder.latest_checkpoint(run_dir)
     predictor = for_run(run_dir, config)
     params, step = run_folder.restore_params(
         run_dir, predictor.model, config.optim, k=int(meta["k"]), in_channels=int(meta["in_channels"])
