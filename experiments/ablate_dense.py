@@ -40,7 +40,7 @@ def predict_time(run_dir: Path, session_dir: str) -> float:
 
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.relight import view_inputs
-    from sssjax.predictors import load_run
+    from sssjax.io.run import load_run
     from sssjax.inference import predict_footprints
 
     config, meta, params, predictor, _ = load_run(run_dir)

@@ -52,7 +52,7 @@ def main(argv: list[str]) -> str:
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.evaluate import evaluate_view
     from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, view_inputs
-    from sssjax.predictors import load_run
+    from sssjax.io.run import load_run
 
     config, meta, params, predictor, step = load_run(run)
     views = list(config.data.split.validation_views)

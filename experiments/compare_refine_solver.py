@@ -27,7 +27,7 @@ def main(argv: list[str]) -> str:
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.evaluate import evaluate_view
     from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, view_inputs
-    from sssjax.predictors import load_run
+    from sssjax.io.run import load_run
 
     args = parse_arg(argv[0] if argv else "")
     run = Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()

@@ -5,7 +5,7 @@
 
 Every ``import`` / ``from ... import`` of an ``sssjax`` module (function-level ones included) is an
 edge; modules are grouped by the layers of docs/design.md ("Layers"), lowest first:
-numerics (``sssjax/*.py``, ``models/``, ``sim/``, ``kernels/``), ``io``, ``predictors``, ``jobs``, and
+numerics (``sssjax/*.py``, ``models/``, ``predictors/``, ``sim/``, ``kernels/``), ``io``, ``jobs``, and
 the CLI. An upward arrow is an edge from a lower layer to a higher one; the graph is written with
 their count (``tests/test_layers.py`` fails on any).
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "sssjax"
-LAYERS = ("numerics", "io", "predictors", "jobs", "cli")
+LAYERS = ("numerics", "io", "jobs", "cli")
 
 
 def module_name(path: Path) -> str:
@@ -30,7 +30,7 @@ def module_name(path: Path) -> str:
 
 def layer(module: str) -> str:
     parts = module.split(".")
-    if len(parts) > 1 and parts[1] in ("io", "predictors", "jobs"):
+    if len(parts) > 1 and parts[1] in ("io", "jobs"):
         return parts[1]
     return "cli" if module == "sssjax.cli" else "numerics"
 

@@ -144,7 +144,7 @@ def evaluate_relit(run: Path, config, session: Path, meta: dict, pipeline) -> di
     from sssjax.jobs import relit_views
     from sssjax.io.session import Session
     from sssjax.jobs.adapt import view_relit_metrics
-    from sssjax.predictors import restore
+    from sssjax.io.run import restore_run as restore
 
     k, scale = int(meta["k"]), float(meta["target_scale"])
     params, predict, _ = restore(run, config, meta)

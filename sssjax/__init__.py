@@ -14,8 +14,8 @@ The numerics take arrays and return arrays (docs/design.md, "Layers"):
     sssjax.sim        the virtual rig's scenes and sensor
 
 ``sssjax.base_config`` holds every knob's default. ``sssjax.io`` reads and writes,
-``sssjax.predictors`` are the tile and dense models behind one interface (they read datasets and
-run folders), ``sssjax.jobs`` runs the CLI's verbs. Submodules load on first
+``sssjax.predictors`` are the tile and dense models behind one interface, ``sssjax.jobs`` runs
+the CLI's verbs. Submodules load on first
 use (``import sssjax; sssjax.psp.decode(...)``), so importing the package starts no JAX backend
 (``sssjax.hostdevices`` must configure XLA's CPU devices first).
 """

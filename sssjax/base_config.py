@@ -185,15 +185,6 @@ def _relight(smoke: bool) -> ml_collections.ConfigDict:
     return c.relight
 
 
-def use_tile_model(c: ml_collections.ConfigDict, name: str = "attention_unet") -> ml_collections.ConfigDict:
-    """The paper's tile model (``attention_unet`` or ``unet``, GroupNorm over each tile) in place
-    of the default dense predictor: the ablations of the paper's losses, parameterisations, target
-    kinds and the relit-image loss are about it."""
-    c.model.name = name
-    c.model.norm = "group"
-    return c
-
-
 def _merged(base: dict[str, Any], stored: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in stored.items():

@@ -61,12 +61,12 @@ def test_adaptation_writes_a_complete_report(tmp_path, adapt_source, adapted):
     (equal to what it returns) with finite before/after relit PSNR for every relight pattern (the
     held-out one marked) and the logged relit loss of steps 1, 3 and 6. The output folder is a run
     folder: its config trains the relit term alone (footprint weight 0) with Adam at the given lr
-    and names the source; predictors.restore reads its step-6 checkpoint, whose params differ from the
+    and names the source; io.run.restore_run reads its step-6 checkpoint, whose params differ from the
     source run's (same tree), and relight's load_run reads the same params; no params.msgpack. An
     unknown held-out pattern is an error naming the session, before anything is written."""
     from sssjax.jobs.adapt import run_adapt
     from sssjax.io.run import read_metrics
-    from sssjax.predictors import load_run, restore
+    from sssjax.io.run import load_run, restore_run as restore
 
     run, nodots = adapt_source
     with pytest.raises(ValueError, match="nodots.*holdout names \\['checker'\\]"):
@@ -115,7 +115,7 @@ def test_adaptation_resumes_and_refuses_other_settings(tmp_path, adapt_source, a
     output are clear errors that leave the folder as it was; and the adaptation's steps lower the
     relit loss of the training patterns on fixed crops."""
     from sssjax.jobs.adapt import run_adapt
-    from sssjax.predictors import load_run
+    from sssjax.io.run import load_run
 
     run, nodots = adapt_source
     a, _ = adapted

@@ -289,11 +289,11 @@ def test_last_step_is_always_checkpointed(short_run):
 
 def test_a_tile_run_keeps_its_datasets_basis(short_run, smoke_dataset, tmp_path):
     """A tile run on consistent targets stores the dataset's basis beside its checkpoints, so its
-    predictor (sssjax.predictors.for_run) relights it through the FFT operator even if the dataset
+    predictor (sssjax.io.run.for_run) relights it through the FFT operator even if the dataset
     is re-extracted; a tile run without basis.npy (crop targets, older runs) has no coefficient
     map and is streamed; a dense run without it is refused naming the file."""
     from sssjax.io.dataset import FootprintDataset
-    from sssjax.predictors import for_run
+    from sssjax.io.run import for_run
 
     work, cfg = short_run
     np.testing.assert_array_equal(np.load(work / "basis.npy"), FootprintDataset(smoke_dataset).basis())

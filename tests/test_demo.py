@@ -153,7 +153,7 @@ def test_later_stages_read_sessions_through_the_datasets_raw_pipeline(tmp_path, 
     monkeypatch.setattr(train_lib, "Session", spy)  # the train job's relit term opens the sessions
     c, _ = load_run_config(run)
     c.loss.weights.relit = 1.0
-    from sssjax.predictors import for_run
+    from sssjax.io.run import for_run
 
     with pytest.raises(Opened) as e:
         train_lib.config_terms(c, meta, for_run(run, c))

@@ -13,7 +13,7 @@ from sssjax import basis as basis_lib
 from sssjax.io.dataset import HELDOUT_VIEW, TEST, FootprintDataset, SplitConfig
 from sssjax.models import dense as dense_lib, get_model
 from sssjax.jobs.train import mean_footprint_baseline, train_and_evaluate
-from sssjax.predictors.dense import DenseData
+from sssjax.io.dataset import DenseData
 
 R, C, K = 5, 3, 8
 
@@ -185,7 +185,7 @@ def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
     footprint (measured 0.45x; the tile U-Net reaches 0.74x in the same test); the run keeps its
     basis, and relighting's view predictor gives finite, non-negative footprints, zero for padding."""
     from sssjax.jobs.relight import view_inputs
-    from sssjax.predictors import load_run
+    from sssjax.io.run import load_run
     from sssjax.io.session import Session
     from sssjax.io.dataset import TRAIN
 

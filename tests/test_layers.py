@@ -1,6 +1,6 @@
-"""The import graph obeys the layers of docs/design.md: numerics import no I/O, predictors, jobs,
-CLI or hardware layer; io imports no predictors or jobs; predictors import no jobs; nothing in
-sssjax imports hw (outside the CLI's acquire and demo verbs)."""
+"""The import graph obeys the layers of docs/design.md: numerics (the predictors among them)
+import no I/O, jobs, CLI or hardware layer; io imports no jobs; nothing in sssjax imports hw
+(outside the CLI's acquire and demo verbs)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1] / "sssjax"
 # Orchestration, allowed to read and write: the CLI (the composition root). The verbs are jobs/;
 # the trainer's pure loop (sssjax.train) is numerics, its run folder io/run.py.
 ORCHESTRATION = {"cli"}
-UPPER = ("sssjax.io", "sssjax.predictors", "sssjax.jobs", "sssjax.cli", "hw")
+UPPER = ("sssjax.io", "sssjax.jobs", "sssjax.cli", "hw")
 
 
 def _imports(path: Path) -> set[str]:
@@ -28,25 +28,23 @@ def _imports(path: Path) -> set[str]:
 
 def _layer(path: Path) -> str:
     rel = path.relative_to(ROOT)
-    if rel.parts[0] in ("io", "predictors", "jobs"):
+    if rel.parts[0] in ("io", "jobs"):
         return rel.parts[0]
     return "orchestration" if rel.stem in ORCHESTRATION and len(rel.parts) == 1 else "numerics"
 
 
 def test_numerics_import_no_io_jobs_or_hw():
     """Every numerics module (sssjax/*.py but the CLI, models/, sim/, kernels/; the trainer
-    sssjax.train among them) imports nothing from sssjax.io, sssjax.predictors, sssjax.jobs, the
-    CLI or hw; io imports no predictors, jobs or hw; predictors no jobs or hw. The trainer used to
-    be an exception (it wrote the run folder)."""
+    sssjax.train and sssjax.predictors among them) imports nothing from sssjax.io, sssjax.jobs,
+    the CLI or hw; io imports no jobs or hw. The trainer used to be an exception (it wrote the
+    run folder)."""
     upward = []
     for path in sorted(ROOT.rglob("*.py")):
         layer = _layer(path)
         for name in _imports(path):
             if layer == "numerics" and name.startswith(UPPER):
                 upward.append(f"{path.relative_to(ROOT.parent)} imports {name}")
-            if layer == "io" and name.startswith(("sssjax.predictors", "sssjax.jobs", "sssjax.cli", "hw")):
-                upward.append(f"{path.relative_to(ROOT.parent)} imports {name}")
-            if layer == "predictors" and name.startswith(("sssjax.jobs", "sssjax.cli", "hw")):
+            if layer == "io" and name.startswith(("sssjax.jobs", "sssjax.cli", "hw")):
                 upward.append(f"{path.relative_to(ROOT.parent)} imports {name}")
     assert not upward, "\n".join(upward)
 

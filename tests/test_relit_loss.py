@@ -339,7 +339,7 @@ def test_training_with_relit_term_lowers_relit_loss(tmp_path, full_dots_session,
     from sssjax.train import create_state, make_optimizer
     from sssjax.io.run import read_metrics
     from sssjax.jobs.train import train_and_evaluate
-    from sssjax.predictors import restore
+    from sssjax.io.run import restore_run as restore
 
     scale = json.loads((Path(smoke_dataset) / "dataset.json").read_text())["target_scale"]
     view = relit_views.load_relit_view(full_dots_session, target_scale=scale)

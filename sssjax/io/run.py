@@ -6,7 +6,7 @@ checkpoint was trained with), ``metrics.jsonl`` (and TensorBoard's ``tb/``), ``f
 Train, adapt, relight and evaluate share it: :class:`Checkpoints` and :class:`MetricLog` are what
 the pure loop (:func:`sssjax.train.fit`) writes through, :func:`check_resume` refuses a resume with
 another config, :func:`restore_params` restores a checkpoint's params (a run's predictor:
-:func:`sssjax.predictors.restore`). A folder a verb writes into is
+:func:`restore_run`). A folder a verb writes into is
 claimed first (:func:`claim_run_outputs`, :mod:`sssjax.io.outputs`).
 """
 
@@ -24,6 +24,7 @@ import numpy as np
 from sssjax.base_config import complete_config
 from sssjax.io.dataset import FootprintDataset
 from sssjax.io.outputs import claim_outputs, json_has
+from sssjax.predictors import Predictor, predictor_class
 from sssjax.train import create_state, make_optimizer
 from sssjax.io.space import check_space
 
@@ -132,7 +133,7 @@ def restore_params(
 ) -> tuple[Any, int]:
     """``(params, step)`` of a run folder's newest checkpoint of ``model`` (trained with the
     optimiser of ``optim_cfg``, whose state the checkpoint holds beside the params); the
-    predictor a run restores is :func:`sssjax.predictors.restore`."""
+    predictor a run restores is :func:`restore_run`."""
     import orbax.checkpoint as ocp
 
     workdir = Path(workdir)
@@ -277,7 +278,7 @@ def find_dataset(run_dir: Path, recorded: str) -> Path:
 
 def load_run_meta(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict, dict[str, Any]]:
     """A run folder's config and its dataset's metadata: what checks a verb's inputs, before the
-    checkpoint is restored (:func:`sssjax.predictors.restore`)."""
+    checkpoint is restored (:func:`restore_run`)."""
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.is_file():
@@ -291,6 +292,34 @@ def load_run_meta(run_dir: str | os.PathLike) -> tuple[ml_collections.ConfigDict
     config = complete_config(stored)  # keys added after the run was trained read their one default
     config.data.dataset = str(find_dataset(run_dir, config.data.dataset))
     return config, FootprintDataset(config.data.dataset).meta
+
+
+def for_run(run_dir: str | os.PathLike, config: ml_collections.ConfigDict) -> Predictor:
+    """The predictor of a run folder (:mod:`sssjax.predictors`), in the basis it stored
+    (``RUN/basis.npy``: every dense run has one, a tile run where its dataset had one)."""
+    path = Path(run_dir) / "basis.npy"
+    cls = predictor_class(config.model)
+    if not path.is_file() and cls.needs_basis:
+        raise FileNotFoundError(f"{path}: missing; a {cls.kind} run stores its dataset's basis there when it trains")
+    return cls(config, np.load(path) if path.is_file() else None)
+
+
+def restore_run(run_dir: str | os.PathLike, config: ml_collections.ConfigDict, meta: Mapping[str, Any]):
+    """``(params, predictor, step)`` of a run folder's newest checkpoint (a run without one is an
+    error saying so before anything else of the run is read)."""
+    latest_checkpoint(run_dir)
+    predictor = for_run(run_dir, config)
+    params, step = restore_params(
+        run_dir, predictor.model, config.optim, k=int(meta["k"]), in_channels=int(meta["in_channels"])
+    )
+    return params, predictor, step
+
+
+def load_run(run_dir: str | os.PathLike):
+    """``(config, meta, params, predictor, step)``: a run folder's config, its dataset's metadata
+    and its predictor restored from the newest checkpoint (:func:`restore_run`)."""
+    config, meta = load_run_meta(run_dir)
+    return (config, meta) + restore_run(run_dir, config, meta)
 
 
 class Checkpoints:

@@ -13,7 +13,7 @@ relit 1, Adam at the given learning rate) builds the relit term (:func:`sssjax.j
 on the new view), the optimiser (``make_optimizer``), a ``TrainState`` holding the source's
 params (``create_state``), the donated ``make_train_step`` and the loop :func:`sssjax.train.fit`
 (``metrics.jsonl``, TensorBoard, orbax checkpoints). ``OUT`` is therefore a run folder
-(``config.json``, ``checkpoints/``, ``basis.npy`` where the source has one) that ``sssjax.predictors.restore``,
+(``config.json``, ``checkpoints/``, ``basis.npy`` where the source has one) that ``sssjax.io.run.restore_run``,
 ``sssjax relight --run OUT`` and ``sssjax evaluate --run OUT`` load like any trained run. Rerunning
 into ``OUT`` resumes from its newest checkpoint when the adaptation's settings are the same (only
 the step count and the log/checkpoint intervals may change) and refuses otherwise; ``OUT`` may not
@@ -41,7 +41,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from sssjax import color, predictors, relit_loss as rl, train as tr
+from sssjax import color, relit_loss as rl, train as tr
 from sssjax.io import run as run_folder
 from sssjax.io.session import RawPipeline, Session, refuse_output_in_session
 from sssjax.jobs import relit_views, train as jobs_train
@@ -190,7 +190,7 @@ def run_adapt(
     holdout = list(holdout)
     seqs, names, relight, train_names = _adapt_patterns(session, holdout)
     crop = min(int(crop or config.loss.relit.crop), *session.camera_shape)
-    params, predictor, ckpt_step = predictors.restore(run_dir, config, meta)
+    params, predictor, ckpt_step = run_folder.restore_run(run_dir, config, meta)
     settings = dict(steps=int(steps), lr=float(lr), holdout=holdout, train_patterns=train_names, crop=crop,
                     patterns_per_step=patterns_per_step, seed=seed)  # fmt: skip
     acfg = adapt_config(config, run=run_dir, checkpoint_step=ckpt_step, session=session_dir, **settings,
@@ -206,7 +206,7 @@ def run_adapt(
     metrics_of = functools.partial(view_relit_metrics, predict=predictor, view=view, names=names, k=k,
                                    target_scale=scale, evaluate=relight)  # fmt: skip
     before = metrics_of(params)
-    if predictor.basis is not None:  # predictors.restore and relight of OUT read it beside the checkpoints
+    if predictor.basis is not None:  # restore_run and relight of OUT read it beside the checkpoints
         run_folder.write_basis(out, predictor.basis)
     run_folder.write_config(out, acfg)
     state, resumed = _fine_tune(acfg, predictor, params, terms, out, k=k, in_channels=int(meta["in_channels"]),

@@ -53,7 +53,8 @@ from sssjax.jobs.relight import (
     relight_view,
     view_inputs,
 )
-from sssjax.predictors import Predictor, load_run
+from sssjax.io.run import load_run
+from sssjax.predictors import Predictor
 from sssjax.predictors.base import coefficient_predictor
 from sssjax.inference import relight_unstreamed
 from sssjax.io.run import read_metrics

@@ -22,9 +22,9 @@ import numpy as np
 from sssjax import color, metrics, splat as splat_lib, tiles as fp_extract
 from sssjax.io import images
 from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern, refuse_output_in_session
-from sssjax.io.run import load_run_meta
+from sssjax.io.run import load_run_meta, restore_run
 from sssjax.jobs.decode import DecodeConfig, decode_session
-from sssjax.predictors import Predictor, restore
+from sssjax.predictors import Predictor
 from sssjax.predictors.base import model_inputs
 from sssjax.inference import (
     energy_gains,
@@ -372,7 +372,7 @@ def run_relight(
     written = relight_outputs(names, {Path(r["pattern"]).stem for r in session.select("relight")})
     refuse_foreign_files(out_dir, written)
     _check_writable(out_dir, "the output folder (--out)")
-    params, predictor, step = restore(run_dir, config, meta)
+    params, predictor, step = restore_run(run_dir, config, meta)
     color_dir = Path(run_dir) / "color"
     try:
         _check_writable(color_dir, "the run's colour-matrix cache")

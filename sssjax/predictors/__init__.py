@@ -23,21 +23,18 @@ refinement, evaluation, the relit-image loss, adaptation) sees the interface of
 - ``pixel_fn(params, view, scale=)`` the footprints at given pixels;
 - ``relit_renderer(halo)`` and ``training(...)``, what the trainer needs.
 
-This layer sits between :mod:`sssjax.io` (it reads datasets and run folders) and
-:mod:`sssjax.jobs` (which uses it).
+Numerics: no file is read here (a dataset is passed in; a run folder's predictor is restored by
+:func:`sssjax.io.run.restore_run`).
 """
 
 from __future__ import annotations
 
 import importlib
-import os
-from pathlib import Path
 from typing import Any, Mapping
 
 import ml_collections
 import numpy as np
 
-from sssjax.io import run as run_folder
 from sssjax.models import DENSE_MODELS
 from sssjax.predictors.base import Predictor, Training
 
@@ -49,52 +46,23 @@ def kind_of(model_cfg: Mapping[str, Any]) -> str:
     return "dense" if model_cfg["name"] in DENSE_MODELS else "tile"
 
 
+def predictor_class(model_cfg: Mapping[str, Any]) -> type[Predictor]:
+    """The ``Predictor`` class of ``model_cfg``'s kind (module ``sssjax.predictors.<kind>``)."""
+    return importlib.import_module(f"sssjax.predictors.{kind_of(model_cfg)}").Predictor
+
+
 def get_predictor(config: ml_collections.ConfigDict, basis: np.ndarray | None) -> Predictor:
     """The predictor of ``config.model`` with ``basis (R', K, K, C)`` (a dense model's coefficient
-    basis; a tile model's footprints are relit through it, None: streamed)."""
-    module = importlib.import_module(f"sssjax.predictors.{kind_of(config.model)}")
-    return module.Predictor(config, basis)
+    basis; a tile model's footprints are relit through it, None: streamed). A run folder's
+    predictor is :func:`sssjax.io.run.restore_run`'s."""
+    return predictor_class(config.model)(config, basis)
 
 
 def for_dataset(config: ml_collections.ConfigDict, ds) -> Predictor:
     """The predictor a run trains on the footprint dataset ``ds``
     (:class:`sssjax.io.dataset.FootprintDataset`), in its basis where it has one."""
-    module = importlib.import_module(f"sssjax.predictors.{kind_of(config.model)}")
-    return module.Predictor(config, module.dataset_basis(ds))
+    cls = predictor_class(config.model)
+    return cls(config, cls.dataset_basis(ds))
 
 
-def for_run(run_dir: str | os.PathLike, config: ml_collections.ConfigDict) -> Predictor:
-    """The predictor of a run folder, in the basis it stored (``RUN/basis.npy``)."""
-    module = importlib.import_module(f"sssjax.predictors.{kind_of(config.model)}")
-    return module.Predictor(config, module.run_basis(Path(run_dir)))
-
-
-def restore(run_dir: str | os.PathLike, config: ml_collections.ConfigDict, meta: Mapping[str, Any]):
-    """``(params, predictor, step)`` of a run folder's newest checkpoint (a run without one is an
-    error saying so before anything else of the run is read)."""
-    run_folder.latest_checkpoint(run_dir)
-    predictor = for_run(run_dir, config)
-    params, step = run_folder.restore_params(
-        run_dir, predictor.model, config.optim, k=int(meta["k"]), in_channels=int(meta["in_channels"])
-    )
-    return params, predictor, step
-
-
-def load_run(run_dir: str | os.PathLike):
-    """``(config, meta, params, predictor, step)``: a run folder's config, its dataset's metadata
-    and its predictor restored from the newest checkpoint (:func:`restore`)."""
-    config, meta = run_folder.load_run_meta(run_dir)
-    return (config, meta) + restore(run_dir, config, meta)
-
-
-__all__ = [
-    "KINDS",
-    "Predictor",
-    "Training",
-    "for_dataset",
-    "for_run",
-    "get_predictor",
-    "kind_of",
-    "load_run",
-    "restore",
-]
+__all__ = ["KINDS", "Predictor", "Training", "for_dataset", "get_predictor", "kind_of", "predictor_class"]

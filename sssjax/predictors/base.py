@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Callable, ClassVar, Mapping, NamedTuple
 
 import jax
@@ -61,11 +60,6 @@ def coefficient_predictor(coeffs: jax.Array, basis: jax.Array) -> PixelFn:
     return lambda x_in, e_in, centres: at(jnp.asarray(centres, jnp.int32))
 
 
-def stored_basis(path: Path) -> np.ndarray | None:
-    """``(R', K, K, C)`` from ``path`` if the file exists, else None."""
-    return np.load(path) if path.is_file() else None
-
-
 class Predictor:
     """A run's network and what turns its outputs into footprints (:mod:`sssjax.predictors`).
 
@@ -75,6 +69,13 @@ class Predictor:
     """
 
     kind: ClassVar[str] = ""
+    needs_basis: ClassVar[bool] = False  # a run of this kind cannot be restored without RUN/basis.npy
+
+    @staticmethod
+    def dataset_basis(ds) -> np.ndarray | None:
+        """The basis a run of this kind trains in, from the footprint dataset ``ds``
+        (:class:`sssjax.io.dataset.FootprintDataset`)."""
+        raise NotImplementedError
 
     def __init__(self, config: ml_collections.ConfigDict, basis: np.ndarray | None):
         self.basis = None if basis is None else np.asarray(basis, np.float32)

@@ -1,7 +1,7 @@
 """The dense predictor: the U-Net over whole views to per-pixel coefficients in the dataset's
 footprint basis (:mod:`sssjax.models.dense`; ``config.model.name = "dense_attention_unet"``).
 
-Trained on crops of the training views' coefficient maps (:class:`DenseData`,
+Trained on crops of the training views' coefficient maps (:class:`sssjax.io.dataset.DenseData`,
 :func:`sssjax.models.dense.dense_loss`), its head started at the training pixels' mean
 coefficients; a view is predicted in one banded pass (``config.relight.dense_band_rows`` rows a
 band, :func:`sssjax.models.dense.apply_dense_banded`) and relit by FFT convolutions.
@@ -10,7 +10,6 @@ band, :func:`sssjax.models.dense.apply_dense_banded`) and relit by FFT convoluti
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import jax
@@ -19,109 +18,10 @@ import ml_collections
 import numpy as np
 
 from sssjax import metrics, relit_loss, train as tr
-from sssjax.io.dataset import TEST
 from sssjax.models import dense as dense_lib
 from sssjax.predictors import base
 
 DENSE_ENERGY = tr.DENSE_ENERGY
-
-
-def dataset_basis(ds) -> np.ndarray:
-    """The basis a dense run predicts coefficients in: the dataset's. Its coefficient maps are
-    checked first (:meth:`sssjax.io.dataset.FootprintDataset.dense`: a crop-target dataset has
-    neither, and that error names the tile model that trains on one)."""
-    ds.dense()
-    return ds.basis()
-
-
-def run_basis(run_dir: Path) -> np.ndarray:
-    """``RUN/basis.npy``, which every dense run stores when it trains."""
-    basis = base.stored_basis(run_dir / "basis.npy")
-    if basis is None:
-        raise FileNotFoundError(
-            f"{run_dir / 'basis.npy'}: missing; a dense run stores its dataset's basis there when it trains"
-        )
-    return basis
-
-
-class DenseData:
-    """The dense predictor's training data: crops of the training views' HF images and
-    coefficient maps (:meth:`sssjax.io.dataset.FootprintDataset.dense`), with a weight of 1 on
-    every fitted pixel outside the test blocks (the split of the tile samples, carried over: a
-    block holding a test sample is left out whole) and 0 elsewhere; held-out views take no part.
-
-    ``batch(step)`` is a pure function of ``(seed, step)``: a resumed run sees the same crops.
-    """
-
-    def __init__(self, ds, labels: np.ndarray, split, *, crop: int, seed: int, margin: int = 0):
-        dense = ds.dense()
-        self.inputs = np.asarray(dense["dense_inputs"], np.float32)
-        self.coeffs = np.asarray(dense["dense_coeffs"], np.float32)
-        self.light = np.asarray(dense["dense_light"], np.float32)
-        weight = np.asarray(dense["dense_mask"], bool).copy()
-        v, h, w = weight.shape
-        if not 1 <= crop <= min(h, w):
-            raise ValueError(f"config data.dense.crop={crop}: expected 1 to the views' {min(h, w)} pixels")
-        coords = np.asarray(ds.arrays["coords"], np.int64)
-        view_id = np.asarray(ds.arrays["view_id"], np.int64)
-        block = split.block or 2 * ds.k
-        for vi in range(v):
-            mine = view_id == vi
-            if np.any(labels[mine] > TEST):  # a held-out view or object
-                weight[vi] = False
-                continue
-            test = coords[mine & (labels == TEST)]
-            if split.kind == "blocked":
-                for by, bx in {(int(y) // block, int(x) // block) for y, x in test}:
-                    weight[vi, by * block : (by + 1) * block, bx * block : (bx + 1) * block] = False
-            else:
-                weight[vi, test[:, 0], test[:, 1]] = False
-        self.weight = weight.astype(np.float32)
-        self.pixels = np.argwhere(weight)  # (N, 3) [view, y, x]
-        if len(self.pixels) == 0:
-            raise ValueError("the dense predictor has no training pixel (every view held out or in the test split)")
-        if not 0 <= margin < (crop + 1) // 2:
-            raise ValueError(f"config data.dense.margin={margin}: expected 0 to less than half the crop ({crop})")
-        self.crop, self.seed, self.margin = int(crop), int(seed), int(margin)
-
-    def mean_coeffs(self, *, relative: bool = False) -> np.ndarray:
-        """``(R', C)`` mean coefficients of the training pixels (``relative``: per unit of the
-        measured light, over pixels that received light)."""
-        v, y, x = self.pixels.T
-        a = self.coeffs[v, y, x]
-        if not relative:
-            return a.mean(axis=0)
-        light = self.light[v, y, x][:, None, :]  # (N, 1, C)
-        lit = light > 1e-3 * max(float(light.max()), 1e-30)
-        return np.where(lit, a / np.where(lit, light, 1.0), 0.0).sum(0) / np.maximum(lit.sum(0), 1)
-
-    def batch(self, step: int, size: int) -> dict[str, np.ndarray]:
-        rng = np.random.default_rng([self.seed, step])
-        _, h, w = self.weight.shape
-        s = self.crop
-        m = self.margin
-        pick = self.pixels[rng.integers(0, len(self.pixels), size)]
-        off = rng.integers(m, s - m, (size, 2))
-        y0 = np.clip(pick[:, 1] - off[:, 0], 0, h - s)
-        x0 = np.clip(pick[:, 2] - off[:, 1], 0, w - s)
-        iy = y0[:, None] + np.arange(s)  # (B, S)
-        ix = x0[:, None] + np.arange(s)
-        v = pick[:, 0, None, None]
-        yy, xx = iy[:, :, None], ix[:, None, :]
-        weight = self.weight[v, yy, xx]
-        if m:
-            # Pixels within `margin` of a crop edge that cuts the image saw less context than they
-            # will in a whole view: not supervised (at the image's own edges the context is the same).
-            r = np.arange(s)
-            cut_y = ((r[None] < m) & (y0[:, None] > 0)) | ((r[None] >= s - m) & (y0[:, None] + s < h))
-            cut_x = ((r[None] < m) & (x0[:, None] > 0)) | ((r[None] >= s - m) & (x0[:, None] + s < w))
-            weight = weight * ~(cut_y[:, :, None] | cut_x[:, None, :])
-        return {
-            "inputs": self.inputs[v, yy, xx],
-            "coeffs": self.coeffs[v, yy, xx],
-            "weight": weight,
-            "light": self.light[v, yy, xx],
-        }
 
 
 def evaluate_dense(
@@ -155,6 +55,15 @@ def _banded(model, params, image, *, basis_size: int, band_rows: int, light):
 
 class Predictor(base.Predictor):
     kind = "dense"
+    needs_basis = True
+
+    @staticmethod
+    def dataset_basis(ds) -> np.ndarray:
+        """The dataset's basis. Its coefficient maps are checked first
+        (:meth:`sssjax.io.dataset.FootprintDataset.dense`: a crop-target dataset has neither, and
+        that error names the tile model that trains on one)."""
+        ds.dense()
+        return ds.basis()
 
     def __init__(self, config: ml_collections.ConfigDict, basis: np.ndarray):
         if basis is None:
@@ -186,7 +95,7 @@ class Predictor(base.Predictor):
         evaluation reads each view's one-pass map at the samples' pixels."""
         dc = config.data.dense
         seed = int(config.train.seed)
-        data = DenseData(ds, labels, split_cfg, crop=int(dc.crop), margin=int(dc.margin), seed=seed)
+        data = ds.dense_data(labels, split_cfg, crop=int(dc.crop), margin=int(dc.margin), seed=seed)
         bs = int(dc.batch)
         r, tile_values = len(self.basis), ds.k * ds.k * int(ds.meta["channels"])
         model, relative = self.model, self.relative

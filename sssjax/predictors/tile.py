@@ -10,7 +10,6 @@ one its footprints are streamed (:func:`sssjax.inference.relight_streamed`).
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 import jax
@@ -21,17 +20,6 @@ import numpy as np
 from sssjax import train as tr
 from sssjax.predictors import base
 from sssjax.inference import make_model_predict, tile_coefficient_map
-
-
-def dataset_basis(ds) -> np.ndarray | None:
-    """The basis a tile run's footprints are relit through: the dataset's, where it has one."""
-    return ds.basis() if ds.has_basis() else None
-
-
-def run_basis(run_dir: Path) -> np.ndarray | None:
-    """``RUN/basis.npy`` where the run stored one (crop-target runs and runs trained before it
-    was stored have none)."""
-    return base.stored_basis(run_dir / "basis.npy")
 
 
 def train_batches(ds, idx: np.ndarray, bs: int, seed: int, start_step: int) -> Iterator:
@@ -67,6 +55,11 @@ def evaluate_split(
 
 class Predictor(base.Predictor):
     kind = "tile"
+
+    @staticmethod
+    def dataset_basis(ds) -> np.ndarray | None:
+        """The dataset's basis where it has one (consistent targets), else None (streamed)."""
+        return ds.basis() if ds.has_basis() else None
 
     def coefficients(self, params, view: Mapping[str, Any], *, scale: float, batch: int) -> jax.Array | None:
         """Every masked pixel's predicted footprint projected onto the basis, on the device."""
