@@ -1,0 +1,102 @@
+"""The refinement in the gather form (:mod:`sssjax.gather`: each pixel's transport row refined in
+closed form) beside the image-wide default (:func:`sssjax.jobs.relight.refined_coefficients`:
+energy gains, then the coefficients, by preconditioned CG over the whole view), on a trained run's
+scored views, every test pattern relit and scored against the noiseless image as ``sssjax
+evaluate`` does (colour-corrected, inside the object mask).
+
+    python experiments/compare_gather.py [run=runs/demo/run]
+
+Prints a table (and writes ``RUN/../gather_solver.md``): each pattern's PSNR by both, the raw
+prediction's, and each refinement's seconds.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv: list[str]) -> str:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sssjax import gather
+    from sssjax.config import parse_arg
+    from sssjax.io.dataset import FootprintDataset
+    from sssjax.io.run import load_run
+    from sssjax.io.session import RawPipeline, Session
+    from sssjax.jobs.evaluate import evaluate_view
+    from sssjax.jobs.relight import gain_captures, gain_options, lowrank_relighter, refined_coefficients, view_extent, view_inputs
+
+    args = parse_arg(argv[0] if argv else "")
+    run = Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()
+    config, meta, params, predictor, step = load_run(run)
+    split = config.data.split
+    ds = FootprintDataset(config.data.dataset)
+    held = set(split.validation_views) | set(split.heldout_views)
+    objects = set(split.heldout_objects)
+    views = [v for v in ds.meta["views"] if v["name"] in held or v["object"] in objects]
+    scale = float(meta["target_scale"])
+    opts = gain_options(config)
+    pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")
+    lines = [
+        f"# The refinement in the gather form on {run.name} (step {step})",
+        "",
+        "Relit PSNR (dB) against the noiseless image, colour-corrected, inside the object mask.",
+        "",
+        "| view | pattern | unet | image-wide (PCG) | gather | gather - image-wide |",
+        "|---|---|---|---|---|---|",
+    ]
+    gaps, secs = [], {"image-wide": [], "gather": []}
+    for v in views:
+        session = Session(v["session"], pipeline=pipeline)
+        view = view_inputs(session)
+        coeffs, basis = predictor.coefficients(params, view, scale=scale, batch=256), predictor.basis
+        t0 = time.time()
+        ref = jax.block_until_ready(refined_coefficients(session, view, coeffs, basis, scale=scale, **opts))
+        secs["image-wide"].append(time.time() - t0)
+        t0 = time.time()
+        captures, w = gain_captures(session, view, scale=scale, frames=opts["frames"], demosaic=opts["demosaic"])
+        rows = jax.block_until_ready(
+            gather.refine_rows(coeffs, basis, w, captures, jnp.asarray(view["mask"]),
+                               gain_damping=opts["gain_damping"], shape_damping=opts["refine_damping"])
+        )  # fmt: skip
+        secs["gather"].append(time.time() - t0)
+        corr, mask, extent = jnp.asarray(view["correspondence"], jnp.float32), jnp.asarray(view["mask"]), view_extent(view)
+
+        def gather_fn(patterns, rows=rows, corr=corr, mask=mask, extent=extent):
+            out = [np.asarray(gather.relight_rows(rows, basis, corr, mask, jnp.asarray(p[None], jnp.float32), extent))
+                   for p in np.asarray(patterns, np.float32)]  # fmt: skip
+            return np.concatenate(out) / scale
+
+        methods = {
+            "unet": lowrank_relighter(coeffs, basis, view, scale=scale),
+            "image": lowrank_relighter(ref, basis, view, scale=scale),
+            "gather": gather_fn,
+        }
+        res = evaluate_view(v["name"], session, predictors={}, view=view, k=ds.k, scale=scale, band_rows=16,
+                            batch=256, fig_dir=None, image_methods=methods)  # fmt: skip
+        psnr = {n: {p: m["noiseless"]["psnr"] for p, m in res[n].items()} for n in methods}
+        for p in psnr["image"]:
+            d = psnr["gather"][p] - psnr["image"][p]
+            gaps.append(d)
+            lines.append(
+                f"| {v['name']} | {p} | {psnr['unet'][p]:.2f} | {psnr['image'][p]:.2f} | {psnr['gather'][p]:.2f} | {d:+.2f} |"
+            )
+        print(f"{v['name']}: image-wide {secs['image-wide'][-1]:.1f} s, gather {secs['gather'][-1]:.1f} s", flush=True)
+    lines += [
+        "",
+        f"Gather minus image-wide: {min(gaps):+.2f} to {max(gaps):+.2f} dB (mean {np.mean(gaps):+.2f}) over "
+        f"{len(gaps)} view-patterns. Seconds per view (first includes compiles): image-wide "
+        + ", ".join(f"{s:.0f}" for s in secs["image-wide"]) + "; gather " + ", ".join(f"{s:.1f}" for s in secs["gather"]) + ".",
+    ]  # fmt: skip
+    table = "\n".join(lines) + "\n"
+    (run.parent / "gather_solver.md").write_text(table)
+    print(table)
+    return table
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,291 @@
+"""Light transport in the gather form: each camera pixel's row of the transport, refined from the
+view's captures pixel by pixel in closed form (docs/fidelity.md, "A local refinement: the gather
+form").
+
+The splat (docs/design.md, "Light transport and footprints") sends each pixel's light out:
+
+    C[y] = sum_x F_x[y - x + K//2] (m w)[x]                     (w = P(pi(x)), m the object mask)
+
+Re-indexed by the tile offset ``t = y - x + K//2`` it gathers each pixel's light in:
+
+    C[y] = sum_t G_y[t] (m w)[y - t + K//2],      G_y[t] = F_{y - t + K//2}[t],
+
+``G_y`` the pixel's *gather kernel*: what each neighbour sends it. With ``G_y`` in the footprint
+basis, ``G_y = sum_r b_{y,r} B_r`` per channel, a capture is a per-pixel inner product
+
+    C[y] = sum_r b_{y,r} Phi_r[y],        Phi_r = B_r (*) (m w)        (the basis' features),
+
+``Phi_r`` the splat of the constant coefficient 1 of term ``r`` inside the mask: one FFT
+convolution per term, known before anything is solved. So the refinement's data term
+``sum_e ||m (C_e - E_e)||^2`` separates into one ``R' x R'`` least-squares problem per pixel and
+channel, solved exactly (no conjugate gradients over the image): the cost is the features' FFTs
+once, not ``2 E (R' + 1)`` FFTs per iteration. Relighting a pattern is the same inner product
+with that pattern's features. ``G_y = F_y`` where footprints vary slowly over ``K``: the
+prediction's coefficients at ``y`` are the prior.
+
+Shapes: ``E`` light frames, ``H x W`` camera pixels, ``R'`` basis terms, ``C`` channels.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from sssjax.lowrank import _spectra, fft_size
+from sssjax.splat import projector_light
+
+
+def _feature_fn(basis: jax.Array, h: int, w: int):
+    """``phi(weights (H, W, C), mask) -> (R', C, H, W)``: the basis' features of one pattern's
+    weights (``B_r (*) (m w)``, centred at ``K // 2``; light off the image is dropped)."""
+    k = basis.shape[1]
+    shape = (fft_size(h + k), fft_size(w + k))
+    spec = _spectra(basis, shape)  # (R', C, Hp, Wf)
+
+    def phi(weights, mask):
+        v = jnp.where(mask[None], jnp.moveaxis(weights, -1, 0), 0.0)  # (C, H, W); no 0 * NaN
+        vf = jnp.fft.rfft2(v, s=shape)
+        return jnp.fft.irfft2(spec * vf[None], s=shape)[..., :h, :w]
+
+    return phi
+
+
+@jax.jit
+def features(basis: jax.Array, weights: jax.Array, mask: jax.Array) -> jax.Array:
+    """The basis' features of each light frame, ``Phi_{e,r} = B_r (*) (m w_e)``.
+
+    Args:
+      basis: ``(R', K, K, C)`` footprint basis; weights: ``(E, H, W, C)`` each frame's pattern at
+        each pixel's correspondence; mask: ``(H, W)`` bool, the pixels whose light counts.
+
+    Returns ``(E, R', C, H, W)``: ``sum_r b_r Phi_{e,r}`` is the capture of gather kernels ``b``.
+    """
+    phi = _feature_fn(basis, *mask.shape)
+    return lax.map(lambda wt: phi(wt, mask), weights)
+
+
+def render(rows: jax.Array, feats: jax.Array) -> jax.Array:
+    """Captures ``(E, H, W, C)`` of gather kernels ``rows (H, W, R', C)`` from ``features``'
+    ``(E, R', C, H, W)``: ``C_e[y] = sum_r b_{y,r} Phi_{e,r}[y]``."""
+    return jnp.einsum("erchw,hwrc->ehwc", feats, rows)
+
+
+def span(weights: jax.Array, frames: jax.Array, mask: jax.Array, *, rtol: float = 1e-5) -> tuple[jax.Array, jax.Array]:
+    """The light frames rotated onto the span of their patterns: ``(weights, frames)`` ``(J, H, W,
+    C)`` with ``J <= E``, ``w'_j = sum_e V_ej w_e`` and ``E'_j = sum_e V_ej E_e`` for the
+    eigenvectors ``V`` of the weights' Gram matrix over ``mask`` (pixels and channels) whose
+    eigenvalue exceeds ``rtol`` times the largest. ``V`` is orthogonal, so every per-pixel least
+    squares over the frames is the same over the rotated ones up to a constant (the residual in
+    the dropped directions, where no pattern puts light): e.g. a three-step phase shift spans
+    ``{1, cos, sin}``, so the white frame and 54 PSP frames are 37. ``J`` is data dependent: call
+    outside ``jit``."""
+    m = mask[None, :, :, None].astype(weights.dtype)
+    flat = (weights * m).reshape(weights.shape[0], -1)
+    lam, vec = jnp.linalg.eigh(flat @ flat.T)
+    keep = np.asarray(lam > rtol * lam[-1])
+    v = vec[:, keep]  # (E, J)
+    return jnp.einsum("ej,ehwc->jhwc", v, weights), jnp.einsum("ej,ehwc->jhwc", v, frames)
+
+
+@jax.jit
+def normal_equations(
+    basis: jax.Array, weights: jax.Array, frames: jax.Array, mask: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Every pixel's normal equations of the captures in the gather form,
+    ``N_y = sum_e Phi_e[y] Phi_e[y]^T`` and ``q_y = sum_e Phi_e[y] E_e[y]`` per channel, one light
+    frame's features at a time (no ``(E, R', C, H, W)`` array): ``b^T N_y b - 2 q_y . b`` is
+    ``sum_e (Phi_e[y] . b - E_e[y])^2`` up to a constant.
+
+    Args:
+      basis: ``(R', K, K, C)``; weights: ``(E, H, W, C)`` the frames' patterns at each pixel's
+        correspondence (or their :func:`span`); frames: ``(E, H, W, C)`` the captures (black
+        subtracted, the coefficients' units and colour basis); mask: ``(H, W)`` bool, the object.
+
+    Returns ``N (H, W, C, R', R')`` and ``q (H, W, C, R')`` (zero off ``mask``).
+    """
+    h, w = mask.shape
+    r1, c = basis.shape[0], basis.shape[-1]
+    phi = _feature_fn(basis, h, w)
+    m = mask[:, :, None].astype(frames.dtype)
+
+    def add(acc, ef):
+        wt, frame = ef
+        f = jnp.transpose(phi(wt, mask), (2, 3, 1, 0)) * m[..., None]  # (H, W, C, R')
+        return (acc[0] + f[..., :, None] * f[..., None, :], acc[1] + f * frame[..., None]), None
+
+    init = (jnp.zeros((h, w, c, r1, r1), frames.dtype), jnp.zeros((h, w, c, r1), frames.dtype))
+    (n, q), _ = lax.scan(add, init, (weights, frames))
+    return n, q
+
+
+@functools.partial(jax.jit, static_argnames=("shapes",))
+def solve_rows(
+    coeffs: jax.Array,
+    normal: jax.Array,
+    rhs: jax.Array,
+    mask: jax.Array,
+    *,
+    gain_damping: float = 0.01,
+    shape_damping: float = 0.1,
+    shapes: bool = True,
+) -> jax.Array:
+    """Gather kernels ``b (H, W, R', C)`` that reproduce the view's own captures, the prediction
+    as the prior, pixel by pixel and in closed form from :func:`normal_equations`' ``N``, ``q`` (the
+    gather form of :func:`sssjax.inference.energy_gains_lowrank` followed by
+    :func:`sssjax.inference.refine_coefficients_lowrank`):
+
+        gains:   g_y = argmin_g  sum_e (g Phi_e[y] . a_y - E_e[y])^2 + lam_g,y (g - 1)^2
+                     = 1 + (a^T q - a^T N a) / ((1 + gain_damping) a^T N a)
+        shapes:  b_y = g_y a_y + (N + lam_s,y I)^-1 (q - N g_y a_y)
+
+    per pixel ``y`` of ``mask`` and channel, each damping relative to that pixel's own normal
+    equations (``lam_g,y = gain_damping a^T N a``, ``lam_s,y = shape_damping`` times the mean of
+    ``N``'s diagonal), so the solve needs nothing of the other pixels and a view is solved band by
+    band. ``shape_damping`` = 0.1 was chosen on the demo's validation view (docs/fidelity.md, "A
+    local refinement"). ``N + lam I`` is solved by Cholesky.
+
+    Args:
+      coeffs: ``(H, W, R', C)`` predicted coefficients ``a`` (the prior: ``G_y = F_y``).
+      normal, rhs: ``(H, W, C, R', R')``, ``(H, W, C, R')`` (:func:`normal_equations`).
+      mask: ``(H, W)`` bool, the object's pixels. shapes: False: the gains only.
+
+    Returns ``(H, W, R', C)`` gather kernels (the prior's coefficients off ``mask``).
+    """
+    tiny = jnp.finfo(normal.dtype).tiny
+    sel = mask[:, :, None, None]
+    a = jnp.swapaxes(coeffs, -1, -2)  # (H, W, C, R')
+    na = jnp.einsum("hwcrs,hwcs->hwcr", normal, a)
+    ana = jnp.sum(a * na, axis=-1)
+    gains = jnp.clip(1.0 + (jnp.sum(a * rhs, axis=-1) - ana) / ((1.0 + gain_damping) * ana + tiny), 0.0, 4.0)
+    b = a * gains[..., None]
+    if shapes:
+        r1 = a.shape[-1]
+        lam = shape_damping * jnp.mean(jnp.diagonal(normal, axis1=-2, axis2=-1), axis=-1) + tiny  # (H, W, C)
+        chol = jnp.linalg.cholesky(normal + lam[..., None, None] * jnp.eye(r1, dtype=normal.dtype))
+        b = b + jax.scipy.linalg.cho_solve((chol, True), (rhs - na * gains[..., None])[..., None])[..., 0]
+    return jnp.where(sel, jnp.swapaxes(b, -1, -2), coeffs)
+
+
+def refine_rows(
+    coeffs: jax.Array,
+    basis: jax.Array,
+    weights: jax.Array,
+    frames: jax.Array,
+    mask: jax.Array,
+    **damping,
+) -> jax.Array:
+    """:func:`solve_rows` of a whole view's :func:`normal_equations` (``damping``: its keywords).
+    ``(H, W, R', C)``."""
+    normal, rhs = normal_equations(basis, weights, frames, mask)
+    return solve_rows(coeffs, normal, rhs, mask, **damping)
+
+
+@jax.jit
+def relight_rows(
+    rows: jax.Array,
+    basis: jax.Array,
+    correspondence: jax.Array,
+    mask: jax.Array,
+    patterns: jax.Array,
+    extent: jax.Array | None = None,
+) -> jax.Array:
+    """Relight ``P`` patterns ``(P, Hp, Wp, C)`` from gather kernels ``rows (H, W, R', C)``:
+    ``C[y] = sum_r b_{y,r} (B_r (*) (m P(pi)))[y]`` (the light of the pixels in ``mask``, sampled
+    as :func:`sssjax.splat.projector_light`: bilinear, or box pixels of ``extent``), one pattern at
+    a time. ``correspondence`` ``(H, W, 2)``. Returns ``(P, H, W, C)``."""
+    phi = _feature_fn(basis, *mask.shape)
+    corr = jnp.where(mask[..., None], correspondence, jnp.nan)
+
+    def one(pattern):
+        wt = projector_light(pattern[None], corr, extent, fill=0.0)[0]
+        return jnp.einsum("rchw,hwrc->hwc", phi(wt, mask), rows)
+
+    return lax.map(one, patterns)
+
+
+def _bands(h: int, band_rows: int, halo: int):
+    """``(r0, r1, lo)`` per band: the band's rows ``[r0, r1)`` and the first row ``lo`` of its
+    window of ``band_rows + 2 halo`` rows (which may start above the image: padded)."""
+    for r0 in range(0, h, band_rows):
+        yield r0, min(r0 + band_rows, h), r0 - halo
+
+
+def _window(x: np.ndarray, lo: int, rows: int, axis: int) -> np.ndarray:
+    """Rows ``[lo, lo + rows)`` of ``x`` along ``axis``, zero where they leave the image."""
+    n = x.shape[axis]
+    a, b = max(lo, 0), min(lo + rows, n)
+    part = np.take(x, np.arange(a, b), axis=axis)
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (a - lo, lo + rows - b)
+    return np.pad(part, pad)
+
+
+def refine_banded(
+    coeffs: np.ndarray,
+    basis: jax.Array,
+    mask: np.ndarray,
+    light: Callable[[int, int], tuple[np.ndarray, np.ndarray]],
+    *,
+    band_rows: int = 128,
+    progress: Callable[[int, int], None] | None = None,
+    **damping,
+) -> np.ndarray:
+    """:func:`refine_rows` of a view too large for one call, band by band of ``band_rows`` rows:
+    each band's normal equations from a window of ``K // 2`` more rows on each side (the features'
+    reach; exact, tested equal to :func:`refine_rows`), solved, written into the output. The
+    light frames come from ``light(lo, hi) -> (weights, frames)`` ``(E, hi - lo, W, C)`` for rows
+    ``[lo, hi)`` (clipped to the image), so no ``(E, H, W, C)`` array need exist: at the paper's
+    scale, 55 frames of 3000 x 3200 x 3 are 6 GB each. Every window has one shape (one compile).
+
+    Returns ``(H, W, R', C)`` float32 gather kernels.
+    """
+    h = mask.shape[0]
+    halo = basis.shape[1] // 2
+    rows = band_rows + 2 * halo
+    out = np.array(coeffs, np.float32, copy=True)
+    for r0, r1, lo in _bands(h, band_rows, halo):
+        a, b = max(lo, 0), min(lo + rows, h)
+        wt, fr = light(a, b)
+        wt, fr = _window(np.asarray(wt), lo - a, rows, 1), _window(np.asarray(fr), lo - a, rows, 1)
+        m = _window(np.asarray(mask), lo, rows, 0)
+        n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m))
+        sol = solve_rows(jnp.asarray(_window(coeffs, lo, rows, 0)), n, q, jnp.asarray(m), **damping)
+        out[r0:r1] = np.asarray(sol)[r0 - lo : r1 - lo]
+        if progress is not None:
+            progress(r1, h)
+    return out
+
+
+def relight_banded(
+    rows: np.ndarray,
+    basis: jax.Array,
+    correspondence: np.ndarray,
+    mask: np.ndarray,
+    patterns: jax.Array,
+    *,
+    band_rows: int = 128,
+    extent: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> np.ndarray:
+    """:func:`relight_rows` band by band (as :func:`refine_banded`: windows of ``K // 2`` more rows
+    on each side, one shape). Returns ``(P, H, W, C)`` float32."""
+    h, w = mask.shape
+    halo = basis.shape[1] // 2
+    win = band_rows + 2 * halo
+    out = np.zeros((patterns.shape[0], h, w, patterns.shape[-1]), np.float32)
+    for r0, r1, lo in _bands(h, band_rows, halo):
+        corr = _window(np.asarray(correspondence, np.float32), lo, win, 0)
+        ext = None if extent is None else jnp.asarray(_window(np.asarray(extent, np.float32), lo, win, 0) + 0.0)
+        part = relight_rows(
+            jnp.asarray(_window(rows, lo, win, 0)), basis, jnp.asarray(corr), jnp.asarray(_window(mask, lo, win, 0)),
+            patterns, ext,
+        )  # fmt: skip
+        out[:, r0:r1] = np.asarray(part)[:, r0 - lo : r1 - lo]
+        if progress is not None:
+            progress(r1, h)
+    return out

@@ -1,0 +1,135 @@
+"""The gather form of the light transport (sssjax.gather): each pixel's transport row, its
+features, the per-pixel refinement and relighting, against the splat (sssjax.lowrank) and
+brute-force sums."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sssjax import gather, lowrank
+from sssjax.splat import sample_projector
+
+H, W, K, R1, C = 24, 28, 8, 5, 3
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A small view: an orthonormal basis, an elliptical object mask, a smooth correspondence onto
+    a 20 x 24 projector, and the white frame plus three-step x and y fringes of periods 4 and 5
+    sampled at it (13 frames whose patterns span 9 dimensions)."""
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(K * K, R1)))
+    basis = np.stack([q.T.reshape(R1, K, K)] * C, -1).astype(np.float32)  # (R', K, K, C), orthonormal
+    yy, xx = np.mgrid[0:H, 0:W]
+    mask = ((yy - 12) / 10.0) ** 2 + ((xx - 14) / 12.0) ** 2 < 1
+    corr = np.stack([1 + 0.7 * xx + 0.02 * yy**1.5, 1 + 0.75 * yy + 0.03 * xx], -1).astype(np.float32)
+    hp, wp = 20, 24
+    py, px = np.mgrid[0:hp, 0:wp]
+    pats = [np.ones((hp, wp))]
+    for p in (4, 5):
+        for coord in (px, py):
+            pats += [0.5 + 0.5 * np.cos(2 * np.pi * coord / p + 2 * np.pi * s / 3) for s in range(3)]
+    pats = np.repeat(np.stack(pats)[..., None], C, -1).astype(np.float32)
+    weights = np.asarray(
+        sample_projector(jnp.asarray(pats), jnp.asarray(np.where(mask[..., None], corr, np.nan)), fill=0.0)
+    )
+    return dict(basis=basis, mask=mask, corr=corr, pats=pats, weights=weights, rng=rng)
+
+
+def constant_field(scene, scale=1.0):
+    a = np.zeros((H, W, R1, C), np.float32)
+    a[scene["mask"]] = scale * np.array([1.0, 0.4, -0.2, 0.1, 0.05])[:, None] * np.array([1.0, 0.8, 0.6])
+    return a
+
+
+def test_the_gather_of_a_constant_field_is_its_splat(scene):
+    """Where every object pixel has the same footprint, each pixel's gather kernel is that footprint
+    (G_y[t] = F[t] for the neighbours in the mask), so the gather form's captures equal the
+    splat's (sssjax.lowrank.splat_lowrank) on every pixel, the object's rim included."""
+    a = constant_field(scene)
+    feats = gather.features(jnp.asarray(scene["basis"]), jnp.asarray(scene["weights"]), jnp.asarray(scene["mask"]))
+    got = np.asarray(gather.render(jnp.asarray(a), feats))
+    want = np.asarray(lowrank.splat_lowrank(jnp.asarray(a), jnp.asarray(scene["basis"]), jnp.asarray(scene["weights"])))
+    m = scene["mask"]
+    assert np.abs(got - want)[:, m].max() < 1e-5 * np.abs(want).max()
+    relit = np.asarray(gather.relight_rows(jnp.asarray(a), jnp.asarray(scene["basis"]), jnp.asarray(scene["corr"]),
+                                           jnp.asarray(m), jnp.asarray(scene["pats"][:3])))  # fmt: skip
+    ref = np.asarray(lowrank.relight_lowrank(jnp.asarray(a), jnp.asarray(scene["basis"]), jnp.asarray(scene["corr"]),
+                                             jnp.asarray(m), jnp.asarray(scene["pats"][:3])))  # fmt: skip
+    assert np.abs(relit - ref)[:, m].max() < 1e-5 * np.abs(ref).max()
+
+
+def test_the_normal_equations_are_the_sums_over_the_frames(scene):
+    """normal_equations' N and q equal sum_e Phi_e Phi_e^T and sum_e Phi_e E_e computed from every
+    frame's features at once, brute force."""
+    rng = scene["rng"]
+    frames = rng.random((len(scene["weights"]), H, W, C)).astype(np.float32)
+    b, wt, m = jnp.asarray(scene["basis"]), jnp.asarray(scene["weights"]), jnp.asarray(scene["mask"])
+    n, q = gather.normal_equations(b, wt, jnp.asarray(frames), m)
+    f = np.transpose(np.asarray(gather.features(b, wt, m)), (0, 3, 4, 2, 1)) * scene["mask"][None, :, :, None, None]
+    np.testing.assert_allclose(np.asarray(n), np.einsum("ehwcr,ehwcs->hwcrs", f, f), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(q), np.einsum("ehwcr,ehwc->hwcr", f, frames), rtol=1e-4, atol=1e-5)
+
+
+def test_the_span_keeps_the_least_squares_and_drops_the_redundant_frames(scene):
+    """The white frame and two periods' three-step fringes in x and y (13 frames) span 1 + 2 x 4 = 9
+    pattern dimensions: span() keeps 9, and the refinement from the rotated frames equals the one
+    from all 13."""
+    rng = scene["rng"]
+    frames = rng.random((len(scene["weights"]), H, W, C)).astype(np.float32)
+    b, m = jnp.asarray(scene["basis"]), jnp.asarray(scene["mask"])
+    ws, fs = gather.span(jnp.asarray(scene["weights"]), jnp.asarray(frames), m)
+    assert ws.shape[0] == 9
+    a = jnp.asarray(constant_field(scene))
+    full = gather.refine_rows(a, b, jnp.asarray(scene["weights"]), jnp.asarray(frames), m)
+    rot = gather.refine_rows(a, b, ws, fs, m)
+    np.testing.assert_allclose(np.asarray(rot), np.asarray(full), rtol=2e-3, atol=2e-4)
+
+
+def test_the_refinement_recovers_footprints_the_captures_fix(scene):
+    """Captures rendered from a constant footprint field (where the gather form is exact) and a
+    prior 30 % too bright with a wrong shape: the refined rows relight a held-out pattern (a random
+    image, in no frame's span) at least 20x closer to the truth than the prior, and the gains alone
+    already remove most of the energy error."""
+    b, m = jnp.asarray(scene["basis"]), jnp.asarray(scene["mask"])
+    truth = constant_field(scene)
+    prior = truth * 1.3
+    prior[scene["mask"], 2] += 0.15
+    frames = np.asarray(lowrank.splat_lowrank(jnp.asarray(truth), b, jnp.asarray(scene["weights"])))
+    test = jnp.asarray(scene["rng"].random((1, 20, 24, C)).astype(np.float32))
+    corr = jnp.asarray(scene["corr"])
+
+    def err(rows):
+        out = np.asarray(gather.relight_rows(jnp.asarray(rows), b, corr, m, test))
+        ref = np.asarray(lowrank.relight_lowrank(jnp.asarray(truth), b, corr, m, test))
+        return float(np.sqrt(np.mean((out - ref)[:, scene["mask"]] ** 2)))
+
+    kw = dict(gain_damping=1e-4, shape_damping=1e-4)
+    refined = gather.refine_rows(jnp.asarray(prior), b, jnp.asarray(scene["weights"]), jnp.asarray(frames), m, **kw)
+    gained = gather.refine_rows(jnp.asarray(prior), b, jnp.asarray(scene["weights"]), jnp.asarray(frames), m,
+                                shapes=False, **kw)  # fmt: skip
+    assert err(refined) < err(prior) / 20
+    assert err(gained) < err(prior) / 2
+    off = ~scene["mask"]
+    np.testing.assert_array_equal(np.asarray(refined)[off], prior[off])  # nothing changes off the mask
+
+
+def test_bands_equal_the_whole_view(scene):
+    """refine_banded and relight_banded (bands of 5 rows, not dividing H) equal refine_rows and
+    relight_rows of the whole view: the windows' K // 2 extra rows hold the features' reach."""
+    rng = scene["rng"]
+    b, m = jnp.asarray(scene["basis"]), scene["mask"]
+    frames = rng.random((len(scene["weights"]), H, W, C)).astype(np.float32)
+    a = (rng.random((H, W, R1, C)) * m[..., None, None]).astype(np.float32)
+    whole = np.asarray(
+        gather.refine_rows(jnp.asarray(a), b, jnp.asarray(scene["weights"]), jnp.asarray(frames), jnp.asarray(m))
+    )
+    done = []
+    banded = gather.refine_banded(a, b, m, lambda lo, hi: (scene["weights"][:, lo:hi], frames[:, lo:hi]), band_rows=5,
+                                  progress=lambda i, n: done.append((i, n)))  # fmt: skip
+    np.testing.assert_allclose(banded, whole, rtol=1e-3, atol=1e-4)
+    assert done[-1] == (H, H)
+    pats = jnp.asarray(scene["pats"][:2])
+    want = np.asarray(gather.relight_rows(jnp.asarray(whole), b, jnp.asarray(scene["corr"]), jnp.asarray(m), pats))
+    got = gather.relight_banded(whole, b, scene["corr"], m, pats, band_rows=5)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
