@@ -19,16 +19,14 @@ from pathlib import Path
 
 def main(argv: list[str]) -> str:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    from sssjax import gather
     from sssjax.config import parse_arg
     from sssjax.io.dataset import FootprintDataset
     from sssjax.io.run import load_run
     from sssjax.io.session import RawPipeline, Session
     from sssjax.jobs.evaluate import evaluate_view
-    from sssjax.jobs.relight import gain_captures, gain_options, lowrank_relighter, refined_coefficients, view_extent, view_inputs
+    from sssjax.jobs import relight as rl
 
     args = parse_arg(argv[0] if argv else "")
     run = Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()
@@ -39,7 +37,7 @@ def main(argv: list[str]) -> str:
     objects = set(split.heldout_objects)
     views = [v for v in ds.meta["views"] if v["name"] in held or v["object"] in objects]
     scale = float(meta["target_scale"])
-    opts = gain_options(config)
+    opts, damping = rl.gain_options(config), rl.local_options(config)["local_damping"]
     pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")
     lines = [
         f"# The refinement in the gather form on {run.name} (step {step})",
@@ -52,29 +50,20 @@ def main(argv: list[str]) -> str:
     gaps, secs = [], {"image-wide": [], "gather": []}
     for v in views:
         session = Session(v["session"], pipeline=pipeline)
-        view = view_inputs(session)
+        view = rl.view_inputs(session)
         coeffs, basis = predictor.coefficients(params, view, scale=scale, batch=256), predictor.basis
         t0 = time.time()
-        ref = jax.block_until_ready(refined_coefficients(session, view, coeffs, basis, scale=scale, **opts))
+        ref = jax.block_until_ready(rl.refined_coefficients(session, view, coeffs, basis, scale=scale, **opts))
         secs["image-wide"].append(time.time() - t0)
         t0 = time.time()
-        captures, w = gain_captures(session, view, scale=scale, frames=opts["frames"], demosaic=opts["demosaic"])
         rows = jax.block_until_ready(
-            gather.refine_rows(coeffs, basis, w, captures, jnp.asarray(view["mask"]),
-                               gain_damping=opts["gain_damping"], shape_damping=opts["refine_damping"])
-        )  # fmt: skip
+            rl.local_rows(session, view, coeffs, basis, scale=scale, gains=opts, damping=damping)
+        )
         secs["gather"].append(time.time() - t0)
-        corr, mask, extent = jnp.asarray(view["correspondence"], jnp.float32), jnp.asarray(view["mask"]), view_extent(view)
-
-        def gather_fn(patterns, rows=rows, corr=corr, mask=mask, extent=extent):
-            out = [np.asarray(gather.relight_rows(rows, basis, corr, mask, jnp.asarray(p[None], jnp.float32), extent))
-                   for p in np.asarray(patterns, np.float32)]  # fmt: skip
-            return np.concatenate(out) / scale
-
         methods = {
-            "unet": lowrank_relighter(coeffs, basis, view, scale=scale),
-            "image": lowrank_relighter(ref, basis, view, scale=scale),
-            "gather": gather_fn,
+            "unet": rl.lowrank_relighter(coeffs, basis, view, scale=scale),
+            "image": rl.lowrank_relighter(ref, basis, view, scale=scale),
+            "gather": rl.gather_relighter(rows, basis, view, scale=scale),
         }
         res = evaluate_view(v["name"], session, predictors={}, view=view, k=ds.k, scale=scale, band_rows=16,
                             batch=256, fig_dir=None, image_methods=methods)  # fmt: skip
@@ -82,16 +71,18 @@ def main(argv: list[str]) -> str:
         for p in psnr["image"]:
             d = psnr["gather"][p] - psnr["image"][p]
             gaps.append(d)
-            lines.append(
-                f"| {v['name']} | {p} | {psnr['unet'][p]:.2f} | {psnr['image'][p]:.2f} | {psnr['gather'][p]:.2f} | {d:+.2f} |"
-            )
-        print(f"{v['name']}: image-wide {secs['image-wide'][-1]:.1f} s, gather {secs['gather'][-1]:.1f} s", flush=True)
+            cells = " | ".join(f"{psnr[n][p]:.2f}" for n in methods)
+            lines.append(f"| {v['name']} | {p} | {cells} | {d:+.2f} |")
+        print(f"{v['name']}: image-wide {secs['image-wide'][-1]:.1f} s, gather {secs['gather'][-1]:.1f} s")
     lines += [
         "",
         f"Gather minus image-wide: {min(gaps):+.2f} to {max(gaps):+.2f} dB (mean {np.mean(gaps):+.2f}) over "
         f"{len(gaps)} view-patterns. Seconds per view (first includes compiles): image-wide "
-        + ", ".join(f"{s:.0f}" for s in secs["image-wide"]) + "; gather " + ", ".join(f"{s:.1f}" for s in secs["gather"]) + ".",
-    ]  # fmt: skip
+        + ", ".join(f"{s:.0f}" for s in secs["image-wide"])
+        + "; gather "
+        + ", ".join(f"{s:.1f}" for s in secs["gather"])
+        + ".",
+    ]
     table = "\n".join(lines) + "\n"
     (run.parent / "gather_solver.md").write_text(table)
     print(table)

@@ -180,6 +180,14 @@ def _relight(smoke: bool) -> ml_collections.ConfigDict:
             # their normal equations' diagonals (sssjax.inference).
             gain_damping=0.01,
             refine_damping=0.03,
+            # How sssjax relight refines: "image" (the coefficients, image-wide preconditioned CG:
+            # the reference) or "local" (each pixel's transport row, per pixel in closed form:
+            # sssjax.gather; docs/fidelity.md "A local refinement"). The report scores both
+            # (unet_refined, unet_local).
+            refinement="image",
+            # The local form's shape damping, relative to each pixel's normal equations (chosen on
+            # the demo's validation view).
+            local_damping=0.1,
         )
     )
     return c.relight

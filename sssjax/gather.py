@@ -75,20 +75,31 @@ def render(rows: jax.Array, feats: jax.Array) -> jax.Array:
     return jnp.einsum("erchw,hwrc->ehwc", feats, rows)
 
 
+def span_vectors(gram: jax.Array, *, rtol: float = 1e-5) -> jax.Array:
+    """The orthonormal eigenvectors ``(E, J)`` of an ``(E, E)`` Gram matrix of the light frames'
+    patterns whose eigenvalue exceeds ``rtol`` times the largest (``J`` is data dependent: call
+    outside ``jit``). Rotating the frames and their weights by them (``w'_j = sum_e V_ej w_e``,
+    ``E'_j = sum_e V_ej E_e``) keeps every per-pixel least squares over the frames up to a
+    constant, the residual in the dropped directions, where no pattern puts light: e.g. a
+    three-step phase shift spans ``{1, cos, sin}``, so the white frame and 54 PSP frames are 37."""
+    lam, vec = jnp.linalg.eigh(gram)
+    return vec[:, np.asarray(lam > rtol * lam[-1])]
+
+
+def pattern_span(patterns: jax.Array, *, rtol: float = 1e-5) -> jax.Array:
+    """:func:`span_vectors` of the frames' projector images ``(E, Hp, Wp, C)``: sampling at the
+    correspondence is linear, so the weights span no more than their patterns (a view too large
+    for :func:`span`: rotate each band's frames by these ``(E, J)``)."""
+    flat = jnp.reshape(patterns, (patterns.shape[0], -1))
+    return span_vectors(flat @ flat.T, rtol=rtol)
+
+
 def span(weights: jax.Array, frames: jax.Array, mask: jax.Array, *, rtol: float = 1e-5) -> tuple[jax.Array, jax.Array]:
-    """The light frames rotated onto the span of their patterns: ``(weights, frames)`` ``(J, H, W,
-    C)`` with ``J <= E``, ``w'_j = sum_e V_ej w_e`` and ``E'_j = sum_e V_ej E_e`` for the
-    eigenvectors ``V`` of the weights' Gram matrix over ``mask`` (pixels and channels) whose
-    eigenvalue exceeds ``rtol`` times the largest. ``V`` is orthogonal, so every per-pixel least
-    squares over the frames is the same over the rotated ones up to a constant (the residual in
-    the dropped directions, where no pattern puts light): e.g. a three-step phase shift spans
-    ``{1, cos, sin}``, so the white frame and 54 PSP frames are 37. ``J`` is data dependent: call
-    outside ``jit``."""
+    """The light frames rotated onto the span of their weights over ``mask`` (pixels and channels;
+    :func:`span_vectors`): ``(weights, frames)`` ``(J, H, W, C)``, ``J <= E``."""
     m = mask[None, :, :, None].astype(weights.dtype)
     flat = (weights * m).reshape(weights.shape[0], -1)
-    lam, vec = jnp.linalg.eigh(flat @ flat.T)
-    keep = np.asarray(lam > rtol * lam[-1])
-    v = vec[:, keep]  # (E, J)
+    v = span_vectors(flat @ flat.T, rtol=rtol)
     return jnp.einsum("ej,ehwc->jhwc", v, weights), jnp.einsum("ej,ehwc->jhwc", v, frames)
 
 

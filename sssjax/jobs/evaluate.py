@@ -47,6 +47,9 @@ from sssjax.jobs.relight import (
     compare_figure,
     gain_only_options,
     gain_options,
+    gather_relighter,
+    local_options,
+    local_rows,
     lowrank_relighter,
     refined_coefficients,
     refined_predictor,
@@ -62,6 +65,7 @@ from sssjax.io.run import read_metrics
 METHODS = (
     "unet",
     "unet_refined",
+    "unet_local",
     "span",
     "consistent",
     "crop",
@@ -579,7 +583,8 @@ def _psnr_tables(result: dict[str, Any]) -> list[str]:
             "in the run's basis fitted to the noiseless dot and light frames through the decoded geometry; "
             "truth_decoded_geometry: true footprints through the decoded correspondence and object mask (not a "
             "ceiling); span: the pattern as a least-squares combination of the light frames the refinement fits, "
-            "relit as that combination of their captures; consistent / crop: the dot-consistent and the paper's "
+            "relit as that combination of their captures; unet_local: the refinement per pixel in the gather form "
+            "(each pixel's transport row; sssjax.gather); consistent / crop: the dot-consistent and the paper's "
             "crop targets; light_transport: sum_j P(j) D_j of the dot frames. Validation views choose every "
             "default; the test views (heldout_view, heldout_object) are scored after the choices.",
             "",
@@ -679,6 +684,7 @@ def run_evaluate(
     band_rows = int(config.relight.band_rows)
     batch = int(config.relight.batch)
     gains = gain_options(config)  # how the energy gains fit the view's captures
+    local = local_options(config)["local_damping"]  # the gather form's (unet_local)
     pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")  # the one the targets were fitted through
     claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report)
     fig_dir = out / "figures"
@@ -709,6 +715,7 @@ def run_evaluate(
             run_basis=run_basis,
             methods=methods,
             gains=gains,
+            local_damping=local,
             batch=batch,
         )
         result["footprints"][name], figs = _footprint_metrics_by_split(
@@ -762,12 +769,14 @@ def _view_methods(
     methods: tuple[str, ...],
     gains: dict[str, Any],
     batch: int,
+    local_damping: float = 0.1,
 ) -> tuple[dict[str, Callable], dict[str, Callable], dict[str, Callable]]:
     """The methods :func:`run_evaluate` scores on one view: ``(per-pixel footprint predictors,
     whole-image relighters, the relighters of coefficient maps)``. ``model``: the run's
     ``(predictor, params)``; ``rows``: the view's dataset targets and coords; ``relit_here``: the
     view is relit (the refinement and the span baseline are built); ``scored``: a validation or
-    test view (the oracle ceiling is fitted)."""
+    test view (the oracle ceiling is fitted). ``local_damping``: the gather form's shape damping
+    (``unet_local``, :func:`sssjax.jobs.relight.local_rows`)."""
     predictor, params = model
     k, scale = ds.k, float(ds.meta["target_scale"])
     # The predictor's coefficient map (and its refined copy) is read per pixel for the footprint
@@ -803,6 +812,10 @@ def _view_methods(
     preds = {m: f for m, f in preds.items() if m in methods}
     image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}
     image_methods.update({m: f for m, f in dense_relit.items() if m in methods})
+    if "unet_local" in methods and coeffs is not None and relit_here:
+        basis = jnp.asarray(predictor.basis)
+        rows = local_rows(session, view, coeffs, basis, scale=scale, gains=gains, damping=local_damping)
+        image_methods["unet_local"] = gather_relighter(rows, basis, view, scale=scale)
     if "span" in methods and relit_here:
         image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))
     if scored and run_basis is not None and "target_fit" in ds.meta:
@@ -918,7 +931,9 @@ def headline(result: dict[str, Any]) -> dict[str, str]:
     out["mean relit PSNR vs capture on the test views"] = ", ".join(f"{m} {p:.2f} dB" for m, p in means.items())
     if "unet" not in means:
         return out
-    others = [m for m in means if m not in ("unet", "unet_refined", "span", *TARGET_METHODS, "light_transport")]
+    others = [
+        m for m in means if m not in ("unet", "unet_refined", "unet_local", "span", *TARGET_METHODS, "light_transport")
+    ]
     beaten = [m for m in others if means["unet"] > means[m]]
     out["U-Net beats"] = f"{len(beaten)}/{len(others)} footprint baselines ({', '.join(beaten) or 'none'})"
     if "unet_refined" in means and "span" in means:

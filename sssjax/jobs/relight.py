@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sssjax import color, metrics, splat as splat_lib, tiles as fp_extract
+from sssjax import color, gather, metrics, splat as splat_lib, tiles as fp_extract
 from sssjax.io import images
 from sssjax.io.session import RawPipeline, Session, SessionError, read_pattern, refuse_output_in_session
 from sssjax.io.run import load_run_meta, restore_run
@@ -165,6 +165,69 @@ def lowrank_relighter(
             if n < chunk:
                 part = np.concatenate([part, np.zeros((chunk - n,) + part.shape[1:], np.float32)])
             out.append(np.asarray(relight_planar(planar, basis, corr, mask, jnp.asarray(part), extent))[:n])
+        return np.concatenate(out) / scale
+
+    return relight_fn
+
+
+def local_options(config) -> dict[str, Any]:
+    """The run config's choice of refinement at inference, ``relight.refinement`` (``"image"``:
+    :func:`refined_coefficients`; ``"local"``: :func:`local_rows`), and the local form's
+    ``relight.local_damping``; an error names a bad value."""
+    rc = config.relight
+    if rc.refinement not in ("image", "local"):
+        raise ValueError(f"config relight.refinement={rc.refinement!r}: expected 'image' or 'local'")
+    v = rc.local_damping
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and np.isfinite(v)):
+        raise ValueError(f"config relight.local_damping={v!r}: expected a positive number")
+    return {"refinement": rc.refinement, "local_damping": float(v)}
+
+
+def local_rows(
+    session: Session,
+    view: dict[str, np.ndarray],
+    coeffs: jax.Array,
+    basis: jax.Array,
+    *,
+    scale: float,
+    gains: dict[str, Any],
+    damping: float,
+) -> jax.Array:
+    """The refinement in the gather form (:mod:`sssjax.gather`): each object pixel's transport row
+    ``(H, W, R', C)``, the prediction ``coeffs`` as its prior, gains then shapes solved per pixel
+    from the view's light captures (``gains``: :func:`gain_options`' frames, demosaic, gain
+    damping and shapes; the captures are compared inside the object mask, the only pixels
+    solved), the frames first rotated onto their patterns' span (:func:`sssjax.gather.span`).
+    ``damping``: the shapes' (config ``relight.local_damping``). Relight with
+    :func:`gather_relighter`."""
+    captures, w = gain_captures(session, view, scale=scale, frames=gains["frames"], demosaic=gains["demosaic"])
+    mask = jnp.asarray(view["mask"])
+    w, captures = gather.span(w, captures, mask)
+    return gather.refine_rows(
+        coeffs, basis, w, captures, mask, gain_damping=gains["gain_damping"], shape_damping=damping,
+        shapes=gains["shapes"],
+    )  # fmt: skip
+
+
+def gather_relighter(
+    rows: jax.Array, basis: jax.Array, view: dict[str, np.ndarray], *, scale: float, chunk: int = 8
+) -> Callable[[np.ndarray], np.ndarray]:
+    """:func:`lowrank_relighter` of gather kernels (:func:`local_rows`): ``relight_fn(patterns
+    (P, Hp, Wp, 3)) -> (P, H, W, 3)`` camera units, by :func:`sssjax.gather.relight_rows`,
+    ``chunk`` patterns per call (one compiled shape)."""
+    corr = jnp.asarray(view["correspondence"], jnp.float32)
+    mask = jnp.asarray(view["mask"])
+    extent = view_extent(view)
+
+    def relight_fn(patterns):
+        pats = np.asarray(patterns, np.float32)
+        out = []
+        for s in range(0, len(pats), chunk):
+            part = pats[s : s + chunk]
+            n = len(part)
+            if n < chunk:
+                part = np.concatenate([part, np.zeros((chunk - n,) + part.shape[1:], np.float32)])
+            out.append(np.asarray(gather.relight_rows(rows, basis, corr, mask, jnp.asarray(part), extent))[:n])
         return np.concatenate(out) / scale
 
     return relight_fn
@@ -429,13 +492,18 @@ def _view_relighter(
     refine_energy: bool,
 ) -> Callable[[np.ndarray], np.ndarray]:
     """The run's relighter of one view, patterns ``(P, Hp, Wp, 3)`` -> images ``(P, H, W, 3)``:
-    the predictor's coefficient map (refined from the view's captures with ``refine_energy``)
-    relit by FFT convolutions; a predictor without a basis has its footprints splatted band by
+    the predictor's coefficient map (refined from the view's captures with ``refine_energy``,
+    image-wide or per pixel in the gather form by config ``relight.refinement``) relit by FFT
+    convolutions; a predictor without a basis has its footprints splatted band by
     band instead."""
     gains = gain_options(config)
     coeffs = predictor.coefficients(params, view, scale=scale, batch=batch)
     if coeffs is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
         basis = jnp.asarray(predictor.basis)
+        local = local_options(config)
+        if refine_energy and local["refinement"] == "local":
+            rows = local_rows(session, view, coeffs, basis, scale=scale, gains=gains, damping=local["local_damping"])
+            return gather_relighter(rows, basis, view, scale=scale)
         if refine_energy:
             coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
         return lowrank_relighter(coeffs, basis, view, scale=scale)  # it holds its planar copy of the map

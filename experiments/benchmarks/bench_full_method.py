@@ -1,0 +1,170 @@
+"""The full method at the paper's scale, stage by stage: dense prediction, the refinement from the
+view's light captures in the gather form (sssjax.gather: energy gains and shapes per pixel), and
+relighting 8 patterns, with the process's peak memory.
+
+    python experiments/benchmarks/bench_full_method.py               # 3000 x 3200, K = 64, 55 frames
+    python experiments/benchmarks/bench_full_method.py --quick       # 512 x 512, K = 32
+    python experiments/benchmarks/bench_full_method.py --frames hf   # the white + 6 HF frames
+    python experiments/benchmarks/bench_full_method.py --platform gpu
+
+The view: a 3000 x 3200 camera, a 1080 x 1920 projector, K = 64, a basis of rank 16 + mean, every
+pixel masked, the light frames the white and 54 PSP frames (9 periods x 3 steps x 2 directions,
+periods 16-24 projector px) or the white and the six of the shortest period (``--frames hf``).
+(1) The dense Attention U-Net (features 16/32/64, untrained: the cost does not depend on the
+weights) predicts every pixel's coefficients in bands of rows. (2) The frames' patterns are
+rotated onto their span (``gather.pattern_span``: 55 -> 37), then ``gather.refine_banded``
+solves every pixel's gains and shapes, each band's frames sampled at its correspondence
+(``splat.projector_light``) and its captures made there (the captures' values do not change
+the cost; a real run reads them from the session). (3) ``gather.relight_banded`` relights 8
+patterns. Each stage after a compile run on one band. The peer in the same run: the image-wide
+solver's cost, one operator application of ``sssjax.inference.refine_coefficients_lowrank``'s
+normal equations at the same scale band, times its 15 iterations (``--peer``; it is what the
+refined U-Net's default pays).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+
+from sssjax.hostdevices import configure_host_devices
+
+
+def _peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def _psp_patterns(hp: int, wp: int, frames: str):
+    import numpy as np
+
+    py, px = np.mgrid[0:hp, 0:wp].astype(np.float32)
+    periods = [16.0] if frames == "hf" else [16.0 + i for i in range(9)]
+    pats = [np.ones((hp, wp), np.float32)]
+    for p in periods:
+        for coord in (px, py):
+            pats += [0.5 + 0.5 * np.cos(2 * np.pi * coord / p + 2 * np.pi * s / 3) for s in range(3)]
+    return np.stack(pats)[..., None].repeat(3, -1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="512 x 512, K = 32")
+    ap.add_argument("--platform", default=None, help="cpu or gpu (default: JAX's default backend)")
+    ap.add_argument("--frames", default="psp", choices=("psp", "hf"), help="psp: 55 light frames; hf: 7")
+    ap.add_argument("--band-rows", type=int, default=64, help="the refinement's and relighting's band")
+    ap.add_argument("--peer", action="store_true", help="also time the image-wide solver's operator")
+    args = ap.parse_args()
+    if args.platform:
+        os.environ["JAX_PLATFORMS"] = args.platform
+    configure_host_devices(count=1)
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sssjax import gather
+    from sssjax.models import dense as dense_lib
+    from sssjax.splat import projector_light
+    from sssjax.train import build_model
+
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} ({dev.device_kind}); jax {jax.__version__}", flush=True)
+    h, w, hp, wp, k, r1, p = (512, 512, 256, 256, 32, 17, 8) if args.quick else (3000, 3200, 1080, 1920, 64, 17, 8)
+    key = jax.random.key(0)
+    spec = {"name": "dense_attention_unet", "features": (16, 32, 64), "norm": "layer", "parameterisation": "raw"}
+    model, _ = build_model(spec, basis_size=r1)
+    params = jax.jit(model.init)(key, jnp.zeros((1, 16, 16, 18)))["params"]
+    image = jax.random.uniform(key, (h, w, 18), jnp.float32)
+    predict = jax.jit(
+        lambda p_, x: dense_lib.apply_dense_banded(model, p_, x, basis_size=r1, band_rows=256, halo=32, planar=True)
+    )
+    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(k * k, r1)))
+    basis = jnp.asarray(np.stack([q.T.reshape(r1, k, k)] * 3, -1), jnp.float32)
+    ys, xs = np.meshgrid(np.linspace(0, hp - 1, h), np.linspace(0, wp - 1, w), indexing="ij")
+    corr = np.stack([xs, ys], -1).astype(np.float32)
+    mask = np.ones((h, w), bool)
+    light_pats = jnp.asarray(_psp_patterns(hp, wp, args.frames))
+    rot = gather.pattern_span(light_pats)
+    light_pats = jnp.einsum("ej,ehwc->jhwc", rot, light_pats)  # the rotated frames' patterns
+    test_pats = jax.random.uniform(key, (p, hp, wp, 3), jnp.float32)
+    sample = jax.jit(lambda pats, c: projector_light(pats, c))
+
+    def light(lo, hi):
+        wt = sample(light_pats, jnp.asarray(corr[lo:hi]))
+        return wt, wt * 0.8 + 0.01  # the band's captures (their values do not change the cost)
+
+    stages: list[tuple[str, float, float]] = []
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        stages.append((name, time.perf_counter() - t0, _peak_rss_gb()))
+        print(f"  {name}: {stages[-1][1]:.1f} s (peak RSS {stages[-1][2]:.1f} GB)", flush=True)
+        return out
+
+    jax.block_until_ready(predict(params, image[:256]))  # compile on one band's shape
+    planar = timed("predict coefficients (dense U-Net, 256-row bands)", lambda: predict(params, image))
+    state = {"planar": planar}
+    del planar
+    coeffs = timed(
+        "coefficient map to (H, W, R', C)",
+        lambda: np.ascontiguousarray(np.transpose(state.pop("planar"), (2, 3, 0, 1))),
+    )
+    band = args.band_rows
+    gather.refine_banded(coeffs[:band], basis, mask[:band], light, band_rows=band)  # compile
+    state["coeffs"] = coeffs
+    del coeffs
+    rows = timed(
+        f"refine: gains + shapes per pixel ({light_pats.shape[0]} rotated frames of {args.frames})",
+        lambda: gather.refine_banded(state.pop("coeffs"), basis, mask, light, band_rows=band),
+    )
+    gather.relight_banded(rows[:band], basis, corr[:band], mask[:band], test_pats, band_rows=band)  # compile
+    timed(f"relight {p} patterns", lambda: gather.relight_banded(rows, basis, corr, mask, test_pats, band_rows=band))
+    total = sum(s for n, s, _ in stages)
+    print(
+        f"\n{h}x{w} camera, {hp}x{wp} projector, K={k}, rank {r1 - 1}+mean, {p} patterns, light frames {args.frames} "
+        f"({light_pats.shape[0]} after the span), bands of {band} rows:\n"
+        "| stage | seconds | peak RSS (GB) |\n|---|---|---|"
+    )
+    for n, s, m in stages:
+        print(f"| {n} | {s:.1f} | {m:.1f} |")
+    print(f"| **full method** | **{total:.1f}** | {_peak_rss_gb():.1f} |")
+    if args.peer:
+        _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, band, total)
+    sys.stdout.flush()
+
+
+def _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, band, total) -> None:
+    """The image-wide solver's per-iteration cost at the same scale: one normal-operator
+    application (the low-rank splat and its adjoint over every frame) on a band of ``4 band``
+    rows, scaled to the view (linear in pixels), times 15 PCG iterations and the two solves."""
+    from sssjax.inference import refine_coefficients_lowrank
+    from sssjax.splat import projector_light
+
+    rows = 4 * band
+    e = int(light_pats.shape[0])
+    frames = 55 if args.frames == "psp" else 7
+    wt = projector_light(light_pats[:1], jnp.asarray(corr[:rows]))[0]
+    weights = jnp.broadcast_to(wt, (frames,) + wt.shape)
+    coeffs = jnp.ones((rows, w, r1, 3), jnp.float32)
+    m = jnp.asarray(mask[:rows])
+    secs = {}
+    for n in (1, 3):
+        run = jax.jit(lambda c, wt_, m_, n=n: refine_coefficients_lowrank(c, basis, wt_, wt_, m_, iterations=n))
+        jax.block_until_ready(run(coeffs, weights, m))
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(coeffs, weights, m))
+        secs[n] = (time.perf_counter() - t0) * h / rows
+    one = (secs[3] - secs[1]) / 2
+    est = 2 * (secs[1] - one + 15 * one)  # the shapes' setup + 15 iterations, and the gains' about as much
+    print(
+        f"\npeer: image-wide PCG (sssjax.inference, the refined U-Net's default), {frames} frames ({e} rotated "
+        f"are the gather form's): about {one:.0f} s per iteration at this scale; gains + shapes at 15 iterations "
+        f"about {est / 60:.0f} min, against the gather form's full method {total:.0f} s: {est / max(total, 1e-9):.0f}x"
+    )
+
+
+if __name__ == "__main__":
+    main()
