@@ -40,11 +40,13 @@ from sssjax.lowrank import _spectra, fft_size
 from sssjax.splat import projector_light
 
 
-def _feature_fn(basis: jax.Array, h: int, w: int):
+def _feature_fn(basis: jax.Array, h: int, w: int, *, wrap_rows: bool = False):
     """``phi(weights (H, W, C), mask) -> (R', C, H, W)``: the basis' features of one pattern's
-    weights (``B_r (*) (m w)``, centred at ``K // 2``; light off the image is dropped)."""
+    weights (``B_r (*) (m w)``, centred at ``K // 2``; light off the image is dropped).
+    ``wrap_rows``: no padding along the rows, so the first and last ``K // 2`` rows' features hold
+    light wrapped around from the other end (a band's window, whose outer rows are discarded)."""
     k = basis.shape[1]
-    shape = (fft_size(h + k), fft_size(w + k))
+    shape = (fft_size(h if wrap_rows else h + k), fft_size(w + k))
     spec = _spectra(basis, shape)  # (R', C, Hp, Wf)
 
     def phi(weights, mask):
@@ -103,9 +105,9 @@ def span(weights: jax.Array, frames: jax.Array, mask: jax.Array, *, rtol: float 
     return jnp.einsum("ej,ehwc->jhwc", v, weights), jnp.einsum("ej,ehwc->jhwc", v, frames)
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames=("crop",))
 def normal_equations(
-    basis: jax.Array, weights: jax.Array, frames: jax.Array, mask: jax.Array
+    basis: jax.Array, weights: jax.Array, frames: jax.Array, mask: jax.Array, *, crop: int = 0
 ) -> tuple[jax.Array, jax.Array]:
     """Every pixel's normal equations of the captures in the gather form,
     ``N_y = sum_e Phi_e[y] Phi_e[y]^T`` and ``q_y = sum_e Phi_e[y] E_e[y]`` per channel, one light
@@ -117,19 +119,23 @@ def normal_equations(
         correspondence (or their :func:`span`); frames: ``(E, H, W, C)`` the captures (black
         subtracted, the coefficients' units and colour basis); mask: ``(H, W)`` bool, the object.
 
-    Returns ``N (H, W, C, R', R')`` and ``q (H, W, C, R')`` (zero off ``mask``).
+      crop: the equations of rows ``[crop, H - crop)`` only (a band's window; ``crop >= K // 2``
+        needs no padding of the rows' FFTs: the features' reach stays inside the window).
+
+    Returns ``N (H', W, C, R', R')`` and ``q (H', W, C, R')`` (``H' = H - 2 crop``; zero off ``mask``).
     """
     h, w = mask.shape
     r1, c = basis.shape[0], basis.shape[-1]
-    phi = _feature_fn(basis, h, w)
-    m = mask[:, :, None].astype(frames.dtype)
+    phi = _feature_fn(basis, h, w, wrap_rows=crop >= basis.shape[1] // 2)
+    keep = slice(crop, h - crop)
+    m = mask[keep, :, None].astype(frames.dtype)
 
     def add(acc, ef):
         wt, frame = ef
-        f = jnp.transpose(phi(wt, mask), (2, 3, 1, 0)) * m[..., None]  # (H, W, C, R')
-        return (acc[0] + f[..., :, None] * f[..., None, :], acc[1] + f * frame[..., None]), None
+        f = jnp.transpose(phi(wt, mask)[:, :, keep], (2, 3, 1, 0)) * m[..., None]  # (H', W, C, R')
+        return (acc[0] + f[..., :, None] * f[..., None, :], acc[1] + f * frame[keep, ..., None]), None
 
-    init = (jnp.zeros((h, w, c, r1, r1), frames.dtype), jnp.zeros((h, w, c, r1), frames.dtype))
+    init = (jnp.zeros((h - 2 * crop, w, c, r1, r1), frames.dtype), jnp.zeros((h - 2 * crop, w, c, r1), frames.dtype))
     (n, q), _ = lax.scan(add, init, (weights, frames))
     return n, q
 
@@ -196,7 +202,7 @@ def refine_rows(
     return solve_rows(coeffs, normal, rhs, mask, **damping)
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames=("crop",))
 def relight_rows(
     rows: jax.Array,
     basis: jax.Array,
@@ -204,17 +210,22 @@ def relight_rows(
     mask: jax.Array,
     patterns: jax.Array,
     extent: jax.Array | None = None,
+    *,
+    crop: int = 0,
 ) -> jax.Array:
     """Relight ``P`` patterns ``(P, Hp, Wp, C)`` from gather kernels ``rows (H, W, R', C)``:
     ``C[y] = sum_r b_{y,r} (B_r (*) (m P(pi)))[y]`` (the light of the pixels in ``mask``, sampled
     as :func:`sssjax.splat.projector_light`: bilinear, or box pixels of ``extent``), one pattern at
-    a time. ``correspondence`` ``(H, W, 2)``. Returns ``(P, H, W, C)``."""
-    phi = _feature_fn(basis, *mask.shape)
+    a time. ``correspondence`` ``(H, W, 2)``. ``crop``: rows ``[crop, H - crop)`` only (as
+    :func:`normal_equations`). Returns ``(P, H - 2 crop, W, C)``."""
+    h = mask.shape[0]
+    phi = _feature_fn(basis, *mask.shape, wrap_rows=crop >= basis.shape[1] // 2)
     corr = jnp.where(mask[..., None], correspondence, jnp.nan)
+    keep = slice(crop, h - crop)
 
     def one(pattern):
         wt = projector_light(pattern[None], corr, extent, fill=0.0)[0]
-        return jnp.einsum("rchw,hwrc->hwc", phi(wt, mask), rows)
+        return jnp.einsum("rchw,hwrc->hwc", phi(wt, mask)[:, :, keep], rows[keep])
 
     return lax.map(one, patterns)
 
@@ -247,8 +258,9 @@ def refine_banded(
     **damping,
 ) -> np.ndarray:
     """:func:`refine_rows` of a view too large for one call, band by band of ``band_rows`` rows:
-    each band's normal equations from a window of ``K // 2`` more rows on each side (the features'
-    reach; exact, tested equal to :func:`refine_rows`), solved, written into the output. The
+    each band's features from a window of ``K // 2`` more rows on each side (the features' reach;
+    exact, tested equal to :func:`refine_rows`; the window's FFTs need no padding of the rows),
+    its normal equations on the band's rows only, solved, written into the output. The
     light frames come from ``light(lo, hi) -> (weights, frames)`` ``(E, hi - lo, W, C)`` for rows
     ``[lo, hi)`` (clipped to the image), so no ``(E, H, W, C)`` array need exist: at the paper's
     scale, 55 frames of 3000 x 3200 x 3 are 6 GB each. Every window has one shape (one compile).
@@ -264,9 +276,10 @@ def refine_banded(
         wt, fr = light(a, b)
         wt, fr = _window(np.asarray(wt), lo - a, rows, 1), _window(np.asarray(fr), lo - a, rows, 1)
         m = _window(np.asarray(mask), lo, rows, 0)
-        n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m))
-        sol = solve_rows(jnp.asarray(_window(coeffs, lo, rows, 0)), n, q, jnp.asarray(m), **damping)
-        out[r0:r1] = np.asarray(sol)[r0 - lo : r1 - lo]
+        n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
+        band = slice(halo, halo + band_rows)
+        sol = solve_rows(jnp.asarray(_window(coeffs, lo, rows, 0)[band]), n, q, jnp.asarray(m[band]), **damping)
+        out[r0:r1] = np.asarray(sol)[: r1 - r0]
         if progress is not None:
             progress(r1, h)
     return out
@@ -294,9 +307,9 @@ def relight_banded(
         ext = None if extent is None else jnp.asarray(_window(np.asarray(extent, np.float32), lo, win, 0) + 0.0)
         part = relight_rows(
             jnp.asarray(_window(rows, lo, win, 0)), basis, jnp.asarray(corr), jnp.asarray(_window(mask, lo, win, 0)),
-            patterns, ext,
+            patterns, ext, crop=halo,
         )  # fmt: skip
-        out[:, r0:r1] = np.asarray(part)[:, r0 - lo : r1 - lo]
+        out[:, r0:r1] = np.asarray(part)[:, : r1 - r0]
         if progress is not None:
             progress(r1, h)
     return out

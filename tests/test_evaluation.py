@@ -117,6 +117,31 @@ def test_fitted_views_leave_out_heldout_views_and_objects_and_explain_bad_names(
         fitted_views(views, ["soap", "orange", "leaf"])
 
 
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("refinement", "fast", r"config relight.refinement='fast': expected 'image' or 'local'"),
+        ("local_damping", 0.0, r"config relight.local_damping=0.0: expected a positive number"),
+        ("local_damping", "0.1", r"config relight.local_damping='0.1': expected a positive number"),
+        ("local_damping", float("nan"), r"config relight.local_damping=nan"),
+    ],
+)
+def test_bad_refinement_choice_is_an_error_naming_the_key(key, value, match):
+    """relight.refinement is 'image' or 'local' and relight.local_damping a positive finite number
+    (a run's config.json can hold any type); anything else is an error naming the config key.
+    The defaults are the image-wide refinement and 0.1."""
+    import ml_collections
+
+    from sssjax.config import load_config
+    from sssjax.jobs.relight import local_options
+
+    c = load_config("experiments/paper.py:smoke")
+    assert local_options(c) == {"refinement": "image", "local_damping": 0.1}
+    bad = ml_collections.ConfigDict(dict(c.to_dict(), relight=dict(c.relight.to_dict(), **{key: value})))
+    with pytest.raises(ValueError, match=match):
+        local_options(bad)
+
+
 @pytest.mark.parametrize("key", ["gain_damping", "refine_damping"])
 @pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), float("inf")])
 def test_bad_relight_damping_is_an_error_naming_the_key(key, value):

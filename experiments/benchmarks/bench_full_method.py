@@ -96,9 +96,14 @@ def main() -> None:
         return wt, wt * 0.8 + 0.01  # the band's captures (their values do not change the cost)
 
     stages: list[tuple[str, float, float]] = []
+    t_start = [time.perf_counter()]
+
+    def progress(done, total):
+        if done == total or (done // band) % max(1, total // band // 8) == 0:
+            print(f"    {done}/{total} rows, {time.perf_counter() - t_start[0]:.0f} s", flush=True)
 
     def timed(name, fn):
-        t0 = time.perf_counter()
+        t0 = t_start[0] = time.perf_counter()
         out = jax.block_until_ready(fn())
         stages.append((name, time.perf_counter() - t0, _peak_rss_gb()))
         print(f"  {name}: {stages[-1][1]:.1f} s (peak RSS {stages[-1][2]:.1f} GB)", flush=True)
@@ -118,10 +123,13 @@ def main() -> None:
     del coeffs
     rows = timed(
         f"refine: gains + shapes per pixel ({light_pats.shape[0]} rotated frames of {args.frames})",
-        lambda: gather.refine_banded(state.pop("coeffs"), basis, mask, light, band_rows=band),
+        lambda: gather.refine_banded(state.pop("coeffs"), basis, mask, light, band_rows=band, progress=progress),
     )
     gather.relight_banded(rows[:band], basis, corr[:band], mask[:band], test_pats, band_rows=band)  # compile
-    timed(f"relight {p} patterns", lambda: gather.relight_banded(rows, basis, corr, mask, test_pats, band_rows=band))
+    timed(
+        f"relight {p} patterns",
+        lambda: gather.relight_banded(rows, basis, corr, mask, test_pats, band_rows=band, progress=progress),
+    )
     total = sum(s for n, s, _ in stages)
     print(
         f"\n{h}x{w} camera, {hp}x{wp} projector, K={k}, rank {r1 - 1}+mean, {p} patterns, light frames {args.frames} "
