@@ -105,6 +105,12 @@ def span(weights: jax.Array, frames: jax.Array, mask: jax.Array, *, rtol: float 
     return jnp.einsum("ej,ehwc->jhwc", v, weights), jnp.einsum("ej,ehwc->jhwc", v, frames)
 
 
+def _pairs(r1: int) -> list[tuple[int, int]]:
+    """The upper triangle's ``(i, j)``, ``i <= j``, row by row: the packed order of
+    :func:`normal_equations`' ``N``."""
+    return [(i, j) for i in range(r1) for j in range(i, r1)]
+
+
 @functools.partial(jax.jit, static_argnames=("crop",))
 def normal_equations(
     basis: jax.Array, weights: jax.Array, frames: jax.Array, mask: jax.Array, *, crop: int = 0
@@ -112,32 +118,44 @@ def normal_equations(
     """Every pixel's normal equations of the captures in the gather form,
     ``N_y = sum_e Phi_e[y] Phi_e[y]^T`` and ``q_y = sum_e Phi_e[y] E_e[y]`` per channel, one light
     frame's features at a time (no ``(E, R', C, H, W)`` array): ``b^T N_y b - 2 q_y . b`` is
-    ``sum_e (Phi_e[y] . b - E_e[y])^2`` up to a constant.
+    ``sum_e (Phi_e[y] . b - E_e[y])^2`` up to a constant. Pixels last and ``N`` symmetric-packed
+    (its upper triangle, :func:`_pairs`' order), so every per-pixel operation here and in
+    :func:`solve_rows` is a vector operation over contiguous pixels.
 
     Args:
       basis: ``(R', K, K, C)``; weights: ``(E, H, W, C)`` the frames' patterns at each pixel's
         correspondence (or their :func:`span`); frames: ``(E, H, W, C)`` the captures (black
         subtracted, the coefficients' units and colour basis); mask: ``(H, W)`` bool, the object.
-
       crop: the equations of rows ``[crop, H - crop)`` only (a band's window; ``crop >= K // 2``
         needs no padding of the rows' FFTs: the features' reach stays inside the window).
 
-    Returns ``N (H', W, C, R', R')`` and ``q (H', W, C, R')`` (``H' = H - 2 crop``; zero off ``mask``).
+    Returns ``N (C, R'(R'+1)/2, H', W)`` and ``q (C, R', H', W)`` (``H' = H - 2 crop``; zero off
+    ``mask``).
     """
     h, w = mask.shape
     r1, c = basis.shape[0], basis.shape[-1]
     phi = _feature_fn(basis, h, w, wrap_rows=crop >= basis.shape[1] // 2)
     keep = slice(crop, h - crop)
-    m = mask[keep, :, None].astype(frames.dtype)
+    m = mask[keep].astype(frames.dtype)
+    ii, jj = (np.asarray(x) for x in zip(*_pairs(r1)))
 
     def add(acc, ef):
         wt, frame = ef
-        f = jnp.transpose(phi(wt, mask)[:, :, keep], (2, 3, 1, 0)) * m[..., None]  # (H', W, C, R')
-        return (acc[0] + f[..., :, None] * f[..., None, :], acc[1] + f * frame[keep, ..., None]), None
+        f = jnp.swapaxes(phi(wt, mask)[:, :, keep], 0, 1) * m  # (C, R', H', W)
+        e = jnp.moveaxis(frame[keep], -1, 0)[:, None]  # (C, 1, H', W)
+        return (acc[0] + f[:, ii] * f[:, jj], acc[1] + f * e), None
 
-    init = (jnp.zeros((h - 2 * crop, w, c, r1, r1), frames.dtype), jnp.zeros((h - 2 * crop, w, c, r1), frames.dtype))
+    init = (jnp.zeros((c, len(ii), h - 2 * crop, w), frames.dtype), jnp.zeros((c, r1, h - 2 * crop, w), frames.dtype))
     (n, q), _ = lax.scan(add, init, (weights, frames))
     return n, q
+
+
+def _unpack(packed: jax.Array, r1: int) -> jax.Array:
+    """The full matrices ``(H, W, C, R', R')`` of a symmetric-packed ``(C, R'(R'+1)/2, H, W)``
+    array (:func:`_pairs`), each pixel's matrix contiguous, as a batched factorisation reads it."""
+    pos = {p: t for t, p in enumerate(_pairs(r1))}
+    idx = np.array([[pos[(min(i, j), max(i, j))] for j in range(r1)] for i in range(r1)])
+    return jnp.transpose(packed[:, idx], (3, 4, 0, 1, 2))
 
 
 @functools.partial(jax.jit, static_argnames=("shapes",))
@@ -168,24 +186,25 @@ def solve_rows(
 
     Args:
       coeffs: ``(H, W, R', C)`` predicted coefficients ``a`` (the prior: ``G_y = F_y``).
-      normal, rhs: ``(H, W, C, R', R')``, ``(H, W, C, R')`` (:func:`normal_equations`).
+      normal, rhs: ``(C, R'(R'+1)/2, H, W)``, ``(C, R', H, W)`` (:func:`normal_equations`).
       mask: ``(H, W)`` bool, the object's pixels. shapes: False: the gains only.
 
     Returns ``(H, W, R', C)`` gather kernels (the prior's coefficients off ``mask``).
     """
     tiny = jnp.finfo(normal.dtype).tiny
-    sel = mask[:, :, None, None]
+    r1 = coeffs.shape[2]
+    mat = _unpack(normal, r1)  # (H, W, C, R', R')
+    q = jnp.transpose(rhs, (2, 3, 0, 1))  # (H, W, C, R')
     a = jnp.swapaxes(coeffs, -1, -2)  # (H, W, C, R')
-    na = jnp.einsum("hwcrs,hwcs->hwcr", normal, a)
+    na = jnp.einsum("hwcrs,hwcs->hwcr", mat, a)
     ana = jnp.sum(a * na, axis=-1)
-    gains = jnp.clip(1.0 + (jnp.sum(a * rhs, axis=-1) - ana) / ((1.0 + gain_damping) * ana + tiny), 0.0, 4.0)
+    gains = jnp.clip(1.0 + (jnp.sum(a * q, axis=-1) - ana) / ((1.0 + gain_damping) * ana + tiny), 0.0, 4.0)
     b = a * gains[..., None]
     if shapes:
-        r1 = a.shape[-1]
-        lam = shape_damping * jnp.mean(jnp.diagonal(normal, axis1=-2, axis2=-1), axis=-1) + tiny  # (H, W, C)
-        chol = jnp.linalg.cholesky(normal + lam[..., None, None] * jnp.eye(r1, dtype=normal.dtype))
-        b = b + jax.scipy.linalg.cho_solve((chol, True), (rhs - na * gains[..., None])[..., None])[..., 0]
-    return jnp.where(sel, jnp.swapaxes(b, -1, -2), coeffs)
+        lam = shape_damping * jnp.mean(jnp.diagonal(mat, axis1=-2, axis2=-1), axis=-1) + tiny  # (H, W, C)
+        chol = jnp.linalg.cholesky(mat + lam[..., None, None] * jnp.eye(r1, dtype=mat.dtype))
+        b = b + jax.scipy.linalg.cho_solve((chol, True), (q - na * gains[..., None])[..., None])[..., 0]
+    return jnp.where(mask[:, :, None, None], jnp.swapaxes(b, -1, -2), coeffs)
 
 
 def refine_rows(

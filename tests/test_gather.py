@@ -67,8 +67,10 @@ def test_the_normal_equations_are_the_sums_over_the_frames(scene):
     b, wt, m = jnp.asarray(scene["basis"]), jnp.asarray(scene["weights"]), jnp.asarray(scene["mask"])
     n, q = gather.normal_equations(b, wt, jnp.asarray(frames), m)
     f = np.transpose(np.asarray(gather.features(b, wt, m)), (0, 3, 4, 2, 1)) * scene["mask"][None, :, :, None, None]
-    np.testing.assert_allclose(np.asarray(n), np.einsum("ehwcr,ehwcs->hwcrs", f, f), rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(q), np.einsum("ehwcr,ehwc->hwcr", f, frames), rtol=1e-4, atol=1e-5)
+    full = np.einsum("ehwcr,ehwcs->chwrs", f, f)
+    ii, jj = np.triu_indices(R1)  # the packed order: the upper triangle row by row
+    np.testing.assert_allclose(np.asarray(n), np.moveaxis(full[..., ii, jj], -1, 1), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(q), np.einsum("ehwcr,ehwc->crhw", f, frames), rtol=1e-4, atol=1e-5)
 
 
 def test_the_span_keeps_the_least_squares_and_drops_the_redundant_frames(scene):
