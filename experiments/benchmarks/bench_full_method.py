@@ -59,7 +59,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.platform:
         os.environ["JAX_PLATFORMS"] = args.platform
-    configure_host_devices(count=1)
+    configure_host_devices()  # as the CLI: one host device per core, the bands dealt to them in turn
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -70,7 +70,7 @@ def main() -> None:
     from sssjax.train import build_model
 
     dev = jax.devices()[0]
-    print(f"device: {dev.platform} ({dev.device_kind}); jax {jax.__version__}", flush=True)
+    print(f"device: {dev.platform} ({dev.device_kind}) x {len(jax.devices())}; jax {jax.__version__}", flush=True)
     h, w, hp, wp, k, r1, p = (512, 512, 256, 256, 32, 17, 8) if args.quick else (3000, 3200, 1080, 1920, 64, 17, 8)
     key = jax.random.key(0)
     spec = {"name": "dense_attention_unet", "features": (16, 32, 64), "norm": "layer", "parameterisation": "raw"}
