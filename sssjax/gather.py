@@ -282,8 +282,7 @@ def refine_banded(
     its normal equations on the band's rows only, solved, written into the output. The
     light frames come from ``light(lo, hi) -> (weights, frames)`` ``(E, hi - lo, W, C)`` for rows
     ``[lo, hi)`` (clipped to the image), so no ``(E, H, W, C)`` array need exist: at the paper's
-    scale, 55 frames of 3000 x 3200 x 3 are 6 GB each. Every window has one shape (one compile);
-    the bands are dealt to the process's devices in turn (two host devices: two cores).
+    scale, 55 frames of 3000 x 3200 x 3 are 6 GB each. Every window has one shape (one compile).
 
     Returns ``(H, W, R', C)`` float32 gather kernels.
     """
@@ -291,38 +290,18 @@ def refine_banded(
     halo = basis.shape[1] // 2
     rows = band_rows + 2 * halo
     out = np.array(coeffs, np.float32, copy=True)
-    band = slice(halo, halo + band_rows)
-
-    def one(lo, dev, basis_d):
+    for r0, r1, lo in _bands(h, band_rows, halo):
         a, b = max(lo, 0), min(lo + rows, h)
         wt, fr = light(a, b)
         wt, fr = _window(np.asarray(wt), lo - a, rows, 1), _window(np.asarray(fr), lo - a, rows, 1)
         m = _window(np.asarray(mask), lo, rows, 0)
-        wt, fr, m_d, mb, cb = jax.device_put((wt, fr, m, m[band], _window(coeffs, lo, rows, 0)[band]), dev)
-        n, q = normal_equations(basis_d, wt, fr, m_d, crop=halo)
-        return solve_rows(cb, n, q, mb, **damping)
-
-    for r0, r1, sol in _round_robin(_bands(h, band_rows, halo), one, basis):
+        n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
+        band = slice(halo, halo + band_rows)
+        sol = solve_rows(jnp.asarray(_window(coeffs, lo, rows, 0)[band]), n, q, jnp.asarray(m[band]), **damping)
         out[r0:r1] = np.asarray(sol)[: r1 - r0]
         if progress is not None:
             progress(r1, h)
     return out
-
-
-def _round_robin(bands, one, shared):
-    """``(r0, r1, result)`` of ``one(lo, device, shared on it)`` for every band, the bands dealt to
-    the process's devices in turn and dispatched before any is waited for: on a CPU the host
-    devices (:mod:`sssjax.hostdevices`) each run one band's loops on their own core. ``shared``:
-    arrays every band reads, put on each device once."""
-    devices = jax.local_devices()
-    on = [jax.device_put(shared, d) for d in devices]
-    pending = []
-    for i, (r0, r1, lo) in enumerate(bands):
-        pending.append((r0, r1, one(lo, devices[i % len(devices)], on[i % len(devices)])))
-        if len(pending) == len(devices):
-            yield from pending
-            pending = []
-    yield from pending
 
 
 def relight_banded(
@@ -342,14 +321,13 @@ def relight_banded(
     halo = basis.shape[1] // 2
     win = band_rows + 2 * halo
     out = np.zeros((patterns.shape[0], h, w, patterns.shape[-1]), np.float32)
-
-    def one(lo, dev, shared):
+    for r0, r1, lo in _bands(h, band_rows, halo):
         corr = _window(np.asarray(correspondence, np.float32), lo, win, 0)
-        ext = None if extent is None else _window(np.asarray(extent, np.float32), lo, win, 0)
-        args = jax.device_put((_window(rows, lo, win, 0), corr, _window(mask, lo, win, 0), ext), dev)
-        return relight_rows(args[0], shared[0], args[1], args[2], shared[1], args[3], crop=halo)
-
-    for r0, r1, part in _round_robin(_bands(h, band_rows, halo), one, (basis, patterns)):
+        ext = None if extent is None else jnp.asarray(_window(np.asarray(extent, np.float32), lo, win, 0) + 0.0)
+        part = relight_rows(
+            jnp.asarray(_window(rows, lo, win, 0)), basis, jnp.asarray(corr), jnp.asarray(_window(mask, lo, win, 0)),
+            patterns, ext, crop=halo,
+        )  # fmt: skip
         out[:, r0:r1] = np.asarray(part)[:, : r1 - r0]
         if progress is not None:
             progress(r1, h)

@@ -59,7 +59,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.platform:
         os.environ["JAX_PLATFORMS"] = args.platform
-    configure_host_devices()  # as the CLI: one host device per core, the bands dealt to them in turn
+    # One device: two host devices running two bands at once stalled on XLA CPU (docs/measurements.md).
+    configure_host_devices(count=1)
     import jax
     import jax.numpy as jnp
     import numpy as np
