@@ -147,12 +147,12 @@ def main() -> None:
 
 def _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, band, total) -> None:
     """The image-wide solver's per-iteration cost at the same scale: one normal-operator
-    application (the low-rank splat and its adjoint over every frame) on a band of ``4 band``
+    application (the low-rank splat and its adjoint over every frame) on a band of ``2 band``
     rows, scaled to the view (linear in pixels), times 15 PCG iterations and the two solves."""
     from sssjax.inference import refine_coefficients_lowrank
     from sssjax.splat import projector_light
 
-    rows = 4 * band
+    rows = 2 * band
     e = int(light_pats.shape[0])
     frames = 55 if args.frames == "psp" else 7
     wt = projector_light(light_pats[:1], jnp.asarray(corr[:rows]))[0]

@@ -192,21 +192,26 @@ def local_rows(
     scale: float,
     gains: dict[str, Any],
     damping: float,
+    band_rows: int = 256,
 ) -> jax.Array:
     """The refinement in the gather form (:mod:`sssjax.gather`): each object pixel's transport row
     ``(H, W, R', C)``, the prediction ``coeffs`` as its prior, gains then shapes solved per pixel
     from the view's light captures (``gains``: :func:`gain_options`' frames, demosaic, gain
     damping and shapes; the captures are compared inside the object mask, the only pixels
     solved), the frames first rotated onto their patterns' span (:func:`sssjax.gather.span`).
-    ``damping``: the shapes' (config ``relight.local_damping``). Relight with
-    :func:`gather_relighter`."""
+    ``damping``: the shapes' (config ``relight.local_damping``). Solved band by band of
+    ``band_rows`` rows (:func:`sssjax.gather.refine_banded`: the per-pixel normal equations of a
+    full-resolution view never exist at once). Relight with :func:`gather_relighter`."""
     captures, w = gain_captures(session, view, scale=scale, frames=gains["frames"], demosaic=gains["demosaic"])
     mask = jnp.asarray(view["mask"])
     w, captures = gather.span(w, captures, mask)
-    return gather.refine_rows(
-        coeffs, basis, w, captures, mask, gain_damping=gains["gain_damping"], shape_damping=damping,
+    w, captures = np.asarray(w), np.asarray(captures)
+    rows = gather.refine_banded(
+        np.asarray(coeffs), basis, np.asarray(view["mask"]), lambda lo, hi: (w[:, lo:hi], captures[:, lo:hi]),
+        band_rows=min(band_rows, len(view["mask"])), gain_damping=gains["gain_damping"], shape_damping=damping,
         shapes=gains["shapes"],
     )  # fmt: skip
+    return jnp.asarray(rows)
 
 
 def gather_relighter(
