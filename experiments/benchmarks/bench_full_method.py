@@ -6,6 +6,7 @@ relighting 8 patterns, with the process's peak memory.
     python experiments/benchmarks/bench_full_method.py --quick       # 512 x 512, K = 32
     python experiments/benchmarks/bench_full_method.py --frames hf   # the white + 6 HF frames
     python experiments/benchmarks/bench_full_method.py --platform gpu
+    python experiments/benchmarks/bench_full_method.py --peer-only   # the image-wide solver alone
 
 The view: a 3000 x 3200 camera, a 1080 x 1920 projector, K = 64, a basis of rank 16 + mean, every
 pixel masked, the light frames the white and 54 PSP frames (9 periods x 3 steps x 2 directions,
@@ -16,10 +17,10 @@ rotated onto their span (``gather.pattern_span``: 55 -> 37), then ``gather.refin
 solves every pixel's gains and shapes, each band's frames sampled at its correspondence
 (``splat.projector_light``) and its captures made there (the captures' values do not change
 the cost; a real run reads them from the session). (3) ``gather.relight_banded`` relights 8
-patterns. Each stage after a compile run on one band. The peer in the same run: the image-wide
-solver's cost, one operator application of ``sssjax.inference.refine_coefficients_lowrank``'s
-normal equations at the same scale band, times its 15 iterations (``--peer``; it is what the
-refined U-Net's default pays).
+patterns. Each stage after a compile run on one band. The peer in the same run (``--peer``): the
+image-wide solver's cost, ``sssjax.inference.refine_coefficients_lowrank`` at 1 and 3 iterations
+on one band, scaled to the view and to its 15 iterations and the gains' solve (what the refined
+U-Net's default pays).
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ def main() -> None:
     ap.add_argument("--platform", default=None, help="cpu or gpu (default: JAX's default backend)")
     ap.add_argument("--frames", default="psp", choices=("psp", "hf"), help="psp: 55 light frames; hf: 7")
     ap.add_argument("--band-rows", type=int, default=64, help="the refinement's and relighting's band")
-    ap.add_argument("--peer", action="store_true", help="also time the image-wide solver's operator")
+    ap.add_argument("--peer", action="store_true", help="also time the image-wide solver")
+    ap.add_argument("--peer-only", action="store_true", help="time the image-wide solver alone")
     args = ap.parse_args()
     if args.platform:
         os.environ["JAX_PLATFORMS"] = args.platform
@@ -97,6 +99,9 @@ def main() -> None:
         return wt, wt * 0.8 + 0.01  # the band's captures (their values do not change the cost)
 
     stages: list[tuple[str, float, float]] = []
+    if args.peer_only:
+        _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, args.band_rows, 0.0)
+        return
     t_start = [time.perf_counter()]
 
     def progress(done, total):
@@ -146,13 +151,14 @@ def main() -> None:
 
 
 def _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, band, total) -> None:
-    """The image-wide solver's per-iteration cost at the same scale: one normal-operator
-    application (the low-rank splat and its adjoint over every frame) on a band of ``2 band``
-    rows, scaled to the view (linear in pixels), times 15 PCG iterations and the two solves."""
+    """The image-wide solver's cost at the same scale: its shape refinement at 1 and 3 PCG
+    iterations (compiled ahead, timed once each) on a band of ``band`` rows, scaled to the view
+    (linear in pixels), so one iteration and the setup follow, then 15 iterations and the gains'
+    solve of about the same cost."""
     from sssjax.inference import refine_coefficients_lowrank
     from sssjax.splat import projector_light
 
-    rows = 2 * band
+    rows = band
     e = int(light_pats.shape[0])
     frames = 55 if args.frames == "psp" else 7
     wt = projector_light(light_pats[:1], jnp.asarray(corr[:rows]))[0]
@@ -161,8 +167,8 @@ def _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, band, 
     m = jnp.asarray(mask[:rows])
     secs = {}
     for n in (1, 3):
-        run = jax.jit(lambda c, wt_, m_, n=n: refine_coefficients_lowrank(c, basis, wt_, wt_, m_, iterations=n))
-        jax.block_until_ready(run(coeffs, weights, m))
+        fn = jax.jit(lambda c, wt_, m_, n=n: refine_coefficients_lowrank(c, basis, wt_, wt_, m_, iterations=n))
+        run = fn.lower(coeffs, weights, m).compile()
         t0 = time.perf_counter()
         jax.block_until_ready(run(coeffs, weights, m))
         secs[n] = (time.perf_counter() - t0) * h / rows
@@ -171,7 +177,8 @@ def _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, band, 
     print(
         f"\npeer: image-wide PCG (sssjax.inference, the refined U-Net's default), {frames} frames ({e} rotated "
         f"are the gather form's): about {one:.0f} s per iteration at this scale; gains + shapes at 15 iterations "
-        f"about {est / 60:.0f} min, against the gather form's full method {total:.0f} s: {est / max(total, 1e-9):.0f}x"
+        f"about {est / 60:.0f} min"
+        + (f", against the gather form's full method {total:.0f} s: {est / total:.0f}x" if total else "")
     )
 
 
