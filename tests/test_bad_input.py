@@ -310,7 +310,9 @@ def test_a_tile_run_keeps_its_datasets_basis(short_run, smoke_dataset, tmp_path)
 
 def test_a_tile_run_relights_through_its_basis(short_run, full_dots_session, tmp_path):
     """`sssjax relight` of a tile run with a basis (the device-side coefficient map, then the FFT
-    operator) writes finite images of the camera's size and scores the session's capture."""
+    operator) writes finite images of the camera's size and scores the session's capture; with
+    the run's config set to relight.refinement = "local" it relights through the gather form, its
+    PSNR against the capture within 3 dB of the image-wide refinement's."""
     from sssjax.jobs.relight import run_relight
 
     from sssjax.io.session import Session
@@ -326,6 +328,15 @@ def test_a_tile_run_relights_through_its_basis(short_run, full_dots_session, tmp
     cam = json.loads((Path(full_dots_session) / "session.json").read_text())["camera"]
     assert img.shape == (cam["height"], cam["width"], 3) and np.isfinite(img).all() and img.max() > 0
     assert np.isfinite(report["patterns"][pattern.stem]["psnr"])
+    # The run's config asks for the local refinement (sssjax.gather): the same verb relights through
+    # the gather form, and scores the capture about as well as the image-wide refinement.
+    stored = json.loads((work / "config.json").read_text())
+    stored["relight"]["refinement"] = "local"
+    (work / "config.json").write_text(json.dumps(stored))
+    local = run_relight(str(work), str(full_dots_session), [str(pattern)], str(tmp_path / "out-local"))
+    img = images.read_image(tmp_path / "out-local" / f"{pattern.stem}.exr")
+    assert img.shape == (cam["height"], cam["width"], 3) and np.isfinite(img).all() and img.max() > 0
+    assert abs(local["patterns"][pattern.stem]["psnr"] - report["patterns"][pattern.stem]["psnr"]) < 3.0
 
 
 def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(
