@@ -1,12 +1,30 @@
 """What the experiment files share: the base config (:func:`sssjax.base_config.get_base_config`,
-re-exported here), the tile-model switch and the sweep runner.
+re-exported here), the tile-model switch, the sweep runner, and a trained run's folder and scored
+views for the scripts that compare methods on them.
 """
+
+from pathlib import Path
 
 import ml_collections
 
 # The base config lives in the package, so a run folder's stored config is completed from the
 # same defaults (sssjax.base_config.complete_config); experiments import it from here.
 from sssjax.base_config import FULL_FIT, VIRTUAL_RIG_FIT, get_base_config  # noqa: F401
+
+
+def run_folder(args) -> Path:
+    """The ``run=`` argument of a comparison script (``sssjax.config.parse_arg``'s dict), default
+    this checkout's ``runs/demo/run`` (what ``make demo`` trains), resolved."""
+    return Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()
+
+
+def scored_views(config, views: list[dict]) -> list[dict]:
+    """The dataset ``views`` a report scores (``config.data.split``): its validation and held-out
+    views and every view of a held-out object, in the dataset's order."""
+    split = config.data.split
+    names = set(split.validation_views) | set(split.heldout_views)
+    objects = set(split.heldout_objects)
+    return [v for v in views if v["name"] in names or v["object"] in objects]
 
 
 def use_tile_model(c: ml_collections.ConfigDict, name: str = "attention_unet") -> ml_collections.ConfigDict:

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
+
+import common
 
 
 def main(argv: list[str]) -> str:
@@ -28,14 +29,10 @@ def main(argv: list[str]) -> str:
     from sssjax.jobs.evaluate import evaluate_view
     from sssjax.jobs import relight as rl
 
-    args = parse_arg(argv[0] if argv else "")
-    run = Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()
+    run = common.run_folder(parse_arg(argv[0] if argv else ""))
     config, meta, params, predictor, step = load_run(run)
-    split = config.data.split
     ds = FootprintDataset(config.data.dataset)
-    held = set(split.validation_views) | set(split.heldout_views)
-    objects = set(split.heldout_objects)
-    views = [v for v in ds.meta["views"] if v["name"] in held or v["object"] in objects]
+    views = common.scored_views(config, ds.meta["views"])
     scale = float(meta["target_scale"])
     opts, damping = rl.gain_options(config), rl.local_options(config)["local_damping"]
     pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")

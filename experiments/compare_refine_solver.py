@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
+
+import common
 
 SOLVERS = {"reference": dict(solver="cg", iterations=60), "default": dict(solver="pcg", iterations=15)}
 
@@ -29,14 +30,10 @@ def main(argv: list[str]) -> str:
     from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, view_inputs
     from sssjax.io.run import load_run
 
-    args = parse_arg(argv[0] if argv else "")
-    run = Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()
+    run = common.run_folder(parse_arg(argv[0] if argv else ""))
     config, meta, params, predictor, step = load_run(run)
-    split = config.data.split
     ds = FootprintDataset(config.data.dataset)
-    held = set(split.validation_views) | set(split.heldout_views)
-    objects = set(split.heldout_objects)
-    views = [v for v in ds.meta["views"] if v["name"] in held or v["object"] in objects]
+    views = common.scored_views(config, ds.meta["views"])
     scale = float(meta["target_scale"])
     pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")
     lines = [

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
+
+import common
 
 
 def main(argv: list[str]) -> str:
@@ -35,20 +36,18 @@ def main(argv: list[str]) -> str:
     from sssjax.jobs.relight import gain_options, lowrank_relighter, view_inputs
 
     args = parse_arg(argv[0] if argv else "")
-    run = Path(str(args.get("run", Path(__file__).resolve().parents[1] / "runs" / "demo" / "run"))).resolve()
+    run = common.run_folder(args)
     iters = [int(v) for v in str(args.get("iterations", "10:20")).split(":")]
     config, meta = load_run_meta(run)
     ds = FootprintDataset(config.data.dataset)
-    split = config.data.split
-    scored = set(split.validation_views) | set(split.heldout_views)
-    objects = set(split.heldout_objects)
+    scored = {v["name"] for v in common.scored_views(config, ds.meta["views"])}
     scale, basis = float(meta["target_scale"]), np.asarray(ds.basis(), np.float32)
     frames = gain_options(config)["frames"]
     pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")
     dense = ds.dense()
     rows, seconds = [], {"reference": []} | {f"warm_{n}": [] for n in iters}
     for vi, v in enumerate(ds.meta["views"]):
-        if v["name"] not in scored and v["object"] not in objects:
+        if v["name"] not in scored:
             continue
         session = Session(v["session"], pipeline=pipeline)
         view = view_inputs(session)

@@ -100,7 +100,7 @@ def main() -> None:
 
     stages: list[tuple[str, float, float]] = []
     if args.peer_only:
-        _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, args.band_rows, 0.0)
+        _peer(args.frames, basis, light_pats, corr, mask, args.band_rows, 0.0)
         return
     t_start = [time.perf_counter()]
 
@@ -146,21 +146,25 @@ def main() -> None:
         print(f"| {n} | {s:.1f} | {m:.1f} |")
     print(f"| **full method** | **{total:.1f}** | {_peak_rss_gb():.1f} |")
     if args.peer:
-        _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, band, total)
+        _peer(args.frames, basis, light_pats, corr, mask, band, total)
     sys.stdout.flush()
 
 
-def _peer(args, jax, jnp, np, basis, light_pats, corr, mask, h, w, k, r1, band, total) -> None:
+def _peer(frame_set: str, basis, light_pats, corr, mask, band: int, total: float) -> None:
     """The image-wide solver's cost at the same scale: its shape refinement at 1 and 3 PCG
     iterations (compiled ahead, timed once each) on a band of ``band`` rows, scaled to the view
     (linear in pixels), so one iteration and the setup follow, then 15 iterations and the gains'
     solve of about the same cost."""
+    import jax
+    import jax.numpy as jnp
+
     from sssjax.inference import refine_coefficients_lowrank
     from sssjax.splat import projector_light
 
     rows = band
+    (h, w), r1 = mask.shape, basis.shape[0]
     e = int(light_pats.shape[0])
-    frames = 55 if args.frames == "psp" else 7
+    frames = 55 if frame_set == "psp" else 7
     wt = projector_light(light_pats[:1], jnp.asarray(corr[:rows]))[0]
     weights = jnp.broadcast_to(wt, (frames,) + wt.shape)
     coeffs = jnp.ones((rows, w, r1, 3), jnp.float32)

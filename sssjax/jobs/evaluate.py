@@ -45,6 +45,7 @@ from sssjax.jobs.decode import correspondence_preview, decode_session
 from sssjax.jobs.extract import dot_captures, extract_session, session_extent, view_light_captures
 from sssjax.jobs.relight import (
     compare_figure,
+    gain_captures,
     gain_only_options,
     gain_options,
     gather_relighter,
@@ -784,11 +785,18 @@ def _view_methods(
     # the predictor's own footprints (a tile model's K x K outputs, not their projection).
     maps: dict[str, Any] = {}
     coeffs = predictor.coefficients(params, view, scale=scale, batch=batch)
+    refined = [m for m in ("unet_refined", "unet_local") if m in methods] if coeffs is not None and relit_here else []
+    # the light captures both refinements fit, read once
+    light = (
+        gain_captures(session, view, scale=scale, frames=gains["frames"], demosaic=gains["demosaic"])
+        if refined
+        else None
+    )
     if coeffs is not None:
         maps["unet"] = coeffs
-        if "unet_refined" in methods and relit_here:
+        if "unet_refined" in refined:
             basis = jnp.asarray(predictor.basis)
-            maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
+            maps["unet_refined"] = refined_coefficients(session, view, coeffs, basis, scale=scale, light=light, **gains)
     dense_relit = {m: lowrank_relighter(a, jnp.asarray(predictor.basis), view, scale=scale) for m, a in maps.items()}
     model_fn = predictor.pixel_fn(params, view, scale=scale, coefficients=coeffs)
     preds = view_predictors(
@@ -812,9 +820,9 @@ def _view_methods(
     preds = {m: f for m, f in preds.items() if m in methods}
     image_methods = {m: f for m, f in view_image_methods(session, view).items() if m in methods}
     image_methods.update({m: f for m, f in dense_relit.items() if m in methods})
-    if "unet_local" in methods and coeffs is not None and relit_here:
+    if "unet_local" in refined:
         basis = jnp.asarray(predictor.basis)
-        rows = local_rows(session, view, coeffs, basis, scale=scale, gains=gains, damping=local_damping)
+        rows = local_rows(session, view, coeffs, basis, scale=scale, gains=gains, damping=local_damping, light=light)
         image_methods["unet_local"] = gather_relighter(rows, basis, view, scale=scale)
     if "span" in methods and relit_here:
         image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))

@@ -57,12 +57,7 @@ def gain_options(config) -> dict[str, Any]:
     residual_region(rc.gain_residual, None, key=GAIN_RESIDUAL_KEY)
     if not isinstance(rc.refine_shapes, bool):
         raise ValueError(f"config relight.refine_shapes={rc.refine_shapes!r}: expected true or false")
-    damp = {}
-    for key in ("gain_damping", "refine_damping"):
-        v = rc[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and np.isfinite(v)):
-            raise ValueError(f"config relight.{key}={v!r}: expected a positive number")
-        damp[key] = float(v)
+    damp = {key: _positive_number(rc, key) for key in ("gain_damping", "refine_damping")}
     return {"frames": frames, "residual": rc.gain_residual, "shapes": rc.refine_shapes, "demosaic": demosaic, **damp}
 
 
@@ -109,6 +104,7 @@ def refined_coefficients(
     refine_damping: float = 0.03,
     solver: str = "pcg",
     iterations: int = 15,
+    light: tuple[jax.Array, jax.Array] | None = None,
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
@@ -121,9 +117,10 @@ def refined_coefficients(
     (:func:`sssjax.jobs.extract.view_light_captures`). ``gain_damping`` / ``refine_damping``
     (config ``relight.gain_damping`` / ``relight.refine_damping``): the two solves' Tikhonov weights
     relative to their normal equations' diagonals. ``solver`` / ``iterations``: both solves'
-    (``"pcg"``, 15, the default; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement")."""
+    (``"pcg"``, 15, the default; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement").
+    ``light``: the view's :func:`gain_captures` of these options where they were read already."""
 
-    captures, w = gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
+    captures, w = light or gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     mask = jnp.asarray(view["mask"])
     gains = energy_gains_lowrank(
         coeffs,
@@ -155,6 +152,12 @@ def lowrank_relighter(
     corr = jnp.asarray(view["correspondence"], jnp.float32)
     mask = jnp.asarray(view["mask"])
     extent = view_extent(view)
+    return _chunked(lambda part: relight_planar(planar, basis, corr, mask, part, extent), chunk=chunk, scale=scale)
+
+
+def _chunked(relight_chunk: Callable[[jax.Array], jax.Array], *, chunk: int, scale: float):
+    """``relight_fn(patterns (P, Hp, Wp, 3)) -> (P, H, W, 3) / scale`` from ``relight_chunk`` of
+    exactly ``chunk`` patterns a call (the last chunk zero-padded: one compiled shape)."""
 
     def relight_fn(patterns):
         pats = np.asarray(patterns, np.float32)
@@ -164,7 +167,7 @@ def lowrank_relighter(
             n = len(part)
             if n < chunk:
                 part = np.concatenate([part, np.zeros((chunk - n,) + part.shape[1:], np.float32)])
-            out.append(np.asarray(relight_planar(planar, basis, corr, mask, jnp.asarray(part), extent))[:n])
+            out.append(np.asarray(relight_chunk(jnp.asarray(part)))[:n])
         return np.concatenate(out) / scale
 
     return relight_fn
@@ -177,10 +180,16 @@ def local_options(config) -> dict[str, Any]:
     rc = config.relight
     if rc.refinement not in ("image", "local"):
         raise ValueError(f"config relight.refinement={rc.refinement!r}: expected 'image' or 'local'")
-    v = rc.local_damping
+    return {"refinement": rc.refinement, "local_damping": _positive_number(rc, "local_damping")}
+
+
+def _positive_number(rc, key: str) -> float:
+    """``config.relight[key]`` as a float, or an error naming the key unless it is a positive
+    finite number (a run's ``config.json`` can hold any type)."""
+    v = rc[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and np.isfinite(v)):
-        raise ValueError(f"config relight.local_damping={v!r}: expected a positive number")
-    return {"refinement": rc.refinement, "local_damping": float(v)}
+        raise ValueError(f"config relight.{key}={v!r}: expected a positive number")
+    return float(v)
 
 
 def local_rows(
@@ -193,6 +202,7 @@ def local_rows(
     gains: dict[str, Any],
     damping: float,
     band_rows: int = 256,
+    light: tuple[jax.Array, jax.Array] | None = None,
 ) -> jax.Array:
     """The refinement in the gather form (:mod:`sssjax.gather`): each object pixel's transport row
     ``(H, W, R', C)``, the prediction ``coeffs`` as its prior, gains then shapes solved per pixel
@@ -201,8 +211,9 @@ def local_rows(
     solved), the frames first rotated onto their patterns' span (:func:`sssjax.gather.span`).
     ``damping``: the shapes' (config ``relight.local_damping``). Solved band by band of
     ``band_rows`` rows (:func:`sssjax.gather.refine_banded`: the per-pixel normal equations of a
-    full-resolution view never exist at once). Relight with :func:`gather_relighter`."""
-    captures, w = gain_captures(session, view, scale=scale, frames=gains["frames"], demosaic=gains["demosaic"])
+    full-resolution view never exist at once). Relight with :func:`gather_relighter`. ``light``:
+    the view's :func:`gain_captures` of these options where they were read already."""
+    captures, w = light or gain_captures(session, view, scale=scale, frames=gains["frames"], demosaic=gains["demosaic"])
     mask = jnp.asarray(view["mask"])
     w, captures = gather.span(w, captures, mask)
     w, captures = np.asarray(w), np.asarray(captures)
@@ -223,19 +234,7 @@ def gather_relighter(
     corr = jnp.asarray(view["correspondence"], jnp.float32)
     mask = jnp.asarray(view["mask"])
     extent = view_extent(view)
-
-    def relight_fn(patterns):
-        pats = np.asarray(patterns, np.float32)
-        out = []
-        for s in range(0, len(pats), chunk):
-            part = pats[s : s + chunk]
-            n = len(part)
-            if n < chunk:
-                part = np.concatenate([part, np.zeros((chunk - n,) + part.shape[1:], np.float32)])
-            out.append(np.asarray(gather.relight_rows(rows, basis, corr, mask, jnp.asarray(part), extent))[:n])
-        return np.concatenate(out) / scale
-
-    return relight_fn
+    return _chunked(lambda part: gather.relight_rows(rows, basis, corr, mask, part, extent), chunk=chunk, scale=scale)
 
 
 def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> dict[str, Any]:
