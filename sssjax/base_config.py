@@ -138,7 +138,18 @@ def _loss(smoke: bool) -> ml_collections.ConfigDict:
 
 def _optim(smoke: bool) -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
-    c.optim = ml_collections.ConfigDict(dict(name="adam", lr=2e-3 if smoke else 1e-3, clip_norm=0.0))
+    # schedule: "constant" (lr throughout) or "cosine" (linear warm-up over warmup_steps, then a
+    # cosine decay to lr * end_fraction at the run's last step; sssjax.train.learning_rate).
+    c.optim = ml_collections.ConfigDict(
+        dict(
+            name="adam",
+            lr=2e-3 if smoke else 1e-3,
+            clip_norm=0.0,
+            schedule="constant",
+            warmup_steps=0,
+            end_fraction=0.05,
+        )
+    )
     return c.optim
 
 
@@ -146,7 +157,9 @@ def _train(smoke: bool) -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.train = ml_collections.ConfigDict()
     c.train.seed = 0
-    c.train.steps = 60 if smoke else 2000
+    # 500: chosen on the demo's validation view among 250-2000 steps, constant or cosine learning
+    # rates, crops and widths (docs/measurements.md, "The training recipe")
+    c.train.steps = 60 if smoke else 500
     c.train.epochs = 0  # > 0: train this many epochs of the tile dataset instead of `steps`
     c.train.log_every = 10 if smoke else 50
     c.train.eval_every = 30 if smoke else 500

@@ -96,12 +96,32 @@ def make_predict(model, parameterisation: str, *, max_log2: float = 1.0, basis: 
     return predict
 
 
-def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation:
-    """optax optimiser by name (``adam``, ``adamw``, ``sgd``) with an optional grad-norm clip."""
-    name, lr, clip = optim_cfg["name"], float(optim_cfg["lr"]), optim_cfg["clip_norm"]
+SCHEDULES = ("constant", "cosine")
+
+
+def learning_rate(optim_cfg: Mapping[str, Any], steps: int | None = None) -> float | optax.Schedule:
+    """The learning rate of ``optim_cfg``: ``lr`` itself (``schedule = "constant"``, the default) or
+    (``"cosine"``) a linear warm-up from 0 over ``warmup_steps`` then a cosine decay to
+    ``lr * end_fraction`` at ``steps``, the run's length (Loshchilov & Hutter 2017)."""
+    lr, schedule = float(optim_cfg["lr"]), str(optim_cfg.get("schedule", "constant"))
+    if schedule not in SCHEDULES:
+        raise ValueError(f"optim.schedule={schedule!r}: expected one of {', '.join(SCHEDULES)}")
+    if schedule == "constant":
+        return lr
+    warmup = int(optim_cfg.get("warmup_steps", 0))
+    if steps is None or steps <= warmup:
+        raise ValueError(f"optim.schedule='cosine': the run's {steps} steps must exceed optim.warmup_steps={warmup}")
+    end = lr * float(optim_cfg.get("end_fraction", 0.05))
+    return optax.warmup_cosine_decay_schedule(0.0, lr, max(warmup, 1), steps, end_value=end)
+
+
+def make_optimizer(optim_cfg: Mapping[str, Any], steps: int | None = None) -> optax.GradientTransformation:
+    """optax optimiser by name (``adam``, ``adamw``, ``sgd``) at :func:`learning_rate` (``steps``:
+    the run's length, which a schedule needs) with an optional grad-norm clip."""
+    name, clip = optim_cfg["name"], optim_cfg["clip_norm"]
     if not hasattr(optax, name):
         raise ValueError(f"optim.name {name!r} is not an optax optimiser")
-    opt = getattr(optax, name)(lr)
+    opt = getattr(optax, name)(learning_rate(optim_cfg, steps))
     return optax.chain(optax.clip_by_global_norm(clip), opt) if clip else opt
 
 
@@ -312,6 +332,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         ("train.ckpt_every", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
         ("data.batch_size", lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
         ("optim.lr", lambda v: isinstance(v, (int, float)) and math.isfinite(v) and v > 0, "a number > 0"),
+        ("optim.schedule", lambda v: v in SCHEDULES, f"one of {', '.join(SCHEDULES)}"),
+        ("optim.warmup_steps", lambda v: isinstance(v, int) and v >= 0, "an integer >= 0"),
+        ("optim.end_fraction", lambda v: isinstance(v, (int, float)) and 0 <= v <= 1, "in [0, 1]"),
         ("data.split.test_fraction", lambda v: isinstance(v, (int, float)) and 0 <= v < 1, "in [0, 1)"),
     ]
     for path, ok, what in checks:

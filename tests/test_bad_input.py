@@ -308,6 +308,7 @@ def test_a_tile_run_keeps_its_datasets_basis(short_run, smoke_dataset, tmp_path)
         for_run(bare, dense)
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_a_tile_run_relights_through_its_basis(short_run, full_dots_session, tmp_path):
     """`sssjax relight` of a tile run with a basis (the device-side coefficient map, then the FFT
     operator) writes finite images of the camera's size and scores the session's capture; with
@@ -394,9 +395,10 @@ def test_simulate_refuses_to_resume_into_another_object(tmp_path, monkeypatch, c
 
 
 def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_path, smoke_dataset):
-    """`paper.py:smoke,step=4` (a typo) names the unused argument; steps 0 or -1 and a negative lr
-    name the config key; a config file with a syntax error names the file and line, one whose
-    get_config raises any exception names the file (no traceback)."""
+    """`paper.py:smoke,step=4` (a typo) names the unused argument; steps 0 or -1, a negative lr, an
+    unknown learning-rate schedule and a negative warm-up name the config key; a config file with
+    a syntax error names the file and line, one whose get_config raises any exception names the
+    file (no traceback)."""
     from sssjax.config import load_config
     from sssjax.train import validate_config
 
@@ -407,6 +409,8 @@ def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_p
         ("train__steps", 0, r"train\.steps=0: expected an integer >= 1"),
         ("optim__lr", -1e-3, r"optim\.lr=-0\.001"),
         ("train__log_every", 0, r"train\.log_every=0"),
+        ("optim__schedule", "linear", r"optim\.schedule='linear': expected one of constant, cosine"),
+        ("optim__warmup_steps", -5, r"optim\.warmup_steps=-5: expected an integer >= 0"),
     ):
         with pytest.raises(ValueError, match=pat):
             validate_config(smoke_train_config(smoke_dataset, **{key: val}))
@@ -718,6 +722,7 @@ def test_relight_into_the_session_folder_is_refused_and_keeps_its_frames(
         refuse_output_in_session(s / "gt" / "run", "--workdir")
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_relight_never_overwrites_a_file_it_did_not_write(monkeypatch, capsys, short_run, full_dots_session, tmp_path):
     """A file of the relit images' names that an earlier relight did not write (listed in its
     relight.json) is refused, naming the file, and kept; a folder a relight wrote is relit again."""
@@ -775,6 +780,7 @@ def test_decode_with_a_bad_min_modulation_names_it_before_decoding(
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_extract_without_colour_flats_warns_that_unmixing_is_off(full_dots_session, tmp_path, capsys):
     """A session without the R/G/B calibration frames cannot have its cross-talk undone although
     ``target_fit.unmix`` is true: the fit says so on stderr, naming the session (it used to turn

@@ -65,6 +65,23 @@ def test_evaluate_without_checkpoint_explains(tmp_path, demo):
         run_evaluate(tmp_path / "nothing", tmp_path / "eval", progress=False)
 
 
+def test_evaluate_scores_only_the_views_asked_for(tmp_path, demo):
+    """``run_evaluate(views=[...], oracle=False)`` relights only the named view and fits no oracle;
+    a view name the dataset lacks is an error naming it and the dataset's views, and writes
+    nothing."""
+    out, _ = demo
+    from sssjax.jobs.evaluate import run_evaluate
+
+    with pytest.raises(ValueError, match=r"views=\['nope/front'\]: not views of the dataset .*soap/back"):
+        run_evaluate(out / "run", tmp_path / "bad", views=["nope/front"], progress=False)
+    assert not (tmp_path / "bad").exists()
+    res = run_evaluate(
+        out / "run", tmp_path / "one", methods=("unet",), views=["soap/back"], oracle=False, progress=False
+    )
+    assert set(res["relit"]) == {"soap/back"} and set(res["footprints"]) == {"soap/back"}
+    assert "oracle" not in res["relit"]["soap/back"] and "unet" in res["relit"]["soap/back"]
+
+
 def test_session_without_pattern_captures_explains(tmp_path, demo):
     """Relighting evaluation on a session with neither relight nor calibration captures, with no
     test pattern, or with nothing to fit the colour matrix on, names the session and what it lacks."""

@@ -211,6 +211,7 @@ def test_dense_training_beats_mean_footprint(tmp_path, smoke_dataset) -> None:
     assert got[:-1].sum() > 0
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_lowrank_relight_and_gains_equal_the_splat_path() -> None:
     """For a coefficient map whose footprints are non-negative (a non-negative basis, positive
     coefficients), the dense run's relighting operator (FFT convolutions of the map) equals

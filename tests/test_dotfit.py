@@ -375,6 +375,7 @@ def test_view_light_captures_demosaic_again_by_constant_hue(full_dots_session, r
         fit_consistent(s, {}, np.zeros((1, 16, 16, 3)), k=16, config=dotfit.TargetFitConfig(light_demosaic="hue"))
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_background_pixels_get_delta_footprints_and_leave_the_object_its_light(ideal_view, ideal_system):
     """With ``background`` set (the lit pixels outside the object), those pixels' fitted
     footprints are exactly their centre impulse times an energy, the neighbour term never couples
@@ -481,6 +482,7 @@ def test_energy_gains_compared_inside_the_object_ignore_the_backgrounds_light(id
     assert _psnr(got["obj"], ref, obj) > _psnr(got["all"], ref, obj), {n: _psnr(x, ref, obj) for n, x in got.items()}
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_shape_refinement_recovers_footprints_from_the_views_psp_captures(ideal_view):
     """Coefficients of the right energy but the wrong shape (the principal components' share
     perturbed by 30 % noise, as a network's prediction), refined from the view's white and PSP
@@ -528,6 +530,7 @@ def test_shape_refinement_recovers_footprints_from_the_views_psp_captures(ideal_
     np.testing.assert_allclose(same[obj], truth[obj], atol=1e-4 * np.abs(truth).max())
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_the_preconditioned_solvers_agree_with_sixty_plain_cg_iterations(ideal_view):
     """The default solvers (``solver="pcg"``, 15 iterations: Jacobi for the energy gains, the
     fringes' stationary part for the shape refinement) land within 0.1 dB of the reference (plain
@@ -605,6 +608,7 @@ def test_redemosaic_frames_keep_the_samples_and_recover_a_rendered_image():
         dotfit.redemosaic_frames(frames, truth[:1], cfa="RGGB")
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_redemosaiced_fit_undoes_part_of_the_demosaics_error(ideal_view, ideal_system):
     """On an ideal view's dot frames seen through an RGGB sensor and demosaiced (Malvar), the fit
     with the frames demosaiced again around its render reproduces the true (unmosaiced) dot frames

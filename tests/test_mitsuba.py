@@ -27,6 +27,7 @@ def session(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_decoded_correspondence_matches_the_renderers_first_hits(session, tmp_path):
     """Decoding the rendered PSP frames gives the correspondence that ``gt/`` computes from the
     renderer's own camera rays projected into the projector (no bias above 0.05 projector px,

@@ -405,6 +405,7 @@ def test_constant_hue_matches_brute_force_loops(images: dict[str, np.ndarray]) -
         np.testing.assert_allclose(ours, _constant_hue_loops(mosaic, cfa, 0.05), atol=2e-5)
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_constant_hue_holds_on_a_rim_where_malvar_is_biased() -> None:
     """On a soft rim under flat light like the virtual rig's (the object's intensity rising 3x
     over about two pixels from a lit background, the colour ratios constant), the constant-hue

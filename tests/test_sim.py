@@ -51,6 +51,7 @@ def test_ground_truth_footprints_conserve_energy(rgb_session):
     assert np.all(f[~gt["lit"]] == 0)
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_silhouette_cuts_the_subsurface_light_outside_the_object():
     """With ``SimConfig.silhouette``, no object pixel's light lands 3 px or more outside the
     object (6 % of it does without), no footprint gains light, and the table's footprints are

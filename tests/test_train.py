@@ -222,3 +222,35 @@ def test_configure_compile_cache_respects_the_user(tmp_path) -> None:
     assert all(r.returncode == 0 for r in runs), runs[-1].stderr[-2000:]
     assert "HITS 0" in runs[0].stdout and "HITS 0" not in runs[1].stdout, (runs[0].stdout, runs[1].stdout)
     assert any((tmp_path / "shared").iterdir())
+
+
+def test_cosine_schedule_warms_up_then_decays_to_its_end_fraction() -> None:
+    """The cosine learning rate rises linearly from 0 to ``lr`` over the warm-up, then follows
+    ``lr_end + (lr - lr_end) (1 + cos(pi (t - w) / (T - w))) / 2`` (Loshchilov & Hutter 2017) down to
+    ``lr * end_fraction`` at the run's last step; the constant schedule is ``lr`` itself; a run no
+    longer than its warm-up is an error naming the key."""
+    from sssjax.train import learning_rate
+
+    cfg = dict(lr=1e-3, schedule="cosine", warmup_steps=10, end_fraction=0.05)
+    lr = learning_rate(cfg, steps=110)
+    t = np.arange(0, 111)
+    expected = np.where(
+        t < 10, 1e-3 * t / 10, 5e-5 + (1e-3 - 5e-5) * 0.5 * (1 + np.cos(np.pi * np.clip(t - 10, 0, 100) / 100))
+    )
+    np.testing.assert_allclose([float(lr(s)) for s in t], expected, rtol=1e-5, atol=1e-9)
+    assert learning_rate(dict(lr=1e-3), steps=None) == 1e-3
+    with pytest.raises(ValueError, match=r"optim\.warmup_steps=10"):
+        learning_rate(cfg, steps=10)
+
+
+@pytest.mark.slow
+def test_a_cosine_run_trains_and_restores(tmp_path, smoke_dataset):
+    """A run trained with the cosine schedule restores from its checkpoint (the optimiser state's
+    structure does not depend on the run's length) and its predictor is the trained one."""
+    from sssjax.io.run import load_run
+
+    c = smoke_train_config(smoke_dataset, train__steps=6, train__ckpt_every=6, train__eval_every=1000)
+    c.optim.schedule, c.optim.warmup_steps = "cosine", 2
+    train_and_evaluate(c, tmp_path / "run", progress=False)
+    config, _, params, _, step = load_run(tmp_path / "run")
+    assert step == 6 and config.optim.schedule == "cosine" and params is not None

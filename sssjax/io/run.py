@@ -142,11 +142,11 @@ def restore_params(
     # The checkpoint's structure, shapes and dtypes only: traced, never compiled or run (compiling
     # the model's init costs seconds per process, and its values would be overwritten anyway).
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    # (a schedule's length is not part of the optimiser's state, so any valid one gives its structure)
+    optimizer = make_optimizer(optim_cfg, int(optim_cfg.get("warmup_steps", 0)) + 1)
     template = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
-        jax.eval_shape(
-            lambda: create_state(jax.random.key(0), model, make_optimizer(optim_cfg), k=k, in_channels=in_channels)
-        ),
+        jax.eval_shape(lambda: create_state(jax.random.key(0), model, optimizer, k=k, in_channels=in_channels)),
     )
     state = mngr.restore(step, args=ocp.args.StandardRestore(template))
     return state.params, step

@@ -29,7 +29,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -667,8 +667,12 @@ def run_evaluate(
     max_tiles: int = 4096,
     methods: tuple[str, ...] = METHODS,
     progress: bool = True,
+    views: Sequence[str] | None = None,
+    oracle: bool = True,
 ) -> dict[str, Any]:
-    """The evaluate verb: see the module docstring."""
+    """The evaluate verb: see the module docstring. ``views``: the names of the views to evaluate
+    (default every view of the dataset); ``oracle``: fit the oracle ceiling on the scored views
+    (the costliest reference; an ablation that compares methods on a validation view skips it)."""
     from tqdm import tqdm
 
     run_dir, out = Path(run_dir), Path(out)
@@ -676,6 +680,10 @@ def run_evaluate(
     claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report, record=False)
     config, meta, params, predictor, step = load_run(run_dir)
     ds = FootprintDataset(config.data.dataset)
+    known = [v["name"] for v in ds.meta["views"]]
+    unknown = sorted(set(views or ()) - set(known))
+    if unknown:
+        raise ValueError(f"views={unknown}: not views of the dataset {ds.root} (it has {', '.join(known)})")
     k, scale = ds.k, float(meta["target_scale"])
     split_cfg = SplitConfig(
         **{kk: (tuple(v) if isinstance(v, (list, tuple)) else v) for kk, v in config.data.split.to_dict().items()}
@@ -699,6 +707,8 @@ def run_evaluate(
     run_basis = np.load(basis_file) if basis_file.is_file() else None
     for vi, v in enumerate(tqdm(ds.meta["views"], desc="evaluate", unit="view", disable=not progress)):
         name = v["name"]
+        if views is not None and name not in views:
+            continue
         session = Session(v["session"], pipeline=pipeline)
         idx_v = np.flatnonzero(view_ids == vi)
         result["roles"][name] = role = _view_role(name, labels[idx_v], validation)
@@ -713,6 +723,7 @@ def run_evaluate(
             mean_tile=mean_tile,
             relit_here=relit_here,
             scored=relit_here and role != "train",
+            oracle=oracle,
             run_basis=run_basis,
             methods=methods,
             gains=gains,
@@ -771,13 +782,14 @@ def _view_methods(
     gains: dict[str, Any],
     batch: int,
     local_damping: float = 0.1,
+    oracle: bool = True,
 ) -> tuple[dict[str, Callable], dict[str, Callable], dict[str, Callable]]:
     """The methods :func:`run_evaluate` scores on one view: ``(per-pixel footprint predictors,
     whole-image relighters, the relighters of coefficient maps)``. ``model``: the run's
     ``(predictor, params)``; ``rows``: the view's dataset targets and coords; ``relit_here``: the
     view is relit (the refinement and the span baseline are built); ``scored``: a validation or
-    test view (the oracle ceiling is fitted). ``local_damping``: the gather form's shape damping
-    (``unet_local``, :func:`sssjax.jobs.relight.local_rows`)."""
+    test view (the oracle ceiling is fitted, unless ``oracle`` is false). ``local_damping``: the
+    gather form's shape damping (``unet_local``, :func:`sssjax.jobs.relight.local_rows`)."""
     predictor, params = model
     k, scale = ds.k, float(ds.meta["target_scale"])
     # The predictor's coefficient map (and its refined copy) is read per pixel for the footprint
@@ -826,11 +838,11 @@ def _view_methods(
         image_methods["unet_local"] = gather_relighter(rows, basis, view, scale=scale)
     if "span" in methods and relit_here:
         image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))
-    if scored and run_basis is not None and "target_fit" in ds.meta:
-        oracle = oracle_coefficients(session, run_basis, ds.meta["target_fit"], k=k, light_frames=gains["frames"])
-        if oracle is not None:
+    if oracle and scored and run_basis is not None and "target_fit" in ds.meta:
+        fitted = oracle_coefficients(session, run_basis, ds.meta["target_fit"], k=k, light_frames=gains["frames"])
+        if fitted is not None:
             image_methods["oracle"] = lowrank_relighter(
-                jnp.asarray(oracle * scale), jnp.asarray(run_basis), view, scale=scale
+                jnp.asarray(fitted * scale), jnp.asarray(run_basis), view, scale=scale
             )
     return preds, image_methods, dense_relit
 

@@ -144,9 +144,16 @@ def train_and_evaluate(
     batch_sharding, replicated = _shardings(training.batch_size)
     if predictor.basis is not None:  # relight and evaluate read it (a tile run's footprints are relit through it)
         run.write_basis(predictor.basis)
+    steps = int(config.train.steps)
+    if config.train.epochs:
+        steps = int(config.train.epochs) * max(1, len(train_idx) // training.batch_size)
     init_key, train_key = jax.random.split(jax.random.key(int(config.train.seed)))
     state = tr.create_state(
-        init_key, predictor.model, tr.make_optimizer(config.optim), k=ds.k, in_channels=int(ds.meta["in_channels"])
+        init_key,
+        predictor.model,
+        tr.make_optimizer(config.optim, steps),
+        k=ds.k,
+        in_channels=int(ds.meta["in_channels"]),
     )
     state = training.start(state)
     run.write_config(config)
@@ -162,9 +169,6 @@ def train_and_evaluate(
         extra_terms = config_terms(config, ds.meta, predictor)
     step_fn = tr.make_train_step(predictor, config.loss, extra_terms, footprint_term=training.footprint_term)
     train_step = jax.jit(step_fn, donate_argnums=0)
-    steps = int(config.train.steps)
-    if config.train.epochs:
-        steps = int(config.train.epochs) * max(1, len(train_idx) // training.batch_size)
     evaluate = training.evaluator(
         eval_splits, jax.jit(tr.make_eval_step(predictor)), batch_sharding, int(config.eval.max_samples)
     )
