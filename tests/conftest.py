@@ -27,6 +27,26 @@ SMOKE_SHIFTS = [(0, 0), (0, 6), (6, 0), (6, 6)]
 CHILD_TIMEOUT = float(os.environ.get("SSSJAX_TEST_CHILD_TIMEOUT", "1800"))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _xla_optimizations(request):
+    """A compile-bound test file (module attribute ``XLA_UNOPTIMIZED = True``) compiles with most
+    of XLA's optimizations off (``jax_disable_most_optimizations``): alone in one process,
+    test_models.py took 86 s instead of 164 s, and test_dense.py 79 s (163 s in the 2-worker
+    suite). Execution-bound files keep them: two of the dot fit's solver tests took 265 s instead
+    of 143 s without them, and test_relit_loss.py got slower and its finite-difference gradient
+    check met a NaN. Every session fixture is built before this one, so with them too."""
+    if not getattr(request.module, "XLA_UNOPTIMIZED", False):
+        yield
+        return
+    import jax
+
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", False)
+
+
 @pytest.fixture(scope="session")
 def rgb_session(tmp_path_factory):
     """A noiseless RGB smoke session of the soap (front) with four dot shifts."""

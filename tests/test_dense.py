@@ -15,6 +15,9 @@ from sssjax.models import dense as dense_lib, get_model
 from sssjax.jobs.train import mean_footprint_baseline, train_and_evaluate
 from sssjax.io.dataset import DenseData
 
+# compile-bound: built with most XLA optimizations off (tests/conftest.py, _xla_optimizations)
+XLA_UNOPTIMIZED = True
+
 R, C, K = 5, 3, 8
 
 

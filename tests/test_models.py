@@ -14,6 +14,9 @@ from sssjax.models import UNet, resolve_ops
 from sssjax.models.layers import Conv3x3, GroupNorm, UpConv2x2, group_count
 from sssjax.kernels import ops as native_ops
 
+# compile-bound: built with most XLA optimizations off (tests/conftest.py, _xla_optimizations)
+XLA_UNOPTIMIZED = True
+
 FEATURES = (8, 16)
 CIN = 18
 

@@ -680,10 +680,7 @@ def run_evaluate(
     claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report, record=False)
     config, meta, params, predictor, step = load_run(run_dir)
     ds = FootprintDataset(config.data.dataset)
-    known = [v["name"] for v in ds.meta["views"]]
-    unknown = sorted(set(views or ()) - set(known))
-    if unknown:
-        raise ValueError(f"views={unknown}: not views of the dataset {ds.root} (it has {', '.join(known)})")
+    _check_views(ds, views)
     k, scale = ds.k, float(meta["target_scale"])
     split_cfg = SplitConfig(
         **{kk: (tuple(v) if isinstance(v, (list, tuple)) else v) for kk, v in config.data.split.to_dict().items()}
@@ -742,6 +739,14 @@ def run_evaluate(
         result["relit"][name] = evaluate_view(name, session, predictors=streamed, image_methods=image_methods, **kw)
         figures["relit"] += [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in result["relit"][name]["unet"]]
     return _write_outputs(out, run_dir, result, figures)
+
+
+def _check_views(ds: FootprintDataset, views: Sequence[str] | None) -> None:
+    """``views`` (names to evaluate, ``None``: every view) must be views of ``ds``."""
+    known = [v["name"] for v in ds.meta["views"]]
+    unknown = sorted(set(views or ()) - set(known))
+    if unknown:
+        raise ValueError(f"views={unknown}: not views of the dataset {ds.root} (it has {', '.join(known)})")
 
 
 def _write_outputs(out: Path, run_dir: Path, result: dict[str, Any], figures: dict[str, list[str]]) -> dict[str, Any]:
