@@ -27,6 +27,25 @@ SMOKE_SHIFTS = [(0, 0), (0, 6), (6, 0), (6, 6)]
 CHILD_TIMEOUT = float(os.environ.get("SSSJAX_TEST_CHILD_TIMEOUT", "1800"))
 
 
+def load_experiment(name: str):
+    """The module of ``experiments/NAME.py``, imported from its file (the experiments folder is no
+    package; its ``import common`` resolves while it loads)."""
+    import importlib.util
+    import sys
+
+    from sssjax.config import experiments_dir
+
+    path = experiments_dir() / f"{name}.py"
+    sys.path.insert(0, str(path.parent))
+    try:
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.pop(0)
+    return module
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _xla_optimizations(request):
     """A compile-bound test file (module attribute ``XLA_UNOPTIMIZED = True``) compiles with most

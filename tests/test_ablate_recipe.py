@@ -1,26 +1,15 @@
 """experiments/ablate_recipe.py: every recipe it trains is a valid config of the run it starts from."""
 
-import importlib.util
-import sys
-
 import pytest
+from conftest import load_experiment
 
 from sssjax.base_config import get_base_config
-from sssjax.config import experiments_dir
 from sssjax.train import validate_config
 
 
 @pytest.fixture(scope="module")
 def ablate_recipe():
-    path = experiments_dir() / "ablate_recipe.py"
-    sys.path.insert(0, str(path.parent))  # its `import common`
-    try:
-        spec = importlib.util.spec_from_file_location("ablate_recipe", path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.pop(0)
-    return module
+    return load_experiment("ablate_recipe")
 
 
 def test_every_variant_changes_only_the_keys_it_names(ablate_recipe):

@@ -1,28 +1,17 @@
 """experiments/ablate_sensor.py: a session that reads some sequences from a donor session."""
 
-import importlib.util
 import json
-import sys
 
 import numpy as np
 import pytest
-from conftest import filtered_session
+from conftest import filtered_session, load_experiment
 
-from sssjax.config import experiments_dir
 from sssjax.io.session import Session, SessionError
 
 
 @pytest.fixture(scope="module")
 def ablate_sensor():
-    path = experiments_dir() / "ablate_sensor.py"
-    sys.path.insert(0, str(path.parent))  # its `import common`
-    try:
-        spec = importlib.util.spec_from_file_location("ablate_sensor", path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.pop(0)
-    return module
+    return load_experiment("ablate_sensor")
 
 
 def test_borrowed_sequences_read_the_donor_and_the_rest_stay_own(ablate_sensor, full_dots_session, rgb_session):

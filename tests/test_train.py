@@ -137,8 +137,9 @@ def test_non_finite_loss_stops_loudly(tmp_path):
 
 
 def test_bad_training_config(tmp_path, smoke_dataset):
-    """A loss weight naming an unknown term, a batch not divisible by the devices, and a
-    missing dataset are clear errors."""
+    """A loss weight naming an unknown term, a batch not divisible by the devices, a missing
+    dataset, and a cosine warm-up as long as the run are clear errors (the last before the run
+    folder gets a config, a basis or a checkpoint)."""
     c = smoke_train_config(smoke_dataset)
     c.loss.weights.bogus = 1.0
     with pytest.raises(ValueError, match="names term 'bogus'"):
@@ -146,6 +147,11 @@ def test_bad_training_config(tmp_path, smoke_dataset):
     c = smoke_train_config(tmp_path / "nowhere")
     with pytest.raises(ValueError, match="dataset.json: missing"):
         train_and_evaluate(c, tmp_path / "b", progress=False)
+    c = smoke_train_config(smoke_dataset, train__steps=20)
+    c.optim.schedule, c.optim.warmup_steps = "cosine", 20
+    with pytest.raises(ValueError, match=r"the run's 20 steps must exceed optim\.warmup_steps=20"):
+        train_and_evaluate(c, tmp_path / "c", progress=False)
+    assert not {"config.json", "basis.npy", "checkpoints"} & {p.name for p in (tmp_path / "c").glob("*")}
 
 
 def test_data_parallel_count_divides_the_batch() -> None:

@@ -142,19 +142,14 @@ def train_and_evaluate(
     predictor = predictors.for_dataset(config, ds)
     training = predictor.training(config, ds, labels, split_cfg, train_idx)  # its data exist before anything is written
     batch_sharding, replicated = _shardings(training.batch_size)
-    if predictor.basis is not None:  # relight and evaluate read it (a tile run's footprints are relit through it)
-        run.write_basis(predictor.basis)
     steps = int(config.train.steps)
     if config.train.epochs:
         steps = int(config.train.epochs) * max(1, len(train_idx) // training.batch_size)
+    optimizer = tr.make_optimizer(config.optim, steps)  # a schedule longer than the run fails here, before any write
+    if predictor.basis is not None:  # relight and evaluate read it (a tile run's footprints are relit through it)
+        run.write_basis(predictor.basis)
     init_key, train_key = jax.random.split(jax.random.key(int(config.train.seed)))
-    state = tr.create_state(
-        init_key,
-        predictor.model,
-        tr.make_optimizer(config.optim, steps),
-        k=ds.k,
-        in_channels=int(ds.meta["in_channels"]),
-    )
+    state = tr.create_state(init_key, predictor.model, optimizer, k=ds.k, in_channels=int(ds.meta["in_channels"]))
     state = training.start(state)
     run.write_config(config)
     clear_partial_checkpoints(workdir)
