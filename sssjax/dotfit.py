@@ -20,7 +20,8 @@ corners include it deposit ``beta F_x`` into an ``L x L`` patch around the dot's
 position (``L = K + 2M``, ``M`` the pixels' spread around it), and the patches are added into
 their frames. That is the dense ``splat`` of every dot pattern, computed in about ``4 K^2``
 operations per pixel instead of ``m^2 K^2`` (the test checks it against :func:`sssjax.splat.splat`).
-The adjoint comes from ``jax.linear_transpose``. The geometry (which pixel reaches which dot,
+The adjoint is the same bookkeeping read the other way (:func:`render_dots_adjoint`: each pixel
+gathers the ``K x K`` window of the frames its corners light). The geometry (which pixel reaches which dot,
 with what weight) is bookkeeping done once on the host (:func:`dot_system`).
 """
 
@@ -250,6 +251,60 @@ def render_dots(
     return out[:, pad : pad + h, pad : pad + w]
 
 
+@functools.partial(jax.jit, static_argnames=("k",))
+def render_dots_adjoint(
+    frames: jax.Array, pixels: jax.Array, pixel_frame: jax.Array, pixel_weight: jax.Array, *, k: int
+) -> jax.Array:
+    """The transpose of :func:`render_dots`: dot frames ``(S, H, W, C)`` to footprints
+    ``(N, K, K, C)`` of the system's ``pixels (N, 2)``, ``A^T D`` with ``(A^T D)_x =
+    sum_j beta_{x,j} D_{f_{x,j}}[x - K//2 : x - K//2 + K]`` (the ``K x K`` window of each frame that
+    pixel ``x`` lights, :func:`adjoint_arrays`' per-pixel table). Only gathers: XLA CPU runs them
+    about 13x faster than the scatters ``jax.linear_transpose`` makes of :func:`render_dots`
+    (docs/measurements.md)."""
+    c = frames.shape[-1]
+    padded = jnp.pad(frames, ((0, 0), (k, k), (k, k), (0, 0)))  # windows reach K//2 outside the frame
+    ys, xs = pixels[:, 0] + (k - k // 2), pixels[:, 1] + (k - k // 2)
+
+    def window(f, y, x):
+        return lax.dynamic_slice(padded, (f, y, x, 0), (1, k, k, c))[0]
+
+    out = jnp.zeros((pixels.shape[0], k, k, c), frames.dtype)
+    for j in range(pixel_frame.shape[1]):  # static: at most 4 bilinear (9 box) corners a pixel
+        out = out + jax.vmap(window)(pixel_frame[:, j], ys, xs) * pixel_weight[:, j, None, None, None]
+    return out
+
+
+def adjoint_arrays(system: DotSystem) -> dict:
+    """The per-pixel table :func:`render_dots_adjoint` reads: ``pixels (N, 2)``, and for each pixel
+    the frames its corners light, ``pixel_frame (N, J)`` int, with their summed bilinear weights
+    ``pixel_weight (N, J)`` (zero where a pixel has fewer than ``J`` frames); ``k``. A pixel's tile
+    lands at its own position in every frame, whichever patch carries it, so pairs of one pixel
+    and frame add."""
+    n, frames = len(system.pixels), max(system.frames, 1)
+    pix = system.index[:, 1].astype(np.int64)
+    key = pix * frames + system.frame[system.index[:, 0]]
+    uniq, inv = np.unique(key, return_inverse=True)
+    wsum = np.bincount(inv.ravel(), weights=system.weight, minlength=len(uniq)) if len(uniq) else np.zeros(0)
+    upix, ufr = uniq // frames, uniq % frames
+    per = np.bincount(upix, minlength=n)
+    slot = np.arange(len(uniq)) - np.concatenate([[0], np.cumsum(per)[:-1]])[upix] if len(uniq) else upix
+    j = max(1, int(per.max()) if n else 1)
+    table_f, table_w = np.zeros((n, j), np.int32), np.zeros((n, j), np.float32)
+    table_f[upix, slot], table_w[upix, slot] = ufr, wsum
+    return dict(
+        pixels=jnp.asarray(system.pixels, jnp.int32),
+        pixel_frame=jnp.asarray(table_f),
+        pixel_weight=jnp.asarray(table_w),
+        k=system.k,
+    )
+
+
+def _pixel_table(system: DotSystem) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(pixels, pixel_frame, pixel_weight)`` of :func:`adjoint_arrays`, positionally."""
+    arr = adjoint_arrays(system)
+    return arr["pixels"], arr["pixel_frame"], arr["pixel_weight"]
+
+
 def system_arrays(system: DotSystem) -> dict:
     """The system's device arrays and static arguments for :func:`render_dots`."""
     return dict(
@@ -320,6 +375,8 @@ def _cgls(
     free,
     delta,
     pixels,
+    pixel_frame,
+    pixel_weight,
     index,
     weight,
     frame,
@@ -344,34 +401,40 @@ def _cgls(
     def effective(a):
         return free * a + (1.0 - free) * a[:, :1, :] * delta[None]
 
-    def fwd(a):
-        a = effective(a)
-        fp = basis_lib.reconstruct(a, basis)
-        frames_ = render_dots(
-            fp,
-            index,
-            weight,
-            frame,
-            origin,
-            radius=radius,
-            shape=shape,
-            frames=frames,
-            counts=counts,
-            patches=patches,
-        )
-        if sampling is not None:  # what a Bayer sensor measures of them: the mixed colour's own channel
-            frames_ = (frames_ @ mix_t) * sampling
-        out = (frames_, jnp.sqrt(smooth) * (a[pairs[:, 0]] - a[pairs[:, 1]]))
+    def footprints(a):
+        return basis_lib.reconstruct(effective(a), basis)
+
+    def sensed(frames_):  # what a Bayer sensor measures of them: the mixed colour's own channel
+        return frames_ if sampling is None else (frames_ @ mix_t) * sampling
+
+    def render(fp):
+        kw = dict(radius=radius, shape=shape, frames=frames, counts=counts, patches=patches)
+        return render_dots(fp, index, weight, frame, origin, **kw)
+
+    def priors(a):  # every term but the dot frames'
+        out = (jnp.sqrt(smooth) * (effective(a)[pairs[:, 0]] - effective(a)[pairs[:, 1]]),)
         if dense is not None:
-            out = out + (dense_scale * splat_basis(a, pixels, dense_w, basis, shape=shape),)
+            out = out + (dense_scale * splat_basis(effective(a), pixels, dense_w, basis, shape=shape),)
         if ratio is not None:
             # F_c sqrt(e_g / e_c) - F_g sqrt(e_c / e_g) for c in (r, b): one shape across channels
-            win = fp[:, lo:hi, lo:hi]
+            win = footprints(a)[:, lo:hi, lo:hi]
             q = jnp.sqrt(ratio)[:, None, None, :]  # (N, 1, 1, 2): sqrt(e_c / e_g)
             out = out + (jnp.sqrt(couple) * (win[..., 0::2] / q - win[..., 1:2] * q),)
         return out
 
-    adj = jax.linear_transpose(fwd, a0)
+    def fwd(a):
+        return (sensed(render(footprints(a))),) + priors(a)
+
+    # The adjoint: the dot operator's own (gathers, render_dots_adjoint) between the transposes of
+    # the small linear maps around it, plus the priors' transpose.
+    footprints_t = jax.linear_transpose(footprints, a0)
+    rendered = jax.eval_shape(render, jax.eval_shape(footprints, a0))
+    sensed_t = jax.linear_transpose(sensed, rendered)
+    priors_t = jax.linear_transpose(priors, a0)
+
+    def adj(r):
+        dots = render_dots_adjoint(sensed_t(r[0])[0], pixels, pixel_frame, pixel_weight, k=k)
+        return (footprints_t(dots)[0] + priors_t(tuple(r[1:]))[0],)
 
     def dot(u, v):
         return sum(jnp.vdot(x, y).real for x, y in zip(jax.tree.leaves(u), jax.tree.leaves(v)))
@@ -532,7 +595,7 @@ def fit_footprints(
     weights = tuple(jnp.float32(v * diag) for v in (damping, smoothness)) + (pairs, jnp.float32(coupling * diag), ratio)
     a, hist = _cgls(
         dot_frames, basis, a0, *weights, *sensor, *light, jnp.float32(extra_weight), jnp.asarray(free),
-        jnp.asarray(delta), jnp.asarray(system.pixels, jnp.int32), **system_arrays(system),
+        jnp.asarray(delta), *_pixel_table(system), **system_arrays(system),
         iterations=int(iterations), window=int(coupling_window),
     )  # fmt: skip
     fp = jnp.maximum(basis_lib.reconstruct(a, basis), 0.0)

@@ -74,15 +74,29 @@ def test_render_dots_with_box_pixels_equals_the_dense_splat_of_box_sampled_dots(
 
 
 @pytest.mark.slow
-def test_render_dots_adjoint_identity(ideal_system):
-    """<A f, c> == <f, A^T c> for the dot operator's transpose (what CGLS uses)."""
-    arr = dotfit.system_arrays(ideal_system)
-    n = len(ideal_system.pixels)
+@pytest.mark.parametrize("pixels", ["bilinear", "box"])
+def test_render_dots_adjoint_identity(ideal_view, ideal_system, pixels):
+    """<A f, c> == <f, A^T c> for the dot operator's transpose, and the gather form CGLS uses
+    (render_dots_adjoint: each pixel reads the windows of the frames its corners light, up to 4
+    bilinear or 9 box corners) equals jax.linear_transpose of render_dots to float32 rounding."""
+    v = ideal_view
+    system = ideal_system
+    if pixels == "box":
+        extent = splat.pixel_extent(v["corr"], v["lit"])
+        system = dotfit.dot_system(
+            v["corr"], v["lit"], projector_shape=(48, 48), spacing=M, shifts=v["shifts"], k=16, extent=extent
+        )
+    arr = dotfit.system_arrays(system)
+    n = len(system.pixels)
     f = jax.random.normal(jax.random.key(0), (n, 16, 16, 3))
-    c = jax.random.normal(jax.random.key(1), (ideal_system.frames, 64, 64, 3))
+    c = jax.random.normal(jax.random.key(1), (system.frames, 64, 64, 3))
     fwd = lambda x: dotfit.render_dots(x, **arr)  # noqa: E731
     (adj,) = jax.linear_transpose(fwd, f)(c)
     np.testing.assert_allclose(float(jnp.vdot(fwd(f), c)), float(jnp.vdot(f, adj)), rtol=1e-4)
+    table = dotfit.adjoint_arrays(system)
+    assert 2 <= table["pixel_frame"].shape[1] <= (4 if pixels == "bilinear" else 9)
+    gathered = dotfit.render_dots_adjoint(c, **table)
+    np.testing.assert_allclose(np.asarray(gathered), np.asarray(adj), atol=1e-5 * float(jnp.abs(adj).max()))
 
 
 @pytest.mark.slow
