@@ -132,9 +132,22 @@ def create_state(
     initialised from ``key`` for ``(1, k, k, in_channels)`` inputs, or ``params`` as given (a trained
     model fine-tuned: :mod:`sssjax.jobs.adapt`; ``key`` is then unused)."""
     if params is None:
-        # One compiled init instead of hundreds of op-by-op dispatches (seconds under load).
-        params = jax.jit(model.init)(key, jnp.zeros((1, k, k, in_channels), jnp.float32))["params"]
+        x = jnp.zeros((1, k, k, in_channels), jnp.float32)
+        params = _compiled_init(model, key, x)(key, x)["params"]
     return TrainState.create(apply_fn=model.apply, params=params, tx=optimizer)
+
+
+def _compiled_init(model, key: jax.Array, x: jax.Array) -> Callable:
+    """``model.init`` compiled once (not hundreds of op-by-op dispatches). On the CPU without
+    LLVM's optimizations: the init is its initialisers' threefry random bits, which XLA CPU
+    compiles in about 12 s at the default level and 3 s without, for a program that runs once
+    (docs/measurements.md; about 4 % of the values differ from the default level's, by a few ulps)."""
+    if any(isinstance(v, jax.core.Tracer) for v in (key, x)):  # under a trace (jax.eval_shape): nothing runs
+        return model.init
+    lowered = jax.jit(model.init).lower(key, x)
+    if jax.default_backend() == "cpu":
+        return lowered.compile(compiler_options={"xla_backend_optimization_level": 0})
+    return lowered.compile()
 
 
 def make_train_step(

@@ -260,3 +260,23 @@ def test_a_cosine_run_trains_and_restores(tmp_path, smoke_dataset):
     train_and_evaluate(c, tmp_path / "run", progress=False)
     config, _, params, _, step = load_run(tmp_path / "run")
     assert step == 6 and config.optim.schedule == "cosine" and params is not None
+
+
+@pytest.mark.slow
+def test_the_cpu_init_compiled_without_llvm_optimizations_draws_the_default_init():
+    """create_state compiles the model's init without LLVM's optimizations on the CPU (a compile
+    of seconds, not tens): its parameters equal jax.jit(model.init)'s to a few float32 roundings
+    (the LLVM levels contract multiply-adds differently; measured at most 3 ulps)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from sssjax.models import get_model
+    from sssjax.train import create_state
+
+    model = get_model("attention_unet", features=(4, 8), norm="group", out_channels=3)
+    state = create_state(jax.random.key(0), model, optax.adam(1e-3), k=16, in_channels=6)
+    ref = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 16, 16, 6)))["params"]
+    assert jax.tree.structure(state.params) == jax.tree.structure(ref)
+    for got, want in zip(jax.tree.leaves(state.params), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=5e-7, atol=1e-7 * float(np.abs(want).max()))
