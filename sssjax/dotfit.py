@@ -258,9 +258,9 @@ def render_dots_adjoint(
     """The transpose of :func:`render_dots`: dot frames ``(S, H, W, C)`` to footprints
     ``(N, K, K, C)`` of the system's ``pixels (N, 2)``, ``A^T D`` with ``(A^T D)_x =
     sum_j beta_{x,j} D_{f_{x,j}}[x - K//2 : x - K//2 + K]`` (the ``K x K`` window of each frame that
-    pixel ``x`` lights, :func:`adjoint_arrays`' per-pixel table). Only gathers: XLA CPU runs them
-    about 13x faster than the scatters ``jax.linear_transpose`` makes of :func:`render_dots`
-    (docs/measurements.md)."""
+    pixel ``x`` lights, :func:`adjoint_arrays`' per-pixel table). Only gathers, which XLA CPU runs
+    far faster than the scatters ``jax.linear_transpose`` makes of :func:`render_dots`
+    (docs/measurements.md, "The dot operator's adjoint by gathers")."""
     c = frames.shape[-1]
     padded = jnp.pad(frames, ((0, 0), (k, k), (k, k), (0, 0)))  # windows reach K//2 outside the frame
     ys, xs = pixels[:, 0] + (k - k // 2), pixels[:, 1] + (k - k // 2)
@@ -412,12 +412,13 @@ def _cgls(
         return render_dots(fp, index, weight, frame, origin, **kw)
 
     def priors(a):  # every term but the dot frames'
-        out = (jnp.sqrt(smooth) * (effective(a)[pairs[:, 0]] - effective(a)[pairs[:, 1]]),)
+        e = effective(a)
+        out = (jnp.sqrt(smooth) * (e[pairs[:, 0]] - e[pairs[:, 1]]),)
         if dense is not None:
-            out = out + (dense_scale * splat_basis(effective(a), pixels, dense_w, basis, shape=shape),)
+            out = out + (dense_scale * splat_basis(e, pixels, dense_w, basis, shape=shape),)
         if ratio is not None:
             # F_c sqrt(e_g / e_c) - F_g sqrt(e_c / e_g) for c in (r, b): one shape across channels
-            win = footprints(a)[:, lo:hi, lo:hi]
+            win = basis_lib.reconstruct(e, basis)[:, lo:hi, lo:hi]
             q = jnp.sqrt(ratio)[:, None, None, :]  # (N, 1, 1, 2): sqrt(e_c / e_g)
             out = out + (jnp.sqrt(couple) * (win[..., 0::2] / q - win[..., 1:2] * q),)
         return out

@@ -139,9 +139,10 @@ def create_state(
 
 def _compiled_init(model, key: jax.Array, x: jax.Array) -> Callable:
     """``model.init`` compiled once (not hundreds of op-by-op dispatches). On the CPU without
-    LLVM's optimizations: the init is its initialisers' threefry random bits, which XLA CPU
-    compiles in about 12 s at the default level and 3 s without, for a program that runs once
-    (docs/measurements.md; about 4 % of the values differ from the default level's, by a few ulps)."""
+    LLVM's optimizations: the init is its initialisers' threefry random bits, which XLA CPU is
+    slow to compile at the default level, for a program that runs once (docs/measurements.md,
+    "The model's init without LLVM's optimizations"; a few of the values differ from the default
+    level's by a few ulps)."""
     if any(isinstance(v, jax.core.Tracer) for v in (key, x)):  # under a trace (jax.eval_shape): nothing runs
         return model.init
     lowered = jax.jit(model.init).lower(key, x)
