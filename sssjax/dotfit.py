@@ -274,6 +274,36 @@ def render_dots_adjoint(
     return out
 
 
+@functools.partial(jax.jit, static_argnames=("frames", "shape"))
+def render_dots_windows(
+    footprints: jax.Array,
+    pixels: jax.Array,
+    pixel_frame: jax.Array,
+    pixel_weight: jax.Array,
+    *,
+    frames: int,
+    shape: tuple[int, int],
+) -> jax.Array:
+    """:func:`render_dots` from the per-pixel table of :func:`adjoint_arrays`: footprints
+    ``(N, K, K, C)`` of ``pixels (N, 2)`` to the dot frames ``(frames, H, W, C)``, ``D_f[x - K//2 :
+    x - K//2 + K] += beta_{x,j} F_x`` for every pixel ``x`` and table entry ``j`` with ``f =
+    pixel_frame[x, j]``. The exact transpose of :func:`render_dots_adjoint`, which is how it is
+    computed. Its only static arguments are sizes, so every view of one camera with the same
+    (padded) pixel count shares one compile, where :func:`render_dots`' per-offset pair counts are
+    static and differ per view (docs/measurements.md, "The dot fit compiled once per camera")."""
+    n, k, _, c = footprints.shape
+    j = pixel_frame.shape[1]
+    like = jax.ShapeDtypeStruct((frames,) + tuple(shape) + (c,), footprints.dtype)
+    # One scatter of all N J weighted windows, fenced off from what produces and consumes it: fused
+    # into CGLS's other terms, the same scatter ran 1.8x slower (docs/measurements.md).
+    where = jnp.repeat(pixels, j, axis=0)
+    transpose = jax.linear_transpose(
+        lambda d: render_dots_adjoint(d, where, pixel_frame.reshape(-1, 1), jnp.ones((n * j, 1), d.dtype), k=k), like
+    )
+    windows = lax.optimization_barrier(footprints)[:, None] * pixel_weight[:, :, None, None, None]
+    return lax.optimization_barrier(transpose(windows.reshape((n * j, k, k, c)))[0])
+
+
 def adjoint_arrays(system: DotSystem) -> dict:
     """The per-pixel table :func:`render_dots_adjoint` reads: ``pixels (N, 2)``, and for each pixel
     the frames its corners light, ``pixel_frame (N, J)`` int, with their summed bilinear weights
@@ -300,9 +330,13 @@ def adjoint_arrays(system: DotSystem) -> dict:
 
 
 def _pixel_table(system: DotSystem) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """``(pixels, pixel_frame, pixel_weight)`` of :func:`adjoint_arrays`, positionally."""
+    """``(pixels, pixel_frame, pixel_weight)`` of :func:`adjoint_arrays`, positionally, the entries
+    a pixel padded to 4 (bilinear corners) or 9 (box corners) with zero weights, so views share
+    the shapes."""
     arr = adjoint_arrays(system)
-    return arr["pixels"], arr["pixel_frame"], arr["pixel_weight"]
+    j = arr["pixel_frame"].shape[1]
+    pad = [(0, 0), (0, (4 if j <= 4 else 9) - j)]
+    return arr["pixels"], jnp.pad(arr["pixel_frame"], pad), jnp.pad(arr["pixel_weight"], pad)
 
 
 def system_arrays(system: DotSystem) -> dict:
@@ -356,7 +390,7 @@ def neighbour_pairs(pixels: np.ndarray) -> np.ndarray:
 # problem, Bjorck 1996, "Numerical Methods for Least Squares Problems", Algorithm 7.4.1).
 @functools.partial(
     jax.jit,
-    static_argnames=("radius", "shape", "frames", "counts", "patches", "iterations", "window"),
+    static_argnames=("shape", "frames", "iterations", "window"),
 )
 def _cgls(
     data,
@@ -374,19 +408,13 @@ def _cgls(
     dense_scale,
     free,
     delta,
+    live,
     pixels,
     pixel_frame,
     pixel_weight,
-    index,
-    weight,
-    frame,
-    origin,
     *,
-    radius,
     shape,
     frames,
-    counts,
-    patches,
     iterations,
     window,
 ):
@@ -394,12 +422,14 @@ def _cgls(
     (L: neighbour differences; ``A_dense``: the splat of the extra frames' patterns; X: the
     channel coupling of :func:`fit_footprints`). ``free (N, 1, 1)`` is 1 for a pixel with the
     whole basis and 0 for a background pixel, whose footprint is its first coefficient per channel
-    times ``delta (R', C)`` (the centre impulse's coefficients)."""
+    times ``delta (R', C)`` (the centre impulse's coefficients). ``live (N, 1, 1)`` is 0 on the
+    rows that only pad the pixel count to its bucket (:func:`_padded_count`): their coefficients
+    are held at zero, so they change no term."""
     k = basis.shape[1]
     lo, hi = (k // 2 - window // 2, k // 2 - window // 2 + window) if window else (0, k)
 
     def effective(a):
-        return free * a + (1.0 - free) * a[:, :1, :] * delta[None]
+        return live * (free * a + (1.0 - free) * a[:, :1, :] * delta[None])
 
     def footprints(a):
         return basis_lib.reconstruct(effective(a), basis)
@@ -408,8 +438,7 @@ def _cgls(
         return frames_ if sampling is None else (frames_ @ mix_t) * sampling
 
     def render(fp):
-        kw = dict(radius=radius, shape=shape, frames=frames, counts=counts, patches=patches)
-        return render_dots(fp, index, weight, frame, origin, **kw)
+        return render_dots_windows(fp, pixels, pixel_frame, pixel_weight, frames=frames, shape=shape)
 
     def priors(a):  # every term but the dot frames'
         e = effective(a)
@@ -593,14 +622,38 @@ def fit_footprints(
     ratio = _coupling_ratio(coupling, channel_energy, coupling_window, k=basis.shape[1], channels=c)
     mix_t = np.eye(c) if mixing is None else np.asarray(mixing).T
     sensor = (None, None) if sampling is None else (f32(sampling), f32(mix_t))
+    h, w = system.shape
+    nb = _padded_count(n, h * w)  # rows padded to a bucket: views of one camera share the compile
+    pairs = _pad_rows(pairs, _padded_count(len(pairs), 2 * h * w))  # (0, 0) pairs: zero terms
+    ratio = None if ratio is None else _pad_rows(ratio, nb, 1.0)
     weights = tuple(jnp.float32(v * diag) for v in (damping, smoothness)) + (pairs, jnp.float32(coupling * diag), ratio)
+    live = _pad_rows(np.ones((n, 1, 1), np.float32), nb)
+    table = [_pad_rows(np.asarray(t), nb) for t in _pixel_table(system)]
     a, hist = _cgls(
-        dot_frames, basis, a0, *weights, *sensor, *light, jnp.float32(extra_weight), jnp.asarray(free),
-        jnp.asarray(delta), *_pixel_table(system), **system_arrays(system),
-        iterations=int(iterations), window=int(coupling_window),
+        dot_frames, basis, _pad_rows(a0, nb), *weights, *sensor, *light, jnp.float32(extra_weight),
+        _pad_rows(free, nb, 1.0), jnp.asarray(delta), live, *table,
+        shape=(h, w), frames=system.frames, iterations=int(iterations), window=int(coupling_window),
     )  # fmt: skip
+    a = a[:n]
     fp = jnp.maximum(basis_lib.reconstruct(a, basis), 0.0)
     return FitResult(a, fp, hist)
+
+
+def _padded_count(n: int, cap: int) -> int:
+    """``n`` rounded up to a multiple of half the largest power of two not above it (at most
+    ``cap`` when ``n <= cap``): the row buckets of :func:`fit_footprints`, under 1.5x the rows, so
+    views of one camera with similar pixel counts share their compiled solver."""
+    if n <= 0:
+        return 0
+    step = max(1, (1 << (int(n).bit_length() - 1)) // 2)
+    return max(n, min(-(-n // step) * step, cap))
+
+
+def _pad_rows(x, rows: int, value: float = 0.0) -> jax.Array:
+    """``x`` with rows of ``value`` appended along its first axis up to ``rows``."""
+    x = jnp.asarray(x)
+    extra = rows - x.shape[0]
+    return x if extra <= 0 else jnp.pad(x, [(0, extra)] + [(0, 0)] * (x.ndim - 1), constant_values=value)
 
 
 def crosstalk_estimate(red: np.ndarray, green: np.ndarray, blue: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -810,7 +863,7 @@ def _redemosaiced_fit(fit, res, config, system, basis, kw, dot_frames, extra_fra
     shape = tuple(system.shape)
     for _ in range(int(config.redemosaic_passes)):
         fp_all = basis_lib.reconstruct(res.coeffs, b)
-        render = render_dots(fp_all, **system_arrays(system)) @ mix_t
+        render = render_dots_windows(fp_all, *_pixel_table(system), frames=system.frames, shape=shape) @ mix_t
         data = unmixed(np.asarray(redemosaic_frames(dot_frames, render, cfa=cfa, method=config.redemosaic)))
         if "extra_frames" in kw:
             er = splat_basis(res.coeffs, px, jnp.asarray(kw["extra_weights"]), b, shape=shape)

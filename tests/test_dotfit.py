@@ -78,7 +78,8 @@ def test_render_dots_with_box_pixels_equals_the_dense_splat_of_box_sampled_dots(
 def test_render_dots_adjoint_identity(ideal_view, ideal_system, pixels):
     """<A f, c> == <f, A^T c> for the dot operator's transpose, and the gather form CGLS uses
     (render_dots_adjoint: each pixel reads the windows of the frames its corners light, up to 4
-    bilinear or 9 box corners) equals jax.linear_transpose of render_dots to float32 rounding."""
+    bilinear or 9 box corners) equals jax.linear_transpose of render_dots to float32 rounding, and
+    the forward CGLS uses (render_dots_windows, from the same per-pixel table) equals render_dots."""
     v = ideal_view
     system = ideal_system
     if pixels == "box":
@@ -97,6 +98,40 @@ def test_render_dots_adjoint_identity(ideal_view, ideal_system, pixels):
     assert 2 <= table["pixel_frame"].shape[1] <= (4 if pixels == "bilinear" else 9)
     gathered = dotfit.render_dots_adjoint(c, **table)
     np.testing.assert_allclose(np.asarray(gathered), np.asarray(adj), atol=1e-5 * float(jnp.abs(adj).max()))
+    del table["k"]
+    windows = dotfit.render_dots_windows(f, **table, frames=system.frames, shape=(64, 64))
+    want = fwd(f)
+    np.testing.assert_allclose(np.asarray(windows), np.asarray(want), atol=1e-5 * float(jnp.abs(want).max()))
+
+
+@pytest.mark.slow
+def test_padded_rows_change_no_fit_and_views_of_one_camera_share_the_compile(ideal_view, ideal_system, monkeypatch):
+    """fit_footprints pads its pixel and neighbour-pair rows to buckets (_padded_count): the fit
+    equals the unpadded one to float32 rounding (the padded rows are held at zero), and a second
+    view with another pixel count in the same bucket reuses the compiled solver."""
+    v, system = ideal_view, ideal_system
+    b = basis_lib.fit_basis(v["fp"][system.pixels[:, 0], system.pixels[:, 1]], 4, deltas=1)
+    energy = np.asarray(v["frames"]).sum((0, 1, 2))[None].repeat(len(system.pixels), 0)
+    white = np.asarray(v["frames"]).sum(0, keepdims=True)  # a light frame whose pattern lights every pixel
+    kw = dict(iterations=5, coupling=1.0, channel_energy=energy, background=~v["obj"][tuple(system.pixels.T)])
+    kw.update(extra_frames=white, extra_weights=np.ones_like(white))
+    n = len(system.pixels)
+    assert dotfit._padded_count(n, 64 * 64) > n  # this view is padded
+    assert [dotfit._padded_count(m, 10**6) for m in (1, 5, 8, 9, 100)] == [1, 6, 8, 12, 128]
+    padded = dotfit.fit_footprints(v["frames"], system, b, **kw)
+    compiled = dotfit._cgls._cache_size()
+    lit = v["lit"].copy()
+    lit[tuple(system.pixels[:40].T)] = False  # another view: 40 pixels fewer, the same bucket
+    other = dotfit.dot_system(v["corr"], lit, projector_shape=(48, 48), spacing=M, shifts=v["shifts"], k=16)
+    dotfit.fit_footprints(
+        v["frames"], other, b, **dict(kw, channel_energy=energy[40:], background=kw["background"][40:])
+    )
+    assert dotfit._cgls._cache_size() == compiled
+    monkeypatch.setattr(dotfit, "_padded_count", lambda m, cap: m)
+    plain = dotfit.fit_footprints(v["frames"], system, b, **kw)
+    scale = float(jnp.abs(plain.coeffs).max())
+    np.testing.assert_allclose(np.asarray(padded.coeffs), np.asarray(plain.coeffs), atol=1e-4 * scale)
+    np.testing.assert_allclose(np.asarray(padded.residual), np.asarray(plain.residual), rtol=1e-4)
 
 
 @pytest.mark.slow
