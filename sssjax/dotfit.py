@@ -35,10 +35,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from sssjax import basis as basis_lib, raw, splat as splat_lib
+from sssjax import basis as basis_lib, raw, splat as splat_lib, tiles as tiles_lib
 from sssjax.lowrank import splat_lowrank
 from sssjax.splat import box_taps
-from sssjax.inference import energy_gains, refine_coefficients_lowrank, residual_region
+from sssjax.inference import energy_gains, on_default_device, refine_coefficients_lowrank, residual_region
 
 
 class DotSystem(NamedTuple):
@@ -423,7 +423,7 @@ def _cgls(
     channel coupling of :func:`fit_footprints`). ``free (N, 1, 1)`` is 1 for a pixel with the
     whole basis and 0 for a background pixel, whose footprint is its first coefficient per channel
     times ``delta (R', C)`` (the centre impulse's coefficients). ``live (N, 1, 1)`` is 0 on the
-    rows that only pad the pixel count to its bucket (:func:`_padded_count`): their coefficients
+    rows that only pad the pixel count to its bucket (:func:`sssjax.tiles.bucket_count`): their coefficients
     are held at zero, so they change no term."""
     k = basis.shape[1]
     lo, hi = (k // 2 - window // 2, k // 2 - window // 2 + window) if window else (0, k)
@@ -623,8 +623,8 @@ def fit_footprints(
     mix_t = np.eye(c) if mixing is None else np.asarray(mixing).T
     sensor = (None, None) if sampling is None else (f32(sampling), f32(mix_t))
     h, w = system.shape
-    nb = _padded_count(n, h * w)  # rows padded to a bucket: views of one camera share the compile
-    pairs = _pad_rows(pairs, _padded_count(len(pairs), 2 * h * w))  # (0, 0) pairs: zero terms
+    nb = tiles_lib.bucket_count(n, h * w)  # rows padded to a bucket: views of one camera share the compile
+    pairs = _pad_rows(pairs, tiles_lib.bucket_count(len(pairs), 2 * h * w))  # (0, 0) pairs: zero terms
     ratio = None if ratio is None else _pad_rows(ratio, nb, 1.0)
     weights = tuple(jnp.float32(v * diag) for v in (damping, smoothness)) + (pairs, jnp.float32(coupling * diag), ratio)
     live = _pad_rows(np.ones((n, 1, 1), np.float32), nb)
@@ -637,16 +637,6 @@ def fit_footprints(
     a = a[:n]
     fp = jnp.maximum(basis_lib.reconstruct(a, basis), 0.0)
     return FitResult(a, fp, hist)
-
-
-def _padded_count(n: int, cap: int) -> int:
-    """``n`` rounded up to a multiple of half the largest power of two not above it (at most
-    ``cap`` when ``n <= cap``): the row buckets of :func:`fit_footprints`, under 1.5x the rows, so
-    views of one camera with similar pixel counts share their compiled solver."""
-    if n <= 0:
-        return 0
-    step = max(1, (1 << (int(n).bit_length() - 1)) // 2)
-    return max(n, min(-(-n // step) * step, cap))
 
 
 def _pad_rows(x, rows: int, value: float = 0.0) -> jax.Array:
@@ -982,7 +972,7 @@ def _from_light_frames(
         b = jnp.asarray(basis, jnp.float32)
         coeff_map = np.asarray(
             refine_coefficients_lowrank(
-                jnp.asarray(coeff_map), b, weights, frames, jnp.asarray(sel), damping=config.refine_damping
+                on_default_device(coeff_map), b, weights, frames, jnp.asarray(sel), damping=config.refine_damping
             )
         )
         out = out.copy()

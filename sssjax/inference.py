@@ -246,6 +246,14 @@ def energy_gains_lowrank(
     )
 
 
+def on_default_device(x) -> jax.Array:
+    """``x`` as an array placed on the default device. Host arrays and arrays already placed
+    there alike: the compiled relight and refinement programs are keyed by their arguments'
+    placement, so a map given as NumPy for one view and as a device array for the next compiled
+    each program twice."""
+    return jax.device_put(x, jax.devices()[0])
+
+
 @functools.partial(jax.jit, static_argnames=("iterations", "solver"))
 def refine_coefficients_lowrank(
     coeffs: jax.Array,

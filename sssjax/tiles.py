@@ -19,6 +19,17 @@ from __future__ import annotations
 import numpy as np
 
 
+def bucket_count(n: int, cap: int | None = None) -> int:
+    """``n`` rounded up to a multiple of half the largest power of two not above it (under 1.5x;
+    at most ``cap`` when ``n <= cap``): the row counts that jitted programs over a variable number
+    of pixels or tiles are padded to, so calls with similar counts share one compile."""
+    if n <= 0:
+        return 0
+    step = max(1, (1 << (int(n).bit_length() - 1)) // 2)
+    up = -(-int(n) // step) * step
+    return up if cap is None else max(int(n), min(up, int(cap)))
+
+
 def crop_tiles(image: np.ndarray, centres: np.ndarray, k: int) -> np.ndarray:
     """``K x K`` crops of ``image`` ``(H, W, C)`` centred (at ``K // 2``) on ``centres`` ``(N, 2)``
     ``[y, x]``; zero outside the image. Returns ``(N, K, K, C)``."""

@@ -106,7 +106,7 @@ def test_render_dots_adjoint_identity(ideal_view, ideal_system, pixels):
 
 @pytest.mark.slow
 def test_padded_rows_change_no_fit_and_views_of_one_camera_share_the_compile(ideal_view, ideal_system, monkeypatch):
-    """fit_footprints pads its pixel and neighbour-pair rows to buckets (_padded_count): the fit
+    """fit_footprints pads its pixel and neighbour-pair rows to buckets (sssjax.tiles.bucket_count): the fit
     equals the unpadded one to float32 rounding (the padded rows are held at zero), and a second
     view with another pixel count in the same bucket reuses the compiled solver."""
     v, system = ideal_view, ideal_system
@@ -116,8 +116,9 @@ def test_padded_rows_change_no_fit_and_views_of_one_camera_share_the_compile(ide
     kw = dict(iterations=5, coupling=1.0, channel_energy=energy, background=~v["obj"][tuple(system.pixels.T)])
     kw.update(extra_frames=white, extra_weights=np.ones_like(white))
     n = len(system.pixels)
-    assert dotfit._padded_count(n, 64 * 64) > n  # this view is padded
-    assert [dotfit._padded_count(m, 10**6) for m in (1, 5, 8, 9, 100)] == [1, 6, 8, 12, 128]
+    assert fpx.bucket_count(n, 64 * 64) > n  # this view is padded
+    assert [fpx.bucket_count(m) for m in (1, 5, 8, 9, 100)] == [1, 6, 8, 12, 128]
+    assert fpx.bucket_count(4090, 4096) == 4096 and fpx.bucket_count(5000, 4096) == 5000
     padded = dotfit.fit_footprints(v["frames"], system, b, **kw)
     compiled = dotfit._cgls._cache_size()
     lit = v["lit"].copy()
@@ -127,7 +128,7 @@ def test_padded_rows_change_no_fit_and_views_of_one_camera_share_the_compile(ide
         v["frames"], other, b, **dict(kw, channel_energy=energy[40:], background=kw["background"][40:])
     )
     assert dotfit._cgls._cache_size() == compiled
-    monkeypatch.setattr(dotfit, "_padded_count", lambda m, cap: m)
+    monkeypatch.setattr(fpx, "bucket_count", lambda m, cap=None: m)
     plain = dotfit.fit_footprints(v["frames"], system, b, **kw)
     scale = float(jnp.abs(plain.coeffs).max())
     np.testing.assert_allclose(np.asarray(padded.coeffs), np.asarray(plain.coeffs), atol=1e-4 * scale)

@@ -353,6 +353,9 @@ class Checkpoints:
             self.check_space(state)
             if self.fingerprint is not None:
                 record_provenance(self.path, step, self.fingerprint)
+            # Handed over as host arrays: orbax slices device arrays into replica slices one eager
+            # op at a time, each parameter shape its own small compile (1-2 s a run).
+            state = jax.device_get(state)
         self.mngr.save(step, args=ocp.args.StandardSave(state), force=last)
 
     def close(self) -> None:

@@ -29,6 +29,7 @@ from sssjax.predictors.base import model_inputs
 from sssjax.inference import (
     energy_gains,
     energy_gains_lowrank,
+    on_default_device,
     predict_footprints,
     refine_coefficients_lowrank,
     relight_streamed,
@@ -122,6 +123,7 @@ def refined_coefficients(
 
     captures, w = light or gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     mask = jnp.asarray(view["mask"])
+    coeffs = on_default_device(coeffs)
     gains = energy_gains_lowrank(
         coeffs,
         basis,
@@ -148,7 +150,7 @@ def lowrank_relighter(
     correction): :func:`sssjax.lowrank.relight_planar` of the coefficient map inside the view's
     mask (taken to the planar layout once), ``chunk`` patterns per call (one compiled shape)."""
 
-    planar = jax.jit(to_planar)(coeffs)
+    planar = jax.jit(to_planar)(on_default_device(coeffs))
     corr = jnp.asarray(view["correspondence"], jnp.float32)
     mask = jnp.asarray(view["mask"])
     extent = view_extent(view)

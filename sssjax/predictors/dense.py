@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from sssjax import metrics, relit_loss, train as tr
+from sssjax import metrics, relit_loss, tiles, train as tr
 from sssjax.models import dense as dense_lib
 from sssjax.predictors import base
 
@@ -40,11 +40,24 @@ def evaluate_dense(
         return {}
     d = ds.take(idx, ("targets", "coords", "view_id"))
     sums: dict[str, list[float]] = {}
+    # Every view's samples padded to one size (the sample cap, when set): one compile per run.
+    size = tiles.bucket_count(max(len(idx), int(max_samples)))
     for vi in np.unique(d["view_id"]):
         sel = d["view_id"] == vi
-        pred = dense_lib.footprints_at(view_map(int(vi)), jnp.asarray(d["coords"][sel], jnp.int32), jnp.asarray(basis))
-        tr._add_finite(sums, jax.device_get(metrics.footprint_metrics(pred, jnp.asarray(d["targets"][sel]))))
+        n = int(sel.sum())
+        rows = ((0, size - n),)
+        coords = np.pad(d["coords"][sel].astype(np.int32), rows + ((0, 0),))
+        targets = np.pad(d["targets"][sel].astype(np.float32), rows + ((0, 0),) * 3)
+        per_tile = jax.device_get(_sampled_metrics(view_map(int(vi)), coords, targets, jnp.asarray(basis)))
+        tr._add_finite(sums, {key: v[:n] for key, v in per_tile.items()})
     return tr._means(sums)
+
+
+@jax.jit
+def _sampled_metrics(coeff_map: jax.Array, coords: jax.Array, targets: jax.Array, basis: jax.Array) -> dict:
+    """:func:`sssjax.metrics.footprint_metrics` of the footprints of ``coeff_map (H, W, R', C)``
+    at ``coords (N, 2)`` against ``targets (N, K, K, C)``."""
+    return metrics.footprint_metrics(dense_lib.footprints_at(coeff_map, coords, basis), targets)
 
 
 @functools.partial(jax.jit, static_argnums=0, static_argnames=("basis_size", "band_rows"))
