@@ -93,6 +93,12 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     """Load ``PATH[:ARG]`` (``PATH`` as :func:`resolve_config` finds it); errors name the file."""
     path, _, arg = spec.partition(":")
     p = resolve_config(path)
+    if p.suffix != ".py":
+        raise ValueError(
+            f"{p}: not a config file; expected a Python file that defines get_config(arg=None) "
+            "(experiments/NAME.py, or NAME); a run folder's config.json records a run's settings "
+            "and is not loaded as a config"
+        )
     mod_spec = importlib.util.spec_from_file_location(f"sssjax_config_{p.stem}", p)
     module = importlib.util.module_from_spec(mod_spec)
     import sys

@@ -329,14 +329,16 @@ def adjoint_arrays(system: DotSystem) -> dict:
     )
 
 
-def _pixel_table(system: DotSystem) -> tuple[jax.Array, jax.Array, jax.Array]:
+def _pixel_table(system: DotSystem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(pixels, pixel_frame, pixel_weight)`` of :func:`adjoint_arrays`, positionally, the entries
     a pixel padded to 4 (bilinear corners) or 9 (box corners) with zero weights, so views share
     the shapes."""
     arr = adjoint_arrays(system)
     j = arr["pixel_frame"].shape[1]
     pad = [(0, 0), (0, (4 if j <= 4 else 9) - j)]
-    return arr["pixels"], jnp.pad(arr["pixel_frame"], pad), jnp.pad(arr["pixel_weight"], pad)
+    return tuple(
+        np.pad(np.asarray(arr[key]), pad if key != "pixels" else 0) for key in ("pixels", "pixel_frame", "pixel_weight")
+    )
 
 
 def system_arrays(system: DotSystem) -> dict:
@@ -616,34 +618,51 @@ def fit_footprints(
     a0 = a0 if init is None else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
     diag = float(np.sum(system.weight**2)) / max(n, 1)
     free, delta, a0, pairs = _background_prior(background, basis, a0, neighbour_pairs(system.pixels), init=init)
-    pairs = jnp.asarray(pairs, jnp.int32)
+    pairs = np.asarray(pairs, np.int32)
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
     light = (None, None) if extra_frames is None else (f32(extra_frames), f32(extra_weights))
     ratio = _coupling_ratio(coupling, channel_energy, coupling_window, k=basis.shape[1], channels=c)
     mix_t = np.eye(c) if mixing is None else np.asarray(mixing).T
     sensor = (None, None) if sampling is None else (f32(sampling), f32(mix_t))
-    h, w = system.shape
-    nb = tiles_lib.bucket_count(n, h * w)  # rows padded to a bucket: views of one camera share the compile
+    scalars = tuple(jnp.float32(v * diag) for v in (damping, smoothness, coupling)) + (jnp.float32(extra_weight),)
+    return _padded_fit(system, dot_frames, basis, a0, free, delta, pairs, ratio, scalars, sensor, light,
+                       iterations=int(iterations), window=int(coupling_window))  # fmt: skip
+
+
+def _padded_fit(
+    system, dot_frames, basis, a0, free, delta, pairs, ratio, scalars, sensor, light, *, iterations, window
+):
+    """:func:`_cgls` on rows padded to buckets (:func:`sssjax.tiles.bucket_count`: views of one
+    camera share the compile) and the :class:`FitResult` of the unpadded rows (host arrays).
+    ``scalars``: the damping, smoothness and coupling weights (scaled) and the light frames' weight."""
+    n, (h, w) = len(system.pixels), system.shape
+    damping, smoothness, coupling, extra_weight = scalars
+    nb = tiles_lib.bucket_count(n, h * w)
     pairs = _pad_rows(pairs, tiles_lib.bucket_count(len(pairs), 2 * h * w))  # (0, 0) pairs: zero terms
     ratio = None if ratio is None else _pad_rows(ratio, nb, 1.0)
-    weights = tuple(jnp.float32(v * diag) for v in (damping, smoothness)) + (pairs, jnp.float32(coupling * diag), ratio)
     live = _pad_rows(np.ones((n, 1, 1), np.float32), nb)
-    table = [_pad_rows(np.asarray(t), nb) for t in _pixel_table(system)]
+    table = [_pad_rows(t, nb) for t in _pixel_table(system)]
     a, hist = _cgls(
-        dot_frames, basis, _pad_rows(a0, nb), *weights, *sensor, *light, jnp.float32(extra_weight),
-        _pad_rows(free, nb, 1.0), jnp.asarray(delta), live, *table,
-        shape=(h, w), frames=system.frames, iterations=int(iterations), window=int(coupling_window),
+        dot_frames, basis, _pad_rows(a0, nb), damping, smoothness, pairs, coupling, ratio, *sensor, *light,
+        extra_weight, _pad_rows(free, nb, 1.0), jnp.asarray(delta), live, *table,
+        shape=(h, w), frames=system.frames, iterations=iterations, window=window,
     )  # fmt: skip
-    a = a[:n]
-    fp = jnp.maximum(basis_lib.reconstruct(a, basis), 0.0)
-    return FitResult(a, fp, hist)
+    fp = _clipped_footprints(a, basis)
+    return FitResult(np.asarray(a)[:n], np.asarray(fp)[:n], np.asarray(hist))
 
 
-def _pad_rows(x, rows: int, value: float = 0.0) -> jax.Array:
-    """``x`` with rows of ``value`` appended along its first axis up to ``rows``."""
-    x = jnp.asarray(x)
+@jax.jit
+def _clipped_footprints(coeffs: jax.Array, basis: jax.Array) -> jax.Array:
+    """Footprints ``(N, K, K, C)`` of coefficients ``(N, R', C)``, clipped at zero."""
+    return jnp.maximum(basis_lib.reconstruct(coeffs, basis), 0.0)
+
+
+def _pad_rows(x, rows: int, value: float = 0.0) -> np.ndarray:
+    """``x`` with rows of ``value`` appended along its first axis up to ``rows`` (on the host:
+    an eager ``jnp.pad`` compiles once per shape)."""
+    x = np.asarray(x)
     extra = rows - x.shape[0]
-    return x if extra <= 0 else jnp.pad(x, [(0, extra)] + [(0, 0)] * (x.ndim - 1), constant_values=value)
+    return x if extra <= 0 else np.pad(x, [(0, extra)] + [(0, 0)] * (x.ndim - 1), constant_values=value)
 
 
 def crosstalk_estimate(red: np.ndarray, green: np.ndarray, blue: np.ndarray, mask: np.ndarray) -> np.ndarray:

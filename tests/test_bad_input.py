@@ -398,7 +398,7 @@ def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_p
     """`paper.py:smoke,step=4` (a typo) names the unused argument; steps 0 or -1, a negative lr, an
     unknown learning-rate schedule and a negative warm-up name the config key; a config file with
     a syntax error names the file and line, one whose get_config raises any exception names the
-    file (no traceback)."""
+    file (no traceback), and a JSON file (a run's config.json) is refused as no config file."""
     from sssjax.config import load_config
     from sssjax.train import validate_config
 
@@ -422,6 +422,11 @@ def test_config_argument_typo_and_out_of_range_values(monkeypatch, capsys, tmp_p
     boom.write_text("def get_config(arg=None):\n    raise RuntimeError('boom')\n")
     code, err = cli(monkeypatch, capsys, "train", "--config", str(boom), "--workdir", str(tmp_path / "w"))
     assert code == 2 and "boom.py" in err and "RuntimeError: boom" in err, err
+    record = tmp_path / "config.json"  # a run folder's record of its config, passed as one
+    record.write_text("{}\n")
+    code, err = cli(monkeypatch, capsys, "train", "--config", str(record), "--workdir", str(tmp_path / "w"))
+    assert code == 2 and "config.json: not a config file" in err and "get_config" in err, err
+    assert not (tmp_path / "w").exists()
 
 
 def test_adapt_cli_names_the_bad_argument(monkeypatch, capsys, tmp_path):
