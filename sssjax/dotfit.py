@@ -21,8 +21,11 @@ position (``L = K + 2M``, ``M`` the pixels' spread around it), and the patches a
 their frames. That is the dense ``splat`` of every dot pattern, computed in about ``4 K^2``
 operations per pixel instead of ``m^2 K^2`` (the test checks it against :func:`sssjax.splat.splat`).
 The adjoint is the same bookkeeping read the other way (:func:`render_dots_adjoint`: each pixel
-gathers the ``K x K`` window of the frames its corners light). The geometry (which pixel reaches which dot,
-with what weight) is bookkeeping done once on the host (:func:`dot_system`).
+gathers the ``K x K`` window of the frames its corners light). The solver uses that per-pixel
+table both ways (:func:`render_dots_windows` is the adjoint's transpose), whose only static
+arguments are sizes, so every view of one camera shares one compiled solver;
+:func:`render_dots`' patches are the reference it is tested against. The geometry (which pixel
+reaches which dot, with what weight) is bookkeeping done once on the host (:func:`dot_system`).
 """
 
 from __future__ import annotations

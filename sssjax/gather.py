@@ -84,8 +84,8 @@ def span_vectors(gram: jax.Array, *, rtol: float = 1e-5) -> jax.Array:
     ``E'_j = sum_e V_ej E_e``) keeps every per-pixel least squares over the frames up to a
     constant, the residual in the dropped directions, where no pattern puts light: e.g. a
     three-step phase shift spans ``{1, cos, sin}``, so the white frame and 54 PSP frames are 37."""
-    lam, vec = jnp.linalg.eigh(gram)
-    return vec[:, np.asarray(lam > rtol * lam[-1])]
+    lam, vec = (np.asarray(x) for x in jnp.linalg.eigh(gram))
+    return jnp.asarray(vec[:, lam > rtol * lam[-1]])  # selected on the host: no compile per J
 
 
 def pattern_span(patterns: jax.Array, *, rtol: float = 1e-5) -> jax.Array:

@@ -88,7 +88,8 @@ def relight_streamed(
         raise ValueError(f"patterns must be (P, Hp, Wp, C), got {patterns.shape}")
     p, c = patterns.shape[0], patterns.shape[-1]
     frame = np.zeros((p, h + k - 1, w, c), np.float32)  # rows offset by K // 2
-    corr = jnp.asarray(np.where(mask[..., None], correspondence, np.nan), jnp.float32)
+    corr = np.where(mask[..., None], np.asarray(correspondence), np.nan).astype(np.float32)
+    ext = None if extent is None else np.asarray(extent, np.float32)
     for r0 in range(0, h, band_rows):
         rows = min(band_rows, h - r0)
         band_mask = np.zeros((band_rows, w), bool)
@@ -99,11 +100,14 @@ def relight_streamed(
             chunk = yx[s : s + batch]
             out = _predict_batch(predict, inputs, energy, chunk + [r0, 0], k=k, batch=batch, channels=c)
             tiles[chunk[:, 0] * w + chunk[:, 1]] = out
-        band_corr = jnp.full((band_rows, w, 2), jnp.nan).at[:rows].set(corr[r0 : r0 + rows])
-        band_ext = (
-            None if extent is None else jnp.ones((band_rows, w)).at[:rows].set(jnp.asarray(extent)[r0 : r0 + rows])
-        )
-        weights = splat_lib.projector_light(patterns, band_corr, band_ext, fill=0.0)
+        band_corr = np.full((band_rows, w, 2), np.nan, np.float32)  # on the host: one shape a band
+        band_corr[:rows] = corr[r0 : r0 + rows]
+        band_ext = None
+        if ext is not None:
+            band_ext = np.ones((band_rows, w), np.float32)
+            band_ext[:rows] = ext[r0 : r0 + rows]
+            band_ext = jnp.asarray(band_ext)
+        weights = splat_lib.projector_light(patterns, jnp.asarray(band_corr), band_ext, fill=0.0)
         strip = splat_lib.splat_rows(jnp.asarray(tiles.reshape(band_rows, w, k, k, c)), weights)
         frame[:, r0 : r0 + band_rows + k - 1] += np.asarray(strip)[:, : min(band_rows + k - 1, h + k - 1 - r0)]
         if progress is not None:

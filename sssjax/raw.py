@@ -197,9 +197,17 @@ def normalize_levels(
             f"black_level must be below white_level for every plane, got black_level={black_level!r}, "
             f"white_level={white_level!r}"
         )
-    order = np.array(_plane_of_site(cfa))  # level of each 2x2 site, row-major
-    black = levels[0][order].reshape(1, 2, 1, 2)
-    scale = 1.0 / (levels[1][order] - levels[0][order]).reshape(1, 2, 1, 2)
+    return _normalized(mosaic, levels[0], levels[1], order=tuple(_plane_of_site(cfa)))
+
+
+@functools.partial(jax.jit, static_argnames=("order",))
+def _normalized(mosaic: jax.Array, black4: jax.Array, white4: jax.Array, *, order: tuple[int, ...]) -> jax.Array:
+    """:func:`normalize_levels`' arithmetic: ``(mosaic - black) / (white - black)`` with the
+    levels ``(4,)`` of each 2x2 site's plane (``order``, row-major). One program, not an eager
+    op per step."""
+    idx = np.array(order)
+    black = black4[idx].reshape(1, 2, 1, 2)
+    scale = 1.0 / (white4[idx] - black4[idx]).reshape(1, 2, 1, 2)
     h, w = mosaic.shape[0] // 2, mosaic.shape[1] // 2
     x = mosaic.astype(jnp.float32).reshape(h, 2, w, 2)
     return ((x - black) * scale).reshape(mosaic.shape)
