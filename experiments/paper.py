@@ -1,7 +1,7 @@
 """The paper's setup on the virtual rig: train on soap, orange and leaf views; test on a held-out
 view and the unseen soap2.
 
-    sssjax demo --config experiments/paper.py            # the full job, about 27 min on 2 CPU cores
+    sssjax demo --config experiments/paper.py            # the full job, 10-27 min on 2 CPU cores (README)
     sssjax demo --config experiments/paper.py:smoke      # seconds
 
 At full scale the paper trains 150 epochs on ~29k tiles (Adam, lr 1e-4); on 2 CPU cores the
