@@ -298,7 +298,7 @@ def render_dots_windows(
     j = pixel_frame.shape[1]
     like = jax.ShapeDtypeStruct((frames,) + tuple(shape) + (c,), footprints.dtype)
     # One scatter of all N J weighted windows, fenced off from what produces and consumes it: fused
-    # into CGLS's other terms, the same scatter ran 1.8x slower (docs/measurements.md).
+    # into CGLS's other terms, the same scatter ran slower (docs/measurements.md).
     where = jnp.repeat(pixels, j, axis=0)
     transpose = jax.linear_transpose(
         lambda d: render_dots_adjoint(d, where, pixel_frame.reshape(-1, 1), jnp.ones((n * j, 1), d.dtype), k=k), like
@@ -359,10 +359,10 @@ def system_arrays(system: DotSystem) -> dict:
     )
 
 
-class FitResult(NamedTuple):
-    coeffs: jax.Array  # (N, R + 1, C)
-    footprints: jax.Array  # (N, K, K, C), clipped at 0
-    residual: jax.Array  # (iterations + 1,) relative data residual ||D - A a|| / ||D|| per iteration
+class FitResult(NamedTuple):  # host arrays
+    coeffs: np.ndarray  # (N, R + 1, C)
+    footprints: np.ndarray  # (N, K, K, C), clipped at 0
+    residual: np.ndarray  # (iterations + 1,) relative data residual ||D - A a|| / ||D|| per iteration
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
@@ -615,8 +615,10 @@ def fit_footprints(
     basis = jnp.asarray(basis, jnp.float32)
     c = dot_frames.shape[-1]
     if n == 0:
-        z = jnp.zeros((0, basis.shape[0], c))
-        return FitResult(z, jnp.zeros((0,) + basis.shape[1:3] + (c,)), jnp.zeros((iterations + 1,)))
+        z = np.zeros((0, basis.shape[0], c), np.float32)
+        return FitResult(
+            z, np.zeros((0,) + basis.shape[1:3] + (c,), np.float32), np.zeros((iterations + 1,), np.float32)
+        )
     a0 = jnp.zeros((n, basis.shape[0], c), jnp.float32)
     a0 = a0 if init is None else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
     diag = float(np.sum(system.weight**2)) / max(n, 1)
@@ -871,17 +873,19 @@ def _redemosaiced_fit(fit, res, config, system, basis, kw, dot_frames, extra_fra
     ``kw["extra_frames"]`` (the light constraints) in place."""
     mix_t = (np.eye(3, dtype=np.float32) if crosstalk is None else np.asarray(crosstalk, np.float32)).T
     b = jnp.asarray(basis, jnp.float32)
-    px = jnp.asarray(system.pixels, jnp.int32)
-    shape = tuple(system.shape)
+    shape, n = tuple(system.shape), len(system.pixels)
+    nb = tiles_lib.bucket_count(n, shape[0] * shape[1])  # the solver's row buckets: shapes shared by views
+    table = [_pad_rows(t, nb) for t in _pixel_table(system)]  # padded rows: zero weights, pixel (0, 0)
     for _ in range(int(config.redemosaic_passes)):
-        fp_all = basis_lib.reconstruct(res.coeffs, b)
-        render = render_dots_windows(fp_all, *_pixel_table(system), frames=system.frames, shape=shape) @ mix_t
+        coeffs = jnp.asarray(_pad_rows(res.coeffs, nb))
+        fp_all = basis_lib.reconstruct(coeffs, b)
+        render = render_dots_windows(fp_all, *table, frames=system.frames, shape=shape) @ mix_t
         data = unmixed(np.asarray(redemosaic_frames(dot_frames, render, cfa=cfa, method=config.redemosaic)))
         if "extra_frames" in kw:
-            er = splat_basis(res.coeffs, px, jnp.asarray(kw["extra_weights"]), b, shape=shape)
+            er = splat_basis(coeffs, jnp.asarray(table[0]), jnp.asarray(kw["extra_weights"]), b, shape=shape)
             e = redemosaic_frames(extra_frames, er @ mix_t, cfa=cfa, method=config.redemosaic)
             kw["extra_frames"] = unmixed(np.asarray(e))
-        res = fit(data, np.asarray(fp_all))
+        res = fit(data, np.asarray(fp_all)[:n])
     return res
 
 

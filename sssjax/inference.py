@@ -251,10 +251,10 @@ def energy_gains_lowrank(
 
 
 def on_default_device(x) -> jax.Array:
-    """``x`` as an array placed on the default device. Host arrays and arrays already placed
-    there alike: the compiled relight and refinement programs are keyed by their arguments'
-    placement, so a map given as NumPy for one view and as a device array for the next compiled
-    each program twice."""
+    """``x`` (a host array or a device array) placed on the first device, ``jax.devices()[0]``,
+    where the single-device relight and refinement run. Their compiled programs are keyed by
+    their arguments' placement: a map given as NumPy for one view and as a device array for the
+    next compiled each program twice."""
     return jax.device_put(x, jax.devices()[0])
 
 

@@ -79,7 +79,8 @@ def test_render_dots_adjoint_identity(ideal_view, ideal_system, pixels):
     """<A f, c> == <f, A^T c> for the dot operator's transpose, and the gather form CGLS uses
     (render_dots_adjoint: each pixel reads the windows of the frames its corners light, up to 4
     bilinear or 9 box corners) equals jax.linear_transpose of render_dots to float32 rounding, and
-    the forward CGLS uses (render_dots_windows, from the same per-pixel table) equals render_dots."""
+    the forward CGLS uses (render_dots_windows, from the same per-pixel table, also with its
+    entries padded to 4 or 9 a pixel) equals render_dots."""
     v = ideal_view
     system = ideal_system
     if pixels == "box":
@@ -101,6 +102,10 @@ def test_render_dots_adjoint_identity(ideal_view, ideal_system, pixels):
     del table["k"]
     windows = dotfit.render_dots_windows(f, **table, frames=system.frames, shape=(64, 64))
     want = fwd(f)
+    np.testing.assert_allclose(np.asarray(windows), np.asarray(want), atol=1e-5 * float(jnp.abs(want).max()))
+    padded = dotfit._pixel_table(system)  # the solver's table: entries padded to 4 (9) a pixel
+    assert padded[1].shape[1] == (4 if table["pixel_frame"].shape[1] <= 4 else 9)
+    windows = dotfit.render_dots_windows(f, *padded, frames=system.frames, shape=(64, 64))
     np.testing.assert_allclose(np.asarray(windows), np.asarray(want), atol=1e-5 * float(jnp.abs(want).max()))
 
 

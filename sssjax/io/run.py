@@ -354,7 +354,7 @@ class Checkpoints:
             if self.fingerprint is not None:
                 record_provenance(self.path, step, self.fingerprint)
             # Handed over as host arrays: orbax slices device arrays into replica slices one eager
-            # op at a time, each parameter shape its own small compile (1-2 s a run).
+            # op at a time, each parameter shape its own small compile (docs/measurements.md).
             state = jax.device_get(state)
         self.mngr.save(step, args=ocp.args.StandardSave(state), force=last)
 

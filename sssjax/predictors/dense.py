@@ -40,16 +40,18 @@ def evaluate_dense(
         return {}
     d = ds.take(idx, ("targets", "coords", "view_id"))
     sums: dict[str, list[float]] = {}
-    # Every view's samples padded to one size (the sample cap, when set): one compile per run.
-    size = tiles.bucket_count(max(len(idx), int(max_samples)))
+    # Chunks of one size (the sample cap's bucket, at most 4096), the last one padded: one compile.
+    size = min(tiles.bucket_count(int(max_samples) or len(idx)), 4096)
     for vi in np.unique(d["view_id"]):
         sel = d["view_id"] == vi
-        n = int(sel.sum())
-        rows = ((0, size - n),)
-        coords = np.pad(d["coords"][sel].astype(np.int32), rows + ((0, 0),))
-        targets = np.pad(d["targets"][sel].astype(np.float32), rows + ((0, 0),) * 3)
-        per_tile = jax.device_get(_sampled_metrics(view_map(int(vi)), coords, targets, jnp.asarray(basis)))
-        tr._add_finite(sums, {key: v[:n] for key, v in per_tile.items()})
+        for s in range(0, int(sel.sum()), size):
+            coords, targets = d["coords"][sel][s : s + size], d["targets"][sel][s : s + size]
+            n = len(coords)
+            rows = ((0, size - n),)
+            coords = np.pad(coords.astype(np.int32), rows + ((0, 0),))
+            targets = np.pad(targets.astype(np.float32), rows + ((0, 0),) * 3)
+            per_tile = jax.device_get(_sampled_metrics(view_map(int(vi)), coords, targets, jnp.asarray(basis)))
+            tr._add_finite(sums, {key: v[:n] for key, v in per_tile.items()})
     return tr._means(sums)
 
 
