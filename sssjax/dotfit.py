@@ -313,6 +313,14 @@ def adjoint_arrays(system: DotSystem) -> dict:
     ``pixel_weight (N, J)`` (zero where a pixel has fewer than ``J`` frames); ``k``. A pixel's tile
     lands at its own position in every frame, whichever patch carries it, so pairs of one pixel
     and frame add."""
+    pixels, table_f, table_w = _host_table(system)
+    return dict(
+        pixels=jnp.asarray(pixels), pixel_frame=jnp.asarray(table_f), pixel_weight=jnp.asarray(table_w), k=system.k
+    )
+
+
+def _host_table(system: DotSystem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`adjoint_arrays`' ``(pixels, pixel_frame, pixel_weight)`` as host arrays."""
     n, frames = len(system.pixels), max(system.frames, 1)
     pix = system.index[:, 1].astype(np.int64)
     key = pix * frames + system.frame[system.index[:, 0]]
@@ -324,24 +332,24 @@ def adjoint_arrays(system: DotSystem) -> dict:
     j = max(1, int(per.max()) if n else 1)
     table_f, table_w = np.zeros((n, j), np.int32), np.zeros((n, j), np.float32)
     table_f[upix, slot], table_w[upix, slot] = ufr, wsum
-    return dict(
-        pixels=jnp.asarray(system.pixels, jnp.int32),
-        pixel_frame=jnp.asarray(table_f),
-        pixel_weight=jnp.asarray(table_w),
-        k=system.k,
-    )
+    return np.asarray(system.pixels, np.int32), table_f, table_w
 
 
 def _pixel_table(system: DotSystem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(pixels, pixel_frame, pixel_weight)`` of :func:`adjoint_arrays`, positionally, the entries
-    a pixel padded to 4 (bilinear corners) or 9 (box corners) with zero weights, so views share
-    the shapes."""
-    arr = adjoint_arrays(system)
-    j = arr["pixel_frame"].shape[1]
-    pad = [(0, 0), (0, (4 if j <= 4 else 9) - j)]
-    return tuple(
-        np.pad(np.asarray(arr[key]), pad if key != "pixels" else 0) for key in ("pixels", "pixel_frame", "pixel_weight")
-    )
+    """``(pixels, pixel_frame, pixel_weight)`` of :func:`adjoint_arrays` (host arrays), the
+    entries a pixel padded to 4 (bilinear corners) or 9 (box corners) with zero weights, so views
+    share the shapes."""
+    pixels, table_f, table_w = _host_table(system)
+    pad = [(0, 0), (0, (4 if table_f.shape[1] <= 4 else 9) - table_f.shape[1])]
+    return pixels, np.pad(table_f, pad), np.pad(table_w, pad)
+
+
+def _padded_table(system: DotSystem) -> tuple[int, list[np.ndarray]]:
+    """The solver's row bucket ``nb`` (:func:`sssjax.tiles.bucket_count`, capped at the camera's
+    pixels) and :func:`_pixel_table` padded to it (padded rows: zero weights at pixel (0, 0))."""
+    h, w = system.shape
+    nb = tiles_lib.bucket_count(len(system.pixels), h * w)
+    return nb, [_pad_rows(t, nb) for t in _pixel_table(system)]
 
 
 def system_arrays(system: DotSystem) -> dict:
@@ -642,11 +650,10 @@ def _padded_fit(
     ``scalars``: the damping, smoothness and coupling weights (scaled) and the light frames' weight."""
     n, (h, w) = len(system.pixels), system.shape
     damping, smoothness, coupling, extra_weight = scalars
-    nb = tiles_lib.bucket_count(n, h * w)
+    nb, table = _padded_table(system)
     pairs = _pad_rows(pairs, tiles_lib.bucket_count(len(pairs), 2 * h * w))  # (0, 0) pairs: zero terms
     ratio = None if ratio is None else _pad_rows(ratio, nb, 1.0)
     live = _pad_rows(np.ones((n, 1, 1), np.float32), nb)
-    table = [_pad_rows(t, nb) for t in _pixel_table(system)]
     a, hist = _cgls(
         dot_frames, basis, _pad_rows(a0, nb), damping, smoothness, pairs, coupling, ratio, *sensor, *light,
         extra_weight, _pad_rows(free, nb, 1.0), jnp.asarray(delta), live, *table,
@@ -874,8 +881,7 @@ def _redemosaiced_fit(fit, res, config, system, basis, kw, dot_frames, extra_fra
     mix_t = (np.eye(3, dtype=np.float32) if crosstalk is None else np.asarray(crosstalk, np.float32)).T
     b = jnp.asarray(basis, jnp.float32)
     shape, n = tuple(system.shape), len(system.pixels)
-    nb = tiles_lib.bucket_count(n, shape[0] * shape[1])  # the solver's row buckets: shapes shared by views
-    table = [_pad_rows(t, nb) for t in _pixel_table(system)]  # padded rows: zero weights, pixel (0, 0)
+    nb, table = _padded_table(system)  # the solver's rows: shapes shared by views
     for _ in range(int(config.redemosaic_passes)):
         coeffs = jnp.asarray(_pad_rows(res.coeffs, nb))
         fp_all = basis_lib.reconstruct(coeffs, b)

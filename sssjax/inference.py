@@ -100,19 +100,22 @@ def relight_streamed(
             chunk = yx[s : s + batch]
             out = _predict_batch(predict, inputs, energy, chunk + [r0, 0], k=k, batch=batch, channels=c)
             tiles[chunk[:, 0] * w + chunk[:, 1]] = out
-        band_corr = np.full((band_rows, w, 2), np.nan, np.float32)  # on the host: one shape a band
-        band_corr[:rows] = corr[r0 : r0 + rows]
-        band_ext = None
-        if ext is not None:
-            band_ext = np.ones((band_rows, w), np.float32)
-            band_ext[:rows] = ext[r0 : r0 + rows]
-            band_ext = jnp.asarray(band_ext)
-        weights = splat_lib.projector_light(patterns, jnp.asarray(band_corr), band_ext, fill=0.0)
+        band_ext = None if ext is None else _band(ext, r0, band_rows, fill=1.0)
+        weights = splat_lib.projector_light(patterns, _band(corr, r0, band_rows, fill=np.nan), band_ext, fill=0.0)
         strip = splat_lib.splat_rows(jnp.asarray(tiles.reshape(band_rows, w, k, k, c)), weights)
         frame[:, r0 : r0 + band_rows + k - 1] += np.asarray(strip)[:, : min(band_rows + k - 1, h + k - 1 - r0)]
         if progress is not None:
             progress(r0 + rows, h)
     return frame[:, k // 2 : k // 2 + h]
+
+
+def _band(x: np.ndarray, r0: int, band_rows: int, *, fill: float) -> jax.Array:
+    """Rows ``r0 : r0 + band_rows`` of the host array ``x``, filled with ``fill`` past its last row:
+    cut on the host, so every band has one shape and no eager op compiles per band."""
+    out = np.full((band_rows,) + x.shape[1:], fill, np.float32)
+    part = x[r0 : r0 + band_rows]
+    out[: len(part)] = part
+    return jnp.asarray(out)
 
 
 def relight_unstreamed(

@@ -44,8 +44,9 @@ def evaluate_dense(
     size = min(tiles.bucket_count(int(max_samples) or len(idx)), 4096)
     for vi in np.unique(d["view_id"]):
         sel = d["view_id"] == vi
-        for s in range(0, int(sel.sum()), size):
-            coords, targets = d["coords"][sel][s : s + size], d["targets"][sel][s : s + size]
+        view_coords, view_targets = d["coords"][sel], d["targets"][sel]
+        for s in range(0, len(view_coords), size):
+            coords, targets = view_coords[s : s + size], view_targets[s : s + size]
             n = len(coords)
             rows = ((0, size - n),)
             coords = np.pad(coords.astype(np.int32), rows + ((0, 0),))
