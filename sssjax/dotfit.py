@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from sssjax import basis as basis_lib, raw, splat as splat_lib, tiles as tiles_lib
+from sssjax import basis as basis_lib, gather, raw, splat as splat_lib, tiles as tiles_lib
 from sssjax.lowrank import splat_lowrank
 from sssjax.splat import box_taps
 from sssjax.inference import energy_gains, on_default_device, refine_coefficients_lowrank, residual_region
@@ -581,6 +581,7 @@ def fit_footprints(
     sampling: np.ndarray | None = None,
     mixing: np.ndarray | None = None,
     background: np.ndarray | None = None,
+    span: bool = True,
 ) -> FitResult:
     """Footprints of ``system.pixels`` whose splat reproduces ``dot_frames`` (a :class:`FitResult`).
 
@@ -614,6 +615,8 @@ def fit_footprints(
         footprints' render, so demosaicing's interpolation of each dot's sharp image is not fitted.
       background: optional ``(N,)`` bool, pixels whose footprint is a delta at its centre (one
         energy per channel; :func:`_background_prior` says why).
+      span: the light frames rotated onto their weights' span first (:func:`_spanned`: the same
+        fit from fewer frames); ``False`` fits them as given (the reference).
     """
     dot_frames = jnp.asarray(dot_frames, jnp.float32)
     if dot_frames.shape[:3] != (system.frames,) + tuple(system.shape):
@@ -634,12 +637,26 @@ def fit_footprints(
     pairs = np.asarray(pairs, np.int32)
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
     light = (None, None) if extra_frames is None else (f32(extra_frames), f32(extra_weights))
+    if extra_frames is not None and span:
+        light = _spanned(*light, None)
     ratio = _coupling_ratio(coupling, channel_energy, coupling_window, k=basis.shape[1], channels=c)
     mix_t = np.eye(c) if mixing is None else np.asarray(mixing).T
     sensor = (None, None) if sampling is None else (f32(sampling), f32(mix_t))
     scalars = tuple(jnp.float32(v * diag) for v in (damping, smoothness, coupling)) + (jnp.float32(extra_weight),)
     return _padded_fit(system, dot_frames, basis, a0, free, delta, pairs, ratio, scalars, sensor, light,
                        iterations=int(iterations), window=int(coupling_window))  # fmt: skip
+
+
+def _spanned(frames: jax.Array, weights: jax.Array, mask: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+    """The light frames ``(E, H, W, C)`` and their weights rotated onto the span of the weights
+    inside ``mask`` (None: every pixel): ``(frames, weights)`` ``(J, H, W, C)``
+    (:func:`sssjax.gather.span`). The light frames' least squares, the CGLS iterates and the
+    preconditioners are the same, at ``J / E`` of the cost (docs/fidelity.md, "Fewer frames, the
+    same solution")."""
+    if mask is None:
+        mask = jnp.ones(weights.shape[1:3], bool)
+    weights, frames = gather.span(weights, frames, mask)
+    return frames, weights
 
 
 def _padded_fit(
@@ -978,7 +995,7 @@ def _from_light_frames(
     sel[coords[ok, 0], coords[ok, 1]] = True
     at = (coords[:, 0], coords[:, 1])
     weights = jnp.asarray(kw["extra_weights"]) * sel[None, ..., None]
-    frames = jnp.asarray(kw["extra_frames"], jnp.float32)
+    frames, weights = _spanned(jnp.asarray(kw["extra_frames"], jnp.float32), weights, jnp.asarray(sel))
     if config.energy_gains:
         # The low-rank fit leaves per-pixel energy errors the white/HF frames still see; a gain
         # per pixel and channel of the returned pixels removes them (docs/fidelity.md: +3-4 dB on

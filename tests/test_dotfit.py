@@ -637,6 +637,49 @@ def test_the_preconditioned_solvers_agree_with_sixty_plain_cg_iterations(ideal_v
         assert np.min(plain - ref) < np.min(fast - ref) - 0.05, (name, plain - ref, fast - ref)
 
 
+def test_the_light_frames_span_changes_no_solve(ideal_view, ideal_system):
+    """The white frame and three periods' three-step fringes in x and y (19 frames) span 13 pattern
+    dimensions. Rotated onto that span (sssjax.gather.span), they give the image-wide energy gains
+    and shape refinement (PCG, the defaults) and the dot fit's light term (fit_footprints) the same
+    solution as all 19 frames: the normal equations and the preconditioners are the same."""
+    from sssjax import gather
+    from sssjax.lowrank import splat_lowrank
+    from sssjax.inference import energy_gains_lowrank, refine_coefficients_lowrank
+
+    v, system = ideal_view, ideal_system
+    obj = v["obj"] & v["lit"]
+    corr = np.where(obj[..., None], v["corr"], np.nan)
+    b = jnp.asarray(basis_lib.fit_basis(v["fp"][obj], 4, deltas=1))
+    light = [np.ones((48, 48, 3), np.float32)] + [
+        np.repeat(patterns.psp_fringe(48, 48, period=p, step=n, steps=3, direction=d)[..., None], 3, -1)
+        for p in (4.0, 4.8, 6.0)
+        for d in "xy"
+        for n in range(3)
+    ]
+    w = splat.sample_projector(jnp.asarray(np.stack(light)), jnp.asarray(corr), fill=0.0)
+    truth = np.zeros((64, 64) + tuple(b.shape[:1]) + (3,), np.float32)
+    truth[obj] = np.asarray(basis_lib.project(jnp.asarray(v["fp"][obj]), b))
+    rng = np.random.default_rng(2)
+    frames = splat_lowrank(jnp.asarray(truth), b, w)
+    frames = frames + 0.01 * float(frames.max()) * jnp.asarray(rng.standard_normal(frames.shape), jnp.float32)
+    m = jnp.asarray(obj)
+    ws, fs = gather.span(w, frames, m)
+    assert ws.shape[0] == 13
+    start = jnp.asarray(truth * (1 + 0.3 * rng.standard_normal(truth.shape)).astype(np.float32))
+    scale = float(jnp.abs(truth).max())
+    for solve in (
+        lambda w_, f_: energy_gains_lowrank(start, b, w_, f_, m, where=m),
+        lambda w_, f_: refine_coefficients_lowrank(start, b, w_, f_, m),
+    ):
+        np.testing.assert_allclose(np.asarray(solve(ws, fs)), np.asarray(solve(w, frames)), atol=2e-3 * scale)
+    kw = dict(iterations=10, extra_frames=np.asarray(frames), extra_weights=np.asarray(w), extra_weight=0.3)
+    spanned = dotfit.fit_footprints(v["frames"], system, b, **kw)
+    plain = dotfit.fit_footprints(v["frames"], system, b, span=False, **kw)
+    scale = float(np.abs(plain.coeffs).max())
+    np.testing.assert_allclose(spanned.coeffs, plain.coeffs, atol=1e-3 * scale)
+    np.testing.assert_allclose(spanned.residual, plain.residual, rtol=1e-3)
+
+
 def test_redemosaic_frames_keep_the_samples_and_recover_a_rendered_image():
     """Residual interpolation keeps every measured sample of the captures; around the image a
     Bayer sensor saw it returns that image exactly, around a zero render it is the plain demosaic

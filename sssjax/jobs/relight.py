@@ -106,6 +106,7 @@ def refined_coefficients(
     solver: str = "pcg",
     iterations: int = 15,
     light: tuple[jax.Array, jax.Array] | None = None,
+    span: bool = True,
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
@@ -119,10 +120,16 @@ def refined_coefficients(
     (config ``relight.gain_damping`` / ``relight.refine_damping``): the two solves' Tikhonov weights
     relative to their normal equations' diagonals. ``solver`` / ``iterations``: both solves'
     (``"pcg"``, 15, the default; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement").
-    ``light``: the view's :func:`gain_captures` of these options where they were read already."""
+    ``light``: the view's :func:`gain_captures` of these options where they were read already.
+    ``span``: both solves see the frames rotated onto their patterns' span inside the mask
+    (:func:`sssjax.gather.span`: the white + 30 PSP frames of the demo are 21). The normal
+    equations, their preconditioners and so the iterates are the same (docs/fidelity.md, "Fewer
+    frames, the same solution"); ``False`` is the reference."""
 
     captures, w = light or gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     mask = jnp.asarray(view["mask"])
+    if span:
+        w, captures = gather.span(w, captures, mask)
     coeffs = on_default_device(coeffs)
     gains = energy_gains_lowrank(
         coeffs,
