@@ -581,7 +581,7 @@ def fit_footprints(
     sampling: np.ndarray | None = None,
     mixing: np.ndarray | None = None,
     background: np.ndarray | None = None,
-    span: bool = True,
+    span: np.ndarray | None = None,
 ) -> FitResult:
     """Footprints of ``system.pixels`` whose splat reproduces ``dot_frames`` (a :class:`FitResult`).
 
@@ -615,8 +615,9 @@ def fit_footprints(
         footprints' render, so demosaicing's interpolation of each dot's sharp image is not fitted.
       background: optional ``(N,)`` bool, pixels whose footprint is a delta at its centre (one
         energy per channel; :func:`_background_prior` says why).
-      span: the light frames rotated onto their weights' span first (:func:`_spanned`: the same
-        fit from fewer frames); ``False`` fits them as given (the reference).
+      span: optional ``(E, J)`` span vectors of the light frames' patterns
+        (:func:`sssjax.gather.pattern_span`): the frames and weights are rotated by them first,
+        the same fit from ``J`` frames (docs/fidelity.md, "Fewer frames, the same solution").
     """
     dot_frames = jnp.asarray(dot_frames, jnp.float32)
     if dot_frames.shape[:3] != (system.frames,) + tuple(system.shape):
@@ -637,26 +638,14 @@ def fit_footprints(
     pairs = np.asarray(pairs, np.int32)
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
     light = (None, None) if extra_frames is None else (f32(extra_frames), f32(extra_weights))
-    if extra_frames is not None and span:
-        light = _spanned(*light, None)
+    if extra_frames is not None and span is not None:
+        light = gather.rotate(span, *light)
     ratio = _coupling_ratio(coupling, channel_energy, coupling_window, k=basis.shape[1], channels=c)
     mix_t = np.eye(c) if mixing is None else np.asarray(mixing).T
     sensor = (None, None) if sampling is None else (f32(sampling), f32(mix_t))
     scalars = tuple(jnp.float32(v * diag) for v in (damping, smoothness, coupling)) + (jnp.float32(extra_weight),)
     return _padded_fit(system, dot_frames, basis, a0, free, delta, pairs, ratio, scalars, sensor, light,
                        iterations=int(iterations), window=int(coupling_window))  # fmt: skip
-
-
-def _spanned(frames: jax.Array, weights: jax.Array, mask: jax.Array | None) -> tuple[jax.Array, jax.Array]:
-    """The light frames ``(E, H, W, C)`` and their weights rotated onto the span of the weights
-    inside ``mask`` (None: every pixel): ``(frames, weights)`` ``(J, H, W, C)``
-    (:func:`sssjax.gather.span`). The light frames' least squares, the CGLS iterates and the
-    preconditioners are the same, at ``J / E`` of the cost (docs/fidelity.md, "Fewer frames, the
-    same solution")."""
-    if mask is None:
-        mask = jnp.ones(weights.shape[1:3], bool)
-    weights, frames = gather.span(weights, frames, mask)
-    return frames, weights
 
 
 def _padded_fit(
@@ -943,7 +932,8 @@ def _light_constraints(
     extent: np.ndarray | None,
 ) -> dict[str, Any]:
     """:func:`fit_footprints`' keywords beyond the dot frames: the light frames as constraints
-    (``extra_frames`` unmixed, their patterns sampled at each fitted pixel), the channel coupling
+    (``extra_frames`` unmixed, their patterns sampled at each fitted pixel, and their patterns'
+    ``span`` vectors), the channel coupling
     prior (its pixels' colour from the white frame) and the background pixels."""
 
     kw: dict[str, Any] = {}
@@ -959,6 +949,7 @@ def _light_constraints(
                 )
             ),
             extra_weight=config.extra_weight,
+            span=np.asarray(gather.pattern_span(jnp.asarray(extra_patterns, jnp.float32))),
         )
     if config.coupling > 0:
         flat = [i for i, p in enumerate(extra_patterns if "extra_frames" in kw else ()) if np.all(np.asarray(p) == 1)]
@@ -995,7 +986,9 @@ def _from_light_frames(
     sel[coords[ok, 0], coords[ok, 1]] = True
     at = (coords[:, 0], coords[:, 1])
     weights = jnp.asarray(kw["extra_weights"]) * sel[None, ..., None]
-    frames, weights = _spanned(jnp.asarray(kw["extra_frames"], jnp.float32), weights, jnp.asarray(sel))
+    frames = jnp.asarray(kw["extra_frames"], jnp.float32)
+    if kw.get("span") is not None:  # the same solves from the frames' span (fit_footprints' span)
+        frames, weights = gather.rotate(kw["span"], frames, weights)
     if config.energy_gains:
         # The low-rank fit leaves per-pixel energy errors the white/HF frames still see; a gain
         # per pixel and channel of the returned pixels removes them (docs/fidelity.md: +3-4 dB on

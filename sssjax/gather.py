@@ -101,8 +101,14 @@ def span(weights: jax.Array, frames: jax.Array, mask: jax.Array, *, rtol: float 
     :func:`span_vectors`): ``(weights, frames)`` ``(J, H, W, C)``, ``J <= E``."""
     m = mask[None, :, :, None].astype(weights.dtype)
     flat = (weights * m).reshape(weights.shape[0], -1)
-    v = span_vectors(flat @ flat.T, rtol=rtol)
-    return jnp.einsum("ej,ehwc->jhwc", v, weights), jnp.einsum("ej,ehwc->jhwc", v, frames)
+    return rotate(span_vectors(flat @ flat.T, rtol=rtol), weights, frames)
+
+
+def rotate(vectors: jax.Array, *frames: jax.Array) -> tuple[jax.Array, ...]:
+    """Each of ``frames`` ``(E, ...)`` rotated by the span vectors ``(E, J)`` of
+    :func:`span_vectors` / :func:`pattern_span`: ``sum_e V_ej x_e``, ``(J, ...)`` each."""
+    v = jnp.asarray(vectors)
+    return tuple(jnp.einsum("ej,e...->j...", v.astype(jnp.asarray(f).dtype), f) for f in frames)
 
 
 def _pairs(r1: int) -> list[tuple[int, int]]:

@@ -396,6 +396,33 @@ def test_view_light_captures_takes_every_psp_frame_on_request(full_dots_session)
         view_light_captures(s, 0.0, mask, frames="all")
 
 
+def test_gain_captures_on_the_span_keep_every_least_squares(full_dots_session):
+    """gain_captures' frames rotated onto their patterns' span (the smoke session's white + 24 PSP
+    frames, three steps each, are 1 + 2 x 8 = 17) keep every least squares over the frames up to a constant: for any coefficient
+    map, the low-rank splat's residual against the rotated captures is the residual against all
+    of them minus the same constant (the captures' part outside the span)."""
+    from sssjax.io.session import Session
+    from sssjax.jobs.relight import gain_captures, view_inputs
+    from sssjax.lowrank import splat_lowrank
+
+    s = Session(full_dots_session)
+    view = view_inputs(s)
+    full = gain_captures(s, view, scale=1.0, frames="psp", span=False)
+    rot = gain_captures(s, view, scale=1.0, frames="psp")
+    n_psp = len(s.select("psp"))
+    assert full[0].shape[0] == n_psp + 1 and rot[0].shape[0] == 1 + 2 * n_psp // 3 < n_psp
+    m = np.asarray(view["mask"])[None, :, :, None]
+    rng = np.random.default_rng(0)
+    b = jnp.asarray(basis_lib.fit_basis(rng.random((64, 16, 16, 3)).astype(np.float32), 3))
+    gaps = []
+    for _ in range(2):
+        a = jnp.asarray(rng.random((64, 64) + tuple(b.shape[:1]) + (3,)).astype(np.float32) * 0.01)
+        sq = [float(np.sum(m * (np.asarray(c) - np.asarray(splat_lowrank(a, b, w))) ** 2)) for c, w in (full, rot)]
+        gaps.append(sq[0] - sq[1])
+    assert gaps[0] > 0
+    np.testing.assert_allclose(gaps[1], gaps[0], rtol=1e-3)
+
+
 def test_view_light_captures_demosaic_again_by_constant_hue(full_dots_session, rgb_session):
     """``demosaic="constant_hue"`` re-demosaics the PSP and white frames of a Bayer session from
     their measured samples: each equals :func:`sssjax.raw.demosaic_constant_hue` of its mosaic,
@@ -639,17 +666,18 @@ def test_the_preconditioned_solvers_agree_with_sixty_plain_cg_iterations(ideal_v
 
 def test_the_light_frames_span_changes_no_solve(ideal_view, ideal_system):
     """The white frame and three periods' three-step fringes in x and y (19 frames) span 13 pattern
-    dimensions. Rotated onto that span (sssjax.gather.span), they give the image-wide energy gains
-    and shape refinement (PCG, the defaults) and the dot fit's light term (fit_footprints) the same
-    solution as all 19 frames: the normal equations and the preconditioners are the same."""
+    dimensions. Rotated onto their patterns' span (sssjax.gather.pattern_span), they give the
+    image-wide energy gains and shape refinement (PCG, the defaults) and the dot fit's light term
+    (fit_footprints) the same solution as all 19 frames: the normal equations and the
+    preconditioners are the same."""
     from sssjax import gather
     from sssjax.lowrank import splat_lowrank
     from sssjax.inference import energy_gains_lowrank, refine_coefficients_lowrank
 
-    v, system = ideal_view, ideal_system
-    obj = v["obj"] & v["lit"]
-    corr = np.where(obj[..., None], v["corr"], np.nan)
-    b = jnp.asarray(basis_lib.fit_basis(v["fp"][obj], 4, deltas=1))
+    view, system = ideal_view, ideal_system
+    obj = view["obj"] & view["lit"]
+    corr = np.where(obj[..., None], view["corr"], np.nan)
+    b = jnp.asarray(basis_lib.fit_basis(view["fp"][obj], 4, deltas=1))
     light = [np.ones((48, 48, 3), np.float32)] + [
         np.repeat(patterns.psp_fringe(48, 48, period=p, step=n, steps=3, direction=d)[..., None], 3, -1)
         for p in (4.0, 4.8, 6.0)
@@ -658,13 +686,14 @@ def test_the_light_frames_span_changes_no_solve(ideal_view, ideal_system):
     ]
     w = splat.sample_projector(jnp.asarray(np.stack(light)), jnp.asarray(corr), fill=0.0)
     truth = np.zeros((64, 64) + tuple(b.shape[:1]) + (3,), np.float32)
-    truth[obj] = np.asarray(basis_lib.project(jnp.asarray(v["fp"][obj]), b))
+    truth[obj] = np.asarray(basis_lib.project(jnp.asarray(view["fp"][obj]), b))
     rng = np.random.default_rng(2)
     frames = splat_lowrank(jnp.asarray(truth), b, w)
     frames = frames + 0.01 * float(frames.max()) * jnp.asarray(rng.standard_normal(frames.shape), jnp.float32)
     m = jnp.asarray(obj)
-    ws, fs = gather.span(w, frames, m)
-    assert ws.shape[0] == 13
+    v = gather.pattern_span(jnp.asarray(np.stack(light)))
+    assert v.shape == (19, 13)
+    ws, fs = gather.rotate(v, w, frames)
     start = jnp.asarray(truth * (1 + 0.3 * rng.standard_normal(truth.shape)).astype(np.float32))
     scale = float(jnp.abs(truth).max())
     for solve in (
@@ -673,8 +702,8 @@ def test_the_light_frames_span_changes_no_solve(ideal_view, ideal_system):
     ):
         np.testing.assert_allclose(np.asarray(solve(ws, fs)), np.asarray(solve(w, frames)), atol=2e-3 * scale)
     kw = dict(iterations=10, extra_frames=np.asarray(frames), extra_weights=np.asarray(w), extra_weight=0.3)
-    spanned = dotfit.fit_footprints(v["frames"], system, b, **kw)
-    plain = dotfit.fit_footprints(v["frames"], system, b, span=False, **kw)
+    spanned = dotfit.fit_footprints(view["frames"], system, b, span=np.asarray(v), **kw)
+    plain = dotfit.fit_footprints(view["frames"], system, b, **kw)
     scale = float(np.abs(plain.coeffs).max())
     np.testing.assert_allclose(spanned.coeffs, plain.coeffs, atol=1e-3 * scale)
     np.testing.assert_allclose(spanned.residual, plain.residual, rtol=1e-3)

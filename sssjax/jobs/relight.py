@@ -68,11 +68,21 @@ def gain_only_options(options: dict[str, Any]) -> dict[str, Any]:
 
 
 def gain_captures(
-    session: Session, view: dict[str, np.ndarray], *, scale: float, frames: str = "hf", demosaic: str = ""
+    session: Session,
+    view: dict[str, np.ndarray],
+    *,
+    scale: float,
+    frames: str = "hf",
+    demosaic: str = "",
+    span: bool = True,
 ) -> tuple[jax.Array, jax.Array]:
     """What the energy gains fit: the view's light captures (:func:`sssjax.jobs.extract.view_light_captures`)
     ``(E, H, W, 3)`` in the projector's colour basis (the R/G/B cross-talk undone) and target units
-    (``scale``), and their patterns sampled at each masked pixel's correspondence ``(E, H, W, 3)``."""
+    (``scale``), and their patterns sampled at each masked pixel's correspondence ``(E, H, W, 3)``.
+    ``span``: both rotated onto their projector patterns' span (:func:`sssjax.gather.pattern_span`,
+    ``(J, H, W, 3)``: the demo's white + 30 PSP frames are 21). Every least squares over the frames,
+    its preconditioners and so its CG iterates stay the same (docs/fidelity.md, "Fewer frames, the
+    same solution"); ``False`` keeps the frames as captured (the reference)."""
 
     mask = view["mask"]
     captures, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames, demosaic=demosaic)
@@ -80,7 +90,10 @@ def gain_captures(
         captures = captures @ np.linalg.inv(crosstalk).T.astype(np.float32)
     corr = np.where(mask[..., None], view["correspondence"], np.nan)
     w = splat_lib.projector_light(jnp.asarray(pats, jnp.float32), jnp.asarray(corr, jnp.float32), view_extent(view))
-    return jnp.asarray(captures * scale, jnp.float32), w
+    captures = jnp.asarray(captures * scale, jnp.float32)
+    if span:
+        captures, w = gather.rotate(gather.pattern_span(jnp.asarray(pats, jnp.float32)), captures, w)
+    return captures, w
 
 
 def view_extent(view: dict[str, Any]) -> jax.Array | None:
@@ -106,7 +119,6 @@ def refined_coefficients(
     solver: str = "pcg",
     iterations: int = 15,
     light: tuple[jax.Array, jax.Array] | None = None,
-    span: bool = True,
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
@@ -120,16 +132,11 @@ def refined_coefficients(
     (config ``relight.gain_damping`` / ``relight.refine_damping``): the two solves' Tikhonov weights
     relative to their normal equations' diagonals. ``solver`` / ``iterations``: both solves'
     (``"pcg"``, 15, the default; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement").
-    ``light``: the view's :func:`gain_captures` of these options where they were read already.
-    ``span``: both solves see the frames rotated onto their patterns' span inside the mask
-    (:func:`sssjax.gather.span`: the white + 30 PSP frames of the demo are 21). The normal
-    equations, their preconditioners and so the iterates are the same (docs/fidelity.md, "Fewer
-    frames, the same solution"); ``False`` is the reference."""
+    ``light``: the view's :func:`gain_captures` of these options where they were read already
+    (by default on their patterns' span)."""
 
     captures, w = light or gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     mask = jnp.asarray(view["mask"])
-    if span:
-        w, captures = gather.span(w, captures, mask)
     coeffs = on_default_device(coeffs)
     gains = energy_gains_lowrank(
         coeffs,
@@ -217,14 +224,12 @@ def local_rows(
     ``(H, W, R', C)``, the prediction ``coeffs`` as its prior, gains then shapes solved per pixel
     from the view's light captures (``gains``: :func:`gain_options`' frames, demosaic, gain
     damping and shapes; the captures are compared inside the object mask, the only pixels
-    solved), the frames first rotated onto their patterns' span (:func:`sssjax.gather.span`).
+    solved), the frames on their patterns' span (:func:`gain_captures`).
     ``damping``: the shapes' (config ``relight.local_damping``). Solved band by band of
     ``band_rows`` rows (:func:`sssjax.gather.refine_banded`: the per-pixel normal equations of a
     full-resolution view never exist at once). Relight with :func:`gather_relighter`. ``light``:
     the view's :func:`gain_captures` of these options where they were read already."""
     captures, w = light or gain_captures(session, view, scale=scale, frames=gains["frames"], demosaic=gains["demosaic"])
-    mask = jnp.asarray(view["mask"])
-    w, captures = gather.span(w, captures, mask)
     w, captures = np.asarray(w), np.asarray(captures)
     rows = gather.refine_banded(
         np.asarray(coeffs), basis, np.asarray(view["mask"]), lambda lo, hi: (w[:, lo:hi], captures[:, lo:hi]),
