@@ -307,6 +307,35 @@ def render_dots_windows(
     return lax.optimization_barrier(transpose(windows.reshape((n * j, k, k, c)))[0])
 
 
+@functools.partial(jax.jit, static_argnames=("frames", "shape"))
+def render_points(
+    values: jax.Array,
+    pixels: jax.Array,
+    pixel_frame: jax.Array,
+    pixel_weight: jax.Array,
+    *,
+    frames: int,
+    shape: tuple[int, int],
+) -> jax.Array:
+    """:func:`render_dots_windows` of centre-impulse footprints (an opaque background's): values
+    ``(N, C)`` at ``pixels (N, 2)`` to the dot frames ``(frames, H, W, C)``, ``D_f[x] += beta_{x,j}
+    v_x`` for every table entry ``j`` with ``f = pixel_frame[x, j]``: one value per entry instead
+    of a ``K x K`` window."""
+    c = values.shape[-1]
+    out = jnp.zeros((frames,) + tuple(shape) + (c,), values.dtype)
+    return out.at[pixel_frame, pixels[:, 0:1], pixels[:, 1:2]].add(pixel_weight[..., None] * values[:, None, :])
+
+
+@jax.jit
+def render_points_adjoint(
+    frames: jax.Array, pixels: jax.Array, pixel_frame: jax.Array, pixel_weight: jax.Array
+) -> jax.Array:
+    """The transpose of :func:`render_points`: dot frames ``(S, H, W, C)`` to values ``(N, C)``,
+    ``sum_j beta_{x,j} D_{f_{x,j}}[x]`` (a gather)."""
+    taps = frames[pixel_frame, pixels[:, 0:1], pixels[:, 1:2]]  # (N, J, C)
+    return jnp.sum(taps * pixel_weight[..., None], axis=1)
+
+
 def adjoint_arrays(system: DotSystem) -> dict:
     """The per-pixel table :func:`render_dots_adjoint` reads: ``pixels (N, 2)``, and for each pixel
     the frames its corners light, ``pixel_frame (N, J)`` int, with their summed bilinear weights
@@ -422,9 +451,8 @@ def _cgls(
     free,
     delta,
     live,
-    pixels,
-    pixel_frame,
-    pixel_weight,
+    table_o,
+    table_b,
     *,
     shape,
     frames,
@@ -437,21 +465,35 @@ def _cgls(
     whole basis and 0 for a background pixel, whose footprint is its first coefficient per channel
     times ``delta (R', C)`` (the centre impulse's coefficients). ``live (N, 1, 1)`` is 0 on the
     rows that only pad the pixel count to its bucket (:func:`sssjax.tiles.bucket_count`): their coefficients
-    are held at zero, so they change no term."""
+    are held at zero, so they change no term.
+
+    The rows are the object's (``table_o``, their per-pixel table ``(pixels, pixel_frame,
+    pixel_weight)``: a ``K x K`` window rendered per table entry) then the background's
+    (``table_b``, or None: a background footprint is the centre impulse, so its dot frames are one
+    value per entry, :func:`render_points`). ``N`` is the two tables' rows."""
     k = basis.shape[1]
+    no = table_o[0].shape[0]
+    centre = basis[:, k // 2, k // 2, :]  # (R', C): a background row's footprint value, per coefficient
+    pixels = table_o[0] if table_b is None else jnp.concatenate([table_o[0], table_b[0]])
     lo, hi = (k // 2 - window // 2, k // 2 - window // 2 + window) if window else (0, k)
 
     def effective(a):
         return live * (free * a + (1.0 - free) * a[:, :1, :] * delta[None])
 
-    def footprints(a):
-        return basis_lib.reconstruct(effective(a), basis)
+    def footprints(a):  # the object rows'
+        return basis_lib.reconstruct(effective(a)[:no], basis)
+
+    def centres(a):  # the background rows' footprints: their centre impulse's value per channel
+        return jnp.einsum("nrc,rc->nc", effective(a)[no:], centre)
 
     def sensed(frames_):  # what a Bayer sensor measures of them: the mixed colour's own channel
         return frames_ if sampling is None else (frames_ @ mix_t) * sampling
 
-    def render(fp):
-        return render_dots_windows(fp, pixels, pixel_frame, pixel_weight, frames=frames, shape=shape)
+    def render(a):
+        out = render_dots_windows(footprints(a), *table_o, frames=frames, shape=shape)
+        if table_b is not None:
+            out = out + render_points(centres(a), *table_b, frames=frames, shape=shape)
+        return out
 
     def priors(a):  # every term but the dot frames'
         e = effective(a)
@@ -466,18 +508,21 @@ def _cgls(
         return out
 
     def fwd(a):
-        return (sensed(render(footprints(a))),) + priors(a)
+        return (sensed(render(a)),) + priors(a)
 
     # The adjoint: the dot operator's own (gathers, render_dots_adjoint) between the transposes of
     # the small linear maps around it, plus the priors' transpose.
     footprints_t = jax.linear_transpose(footprints, a0)
-    rendered = jax.eval_shape(render, jax.eval_shape(footprints, a0))
-    sensed_t = jax.linear_transpose(sensed, rendered)
+    centres_t = jax.linear_transpose(centres, a0)
+    sensed_t = jax.linear_transpose(sensed, jax.ShapeDtypeStruct((frames,) + tuple(shape) + a0.shape[-1:], a0.dtype))
     priors_t = jax.linear_transpose(priors, a0)
 
     def adj(r):
-        dots = render_dots_adjoint(sensed_t(r[0])[0], pixels, pixel_frame, pixel_weight, k=k)
-        return (footprints_t(dots)[0] + priors_t(tuple(r[1:]))[0],)
+        rs = sensed_t(r[0])[0]
+        out = footprints_t(render_dots_adjoint(rs, *table_o, k=k))[0] + priors_t(tuple(r[1:]))[0]
+        if table_b is not None:
+            out = out + centres_t(render_points_adjoint(rs, *table_b))[0]
+        return (out,)
 
     def dot(u, v):
         return sum(jnp.vdot(x, y).real for x, y in zip(jax.tree.leaves(u), jax.tree.leaves(v)))
@@ -651,22 +696,36 @@ def fit_footprints(
 def _padded_fit(
     system, dot_frames, basis, a0, free, delta, pairs, ratio, scalars, sensor, light, *, iterations, window
 ):
-    """:func:`_cgls` on rows padded to buckets (:func:`sssjax.tiles.bucket_count`: views of one
-    camera share the compile) and the :class:`FitResult` of the unpadded rows (host arrays).
+    """:func:`_cgls` on the object's rows then the background's, each padded to a bucket
+    (:func:`sssjax.tiles.bucket_count`: views of one camera share the compile), and the
+    :class:`FitResult` of the unpadded rows in their own order (host arrays).
     ``scalars``: the damping, smoothness and coupling weights (scaled) and the light frames' weight."""
     n, (h, w) = len(system.pixels), system.shape
     damping, smoothness, coupling, extra_weight = scalars
-    nb, table = _padded_table(system)
-    pairs = _pad_rows(pairs, tiles_lib.bucket_count(len(pairs), 2 * h * w))  # (0, 0) pairs: zero terms
-    ratio = None if ratio is None else _pad_rows(ratio, nb, 1.0)
-    live = _pad_rows(np.ones((n, 1, 1), np.float32), nb)
+    table = _pixel_table(system)
+    # The solver's rows: the object's, then the background's (delta footprints: one value per dot
+    # frame entry, not a K x K window), each padded to its bucket. pos[i]: original row i's place.
+    kinds = [np.flatnonzero(np.asarray(free).reshape(-1) > 0.5), np.flatnonzero(np.asarray(free).reshape(-1) <= 0.5)]
+    sizes = [tiles_lib.bucket_count(len(rows), h * w) if len(rows) else 0 for rows in kinds]
+    pos = np.empty(n, np.int64)
+    pos[kinds[0]], pos[kinds[1]] = np.arange(len(kinds[0])), sizes[0] + np.arange(len(kinds[1]))
+
+    def laid(x, value=0.0):  # (n, ...) in the solver's row order and padding
+        x = np.asarray(x)
+        out = np.full((sizes[0] + sizes[1],) + x.shape[1:], value, x.dtype)
+        out[pos] = x
+        return out
+
+    tables = [[_pad_rows(t[rows], size) for t in table] for rows, size in zip(kinds, sizes)]
+    pairs = _pad_rows(pos[np.asarray(pairs, np.int64)].astype(np.int32), tiles_lib.bucket_count(len(pairs), 2 * h * w))
     a, hist = _cgls(
-        dot_frames, basis, _pad_rows(a0, nb), damping, smoothness, pairs, coupling, ratio, *sensor, *light,
-        extra_weight, _pad_rows(free, nb, 1.0), jnp.asarray(delta), live, *table,
+        dot_frames, basis, laid(a0), damping, smoothness, pairs, coupling, None if ratio is None else laid(ratio, 1.0),
+        *sensor, *light, extra_weight, laid(free, 1.0), jnp.asarray(delta), laid(np.ones((n, 1, 1), np.float32)),
+        tables[0], tables[1] if len(kinds[1]) else None,
         shape=(h, w), frames=system.frames, iterations=iterations, window=window,
     )  # fmt: skip
     fp = _clipped_footprints(a, basis)
-    return FitResult(np.asarray(a)[:n], np.asarray(fp)[:n], np.asarray(hist))
+    return FitResult(np.asarray(a)[pos], np.asarray(fp)[pos], np.asarray(hist))
 
 
 @jax.jit

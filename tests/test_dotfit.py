@@ -80,7 +80,9 @@ def test_render_dots_adjoint_identity(ideal_view, ideal_system, pixels):
     (render_dots_adjoint: each pixel reads the windows of the frames its corners light, up to 4
     bilinear or 9 box corners) equals jax.linear_transpose of render_dots to float32 rounding, and
     the forward CGLS uses (render_dots_windows, from the same per-pixel table, also with its
-    entries padded to 4 or 9 a pixel) equals render_dots."""
+    entries padded to 4 or 9 a pixel) equals render_dots. The background rows' operator
+    (render_points: centre impulses) equals render_dots of impulse footprints, and
+    render_points_adjoint is its transpose."""
     v = ideal_view
     system = ideal_system
     if pixels == "box":
@@ -107,6 +109,13 @@ def test_render_dots_adjoint_identity(ideal_view, ideal_system, pixels):
     assert padded[1].shape[1] == (4 if table["pixel_frame"].shape[1] <= 4 else 9)
     windows = dotfit.render_dots_windows(f, *padded, frames=system.frames, shape=(64, 64))
     np.testing.assert_allclose(np.asarray(windows), np.asarray(want), atol=1e-5 * float(jnp.abs(want).max()))
+    vals = jax.random.normal(jax.random.key(2), (n, 3))
+    impulses = jnp.zeros((n, 16, 16, 3)).at[:, 8, 8].set(vals)
+    points = dotfit.render_points(vals, *padded, frames=system.frames, shape=(64, 64))
+    want = fwd(impulses)
+    np.testing.assert_allclose(np.asarray(points), np.asarray(want), atol=1e-5 * float(jnp.abs(want).max()))
+    back = dotfit.render_points_adjoint(c, *padded)
+    np.testing.assert_allclose(float(jnp.vdot(points, c)), float(jnp.vdot(vals, back)), rtol=1e-4)
 
 
 @pytest.mark.slow
@@ -463,7 +472,9 @@ def test_background_pixels_get_delta_footprints_and_leave_the_object_its_light(i
     footprints are exactly their centre impulse times an energy, the neighbour term never couples
     them to the object, and the object's own fitted footprints, relit alone through the object
     mask, come closer to the truth (every lit pixel's true footprints) than a fit that lets the
-    background hold the whole basis: the rim's light stays with the object."""
+    background hold the whole basis: the rim's light stays with the object. The solver renders
+    background rows as one value per dot frame entry (dotfit.render_points), not a K x K window:
+    its reported dot residual is the reference operator's (render_dots) on the fitted coefficients."""
     v, system = ideal_view, ideal_system
     tiles = v["fp"][system.pixels[:, 0], system.pixels[:, 1]]
     obj_rows = v["obj"][system.pixels[:, 0], system.pixels[:, 1]]
@@ -475,6 +486,11 @@ def test_background_pixels_get_delta_footprints_and_leave_the_object_its_light(i
     off_centre = bg.copy()
     off_centre[:, 8, 8] = 0.0
     assert np.abs(off_centre).max() < 1e-5 * np.abs(bg).max()
+    for res in (free, delta):
+        fp = basis_lib.reconstruct(jnp.asarray(res.coeffs), jnp.asarray(b))
+        ref = dotfit.render_dots(fp, **dotfit.system_arrays(system))
+        d = np.asarray(v["frames"])
+        np.testing.assert_allclose(np.linalg.norm(np.asarray(ref) - d) / np.linalg.norm(d), res.residual[-1], rtol=1e-3)
     pattern = patterns.relight_test_patterns(48, 48)["stripes_4"]
     obj = v["obj"]
     truth = _relight(v["fp"], v["corr"], v["lit"], pattern)
