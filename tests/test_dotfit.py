@@ -407,9 +407,10 @@ def test_view_light_captures_takes_every_psp_frame_on_request(full_dots_session)
 
 def test_gain_captures_on_the_span_keep_every_least_squares(full_dots_session):
     """gain_captures' frames rotated onto their patterns' span (the smoke session's white + 24 PSP
-    frames, three steps each, are 1 + 2 x 8 = 17) keep every least squares over the frames up to a constant: for any coefficient
-    map, the low-rank splat's residual against the rotated captures is the residual against all
-    of them minus the same constant (the captures' part outside the span)."""
+    frames, three steps each, are 1 + 2 x 8 = 17) keep every least squares over the frames up to
+    a constant: for any coefficient map, the low-rank splat's residual against the rotated
+    captures is the residual against all of them minus the same constant (the captures' part
+    outside the span)."""
     from sssjax.io.session import Session
     from sssjax.jobs.relight import gain_captures, view_inputs
     from sssjax.lowrank import splat_lowrank
