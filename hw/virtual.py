@@ -58,6 +58,11 @@ def sensor_frame(raw, sensor, *, frame_id: int, index: int, backend: str) -> Fra
     )
 
 
+# One compile per sensor model and shape, shared by every camera (a jitted lambda per camera
+# compiled once per session).
+_expose = jax.jit(sim.expose, static_argnames=("sensor", "noise"))
+
+
 class VirtualCamera:
     """Renders what the virtual projector shows. ``fail_after`` makes it raise after n captures
     (fault injection for resume tests); ``noise=False`` gives the noiseless expected value."""
@@ -75,14 +80,13 @@ class VirtualCamera:
         self.scene, self.projector, self.config = scene, projector, config
         self.key, self.noise, self.fail_after = key, noise, fail_after
         self.count = 0
-        self._expose = jax.jit(lambda k, irr: sim.expose(k, irr, config.sensor, noise=noise))
 
     def capture(self, *, index: int) -> Frame:
         if self.fail_after is not None and self.count >= self.fail_after:
             raise RuntimeError(f"virtual camera: injected failure after {self.fail_after} frames")
         self.count += 1
         irr = _render_one(self.scene, self.projector.emitted, self.config.ambient)
-        raw = self._expose(jax.random.fold_in(self.key, index), irr)
+        raw = _expose(jax.random.fold_in(self.key, index), irr, self.config.sensor, noise=self.noise)
         return sensor_frame(raw, self.config.sensor, frame_id=self.count, index=index, backend="virtual")
 
     def close(self) -> None:

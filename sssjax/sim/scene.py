@@ -103,6 +103,9 @@ def build_scene(key: jax.Array, preset: str, view: str, config: SimConfig) -> Sc
     extent = (-half_x, half_x, -half_y, half_y)
     gshape = (config.grid, max(8, int(round(config.grid * w / h))))
     mat = objects.make_material(key, preset, gshape, view=view, size=config.object_size * min(h, w) / 64.0)
+    # Strong float32 leaves: presets build some maps weakly typed, and each mix of weak types
+    # compiled its own _scene_of_material (the same numbers).
+    mat = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), mat)
     return _scene_of_material(mat, extent, config)
 
 
