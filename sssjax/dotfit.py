@@ -660,9 +660,8 @@ def fit_footprints(
         footprints' render, so demosaicing's interpolation of each dot's sharp image is not fitted.
       background: optional ``(N,)`` bool, pixels whose footprint is a delta at its centre (one
         energy per channel; :func:`_background_prior` says why).
-      span: optional ``(E, J)`` span vectors of the light frames' patterns
-        (:func:`sssjax.gather.pattern_span`): the frames and weights are rotated by them first,
-        the same fit from ``J`` frames (docs/fidelity.md, "Fewer frames, the same solution").
+      span: optional ``(E, J)`` span vectors of the light frames' patterns (:func:`sssjax.gather.pattern_span`):
+        the same fit from ``J`` rotated frames (docs/fidelity.md, "Fewer frames, the same solution").
     """
     dot_frames = jnp.asarray(dot_frames, jnp.float32)
     if dot_frames.shape[:3] != (system.frames,) + tuple(system.shape):
@@ -680,17 +679,15 @@ def fit_footprints(
     a0 = a0 if init is None else basis_lib.project(jnp.asarray(init, jnp.float32), basis)
     diag = float(np.sum(system.weight**2)) / max(n, 1)
     free, delta, a0, pairs = _background_prior(background, basis, a0, neighbour_pairs(system.pixels), init=init)
-    pairs = np.asarray(pairs, np.int32)
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
     light = (None, None) if extra_frames is None else (f32(extra_frames), f32(extra_weights))
-    if extra_frames is not None and span is not None:
-        light = gather.rotate(span, *light)
+    light = light if extra_frames is None or span is None else gather.rotate(span, *light)
     ratio = _coupling_ratio(coupling, channel_energy, coupling_window, k=basis.shape[1], channels=c)
     mix_t = np.eye(c) if mixing is None else np.asarray(mixing).T
     sensor = (None, None) if sampling is None else (f32(sampling), f32(mix_t))
     scalars = tuple(jnp.float32(v * diag) for v in (damping, smoothness, coupling)) + (jnp.float32(extra_weight),)
-    return _padded_fit(system, dot_frames, basis, a0, free, delta, pairs, ratio, scalars, sensor, light,
-                       iterations=int(iterations), window=int(coupling_window))  # fmt: skip
+    return _padded_fit(system, dot_frames, basis, a0, free, delta, np.asarray(pairs, np.int32), ratio, scalars,
+                       sensor, light, iterations=int(iterations), window=int(coupling_window))  # fmt: skip
 
 
 def _padded_fit(
