@@ -93,7 +93,7 @@ def pattern_span(patterns: jax.Array, *, rtol: float = 1e-5) -> jax.Array:
     correspondence is linear, so the weights span no more than their patterns (a view too large
     for :func:`span`: rotate each band's frames by these ``(E, J)``)."""
     flat = jnp.reshape(patterns, (patterns.shape[0], -1))
-    return span_vectors(flat @ flat.T, rtol=rtol)
+    return span_vectors(jnp.matmul(flat, flat.T, precision=lax.Precision.HIGHEST), rtol=rtol)
 
 
 def span(weights: jax.Array, frames: jax.Array, mask: jax.Array, *, rtol: float = 1e-5) -> tuple[jax.Array, jax.Array]:
@@ -106,9 +106,11 @@ def span(weights: jax.Array, frames: jax.Array, mask: jax.Array, *, rtol: float 
 
 def rotate(vectors: jax.Array, *frames: jax.Array) -> tuple[jax.Array, ...]:
     """Each of ``frames`` ``(E, ...)`` rotated by the span vectors ``(E, J)`` of
-    :func:`span_vectors` / :func:`pattern_span`: ``sum_e V_ej x_e``, ``(J, ...)`` each."""
+    :func:`span_vectors` / :func:`pattern_span`: ``sum_e V_ej x_e``, ``(J, ...)`` each (at full
+    float32 precision: a GPU's default TF32 matmul would make the rotation inexact)."""
     v = jnp.asarray(vectors)
-    return tuple(jnp.einsum("ej,e...->j...", v.astype(jnp.asarray(f).dtype), f) for f in frames)
+    hi = lax.Precision.HIGHEST
+    return tuple(jnp.einsum("ej,e...->j...", v.astype(jnp.asarray(f).dtype), f, precision=hi) for f in frames)
 
 
 def _pairs(r1: int) -> list[tuple[int, int]]:

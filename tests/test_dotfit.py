@@ -424,13 +424,21 @@ def test_gain_captures_on_the_span_keep_every_least_squares(full_dots_session):
     m = np.asarray(view["mask"])[None, :, :, None]
     rng = np.random.default_rng(0)
     b = jnp.asarray(basis_lib.fit_basis(rng.random((64, 16, 16, 3)).astype(np.float32), 3))
-    gaps = []
-    for _ in range(2):
-        a = jnp.asarray(rng.random((64, 64) + tuple(b.shape[:1]) + (3,)).astype(np.float32) * 0.01)
-        sq = [float(np.sum(m * (np.asarray(c) - np.asarray(splat_lowrank(a, b, w))) ** 2)) for c, w in (full, rot)]
+    a = rng.random((64, 64) + tuple(b.shape[:1]) + (3,)).astype(np.float32)
+    a *= float(np.linalg.norm(full[0])) / float(np.linalg.norm(splat_lowrank(jnp.asarray(a), b, full[1])))
+    gaps, total = [], float(np.sum(m * np.asarray(full[0], np.float64) ** 2))
+    for x in (0.0 * a, a, 2.0 * a, a * rng.random(a.shape).astype(np.float32)):  # models as large as the captures
+        sq = [
+            float(
+                np.sum(
+                    m * (np.asarray(c, np.float64) - np.asarray(splat_lowrank(jnp.asarray(x), b, w), np.float64)) ** 2
+                )
+            )
+            for c, w in (full, rot)
+        ]
         gaps.append(sq[0] - sq[1])
-    assert gaps[0] > 0
-    np.testing.assert_allclose(gaps[1], gaps[0], rtol=1e-3)
+    assert gaps[0] > 0  # the captures' part outside the span (their noise there)
+    np.testing.assert_allclose(gaps[1:], gaps[0], atol=1e-6 * total)  # a dropped direction: about total / 17
 
 
 def test_view_light_captures_demosaic_again_by_constant_hue(full_dots_session, rgb_session):
@@ -713,11 +721,12 @@ def test_the_light_frames_span_changes_no_solve(ideal_view, ideal_system):
     ws, fs = gather.rotate(v, w, frames)
     start = jnp.asarray(truth * (1 + 0.3 * rng.standard_normal(truth.shape)).astype(np.float32))
     scale = float(jnp.abs(truth).max())
-    for solve in (
-        lambda w_, f_: energy_gains_lowrank(start, b, w_, f_, m, where=m),
-        lambda w_, f_: refine_coefficients_lowrank(start, b, w_, f_, m),
+    for solve in (  # the same iterates, not only the converged solution: 3 iterations agree too
+        lambda w_, f_, n: energy_gains_lowrank(start, b, w_, f_, m, where=m, iterations=n),
+        lambda w_, f_, n: refine_coefficients_lowrank(start, b, w_, f_, m, iterations=n),
     ):
-        np.testing.assert_allclose(np.asarray(solve(ws, fs)), np.asarray(solve(w, frames)), atol=2e-3 * scale)
+        for n in (3, 15):
+            np.testing.assert_allclose(np.asarray(solve(ws, fs, n)), np.asarray(solve(w, frames, n)), atol=2e-3 * scale)
     kw = dict(iterations=10, extra_frames=np.asarray(frames), extra_weights=np.asarray(w), extra_weight=0.3)
     spanned = dotfit.fit_footprints(view["frames"], system, b, span=np.asarray(v), **kw)
     plain = dotfit.fit_footprints(view["frames"], system, b, **kw)

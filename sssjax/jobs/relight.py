@@ -79,8 +79,9 @@ def gain_captures(
     """What the energy gains fit: the view's light captures (:func:`sssjax.jobs.extract.view_light_captures`)
     ``(E, H, W, 3)`` in the projector's colour basis (the R/G/B cross-talk undone) and target units
     (``scale``), and their patterns sampled at each masked pixel's correspondence ``(E, H, W, 3)``.
-    ``span``: both rotated onto their projector patterns' span (:func:`sssjax.gather.pattern_span`,
-    ``(J, H, W, 3)``: the demo's white + 30 PSP frames are 21). Every least squares over the frames,
+    ``span`` (the default): both rotated onto their projector patterns' span
+    (:func:`sssjax.gather.pattern_span`), so both are ``(J, H, W, 3)`` (the demo's white + 30 PSP
+    frames are 21). Every least squares over the frames,
     its preconditioners and so its CG iterates stay the same (docs/fidelity.md, "Fewer frames, the
     same solution"); ``False`` keeps the frames as captured (the reference)."""
 
