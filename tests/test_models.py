@@ -344,3 +344,23 @@ def test_bad_input_errors() -> None:
         UNet(features=FEATURES).init(key, x[0])
     with pytest.raises(ValueError, match="divisible"):
         UNet(features=(4, 8, 16)).init(key, jnp.zeros((1, 6, 6, CIN)))
+
+
+def test_reshape_max_pool_gradient_shares_ties_like_jnp_max():
+    """layers.reshape_max_pool_2x2 (a custom VJP whose share of each window's maxima comes from
+    the forward pass) equals jnp.max of the 2x2 windows in value and in gradient, ties (ReLU
+    zeros) included: the gradient is split equally between a window's equal maxima."""
+    from sssjax.models.layers import reshape_max_pool_2x2
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(np.maximum(rng.standard_normal((2, 6, 8, 3)), 0.0).astype(np.float32))  # many ties at 0
+    weights = jnp.asarray(rng.standard_normal((2, 3, 4, 3)).astype(np.float32))
+
+    def ref(v):
+        return jnp.max(v.reshape(2, 3, 2, 4, 2, 3), axis=(2, 4))
+
+    np.testing.assert_array_equal(np.asarray(reshape_max_pool_2x2(x)), np.asarray(ref(x)))
+    got = jax.grad(lambda v: jnp.sum(reshape_max_pool_2x2(v) * weights))(x)
+    want = jax.grad(lambda v: jnp.sum(ref(v) * weights))(x)
+    assert np.any(np.asarray(ref(x)) == 0)  # windows of ties exist
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-7)

@@ -97,12 +97,34 @@ def sized_conv3x3(x: Array, kernel: Array) -> Array:
     return xla_conv3x3(x, kernel)
 
 
+@jax.custom_vjp
 def reshape_max_pool_2x2(x: Array) -> Array:
     """2x2 stride-2 max-pool ``(B, H, W, C) -> (B, H/2, W/2, C)`` as a reshape + max: the same
     values as ``nn.max_pool``, and a gradient without XLA CPU's slow select-and-scatter (ties
-    share the gradient; they are ReLU zeros, whose gradient is zero anyway)."""
+    share the gradient; they are ReLU zeros, whose gradient is zero anyway). Reverse mode only.
+
+    The gradient's share of each window's maxima is taken from the forward pass's own values
+    (:func:`_max_pool_fwd`). ``jnp.max``'s own gradient divides by the number of elements equal
+    to the max, and with XLA's optimizations off (``JAX_DISABLE_MOST_OPTIMIZATIONS=1``) that
+    count came out 0 in the first block: 0/0, NaN gradients."""
     b, h, w, c = x.shape
     return jnp.max(x.reshape(b, h // 2, 2, w // 2, 2, c), axis=(2, 4))
+
+
+def _max_pool_fwd(x: Array) -> tuple[Array, Array]:
+    b, h, w, c = x.shape
+    windows = x.reshape(b, h // 2, 2, w // 2, 2, c)
+    y = jnp.max(windows, axis=(2, 4))
+    hit = (windows == y[:, :, None, :, None, :]).astype(x.dtype)
+    return y, hit / jnp.maximum(jnp.sum(hit, axis=(2, 4), keepdims=True), 1)
+
+
+def _max_pool_bwd(share: Array, g: Array) -> tuple[Array]:
+    b, h2, _, w2, _, c = share.shape
+    return ((share * g[:, :, None, :, None, :]).reshape(b, 2 * h2, 2 * w2, c),)
+
+
+reshape_max_pool_2x2.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 
 def _upsample2x_axis(x: Array, axis: int) -> Array:
