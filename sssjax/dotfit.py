@@ -702,7 +702,8 @@ def _padded_fit(
     table = _pixel_table(system)
     # The solver's rows: the object's, then the background's (delta footprints: one value per dot
     # frame entry, not a K x K window), each padded to its bucket. pos[i]: original row i's place.
-    kinds = [np.flatnonzero(np.asarray(free).reshape(-1) > 0.5), np.flatnonzero(np.asarray(free).reshape(-1) <= 0.5)]
+    whole = np.asarray(free).reshape(-1) > 0.5  # the rows with the whole basis: the object's
+    kinds = [np.flatnonzero(whole), np.flatnonzero(~whole)]
     sizes = [tiles_lib.bucket_count(len(rows), h * w) if len(rows) else 0 for rows in kinds]
     pos = np.empty(n, np.int64)
     pos[kinds[0]], pos[kinds[1]] = np.arange(len(kinds[0])), sizes[0] + np.arange(len(kinds[1]))

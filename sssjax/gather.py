@@ -92,16 +92,21 @@ def pattern_span(patterns: jax.Array, *, rtol: float = 1e-5) -> jax.Array:
     """:func:`span_vectors` of the frames' projector images ``(E, Hp, Wp, C)``: sampling at the
     correspondence is linear, so the weights span no more than their patterns (a view too large
     for :func:`span`: rotate each band's frames by these ``(E, J)``)."""
-    flat = jnp.reshape(patterns, (patterns.shape[0], -1))
-    return span_vectors(jnp.matmul(flat, flat.T, precision=lax.Precision.HIGHEST), rtol=rtol)
+    return span_vectors(_gram(patterns), rtol=rtol)
 
 
 def span(weights: jax.Array, frames: jax.Array, mask: jax.Array, *, rtol: float = 1e-5) -> tuple[jax.Array, jax.Array]:
     """The light frames rotated onto the span of their weights over ``mask`` (pixels and channels;
     :func:`span_vectors`): ``(weights, frames)`` ``(J, H, W, C)``, ``J <= E``."""
     m = mask[None, :, :, None].astype(weights.dtype)
-    flat = (weights * m).reshape(weights.shape[0], -1)
-    return rotate(span_vectors(flat @ flat.T, rtol=rtol), weights, frames)
+    return rotate(span_vectors(_gram(weights * m), rtol=rtol), weights, frames)
+
+
+def _gram(x: jax.Array) -> jax.Array:
+    """The ``(E, E)`` Gram matrix of ``E`` frames ``(E, ...)``, at full float32 precision (a GPU's
+    default TF32 matmul would blur the exact zeros :func:`span_vectors` drops)."""
+    flat = jnp.reshape(x, (x.shape[0], -1))
+    return jnp.matmul(flat, flat.T, precision=lax.Precision.HIGHEST)
 
 
 def rotate(vectors: jax.Array, *frames: jax.Array) -> tuple[jax.Array, ...]:

@@ -81,9 +81,9 @@ def gain_captures(
     (``scale``), and their patterns sampled at each masked pixel's correspondence ``(E, H, W, 3)``.
     ``span`` (the default): both rotated onto their projector patterns' span
     (:func:`sssjax.gather.pattern_span`), so both are ``(J, H, W, 3)`` (the demo's white + 30 PSP
-    frames are 21). Every least squares over the frames,
-    its preconditioners and so its CG iterates stay the same (docs/fidelity.md, "Fewer frames, the
-    same solution"); ``False`` keeps the frames as captured (the reference)."""
+    frames are 21). Every least squares over the frames, its preconditioners and so its CG
+    iterates stay the same (docs/fidelity.md, "Fewer frames, the same solution"); ``False`` keeps
+    the frames as captured (the reference)."""
 
     mask = view["mask"]
     captures, pats, crosstalk = view_light_captures(session, view["black"], mask, frames=frames, demosaic=demosaic)
