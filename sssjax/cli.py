@@ -287,11 +287,12 @@ def _add_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="the paper's tables, baselines and a report for a trained run")
     p.add_argument("--run", required=True)
     p.add_argument("--out", required=True)
+    p.add_argument("--workers", type=int, help="views evaluated at once, in threads (default the run's eval.workers)")
 
     def run(a):
         from sssjax.jobs.evaluate import run_evaluate
 
-        run_evaluate(a.run, a.out)
+        run_evaluate(a.run, a.out, workers=a.workers)
 
     p.set_defaults(func=run)
 

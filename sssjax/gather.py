@@ -29,6 +29,7 @@ Shapes: ``E`` light frames, ``H x W`` camera pixels, ``R'`` basis terms, ``C`` c
 from __future__ import annotations
 
 import functools
+import threading
 from typing import Callable
 
 import jax
@@ -171,7 +172,12 @@ def _unpack(packed: jax.Array, r1: int) -> jax.Array:
     return jnp.transpose(packed[:, idx], (3, 4, 0, 1, 2))
 
 
-@functools.partial(jax.jit, static_argnames=("shapes",))
+# jaxlib's CPU LAPACK kernels deal a large batch out over XLA's thread pool, and two such calls
+# from two Python threads at once deadlock (docs/measurements.md, "Views at once"): the batched
+# Cholesky of solve_rows runs one call at a time in a process.
+_LAPACK = threading.Lock()
+
+
 def solve_rows(
     coeffs: jax.Array,
     normal: jax.Array,
@@ -202,8 +208,29 @@ def solve_rows(
       normal, rhs: ``(C, R'(R'+1)/2, H, W)``, ``(C, R', H, W)`` (:func:`normal_equations`).
       mask: ``(H, W)`` bool, the object's pixels. shapes: False: the gains only.
 
-    Returns ``(H, W, R', C)`` gather kernels (the prior's coefficients off ``mask``).
+    Returns ``(H, W, R', C)`` gather kernels (the prior's coefficients off ``mask``), computed
+    (one call at a time across threads: :data:`_LAPACK`).
     """
+    with _LAPACK:
+        return jax.block_until_ready(
+            _solve_rows(
+                coeffs, normal, rhs, mask, gain_damping=gain_damping, shape_damping=shape_damping, shapes=shapes
+            )
+        )
+
+
+@functools.partial(jax.jit, static_argnames=("shapes",))
+def _solve_rows(
+    coeffs: jax.Array,
+    normal: jax.Array,
+    rhs: jax.Array,
+    mask: jax.Array,
+    *,
+    gain_damping: float,
+    shape_damping: float,
+    shapes: bool,
+) -> jax.Array:
+    """:func:`solve_rows`' computation (jitted)."""
     tiny = jnp.finfo(normal.dtype).tiny
     r1 = coeffs.shape[2]
     mat = _unpack(normal, r1)  # (H, W, C, R', R')

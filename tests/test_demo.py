@@ -82,6 +82,30 @@ def test_evaluate_scores_only_the_views_asked_for(tmp_path, demo):
     assert "oracle" not in res["relit"]["soap/back"] and "unet" in res["relit"]["soap/back"]
 
 
+def test_evaluate_in_threads_matches_one_view_at_a_time(tmp_path, demo):
+    """The demo's evaluation ran its views two at a time in threads (``eval.workers = 2``, the
+    refinements' batched Cholesky included); one view at a time gives every footprint and relit
+    number of those views and methods to the last bit. ``workers`` below 1 is an error naming it."""
+    out, _ = demo
+    from sssjax.jobs.evaluate import run_evaluate
+
+    assert json.loads((out / "run" / "config.json").read_text())["eval"]["workers"] == 2
+    with pytest.raises(ValueError, match=r"workers=0: expected an integer >= 1"):
+        run_evaluate(out / "run", tmp_path / "bad", workers=0, progress=False)
+    assert not (tmp_path / "bad").exists()
+    methods = ("unet", "unet_refined", "unet_local")
+    views = ["soap/back", "soap2/front"]
+    one = run_evaluate(
+        out / "run", tmp_path / "one", methods=methods, views=views, workers=1, oracle=False, progress=False
+    )
+    both = json.loads((out / "report" / "report.json").read_text())
+    for v in views:
+        for m in methods:
+            assert one["relit"][v][m] == both["relit"][v][m], (v, m)
+        for split, by_method in one["footprints"][v].items():
+            assert by_method["unet"] == both["footprints"][v][split]["unet"], (v, split)
+
+
 def test_session_without_pattern_captures_explains(tmp_path, demo):
     """Relighting evaluation on a session with neither relight nor calibration captures, with no
     test pattern, or with nothing to fit the colour matrix on, names the session and what it lacks."""

@@ -135,3 +135,40 @@ def test_bands_equal_the_whole_view(scene):
     want = np.asarray(gather.relight_rows(jnp.asarray(whole), b, jnp.asarray(scene["corr"]), jnp.asarray(m), pats))
     got = gather.relight_banded(whole, b, scene["corr"], m, pats, band_rows=5)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_solve_rows_from_two_threads_at_once_finishes():
+    """Two threads solving large batches of pixels at once (the evaluation's views in threads)
+    finish, with each thread's answer equal to the same solve alone. jaxlib's batched CPU
+    Cholesky deadlocks when two calls of more than a few thousand systems run at once, so
+    :func:`sssjax.gather.solve_rows` runs one call at a time; without that this child process
+    hangs and is killed."""
+    import subprocess
+    import sys
+
+    script = """
+import threading
+import jax.numpy as jnp, numpy as np
+from sssjax import gather
+rng = np.random.default_rng(0)
+h, w, r1, c = 64, 96, 6, 3
+npair = r1 * (r1 + 1) // 2
+a = rng.standard_normal((h, w, r1, c)).astype(np.float32)
+f = rng.standard_normal((c, r1, 8, h, w)).astype(np.float32)
+ii, jj = (np.asarray(x) for x in zip(*gather._pairs(r1)))
+normal = jnp.asarray(np.einsum("crehw,crehw->crhw", f[:, ii], f[:, jj]) + 8.0 * (ii == jj)[None, :, None, None])
+rhs = jnp.asarray(f.sum(2))
+mask = jnp.ones((h, w), bool)
+alone = np.asarray(gather.solve_rows(jnp.asarray(a), normal, rhs, mask))
+out = [None, None]
+def run(i):
+    for _ in range(4):
+        out[i] = np.asarray(gather.solve_rows(jnp.asarray(a), normal, rhs, mask))
+threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+[t.start() for t in threads]
+[t.join() for t in threads]
+assert all(np.array_equal(o, alone) for o in out)
+print("finished", npair)
+"""
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "finished" in res.stdout, res.stderr[-2000:]

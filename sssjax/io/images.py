@@ -7,12 +7,17 @@ session reader's job, because it needs the session's black and white levels.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import threading
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
+
+# matplotlib is not thread-safe: figures are drawn one at a time, wherever views run at once
+_FIGURES = threading.Lock()
 
 RAW_EXTENSIONS = (".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw", ".raw")
 
@@ -187,3 +192,16 @@ def metadata(path: str | os.PathLike) -> dict[str, Any]:
     spec = inp.spec()
     inp.close()
     return {"height": spec.height, "width": spec.width, "channels": spec.nchannels, "format": str(spec.format)}
+
+
+@contextlib.contextmanager
+def figure_file(path: str | os.PathLike, *, dpi: int = 100, **kw: Any) -> Iterator[Any]:
+    """A matplotlib :class:`~matplotlib.figure.Figure` (``kw``: its arguments, e.g. ``figsize``)
+    to draw on, written to ``path`` (PNG) on exit. It keeps no pyplot state, and one figure is
+    drawn at a time across threads (the evaluation runs views in threads)."""
+    from matplotlib.figure import Figure
+
+    with _FIGURES:
+        fig = Figure(**kw)
+        yield fig
+        fig.savefig(path, dpi=dpi)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -434,24 +435,18 @@ def _truth_relights(gt: dict | None, view: dict[str, np.ndarray], pats: np.ndarr
 
 def footprint_gallery(path: Path, rows: list[tuple[str, np.ndarray]], title: str) -> None:
     """A grid of footprint tiles: one row per method, a few pixels as columns."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     n = rows[0][1].shape[0]
-    fig, ax = plt.subplots(len(rows), n, figsize=(1.3 * n, 1.4 * len(rows)), squeeze=False)
-    scale = max(float(np.percentile(rows[0][1], 99.5)), 1e-6)
-    for i, (label, tiles) in enumerate(rows):
-        for j in range(n):
-            ax[i, j].imshow(images.to_uint8_preview(tiles[j], scale=scale, gamma=3.0))
-            ax[i, j].set_xticks([])
-            ax[i, j].set_yticks([])
-        ax[i, 0].set_ylabel(label, fontsize=8)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    with images.figure_file(path, dpi=100, figsize=(1.3 * n, 1.4 * len(rows))) as fig:
+        ax = fig.subplots(len(rows), n, squeeze=False)
+        scale = max(float(np.percentile(rows[0][1], 99.5)), 1e-6)
+        for i, (label, tiles) in enumerate(rows):
+            for j in range(n):
+                ax[i, j].imshow(images.to_uint8_preview(tiles[j], scale=scale, gamma=3.0))
+                ax[i, j].set_xticks([])
+                ax[i, j].set_yticks([])
+            ax[i, 0].set_ylabel(label, fontsize=8)
+        fig.suptitle(title, fontsize=9)
+        fig.tight_layout()
 
 
 def training_curves(path: Path, run_dir: Path) -> bool:
@@ -459,26 +454,20 @@ def training_curves(path: Path, run_dir: Path) -> bool:
     rows = read_metrics(run_dir)
     if not rows:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
-    for split in sorted({r["split"] for r in rows}):
-        rs = [r for r in rows if r["split"] == split]
-        key = "loss" if split == "train" else "mse"
-        ax[0].semilogy([r["step"] for r in rs], [r[key] for r in rs], label=f"{split} {key}")
-        if "psnr" in rs[0]:
-            ax[1].plot([r["step"] for r in rs], [r["psnr"] for r in rs], label=split)
-    ax[0].set_xlabel("step")
-    ax[0].legend(fontsize=7)
-    ax[1].set_xlabel("step")
-    ax[1].set_ylabel("footprint PSNR (dB)")
-    ax[1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    with images.figure_file(path, dpi=100, figsize=(9, 3.2)) as fig:
+        ax = fig.subplots(1, 2)
+        for split in sorted({r["split"] for r in rows}):
+            rs = [r for r in rows if r["split"] == split]
+            key = "loss" if split == "train" else "mse"
+            ax[0].semilogy([r["step"] for r in rs], [r[key] for r in rs], label=f"{split} {key}")
+            if "psnr" in rs[0]:
+                ax[1].plot([r["step"] for r in rs], [r["psnr"] for r in rs], label=split)
+        ax[0].set_xlabel("step")
+        ax[0].legend(fontsize=7)
+        ax[1].set_xlabel("step")
+        ax[1].set_ylabel("footprint PSNR (dB)")
+        ax[1].legend(fontsize=7)
+        fig.tight_layout()
     return True
 
 
@@ -669,10 +658,14 @@ def run_evaluate(
     progress: bool = True,
     views: Sequence[str] | None = None,
     oracle: bool = True,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """The evaluate verb: see the module docstring. ``views``: the names of the views to evaluate
     (default every view of the dataset); ``oracle``: fit the oracle ceiling on the scored views
-    (the costliest reference; an ablation that compares methods on a validation view skips it)."""
+    (the costliest reference; an ablation that compares methods on a validation view skips it);
+    ``workers``: views evaluated at once, in threads (default the run's ``config.eval.workers``,
+    1 where the run predates it). Each view's work is independent and the report is the same for
+    any count; views at once multiply the peak memory (docs/measurements.md, "Views at once")."""
     from tqdm import tqdm
 
     run_dir, out = Path(run_dir), Path(out)
@@ -681,64 +674,92 @@ def run_evaluate(
     config, meta, params, predictor, step = load_run(run_dir)
     ds = FootprintDataset(config.data.dataset)
     _check_views(ds, views)
-    k, scale = ds.k, float(meta["target_scale"])
+    workers = _workers(config.eval.get("workers", 1) if workers is None else workers)
     split_cfg = SplitConfig(
         **{kk: (tuple(v) if isinstance(v, (list, tuple)) else v) for kk, v in config.data.split.to_dict().items()}
     )
     labels = ds.split(split_cfg)
-    mean_tile = _mean_tile(ds, np.flatnonzero(labels == TRAIN))
-    band_rows = int(config.relight.band_rows)
-    batch = int(config.relight.batch)
     gains = gain_options(config)  # how the energy gains fit the view's captures
-    local = local_options(config)["local_damping"]  # the gather form's (unet_local)
-    pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")  # the one the targets were fitted through
+    basis_file = Path(ds.root) / "basis.npy"
+    ctx = dict(
+        model=(predictor, params),
+        ds=ds,
+        labels=labels,
+        mean_tile=_mean_tile(ds, np.flatnonzero(labels == TRAIN)),
+        pipeline=RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json"),  # the one the targets were fitted through
+        validation=set(config.data.split.validation_views),
+        relight_train=bool(config.eval.relight_train),
+        run_basis=np.load(basis_file) if basis_file.is_file() else None,
+        methods=methods,
+        gains=gains,
+        local_damping=local_options(config)["local_damping"],  # the gather form's (unet_local)
+        band_rows=int(config.relight.band_rows),
+        batch=int(config.relight.batch),
+        max_tiles=max_tiles,
+        oracle=oracle,
+    )
     claim_outputs(out, ("report.json", "report.md", "figures"), verb="evaluate", legacy=_legacy_report)
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
+    ctx["fig_dir"] = out / "figures"
+    ctx["fig_dir"].mkdir(parents=True, exist_ok=True)
     figures: dict[str, list[str]] = {"relit": [], "footprints": [], "decoding": [], "training": []}
     result: dict[str, Any] = {"run": str(run_dir), "step": step, "footprints": {}, "relit": {}, "roles": {}}
-    view_ids = np.asarray(ds.arrays["view_id"])
-    validation = set(config.data.split.validation_views)
-    relight_train = bool(config.eval.relight_train)
-    basis_file = Path(ds.root) / "basis.npy"
-    run_basis = np.load(basis_file) if basis_file.is_file() else None
-    for vi, v in enumerate(tqdm(ds.meta["views"], desc="evaluate", unit="view", disable=not progress)):
-        name = v["name"]
-        if views is not None and name not in views:
-            continue
-        session = Session(v["session"], pipeline=pipeline)
-        idx_v = np.flatnonzero(view_ids == vi)
-        result["roles"][name] = role = _view_role(name, labels[idx_v], validation)
-        relit_here = relight_train or role != "train"
-        view = view_inputs(session)
-        preds, image_methods, dense_relit = _view_methods(
-            (predictor, params),
-            session,
-            view,
-            ds=ds,
-            rows=ds.take(idx_v, ("targets", "coords")),
-            mean_tile=mean_tile,
-            relit_here=relit_here,
-            scored=relit_here and role != "train",
-            oracle=oracle,
-            run_basis=run_basis,
-            methods=methods,
-            gains=gains,
-            local_damping=local,
-            batch=batch,
-        )
-        result["footprints"][name], figs = _footprint_metrics_by_split(
-            name, ds, labels, idx_v, preds, scale=scale, batch=batch, max_tiles=max_tiles, fig_dir=fig_dir
-        )
-        figures["footprints"] += figs
-        figures["decoding"] += _decoding_figures(fig_dir, name, view, session)
-        if not relit_here:
-            continue
-        streamed = {m: f for m, f in preds.items() if m not in dense_relit}
-        kw = dict(view=view, k=k, scale=scale, band_rows=band_rows, batch=batch, fig_dir=fig_dir)
-        result["relit"][name] = evaluate_view(name, session, predictors=streamed, image_methods=image_methods, **kw)
-        figures["relit"] += [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in result["relit"][name]["unet"]]
+    chosen = [(vi, v) for vi, v in enumerate(ds.meta["views"]) if views is None or v["name"] in views]
+    bar = tqdm(total=len(chosen), desc="evaluate", unit="view", disable=not progress)
+    with ThreadPoolExecutor(workers) as pool:
+        futures = [pool.submit(_evaluate_one, vi, v, **ctx) for vi, v in chosen]
+        try:
+            for f in as_completed(futures):
+                f.result()  # a failed view stops the evaluation with its own error
+                bar.update()
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    bar.close()
+    for f in futures:  # in the dataset's view order, whichever finished first
+        name, role, footprints, relit, figs = f.result()
+        result["roles"][name] = role
+        result["footprints"][name] = footprints
+        if relit is not None:
+            result["relit"][name] = relit
+        for kind, paths in figs.items():
+            figures[kind] += paths
     return _write_outputs(out, run_dir, result, figures)
+
+
+def _workers(value: Any) -> int:
+    """``config.eval.workers`` / ``workers=``: an integer >= 1."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"eval.workers / workers={value!r}: expected an integer >= 1 (views evaluated at once)")
+    return int(value)
+
+
+def _evaluate_one(vi: int, v: dict[str, Any], *, ds: FootprintDataset, labels: np.ndarray, pipeline: RawPipeline,
+                  validation: set[str], relight_train: bool, fig_dir: Path, max_tiles: int, band_rows: int,
+                  batch: int, **kw: Any) -> tuple:  # fmt: skip
+    """One view of :func:`run_evaluate` (``kw``: :func:`_view_methods`' options): ``(name, role,
+    footprint metrics per split, relit metrics or None, {figure kind: report paths})``."""
+    name = v["name"]
+    session = Session(v["session"], pipeline=pipeline)
+    idx_v = np.flatnonzero(np.asarray(ds.arrays["view_id"]) == vi)
+    role = _view_role(name, labels[idx_v], validation)
+    relit_here = relight_train or role != "train"
+    view = view_inputs(session)
+    preds, image_methods, dense_relit = _view_methods(
+        session=session, view=view, ds=ds, rows=ds.take(idx_v, ("targets", "coords")), relit_here=relit_here,
+        scored=relit_here and role != "train", batch=batch, **kw,
+    )  # fmt: skip
+    k, scale = ds.k, float(ds.meta["target_scale"])
+    footprints, figs = _footprint_metrics_by_split(
+        name, ds, labels, idx_v, preds, scale=scale, batch=batch, max_tiles=max_tiles, fig_dir=fig_dir
+    )
+    figures = {"footprints": figs, "decoding": _decoding_figures(fig_dir, name, view, session), "relit": []}
+    if not relit_here:
+        return name, role, footprints, None, figures
+    streamed = {m: f for m, f in preds.items() if m not in dense_relit}
+    opts = dict(view=view, k=k, scale=scale, band_rows=band_rows, batch=batch, fig_dir=fig_dir)
+    relit = evaluate_view(name, session, predictors=streamed, image_methods=image_methods, **opts)
+    figures["relit"] = [f"figures/relit_{name.replace('/', '_')}_{pn}.png" for pn in relit["unet"]]
+    return name, role, footprints, relit, figures
 
 
 def _check_views(ds: FootprintDataset, views: Sequence[str] | None) -> None:

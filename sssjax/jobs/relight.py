@@ -325,26 +325,20 @@ def _check_writable(folder: Path, what: str) -> None:
 
 def compare_figure(path: Path, target: np.ndarray, output: np.ndarray, mask: np.ndarray, title: str) -> None:
     """Target / output / |error| side by side (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     scale = float(np.percentile(target[mask], 99.5)) if mask.any() else 1.0
     err = np.abs(output - target).mean(-1) * mask
-    fig, ax = plt.subplots(1, 3, figsize=(10, 3.6))
-    for a, img, t in ((ax[0], target, "captured"), (ax[1], output, "relit")):
-        a.imshow(images.to_uint8_preview(img, scale=scale))
-        a.set_title(t)
-    im = ax[2].imshow(err, cmap="magma", vmin=0, vmax=max(float(err.max()), 1e-6))
-    ax[2].set_title("|error|")
-    fig.colorbar(im, ax=ax[2], fraction=0.046)
-    for a in ax:
-        a.axis("off")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with images.figure_file(path, dpi=110, figsize=(10, 3.6)) as fig:
+        ax = fig.subplots(1, 3)
+        for a, img, t in ((ax[0], target, "captured"), (ax[1], output, "relit")):
+            a.imshow(images.to_uint8_preview(img, scale=scale))
+            a.set_title(t)
+        im = ax[2].imshow(err, cmap="magma", vmin=0, vmax=max(float(err.max()), 1e-6))
+        ax[2].set_title("|error|")
+        fig.colorbar(im, ax=ax[2], fraction=0.046)
+        for a in ax:
+            a.axis("off")
+        fig.suptitle(title)
+        fig.tight_layout()
 
 
 def refined_predictor(
