@@ -1,6 +1,7 @@
 """The main job (`sssjax demo --smoke`) and the evaluation's error messages."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -207,3 +208,34 @@ def test_later_stages_read_sessions_through_the_datasets_raw_pipeline(tmp_path, 
             session_lib.SessionError, match="x/dataset.json: raw_pipeline=.*expected an object with keys"
         ):
             session_lib.RawPipeline.from_meta({"raw_pipeline": bad}, "x/dataset.json")
+
+
+def test_extract_in_threads_matches_one_view_at_a_time(tmp_path, demo):
+    """The demo fitted its views' targets two at a time in threads; one view at a time gives the
+    same targets, coefficient maps and fit records to the last bit. ``workers`` below 1 is an
+    error naming it, before any work."""
+    out, _ = demo
+    from sssjax.config import load_config
+    from sssjax.dotfit import TargetFitConfig
+    from sssjax.io.dataset import FootprintDataset
+    from sssjax.io.session import RawPipeline
+    from sssjax.jobs.extract import run_extract
+
+    sessions = [v["session"] for v in FootprintDataset(str(out / "dataset")).meta["views"]]
+    with pytest.raises(ValueError, match=r"workers=0: expected an integer >= 1"):
+        run_extract(sessions, str(tmp_path / "bad"), workers=0, progress=False)
+    assert not (tmp_path / "bad").exists()
+    config = load_config("paper:smoke")
+    before = FootprintDataset(str(out / "dataset"))
+    heldout = [*config.sim.val_views, *config.sim.test_views, *{v.split("/")[0] for v in config.sim.unseen_views}]
+    d = config.data
+    pipeline = RawPipeline(median_size=int(d.median_size), demosaic=str(d.demosaic))
+    again = run_extract(
+        sessions, str(tmp_path / "one"), k=int(d.k), dtype=str(d.dtype), targets=str(d.targets),
+        fit=TargetFitConfig(**d.target_fit), pipeline=pipeline, heldout=heldout, workers=1, progress=False,
+    )  # fmt: skip
+    assert FootprintDataset(str(again)).meta["target_fit"] == before.meta["target_fit"]
+    arrays = sorted(p.relative_to(again) for p in again.rglob("*.npy"))
+    assert arrays and arrays == sorted(p.relative_to(before.root) for p in Path(before.root).rglob("*.npy"))
+    for name in arrays:  # the tiles, targets and dense coefficient maps
+        assert (again / name).read_bytes() == (Path(before.root) / name).read_bytes(), name

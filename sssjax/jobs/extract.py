@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor, as_completed
 
 from pathlib import Path
 from typing import Sequence
@@ -240,12 +241,17 @@ def run_extract(
     targets: str = "consistent",
     fit: dotfit.TargetFitConfig = dotfit.TargetFitConfig(),
     heldout: Sequence[str] = (),
+    workers: int = 1,
 ) -> Path:
     """The extract verb: every session -> one dataset folder ``out`` (see the module docstring).
 
     ``heldout``: views (``object/view``) and objects that the basis and the target scale are not
-    fitted on (the evaluation's validation, held-out and unseen views)."""
+    fitted on (the evaluation's validation, held-out and unseen views). ``workers``: views whose
+    targets are fitted at once, in threads (the same dataset for any count; docs/measurements.md,
+    "Views at once")."""
     _check_arguments(sessions, out, k=k, targets=targets, dtype=dtype)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers={workers!r}: expected an integer >= 1 (views fitted at once)")
     opened_sessions = [Session(path, pipeline=pipeline) for path in sessions]  # cheap: metadata only
     fitted_views([dict(zip(("object", "name"), (o, f"{o}/{v}"))) for o, v in map(view_name, opened_sessions)], heldout)
     parts, views, opened = _crop_views(
@@ -262,10 +268,17 @@ def run_extract(
         crops = np.concatenate([parts[i]["targets"] for i in fit_on])
         basis = basis_lib.fit_basis(crops, fit.rank, deltas=fit.deltas)
         extra["target_fit"] = dict(fit._asdict(), views={})
-        for (s, dec), part, v in tqdm(
-            list(zip(opened, parts, views)), desc="extract (fit)", unit="session", disable=not progress
-        ):
-            part["targets"], info, coeff_map = fit_consistent(s, part, basis, k=k, decoded=dec, config=fit)
+        with ThreadPoolExecutor(workers) as pool:
+            jobs = [
+                pool.submit(fit_consistent, s, part, basis, k=k, decoded=dec, config=fit)
+                for (s, dec), part in zip(opened, parts)
+            ]
+            bar = tqdm(total=len(jobs), desc="extract (fit)", unit="session", disable=not progress)
+            for _ in as_completed(jobs):
+                bar.update()
+            bar.close()
+        for job, part, v in zip(jobs, parts, views):  # in the sessions' order
+            part["targets"], info, coeff_map = job.result()
             extra["target_fit"]["views"][v["name"]] = info
             fitted = np.any(coeff_map != 0, axis=(-2, -1))  # the samples' pixels the fit reached
             dense_maps.append((part["input_image"], coeff_map, fitted, part["light_image"]))

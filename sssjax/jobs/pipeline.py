@@ -65,6 +65,7 @@ def run_pipeline(
         pipeline=pipeline,
         progress=progress,
         heldout=[*validation_views, *heldout_views, *heldout_objects],
+        workers=int(config.eval.get("workers", 1)),  # views at once, as the evaluation runs them
     )
     config.data.dataset = str((out / "dataset").resolve())
     config.data.split.heldout_views = list(heldout_views)
