@@ -40,7 +40,8 @@ def run_demo(
     val_views = list(config.sim.val_views)
     views = config_views(config)
     print(f"[1/5] simulating {len(views)} sessions ({config.sim.size}, cfa {config.sim.cfa}) in {out / 'sessions'}")
-    sessions = simulate_views(config, out / "sessions", progress=progress)
+    workers = int(config.eval.get("workers", 1))  # views at once: the simulation, target fit and evaluation
+    sessions = simulate_views(config, out / "sessions", progress=progress, workers=workers)
     print(f"  ({time.time() - t0:.0f} s)")
     result = run_pipeline(
         config,

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -149,6 +150,7 @@ def simulate_views(
     noiseless: bool | None = None,
     dot_stride: int | None = None,
     progress: bool = False,
+    workers: int = 1,
 ) -> list[str]:
     """Simulate a config's views (``config.sim``: size, seed, cfa, relight patterns, dot stride)
     into ``root/OBJECT-VIEW`` (resumable); returns the session paths in order.
@@ -156,13 +158,16 @@ def simulate_views(
     ``views``: default :func:`config_views`. ``noiseless``: write the noiseless expected frames (the
     oracle's input) for every view (True), none (False) or, by default, the views the report scores
     (all but the training views). ``dot_stride`` (default ``config.sim.dot_stride``): every n-th
-    dot shift per axis (1: the full m x m grid)."""
+    dot shift per axis (1: the full m x m grid). ``workers``: sessions simulated at once, in
+    threads (each session's frames come from its own key: the same sessions for any count)."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers={workers!r}: expected an integer >= 1 (sessions simulated at once)")
     root = Path(root)
     stride = int(config.sim.dot_stride if dot_stride is None else dot_stride)
     m = int(SIZES[str(config.sim.size)]["dot_spacing"])
     shifts = None if stride == 1 else strided_shifts(m, stride)
-    paths = []
-    for v in config_views(config) if views is None else views:
+
+    def one(v: str) -> str:
         obj, view = v.split("/")
         path = root / f"{obj}-{view}"
         simulate(
@@ -174,11 +179,15 @@ def simulate_views(
             cfa=config.sim.cfa,
             relight=list(config.sim.relight),
             dot_shifts=shifts,
-            progress=progress,
+            progress=progress and workers == 1,  # one bar per session, unless they interleave
             noiseless_frames=(v not in config.sim.train_views) if noiseless is None else noiseless,
         )
-        paths.append(str(path))
-    return paths
+        if progress and workers > 1:
+            print(f"  simulated {path}", flush=True)
+        return str(path)
+
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(one, config_views(config) if views is None else views))
 
 
 def simulate(

@@ -239,3 +239,26 @@ def test_extract_in_threads_matches_one_view_at_a_time(tmp_path, demo):
     assert arrays and arrays == sorted(p.relative_to(before.root) for p in Path(before.root).rglob("*.npy"))
     for name in arrays:  # the tiles, targets and dense coefficient maps
         assert (again / name).read_bytes() == (Path(before.root) / name).read_bytes(), name
+
+
+def test_simulate_in_threads_matches_one_session_at_a_time(tmp_path, demo):
+    """The demo simulated its sessions two at a time in threads; one at a time writes the same
+    frames, patterns and ground truth, file for file and byte for byte. ``workers`` below 1 is an
+    error naming it."""
+    out, _ = demo
+    from hw.simulate import simulate_views
+    from sssjax.config import load_config
+
+    config = load_config("paper:smoke")
+    views = ["soap/back", "soap2/front"]
+    with pytest.raises(ValueError, match=r"workers=0: expected an integer >= 1"):
+        simulate_views(config, tmp_path / "bad", views=views, workers=0)
+    assert not (tmp_path / "bad").exists()
+    paths = simulate_views(config, tmp_path / "one", views=views, workers=1)
+    for path in map(Path, paths):
+        theirs = out / "sessions" / path.name
+        mine = sorted(p.relative_to(path) for p in path.rglob("*") if p.is_file() and p.suffix != ".jsonl")
+        assert len(mine) > 50
+        for name in mine:  # the demo's folder holds its decodes beside them
+            if name.name != "session.json":  # it records when the session was acquired
+                assert (path / name).read_bytes() == (theirs / name).read_bytes(), (path.name, name)
