@@ -171,8 +171,9 @@ def _eval(smoke: bool) -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     # relight_train: relight the training views too (the report's tables show the validation and
     # test views; the training views' footprint metrics are computed either way); workers: views
-    # the evaluation runs at once, in threads (the same report for any count; docs/measurements.md,
-    # "Views at once": 2 overlap one view's single-threaded work with another's XLA work)
+    # the evaluation runs at once, in threads, and the demo's simulation and target fit too (the
+    # same files for any count; docs/measurements.md, "Views at once": 2 overlap one view's
+    # single-threaded work with another's XLA work)
     c.eval = ml_collections.ConfigDict(dict(max_samples=256 if smoke else 4096, relight_train=False, workers=2))
     return c.eval
 

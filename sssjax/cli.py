@@ -196,6 +196,8 @@ def _add_extract(sub) -> None:
         '(as --demosaic; the default). Rig-dependent: docs/fidelity.md, "The light frames\' demosaic"',
     )
 
+    p.add_argument("--workers", type=int, default=1, help="views whose targets are fitted at once, in threads")
+
     def run(a):
         from sssjax.dotfit import TargetFitConfig
         from sssjax.io.session import RawPipeline
@@ -226,6 +228,7 @@ def _add_extract(sub) -> None:
             pipeline=RawPipeline(median_size=settings["median"], demosaic=settings["demosaic"]),
             fit=fit,
             heldout=a.heldout,
+            workers=a.workers,
         )
 
     p.set_defaults(func=run)
