@@ -20,6 +20,7 @@ from pathlib import Path
 from hw.simulate import config_views, simulate_views
 from sssjax.config import apply_overrides, load_config
 from sssjax.io.session import refuse_output_in_session
+from sssjax.jobs import config_workers
 from sssjax.jobs.pipeline import run_pipeline
 
 
@@ -40,8 +41,7 @@ def run_demo(
     val_views = list(config.sim.val_views)
     views = config_views(config)
     print(f"[1/5] simulating {len(views)} sessions ({config.sim.size}, cfa {config.sim.cfa}) in {out / 'sessions'}")
-    workers = int(config.eval.get("workers", 1))  # views at once: the simulation, target fit and evaluation
-    sessions = simulate_views(config, out / "sessions", progress=progress, workers=workers)
+    sessions = simulate_views(config, out / "sessions", progress=progress, workers=config_workers(config))
     print(f"  ({time.time() - t0:.0f} s)")
     result = run_pipeline(
         config,

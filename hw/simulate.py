@@ -47,6 +47,7 @@ from sssjax import patterns, plan as plans, sim
 from sssjax.io import images
 from sssjax.io.ground_truth import read_ground_truth  # noqa: F401  (re-exported: notebooks, tests)
 from sssjax.io.session import SessionWriter, pattern_for_record
+from sssjax.jobs import check_workers
 from sssjax.sim.scene import SimConfig
 
 SIZES: dict[str, dict[str, Any]] = {
@@ -160,8 +161,7 @@ def simulate_views(
     (all but the training views). ``dot_stride`` (default ``config.sim.dot_stride``): every n-th
     dot shift per axis (1: the full m x m grid). ``workers``: sessions simulated at once, in
     threads (each session's frames come from its own key: the same sessions for any count)."""
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers={workers!r}: expected an integer >= 1 (sessions simulated at once)")
+    workers = check_workers(workers, what="sessions simulated at once")
     root = Path(root)
     stride = int(config.sim.dot_stride if dot_stride is None else dot_stride)
     m = int(SIZES[str(config.sim.size)]["dot_spacing"])

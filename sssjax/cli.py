@@ -196,7 +196,9 @@ def _add_extract(sub) -> None:
         '(as --demosaic; the default). Rig-dependent: docs/fidelity.md, "The light frames\' demosaic"',
     )
 
-    p.add_argument("--workers", type=int, default=1, help="views whose targets are fitted at once, in threads")
+    p.add_argument(
+        "--workers", type=_int_at_least(1), default=1, help="views whose targets are fitted at once, in threads"
+    )
 
     def run(a):
         from sssjax.dotfit import TargetFitConfig
@@ -290,7 +292,9 @@ def _add_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="the paper's tables, baselines and a report for a trained run")
     p.add_argument("--run", required=True)
     p.add_argument("--out", required=True)
-    p.add_argument("--workers", type=int, help="views evaluated at once, in threads (default the run's eval.workers)")
+    p.add_argument(
+        "--workers", type=_int_at_least(1), help="views evaluated at once, in threads (default the run's eval.workers)"
+    )
 
     def run(a):
         from sssjax.jobs.evaluate import run_evaluate

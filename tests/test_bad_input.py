@@ -1076,3 +1076,13 @@ def test_extract_takes_a_config_and_its_overrides(monkeypatch, capsys, full_dots
     assert code == 0 and json_lib.loads((tmp_path / "b" / "dataset.json").read_text())["k"] == 14, err
     code, err = cli(monkeypatch, capsys, *base, "--out", str(tmp_path / "c"), "--config.data.k=12")
     assert code == 2 and "needs --config" in err, err
+
+
+@pytest.mark.parametrize("verb", ["extract", "evaluate"])
+def test_workers_flag_below_one_is_refused_naming_it(monkeypatch, capsys, tmp_path, verb):
+    """``--workers 0`` (views at once) on extract and evaluate is an argument error naming the
+    flag, before any work: nothing is written."""
+    first = ["--session", str(tmp_path / "s")] if verb == "extract" else ["--run", str(tmp_path / "r")]
+    code, err = cli(monkeypatch, capsys, verb, *first, "--out", str(tmp_path / "out"), "--workers", "0")
+    assert code == 2 and "argument --workers: expected an integer >= 1, got 0" in err
+    assert not (tmp_path / "out").exists()

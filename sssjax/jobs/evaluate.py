@@ -59,6 +59,7 @@ from sssjax.jobs.relight import (
     view_inputs,
 )
 from sssjax.io.run import load_run
+from sssjax.jobs import check_workers, config_workers
 from sssjax.predictors import Predictor
 from sssjax.predictors.base import coefficient_predictor
 from sssjax.inference import relight_unstreamed
@@ -674,7 +675,7 @@ def run_evaluate(
     config, meta, params, predictor, step = load_run(run_dir)
     ds = FootprintDataset(config.data.dataset)
     _check_views(ds, views)
-    workers = _workers(config.eval.get("workers", 1) if workers is None else workers)
+    workers = config_workers(config) if workers is None else check_workers(workers, what="views evaluated at once")
     split_cfg = SplitConfig(
         **{kk: (tuple(v) if isinstance(v, (list, tuple)) else v) for kk, v in config.data.split.to_dict().items()}
     )
@@ -685,6 +686,7 @@ def run_evaluate(
         model=(predictor, params),
         ds=ds,
         labels=labels,
+        view_ids=np.asarray(ds.arrays["view_id"]),
         mean_tile=_mean_tile(ds, np.flatnonzero(labels == TRAIN)),
         pipeline=RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json"),  # the one the targets were fitted through
         validation=set(config.data.split.validation_views),
@@ -726,21 +728,15 @@ def run_evaluate(
     return _write_outputs(out, run_dir, result, figures)
 
 
-def _workers(value: Any) -> int:
-    """``config.eval.workers`` / ``workers=``: an integer >= 1."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"eval.workers / workers={value!r}: expected an integer >= 1 (views evaluated at once)")
-    return int(value)
-
-
-def _evaluate_one(vi: int, v: dict[str, Any], *, ds: FootprintDataset, labels: np.ndarray, pipeline: RawPipeline,
+def _evaluate_one(vi: int, v: dict[str, Any], *, ds: FootprintDataset, labels: np.ndarray, view_ids: np.ndarray,
+                  pipeline: RawPipeline,
                   validation: set[str], relight_train: bool, fig_dir: Path, max_tiles: int, band_rows: int,
                   batch: int, **kw: Any) -> tuple:  # fmt: skip
     """One view of :func:`run_evaluate` (``kw``: :func:`_view_methods`' options): ``(name, role,
     footprint metrics per split, relit metrics or None, {figure kind: report paths})``."""
     name = v["name"]
     session = Session(v["session"], pipeline=pipeline)
-    idx_v = np.flatnonzero(np.asarray(ds.arrays["view_id"]) == vi)
+    idx_v = np.flatnonzero(view_ids == vi)
     role = _view_role(name, labels[idx_v], validation)
     relit_here = relight_train or role != "train"
     view = view_inputs(session)

@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sssjax import basis as basis_lib, dotfit, raw, tiles
+from sssjax.jobs import check_workers
 from sssjax.splat import pixel_extent
 from sssjax.io.dataset import DTYPES, check_dataset_folder, write_dataset
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
@@ -250,8 +251,7 @@ def run_extract(
     targets are fitted at once, in threads (the same dataset for any count; docs/measurements.md,
     "Views at once")."""
     _check_arguments(sessions, out, k=k, targets=targets, dtype=dtype)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers={workers!r}: expected an integer >= 1 (views fitted at once)")
+    workers = check_workers(workers, what="views fitted at once")
     opened_sessions = [Session(path, pipeline=pipeline) for path in sessions]  # cheap: metadata only
     fitted_views([dict(zip(("object", "name"), (o, f"{o}/{v}"))) for o, v in map(view_name, opened_sessions)], heldout)
     parts, views, opened = _crop_views(

@@ -15,6 +15,7 @@ import ml_collections
 
 from sssjax.dotfit import TargetFitConfig
 from sssjax.io.session import RawPipeline
+from sssjax.jobs import config_workers
 from sssjax.jobs.decode import run_decode
 from sssjax.jobs.evaluate import run_evaluate
 from sssjax.jobs.extract import run_extract
@@ -65,7 +66,7 @@ def run_pipeline(
         pipeline=pipeline,
         progress=progress,
         heldout=[*validation_views, *heldout_views, *heldout_objects],
-        workers=int(config.eval.get("workers", 1)),  # views at once, as the evaluation runs them
+        workers=config_workers(config),  # views at once, as the evaluation runs them
     )
     config.data.dataset = str((out / "dataset").resolve())
     config.data.split.heldout_views = list(heldout_views)
