@@ -41,7 +41,13 @@ from jax import lax
 from sssjax import basis as basis_lib, gather, raw, splat as splat_lib, tiles as tiles_lib
 from sssjax.lowrank import splat_lowrank
 from sssjax.splat import box_taps
-from sssjax.inference import energy_gains, on_default_device, refine_coefficients_lowrank, residual_region
+from sssjax.inference import (
+    energy_gains,
+    on_default_device,
+    refine_coefficients_lowrank,
+    residual_region,
+    support_box,
+)
 
 
 class DotSystem(NamedTuple):
@@ -1042,8 +1048,12 @@ def _from_light_frames(
     sel = np.zeros(coeff_map.shape[:2], bool)  # the returned pixels (the ones relighting will use)
     sel[coords[ok, 0], coords[ok, 1]] = True
     at = (coords[:, 0], coords[:, 1])
-    weights = jnp.asarray(kw["extra_weights"]) * sel[None, ..., None]
-    frames = jnp.asarray(kw["extra_frames"], jnp.float32)
+    # Both solves on the returned pixels' box: the same minimiser at its cost (inference.support_box).
+    margin = 0 if config.gain_residual == "object" else int(basis.shape[1]) // 2
+    box = support_box(sel, margin=margin)
+    sel_b = jnp.asarray(sel[box])
+    weights = jnp.asarray(np.asarray(kw["extra_weights"])[:, box[0], box[1]]) * sel_b[None, ..., None]
+    frames = jnp.asarray(np.asarray(kw["extra_frames"], np.float32)[:, box[0], box[1]])
     if kw.get("span") is not None:  # the same solves from the frames' span (fit_footprints' span)
         frames, weights = gather.rotate(kw["span"], frames, weights)
     if config.energy_gains:
@@ -1052,15 +1062,16 @@ def _from_light_frames(
         # smooth patterns). A gain scales a pixel's coefficients of its channel too.
         full = np.zeros(coeff_map.shape[:2] + out.shape[1:], np.float32)
         full[coords[ok, 0], coords[ok, 1]] = out[ok]
-        gains = np.asarray(
+        gains = np.ones(coeff_map.shape[:2] + out.shape[-1:], np.float32)
+        gains[box] = np.asarray(
             energy_gains(
-                jnp.asarray(full),
+                jnp.asarray(full[box]),
                 weights,
                 frames,
-                jnp.asarray(sel),
+                sel_b,
                 damping=config.gain_damping,
                 iterations=config.gain_iterations,
-                where=residual_region(config.gain_residual, jnp.asarray(sel), key="data.target_fit.gain_residual"),
+                where=residual_region(config.gain_residual, sel_b, key="data.target_fit.gain_residual"),
             )
         )
         out = out * gains[at][:, None, None, :]
@@ -1069,9 +1080,10 @@ def _from_light_frames(
         # Then the coefficients themselves from the same captures, the fit as the prior, inside
         # the returned pixels (sssjax.inference.refine_coefficients_lowrank, what inference does).
         b = jnp.asarray(basis, jnp.float32)
-        coeff_map = np.asarray(
+        coeff_map = np.array(coeff_map, np.float32)
+        coeff_map[box] = np.asarray(
             refine_coefficients_lowrank(
-                on_default_device(coeff_map), b, weights, frames, jnp.asarray(sel), damping=config.refine_damping
+                on_default_device(coeff_map[box]), b, weights, frames, sel_b, damping=config.refine_damping
             )
         )
         out = out.copy()

@@ -534,3 +534,29 @@ def _tile_map(predict, params, basis, inputs, energy, centres, valid, *, k: int)
     flat = centres.reshape(-1, 2)
     out = jnp.zeros(inputs.shape[:2] + coeffs.shape[-2:], jnp.float32)
     return out.at[flat[:, 0], flat[:, 1]].add(coeffs.reshape((-1,) + coeffs.shape[-2:]))
+
+
+def support_box(mask: np.ndarray, *, margin: int = 0, multiple: int = 16) -> tuple[slice, slice]:
+    """The rows and columns ``(slice, slice)`` of ``mask``'s ``(H, W)`` bounding box grown by
+    ``margin`` px on every side, each side's length rounded up to a multiple of ``multiple`` (so
+    views of one size compile few shapes) and the box kept inside the image. The whole image where
+    ``mask`` is empty.
+
+    The image-wide solves (:func:`energy_gains_lowrank`, :func:`refine_coefficients_lowrank`,
+    :func:`energy_gains`) read and write only the mask's pixels and compare their light where it
+    lands: inside the mask (the object residual) or within ``K // 2`` of it (every pixel's,
+    ``margin = K // 2``). On the box their FFTs are exact convolutions still (padded by ``K``), so
+    the box gives the same minimiser at the cost of its area instead of the image's
+    (docs/measurements.md, "The refinement on the object's box")."""
+    m = np.asarray(mask, bool)
+    h, w = m.shape
+    if not m.any():
+        return slice(0, h), slice(0, w)
+    out = []
+    for axis, n in ((1, h), (0, w)):
+        hit = np.flatnonzero(m.any(axis=axis))
+        lo, hi = max(int(hit[0]) - margin, 0), min(int(hit[-1]) + 1 + margin, n)
+        size = min(-(-(hi - lo) // multiple) * multiple, n)
+        lo = max(min(lo, n - size), 0)
+        out.append(slice(lo, lo + size))
+    return out[0], out[1]

@@ -637,6 +637,82 @@ def test_shape_refinement_recovers_footprints_from_the_views_psp_captures(ideal_
     np.testing.assert_allclose(same[obj], truth[obj], atol=1e-4 * np.abs(truth).max())
 
 
+def test_support_box_holds_the_mask_and_its_margin_in_few_shapes():
+    """inference.support_box: the box holds every mask pixel grown by the margin (clipped to the
+    image), each side is a multiple of 16 or the image's side, the box lies inside the image, and an
+    empty mask gives the whole image."""
+    from sssjax.inference import support_box
+
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        h, w = rng.integers(20, 90, 2)
+        m = np.zeros((h, w), bool)
+        y0, x0 = rng.integers(0, h), rng.integers(0, w)
+        m[y0 : y0 + rng.integers(1, 30), x0 : x0 + rng.integers(1, 30)] = rng.random() < 2
+        margin = int(rng.integers(0, 9))
+        rows, cols = support_box(m, margin=margin)
+        for sl, n in ((rows, h), (cols, w)):
+            assert 0 <= sl.start < sl.stop <= n
+            assert (sl.stop - sl.start) % 16 == 0 or sl.stop - sl.start == n
+        grown = np.zeros_like(m)
+        ys, xs = np.nonzero(m)
+        for y, x in zip(ys, xs):
+            grown[max(y - margin, 0) : y + margin + 1, max(x - margin, 0) : x + margin + 1] = True
+        inside = np.zeros_like(m)
+        inside[rows, cols] = True
+        assert not (grown & ~inside).any()
+    assert support_box(np.zeros((30, 50), bool)) == (slice(0, 30), slice(0, 50))
+
+
+def test_the_solves_on_the_masks_box_equal_the_whole_image(ideal_view):
+    """The energy gains (the splat form and the low-rank form) and the shape refinement solved on
+    the mask's box (inference.support_box; margin K // 2 where every pixel's residual counts) give
+    the whole image's answer on the mask to float32 rounding, with the box a third of the image:
+    the solves read and write only the mask's pixels and their light lands within K // 2."""
+    from sssjax.inference import energy_gains, energy_gains_lowrank, refine_coefficients_lowrank, support_box
+    from sssjax.lowrank import splat_lowrank
+
+    v = ideal_view
+    obj = v["obj"].copy()
+    obj[:, 40:] = False
+    obj[:14] = False
+    corr = np.where(obj[..., None], v["corr"], np.nan)
+    b = jnp.asarray(basis_lib.fit_basis(v["fp"][v["obj"]], 6, deltas=9))
+    coeffs = np.zeros((64, 64) + tuple(b.shape[:1]) + (3,), np.float32)
+    coeffs[obj] = np.asarray(basis_lib.project(jnp.asarray(v["fp"][obj]), b))
+    fringes = [
+        patterns.psp_fringe(48, 48, period=p, step=n, steps=3, direction="x") for p in (4.0, 8.0) for n in range(3)
+    ]
+    pats = np.stack([np.ones((48, 48, 3), np.float32)] + [np.repeat(f[..., None], 3, -1) for f in fringes])
+    w = splat.sample_projector(jnp.asarray(pats), jnp.asarray(corr))
+    rng = np.random.default_rng(2)
+    frames = splat_lowrank(jnp.asarray(coeffs), b, w) * jnp.asarray(
+        rng.uniform(0.9, 1.1, (len(pats), 64, 64, 3)), jnp.float32
+    )
+    prior = jnp.asarray(coeffs * rng.uniform(0.7, 1.3, coeffs.shape).astype(np.float32))
+    m = jnp.asarray(obj)
+    fp = jnp.asarray(np.where(obj[..., None, None, None], v["fp"], 0.0).astype(np.float32))
+    for margin, where in ((0, m), (8, None)):
+        rows, cols = support_box(obj, margin=margin)
+        assert (rows.stop - rows.start) * (cols.stop - cols.start) <= 0.6 * 64 * 64
+        mb, wb, fb = m[rows, cols], w[:, rows, cols], frames[:, rows, cols]
+        where_b = None if where is None else mb
+        whole = energy_gains_lowrank(prior, b, w, frames, m, where=where)
+        boxed = energy_gains_lowrank(prior[rows, cols], b, wb, fb, mb, where=where_b)
+        np.testing.assert_allclose(np.asarray(boxed)[obj[rows, cols]], np.asarray(whole)[obj], rtol=1e-4, atol=1e-5)
+        whole = energy_gains(fp, w, frames, m, where=where)
+        boxed = energy_gains(fp[rows, cols], wb, fb, mb, where=where_b)
+        np.testing.assert_allclose(np.asarray(boxed)[obj[rows, cols]], np.asarray(whole)[obj], rtol=1e-4, atol=1e-5)
+    rows, cols = support_box(obj)
+    whole = np.asarray(refine_coefficients_lowrank(prior, b, w, frames, m))
+    boxed = np.asarray(
+        refine_coefficients_lowrank(prior[rows, cols], b, w[:, rows, cols], frames[:, rows, cols], m[rows, cols])
+    )
+    scale = np.abs(whole[obj]).max()
+    np.testing.assert_allclose(boxed[obj[rows, cols]], whole[obj], rtol=1e-3, atol=1e-4 * scale)
+    assert np.abs(whole[obj] - np.asarray(prior)[obj]).max() > 100 * 1e-4 * scale  # the solve moved them
+
+
 @pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_the_preconditioned_solvers_agree_with_sixty_plain_cg_iterations(ideal_view):
     """The default solvers (``solver="pcg"``, 15 iterations: Jacobi for the energy gains, the

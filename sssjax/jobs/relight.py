@@ -34,6 +34,7 @@ from sssjax.inference import (
     refine_coefficients_lowrank,
     relight_streamed,
     residual_region,
+    support_box,
 )
 from sssjax.jobs.extract import light_demosaic, light_frames, session_extent, view_light_captures
 from sssjax.lowrank import relight_planar, to_planar
@@ -120,6 +121,7 @@ def refined_coefficients(
     solver: str = "pcg",
     iterations: int = 15,
     light: tuple[jax.Array, jax.Array] | None = None,
+    box: bool = True,
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
@@ -134,11 +136,18 @@ def refined_coefficients(
     relative to their normal equations' diagonals. ``solver`` / ``iterations``: both solves'
     (``"pcg"``, 15, the default; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement").
     ``light``: the view's :func:`gain_captures` of these options where they were read already
-    (by default on their patterns' span)."""
+    (by default on their patterns' span). ``box``: both solves on the mask's bounding box
+    (:func:`sssjax.inference.support_box`: the same minimiser at the box's cost), else on the
+    whole image."""
 
     captures, w = light or gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
-    mask = jnp.asarray(view["mask"])
-    coeffs = on_default_device(coeffs)
+    # Both solves on the mask's box (the same minimiser at the box's cost: inference.support_box).
+    h, w_ = np.shape(view["mask"])
+    margin = 0 if residual == "object" else int(basis.shape[1]) // 2
+    rows, cols = support_box(view["mask"], margin=margin) if box else (slice(0, h), slice(0, w_))
+    full = on_default_device(coeffs)
+    mask = jnp.asarray(np.asarray(view["mask"], bool)[rows, cols])
+    coeffs, w, captures = full[rows, cols], w[:, rows, cols], captures[:, rows, cols]
     gains = energy_gains_lowrank(
         coeffs,
         basis,
@@ -155,7 +164,7 @@ def refined_coefficients(
         coeffs = refine_coefficients_lowrank(
             coeffs, basis, w, captures, mask, damping=refine_damping, solver=solver, iterations=iterations
         )
-    return coeffs
+    return full.at[rows, cols].set(coeffs)
 
 
 def lowrank_relighter(
