@@ -664,6 +664,7 @@ def test_support_box_holds_the_mask_and_its_margin_in_few_shapes():
     assert support_box(np.zeros((30, 50), bool)) == (slice(0, 30), slice(0, 50))
 
 
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_the_solves_on_the_masks_box_equal_the_whole_image(ideal_view):
     """The energy gains (the splat form and the low-rank form) and the shape refinement solved on
     the mask's box (inference.support_box; margin K // 2 where every pixel's residual counts) give
@@ -692,16 +693,15 @@ def test_the_solves_on_the_masks_box_equal_the_whole_image(ideal_view):
     prior = jnp.asarray(coeffs * rng.uniform(0.7, 1.3, coeffs.shape).astype(np.float32))
     m = jnp.asarray(obj)
     fp = jnp.asarray(np.where(obj[..., None, None, None], v["fp"], 0.0).astype(np.float32))
-    for margin, where in ((0, m), (8, None)):
+    # the low-rank gains compared inside the mask (inference's default), the splat form's gains
+    # compared on every pixel (the light leaving the mask: margin K // 2)
+    for gains, prior_, margin, where in ((energy_gains_lowrank, prior, 0, m), (energy_gains, fp, 8, None)):
         rows, cols = support_box(obj, margin=margin)
         assert (rows.stop - rows.start) * (cols.stop - cols.start) <= 0.6 * 64 * 64
         mb, wb, fb = m[rows, cols], w[:, rows, cols], frames[:, rows, cols]
-        where_b = None if where is None else mb
-        whole = energy_gains_lowrank(prior, b, w, frames, m, where=where)
-        boxed = energy_gains_lowrank(prior[rows, cols], b, wb, fb, mb, where=where_b)
-        np.testing.assert_allclose(np.asarray(boxed)[obj[rows, cols]], np.asarray(whole)[obj], rtol=1e-4, atol=1e-5)
-        whole = energy_gains(fp, w, frames, m, where=where)
-        boxed = energy_gains(fp[rows, cols], wb, fb, mb, where=where_b)
+        args = (b,) if gains is energy_gains_lowrank else ()
+        whole = gains(prior_, *args, w, frames, m, where=where)
+        boxed = gains(prior_[rows, cols], *args, wb, fb, mb, where=None if where is None else mb)
         np.testing.assert_allclose(np.asarray(boxed)[obj[rows, cols]], np.asarray(whole)[obj], rtol=1e-4, atol=1e-5)
     rows, cols = support_box(obj)
     whole = np.asarray(refine_coefficients_lowrank(prior, b, w, frames, m))
@@ -765,6 +765,7 @@ def test_the_preconditioned_solvers_agree_with_sixty_plain_cg_iterations(ideal_v
         assert np.min(plain - ref) < np.min(fast - ref) - 0.05, (name, plain - ref, fast - ref)
 
 
+@pytest.mark.slow  # over 30 s: `make test-fast` leaves it out
 def test_the_light_frames_span_changes_no_solve(ideal_view, ideal_system):
     """The white frame and three periods' three-step fringes in x and y (19 frames) span 13 pattern
     dimensions. Rotated onto their patterns' span (sssjax.gather.pattern_span), they give the
