@@ -262,3 +262,58 @@ def test_simulate_in_threads_matches_one_session_at_a_time(tmp_path, demo):
         for name in mine:  # the demo's folder holds its decodes beside them
             if name.name != "session.json":  # it records when the session was acquired
                 assert (path / name).read_bytes() == (theirs / name).read_bytes(), (path.name, name)
+
+
+def test_the_oracle_is_fitted_once_per_dataset_and_read_back(tmp_path, demo, monkeypatch, capsys):
+    """The demo's evaluation kept each scored view's oracle fit in the dataset's ``oracle/``
+    folder. A later evaluation (another report) reads it back instead of fitting again, with the
+    same ceiling to the last bit; an unreadable file is fitted again and replaced; a changed session
+    file changes the key (so a stale fit is never read); a cache folder that cannot be written is
+    skipped with a note naming it, and the fit is still returned."""
+    import os
+
+    import numpy as np
+
+    import sssjax.jobs.evaluate as ev
+    from sssjax.io.dataset import FootprintDataset
+    from sssjax.io.session import Session
+
+    out, _ = demo
+    report = json.loads((out / "report" / "report.json").read_text())
+    cache = out / "dataset" / "oracle"
+    assert [p.name.split("-")[0] for p in sorted(cache.glob("*.npy"))] == sorted(
+        v.replace("/", "_") for v, info in report["relit"].items() if "oracle" in info
+    )
+    real_fit = ev.oracle_coefficients
+
+    def refit(*a, **k):
+        raise AssertionError("the oracle was fitted again")
+
+    monkeypatch.setattr(ev, "oracle_coefficients", refit)
+    again = ev.run_evaluate(out / "run", tmp_path / "again", methods=("unet",), views=["soap/back"], progress=False)
+    assert again["relit"]["soap/back"]["oracle"] == report["relit"]["soap/back"]["oracle"]
+    (path,) = cache.glob("soap_back-*.npy")
+    kept = np.load(path)
+    path.write_bytes(b"not an array")
+    monkeypatch.setattr(ev, "oracle_coefficients", real_fit)
+    third = ev.run_evaluate(out / "run", tmp_path / "third", methods=("unet",), views=["soap/back"], progress=False)
+    assert "is unreadable" in capsys.readouterr().err
+    assert third["relit"]["soap/back"]["oracle"] == report["relit"]["soap/back"]["oracle"]
+    np.testing.assert_array_equal(np.load(path), kept)
+    ds = FootprintDataset(out / "dataset")
+    v = next(v for v in ds.meta["views"] if v["name"] == "soap/back")
+    session = Session(v["session"])
+    args = (session, np.asarray(ds.basis(), np.float32), ds.meta["target_fit"])
+    key = ev.oracle_key(*args, k=ds.k, light_frames="hf")
+    assert ev.oracle_key(*args, k=ds.k, light_frames="psp") != key
+    touched = session.root / "session.json"
+    st = touched.stat()
+    os.utime(touched, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+    assert ev.oracle_key(*args, k=ds.k, light_frames="hf") != key
+    os.utime(touched, ns=(st.st_atime_ns, st.st_mtime_ns))
+    monkeypatch.setattr(ev, "oracle_coefficients", lambda *a, **k: kept)  # the real fit, read above
+    blocked = tmp_path / "a_file"
+    blocked.write_text("")
+    got = ev.cached_oracle_coefficients(*args, k=ds.k, light_frames="hf", cache=blocked / "oracle", name="soap/back")
+    np.testing.assert_array_equal(got, kept)
+    assert f"the oracle's cache {blocked / 'oracle'} cannot be written" in capsys.readouterr().err

@@ -45,7 +45,10 @@ class DatasetError(ValueError):
 DTYPES = ("float16", "float32")  # the tile arrays' storage types (integers would truncate them to 0)
 # Per view (V, H, W, ...), written with consistent targets: the dense predictor's training data.
 DENSE_ARRAYS = ("dense_inputs", "dense_coeffs", "dense_mask", "dense_light")
-DATASET_FILES = set(f"{a}.npy" for a in ARRAYS + DENSE_ARRAYS) | {"dataset.json", "basis.npy"}
+# The evaluation's cache of oracle fits (sssjax.jobs.evaluate.cached_oracle_coefficients): derived
+# from the dataset's sessions and fit, so a re-extraction drops it with the old dataset.
+ORACLE_CACHE = "oracle"
+DATASET_FILES = set(f"{a}.npy" for a in ARRAYS + DENSE_ARRAYS) | {"dataset.json", "basis.npy", ORACLE_CACHE}
 
 
 def _stage(out: Path, suffix: str) -> Path:

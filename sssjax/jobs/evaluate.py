@@ -26,8 +26,11 @@ galleries, correspondence and direct/global maps and training curves.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import os
+import sys
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -39,7 +42,7 @@ import numpy as np
 from sssjax import baselines, basis as basis_lib, color, dotfit, metrics, patterns as pattern_lib
 from sssjax.io import images
 from sssjax.io.ground_truth import has_ground_truth, read_ground_truth, read_noiseless_frames
-from sssjax.io.dataset import FootprintDataset, SPLIT_NAMES, SplitConfig, TRAIN
+from sssjax.io.dataset import ORACLE_CACHE, FootprintDataset, SPLIT_NAMES, SplitConfig, TRAIN
 from sssjax.io.outputs import claim_outputs, json_has
 from sssjax.io.session import RawPipeline, Session, SessionError, refuse_output_in_session
 from sssjax.jobs.decode import correspondence_preview, decode_session
@@ -254,6 +257,76 @@ def view_span_method(
     )
     weights = baselines.projector_coverage(view["correspondence"], view["mask"], tuple(session.projector_shape))
     return {"span": lambda pats: baselines.span_relight(captures, frame_pats, pats, weights=weights)}
+
+
+@functools.lru_cache(maxsize=1)
+def _code_digest() -> bytes:
+    """A digest of every source file of the ``sssjax`` package: an oracle map cached by other code
+    (any change, the decoder's and the fit's included) is never read back."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for src in sorted(root.rglob("*.py")):
+        h.update(src.relative_to(root).as_posix().encode() + b"\0" + src.read_bytes())
+    return h.digest()
+
+
+def oracle_key(session: Session, basis: np.ndarray, fit_meta: dict[str, Any], *, k: int, light_frames: str) -> str:
+    """The hex digest of everything :func:`oracle_coefficients` reads: the code, the basis, the
+    dataset's fit options, ``k``, the light frames, the session's raw pipeline and every file of
+    the session folder (its name, size and modification time)."""
+    h = hashlib.sha256(_code_digest())
+    h.update(np.ascontiguousarray(basis, np.float32).tobytes())
+    options = [fit_meta, int(k), light_frames, session.pipeline.to_dict()]
+    h.update(json.dumps(options, sort_keys=True, default=str).encode())
+    for f in sorted(session.root.rglob("*")):
+        if f.is_file():
+            st = f.stat()
+            h.update(f"{f.relative_to(session.root).as_posix()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def cached_oracle_coefficients(
+    session: Session,
+    basis: np.ndarray,
+    fit_meta: dict[str, Any],
+    *,
+    k: int,
+    light_frames: str,
+    cache: Path | None,
+    name: str,
+) -> np.ndarray | None:
+    """:func:`oracle_coefficients`, read from ``cache`` (the dataset's ``oracle/`` folder) where an
+    earlier evaluation fitted it from the same inputs (:func:`oracle_key`), else fitted and written
+    there (atomically; the view's stale maps removed). The fit does not depend on the trained
+    run, so every run on a dataset shares it. A folder that cannot be written is skipped with a
+    note on stderr; an unreadable file is fitted again and replaced."""
+    if cache is None:
+        return oracle_coefficients(session, basis, fit_meta, k=k, light_frames=light_frames)
+    key = oracle_key(session, basis, fit_meta, k=k, light_frames=light_frames)
+    stem = name.replace("/", "_")
+    path = cache / f"{stem}-{key[:24]}.npy"
+    if path.is_file():
+        try:
+            return np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
+            print(f"sssjax evaluate: {path} is unreadable ({e}); fitting the oracle again", file=sys.stderr)
+    fitted = oracle_coefficients(session, basis, fit_meta, k=k, light_frames=light_frames)
+    if fitted is None:
+        return None
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.asarray(fitted, np.float32), allow_pickle=False)
+        os.replace(tmp, path)
+        for old in cache.glob(f"{stem}-*.npy"):
+            if old != path:
+                old.unlink(missing_ok=True)
+    except OSError as e:
+        if tmp.parent.is_dir():
+            tmp.unlink(missing_ok=True)
+        print(f"sssjax evaluate: the oracle's cache {cache} cannot be written ({e}); not cached", file=sys.stderr)
+    return fitted
 
 
 def oracle_coefficients(
@@ -742,7 +815,7 @@ def _evaluate_one(vi: int, v: dict[str, Any], *, ds: FootprintDataset, labels: n
     view = view_inputs(session)
     preds, image_methods, dense_relit = _view_methods(
         session=session, view=view, ds=ds, rows=ds.take(idx_v, ("targets", "coords")), relit_here=relit_here,
-        scored=relit_here and role != "train", batch=batch, **kw,
+        scored=relit_here and role != "train", batch=batch, name=name, **kw,
     )  # fmt: skip
     k, scale = ds.k, float(ds.meta["target_scale"])
     footprints, figs = _footprint_metrics_by_split(
@@ -805,12 +878,15 @@ def _view_methods(
     batch: int,
     local_damping: float = 0.1,
     oracle: bool = True,
+    name: str = "",
 ) -> tuple[dict[str, Callable], dict[str, Callable], dict[str, Callable]]:
     """The methods :func:`run_evaluate` scores on one view: ``(per-pixel footprint predictors,
     whole-image relighters, the relighters of coefficient maps)``. ``model``: the run's
     ``(predictor, params)``; ``rows``: the view's dataset targets and coords; ``relit_here``: the
     view is relit (the refinement and the span baseline are built); ``scored``: a validation or
-    test view (the oracle ceiling is fitted, unless ``oracle`` is false). ``local_damping``: the
+    test view (the oracle ceiling is fitted, or read from the dataset's cache of it,
+    :func:`cached_oracle_coefficients`, unless ``oracle`` is false; ``name`` the view's, the cache
+    file's name). ``local_damping``: the
     gather form's shape damping (``unet_local``, :func:`sssjax.jobs.relight.local_rows`)."""
     predictor, params = model
     k, scale = ds.k, float(ds.meta["target_scale"])
@@ -861,7 +937,15 @@ def _view_methods(
     if "span" in methods and relit_here:
         image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))
     if oracle and scored and run_basis is not None and "target_fit" in ds.meta:
-        fitted = oracle_coefficients(session, run_basis, ds.meta["target_fit"], k=k, light_frames=gains["frames"])
+        fitted = cached_oracle_coefficients(
+            session,
+            run_basis,
+            ds.meta["target_fit"],
+            k=k,
+            light_frames=gains["frames"],
+            cache=Path(ds.root) / ORACLE_CACHE,
+            name=name or session.root.name,
+        )
         if fitted is not None:
             image_methods["oracle"] = lowrank_relighter(
                 jnp.asarray(fitted * scale), jnp.asarray(run_basis), view, scale=scale
