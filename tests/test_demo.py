@@ -217,7 +217,7 @@ def test_extract_in_threads_matches_one_view_at_a_time(tmp_path, demo):
     out, _ = demo
     from sssjax.config import load_config
     from sssjax.dotfit import TargetFitConfig
-    from sssjax.io.dataset import FootprintDataset
+    from sssjax.io.dataset import ORACLE_CACHE, FootprintDataset
     from sssjax.io.session import RawPipeline
     from sssjax.jobs.extract import run_extract
 
@@ -236,7 +236,9 @@ def test_extract_in_threads_matches_one_view_at_a_time(tmp_path, demo):
     )  # fmt: skip
     assert FootprintDataset(str(again)).meta["target_fit"] == before.meta["target_fit"]
     arrays = sorted(p.relative_to(again) for p in again.rglob("*.npy"))
-    assert arrays and arrays == sorted(p.relative_to(before.root) for p in Path(before.root).rglob("*.npy"))
+    # (the demo's dataset also holds its evaluation's oracle fits, which extraction does not write)
+    kept = [p.relative_to(before.root) for p in Path(before.root).rglob("*.npy")]
+    assert arrays and arrays == sorted(p for p in kept if p.parts[0] != ORACLE_CACHE)
     for name in arrays:  # the tiles, targets and dense coefficient maps
         assert (again / name).read_bytes() == (Path(before.root) / name).read_bytes(), name
 

@@ -937,20 +937,28 @@ def _view_methods(
     if "span" in methods and relit_here:
         image_methods.update(view_span_method(session, view, frames=gains["frames"], demosaic=gains["demosaic"]))
     if oracle and scored and run_basis is not None and "target_fit" in ds.meta:
-        fitted = cached_oracle_coefficients(
-            session,
-            run_basis,
-            ds.meta["target_fit"],
-            k=k,
-            light_frames=gains["frames"],
-            cache=Path(ds.root) / ORACLE_CACHE,
-            name=name or session.root.name,
-        )
-        if fitted is not None:
-            image_methods["oracle"] = lowrank_relighter(
-                jnp.asarray(fitted * scale), jnp.asarray(run_basis), view, scale=scale
-            )
+        image_methods.update(_oracle_method(session, view, ds, run_basis, frames=gains["frames"], name=name))
     return preds, image_methods, dense_relit
+
+
+def _oracle_method(
+    session: Session, view: dict[str, np.ndarray], ds: FootprintDataset, basis: np.ndarray, *, frames: str, name: str
+) -> dict[str, Callable]:
+    """``{"oracle": relighter}`` of the view's oracle fit (:func:`cached_oracle_coefficients`, the
+    dataset's cache), or ``{}`` where the session has no noiseless frames."""
+    fitted = cached_oracle_coefficients(
+        session,
+        basis,
+        ds.meta["target_fit"],
+        k=ds.k,
+        light_frames=frames,
+        cache=Path(ds.root) / ORACLE_CACHE,
+        name=name or session.root.name,
+    )
+    if fitted is None:
+        return {}
+    scale = float(ds.meta["target_scale"])
+    return {"oracle": lowrank_relighter(jnp.asarray(fitted * scale), jnp.asarray(basis), view, scale=scale)}
 
 
 def _footprint_metrics_by_split(
