@@ -196,11 +196,14 @@ def _relight(smoke: bool) -> ml_collections.ConfigDict:
             # their normal equations' diagonals (sssjax.inference).
             gain_damping=0.01,
             refine_damping=0.03,
-            # How sssjax relight refines: "image" (the coefficients, image-wide preconditioned CG:
-            # the reference) or "local" (each pixel's transport row, per pixel in closed form:
-            # sssjax.gather; docs/fidelity.md "A local refinement"). The report scores both
-            # (unet_refined, unet_local).
-            refinement="image",
+            # How sssjax relight refines: "image" (the coefficients, image-wide preconditioned CG
+            # over the object's box: the reference), "local" (each pixel's transport row, per pixel
+            # in closed form: sssjax.gather; docs/fidelity.md "A local refinement"), or "auto":
+            # "image" where the object's box has at most image_max_pixels pixels, else "local"
+            # (the image-wide solver takes minutes at 512 x 512 and hours at the paper's scale on
+            # 2 CPU cores). The report scores both (unet_refined, unet_local).
+            refinement="auto",
+            image_max_pixels=512 * 512,
             # The local form's shape damping, relative to each pixel's normal equations (chosen on
             # the demo's validation view).
             local_damping=0.1,

@@ -313,7 +313,9 @@ def test_a_tile_run_relights_through_its_basis(short_run, full_dots_session, tmp
     """`sssjax relight` of a tile run with a basis (the device-side coefficient map, then the FFT
     operator) writes finite images of the camera's size and scores the session's capture; with
     the run's config set to relight.refinement = "local" it relights through the gather form, its
-    PSNR against the capture within 3 dB of the image-wide refinement's."""
+    PSNR against the capture within 3 dB of the image-wide refinement's. The default ("auto") is
+    the image-wide one on this small view, and the local one, to the last bit, once the view's
+    box exceeds relight.image_max_pixels; relight.json records which ran."""
     from sssjax.jobs.relight import run_relight
 
     from sssjax.io.session import Session
@@ -338,6 +340,12 @@ def test_a_tile_run_relights_through_its_basis(short_run, full_dots_session, tmp
     img = images.read_image(tmp_path / "out-local" / f"{pattern.stem}.exr")
     assert img.shape == (cam["height"], cam["width"], 3) and np.isfinite(img).all() and img.max() > 0
     assert abs(local["patterns"][pattern.stem]["psnr"] - report["patterns"][pattern.stem]["psnr"]) < 3.0
+    assert (report["refinement"], local["refinement"]) == ("image", "local")
+    stored["relight"].update(refinement="auto", image_max_pixels=1)
+    (work / "config.json").write_text(json.dumps(stored))
+    auto = run_relight(str(work), str(full_dots_session), [str(pattern)], str(tmp_path / "out-auto"))
+    assert auto["refinement"] == "local"
+    assert auto["patterns"][pattern.stem] == local["patterns"][pattern.stem]
 
 
 def test_relight_refuses_two_patterns_of_one_name_and_bad_band_rows(

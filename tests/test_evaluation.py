@@ -120,26 +120,46 @@ def test_fitted_views_leave_out_heldout_views_and_objects_and_explain_bad_names(
 @pytest.mark.parametrize(
     "key, value, match",
     [
-        ("refinement", "fast", r"config relight.refinement='fast': expected 'image' or 'local'"),
+        ("refinement", "fast", r"config relight.refinement='fast': expected 'auto', 'image' or 'local'"),
+        ("image_max_pixels", 0, r"config relight.image_max_pixels=0: expected a whole number of pixels >= 1"),
+        ("image_max_pixels", 2.5, r"config relight.image_max_pixels=2.5: expected a whole number"),
         ("local_damping", 0.0, r"config relight.local_damping=0.0: expected a positive number"),
         ("local_damping", "0.1", r"config relight.local_damping='0.1': expected a positive number"),
         ("local_damping", float("nan"), r"config relight.local_damping=nan"),
     ],
 )
 def test_bad_refinement_choice_is_an_error_naming_the_key(key, value, match):
-    """relight.refinement is 'image' or 'local' and relight.local_damping a positive finite number
-    (a run's config.json can hold any type); anything else is an error naming the config key.
-    The defaults are the image-wide refinement and 0.1."""
+    """relight.refinement is 'auto', 'image' or 'local', relight.local_damping a positive finite
+    number and relight.image_max_pixels a whole number >= 1 (a run's config.json can hold any
+    type); anything else is an error naming the config key. The defaults are 'auto' (the image-wide
+    refinement up to a 512 x 512 box), 0.1."""
     import ml_collections
 
     from sssjax.config import load_config
     from sssjax.jobs.relight import local_options
 
     c = load_config("experiments/paper.py:smoke")
-    assert local_options(c) == {"refinement": "image", "local_damping": 0.1}
+    assert local_options(c) == {"refinement": "auto", "local_damping": 0.1, "image_max_pixels": 512 * 512}
     bad = ml_collections.ConfigDict(dict(c.to_dict(), relight=dict(c.relight.to_dict(), **{key: value})))
     with pytest.raises(ValueError, match=match):
         local_options(bad)
+
+
+def test_auto_refinement_is_image_wide_up_to_its_box_size_then_local():
+    """relight.refinement = 'auto' picks the image-wide solver while the object mask's bounding box
+    (the solver's domain, inference.support_box) holds at most image_max_pixels pixels and the local
+    one above; 'image' and 'local' are kept whatever the size; a run config without
+    image_max_pixels (made before it) gets the 512 x 512 default."""
+    from sssjax.jobs.relight import IMAGE_MAX_PIXELS, choose_refinement
+
+    mask = np.zeros((100, 120), bool)
+    mask[10:40, 20:60] = True  # a 32 x 48 box (sides rounded up to 16)
+    auto = {"refinement": "auto", "image_max_pixels": 32 * 48}
+    assert choose_refinement(auto, mask) == "image"
+    assert choose_refinement(dict(auto, image_max_pixels=32 * 48 - 1), mask) == "local"
+    for fixed in ("image", "local"):
+        assert choose_refinement(dict(auto, refinement=fixed, image_max_pixels=1), mask) == fixed
+    assert IMAGE_MAX_PIXELS == 512 * 512
 
 
 @pytest.mark.parametrize("key", ["gain_damping", "refine_damping"])

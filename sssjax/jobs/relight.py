@@ -199,14 +199,35 @@ def _chunked(relight_chunk: Callable[[jax.Array], jax.Array], *, chunk: int, sca
     return relight_fn
 
 
+# relight.image_max_pixels where a run's config predates it: a 512 x 512 box, minutes of the
+# image-wide solver on 2 CPU cores (docs/measurements.md); the local form scales to any view.
+IMAGE_MAX_PIXELS = 512 * 512
+
+
 def local_options(config) -> dict[str, Any]:
     """The run config's choice of refinement at inference, ``relight.refinement`` (``"image"``:
-    :func:`refined_coefficients`; ``"local"``: :func:`local_rows`), and the local form's
-    ``relight.local_damping``; an error names a bad value."""
+    :func:`refined_coefficients`; ``"local"``: :func:`local_rows`; ``"auto"``: the image-wide one
+    where the object mask's box has at most ``relight.image_max_pixels`` pixels, else the local
+    one, :func:`choose_refinement`), and the local form's ``relight.local_damping``; an error
+    names a bad value."""
     rc = config.relight
-    if rc.refinement not in ("image", "local"):
-        raise ValueError(f"config relight.refinement={rc.refinement!r}: expected 'image' or 'local'")
-    return {"refinement": rc.refinement, "local_damping": _positive_number(rc, "local_damping")}
+    if rc.refinement not in ("auto", "image", "local"):
+        raise ValueError(f"config relight.refinement={rc.refinement!r}: expected 'auto', 'image' or 'local'")
+    most = rc.get("image_max_pixels", IMAGE_MAX_PIXELS)
+    if isinstance(most, bool) or not isinstance(most, int) or most < 1:
+        raise ValueError(f"config relight.image_max_pixels={most!r}: expected a whole number of pixels >= 1")
+    damping = _positive_number(rc, "local_damping")
+    return {"refinement": rc.refinement, "local_damping": damping, "image_max_pixels": most}
+
+
+def choose_refinement(options: dict[str, Any], mask: np.ndarray) -> str:
+    """``"image"`` or ``"local"``: :func:`local_options`' choice, ``"auto"`` resolved by the size of
+    the object mask's box (:func:`sssjax.inference.support_box`, the image-wide solver's domain;
+    its cost grows with the box, hours at the paper's scale: docs/measurements.md)."""
+    if options["refinement"] != "auto":
+        return options["refinement"]
+    rows, cols = support_box(mask)
+    return "image" if (rows.stop - rows.start) * (cols.stop - cols.start) <= options["image_max_pixels"] else "local"
 
 
 def _positive_number(rc, key: str) -> float:
@@ -466,7 +487,7 @@ def run_relight(
         color_dir = None
     view = view_inputs(session)
     kw = dict(k=k, scale=scale, band_rows=band_rows, batch=batch, refine_energy=refine_energy)
-    relight_fn = _view_relighter(config, predictor, params, session, view, **kw)
+    relight_fn, refinement = _view_relighter(config, predictor, params, session, view, **kw)
     x = fit_session_color(session, view, relight_fn)
     relit = color.apply_color_matrix(relight_fn(pats), x)
     (out_dir / "color_matrix.json").write_text(json.dumps({"X": x.tolist(), "session": str(session_dir)}, indent=2))
@@ -476,6 +497,7 @@ def run_relight(
         "run": str(run_dir),
         "step": step,
         "session": str(session_dir),
+        "refinement": refinement,
         "patterns": _write_relit(out_dir, names, relit, session, view),
         "files": sorted(set(written) | set(_own_files(out_dir))),
     }
@@ -512,23 +534,25 @@ def _view_relighter(
     band_rows: int,
     batch: int,
     refine_energy: bool,
-) -> Callable[[np.ndarray], np.ndarray]:
-    """The run's relighter of one view, patterns ``(P, Hp, Wp, 3)`` -> images ``(P, H, W, 3)``:
-    the predictor's coefficient map (refined from the view's captures with ``refine_energy``,
-    image-wide or per pixel in the gather form by config ``relight.refinement``) relit by FFT
-    convolutions; a predictor without a basis has its footprints splatted band by
-    band instead."""
+) -> tuple[Callable[[np.ndarray], np.ndarray], str]:
+    """The run's relighter of one view, patterns ``(P, Hp, Wp, 3)`` -> images ``(P, H, W, 3)``,
+    and the refinement it used (``"image"``, ``"local"``, ``"gains"`` or ``"none"``): the
+    predictor's coefficient map (refined from the view's captures with ``refine_energy``,
+    image-wide or per pixel in the gather form by config ``relight.refinement``,
+    :func:`choose_refinement`) relit by FFT convolutions; a predictor without a basis has its
+    energy gains refined and its footprints splatted band by band instead."""
     gains = gain_options(config)
     coeffs = predictor.coefficients(params, view, scale=scale, batch=batch)
     if coeffs is not None:  # a coefficient map, then FFT convolutions (sssjax.lowrank)
         basis = jnp.asarray(predictor.basis)
         local = local_options(config)
-        if refine_energy and local["refinement"] == "local":
+        choice = choose_refinement(local, view["mask"]) if refine_energy else "none"
+        if choice == "local":
             rows = local_rows(session, view, coeffs, basis, scale=scale, gains=gains, damping=local["local_damping"])
-            return gather_relighter(rows, basis, view, scale=scale)
-        if refine_energy:
+            return gather_relighter(rows, basis, view, scale=scale), choice
+        if choice == "image":
             coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
-        return lowrank_relighter(coeffs, basis, view, scale=scale)  # it holds its planar copy of the map
+        return lowrank_relighter(coeffs, basis, view, scale=scale), choice  # it holds its planar copy of the map
     model_fn = predictor.pixel_fn(params, view, scale=scale)
     if refine_energy:
         model_fn = refined_predictor(session, view, model_fn, k=k, scale=scale, batch=batch, **gain_only_options(gains))
@@ -536,7 +560,7 @@ def _view_relighter(
     def relight_fn(pats):
         return relight_view(model_fn, view, pats, k=k, target_scale=scale, band_rows=band_rows, batch=batch)
 
-    return relight_fn
+    return relight_fn, "gains" if refine_energy else "none"
 
 
 def _write_relit(
