@@ -269,7 +269,8 @@ def test_simulate_in_threads_matches_one_session_at_a_time(tmp_path, demo):
 def test_the_oracle_is_fitted_once_per_dataset_and_read_back(tmp_path, demo, monkeypatch, capsys):
     """The demo's evaluation kept each scored view's oracle fit in the dataset's ``oracle/``
     folder. A later evaluation (another report) reads it back instead of fitting again, with the
-    same ceiling to the last bit; an unreadable file is fitted again and replaced; a changed session
+    same ceiling to the last bit; an unreadable file is fitted again and replaced (and the view's
+    stale fits removed, not another view's whose name begins alike); a changed session
     file changes the key (so a stale fit is never read); a cache folder that cannot be written is
     skipped with a note naming it, and the fit is still returned."""
     import os
@@ -297,11 +298,16 @@ def test_the_oracle_is_fitted_once_per_dataset_and_read_back(tmp_path, demo, mon
     (path,) = cache.glob("soap_back-*.npy")
     kept = np.load(path)
     path.write_bytes(b"not an array")
+    stale, other = cache / "soap_back-0123.npy", cache / "soap_back-x-0123.npy"  # an old key; another view's
+    for f in (stale, other):
+        np.save(f, np.zeros(1))
     monkeypatch.setattr(ev, "oracle_coefficients", real_fit)
     third = ev.run_evaluate(out / "run", tmp_path / "third", methods=("unet",), views=["soap/back"], progress=False)
     assert "is unreadable" in capsys.readouterr().err
     assert third["relit"]["soap/back"]["oracle"] == report["relit"]["soap/back"]["oracle"]
     np.testing.assert_array_equal(np.load(path), kept)
+    assert not stale.exists() and other.exists()  # the view's stale fit went, the other view's stayed
+    other.unlink()
     ds = FootprintDataset(out / "dataset")
     v = next(v for v in ds.meta["views"] if v["name"] == "soap/back")
     session = Session(v["session"])

@@ -319,8 +319,8 @@ def cached_oracle_coefficients(
         with open(tmp, "wb") as fh:
             np.save(fh, np.asarray(fitted, np.float32), allow_pickle=False)
         os.replace(tmp, path)
-        for old in cache.glob(f"{stem}-*.npy"):
-            if old != path:
+        for old in cache.glob(f"{stem}-*.npy"):  # this view's stale fits (not another view's)
+            if old != path and old.name.rsplit("-", 1)[0] == stem:
                 old.unlink(missing_ok=True)
     except OSError as e:
         if tmp.parent.is_dir():
