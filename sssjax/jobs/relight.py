@@ -503,7 +503,9 @@ def run_relight(
     }
     (out_dir / "relight.json").write_text(json.dumps(report, indent=2) + "\n")
     parts = [f"{n} {m['psnr']:.2f} dB" for n, m in report["patterns"].items()]
-    print(f"relit {len(names)} patterns -> {out_dir}" + (f" (vs captures: {', '.join(parts)})" if parts else ""))
+    how = {"image": "image-wide refinement", "local": "local refinement", "gains": "energy gains"}
+    scores = f" (vs captures: {', '.join(parts)})" if parts else ""
+    print(f"relit {len(names)} patterns ({how.get(refinement, 'unrefined')}) -> {out_dir}{scores}")
     return report
 
 
