@@ -53,7 +53,7 @@ def main(argv: list[str]) -> str:
         for name, opts in SOLVERS.items():
             t0 = time.time()
             refined = jax.block_until_ready(
-                refined_coefficients(session, view, coeffs, basis, scale=scale, **gain_options(config), **opts)
+                refined_coefficients(session, view, coeffs, basis, scale=scale, **{**gain_options(config), **opts})
             )
             seconds[name].append(time.time() - t0)
             res = evaluate_view(

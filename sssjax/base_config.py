@@ -196,6 +196,9 @@ def _relight(smoke: bool) -> ml_collections.ConfigDict:
             # their normal equations' diagonals (sssjax.inference).
             gain_damping=0.01,
             refine_damping=0.03,
+            # The preconditioned CG steps of each (the energy gains, then the shapes): the fewest
+            # within 0.05 dB of 15 on every validation pattern (docs/measurements.md).
+            iterations=8,
             # How sssjax relight refines: "image" (the coefficients, image-wide preconditioned CG
             # over the object's box: the reference), "local" (each pixel's transport row, per pixel
             # in closed form: sssjax.gather; docs/fidelity.md "A local refinement"), or "auto":

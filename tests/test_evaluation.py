@@ -175,3 +175,23 @@ def test_bad_relight_damping_is_an_error_naming_the_key(key, value):
     c.relight[key] = value
     with pytest.raises(ValueError, match=f"config relight.{key}="):
         gain_options(c)
+
+
+@pytest.mark.parametrize("value", [0, -3, 2.5, "8", True])
+def test_bad_relight_iterations_is_an_error_naming_the_key(value):
+    """relight.iterations (the inference solves' PCG steps, 8 by default) must be a whole number
+    >= 1; anything else is an error naming the config key. A run config made before the key existed
+    keeps the 15 steps it was evaluated with."""
+    import ml_collections
+
+    from sssjax.config import load_config
+    from sssjax.jobs.relight import gain_options
+
+    c = load_config("experiments/paper.py:smoke")
+    assert gain_options(c)["iterations"] == 8
+    old = c.relight.to_dict()
+    del old["iterations"]
+    assert gain_options(ml_collections.ConfigDict(dict(c.to_dict(), relight=old)))["iterations"] == 15
+    bad = ml_collections.ConfigDict(dict(c.to_dict(), relight=dict(old, iterations=value)))  # config.json: any type
+    with pytest.raises(ValueError, match=r"config relight.iterations=.*expected a whole number of steps >= 1"):
+        gain_options(bad)

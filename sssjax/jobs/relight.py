@@ -48,7 +48,8 @@ def gain_options(config) -> dict[str, Any]:
     keywords of :func:`refined_coefficients`: ``relight.light_frames`` (the PSP captures fitted
     beside the white frame: ``"hf"`` or ``"psp"``), ``relight.gain_residual`` (where the captures
     are compared: ``"object"`` or ``"all"``), ``relight.refine_shapes`` (then the coefficients
-    too), ``relight.gain_damping`` / ``relight.refine_damping`` and ``relight.light_demosaic``
+    too), ``relight.iterations`` (both solves' PCG steps), ``relight.gain_damping`` /
+    ``relight.refine_damping`` and ``relight.light_demosaic``
     (those captures demosaiced again by constant hue, ``"constant_hue"``, or as the session
     demosaics them, ``""``: :func:`sssjax.jobs.extract.view_light_captures`). Their defaults are
     the base config's (:mod:`sssjax.base_config`); an error names a bad value."""
@@ -60,12 +61,23 @@ def gain_options(config) -> dict[str, Any]:
     if not isinstance(rc.refine_shapes, bool):
         raise ValueError(f"config relight.refine_shapes={rc.refine_shapes!r}: expected true or false")
     damp = {key: _positive_number(rc, key) for key in ("gain_damping", "refine_damping")}
-    return {"frames": frames, "residual": rc.gain_residual, "shapes": rc.refine_shapes, "demosaic": demosaic, **damp}
+    steps = rc.get("iterations", 15)  # a run config made before relight.iterations: the 15 it used
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"config relight.iterations={steps!r}: expected a whole number of steps >= 1")
+    return {
+        "frames": frames,
+        "residual": rc.gain_residual,
+        "shapes": rc.refine_shapes,
+        "demosaic": demosaic,
+        "iterations": steps,
+        **damp,
+    }
 
 
 def gain_only_options(options: dict[str, Any]) -> dict[str, Any]:
-    """:func:`gain_options` without the shape refinement's keywords (:func:`refined_predictor`)."""
-    return {k: v for k, v in options.items() if k not in ("shapes", "refine_damping")}
+    """:func:`gain_options` without the shape refinement's keywords (:func:`refined_predictor`, whose
+    splat-form gains keep their 15 steps)."""
+    return {k: v for k, v in options.items() if k not in ("shapes", "refine_damping", "iterations")}
 
 
 def gain_captures(
