@@ -304,6 +304,7 @@ def test_bad_dense_settings_are_clear_errors(smoke_dataset, tmp_path) -> None:
         "demosaic": "constant_hue",
         "gain_damping": 0.01,
         "refine_damping": 0.03,
+        "iterations": 8,
     }
     from sssjax.base_config import complete_config
 
