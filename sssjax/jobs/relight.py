@@ -61,9 +61,7 @@ def gain_options(config) -> dict[str, Any]:
     if not isinstance(rc.refine_shapes, bool):
         raise ValueError(f"config relight.refine_shapes={rc.refine_shapes!r}: expected true or false")
     damp = {key: _positive_number(rc, key) for key in ("gain_damping", "refine_damping")}
-    steps = rc.get("iterations", 15)  # a run config made before relight.iterations: the 15 it used
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"config relight.iterations={steps!r}: expected a whole number of steps >= 1")
+    steps = _whole_number(rc, "iterations", 15, "steps")  # a run config made before the key: the 15 it used
     return {
         "frames": frames,
         "residual": rc.gain_residual,
@@ -225,9 +223,7 @@ def local_options(config) -> dict[str, Any]:
     rc = config.relight
     if rc.refinement not in ("auto", "image", "local"):
         raise ValueError(f"config relight.refinement={rc.refinement!r}: expected 'auto', 'image' or 'local'")
-    most = rc.get("image_max_pixels", IMAGE_MAX_PIXELS)
-    if isinstance(most, bool) or not isinstance(most, int) or most < 1:
-        raise ValueError(f"config relight.image_max_pixels={most!r}: expected a whole number of pixels >= 1")
+    most = _whole_number(rc, "image_max_pixels", IMAGE_MAX_PIXELS, "pixels")
     damping = _positive_number(rc, "local_damping")
     return {"refinement": rc.refinement, "local_damping": damping, "image_max_pixels": most}
 
@@ -240,6 +236,15 @@ def choose_refinement(options: dict[str, Any], mask: np.ndarray) -> str:
         return options["refinement"]
     rows, cols = support_box(mask)
     return "image" if (rows.stop - rows.start) * (cols.stop - cols.start) <= options["image_max_pixels"] else "local"
+
+
+def _whole_number(rc, key: str, default: int, unit: str) -> int:
+    """``config.relight[key]`` (``default`` where a run's config predates the key), or an error
+    naming the key unless it is a whole number >= 1 of ``unit``."""
+    v = rc.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ValueError(f"config relight.{key}={v!r}: expected a whole number of {unit} >= 1")
+    return v
 
 
 def _positive_number(rc, key: str) -> float:
