@@ -4,6 +4,7 @@ views for the scripts that compare methods on them.
 """
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import ml_collections
 
@@ -25,6 +26,43 @@ def scored_views(config, views: list[dict]) -> list[dict]:
     names = set(split.validation_views) | set(split.heldout_views)
     objects = set(split.heldout_objects)
     return [v for v in views if v["name"] in names or v["object"] in objects]
+
+
+def scored_run(argv: list[str]) -> SimpleNamespace:
+    """A comparison script's trained run (its ``run=`` argument, :func:`run_folder`) and what it
+    scores: ``run`` (the folder), ``config``, ``params``, ``predictor``, ``step``, ``ds`` (its
+    dataset), ``views`` (:func:`scored_views`), ``scale`` (the target scale) and ``pipeline`` (the
+    raw pipeline the targets were fitted through)."""
+    from sssjax.config import parse_arg
+    from sssjax.io.dataset import FootprintDataset
+    from sssjax.io.run import load_run
+    from sssjax.io.session import RawPipeline
+
+    run = run_folder(parse_arg(argv[0] if argv else ""))
+    config, meta, params, predictor, step = load_run(run)
+    ds = FootprintDataset(config.data.dataset)
+    return SimpleNamespace(
+        run=run,
+        config=config,
+        params=params,
+        predictor=predictor,
+        step=step,
+        ds=ds,
+        views=scored_views(config, ds.meta["views"]),
+        scale=float(meta["target_scale"]),
+        pipeline=RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json"),
+    )
+
+
+def relit_psnr(name: str, session, view: dict, ds, scale: float, methods: dict) -> dict[str, dict[str, float]]:
+    """``{method: {test pattern: dB}}``: each whole-image relighter of ``methods`` on view ``name``,
+    relit PSNR against the noiseless image, colour-corrected, inside the object mask, as ``sssjax
+    evaluate`` scores it (:func:`sssjax.jobs.evaluate.evaluate_view`)."""
+    from sssjax.jobs.evaluate import evaluate_view
+
+    res = evaluate_view(name, session, predictors={}, view=view, k=ds.k, scale=scale, band_rows=16, batch=256,
+                        fig_dir=None, image_methods=methods)  # fmt: skip
+    return {m: {p: r["noiseless"]["psnr"] for p, r in res[m].items()} for m in methods}
 
 
 def use_tile_model(c: ml_collections.ConfigDict, name: str = "attention_unet") -> ml_collections.ConfigDict:

@@ -22,22 +22,14 @@ def main(argv: list[str]) -> str:
     import jax
     import numpy as np
 
-    from sssjax.config import parse_arg
-    from sssjax.io.dataset import FootprintDataset
-    from sssjax.io.run import load_run
-    from sssjax.io.session import RawPipeline, Session
-    from sssjax.jobs.evaluate import evaluate_view
+    from sssjax.io.session import Session
     from sssjax.jobs import relight as rl
 
-    run = common.run_folder(parse_arg(argv[0] if argv else ""))
-    config, meta, params, predictor, step = load_run(run)
-    ds = FootprintDataset(config.data.dataset)
-    views = common.scored_views(config, ds.meta["views"])
-    scale = float(meta["target_scale"])
+    r = common.scored_run(argv)
+    run, config, predictor, params, scale = r.run, r.config, r.predictor, r.params, r.scale
     opts, damping = rl.gain_options(config), rl.local_options(config)["local_damping"]
-    pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")
     lines = [
-        f"# The refinement in the gather form on {run.name} (step {step})",
+        f"# The refinement in the gather form on {run.name} (step {r.step})",
         "",
         "Relit PSNR (dB) against the noiseless image, colour-corrected, inside the object mask.",
         "",
@@ -45,8 +37,8 @@ def main(argv: list[str]) -> str:
         "|---|---|---|---|---|---|",
     ]
     gaps, secs = [], {"image-wide": [], "gather": []}
-    for v in views:
-        session = Session(v["session"], pipeline=pipeline)
+    for v in r.views:
+        session = Session(v["session"], pipeline=r.pipeline)
         view = rl.view_inputs(session)
         coeffs, basis = predictor.coefficients(params, view, scale=scale, batch=256), predictor.basis
         t0 = time.time()
@@ -62,9 +54,7 @@ def main(argv: list[str]) -> str:
             "image": rl.lowrank_relighter(ref, basis, view, scale=scale),
             "gather": rl.gather_relighter(rows, basis, view, scale=scale),
         }
-        res = evaluate_view(v["name"], session, predictors={}, view=view, k=ds.k, scale=scale, band_rows=16,
-                            batch=256, fig_dir=None, image_methods=methods)  # fmt: skip
-        psnr = {n: {p: m["noiseless"]["psnr"] for p, m in res[n].items()} for n in methods}
+        psnr = common.relit_psnr(v["name"], session, view, r.ds, scale, methods)
         for p in psnr["image"]:
             d = psnr["gather"][p] - psnr["image"][p]
             gaps.append(d)

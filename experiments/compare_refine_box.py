@@ -30,22 +30,14 @@ def _timed(fn, repeats: int = 2):
 
 
 def main(argv: list[str]) -> str:
-    from sssjax.config import parse_arg
-    from sssjax.io.dataset import FootprintDataset
-    from sssjax.io.run import load_run
-    from sssjax.io.session import RawPipeline, Session
+    from sssjax.io.session import Session
     from sssjax.jobs import relight as rl
-    from sssjax.jobs.evaluate import evaluate_view
 
-    run = common.run_folder(parse_arg(argv[0] if argv else ""))
-    config, meta, params, predictor, step = load_run(run)
-    ds = FootprintDataset(config.data.dataset)
-    views = common.scored_views(config, ds.meta["views"])
-    scale = float(meta["target_scale"])
-    opts = rl.gain_options(config)
-    pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")
+    r = common.scored_run(argv)
+    run, predictor, params, scale = r.run, r.predictor, r.params, r.scale
+    opts = rl.gain_options(r.config)
     lines = [
-        f"# The image-wide refinement on the mask's box against the whole image, {run.name} (step {step})",
+        f"# The image-wide refinement on the mask's box against the whole image, {run.name} (step {r.step})",
         "",
         "Relit PSNR (dB) against the noiseless image, colour-corrected, inside the object mask.",
         "",
@@ -53,8 +45,8 @@ def main(argv: list[str]) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     gaps, ratios = [], []
-    for v in views:
-        session = Session(v["session"], pipeline=pipeline)
+    for v in r.views:
+        session = Session(v["session"], pipeline=r.pipeline)
         view = rl.view_inputs(session)
         coeffs, basis = predictor.coefficients(params, view, scale=scale, batch=256), predictor.basis
         light = rl.gain_captures(session, view, scale=scale, frames=opts["frames"], demosaic=opts["demosaic"])
@@ -69,9 +61,7 @@ def main(argv: list[str]) -> str:
         h, w = view["mask"].shape
         shape = f"{rows.stop - rows.start} x {cols.stop - cols.start} of {h} x {w}"
         methods = {n: rl.lowrank_relighter(c, basis, view, scale=scale) for n, c in maps.items()}
-        res = evaluate_view(v["name"], session, predictors={}, view=view, k=ds.k, scale=scale, band_rows=16,
-                            batch=256, fig_dir=None, image_methods=methods)  # fmt: skip
-        psnr = {n: {p: m["noiseless"]["psnr"] for p, m in res[n].items()} for n in methods}
+        psnr = common.relit_psnr(v["name"], session, view, r.ds, scale, methods)
         ratios.append(secs["whole"] / secs["box"])
         for i, p in enumerate(psnr["box"]):
             d = psnr["box"][p] - psnr["whole"][p]

@@ -1,5 +1,5 @@
-"""The refinement's solvers on a trained run's scored views: the default (preconditioned CG, 15
-iterations: ``solver="pcg"``) beside the reference (plain CG, 60 iterations), both inference
+"""The refinement's solvers on a trained run's scored views: the default (preconditioned CG, the
+run's ``relight.iterations`` steps: ``solver="pcg"``) beside the reference (plain CG, 60 iterations), both inference
 steps (energy gains, shape refinement), every test pattern relit and scored against the noiseless
 image as ``sssjax evaluate`` does (colour-corrected, inside the object mask).
 
@@ -17,27 +17,21 @@ import time
 
 import common
 
-SOLVERS = {"reference": dict(solver="cg", iterations=60), "default": dict(solver="pcg", iterations=15)}
+# "default": the run's own steps (relight.iterations, gain_options)
+SOLVERS = {"reference": dict(solver="cg", iterations=60), "default": dict(solver="pcg")}
 
 
 def main(argv: list[str]) -> str:
     import jax
 
-    from sssjax.config import parse_arg
-    from sssjax.io.dataset import FootprintDataset
-    from sssjax.io.session import RawPipeline, Session
-    from sssjax.jobs.evaluate import evaluate_view
+    from sssjax.io.session import Session
     from sssjax.jobs.relight import gain_options, lowrank_relighter, refined_coefficients, view_inputs
-    from sssjax.io.run import load_run
 
-    run = common.run_folder(parse_arg(argv[0] if argv else ""))
-    config, meta, params, predictor, step = load_run(run)
-    ds = FootprintDataset(config.data.dataset)
-    views = common.scored_views(config, ds.meta["views"])
-    scale = float(meta["target_scale"])
-    pipeline = RawPipeline.from_meta(ds.meta, f"{ds.root}/dataset.json")
+    r = common.scored_run(argv)
+    run, config, predictor, params, scale = r.run, r.config, r.predictor, r.params, r.scale
     lines = [
-        f"# The refinement's solvers on {run.name} (step {step}): default (PCG, 15) vs reference (CG, 60)",
+        f"# The refinement's solvers on {run.name} (step {r.step}): default (PCG, "
+        f"{gain_options(config)['iterations']}) vs reference (CG, 60)",
         "",
         "Refined U-Net, relit PSNR (dB) against the noiseless image, colour-corrected, inside the object mask.",
         "",
@@ -45,8 +39,8 @@ def main(argv: list[str]) -> str:
         "|---|---|---|---|---|",
     ]
     gaps, seconds = [], {n: [] for n in SOLVERS}
-    for v in views:
-        session = Session(v["session"], pipeline=pipeline)
+    for v in r.views:
+        session = Session(v["session"], pipeline=r.pipeline)
         view = view_inputs(session)
         coeffs, basis = predictor.coefficients(params, view, scale=scale, batch=256), predictor.basis
         psnr = {}
@@ -56,11 +50,8 @@ def main(argv: list[str]) -> str:
                 refined_coefficients(session, view, coeffs, basis, scale=scale, **{**gain_options(config), **opts})
             )
             seconds[name].append(time.time() - t0)
-            res = evaluate_view(
-                v["name"], session, predictors={}, view=view, k=ds.k, scale=scale, band_rows=16, batch=256,
-                fig_dir=None, image_methods={"unet_refined": lowrank_relighter(refined, basis, view, scale=scale)},
-            )  # fmt: skip
-            psnr[name] = {p: m["noiseless"]["psnr"] for p, m in res["unet_refined"].items()}
+            methods = {"unet_refined": lowrank_relighter(refined, basis, view, scale=scale)}
+            psnr[name] = common.relit_psnr(v["name"], session, view, r.ds, scale, methods)["unet_refined"]
         for p in psnr["reference"]:
             d = psnr["default"][p] - psnr["reference"][p]
             gaps.append(d)

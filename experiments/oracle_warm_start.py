@@ -32,7 +32,7 @@ def main(argv: list[str]) -> str:
     from sssjax.io.dataset import FootprintDataset
     from sssjax.io.run import load_run_meta
     from sssjax.io.session import RawPipeline, Session
-    from sssjax.jobs.evaluate import evaluate_view, oracle_coefficients
+    from sssjax.jobs.evaluate import oracle_coefficients
     from sssjax.jobs.relight import gain_options, lowrank_relighter, view_inputs
 
     args = parse_arg(argv[0] if argv else "")
@@ -65,12 +65,9 @@ def main(argv: list[str]) -> str:
         methods = {
             m: lowrank_relighter(jnp.asarray(a * scale), jnp.asarray(basis), view, scale=scale) for m, a in fits.items()
         }
-        res = evaluate_view(
-            v["name"], session, predictors={}, view=view, k=ds.k, scale=scale, band_rows=32, batch=512,
-            fig_dir=None, image_methods=methods,
-        )  # fmt: skip
-        for pn in res["reference"]:
-            rows.append((v["name"], pn, {m: res[m][pn]["noiseless"]["psnr"] for m in fits}))
+        psnr = common.relit_psnr(v["name"], session, view, ds, scale, methods)
+        for pn in psnr["reference"]:
+            rows.append((v["name"], pn, {m: psnr[m][pn] for m in fits}))
         print(v["name"], {m: round(float(np.mean(s[-1:])), 1) for m, s in seconds.items()}, flush=True)
     names = list(seconds)
     lines = [
