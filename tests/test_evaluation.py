@@ -148,9 +148,12 @@ def test_bad_refinement_choice_is_an_error_naming_the_key(key, value, match):
 def test_auto_refinement_is_image_wide_up_to_its_box_size_then_local():
     """relight.refinement = 'auto' picks the image-wide solver while the object mask's bounding box
     (the solver's domain, inference.support_box) holds at most image_max_pixels pixels and the local
-    one above; 'image' and 'local' are kept whatever the size; a run config without
-    image_max_pixels (made before it) gets the 512 x 512 default."""
-    from sssjax.jobs.relight import IMAGE_MAX_PIXELS, choose_refinement
+    one above; 'image' and 'local' are kept whatever the size; a run config stored without
+    image_max_pixels (made before it) reads the base config's 512 x 512 (complete_config, as
+    load_run does)."""
+    from sssjax.base_config import complete_config
+    from sssjax.config import load_config
+    from sssjax.jobs.relight import choose_refinement, local_options
 
     mask = np.zeros((100, 120), bool)
     mask[10:40, 20:60] = True  # a 32 x 48 box (sides rounded up to 16)
@@ -159,7 +162,9 @@ def test_auto_refinement_is_image_wide_up_to_its_box_size_then_local():
     assert choose_refinement(dict(auto, image_max_pixels=32 * 48 - 1), mask) == "local"
     for fixed in ("image", "local"):
         assert choose_refinement(dict(auto, refinement=fixed, image_max_pixels=1), mask) == fixed
-    assert IMAGE_MAX_PIXELS == 512 * 512
+    stored = load_config("experiments/paper.py:smoke").to_dict()
+    del stored["relight"]["image_max_pixels"]
+    assert local_options(complete_config(stored))["image_max_pixels"] == 512 * 512
 
 
 @pytest.mark.parametrize("key", ["gain_damping", "refine_damping"])
@@ -180,10 +185,11 @@ def test_bad_relight_damping_is_an_error_naming_the_key(key, value):
 @pytest.mark.parametrize("value", [0, -3, 2.5, "8", True])
 def test_bad_relight_iterations_is_an_error_naming_the_key(value):
     """relight.iterations (the inference solves' PCG steps, 8 by default) must be a whole number
-    >= 1; anything else is an error naming the config key. A run config made before the key existed
-    keeps the 15 steps it was evaluated with."""
+    >= 1; anything else is an error naming the config key. A run config stored before the key
+    existed reads the base config's 8 (complete_config, as load_run does)."""
     import ml_collections
 
+    from sssjax.base_config import complete_config
     from sssjax.config import load_config
     from sssjax.jobs.relight import gain_options
 
@@ -191,7 +197,7 @@ def test_bad_relight_iterations_is_an_error_naming_the_key(value):
     assert gain_options(c)["iterations"] == 8
     old = c.relight.to_dict()
     del old["iterations"]
-    assert gain_options(ml_collections.ConfigDict(dict(c.to_dict(), relight=old)))["iterations"] == 15
+    assert gain_options(complete_config(dict(c.to_dict(), relight=old)))["iterations"] == 8
     bad = ml_collections.ConfigDict(dict(c.to_dict(), relight=dict(old, iterations=value)))  # config.json: any type
     with pytest.raises(ValueError, match=r"config relight.iterations=.*expected a whole number of steps >= 1"):
         gain_options(bad)

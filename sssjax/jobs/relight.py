@@ -61,7 +61,7 @@ def gain_options(config) -> dict[str, Any]:
     if not isinstance(rc.refine_shapes, bool):
         raise ValueError(f"config relight.refine_shapes={rc.refine_shapes!r}: expected true or false")
     damp = {key: _positive_number(rc, key) for key in ("gain_damping", "refine_damping")}
-    steps = _whole_number(rc, "iterations", 15, "steps")  # a run config made before the key: the 15 it used
+    steps = _whole_number(rc, "iterations", "steps")
     return {
         "frames": frames,
         "residual": rc.gain_residual,
@@ -209,11 +209,6 @@ def _chunked(relight_chunk: Callable[[jax.Array], jax.Array], *, chunk: int, sca
     return relight_fn
 
 
-# relight.image_max_pixels where a run's config predates it: a 512 x 512 box, minutes of the
-# image-wide solver on 2 CPU cores (docs/measurements.md); the local form scales to any view.
-IMAGE_MAX_PIXELS = 512 * 512
-
-
 def local_options(config) -> dict[str, Any]:
     """The run config's choice of refinement at inference, ``relight.refinement`` (``"image"``:
     :func:`refined_coefficients`; ``"local"``: :func:`local_rows`; ``"auto"``: the image-wide one
@@ -223,7 +218,7 @@ def local_options(config) -> dict[str, Any]:
     rc = config.relight
     if rc.refinement not in ("auto", "image", "local"):
         raise ValueError(f"config relight.refinement={rc.refinement!r}: expected 'auto', 'image' or 'local'")
-    most = _whole_number(rc, "image_max_pixels", IMAGE_MAX_PIXELS, "pixels")
+    most = _whole_number(rc, "image_max_pixels", "pixels")
     damping = _positive_number(rc, "local_damping")
     return {"refinement": rc.refinement, "local_damping": damping, "image_max_pixels": most}
 
@@ -238,10 +233,10 @@ def choose_refinement(options: dict[str, Any], mask: np.ndarray) -> str:
     return "image" if (rows.stop - rows.start) * (cols.stop - cols.start) <= options["image_max_pixels"] else "local"
 
 
-def _whole_number(rc, key: str, default: int, unit: str) -> int:
-    """``config.relight[key]`` (``default`` where a run's config predates the key), or an error
-    naming the key unless it is a whole number >= 1 of ``unit``."""
-    v = rc.get(key, default)
+def _whole_number(rc, key: str, unit: str) -> int:
+    """``config.relight[key]``, or an error naming the key unless it is a whole number >= 1 of
+    ``unit`` (a run's config lacking the key reads the base config's, ``complete_config``)."""
+    v = rc[key]
     if isinstance(v, bool) or not isinstance(v, int) or v < 1:
         raise ValueError(f"config relight.{key}={v!r}: expected a whole number of {unit} >= 1")
     return v
