@@ -144,7 +144,8 @@ def refined_coefficients(
     (:func:`sssjax.jobs.extract.view_light_captures`). ``gain_damping`` / ``refine_damping``
     (config ``relight.gain_damping`` / ``relight.refine_damping``): the two solves' Tikhonov weights
     relative to their normal equations' diagonals. ``solver`` / ``iterations``: both solves'
-    (``"pcg"``, 15, the default; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement").
+    (``"pcg"``, 15, the default here; ``"cg"``, 60, the reference: docs/fidelity.md, "A faster refinement";
+    config ``relight.iterations``, 8, is what :func:`gain_options` passes).
     ``light``: the view's :func:`gain_captures` of these options where they were read already
     (by default on their patterns' span). ``box``: both solves on the mask's bounding box
     (:func:`sssjax.inference.support_box`: the same minimiser at the box's cost), else on the
