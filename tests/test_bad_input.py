@@ -907,6 +907,55 @@ def test_a_resume_after_editing_config_json_is_refused_by_the_checkpoints_record
     assert "4" in json.loads((run / "checkpoints" / "provenance.json").read_text())
 
 
+def test_a_run_resumes_under_other_relight_settings_and_old_records(short_run, tmp_path):
+    """The relight and evaluation settings are not read by the training, so a resume may change
+    them (a run trained before a change of their defaults resumes under the new base config) and
+    config.json then holds the new ones; a run whose config.json lacks a relight key and whose
+    provenance record was written with the fingerprint of that time (every field but the step
+    counts and intervals) resumes too, while the same old record still refuses an edited
+    training field."""
+    import hashlib
+
+    from sssjax.io.run import _resolved_flat, resumable
+    from sssjax.jobs.train import train_and_evaluate
+
+    work, cfg = short_run
+    run = tmp_path / "run"
+    shutil.copytree(work, run)
+
+    def resume(steps, **over):
+        c = smoke_train_config(cfg.data.dataset, train__steps=steps, train__ckpt_every=2, **over)
+        c.train.eval_every, c.train.log_every = cfg.train.eval_every, cfg.train.log_every
+        return c
+
+    assert resumable("relight.iterations") and resumable("eval.workers") and not resumable("optim.lr")
+    other = resume(4, relight__iterations=3, relight__refinement="local", eval__workers=1)
+    train_and_evaluate(other, run, progress=False)
+    written = json.loads((run / "config.json").read_text())
+    assert (written["relight"]["iterations"], written["relight"]["refinement"]) == (3, "local")
+
+    # A run from before: no relight.iterations in its config.json, fingerprints of that time.
+    old = tmp_path / "old"
+    shutil.copytree(work, old)
+    trained = json.loads((old / "config.json").read_text())
+    del trained["relight"]["iterations"]
+    (old / "config.json").write_text(json.dumps(trained))
+    legacy = ("train.steps", "train.epochs", "train.log_every", "train.eval_every", "train.ckpt_every")
+    flat = {k: v for k, v in _resolved_flat(trained).items() if k not in legacy + ("eval.max_samples",)}
+    fp = hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    (old / "checkpoints" / "provenance.json").write_text(json.dumps({"2": fp, "3": fp}))
+    train_and_evaluate(resume(4), old, progress=False)
+    assert "4" in json.loads((old / "checkpoints" / "provenance.json").read_text())
+
+    edited = tmp_path / "edited"
+    shutil.copytree(work, edited)
+    (edited / "checkpoints" / "provenance.json").write_text(json.dumps({"2": fp, "3": fp}))
+    trained["optim"]["lr"] = 0.5
+    (edited / "config.json").write_text(json.dumps(trained))
+    with pytest.raises(ValueError, match=r"checkpoint 3 was trained with another config .* was config.json edited"):
+        train_and_evaluate(resume(4, optim__lr=0.5), edited, progress=False)
+
+
 def test_nan_in_a_datasets_arrays_is_found_when_it_is_opened(crop_dataset, tmp_path):
     """A NaN in a dataset's inputs (or targets) is an error naming the array's file and NaN when the
     dataset is opened (it used to surface ten training steps in without naming either)."""

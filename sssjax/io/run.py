@@ -162,7 +162,10 @@ def run_basis(workdir: str | os.PathLike) -> np.ndarray:
     return np.load(path)
 
 
-# Fields a resumed run may change: how long it trains and how often it logs, evaluates, saves.
+# Fields a resumed run may change: how long it trains and how often it logs, evaluates, saves,
+# and every setting the training never reads (how the run's views are relit and evaluated after
+# it: ``relight.*``, ``eval.relight_train``, ``eval.workers``), so a run trained before a change
+# of those defaults still resumes under the new base config.
 RESUMABLE_FIELDS = (
     "train.steps",
     "train.epochs",
@@ -170,7 +173,17 @@ RESUMABLE_FIELDS = (
     "train.eval_every",
     "train.ckpt_every",
     "eval.max_samples",
+    "eval.relight_train",
+    "eval.workers",
 )
+RESUMABLE_PREFIXES = ("relight.",)
+# What the fingerprints recorded before the inference settings became resumable left out.
+_LEGACY_RESUMABLE_FIELDS = RESUMABLE_FIELDS[:6]
+
+
+def resumable(key: str) -> bool:
+    """Whether a resumed run may change the flattened config field ``key`` (e.g. ``"relight.iterations"``)."""
+    return key in RESUMABLE_FIELDS or key.startswith(RESUMABLE_PREFIXES)
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -191,12 +204,26 @@ def _resolved_flat(config: ml_collections.ConfigDict | dict) -> dict[str, Any]:
     return flat
 
 
-def config_fingerprint(config: ml_collections.ConfigDict) -> str:
-    """SHA-256 of the config's fields that a resume may not change (all but :data:`RESUMABLE_FIELDS`)."""
+def _fingerprint(flat: dict[str, Any]) -> str:
     import hashlib
 
-    flat = {k: v for k, v in _resolved_flat(config).items() if k not in RESUMABLE_FIELDS}
     return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def config_fingerprint(config: ml_collections.ConfigDict) -> str:
+    """SHA-256 of the config's fields that a resume may not change (all but :func:`resumable`)."""
+    return _fingerprint({k: v for k, v in _resolved_flat(config).items() if not resumable(k)})
+
+
+def _legacy_fingerprint(config: ml_collections.ConfigDict, trained: dict[str, Any]) -> str:
+    """The fingerprint as recorded before the inference settings became resumable: every field but
+    :data:`_LEGACY_RESUMABLE_FIELDS`, the now-resumable ones taken from ``trained`` (the run's
+    flattened config.json, which :func:`check_resume` found equal to ``config`` in every field
+    the training reads)."""
+    flat = _resolved_flat(config)
+    flat = {k: v for k, v in flat.items() if not resumable(k)}
+    flat.update({k: v for k, v in trained.items() if resumable(k)})
+    return _fingerprint({k: v for k, v in flat.items() if k not in _LEGACY_RESUMABLE_FIELDS})
 
 
 def record_provenance(ckpt_dir: Path, step: int, fingerprint: str) -> None:
@@ -214,9 +241,11 @@ def record_provenance(ckpt_dir: Path, step: int, fingerprint: str) -> None:
     tmp.replace(path)
 
 
-def _check_provenance(workdir: Path, config: ml_collections.ConfigDict) -> None:
+def _check_provenance(workdir: Path, config: ml_collections.ConfigDict, trained: dict[str, Any]) -> None:
     """The newest checkpoint's recorded fingerprint must be the config's: config.json can be edited,
-    the record beside the checkpoints is what they were trained with."""
+    the record beside the checkpoints is what they were trained with. A record written before the
+    inference settings became resumable is checked by the fingerprint of that time
+    (:func:`_legacy_fingerprint`)."""
     ckpt = workdir / "checkpoints"
     steps = [int(p.name) for p in ckpt.iterdir() if p.is_dir() and p.name.isdigit()]
     path = ckpt / "provenance.json"
@@ -228,7 +257,7 @@ def _check_provenance(workdir: Path, config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"{path}: unreadable ({e}); the run's checkpoints cannot be resumed") from e
     latest = max(steps)
     have, want = rec.get(str(latest)), config_fingerprint(config)
-    if have is not None and have != want:
+    if have is not None and have != want and have != _legacy_fingerprint(config, trained):
         raise ValueError(
             f"{workdir}: checkpoint {latest} was trained with another config (fingerprint {have}, recorded in "
             f"{path}) than this one ({want}), although config.json agrees with it: was config.json edited? "
@@ -238,7 +267,7 @@ def _check_provenance(workdir: Path, config: ml_collections.ConfigDict) -> None:
 
 def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
     """Refuse to resume a run folder whose checkpoints were trained with another config: a clear
-    error naming the fields that differ (those in :data:`RESUMABLE_FIELDS` may change), and one
+    error naming the fields that differ (those :func:`resumable` names may change), and one
     when the config agrees with an edited config.json but not with the fingerprint recorded beside
     the newest checkpoint (:func:`record_provenance`)."""
     path = workdir / "config.json"
@@ -249,15 +278,16 @@ def check_resume(workdir: Path, config: ml_collections.ConfigDict) -> None:
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: unreadable ({e}); the run folder's checkpoints cannot be resumed") from e
     old, new = _resolved_flat(old), _resolved_flat(config)  # a dataset is the same however spelled
-    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUMABLE_FIELDS)
+    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and not resumable(k))
     if diff:
         shown = "; ".join(f"{k}: trained with {old.get(k)!r}, now given {new.get(k)!r}" for k in diff[:8])
         raise ValueError(
             f"{workdir}: holds checkpoints trained with another config ({shown}"
             f"{', ...' if len(diff) > 8 else ''}); resume with the same config "
-            "(only the step count and logging intervals may change) or use a new --workdir"
+            "(only the step count, the logging intervals and the relight/evaluation settings may change) "
+            "or use a new --workdir"
         )
-    _check_provenance(workdir, config)
+    _check_provenance(workdir, config, old)
 
 
 def find_dataset(run_dir: Path, recorded: str) -> Path:
