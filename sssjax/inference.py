@@ -210,7 +210,7 @@ def energy_gains(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("iterations", "solver"))
+@functools.partial(jax.jit, static_argnames=("iterations", "solver", "mesh"))
 def energy_gains_lowrank(
     coeffs: jax.Array,
     basis: jax.Array,
@@ -223,34 +223,90 @@ def energy_gains_lowrank(
     iterations: int = 15,
     where: jax.Array | None = None,
     solver: str = "pcg",
+    mesh: jax.sharding.Mesh | None = None,
 ) -> jax.Array:
     """:func:`energy_gains` of low-rank footprints, coefficients ``(H, W, R', C)`` in ``basis``
     ``(R', K, K, C)``: the same problem with the splat as FFT convolutions
     (:func:`sssjax.lowrank.splat_lowrank`) and its adjoint by ``jax.linear_transpose``, so no
     ``(H, W, K, K, C)`` footprint array exists (a full-resolution view). ``solver`` as there: the
     diagonal is ``sum_e w_e(x)^2 ||a(x)||^2 + lam + mu deg(x)`` (the basis is orthonormal).
-    Returns ``(H, W, C)``."""
+    ``mesh``: the captures split over its devices (:func:`frame_mesh`, :func:`over_frames`; the
+    arguments placed on it by :func:`on_mesh`), else all on one. Returns ``(H, W, C)``."""
 
-    m = mask[None, :, :, None].astype(coeffs.dtype)
-    w = 1.0 if where is None else where[None, :, :, None].astype(coeffs.dtype)
-    a = to_planar(jnp.where(mask[..., None, None], coeffs, 0.0))  # once, not in every CG step
+    def solve(weights, frames, coeffs, mask, *where_total):
+        *where, total = where_total  # where: none, or the (H, W) residual region
+        m = mask[None, :, :, None].astype(coeffs.dtype)
+        w = where[0][None, :, :, None].astype(coeffs.dtype) if where else 1.0
+        a = to_planar(jnp.where(mask[..., None, None], coeffs, 0.0))  # once, not in every CG step
 
-    def fwd(g):
-        return splat_planar(a, basis, weights * (g[None] * m)) * w
+        def fwd(g):
+            return splat_planar(a, basis, weights * (g[None] * m)) * w
 
-    adj = _adjoint(fwd, jnp.ones(frames.shape[1:], coeffs.dtype))
-    # The normal operator's diagonal without the damping terms (added in _solve_gains).
-    diag = jnp.sum(weights**2, axis=0) * jnp.sum(jnp.transpose(a, (2, 3, 0, 1)) ** 2, axis=2) * m[0]
-    return _solve_gains(
-        fwd,
-        adj,
-        frames * w,
-        mask,
-        damping=damping,
-        smoothness=smoothness,
-        iterations=iterations,
-        diagonal=_solver_diagonal(solver, diag),
-    )
+        part = _adjoint(fwd, jnp.ones(frames.shape[1:], coeffs.dtype))
+        # The normal operator's diagonal without the damping terms (added in _solve_gains).
+        diag = total(jnp.sum(weights**2, axis=0)) * jnp.sum(jnp.transpose(a, (2, 3, 0, 1)) ** 2, axis=2) * m[0]
+        return _solve_gains(
+            fwd,
+            lambda r: total(part(r)),
+            frames * w,
+            mask,
+            damping=damping,
+            smoothness=smoothness,
+            iterations=iterations,
+            diagonal=_solver_diagonal(solver, diag),
+        )
+
+    rest = (coeffs, mask) + (() if where is None else (where,))
+    return over_frames(solve, weights, frames, rest, mesh)
+
+
+FRAMES = "frames"  # the mesh axis the captures are split over (frame_mesh)
+
+
+def frame_mesh(devices: int | None = None) -> jax.sharding.Mesh | None:
+    """A one-axis mesh (:data:`FRAMES`) of the first ``devices`` local devices (default all of
+    them) over which the image-wide solves split the view's captures (``mesh`` of
+    :func:`energy_gains_lowrank` and :func:`refine_coefficients_lowrank`), or None for one
+    device. On a CPU the devices are :mod:`sssjax.hostdevices`' (one per core): one solve's FFTs
+    keep about 1.4 of two cores busy, split over both nearly two (docs/measurements.md)."""
+    n = len(jax.local_devices()) if devices is None else int(devices)
+    if not 1 <= n <= len(jax.local_devices()):
+        raise ValueError(f"devices={devices!r}: expected 1 to the {len(jax.local_devices())} local devices")
+    return None if n == 1 else jax.sharding.Mesh(np.array(jax.local_devices()[:n]), (FRAMES,))
+
+
+def on_mesh(mesh: jax.sharding.Mesh | None, *arrays: Any) -> tuple[Any, ...]:
+    """``arrays`` replicated over ``mesh``'s devices (where a solve on it reads them), or on the
+    default device (:func:`on_default_device`) for ``mesh=None``; None stays None."""
+    if mesh is None:
+        return tuple(None if a is None else on_default_device(a) for a in arrays)
+    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return tuple(None if a is None else jax.device_put(a, rep) for a in arrays)
+
+
+def over_frames(
+    solve: Callable[..., jax.Array],
+    weights: jax.Array,
+    frames: jax.Array,
+    rest: tuple[jax.Array, ...],
+    mesh: jax.sharding.Mesh | None,
+) -> jax.Array:
+    """``solve(weights, frames, *rest, total)`` of the captures ``weights, frames (E, H, W, C)``,
+    where ``total`` sums a per-pixel quantity over the frames that ``solve`` holds: on one device
+    the identity; on ``mesh`` each device holds ``ceil(E / n)`` of the frames (the last padded with
+    frames of zero weight and zero light, which add nothing to any sum) and ``total`` is the psum
+    over the devices. ``solve``'s result (replicated) is returned."""
+    if mesh is None:
+        return solve(weights, frames, *rest, lambda x: x)
+    pad = [(0, -weights.shape[0] % mesh.size)] + [(0, 0)] * (weights.ndim - 1)
+    weights, frames = jnp.pad(weights, pad), jnp.pad(frames, pad)
+    spec, rep = jax.sharding.PartitionSpec(FRAMES), jax.sharding.PartitionSpec()
+
+    def local(w, f, *r):
+        return solve(w, f, *r, lambda x: lax.psum(x, FRAMES))
+
+    fn = jax.shard_map(local, mesh=mesh, in_specs=(spec, spec) + (rep,) * len(rest), out_specs=rep, check_vma=False)
+    return fn(weights, frames, *rest)
 
 
 def on_default_device(x) -> jax.Array:
@@ -261,7 +317,7 @@ def on_default_device(x) -> jax.Array:
     return jax.device_put(x, jax.devices()[0])
 
 
-@functools.partial(jax.jit, static_argnames=("iterations", "solver"))
+@functools.partial(jax.jit, static_argnames=("iterations", "solver", "mesh"))
 def refine_coefficients_lowrank(
     coeffs: jax.Array,
     basis: jax.Array,
@@ -272,6 +328,7 @@ def refine_coefficients_lowrank(
     damping: float = 0.03,
     iterations: int = 15,
     solver: str = "pcg",
+    mesh: jax.sharding.Mesh | None = None,
 ) -> jax.Array:
     """Coefficients ``a + d`` whose footprints reproduce the view's own captures, the prediction
     ``a`` as the prior (docs/fidelity.md, "Energy and shapes from the view's captures"):
@@ -296,36 +353,53 @@ def refine_coefficients_lowrank(
         0.01 dB of 60 plain ones on the demo's size; docs/fidelity.md, "A faster refinement"), or
         ``"cg"`` plain conjugate gradients (the reference).
       iterations: (preconditioned) conjugate-gradient steps.
+      mesh: the captures split over its devices (:func:`frame_mesh`, :func:`over_frames`; the
+        arguments placed on it by :func:`on_mesh`), else all on one.
 
     Returns ``(H, W, R', C)`` (unchanged off ``mask``).
     """
 
-    m = mask[None, :, :, None].astype(coeffs.dtype)
-    sel = mask[:, :, None, None].astype(coeffs.dtype)
-    wm = weights * m
-
-    def fwd(d):
-        return splat_planar(to_planar(d * sel), basis, wm) * m
-
-    adj = _adjoint(fwd, jnp.zeros_like(coeffs))
-    b = frames * m - fwd(coeffs)
-    diag = jnp.sum(jnp.abs(adj(fwd(jnp.ones_like(coeffs) * sel)))) / jnp.maximum(
-        jnp.sum(sel) * coeffs.shape[2] * coeffs.shape[3], 1.0
-    )
-    lam = damping * diag
-
-    def normal(x):
-        return adj(fwd(x)) + lam * x * sel
-
-    if solver == "cg":
-        return coeffs + _cg(normal, adj(b), iterations) * sel
-    if solver != "pcg":
+    if solver not in ("cg", "pcg"):
         raise ValueError(f"solver={solver!r}: expected 'cg' or 'pcg'")
-    precond = fringe_preconditioner(basis, weights, mask, lam)
-    return coeffs + _pcg(normal, adj(b), lambda r: precond(r * sel) * sel, iterations) * sel
+
+    def solve(weights, frames, coeffs, mask, total):
+        m = mask[None, :, :, None].astype(coeffs.dtype)
+        sel = mask[:, :, None, None].astype(coeffs.dtype)
+        wm = weights * m
+
+        def fwd(d):
+            return splat_planar(to_planar(d * sel), basis, wm) * m
+
+        part = _adjoint(fwd, jnp.zeros_like(coeffs))
+
+        def adj(r):
+            return total(part(r))
+
+        b = frames * m - fwd(coeffs)
+        diag = jnp.sum(jnp.abs(adj(fwd(jnp.ones_like(coeffs) * sel)))) / jnp.maximum(
+            jnp.sum(sel) * coeffs.shape[2] * coeffs.shape[3], 1.0
+        )
+        lam = damping * diag
+
+        def normal(x):
+            return adj(fwd(x)) + lam * x * sel
+
+        if solver == "cg":
+            return coeffs + _cg(normal, adj(b), iterations) * sel
+        precond = fringe_preconditioner(basis, weights, mask, lam, total=total)
+        return coeffs + _pcg(normal, adj(b), lambda r: precond(r * sel) * sel, iterations) * sel
+
+    return over_frames(solve, weights, frames, (coeffs, mask), mesh)
 
 
-def fringe_preconditioner(basis: jax.Array, weights: jax.Array, mask: jax.Array, lam: jax.Array) -> Callable:
+def fringe_preconditioner(
+    basis: jax.Array,
+    weights: jax.Array,
+    mask: jax.Array,
+    lam: jax.Array,
+    *,
+    total: Callable[[jax.Array], jax.Array] = lambda x: x,
+) -> Callable:
     """An approximate inverse of :func:`refine_coefficients_lowrank`'s normal operator
     ``N = sum_e W_e B^T M B W_e + lam`` (``W_e`` the pattern's weights at each pixel, ``B`` the
     basis convolutions, ``M`` the mask), by FFT.
@@ -347,6 +421,7 @@ def fringe_preconditioner(basis: jax.Array, weights: jax.Array, mask: jax.Array,
       weights: ``(E, H, W, C)`` the captures' patterns at each pixel's correspondence.
       mask: ``(H, W)`` bool, the pixels solved for.
       lam: the Tikhonov weight of the normal operator.
+      total: sums over the frames other devices hold (:func:`over_frames`); the identity for all.
 
     Returns ``apply(v (H, W, R', C)) -> (H, W, R', C)``.
     """
@@ -359,8 +434,8 @@ def fringe_preconditioner(basis: jax.Array, weights: jax.Array, mask: jax.Array,
     n = jnp.maximum(jnp.sum(m), 1.0)
     mean = jnp.sum(weights * m, axis=(1, 2)) / n  # (E, C)
     var = jnp.maximum(jnp.sum(weights**2 * m, axis=(1, 2)) / n - mean**2, 0.0)
-    alpha = jnp.sum(mean**2, axis=0)[:, None, None]  # (C, 1, 1)
-    gamma = jnp.sum(var, axis=0)[:, None, None] + lam
+    alpha = total(jnp.sum(mean**2, axis=0))[:, None, None]  # (C, 1, 1)
+    gamma = total(jnp.sum(var, axis=0))[:, None, None] + lam
     power = jnp.sum(jnp.abs(spec) ** 2, axis=0)  # (C, Hp, Wf)
     denom = gamma + alpha * power
 

@@ -426,6 +426,13 @@ def energy_error(pred: ArrayLike, target: ArrayLike) -> jax.Array:
     return jnp.abs(sp - st) / st
 
 
+@jax.jit
+def _relit_scores(a: jax.Array, b: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """MSE, PSNR and SSIM of ``(H, W, C)`` images inside ``mask`` in one compiled program (eager,
+    the three were about sixty small compiles a process)."""
+    return mse(a, b, mask=mask), psnr(a, b, mask=mask), ssim(a, b, mask=mask)
+
+
 def relit_image_metrics(
     output: np.ndarray, target: np.ndarray, mask: np.ndarray, *, lpips_net: str | None = None
 ) -> dict[str, float]:
@@ -438,12 +445,8 @@ def relit_image_metrics(
     data_range = float(np.percentile(target[mask], 99.9)) if mask.any() else 1.0
     data_range = data_range if data_range > 0 else 1.0
     a, b = np.asarray(output) / data_range, np.asarray(target) / data_range
-    out = {
-        "mse": float(mse(a, b, mask=mask)),
-        "psnr": float(psnr(a, b, mask=mask)),
-        "ssim": float(ssim(a, b, mask=mask)),
-        "data_range": data_range,
-    }
+    scores = _relit_scores(a, b, mask)
+    out = {**{k: float(v) for k, v in zip(("mse", "psnr", "ssim"), scores)}, "data_range": data_range}
     if lpips_net and min(a.shape[:2]) >= 31:
         m = mask[..., None]
         out["lpips"] = float(lpips(np.clip(a * m, 0, 1), np.clip(b * m, 0, 1), net=lpips_net))

@@ -713,6 +713,59 @@ def test_the_solves_on_the_masks_box_equal_the_whole_image(ideal_view):
     assert np.abs(whole[obj] - np.asarray(prior)[obj]).max() > 100 * 1e-4 * scale  # the solve moved them
 
 
+_FRAME_SPLIT_CHECK = """
+import jax, jax.numpy as jnp, numpy as np
+from sssjax import inference as I
+rng = np.random.default_rng(0)
+h, w, r, k, e = 24, 28, 5, 8, 7  # 7 frames over 3 devices: the last device's third frame is padding
+c = jnp.asarray(rng.random((h, w, r, 3)) * 0.1, jnp.float32)
+b = jnp.asarray(rng.standard_normal((r, k, k, 3)) * 0.1, jnp.float32)
+wt = jnp.asarray(rng.random((e, h, w, 3)), jnp.float32)
+f = jnp.asarray(rng.random((e, h, w, 3)), jnp.float32)
+m = jnp.asarray(rng.random((h, w)) > 0.2)
+mesh = I.frame_mesh(3)
+on = I.on_mesh(mesh, c, b, wt, f, m)
+for solver in ("pcg", "cg"):
+    for where in (None, m):
+        one = I.energy_gains_lowrank(c, b, wt, f, m, where=where, solver=solver, iterations=6)
+        region = None if where is None else on[-1]
+        split = I.energy_gains_lowrank(*on, where=region, solver=solver, iterations=6, mesh=mesh)
+        np.testing.assert_allclose(np.asarray(split), np.asarray(one), rtol=1e-4, atol=1e-5)
+        assert float(jnp.abs(one - 1).max()) > 0.1  # the gains moved
+    one = I.refine_coefficients_lowrank(c, b, wt, f, m, solver=solver, iterations=6)
+    split = I.refine_coefficients_lowrank(*on, solver=solver, iterations=6, mesh=mesh)
+    np.testing.assert_allclose(np.asarray(split), np.asarray(one), rtol=1e-4, atol=1e-5 * float(jnp.abs(one).max()))
+    assert float(jnp.abs(one - c).max()) > 0.01  # the coefficients moved
+assert I.frame_mesh(1) is None
+try:
+    I.frame_mesh(4)
+except ValueError as err:
+    assert "devices=4: expected 1 to the 3 local devices" in str(err), err
+else:
+    raise AssertionError("4 devices of 3 must raise")
+print("FRAME-SPLIT-OK")
+"""
+
+
+@pytest.mark.slow  # a child process of its own (three host devices): `make test-fast` leaves it out
+def test_the_solves_with_their_frames_split_over_devices_equal_one_device():
+    """On 3 fake XLA host devices the energy gains (both solvers, with and without a residual
+    region) and the shape refinement (both solvers) with the captures split over the devices
+    (inference.frame_mesh; 7 frames, so one device holds a padding frame) equal the one-device
+    solves to float32 rounding; more devices than there are is an error naming them."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import CHILD_TIMEOUT
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=3", JAX_PLATFORMS="cpu")
+    res = subprocess.run(
+        [sys.executable, "-c", _FRAME_SPLIT_CHECK], env=env, capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
+    assert res.returncode == 0 and "FRAME-SPLIT-OK" in res.stdout, res.stdout + res.stderr
+
+
 @pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_the_preconditioned_solvers_agree_with_sixty_plain_cg_iterations(ideal_view):
     """The default solvers (``solver="pcg"``, 15 iterations: Jacobi for the energy gains, the

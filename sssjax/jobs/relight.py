@@ -29,7 +29,9 @@ from sssjax.predictors.base import model_inputs
 from sssjax.inference import (
     energy_gains,
     energy_gains_lowrank,
+    frame_mesh,
     on_default_device,
+    on_mesh,
     predict_footprints,
     refine_coefficients_lowrank,
     relight_streamed,
@@ -132,6 +134,7 @@ def refined_coefficients(
     iterations: int = 15,
     light: tuple[jax.Array, jax.Array] | None = None,
     box: bool = True,
+    mesh: jax.sharding.Mesh | None = None,
 ) -> jax.Array:
     """A coefficient map times per-pixel energy gains that make it reproduce the view's own white
     and HF PSP captures (``frames="psp"``: every PSP capture; config ``relight.light_frames``)
@@ -149,7 +152,10 @@ def refined_coefficients(
     ``light``: the view's :func:`gain_captures` of these options where they were read already
     (by default on their patterns' span). ``box``: both solves on the mask's bounding box
     (:func:`sssjax.inference.support_box`: the same minimiser at the box's cost), else on the
-    whole image."""
+    whole image. ``mesh``: both solves with the captures split over its devices
+    (:func:`sssjax.inference.frame_mesh`: the same minimiser to float32 rounding; one view
+    relit at a time, as ``sssjax relight`` does, is 1.4x faster on two CPU cores), else on the
+    default device."""
 
     captures, w = light or gain_captures(session, view, scale=scale, frames=frames, demosaic=demosaic)
     # Both solves on the mask's box (the same minimiser at the box's cost: inference.support_box).
@@ -157,8 +163,10 @@ def refined_coefficients(
     margin = 0 if residual == "object" else int(basis.shape[1]) // 2
     rows, cols = support_box(view["mask"], margin=margin) if box else (slice(0, h), slice(0, w_))
     full = on_default_device(coeffs)
-    mask = jnp.asarray(np.asarray(view["mask"], bool)[rows, cols])
-    coeffs, w, captures = full[rows, cols], w[:, rows, cols], captures[:, rows, cols]
+    mask = np.asarray(view["mask"], bool)[rows, cols]
+    coeffs, basis, w, captures, mask = on_mesh(
+        mesh, full[rows, cols], basis, w[:, rows, cols], captures[:, rows, cols], mask
+    )
     gains = energy_gains_lowrank(
         coeffs,
         basis,
@@ -169,13 +177,14 @@ def refined_coefficients(
         where=residual_region(residual, mask, key=GAIN_RESIDUAL_KEY),
         solver=solver,
         iterations=iterations,
+        mesh=mesh,
     )
     coeffs = coeffs * gains[:, :, None, :]
     if shapes:
         coeffs = refine_coefficients_lowrank(
-            coeffs, basis, w, captures, mask, damping=refine_damping, solver=solver, iterations=iterations
+            coeffs, basis, w, captures, mask, damping=refine_damping, solver=solver, iterations=iterations, mesh=mesh
         )
-    return full.at[rows, cols].set(coeffs)
+    return full.at[rows, cols].set(on_default_device(coeffs))
 
 
 def lowrank_relighter(
@@ -565,8 +574,8 @@ def _view_relighter(
         if choice == "local":
             rows = local_rows(session, view, coeffs, basis, scale=scale, gains=gains, damping=local["local_damping"])
             return gather_relighter(rows, basis, view, scale=scale), choice
-        if choice == "image":
-            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, **gains)
+        if choice == "image":  # one view: its solves split over every local device
+            coeffs = refined_coefficients(session, view, coeffs, basis, scale=scale, mesh=frame_mesh(), **gains)
         return lowrank_relighter(coeffs, basis, view, scale=scale), choice  # it holds its planar copy of the map
     model_fn = predictor.pixel_fn(params, view, scale=scale)
     if refine_energy:
