@@ -1,9 +1,11 @@
-# Every target creates .venv and installs sssjax with its dev extras itself,
-# so each README command works alone on a fresh clone.
+# Every target creates .venv and installs sssjax itself, so each README command works alone on a
+# fresh clone: the demos need sssjax's own dependencies (RUN_STAMP), the tests, lint and
+# benchmarks its dev extras too (STAMP; installing them on a fresh clone took 53 s against 35 s).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+RUN_STAMP := $(VENV)/.installed-run
 
 .PHONY: demo demo-smoke test test-fast lint bench clean install
 
@@ -14,12 +16,20 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	$(BIN)/python -m sssjax.kernels || echo "sssjax: native CPU kernels not built; XLA's convolutions will be used"
-	touch $(STAMP)
+	touch $(RUN_STAMP) $(STAMP)
 
-demo: $(STAMP)
+# The dev install holds the runtime one: after `make test`, `make demo` installs nothing.
+$(RUN_STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/python -m sssjax.kernels || echo "sssjax: native CPU kernels not built; XLA's convolutions will be used"
+	touch $(RUN_STAMP)
+
+demo: $(RUN_STAMP)
 	$(BIN)/sssjax demo --out runs/demo
 
-demo-smoke: $(STAMP)
+demo-smoke: $(RUN_STAMP)
 	$(BIN)/sssjax demo --smoke --out runs/demo-smoke
 
 # Two worker processes (pytest-xdist): most of the suite's time is XLA compiles, which run on

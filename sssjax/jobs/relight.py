@@ -390,7 +390,8 @@ def compare_figure(path: Path, target: np.ndarray, output: np.ndarray, mask: np.
         for a in ax:
             a.axis("off")
         fig.suptitle(title)
-        fig.tight_layout()
+        # A fixed layout: tight_layout measured every text box, half of each figure's time.
+        fig.subplots_adjust(left=0.01, right=0.95, bottom=0.03, top=0.84, wspace=0.06)
 
 
 def refined_predictor(
