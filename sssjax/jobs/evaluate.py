@@ -521,7 +521,9 @@ def footprint_gallery(path: Path, rows: list[tuple[str, np.ndarray]], title: str
             ax[i, 0].set_ylabel(label, fontsize=8)
         fig.suptitle(title, fontsize=9)
         # A fixed layout: tight_layout measured all 30-odd axes, most of the gallery's time.
-        fig.subplots_adjust(left=0.04, right=0.99, bottom=0.01, top=1 - 0.35 / (1.4 * len(rows)), wspace=0.1, hspace=0.1)
+        fig.subplots_adjust(
+            left=0.04, right=0.99, bottom=0.01, top=1 - 0.35 / (1.4 * len(rows)), wspace=0.1, hspace=0.1
+        )
 
 
 def training_curves(path: Path, run_dir: Path) -> bool:
