@@ -1,6 +1,7 @@
 # Every target creates .venv and installs sssjax itself, so each README command works alone on a
 # fresh clone: the demos need sssjax's own dependencies (RUN_STAMP), the tests, lint and
 # benchmarks its dev extras too (STAMP; installing them on a fresh clone took 53 s against 35 s).
+# pip compiles the installed modules one by one; compileall compiles them on every core.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -14,7 +15,8 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --no-compile -e '.[dev]'
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true  # as in pip's own compile, a file that does not compile is left
 	$(BIN)/python -m sssjax.kernels || echo "sssjax: native CPU kernels not built; XLA's convolutions will be used"
 	touch $(RUN_STAMP) $(STAMP)
 
@@ -22,7 +24,8 @@ $(STAMP): pyproject.toml
 $(RUN_STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/python -m pip install --quiet --no-compile -e .
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true  # as in pip's own compile, a file that does not compile is left
 	$(BIN)/python -m sssjax.kernels || echo "sssjax: native CPU kernels not built; XLA's convolutions will be used"
 	touch $(RUN_STAMP)
 
