@@ -640,9 +640,7 @@ def _ratio_fill(mosaic: jax.Array, site: jax.Array, guide: jax.Array, seed: jax.
     return jnp.where(site, mosaic, jnp.where((den > 0) & (guide > floor), filled, seed))
 
 
-def demosaic_constant_hue(
-    mosaic: jax.Array, *, cfa: str, seed: str = "malvar2004", floor: float = 0.01, level: float | None = None
-) -> jax.Array:
+def demosaic_constant_hue(mosaic: jax.Array, *, cfa: str, seed: str = "malvar2004", floor: float = 0.01) -> jax.Array:
     """Demosaic by constant hue: the colour ratios R/G and B/G, not the colours, are interpolated
     (Cok's smooth-hue transition, 1987), iterated once for green.
 
@@ -667,9 +665,6 @@ def demosaic_constant_hue(
       floor: a ratio is taken only where its guide exceeds ``floor`` (>= 0) times the mosaic's
         99th percentile; elsewhere (dark or noisy pixels, whose ratios are noise) the seed's
         value is kept.
-      level: that 99th percentile where the caller has it already (e.g. ``np.quantile`` of a
-        host mosaic: an order of magnitude faster on the CPU than :func:`upper_quantile` here);
-        None: computed here.
 
     Returns ``(H, W, 3)`` float32; the measured samples pass through unchanged.
     """
@@ -680,34 +675,14 @@ def demosaic_constant_hue(
         raise ValueError(f"floor must be a finite number >= 0, got {floor!r}")
     mosaic = jnp.asarray(mosaic, jnp.float32)
     _check_mosaic_shape(mosaic.shape, "mosaic", min_size=4)
-    level = None if level is None else jnp.float32(level)
-    return _constant_hue_impl(mosaic, jnp.float32(floor), level, cfa=cfa, seed=seed)
-
-
-def upper_quantile(x: jax.Array, q: float) -> jax.Array:
-    """``jnp.quantile(x, q)`` (linear interpolation, over every element) for a static ``q >= 0.5``
-    from the ``n - floor((n - 1) q)`` largest elements (``lax.top_k``) instead of a full sort: the
-    same value, several times faster on the CPU (a sort of every pixel was most of
-    :func:`demosaic_constant_hue`'s cost). Returns ``()``."""
-    if not 0.5 <= q <= 1:
-        raise ValueError(f"q must be in [0.5, 1], got {q!r}")
-    flat = jnp.ravel(x)
-    n = flat.shape[0]
-    pos = (n - 1) * q
-    below = int(np.floor(pos))
-    top = jax.lax.top_k(flat, n - below)[0]  # descending: top[-1] is the below-th smallest
-    upper = top[-2] if n - below > 1 else top[-1]
-    return top[-1] + (upper - top[-1]) * (pos - below)
+    return _constant_hue_impl(mosaic, jnp.float32(floor), cfa=cfa, seed=seed)
 
 
 @functools.partial(jax.jit, static_argnames=("cfa", "seed"))
-def _constant_hue_impl(
-    mosaic: jax.Array, floor: jax.Array, level: jax.Array | None, *, cfa: str, seed: str
-) -> jax.Array:
+def _constant_hue_impl(mosaic: jax.Array, floor: jax.Array, *, cfa: str, seed: str) -> jax.Array:
     base = demosaic(mosaic, cfa=cfa, method=seed)
     sites = cfa_masks(mosaic.shape, cfa=cfa)
-    level = upper_quantile(mosaic, 0.99) if level is None else level
-    lo = floor * jnp.maximum(level, 1e-12)
+    lo = floor * jnp.maximum(jnp.quantile(mosaic, 0.99), 1e-12)
     green = base[..., 1]
 
     def red_blue(g):

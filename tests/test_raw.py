@@ -405,25 +405,6 @@ def test_constant_hue_matches_brute_force_loops(images: dict[str, np.ndarray]) -
         np.testing.assert_allclose(ours, _constant_hue_loops(mosaic, cfa, 0.05), atol=2e-5)
 
 
-def test_upper_quantile_equals_numpys_quantile() -> None:
-    """upper_quantile (the constant-hue floor's top_k order statistic) equals np.quantile's linear
-    interpolation for sizes 1 to 4097, ties, negative values and q from 0.5 to 1, and refuses q
-    below 0.5; demosaic_constant_hue given np.quantile's level is the demosaic without it."""
-    rng = np.random.default_rng(3)
-    for n in (1, 2, 3, 10, 101, 4097):
-        for x in (rng.normal(size=n), np.round(rng.normal(size=n), 1)):  # the second has ties
-            x = x.astype(np.float32)
-            for q in (0.5, 0.9, 0.99, 0.999, 1.0):
-                np.testing.assert_allclose(float(raw.upper_quantile(jnp.asarray(x), q)), np.quantile(x, q), atol=1e-6)
-    with pytest.raises(ValueError, match=r"q must be in \[0.5, 1\]"):
-        raw.upper_quantile(jnp.zeros(4), 0.25)
-    # The level a caller computed on the host gives the demosaic computed without it.
-    mosaic = rng.random((16, 20)).astype(np.float32)
-    mine = raw.demosaic_constant_hue(mosaic, cfa="RGGB", floor=0.3)
-    given = raw.demosaic_constant_hue(mosaic, cfa="RGGB", floor=0.3, level=np.quantile(mosaic, 0.99))
-    np.testing.assert_array_equal(np.asarray(given), np.asarray(mine))
-
-
 @pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
 def test_constant_hue_holds_on_a_rim_where_malvar_is_biased() -> None:
     """On a soft rim under flat light like the virtual rig's (the object's intensity rising 3x

@@ -65,7 +65,8 @@ def main() -> None:
     for name, t in best.items():
         print(f"| {name} | {t:.2f} |")
     one, split = best.values()
-    print(f"ratio one / split: {one / split:.2f}x; largest difference {np.abs(got - ref).max() / np.abs(ref).max():.1e} of the peak")
+    diff = np.abs(got - ref).max() / np.abs(ref).max()
+    print(f"ratio one / split: {one / split:.2f}x; largest difference {diff:.1e} of the peak")
 
 
 if __name__ == "__main__":

@@ -118,10 +118,8 @@ def view_light_captures(
         # session's own demosaic seeds the ratios. In place: one frame more in memory, not a list.
         sites = np.asarray(raw.cfa_masks(images[0].shape[:2], cfa=session.cfa), np.float32)
         for i, im in enumerate(images):
-            mosaic = np.sum(im * sites, axis=-1)
-            level = np.quantile(mosaic, 0.99)  # on the host: a partition, not the device's top_k
             images[i] = np.asarray(
-                raw.demosaic_constant_hue(mosaic, cfa=session.cfa, seed=session.pipeline.demosaic, level=level)
+                raw.demosaic_constant_hue(np.sum(im * sites, axis=-1), cfa=session.cfa, seed=session.pipeline.demosaic)
             )
     crosstalk = None
     if all(n in flats for n in ("red", "green", "blue")):
