@@ -12,21 +12,22 @@ RUN_STAMP := $(VENV)/.installed-run
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
+# Creates .venv where missing and installs sssjax with the extras $(1) ("" or "[dev]").
+define install_sssjax
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-compile -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --no-compile -e '.$(1)'
 	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true  # as in pip's own compile, a file that does not compile is left
 	$(BIN)/python -m sssjax.kernels || echo "sssjax: native CPU kernels not built; XLA's convolutions will be used"
+endef
+
+$(STAMP): pyproject.toml
+	$(call install_sssjax,[dev])
 	touch $(RUN_STAMP) $(STAMP)
 
 # The dev install holds the runtime one: after `make test`, `make demo` installs nothing.
 $(RUN_STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-compile -e .
-	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true  # as in pip's own compile, a file that does not compile is left
-	$(BIN)/python -m sssjax.kernels || echo "sssjax: native CPU kernels not built; XLA's convolutions will be used"
+	$(call install_sssjax,)
 	touch $(RUN_STAMP)
 
 demo: $(RUN_STAMP)

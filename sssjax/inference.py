@@ -233,10 +233,11 @@ def energy_gains_lowrank(
     ``mesh``: the captures split over its devices (:func:`frame_mesh`, :func:`over_frames`; the
     arguments placed on it by :func:`on_mesh`), else all on one. Returns ``(H, W, C)``."""
 
-    def solve(weights, frames, coeffs, mask, *where_total):
-        *where, total = where_total  # where: none, or the (H, W) residual region
+    region = where is not None  # else every pixel's residual counts (no weight at all)
+
+    def solve(weights, frames, coeffs, mask, where, total):
         m = mask[None, :, :, None].astype(coeffs.dtype)
-        w = where[0][None, :, :, None].astype(coeffs.dtype) if where else 1.0
+        w = where[None, :, :, None].astype(coeffs.dtype) if region else 1.0
         a = to_planar(jnp.where(mask[..., None, None], coeffs, 0.0))  # once, not in every CG step
 
         def fwd(g):
@@ -256,8 +257,7 @@ def energy_gains_lowrank(
             diagonal=_solver_diagonal(solver, diag),
         )
 
-    rest = (coeffs, mask) + (() if where is None else (where,))
-    return over_frames(solve, weights, frames, rest, mesh)
+    return over_frames(solve, weights, frames, (coeffs, mask, where if region else mask), mesh)
 
 
 FRAMES = "frames"  # the mesh axis the captures are split over (frame_mesh)
@@ -277,11 +277,11 @@ def frame_mesh(devices: int | None = None) -> jax.sharding.Mesh | None:
 
 def on_mesh(mesh: jax.sharding.Mesh | None, *arrays: Any) -> tuple[Any, ...]:
     """``arrays`` replicated over ``mesh``'s devices (where a solve on it reads them), or on the
-    default device (:func:`on_default_device`) for ``mesh=None``; None stays None."""
+    default device (:func:`on_default_device`) for ``mesh=None``."""
     if mesh is None:
-        return tuple(None if a is None else on_default_device(a) for a in arrays)
+        return tuple(on_default_device(a) for a in arrays)
     rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    return tuple(None if a is None else jax.device_put(a, rep) for a in arrays)
+    return tuple(jax.device_put(a, rep) for a in arrays)
 
 
 def over_frames(
