@@ -11,8 +11,13 @@ soap, neither shape-medium pair trained on) and ``gloss/front`` (trio with the s
 rough dielectric boundary: highlights, and the renderer's hardest case). Each
 session is rendered at the virtual rig's ``smoke`` size (64 x 64 camera, 48 x 48 projector,
 K = 16) with dot spacing 12, not the smoke size's 10 (dots 10 projector px apart land only 15.4
-camera px apart on the object sides that face the projector, less than K), every second dot
-shift per axis, ``--spp`` samples per pixel per capture and ``--truth-spp`` for ``gt/expected``.
+camera px apart on the object sides that face the projector, less than K), ``--spp`` samples per
+pixel per capture. With ``--paths common`` (the default) every render of a view traces the same
+light paths: a capture's only noise is the camera's, ``gt/expected`` is exact, and the scored
+views (validation and test) get every dot shift and their noiseless PSP and dot frames, so the
+report has the ``light_transport`` baseline and the ``oracle`` ceiling; the training views keep
+every second dot shift per axis. ``--paths independent`` draws every render's own paths (Monte
+Carlo noise in each capture, every second shift everywhere, ``--truth-spp`` for ``gt/expected``).
 The pipeline is the demo's (``sssjax.jobs.pipeline``) with the base config; the report lands in
 ``OUT/report`` with the truth columns (noise floor, every method against the expected capture).
 docs/fidelity.md ("Physically based captures") has the numbers.
@@ -21,6 +26,7 @@ docs/fidelity.md ("Physically based captures") has the numbers.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -66,14 +72,17 @@ def render(
     progress: bool = True,
     pixels: str = "bilinear",
     roles: dict[str, str] | None = None,
+    paths: str = "common",
 ) -> list[str]:
     from hw.mitsuba_rig import simulate_mitsuba
     from hw.simulate import strided_shifts
 
     spacing = DOT_SPACING
-    paths = []
-    for v in ROLES if roles is None else roles:
+    made = []
+    roles = ROLES if roles is None else roles
+    for v in roles:
         scene, view = v.split("/")
+        scored = roles[v] != "train"
         t = time.time()
         path = out / "sessions" / f"{scene}-{view}"
         simulate_mitsuba(
@@ -82,16 +91,18 @@ def render(
             view=view,
             size="smoke",
             dot_spacing=spacing,
-            dot_shifts=strided_shifts(spacing, 2),
+            dot_shifts=None if scored and paths == "common" else strided_shifts(spacing, 2),
             relight=relight,
             spp=spp,
             truth_spp=truth_spp,
             progress=progress,
             projector_pixels=pixels,
+            paths=paths,
+            noiseless_frames=scored and paths == "common",
         )
         print(f"  {v}: {time.time() - t:.0f} s -> {path}", flush=True)
-        paths.append(str(path))
-    return paths
+        made.append(str(path))
+    return made
 
 
 def box_pixel_table(out: Path) -> str:
@@ -203,6 +214,63 @@ def footprint_k_table(out: Path, views=("pair/front", "duo/front", "trio/front")
     return "\n".join(rows) + "\n"
 
 
+def floor_table(out: Path, *, key: int = 0) -> str:
+    """Where a single capture's dB go, per view and test pattern, inside ``gt/mask`` where the
+    expected capture does not saturate the sensor (a clipped pixel is the same error in every
+    column; ``clipped px`` counts them): the
+    session's capture itself (``capture``: noise, 12 bits, RGGB, demosaiced by the session's raw
+    pipeline) against ``gt/expected``, and ``gt/expected`` exposed again by the same sensor with
+    its noise only (an RGB sensor: ``sensor noise``) and with its mosaic only (noiseless, RGGB,
+    demosaiced: ``demosaic``). With common paths ``gt/expected`` is the captures' own expected
+    value, so the three sum (as MSEs) to the capture's error."""
+    import cv2
+    import jax
+    import numpy as np
+
+    from sssjax import raw, sim
+    from sssjax.io.ground_truth import read_ground_truth
+    from sssjax.io.session import Session
+    from sssjax.jobs.evaluate import relit_metrics
+    from sssjax.sim.sensor import SensorModel
+
+    rows = [
+        "| view | pattern | clipped px | capture (dB) | sensor noise (dB) | demosaic (dB) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for v in ROLES:
+        root = out / "sessions" / v.replace("/", "-")
+        if not (root / "gt" / "gt.json").is_file():
+            continue
+        gt, s = read_ground_truth(root), Session(root)
+        sensor = SensorModel(**gt["info"]["config"]["sensor"])
+        rgb = dataclasses.replace(sensor, cfa=None)
+        scale = (sensor.white_level - sensor.black_level) * sensor.exposure
+
+        def exposed(img, sensor_, noise, i):
+            dn = np.asarray(
+                sim.expose(jax.random.fold_in(jax.random.key(key), i), img, sensor_, noise=noise), np.float32
+            )
+            if sensor_.cfa is None:
+                return (dn - sensor_.black_level) / scale
+            return np.asarray(raw.preprocess_mosaic(dn, cfa=sensor_.cfa, black_level=sensor_.black_level,
+                                                    white_level=sensor_.white_level, median_size=s.pipeline.median_size,
+                                                    method=s.pipeline.demosaic)) / sensor_.exposure  # fmt: skip
+
+        e, black = gt["expected"], s.black_frame()
+        for i, r in enumerate(s.select("relight")):
+            n = Path(r["pattern"]).stem
+            want = e[n] - e["black"]
+            clipped = cv2.dilate((e[n].max(-1) >= 0.99).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            where = gt["mask"] & ~clipped  # a clipped pixel's demosaic spreads over its 5 x 5 neighbours
+            db = [relit_metrics(s.read(r) - black, want, where, lpips=False)["psnr"]]
+            db.append(relit_metrics(exposed(e[n], rgb, True, i) - e["black"], want, where, lpips=False)["psnr"])
+            db.append(relit_metrics(exposed(e[n], sensor, False, i) - e["black"], want, where, lpips=False)["psnr"])
+            rows.append(
+                f"| {v} | {n} | {int((gt['mask'] & clipped).sum())} | " + " | ".join(f"{x:.2f}" for x in db) + " |"
+            )
+    return "\n".join(rows) + "\n"
+
+
 def _distance_to(obj, info, x: int, y: int) -> float:
     """Image distance of pixel (y, x) to an object's centre (camera looking down: image x along
     world x, image y against world y)."""
@@ -235,7 +303,14 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(HERE.parent / "runs" / "mitsuba"))
     ap.add_argument("--spp", type=int, default=256)
-    ap.add_argument("--truth-spp", type=int, default=1024)
+    ap.add_argument("--truth-spp", type=int, default=1024, help="with --paths independent only")
+    ap.add_argument(
+        "--paths",
+        choices=("common", "independent"),
+        default="common",
+        help="common: every render of a view traces the same light paths (one fixed transport; the"
+        " captures' noise is the camera's, gt/ exact); independent: each capture its own Monte Carlo noise",
+    )
     ap.add_argument("--steps", type=int, default=None, help="training steps (default: the base config's)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument(
@@ -265,6 +340,7 @@ def main(argv=None) -> None:
         text = (
             "## Box pixels\n\n" + box_pixel_table(out) + "\n## Object mask (validation view)\n\n" + mask_table(out)
             + "\n## Footprints against K\n\n" + footprint_k_table(out)
+            + "\n## A single capture's error\n\n" + floor_table(out)
         )  # fmt: skip
         (out / "analysis.md").write_text(text)
         print(text)
@@ -273,12 +349,14 @@ def main(argv=None) -> None:
     if a.steps is not None:
         config.train.steps = a.steps
     spp, truth = (32, 64) if a.smoke else (a.spp, a.truth_spp)  # below 32 spp the lit-table mask fails
+    truth = spp if a.paths == "common" else truth
     roles = smoke_roles() if a.smoke else ROLES
     t0 = time.time()
-    print(f"[1/5] rendering {len(roles)} Mitsuba sessions ({spp} spp, truth {truth} spp) in {out / 'sessions'}")
+    what = f"{spp} spp, {a.paths} paths, truth {truth} spp"
+    print(f"[1/5] rendering {len(roles)} Mitsuba sessions ({what}) in {out / 'sessions'}")
     relight = list(config.sim.relight if a.smoke else TEST_PATTERNS)
     pixels = "box" if a.box else "bilinear"
-    sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels=pixels, roles=roles)
+    sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels=pixels, roles=roles, paths=a.paths)
     print(f"  ({time.time() - t0:.0f} s)")
     if a.render_only:
         return
@@ -296,7 +374,9 @@ def main(argv=None) -> None:
         first_stage=2,
         stages=5,
     )
-    (out / "timing.json").write_text(json.dumps({"seconds": time.time() - t0, "spp": spp, "truth_spp": truth}) + "\n")
+    (out / "timing.json").write_text(
+        json.dumps({"seconds": time.time() - t0, "spp": spp, "truth_spp": truth, "paths": a.paths}) + "\n"
+    )
     print(
         f"report: {out / 'report' / 'report.md'} ({time.time() - t0:.0f} s); roles: {sorted(result['roles'].items())}"
     )

@@ -27,10 +27,18 @@ the object sides that face the projector). Objects sit on the table.
     gt/lit.png, gt/mask.png  the projector sees the point / and it lies on an object (shape ids)
     gt/expected/NAME.exr  the expected capture (camera units before noise and quantisation) of
                          each relight pattern and of the flat frames (red, green, blue, white,
-                         black), rendered at ``truth_spp`` samples per pixel. The flat frames come
+                         black), rendered at ``truth_spp`` samples per pixel (with the scene's
+                         ``paths = "common"``: along the captures' own paths, so exactly the
+                         expected capture of the transport they sample). The flat frames come
                          from one render of the white frame per channel: in RGB rendering the
                          channels are transported independently and linearly, so a flat frame of
                          emitted colour ``e`` is ``M (e * T_white)``, exactly, in expectation.
+
+    gt/noiseless_frames.npy, .json  (with ``noiseless_frames`` and common paths) the expected
+                         capture of every PSP and dot frame, as the virtual rig writes them: what
+                         the evaluation's ``oracle`` ceiling is fitted to. Each capture's expected
+                         irradiance is kept in ``gt/renders/INDEX.npy`` as it is rendered, so a
+                         resumed session renders no frame twice.
 
 There are no true footprints or per-pixel Jacobians here: the evaluation's truth columns that
 need them (``ceiling_truth``) are absent; the noise floor and every method's PSNR against the
@@ -59,7 +67,7 @@ from hw.runner import Rig, acquire
 from hw.virtual import VirtualProjector, sensor_frame
 from sssjax import patterns, plan as plans
 from sssjax.io import images
-from sssjax.io.session import SessionWriter
+from sssjax.io.session import SessionWriter, pattern_for_record
 from sssjax.sim.scene import SimConfig
 
 # Jensen, Marschner, Levoy and Hanrahan 2001, "A Practical Model for Subsurface Light Transport",
@@ -79,6 +87,10 @@ MEDIA: dict[str, dict[str, Any]] = {
     "wholemilk": dict(sigma_s=(2.55, 3.21, 3.77), sigma_a=(0.0011, 0.0024, 0.014), ior=1.3),
 }
 BOUNDARIES = ("matched", "smooth", "rough")
+# How a view's renders draw their light paths (MitsubaScene.paths), and the one sampler seed of
+# every render with common paths.
+PATHS = ("independent", "common")
+COMMON_SEED = 2**28
 SHAPES = ("blob", "soap", "slab", "sphere")
 # The object mask of a scene on a lit table (session.json's "mask", with keep_components = the
 # number of objects): a global-fraction floor and a low light floor (a strongly absorbing object,
@@ -141,7 +153,12 @@ class MitsubaScene:
     ``table``: the table's diffuse reflectance (0.35: a lit background, as a real scene's is;
     0: no table, a black background). ``defocus``: the projector's blur, a Gaussian of this many
     projector pixels (0: a sharp pinhole projector whose pixels are boxes). ``spp``: samples per
-    pixel of each capture; ``truth_spp``: of the expected images in ``gt/``."""
+    pixel of each capture; ``truth_spp``: of the expected images in ``gt/``. ``paths``:
+    ``independent`` (each render draws its own light paths: every capture carries its own Monte
+    Carlo noise, and ``gt/`` is a ``truth_spp`` estimate) or ``common`` (every render of the view
+    traces the same paths, :data:`COMMON_SEED` at ``spp``: the rendered image is then exactly linear
+    in the emitted one, one fixed light transport, so a capture's only noise is the camera's and
+    ``gt/expected`` is that transport's exact expected capture; ``truth_spp`` is ``spp``)."""
 
     objects: tuple[ObjectSpec, ...]
     table: float = 0.35
@@ -153,6 +170,7 @@ class MitsubaScene:
     spp: int = 64
     truth_spp: int = 512
     max_depth: int = 1024
+    paths: str = "independent"
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], where: str = "scene") -> "MitsubaScene":
@@ -178,6 +196,10 @@ class MitsubaScene:
         scene = cls(objects=tuple(specs), **d)
         if scene.spp < 1 or scene.truth_spp < 1:
             raise ValueError(f"{where}: spp and truth_spp must be >= 1")
+        if scene.paths not in PATHS:
+            raise ValueError(f"{where}.paths: expected one of {PATHS}, got {scene.paths!r}")
+        if scene.paths == "common":  # the truth traces the captures' own paths
+            scene = dataclasses.replace(scene, truth_spp=scene.spp)
         return scene
 
     def to_dict(self) -> dict[str, Any]:
@@ -412,7 +434,10 @@ def projector_texture(mi, emitted: np.ndarray, defocus: float) -> dict:
 
 class MitsubaRenderer:
     """Renders a scene under any emitted projector image ``(Hp, Wp, 3)`` into camera radiance
-    ``(H, W, 3)`` (irradiance-normalised units, before the camera's cross-talk and gain)."""
+    ``(H, W, 3)`` (irradiance-normalised units, before the camera's cross-talk and gain). With the
+    scene's ``paths = "common"`` every render traces the same paths (the ``spp`` and ``seed``
+    asked for give way to the scene's ``spp`` and :data:`COMMON_SEED`), so renders are one linear
+    map of the emitted image: ``render(a) + render(b) == render(a + b)`` to float rounding."""
 
     def __init__(self, scene: MitsubaScene, meshes: Sequence[Path], camera_shape, projector_shape):
         self.mi = load_mitsuba()
@@ -429,6 +454,8 @@ class MitsubaRenderer:
 
     def render(self, emitted: np.ndarray, *, spp: int, seed: int) -> np.ndarray:
         mi = self.mi
+        if self.scene.paths == "common":
+            spp, seed = self.scene.spp, COMMON_SEED
         s = self._scene(spp)
         params = mi.traverse(s)
         params["projector.irradiance.data"] = mi.TensorXf(projector_image(emitted, self.scene.defocus))
@@ -491,14 +518,16 @@ class MitsubaCamera:
     """Renders what the projector emits (:class:`hw.virtual.VirtualProjector`) and exposes it with
     the virtual rig's sensor model. Identical emitted images (the black frames) share one render;
     the sensor noise is drawn per capture, from ``fold_in(key, plan index)``, and each render's
-    sampler seed is its plan index, so a resumed session equals an uninterrupted one."""
+    sampler seed is its plan index, so a resumed session equals an uninterrupted one. ``keep``: a
+    folder where each capture's irradiance (before noise) is written as ``INDEX.npy``."""
 
     def __init__(self, renderer: MitsubaRenderer, projector: VirtualProjector, config: SimConfig, *, key, gain: float,
-                 spp: int, noise: bool = True):  # fmt: skip
+                 spp: int, noise: bool = True, keep: Path | None = None):  # fmt: skip
         from sssjax import sim
 
         self.renderer, self.projector, self.config = renderer, projector, config
         self.key, self.gain, self.spp, self.noise = key, float(gain), int(spp), noise
+        self.keep = None if keep is None else Path(keep)
         self.count = 0
         self._cache: dict[str, np.ndarray] = {}
         self._expose = jax.jit(lambda k, irr: sim.expose(k, irr, config.sensor, noise=noise))
@@ -516,11 +545,50 @@ class MitsubaCamera:
         if irr is None:
             irr = self.irradiance(emitted, spp=self.spp, seed=index)
             self._cache = {digest: irr}  # consecutive repeats only (the black frames)
+        if self.keep is not None:
+            kept_frame(self.keep, index, irr)
         raw = self._expose(jax.random.fold_in(self.key, index), irr)
         return sensor_frame(raw, self.config.sensor, frame_id=self.count, index=index, backend="mitsuba")
 
     def close(self) -> None:
         pass
+
+
+def kept_frame(folder: Path, index: int, irradiance: np.ndarray | None = None) -> np.ndarray | None:
+    """Write (``irradiance`` given, atomically) or read (None where absent) the expected irradiance
+    ``(H, W, 3)`` of the capture with plan index ``index`` in ``folder``."""
+    path = folder / f"{int(index):05d}.npy"
+    if irradiance is None:
+        return np.load(path) if path.is_file() else None
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".partial.npy")
+    np.save(tmp, np.asarray(irradiance, np.float32))
+    tmp.replace(path)
+    return None
+
+
+def write_noiseless_frames(out: Path, camera: MitsubaCamera, plan: Sequence[Mapping[str, Any]]) -> None:
+    """``gt/noiseless_frames.{npy,json}`` (module docstring): the expected capture of every PSP and
+    dot frame of ``plan``, from ``gt/renders`` where the capture kept it, else rendered again along
+    the same (common) paths. Kept when already written for the same frames."""
+    gt = Path(out) / "gt"
+    todo = [(i, r) for i, r in enumerate(plan) if r["sequence"] in ("psp", "dots")]
+    files = [r["file"] for _, r in todo]
+    listing = gt / "noiseless_frames.json"
+    if listing.is_file() and json.loads(listing.read_text()).get("files") == files:
+        return
+    proj = VirtualProjector(camera.config)
+    stack = np.zeros((len(todo),) + tuple(camera.config.camera_shape) + (3,), np.float32)
+    for j, (i, r) in enumerate(todo):
+        irr = kept_frame(gt / "renders", i)
+        if irr is None:
+            proj.show(np.ascontiguousarray(pattern_for_record(r, tuple(camera.config.projector_shape))))
+            irr = camera.irradiance(proj.emitted, spp=camera.spp, seed=i)
+        stack[j] = irr
+    tmp = gt / "noiseless_frames.partial.npy"
+    np.save(tmp, stack)
+    tmp.replace(gt / "noiseless_frames.npy")
+    listing.write_text(json.dumps({"files": files}) + "\n")
 
 
 def write_meshes(gt: Path, scene: MitsubaScene, view: str) -> list[Path]:
@@ -596,19 +664,28 @@ def simulate_mitsuba(
     progress: bool = True,
     spp: int | None = None,
     truth_spp: int | None = None,
+    paths: str | None = None,
     config: SimConfig | None = None,
     dot_spacing: int | None = None,
     projector_pixels: str = "bilinear",
+    noiseless_frames: bool = False,
 ) -> Path:
     """Acquire a session of a Mitsuba ``scene`` (:data:`SCENES` or a JSON file) in ``view`` into
     ``out`` (resumable), with ``gt/`` (module docstring). Sizes are the virtual rig's
-    (``hw.simulate.SIZES``: camera and projector shape, K, dot spacing). ``projector_pixels``: what
+    (``hw.simulate.SIZES``: camera and projector shape, K, dot spacing). ``spp``, ``truth_spp`` and
+    ``paths`` override the scene's (:class:`MitsubaScene`). ``noiseless_frames`` (common paths
+    only) also writes the expected PSP and dot frames, the oracle's input. ``projector_pixels``: what
     ``session.json`` declares (``"box"``: the pipeline samples box pixels, docs/design.md)."""
     from hw.simulate import relight_pattern_images, session_meta, sim_config
 
     if view not in VIEWS:
         raise ValueError(f"unknown view {view!r} for a Mitsuba scene; choose one of {list(VIEWS)}")
-    name, spec = scene_spec(scene, spp=spp, truth_spp=truth_spp)
+    name, spec = scene_spec(scene, spp=spp, truth_spp=truth_spp, paths=paths)
+    if noiseless_frames and spec.paths != "common":
+        raise ValueError(
+            "noiseless_frames: the expected PSP and dot frames are only known with paths='common'"
+            f" (scene {name!r} has paths={spec.paths!r})"
+        )
     cfg, spacing = sim_config(size, cfa=cfa)
     cfg = config or cfg
     spacing = dot_spacing or spacing
@@ -622,7 +699,8 @@ def simulate_mitsuba(
     info_path = gt / "gt.json"
     info = json.loads(info_path.read_text()) if info_path.is_file() else None
     if info is not None:  # before anything is written: the meshes and frames there are that scene's
-        was = {"view": info.get("view"), "size": info.get("size"), **(info.get("scene") or {})}
+        # a session rendered before scenes had ``paths`` drew independent ones
+        was = {"view": info.get("view"), "size": info.get("size"), "paths": "independent", **(info.get("scene") or {})}
         now = {"view": view, "size": size, **spec.to_dict()}
         diff = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
         if diff:
@@ -647,7 +725,8 @@ def simulate_mitsuba(
         hits = renderer.first_hits()
         gain = exposure_gain(renderer, cfg, hits["lit"], spp=max(16, spec.spp))
     proj = VirtualProjector(cfg)
-    camera = MitsubaCamera(renderer, proj, cfg, key=key, gain=gain, spp=spec.spp, noise=noise)
+    keep = gt / "renders" if spec.paths == "common" else None
+    camera = MitsubaCamera(renderer, proj, cfg, key=key, gain=gain, spp=spec.spp, noise=noise, keep=keep)
     if info is None:
         info = {
             "renderer": "mitsuba",
@@ -670,4 +749,6 @@ def simulate_mitsuba(
         cfg.projector_shape, dot_spacing=spacing if dots else None, dot_shifts=dot_shifts, relight=relight
     )
     acquire(Rig(proj, camera), plan, writer, pattern_images=pattern_images, progress=progress)
+    if noiseless_frames:
+        write_noiseless_frames(out, camera, plan)
     return out

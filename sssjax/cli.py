@@ -84,6 +84,13 @@ def _add_simulate(sub) -> None:
     p.add_argument("--view", default="front", help="virtual: front or back; mitsuba: front, side or back")
     p.add_argument("--spp", type=_int_at_least(1), default=None, help="mitsuba: samples per pixel per capture")
     p.add_argument("--truth-spp", type=_int_at_least(1), default=None, help="mitsuba: samples per pixel of gt/expected")
+    p.add_argument(
+        "--paths",
+        choices=("independent", "common"),
+        default=None,
+        help="mitsuba: independent light paths per render (Monte Carlo noise in every capture) or the same"
+        " paths for every render of the view (one fixed transport: the camera's noise only, an exact gt/)",
+    )
     p.add_argument("--dot-stride", type=_int_at_least(1), default=1, help="every n-th dot shift per axis")
     p.add_argument("--out", required=True, help="session folder to create or resume")
     p.add_argument("--seed", type=int, default=0)
@@ -118,11 +125,12 @@ def _add_simulate(sub) -> None:
                 noise=not a.noiseless,
                 spp=a.spp,
                 truth_spp=a.truth_spp,
+                paths=a.paths,
             )
             print(f"rendered {a.object}/{a.view} with Mitsuba -> {out} (ground truth in {out / 'gt'})")
             return
-        if a.spp is not None or a.truth_spp is not None:
-            p.error("--spp and --truth-spp apply to --renderer mitsuba only")
+        if a.spp is not None or a.truth_spp is not None or a.paths is not None:
+            p.error("--spp, --truth-spp and --paths apply to --renderer mitsuba only")
         out = sim_job.simulate(
             a.out,
             dot_shifts=shifts,

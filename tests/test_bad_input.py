@@ -1019,12 +1019,13 @@ def test_a_bad_flag_value_is_named_as_the_flag_before_any_work(monkeypatch, caps
     assert list(tmp_path.iterdir()) == []
 
 
-def test_sample_counts_on_the_virtual_renderer_are_refused_before_any_work(monkeypatch, capsys, tmp_path):
-    """``--spp`` / ``--truth-spp`` belong to ``--renderer mitsuba``; given to the virtual rig they
-    are an error naming both flags, and no session folder is created."""
+@pytest.mark.parametrize("flag", [("--spp", "8"), ("--paths", "common")])
+def test_sample_counts_on_the_virtual_renderer_are_refused_before_any_work(monkeypatch, capsys, tmp_path, flag):
+    """``--spp`` / ``--truth-spp`` / ``--paths`` belong to ``--renderer mitsuba``; given to the
+    virtual rig they are an error naming the flags, and no session folder is created."""
     monkeypatch.chdir(tmp_path)
-    code, err = cli(monkeypatch, capsys, "simulate", "--object", "soap", "--out", "S", "--smoke", "--spp", "8")
-    assert code == 2 and "--spp and --truth-spp apply to --renderer mitsuba only" in err, err
+    code, err = cli(monkeypatch, capsys, "simulate", "--object", "soap", "--out", "S", "--smoke", *flag)
+    assert code == 2 and "--spp, --truth-spp and --paths apply to --renderer mitsuba only" in err, err
     assert list(tmp_path.iterdir()) == []
 
 

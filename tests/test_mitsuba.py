@@ -13,7 +13,7 @@ pytest.importorskip("mitsuba")
 from hw import mitsuba_rig as mr  # noqa: E402
 from hw.simulate import sim_config  # noqa: E402
 from sssjax.io import images  # noqa: E402
-from sssjax.io.ground_truth import read_ground_truth  # noqa: E402
+from sssjax.io.ground_truth import read_ground_truth, read_noiseless_frames  # noqa: E402
 from sssjax.jobs.decode import run_decode  # noqa: E402
 
 
@@ -84,6 +84,59 @@ def test_flat_frames_from_one_white_render_equal_direct_renders(session):
         assert np.all(rel[big] < 0.03), (name, rel)
 
 
+def test_common_paths_make_every_render_one_linear_map(session):
+    """With ``paths = "common"`` every render of a view traces the same light paths, whatever
+    seed and sample count it is asked for: renders of two projector images sum to the render of
+    their sum (to 1e-5 of the peak), so each capture and ``gt/expected`` sample one fixed transport.
+    With independent paths the same sum misses by the Monte Carlo noise (over 1 % of the peak)."""
+    cfg, _ = sim_config("smoke")
+    meshes = sorted((session / "gt" / "scene").glob("*.ply"))
+    rng = np.random.default_rng(0)
+    shape = tuple(cfg.projector_shape) + (3,)
+    a, b = rng.random(shape, np.float32), (rng.random(shape) > 0.8).astype(np.float32)
+    for paths, most in (("common", 1e-5), ("independent", None)):
+        _, spec = mr.scene_spec("pair", spp=4, paths=paths)
+        r = mr.MitsubaRenderer(spec, meshes, cfg.camera_shape, cfg.projector_shape)
+        both = r.render(a + b, spp=4, seed=1)
+        err = np.abs(r.render(a, spp=4, seed=2) + r.render(b, spp=16, seed=3) - both).max() / both.max()
+        assert err < most if most else err > 1e-2, (paths, err)
+
+
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
+def test_with_common_paths_a_noiseless_capture_is_the_ground_truth(tmp_path):
+    """A session rendered with common paths and a noiseless RGB sensor: every relight and flat
+    frame minus the black frame equals ``gt/expected`` to the sensor's quantisation (1 DN a frame),
+    so the truth columns score against the very transport the captures sampled; so does every PSP
+    frame against ``gt/noiseless_frames`` (the oracle's input, kept from the captures' own
+    renders); ``gt.json`` records the paths and a truth sample count equal to the captures'."""
+    from sssjax.io.session import Session
+
+    out = tmp_path / "duo-side"
+    mr.simulate_mitsuba(out, scene="duo", view="side", size="smoke", cfa=None, dots=False, noise=False,
+                        relight=["checker_8"], spp=4, truth_spp=64, paths="common", progress=False,
+                        noiseless_frames=True)  # fmt: skip
+    info = json.loads((out / "gt" / "gt.json").read_text())
+    assert info["scene"]["paths"] == "common" and info["scene"]["truth_spp"] == 4
+    s, gt = Session(out), read_ground_truth(out)
+    black, white = s.black_frame(), s.meta["camera"]["white_level"] - s.meta["camera"]["black_level"]
+    recs = [(r["pattern"].split("/")[-1].split(".")[0], r) for r in s.select("relight")]
+    recs += [(r["file"].split("/")[-1].split(".")[0], r) for r in s.select("calib")]
+    assert {n for n, _ in recs} >= {"red", "green", "blue", "white", "checker_8"}
+    noiseless = read_noiseless_frames(out)
+    assert sorted(noiseless) == sorted(r["file"] for r in s.select("psp"))
+    recs += [(None, r) for r in s.select("psp")]
+    for name, rec in recs:
+        if name is None:  # a PSP frame against gt/noiseless_frames, black included
+            unclipped = noiseless[rec["file"]].max(-1) < 0.99
+            diff = s.read(rec) - noiseless[rec["file"]]
+            assert np.abs(diff[unclipped]).max() < 1.5 / white, (rec["file"], np.abs(diff[unclipped]).max() * white)
+            continue
+        unclipped = gt["expected"][name].max(-1) < 0.99  # 4 spp: a few fireflies saturate the sensor
+        assert unclipped.mean() > 0.95
+        diff = (s.read(rec) - black) - (gt["expected"][name] - gt["expected"]["black"])
+        assert np.abs(diff[unclipped]).max() < 2.5 / white, (name, np.abs(diff[unclipped]).max() * white)
+
+
 def test_projector_pixels_are_boxes(tmp_path):
     """One projector pixel on, seen on the diffuse table: camera pixels whose true correspondence
     lies well inside that pixel's box get its light, those more than a pixel outside get none (the
@@ -118,17 +171,22 @@ def test_projector_pixels_are_boxes(tmp_path):
         ("medium.json", "objects[0].medium: expected one of"),
         ("keys.json", "unknown keys ['colour']"),
         ("smooth.json", "objects[0].boundary: 'smooth' cannot be rendered"),
+        ("paths.json", "paths.paths: expected one of ('independent', 'common'), got 'shared'"),
     ],
 )
 def test_a_bad_scene_is_named_with_what_was_expected(tmp_path, monkeypatch, scene, message):
     """A scene that is not a known name, not a readable JSON file, names an unknown medium or key,
-    or a boundary the path tracer cannot carry the projector's light through (smooth) fails with an
+    a boundary the path tracer cannot carry the projector's light through (smooth) or unknown
+    ``paths`` fails with an
     error naming the file or key and what was expected, before anything is written."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "bad.json").write_text("{objects: ")
     (tmp_path / "medium.json").write_text(json.dumps({"objects": [{"shape": "blob", "medium": "jelly"}]}))
     (tmp_path / "smooth.json").write_text(
         json.dumps({"objects": [{"shape": "blob", "medium": "skin1", "boundary": "smooth"}]})
+    )
+    (tmp_path / "paths.json").write_text(
+        json.dumps({"objects": [{"shape": "blob", "medium": "skin1"}], "paths": "shared"})
     )
     (tmp_path / "keys.json").write_text(json.dumps({"objects": [{"shape": "blob", "medium": "skin1"}], "colour": 1}))
     with pytest.raises((ValueError, FileNotFoundError), match=message.replace("[", r"\[").replace("]", r"\]")):
@@ -146,3 +204,54 @@ def test_resuming_with_another_scene_is_refused(session):
         )
     after = {p: p.read_bytes() for p in session.rglob("*") if p.is_file()}
     assert before == after
+
+
+def test_noiseless_frames_of_independent_paths_are_refused_before_anything_is_written(tmp_path):
+    """Independent paths give no noiseless PSP or dot frames (each capture is its own Monte Carlo
+    estimate): asking for them is an error naming ``noiseless_frames`` and the paths, and no
+    session folder is made."""
+    with pytest.raises(ValueError, match=r"noiseless_frames: .* only known with paths='common' .*'independent'"):
+        mr.simulate_mitsuba(tmp_path / "out", scene="pair", size="smoke", noiseless_frames=True, progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_session_rendered_before_scenes_had_paths_resumes(session, tmp_path):
+    """A session whose ``gt/gt.json`` scene has no ``paths`` (rendered before the field existed)
+    drew independent paths: rerunning it with the same scene resumes (no frame is rewritten)
+    instead of being refused as another scene."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(session, old)
+    info_path = old / "gt" / "gt.json"
+    info = json.loads(info_path.read_text())
+    del info["scene"]["paths"]
+    info_path.write_text(json.dumps(info))
+    frames = {p: p.read_bytes() for p in (old / "psp").rglob("*") if p.is_file()}
+    mr.simulate_mitsuba(
+        old, scene="pair", size="smoke", dots=False, relight=["gradient"], spp=8, truth_spp=8, progress=False
+    )
+    assert frames and frames == {p: p.read_bytes() for p in (old / "psp").rglob("*") if p.is_file()}
+
+
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
+def test_a_single_captures_error_splits_into_the_cameras_noise_and_its_demosaic(tmp_path):
+    """``experiments/mitsuba_scenes.py``'s floor table on a common-paths RGGB session: the
+    capture's squared error against ``gt/expected`` is the sum of the sensor's noise alone and the
+    demosaic alone (within 25 %: the two are independent) where the sensor does not saturate, and
+    neither part is worse than the whole capture."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import mitsuba_scenes
+
+    mr.simulate_mitsuba(tmp_path / "sessions" / "pair-front", scene="pair", size="smoke", dots=False,
+                        relight=["gradient", "checker_8"], spp=16, paths="common", progress=False)  # fmt: skip
+    rows = [r for r in mitsuba_scenes.floor_table(tmp_path).splitlines() if r.startswith("| pair/front")]
+    assert len(rows) == 2
+    for row in rows:
+        capture, noise, demosaic = (float(x) for x in row.strip("| ").split(" | ")[3:])
+        mse = [10 ** (-db / 10) for db in (capture, noise, demosaic)]
+        assert abs(mse[1] + mse[2] - mse[0]) < 0.25 * mse[0], row
+        assert min(noise, demosaic) > capture - 0.1, row
