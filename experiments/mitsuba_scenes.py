@@ -18,6 +18,8 @@ views (validation and test) get every dot shift and their noiseless PSP and dot 
 report has the ``light_transport`` baseline and the ``oracle`` ceiling; the training views keep
 every second dot shift per axis. ``--paths independent`` draws every render's own paths (Monte
 Carlo noise in each capture, every second shift everywhere, ``--truth-spp`` for ``gt/expected``).
+Common-path renders are kept in ``--render-cache`` (default ``OUT/render-cache``): a run of the
+same scenes with another sensor (``--rgb``: no mosaic, the same light transport) renders nothing.
 The pipeline is the demo's (``sssjax.jobs.pipeline``) with the base config; the report lands in
 ``OUT/report`` with the truth columns (noise floor, every method against the expected capture).
 docs/fidelity.md ("Physically based captures") has the numbers.
@@ -73,6 +75,8 @@ def render(
     pixels: str = "bilinear",
     roles: dict[str, str] | None = None,
     paths: str = "common",
+    cfa: str | None = "RGGB",
+    render_cache: Path | None = None,
 ) -> list[str]:
     from hw.mitsuba_rig import simulate_mitsuba
     from hw.simulate import strided_shifts
@@ -99,6 +103,8 @@ def render(
             projector_pixels=pixels,
             paths=paths,
             noiseless_frames=scored and paths == "common",
+            cfa=cfa,
+            render_cache=render_cache if paths == "common" else None,
         )
         print(f"  {v}: {time.time() - t:.0f} s -> {path}", flush=True)
         made.append(str(path))
@@ -326,6 +332,12 @@ def main(argv=None) -> None:
         "--tables", action="store_true", help="only the analyses of rendered sessions: box pixels, the mask"
     )
     ap.add_argument("--smoke", action="store_true", help="32 / 64 spp, no gloss, the smoke config")
+    ap.add_argument("--rgb", action="store_true", help="an RGB sensor (no mosaic), the same light transport")
+    ap.add_argument(
+        "--render-cache",
+        default=None,
+        help="folder of common-path renders shared by runs of the same scenes (default OUT/render-cache)",
+    )
     a = ap.parse_args(argv)
     from sssjax.hostdevices import configure_host_devices
 
@@ -356,7 +368,9 @@ def main(argv=None) -> None:
     print(f"[1/5] rendering {len(roles)} Mitsuba sessions ({what}) in {out / 'sessions'}")
     relight = list(config.sim.relight if a.smoke else TEST_PATTERNS)
     pixels = "box" if a.box else "bilinear"
-    sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels=pixels, roles=roles, paths=a.paths)
+    cache = Path(a.render_cache).resolve() if a.render_cache else out / "render-cache"
+    sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels=pixels, roles=roles, paths=a.paths,
+                      cfa=None if a.rgb else "RGGB", render_cache=cache)  # fmt: skip
     print(f"  ({time.time() - t0:.0f} s)")
     if a.render_only:
         return
@@ -375,7 +389,7 @@ def main(argv=None) -> None:
         stages=5,
     )
     (out / "timing.json").write_text(
-        json.dumps({"seconds": time.time() - t0, "spp": spp, "truth_spp": truth, "paths": a.paths}) + "\n"
+        json.dumps({"seconds": time.time() - t0, "spp": spp, "truth_spp": truth, "paths": a.paths, "rgb": a.rgb}) + "\n"
     )
     print(
         f"report: {out / 'report' / 'report.md'} ({time.time() - t0:.0f} s); roles: {sorted(result['roles'].items())}"

@@ -437,13 +437,29 @@ class MitsubaRenderer:
     ``(H, W, 3)`` (irradiance-normalised units, before the camera's cross-talk and gain). With the
     scene's ``paths = "common"`` every render traces the same paths (the ``spp`` and ``seed``
     asked for give way to the scene's ``spp`` and :data:`COMMON_SEED`), so renders are one linear
-    map of the emitted image: ``render(a) + render(b) == render(a + b)`` to float rounding."""
+    map of the emitted image: ``render(a) + render(b) == render(a + b)`` to float rounding.
 
-    def __init__(self, scene: MitsubaScene, meshes: Sequence[Path], camera_shape, projector_shape):
+    ``cache``: a folder for the renders of a scene with common paths, which are a function of the
+    scene, its meshes, the sizes, Mitsuba's version and variant and the emitted image alone. Each is
+    kept as ``CACHE/SCENE/IMAGE.npy`` (digests of those inputs), so another session of the same
+    view (another sensor, a re-run) renders nothing twice."""
+
+    def __init__(self, scene: MitsubaScene, meshes: Sequence[Path], camera_shape, projector_shape, *,
+                 cache: Path | None = None):  # fmt: skip
         self.mi = load_mitsuba()
         self.scene, self.meshes = scene, list(meshes)
         self.camera_shape, self.projector_shape = tuple(camera_shape), tuple(projector_shape)
         self._loaded: dict[int, Any] = {}
+        self.cache = None
+        if cache is not None and scene.paths == "common":
+            what = {
+                "scene": scene.to_dict(),
+                "meshes": [hashlib.sha1(Path(m).read_bytes()).hexdigest() for m in self.meshes],
+                "shapes": [list(self.camera_shape), list(self.projector_shape)],
+                "mitsuba": [self.mi.__version__, self.mi.variant()],
+                "seed": COMMON_SEED,
+            }
+            self.cache = Path(cache) / hashlib.sha1(json.dumps(what, sort_keys=True).encode()).hexdigest()[:20]
 
     def _scene(self, spp: int):
         if spp not in self._loaded:
@@ -456,11 +472,23 @@ class MitsubaRenderer:
         mi = self.mi
         if self.scene.paths == "common":
             spp, seed = self.scene.spp, COMMON_SEED
+        image = projector_image(emitted, self.scene.defocus)
+        path = None
+        if self.cache is not None:
+            path = self.cache / f"{hashlib.sha1(image.tobytes() + str(image.shape).encode()).hexdigest()}.npy"
+            if path.is_file():
+                return np.load(path)
         s = self._scene(spp)
         params = mi.traverse(s)
-        params["projector.irradiance.data"] = mi.TensorXf(projector_image(emitted, self.scene.defocus))
+        params["projector.irradiance.data"] = mi.TensorXf(image)
         params.update()
-        return np.asarray(mi.render(s, seed=int(seed) & 0x7FFFFFFF), np.float32)[..., :3]
+        out = np.asarray(mi.render(s, seed=int(seed) & 0x7FFFFFFF), np.float32)[..., :3]
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".partial.npy")
+            np.save(tmp, out)
+            tmp.replace(path)
+        return out
 
     def first_hits(self) -> dict[str, np.ndarray]:
         """Per camera pixel centre: the correspondence ``(H, W, 2)`` of its first hit projected
@@ -669,12 +697,15 @@ def simulate_mitsuba(
     dot_spacing: int | None = None,
     projector_pixels: str = "bilinear",
     noiseless_frames: bool = False,
+    render_cache: str | Path | None = None,
 ) -> Path:
     """Acquire a session of a Mitsuba ``scene`` (:data:`SCENES` or a JSON file) in ``view`` into
     ``out`` (resumable), with ``gt/`` (module docstring). Sizes are the virtual rig's
     (``hw.simulate.SIZES``: camera and projector shape, K, dot spacing). ``spp``, ``truth_spp`` and
     ``paths`` override the scene's (:class:`MitsubaScene`). ``noiseless_frames`` (common paths
-    only) also writes the expected PSP and dot frames, the oracle's input. ``projector_pixels``: what
+    only) also writes the expected PSP and dot frames, the oracle's input; ``render_cache`` (common
+    paths only) keeps every render for any later session of the same view
+    (:class:`MitsubaRenderer`). ``projector_pixels``: what
     ``session.json`` declares (``"box"``: the pipeline samples box pixels, docs/design.md)."""
     from hw.simulate import relight_pattern_images, session_meta, sim_config
 
@@ -718,7 +749,7 @@ def simulate_mitsuba(
         meta["mask"] = dict(LIT_TABLE_MASK, keep_components=len(spec.objects))
     writer = SessionWriter(out, meta)
     meshes = write_meshes(gt, spec, view)
-    renderer = MitsubaRenderer(spec, meshes, cfg.camera_shape, cfg.projector_shape)
+    renderer = MitsubaRenderer(spec, meshes, cfg.camera_shape, cfg.projector_shape, cache=render_cache)
     if info is not None:
         gain = float(info["exposure_gain"])
     else:

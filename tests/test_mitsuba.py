@@ -255,3 +255,24 @@ def test_a_single_captures_error_splits_into_the_cameras_noise_and_its_demosaic(
         mse = [10 ** (-db / 10) for db in (capture, noise, demosaic)]
         assert abs(mse[1] + mse[2] - mse[0]) < 0.25 * mse[0], row
         assert min(noise, demosaic) > capture - 0.1, row
+
+
+def test_a_second_session_of_the_same_view_renders_nothing_from_the_render_cache(tmp_path, monkeypatch):
+    """Common-path renders kept in a ``render_cache``: a second session of the same view with
+    another sensor (RGB instead of RGGB) renders nothing (Mitsuba's ``render`` would raise), and
+    its ``gt/expected`` equals the first session's to the bit. A scene that differs (another
+    sample count) does not hit the cache."""
+    cache = tmp_path / "cache"
+    kw = dict(scene="pair", size="smoke", dots=False, relight=["gradient"], spp=4, paths="common", progress=False)
+    mr.simulate_mitsuba(tmp_path / "a", render_cache=cache, **kw)
+    mi = mr.load_mitsuba()
+
+    def refuse(*a, **k):
+        raise AssertionError("rendered although the cache holds it")
+
+    monkeypatch.setattr(mi, "render", refuse)
+    mr.simulate_mitsuba(tmp_path / "b", render_cache=cache, cfa=None, **kw)
+    a, b = read_ground_truth(tmp_path / "a")["expected"], read_ground_truth(tmp_path / "b")["expected"]
+    assert sorted(a) == sorted(b) and all(np.array_equal(a[n], b[n]) for n in a)
+    with pytest.raises(AssertionError, match="rendered although"):
+        mr.simulate_mitsuba(tmp_path / "c", render_cache=cache, **{**kw, "spp": 5})
