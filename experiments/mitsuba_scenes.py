@@ -77,11 +77,12 @@ def render(
     paths: str = "common",
     cfa: str | None = "RGGB",
     render_cache: Path | None = None,
+    spacing: int = DOT_SPACING,
+    scored_stride: int = 1,
 ) -> list[str]:
     from hw.mitsuba_rig import simulate_mitsuba
     from hw.simulate import strided_shifts
 
-    spacing = DOT_SPACING
     made = []
     roles = ROLES if roles is None else roles
     for v in roles:
@@ -95,7 +96,7 @@ def render(
             view=view,
             size="smoke",
             dot_spacing=spacing,
-            dot_shifts=None if scored and paths == "common" else strided_shifts(spacing, 2),
+            dot_shifts=strided_shifts(spacing, scored_stride if scored and paths == "common" else 2),
             relight=relight,
             spp=spp,
             truth_spp=truth_spp,
@@ -333,6 +334,11 @@ def main(argv=None) -> None:
     )
     ap.add_argument("--smoke", action="store_true", help="32 / 64 spp, no gloss, the smoke config")
     ap.add_argument("--rgb", action="store_true", help="an RGB sensor (no mosaic), the same light transport")
+    ap.add_argument("--k", type=int, default=None, help="footprint size K (default the base config's, 16)")
+    ap.add_argument("--dot-spacing", type=int, default=DOT_SPACING, help="dot grid spacing m (projector px)")
+    ap.add_argument(
+        "--scored-stride", type=int, default=1, help="every n-th dot shift per axis on the scored views (common paths)"
+    )
     ap.add_argument(
         "--render-cache",
         default=None,
@@ -360,6 +366,8 @@ def main(argv=None) -> None:
     config = get_config(smoke=a.smoke)
     if a.steps is not None:
         config.train.steps = a.steps
+    if a.k is not None:
+        config.data.k = a.k
     spp, truth = (32, 64) if a.smoke else (a.spp, a.truth_spp)  # below 32 spp the lit-table mask fails
     truth = spp if a.paths == "common" else truth
     roles = smoke_roles() if a.smoke else ROLES
@@ -370,7 +378,8 @@ def main(argv=None) -> None:
     pixels = "box" if a.box else "bilinear"
     cache = Path(a.render_cache).resolve() if a.render_cache else out / "render-cache"
     sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels=pixels, roles=roles, paths=a.paths,
-                      cfa=None if a.rgb else "RGGB", render_cache=cache)  # fmt: skip
+                      cfa=None if a.rgb else "RGGB", render_cache=cache, spacing=a.dot_spacing,
+                      scored_stride=a.scored_stride)  # fmt: skip
     print(f"  ({time.time() - t0:.0f} s)")
     if a.render_only:
         return
