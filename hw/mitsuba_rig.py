@@ -37,8 +37,8 @@ the object sides that face the projector). Objects sit on the table.
     gt/noiseless_frames.npy, .json  (with ``noiseless_frames`` and common paths) the expected
                          capture of every PSP and dot frame, as the virtual rig writes them: what
                          the evaluation's ``oracle`` ceiling is fitted to. Each capture's expected
-                         irradiance is kept in ``gt/renders/INDEX.npy`` as it is rendered, so a
-                         resumed session renders no frame twice.
+                         irradiance is then kept in ``gt/renders/INDEX.npy`` as it is rendered, so
+                         a resumed session renders no frame twice.
 
 There are no true footprints or per-pixel Jacobians here: the evaluation's truth columns that
 need them (``ceiling_truth``) are absent; the noise floor and every method's PSNR against the
@@ -756,7 +756,7 @@ def simulate_mitsuba(
         hits = renderer.first_hits()
         gain = exposure_gain(renderer, cfg, hits["lit"], spp=max(16, spec.spp))
     proj = VirtualProjector(cfg)
-    keep = gt / "renders" if spec.paths == "common" else None
+    keep = gt / "renders" if noiseless_frames else None  # checked above: common paths
     camera = MitsubaCamera(renderer, proj, cfg, key=key, gain=gain, spp=spec.spp, noise=noise, keep=keep)
     if info is None:
         info = {
