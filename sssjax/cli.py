@@ -84,13 +84,8 @@ def _add_simulate(sub) -> None:
     p.add_argument("--view", default="front", help="virtual: front or back; mitsuba: front, side or back")
     p.add_argument("--spp", type=_int_at_least(1), default=None, help="mitsuba: samples per pixel per capture")
     p.add_argument("--truth-spp", type=_int_at_least(1), default=None, help="mitsuba: samples per pixel of gt/expected")
-    p.add_argument(
-        "--paths",
-        choices=("independent", "common"),
-        default=None,
-        help="mitsuba: independent light paths per render (Monte Carlo noise in every capture) or the same"
-        " paths for every render of the view (one fixed transport: the camera's noise only, an exact gt/)",
-    )
+    paths = "mitsuba: each render's own light paths, or the same for every render (the camera's noise only)"
+    p.add_argument("--paths", choices=("independent", "common"), default=None, help=paths)
     p.add_argument("--dot-stride", type=_int_at_least(1), default=1, help="every n-th dot shift per axis")
     p.add_argument("--out", required=True, help="session folder to create or resume")
     p.add_argument("--seed", type=int, default=0)

@@ -171,7 +171,7 @@ def test_projector_pixels_are_boxes(tmp_path):
         ("medium.json", "objects[0].medium: expected one of"),
         ("keys.json", "unknown keys ['colour']"),
         ("smooth.json", "objects[0].boundary: 'smooth' cannot be rendered"),
-        ("paths.json", "paths.paths: expected one of ('independent', 'common'), got 'shared'"),
+        ("paths.json", "paths.paths: expected one of .'independent', 'common'., got 'shared'"),
     ],
 )
 def test_a_bad_scene_is_named_with_what_was_expected(tmp_path, monkeypatch, scene, message):
