@@ -79,6 +79,7 @@ def render(
     render_cache: Path | None = None,
     spacing: int = DOT_SPACING,
     scored_stride: int = 1,
+    table: float | None = None,
 ) -> list[str]:
     from hw.mitsuba_rig import simulate_mitsuba
     from hw.simulate import strided_shifts
@@ -105,6 +106,7 @@ def render(
             paths=paths,
             noiseless_frames=scored and paths == "common",
             cfa=cfa,
+            table=table,
             render_cache=render_cache if paths == "common" else None,
         )
         print(f"  {v}: {time.time() - t:.0f} s -> {path}", flush=True)
@@ -335,6 +337,7 @@ def main(argv=None) -> None:
     ap.add_argument("--smoke", action="store_true", help="32 / 64 spp, no gloss, the smoke config")
     ap.add_argument("--rgb", action="store_true", help="an RGB sensor (no mosaic), the same light transport")
     ap.add_argument("--k", type=int, default=None, help="footprint size K (default the base config's, 16)")
+    ap.add_argument("--table", type=float, default=None, help="the table's reflectance (0: a black background)")
     ap.add_argument("--dot-spacing", type=int, default=DOT_SPACING, help="dot grid spacing m (projector px)")
     ap.add_argument(
         "--scored-stride", type=int, default=1, help="every n-th dot shift per axis on the scored views (common paths)"
@@ -379,7 +382,7 @@ def main(argv=None) -> None:
     cache = Path(a.render_cache).resolve() if a.render_cache else out / "render-cache"
     sessions = render(out, spp=spp, truth_spp=truth, relight=relight, pixels=pixels, roles=roles, paths=a.paths,
                       cfa=None if a.rgb else "RGGB", render_cache=cache, spacing=a.dot_spacing,
-                      scored_stride=a.scored_stride)  # fmt: skip
+                      scored_stride=a.scored_stride, table=a.table)  # fmt: skip
     print(f"  ({time.time() - t0:.0f} s)")
     if a.render_only:
         return

@@ -693,6 +693,7 @@ def simulate_mitsuba(
     spp: int | None = None,
     truth_spp: int | None = None,
     paths: str | None = None,
+    table: float | None = None,
     config: SimConfig | None = None,
     dot_spacing: int | None = None,
     projector_pixels: str = "bilinear",
@@ -701,8 +702,8 @@ def simulate_mitsuba(
 ) -> Path:
     """Acquire a session of a Mitsuba ``scene`` (:data:`SCENES` or a JSON file) in ``view`` into
     ``out`` (resumable), with ``gt/`` (module docstring). Sizes are the virtual rig's
-    (``hw.simulate.SIZES``: camera and projector shape, K, dot spacing). ``spp``, ``truth_spp`` and
-    ``paths`` override the scene's (:class:`MitsubaScene`). ``noiseless_frames`` (common paths
+    (``hw.simulate.SIZES``: camera and projector shape, K, dot spacing). ``spp``, ``truth_spp``,
+    ``paths`` and ``table`` override the scene's (:class:`MitsubaScene`). ``noiseless_frames`` (common paths
     only) also writes the expected PSP and dot frames, the oracle's input; ``render_cache`` (common
     paths only) keeps every render for any later session of the same view
     (:class:`MitsubaRenderer`). ``projector_pixels``: what
@@ -711,7 +712,7 @@ def simulate_mitsuba(
 
     if view not in VIEWS:
         raise ValueError(f"unknown view {view!r} for a Mitsuba scene; choose one of {list(VIEWS)}")
-    name, spec = scene_spec(scene, spp=spp, truth_spp=truth_spp, paths=paths)
+    name, spec = scene_spec(scene, spp=spp, truth_spp=truth_spp, paths=paths, table=table)
     if noiseless_frames and spec.paths != "common":
         raise ValueError(
             "noiseless_frames: the expected PSP and dot frames are only known with paths='common'"
