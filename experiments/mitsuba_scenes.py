@@ -226,12 +226,12 @@ def footprint_k_table(out: Path, views=("pair/front", "duo/front", "trio/front")
 def floor_table(out: Path, *, key: int = 0) -> str:
     """Where a single capture's dB go, per view and test pattern, inside ``gt/mask`` where the
     expected capture does not saturate the sensor (a clipped pixel is the same error in every
-    column; ``clipped px`` counts them): the
-    session's capture itself (``capture``: noise, 12 bits, RGGB, demosaiced by the session's raw
-    pipeline) against ``gt/expected``, and ``gt/expected`` exposed again by the same sensor with
-    its noise only (an RGB sensor: ``sensor noise``) and with its mosaic only (noiseless, RGGB,
-    demosaiced: ``demosaic``). With common paths ``gt/expected`` is the captures' own expected
-    value, so the three sum (as MSEs) to the capture's error."""
+    column; ``clipped px`` counts them). Columns: the session's capture itself (``capture``:
+    noise, 12 bits, RGGB, demosaiced by the session's raw pipeline) against ``gt/expected``; and
+    ``gt/expected`` exposed again by the same sensor with its noise only (an RGB sensor: ``sensor
+    noise``) and with its mosaic only (noiseless, RGGB, demosaiced: ``demosaic``). With common
+    paths ``gt/expected`` is the captures' own expected value, so the last two add up (as MSEs) to
+    the first."""
     import cv2
     import jax
     import numpy as np
