@@ -36,9 +36,9 @@ the object sides that face the projector). Objects sit on the table.
 
     gt/noiseless_frames.npy, .json  (with ``noiseless_frames`` and common paths) the expected
                          capture of every PSP and dot frame, as the virtual rig writes them: what
-                         the evaluation's ``oracle`` ceiling is fitted to. Each capture's expected
-                         irradiance is then kept in ``gt/renders/INDEX.npy`` as it is rendered, so
-                         a resumed session renders no frame twice.
+                         the evaluation's ``oracle`` ceiling is fitted to. They come from the
+                         captures' own renders, kept in the render cache (``gt/renders`` unless
+                         another is given), so no frame is rendered twice, resumed or not.
 
 There are no true footprints or per-pixel Jacobians here: the evaluation's truth columns that
 need them (``ceiling_truth``) are absent; the noise floor and every method's PSNR against the
@@ -546,16 +546,14 @@ class MitsubaCamera:
     """Renders what the projector emits (:class:`hw.virtual.VirtualProjector`) and exposes it with
     the virtual rig's sensor model. Identical emitted images (the black frames) share one render;
     the sensor noise is drawn per capture, from ``fold_in(key, plan index)``, and each render's
-    sampler seed is its plan index, so a resumed session equals an uninterrupted one. ``keep``: a
-    folder where each capture's irradiance (before noise) is written as ``INDEX.npy``."""
+    sampler seed is its plan index, so a resumed session equals an uninterrupted one."""
 
     def __init__(self, renderer: MitsubaRenderer, projector: VirtualProjector, config: SimConfig, *, key, gain: float,
-                 spp: int, noise: bool = True, keep: Path | None = None):  # fmt: skip
+                 spp: int, noise: bool = True):  # fmt: skip
         from sssjax import sim
 
         self.renderer, self.projector, self.config = renderer, projector, config
         self.key, self.gain, self.spp, self.noise = key, float(gain), int(spp), noise
-        self.keep = None if keep is None else Path(keep)
         self.count = 0
         self._cache: dict[str, np.ndarray] = {}
         self._expose = jax.jit(lambda k, irr: sim.expose(k, irr, config.sensor, noise=noise))
@@ -573,8 +571,6 @@ class MitsubaCamera:
         if irr is None:
             irr = self.irradiance(emitted, spp=self.spp, seed=index)
             self._cache = {digest: irr}  # consecutive repeats only (the black frames)
-        if self.keep is not None:
-            kept_frame(self.keep, index, irr)
         raw = self._expose(jax.random.fold_in(self.key, index), irr)
         return sensor_frame(raw, self.config.sensor, frame_id=self.count, index=index, backend="mitsuba")
 
@@ -582,23 +578,10 @@ class MitsubaCamera:
         pass
 
 
-def kept_frame(folder: Path, index: int, irradiance: np.ndarray | None = None) -> np.ndarray | None:
-    """Write (``irradiance`` given, atomically) or read (None where absent) the expected irradiance
-    ``(H, W, 3)`` of the capture with plan index ``index`` in ``folder``."""
-    path = folder / f"{int(index):05d}.npy"
-    if irradiance is None:
-        return np.load(path) if path.is_file() else None
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".partial.npy")
-    np.save(tmp, np.asarray(irradiance, np.float32))
-    tmp.replace(path)
-    return None
-
-
 def write_noiseless_frames(out: Path, camera: MitsubaCamera, plan: Sequence[Mapping[str, Any]]) -> None:
     """``gt/noiseless_frames.{npy,json}`` (module docstring): the expected capture of every PSP and
-    dot frame of ``plan``, from ``gt/renders`` where the capture kept it, else rendered again along
-    the same (common) paths. Kept when already written for the same frames."""
+    dot frame of ``plan`` along the captures' (common) paths: read from the camera renderer's
+    cache where the capture put it, else rendered. Kept when already written for the same frames."""
     gt = Path(out) / "gt"
     todo = [(i, r) for i, r in enumerate(plan) if r["sequence"] in ("psp", "dots")]
     files = [r["file"] for _, r in todo]
@@ -608,11 +591,8 @@ def write_noiseless_frames(out: Path, camera: MitsubaCamera, plan: Sequence[Mapp
     proj = VirtualProjector(camera.config)
     stack = np.zeros((len(todo),) + tuple(camera.config.camera_shape) + (3,), np.float32)
     for j, (i, r) in enumerate(todo):
-        irr = kept_frame(gt / "renders", i)
-        if irr is None:
-            proj.show(np.ascontiguousarray(pattern_for_record(r, tuple(camera.config.projector_shape))))
-            irr = camera.irradiance(proj.emitted, spp=camera.spp, seed=i)
-        stack[j] = irr
+        proj.show(np.ascontiguousarray(pattern_for_record(r, tuple(camera.config.projector_shape))))
+        stack[j] = camera.irradiance(proj.emitted, spp=camera.spp, seed=i)
     tmp = gt / "noiseless_frames.partial.npy"
     np.save(tmp, stack)
     tmp.replace(gt / "noiseless_frames.npy")
@@ -706,7 +686,8 @@ def simulate_mitsuba(
     ``paths`` and ``table`` override the scene's (:class:`MitsubaScene`). ``noiseless_frames`` (common paths
     only) also writes the expected PSP and dot frames, the oracle's input; ``render_cache`` (common
     paths only) keeps every render for any later session of the same view
-    (:class:`MitsubaRenderer`). ``projector_pixels``: what
+    (:class:`MitsubaRenderer`; with ``noiseless_frames`` and no cache given, ``gt/renders``).
+    ``projector_pixels``: what
     ``session.json`` declares (``"box"``: the pipeline samples box pixels, docs/design.md)."""
     from hw.simulate import relight_pattern_images, session_meta, sim_config
 
@@ -750,6 +731,8 @@ def simulate_mitsuba(
         meta["mask"] = dict(LIT_TABLE_MASK, keep_components=len(spec.objects))
     writer = SessionWriter(out, meta)
     meshes = write_meshes(gt, spec, view)
+    if noiseless_frames and render_cache is None:  # checked above: common paths
+        render_cache = gt / "renders"  # the captures' renders, read again for the noiseless frames
     renderer = MitsubaRenderer(spec, meshes, cfg.camera_shape, cfg.projector_shape, cache=render_cache)
     if info is not None:
         gain = float(info["exposure_gain"])
@@ -757,8 +740,7 @@ def simulate_mitsuba(
         hits = renderer.first_hits()
         gain = exposure_gain(renderer, cfg, hits["lit"], spp=max(16, spec.spp))
     proj = VirtualProjector(cfg)
-    keep = gt / "renders" if noiseless_frames else None  # checked above: common paths
-    camera = MitsubaCamera(renderer, proj, cfg, key=key, gain=gain, spp=spec.spp, noise=noise, keep=keep)
+    camera = MitsubaCamera(renderer, proj, cfg, key=key, gain=gain, spp=spec.spp, noise=noise)
     if info is None:
         info = {
             "renderer": "mitsuba",

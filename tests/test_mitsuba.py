@@ -103,18 +103,28 @@ def test_common_paths_make_every_render_one_linear_map(session):
 
 
 @pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
-def test_with_common_paths_a_noiseless_capture_is_the_ground_truth(tmp_path):
+def test_with_common_paths_a_noiseless_capture_is_the_ground_truth(tmp_path, monkeypatch):
     """A session rendered with common paths and a noiseless RGB sensor: every relight and flat
     frame minus the black frame equals ``gt/expected`` to the sensor's quantisation (1 DN a frame),
     so the truth columns score against the very transport the captures sampled; so does every PSP
-    frame against ``gt/noiseless_frames`` (the oracle's input, kept from the captures' own
-    renders); ``gt.json`` records the paths and a truth sample count equal to the captures'."""
+    frame against ``gt/noiseless_frames`` (the oracle's input, read from the captures' own renders
+    in ``gt/renders``: written again on a resume, they need no render and come out the same);
+    ``gt.json`` records the paths and a truth sample count equal to the captures'."""
     from sssjax.io.session import Session
 
     out = tmp_path / "duo-side"
-    mr.simulate_mitsuba(out, scene="duo", view="side", size="smoke", cfa=None, dots=False, noise=False,
-                        relight=["checker_8"], spp=4, truth_spp=64, paths="common", progress=False,
-                        noiseless_frames=True)  # fmt: skip
+    kw = dict(scene="duo", view="side", size="smoke", cfa=None, dots=False, noise=False, relight=["checker_8"],
+              spp=4, truth_spp=64, paths="common", progress=False, noiseless_frames=True)  # fmt: skip
+    mr.simulate_mitsuba(out, **kw)
+    first = (out / "gt" / "noiseless_frames.npy").read_bytes()
+    (out / "gt" / "noiseless_frames.json").unlink()
+
+    def refuse(*a, **k):
+        raise AssertionError("rendered again")
+
+    monkeypatch.setattr(mr.load_mitsuba(), "render", refuse)
+    mr.simulate_mitsuba(out, **kw)  # resumed: every frame is there, the noiseless ones come from gt/renders
+    assert (out / "gt" / "noiseless_frames.npy").read_bytes() == first
     info = json.loads((out / "gt" / "gt.json").read_text())
     assert info["scene"]["paths"] == "common" and info["scene"]["truth_spp"] == 4
     s, gt = Session(out), read_ground_truth(out)
