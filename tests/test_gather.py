@@ -172,3 +172,23 @@ print("finished", npair)
 """
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "finished" in res.stdout, res.stderr[-2000:]
+
+
+def test_the_local_relighter_of_a_tall_view_relights_band_by_band_as_the_whole_view(scene):
+    """sssjax.jobs.relight.gather_relighter relights a view of more rows than its band band by
+    band (gather.relight_banded: a full-resolution view's features of a pattern never exist at
+    once) and gives the whole view's relit images (gather.relight_rows) to float rounding, with
+    bilinear and with box projector pixels (the view's extent)."""
+    from sssjax.jobs.relight import gather_relighter
+    from sssjax.splat import pixel_extent
+
+    b = jnp.asarray(scene["basis"])
+    rows = constant_field(scene) * (1 + 0.2 * scene["rng"].standard_normal((H, W, R1, C))).astype(np.float32)
+    pats = scene["pats"][:3]
+    for extent in (None, pixel_extent(scene["corr"], scene["mask"])):
+        view = {"correspondence": scene["corr"], "mask": scene["mask"], "extent": extent}
+        whole = gather_relighter(jnp.asarray(rows), b, view, scale=2.0, chunk=2, band_rows=H)(pats)
+        banded = gather_relighter(jnp.asarray(rows), b, view, scale=2.0, chunk=2, band_rows=7)(pats)
+        assert banded.shape == whole.shape == (3, H, W, C)
+        np.testing.assert_allclose(banded, whole, rtol=1e-4, atol=1e-5 * np.abs(whole).max())
+        assert np.abs(whole).max() > 0.1

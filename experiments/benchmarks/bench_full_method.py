@@ -55,7 +55,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="512 x 512, K = 32")
     ap.add_argument("--platform", default=None, help="cpu or gpu (default: JAX's default backend)")
     ap.add_argument("--frames", default="psp", choices=("psp", "hf"), help="psp: 55 light frames; hf: 7")
-    ap.add_argument("--band-rows", type=int, default=64, help="the refinement's and relighting's band")
+    ap.add_argument(
+        "--band-rows", type=int, default=128, help="the refinement's and relighting's band (128: sssjax relight's)"
+    )
     ap.add_argument("--peer", action="store_true", help="also time the image-wide solver")
     ap.add_argument("--peer-only", action="store_true", help="time the image-wide solver alone")
     args = ap.parse_args()

@@ -270,7 +270,7 @@ def local_rows(
     scale: float,
     gains: dict[str, Any],
     damping: float,
-    band_rows: int = 256,
+    band_rows: int = 128,
     light: tuple[jax.Array, jax.Array] | None = None,
 ) -> jax.Array:
     """The refinement in the gather form (:mod:`sssjax.gather`): each object pixel's transport row
@@ -280,7 +280,8 @@ def local_rows(
     solved), the frames on their patterns' span (:func:`gain_captures`).
     ``damping``: the shapes' (config ``relight.local_damping``). Solved band by band of
     ``band_rows`` rows (:func:`sssjax.gather.refine_banded`: the per-pixel normal equations of a
-    full-resolution view never exist at once). Relight with :func:`gather_relighter`. ``light``:
+    full-resolution view never exist at once; 128 rows were the fastest of 64, 128 and 256 at the
+    paper's scale, docs/measurements.md). Relight with :func:`gather_relighter`. ``light``:
     the view's :func:`gain_captures` of these options where they were read already."""
     captures, w = light or gain_captures(session, view, scale=scale, frames=gains["frames"], demosaic=gains["demosaic"])
     w, captures = np.asarray(w), np.asarray(captures)
@@ -293,15 +294,33 @@ def local_rows(
 
 
 def gather_relighter(
-    rows: jax.Array, basis: jax.Array, view: dict[str, np.ndarray], *, scale: float, chunk: int = 8
+    rows: jax.Array,
+    basis: jax.Array,
+    view: dict[str, np.ndarray],
+    *,
+    scale: float,
+    chunk: int = 8,
+    band_rows: int = 128,
 ) -> Callable[[np.ndarray], np.ndarray]:
     """:func:`lowrank_relighter` of gather kernels (:func:`local_rows`): ``relight_fn(patterns
     (P, Hp, Wp, 3)) -> (P, H, W, 3)`` camera units, by :func:`sssjax.gather.relight_rows`,
-    ``chunk`` patterns per call (one compiled shape)."""
-    corr = jnp.asarray(view["correspondence"], jnp.float32)
-    mask = jnp.asarray(view["mask"])
+    ``chunk`` patterns per call (one compiled shape). A view of more than ``band_rows`` rows is
+    relit band by band (:func:`sssjax.gather.relight_banded`, equal to the whole view's to float
+    rounding), so a full-resolution view's features of a pattern never exist at once, as the
+    refinement's (:func:`local_rows`)."""
+    corr = np.asarray(view["correspondence"], np.float32)
+    mask = np.asarray(view["mask"], bool)
     extent = view_extent(view)
-    return _chunked(lambda part: gather.relight_rows(rows, basis, corr, mask, part, extent), chunk=chunk, scale=scale)
+    if len(mask) <= band_rows:
+        whole = (jnp.asarray(corr), jnp.asarray(mask))
+        return _chunked(lambda part: gather.relight_rows(rows, basis, *whole, part, extent), chunk=chunk, scale=scale)
+    host_rows = np.asarray(rows)
+    ext = None if extent is None else np.asarray(extent)
+
+    def banded(part):
+        return gather.relight_banded(host_rows, basis, corr, mask, part, band_rows=band_rows, extent=ext)
+
+    return _chunked(banded, chunk=chunk, scale=scale)
 
 
 def view_inputs(session: Session, decode_cfg: DecodeConfig = DecodeConfig()) -> dict[str, Any]:
