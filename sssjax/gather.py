@@ -42,18 +42,25 @@ from sssjax.splat import projector_light
 
 
 def _feature_fn(basis: jax.Array, h: int, w: int, *, wrap_rows: bool = False):
-    """``phi(weights (H, W, C), mask) -> (R', C, H, W)``: the basis' features of one pattern's
-    weights (``B_r (*) (m w)``, centred at ``K // 2``; light off the image is dropped).
-    ``wrap_rows``: no padding along the rows, so the first and last ``K // 2`` rows' features hold
-    light wrapped around from the other end (a band's window, whose outer rows are discarded)."""
+    """``phi(weights (H, W, C), mask, rows=slice(0, H)) -> (R', C, H', W)``: the basis' features
+    of one pattern's weights (``B_r (*) (m w)``, centred at ``K // 2``; light off the image is
+    dropped) on the rows ``rows`` (``H'`` of them). ``wrap_rows``: no padding along the rows, so the
+    first and last ``K // 2`` rows' features hold light wrapped around from the other end (a band's
+    window, whose outer rows are discarded: pass the band's ``rows``).
+
+    The inverse transform is ``irfft2`` in its two passes, the rows' inverse FFT first and the
+    columns' real inverse on the kept rows only: the same features (to float rounding) at 2/3 of
+    the second pass's cost for a band's window of ``2 K`` rows and ``K`` rows of halo (a fifth
+    less time for the normal equations at the paper's scale, docs/measurements.md)."""
     k = basis.shape[1]
     shape = (fft_size(h if wrap_rows else h + k), fft_size(w + k))
     spec = _spectra(basis, shape)  # (R', C, Hp, Wf)
 
-    def phi(weights, mask):
+    def phi(weights, mask, rows: slice = slice(0, h)):
         v = jnp.where(mask[None], jnp.moveaxis(weights, -1, 0), 0.0)  # (C, H, W); no 0 * NaN
         vf = jnp.fft.rfft2(v, s=shape)
-        return jnp.fft.irfft2(spec * vf[None], s=shape)[..., :h, :w]
+        z = jnp.fft.ifft(spec * vf[None], axis=-2)[..., rows, :]
+        return jnp.fft.irfft(z, n=shape[1], axis=-1)[..., :w]
 
     return phi
 
@@ -155,7 +162,7 @@ def normal_equations(
 
     def add(acc, ef):
         wt, frame = ef
-        f = jnp.swapaxes(phi(wt, mask)[:, :, keep], 0, 1) * m  # (C, R', H', W)
+        f = jnp.swapaxes(phi(wt, mask, keep), 0, 1) * m  # (C, R', H', W)
         e = jnp.moveaxis(frame[keep], -1, 0)[:, None]  # (C, 1, H', W)
         return (acc[0] + f[:, ii] * f[:, jj], acc[1] + f * e), None
 
@@ -284,7 +291,7 @@ def relight_rows(
 
     def one(pattern):
         wt = projector_light(pattern[None], corr, extent, fill=0.0)[0]
-        return jnp.einsum("rchw,hwrc->hwc", phi(wt, mask)[:, :, keep], rows[keep])
+        return jnp.einsum("rchw,hwrc->hwc", phi(wt, mask, keep), rows[keep])
 
     return lax.map(one, patterns)
 
