@@ -38,6 +38,7 @@ import numpy as np
 from jax import lax
 
 from sssjax.lowrank import _spectra, fft_size
+from sssjax.tiles import bucket_count
 from sssjax.splat import projector_light
 
 
@@ -303,6 +304,22 @@ def _bands(h: int, band_rows: int, halo: int):
         yield r0, min(r0 + band_rows, h), r0 - halo
 
 
+def _columns(mask: np.ndarray, halo: int) -> slice | None:
+    """The columns a band computes: those of ``mask`` ``(rows, W)`` (a band's, or its window's)
+    grown by ``halo`` on each side and padded to a bucketed width (:func:`sssjax.tiles.bucket_count`,
+    so a view's bands compile few shapes), kept inside the image; None where ``mask`` is empty (the
+    band is skipped). Features and light reach ``K // 2`` px, so on these columns (the FFTs pad them
+    by ``K``) every masked pixel's equations and light are exact."""
+    hit = np.flatnonzero(np.asarray(mask, bool).any(axis=0))
+    if not len(hit):
+        return None
+    w = mask.shape[1]
+    lo, hi = max(int(hit[0]) - halo, 0), min(int(hit[-1]) + 1 + halo, w)
+    size = bucket_count(hi - lo, w)
+    lo = max(min(lo, w - size), 0)
+    return slice(lo, lo + size)
+
+
 def _window(x: np.ndarray, lo: int, rows: int, axis: int) -> np.ndarray:
     """Rows ``[lo, lo + rows)`` of ``x`` along ``axis``, zero where they leave the image."""
     n = x.shape[axis]
@@ -329,23 +346,31 @@ def refine_banded(
     its normal equations on the band's rows only, solved, written into the output. The
     light frames come from ``light(lo, hi) -> (weights, frames)`` ``(E, hi - lo, W, C)`` for rows
     ``[lo, hi)`` (clipped to the image), so no ``(E, H, W, C)`` array need exist: at the paper's
-    scale, 55 frames of 3000 x 3200 x 3 are 6 GB each. Every window has one shape (one compile).
+    scale, 55 frames of 3000 x 3200 x 3 are 6 GB each. Only the mask's part of a band is computed:
+    a band without a masked pixel is skipped (``light`` is not called for it) and a band's columns
+    are those of its masked pixels and their reach (:func:`_columns`), so the cost follows the
+    object's area, not the image's. Every window has one height; its widths are bucketed.
 
-    Returns ``(H, W, R', C)`` float32 gather kernels.
+    Returns ``(H, W, R', C)`` float32 gather kernels (``coeffs`` off ``mask``).
     """
     h = mask.shape[0]
     halo = basis.shape[1] // 2
     rows = band_rows + 2 * halo
+    mask = np.asarray(mask, bool)
     out = np.array(coeffs, np.float32, copy=True)
     for r0, r1, lo in _bands(h, band_rows, halo):
-        a, b = max(lo, 0), min(lo + rows, h)
-        wt, fr = light(a, b)
-        wt, fr = _window(np.asarray(wt), lo - a, rows, 1), _window(np.asarray(fr), lo - a, rows, 1)
-        m = _window(np.asarray(mask), lo, rows, 0)
-        n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
-        band = slice(halo, halo + band_rows)
-        sol = solve_rows(jnp.asarray(_window(coeffs, lo, rows, 0)[band]), n, q, jnp.asarray(m[band]), **damping)
-        out[r0:r1] = np.asarray(sol)[: r1 - r0]
+        cols = _columns(mask[r0:r1], halo)
+        if cols is not None:
+            a, b = max(lo, 0), min(lo + rows, h)
+            wt, fr = light(a, b)
+            wt = _window(np.asarray(wt)[:, :, cols], lo - a, rows, 1)
+            fr = _window(np.asarray(fr)[:, :, cols], lo - a, rows, 1)
+            m = _window(mask[:, cols], lo, rows, 0)
+            n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
+            band = slice(halo, halo + band_rows)
+            prior = _window(np.asarray(coeffs)[:, cols], lo, rows, 0)[band]
+            sol = solve_rows(jnp.asarray(prior), n, q, jnp.asarray(m[band]), **damping)
+            out[r0:r1, cols] = np.asarray(sol)[: r1 - r0]
         if progress is not None:
             progress(r1, h)
     return out
@@ -363,19 +388,26 @@ def relight_banded(
     progress: Callable[[int, int], None] | None = None,
 ) -> np.ndarray:
     """:func:`relight_rows` band by band (as :func:`refine_banded`: windows of ``K // 2`` more rows
-    on each side, one shape). Returns ``(P, H, W, C)`` float32."""
+    on each side, one height). Only the light of the mask is relit, so a band whose window holds no
+    masked pixel is zero and skipped, and a band's columns are those of its window's masked pixels
+    and the light's reach (:func:`_columns`). Returns ``(P, H, W, C)`` float32."""
     h, w = mask.shape
     halo = basis.shape[1] // 2
     win = band_rows + 2 * halo
+    mask = np.asarray(mask, bool)
+    corr_all = np.asarray(correspondence, np.float32)
     out = np.zeros((patterns.shape[0], h, w, patterns.shape[-1]), np.float32)
     for r0, r1, lo in _bands(h, band_rows, halo):
-        corr = _window(np.asarray(correspondence, np.float32), lo, win, 0)
-        ext = None if extent is None else jnp.asarray(_window(np.asarray(extent, np.float32), lo, win, 0) + 0.0)
-        part = relight_rows(
-            jnp.asarray(_window(rows, lo, win, 0)), basis, jnp.asarray(corr), jnp.asarray(_window(mask, lo, win, 0)),
-            patterns, ext, crop=halo,
-        )  # fmt: skip
-        out[:, r0:r1] = np.asarray(part)[:, : r1 - r0]
+        m = _window(mask, lo, win, 0)
+        cols = _columns(m, halo)
+        if cols is not None:
+            corr = _window(corr_all[:, cols], lo, win, 0)
+            ext = None if extent is None else jnp.asarray(_window(np.asarray(extent, np.float32)[:, cols], lo, win, 0))
+            part = relight_rows(
+                jnp.asarray(_window(np.asarray(rows)[:, cols], lo, win, 0)), basis, jnp.asarray(corr),
+                jnp.asarray(m[:, cols]), patterns, ext, crop=halo,
+            )  # fmt: skip
+            out[:, r0:r1, cols] = np.asarray(part)[:, : r1 - r0]
         if progress is not None:
             progress(r1, h)
     return out

@@ -137,6 +137,44 @@ def test_bands_equal_the_whole_view(scene):
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
 
 
+def test_bands_compute_only_the_masks_part_and_equal_the_whole_view(scene):
+    """refine_banded and relight_banded compute only the mask's part of a view: bands without a
+    masked pixel are skipped (their light frames are never read) and each band's columns are its
+    masked pixels' and their reach K // 2 (padded to a bucketed width). On a small object in a
+    wide view (empty rows above and below, empty columns on both sides) they still equal
+    refine_rows and relight_rows of the whole view: the prior off the mask, the light of the mask
+    everywhere it lands."""
+    rng = scene["rng"]
+    b = jnp.asarray(scene["basis"])
+    hh, ww = 40, 72  # the scene's 24 x 28 view in a larger image: its mask at rows 9-32, cols 30-57
+    m = np.zeros((hh, ww), bool)
+    m[9:33, 30:58] = scene["mask"]
+    wts = np.zeros((len(scene["weights"]), hh, ww, C), np.float32)
+    wts[:, 9:33, 30:58] = scene["weights"]
+    wts[:, m] += 0.05  # light at the mask's own pixels only, some off the scene's fringes
+    frames = rng.random((len(wts), hh, ww, C)).astype(np.float32)
+    a = (rng.random((hh, ww, R1, C)) * m[..., None, None]).astype(np.float32) + 0.01
+    whole = np.asarray(gather.refine_rows(jnp.asarray(a), b, jnp.asarray(wts), jnp.asarray(frames), jnp.asarray(m)))
+    read = []
+
+    def light(lo, hi):
+        read.append((lo, hi))
+        return wts[:, lo:hi], frames[:, lo:hi]
+
+    banded = gather.refine_banded(a, b, m, light, band_rows=4)
+    np.testing.assert_allclose(banded, whole, rtol=1e-3, atol=1e-4)
+    np.testing.assert_array_equal(banded[~m], a[~m])  # the prior off the mask
+    lit = sorted({int(r) // 4 for r in np.flatnonzero(m.any(axis=1))})  # the bands holding masked rows
+    assert read == [(4 * i - K // 2, 4 * i + 4 + K // 2) for i in lit] and len(lit) <= hh // 8  # of 10 bands
+    corr = np.full((hh, ww, 2), np.nan, np.float32)
+    corr[9:33, 30:58] = scene["corr"]
+    pats = jnp.asarray(scene["pats"][:2])
+    want = np.asarray(gather.relight_rows(jnp.asarray(whole), b, jnp.asarray(corr), jnp.asarray(m), pats))
+    got = gather.relight_banded(whole, b, corr, m, pats, band_rows=4)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+    assert np.abs(want).max() > 0.1 and not got[:, :4].any() and not got[:, 37:].any()  # no light lands there
+
+
 def test_solve_rows_from_two_threads_at_once_finishes():
     """Two threads solving large batches of pixels at once (the evaluation's views in threads)
     finish, with each thread's answer equal to the same solve alone. jaxlib's batched CPU

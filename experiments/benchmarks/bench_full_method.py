@@ -7,9 +7,11 @@ relighting 8 patterns, with the process's peak memory.
     python experiments/benchmarks/bench_full_method.py --frames hf   # the white + 6 HF frames
     python experiments/benchmarks/bench_full_method.py --platform gpu
     python experiments/benchmarks/bench_full_method.py --peer-only   # the image-wide solver alone
+    python experiments/benchmarks/bench_full_method.py --object 0.5  # an object on half the pixels
 
 The view: a 3000 x 3200 camera, a 1080 x 1920 projector, K = 64, a basis of rank 16 + mean, every
-pixel masked, the light frames the white and 54 PSP frames (9 periods x 3 steps x 2 directions,
+pixel masked (or an elliptical object on a share of them, ``--object``: the refinement and the
+relighting compute only the bands and columns the mask and its light reach), the light frames the white and 54 PSP frames (9 periods x 3 steps x 2 directions,
 periods 16-24 projector px) or the white and the six of the shortest period (``--frames hf``).
 (1) The dense Attention U-Net (features 16/32/64, untrained: the cost does not depend on the
 weights) predicts every pixel's coefficients in bands of rows. (2) The frames' patterns are
@@ -58,6 +60,12 @@ def main() -> None:
     ap.add_argument(
         "--band-rows", type=int, default=128, help="the refinement's and relighting's band (128: sssjax relight's)"
     )
+    ap.add_argument(
+        "--object",
+        type=float,
+        default=1.0,
+        help="the object's share of the view, an ellipse in its centre (default 1: every pixel masked)",
+    )
     ap.add_argument("--peer", action="store_true", help="also time the image-wide solver")
     ap.add_argument("--peer-only", action="store_true", help="time the image-wide solver alone")
     args = ap.parse_args()
@@ -89,7 +97,14 @@ def main() -> None:
     basis = jnp.asarray(np.stack([q.T.reshape(r1, k, k)] * 3, -1), jnp.float32)
     ys, xs = np.meshgrid(np.linspace(0, hp - 1, h), np.linspace(0, wp - 1, w), indexing="ij")
     corr = np.stack([xs, ys], -1).astype(np.float32)
+    if not 0.0 < args.object <= 1.0:
+        raise SystemExit(f"--object {args.object}: expected a share of the view in (0, 1]")
     mask = np.ones((h, w), bool)
+    if args.object < 1.0:  # an ellipse of that area, the view's aspect: pi s^2 / 4 = share
+        s = np.sqrt(4.0 * args.object / np.pi)
+        yy, xx = np.mgrid[0:h, 0:w]
+        mask = ((yy - h / 2) / (s * h / 2)) ** 2 + ((xx - w / 2) / (s * w / 2)) ** 2 < 1.0
+        print(f"object: an ellipse of {mask.mean():.1%} of the pixels", flush=True)
     light_pats = jnp.asarray(_psp_patterns(hp, wp, args.frames))
     rot = gather.pattern_span(light_pats)
     light_pats = jnp.einsum("ej,ehwc->jhwc", rot, light_pats)  # the rotated frames' patterns
@@ -140,7 +155,8 @@ def main() -> None:
     )
     total = sum(s for n, s, _ in stages)
     print(
-        f"\n{h}x{w} camera, {hp}x{wp} projector, K={k}, rank {r1 - 1}+mean, {p} patterns, light frames {args.frames} "
+        f"\n{h}x{w} camera ({mask.mean():.0%} of it masked), {hp}x{wp} projector, K={k}, rank {r1 - 1}+mean, "
+        f"{p} patterns, light frames {args.frames} "
         f"({light_pats.shape[0]} after the span), bands of {band} rows:\n"
         "| stage | seconds | peak RSS (GB) |\n|---|---|---|"
     )
