@@ -11,8 +11,9 @@ relighting 8 patterns, with the process's peak memory.
 
 The view: a 3000 x 3200 camera, a 1080 x 1920 projector, K = 64, a basis of rank 16 + mean, every
 pixel masked (or an elliptical object on a share of them, ``--object``: the refinement and the
-relighting compute only the bands and columns the mask and its light reach), the light frames the white and 54 PSP frames (9 periods x 3 steps x 2 directions,
-periods 16-24 projector px) or the white and the six of the shortest period (``--frames hf``).
+relighting compute only the bands and columns the mask and its light reach), the light frames
+the white and 54 PSP frames (9 periods x 3 steps x 2 directions, periods 16-24 projector px) or
+the white and the six of the shortest period (``--frames hf``).
 (1) The dense Attention U-Net (features 16/32/64, untrained: the cost does not depend on the
 weights) predicts every pixel's coefficients in bands of rows. (2) The frames' patterns are
 rotated onto their span (``gather.pattern_span``: 55 -> 37), then ``gather.refine_banded``
