@@ -1144,3 +1144,17 @@ def test_workers_flag_below_one_is_refused_naming_it(monkeypatch, capsys, tmp_pa
     code, err = cli(monkeypatch, capsys, verb, *first, "--out", str(tmp_path / "out"), "--workers", "0")
     assert code == 2 and "argument --workers: expected an integer >= 1, got 0" in err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("share", ["1.5", "0", "-0.2"])
+def test_full_method_benchmark_refuses_an_object_share_outside_zero_to_one(share) -> None:
+    """experiments/benchmarks/bench_full_method.py --object outside (0, 1] exits with argparse's
+    code 2 and an error naming --object and what it expects, before any work (no traceback, no
+    view built)."""
+    script = REPO / "experiments" / "benchmarks" / "bench_full_method.py"
+    res = subprocess.run(
+        [sys.executable, str(script), "--object", share], capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert f"--object {float(share)}: expected the object's share of the view, in (0, 1]" in res.stderr
+    assert "Traceback" not in res.stderr and "device:" not in res.stdout

@@ -70,6 +70,8 @@ def main() -> None:
     ap.add_argument("--peer", action="store_true", help="also time the image-wide solver")
     ap.add_argument("--peer-only", action="store_true", help="time the image-wide solver alone")
     args = ap.parse_args()
+    if not 0.0 < args.object <= 1.0:  # before any work
+        ap.error(f"--object {args.object}: expected the object's share of the view, in (0, 1]")
     if args.platform:
         os.environ["JAX_PLATFORMS"] = args.platform
     # One device: two host devices running two bands at once stalled on XLA CPU (docs/measurements.md).
@@ -98,8 +100,6 @@ def main() -> None:
     basis = jnp.asarray(np.stack([q.T.reshape(r1, k, k)] * 3, -1), jnp.float32)
     ys, xs = np.meshgrid(np.linspace(0, hp - 1, h), np.linspace(0, wp - 1, w), indexing="ij")
     corr = np.stack([xs, ys], -1).astype(np.float32)
-    if not 0.0 < args.object <= 1.0:
-        raise SystemExit(f"--object {args.object}: expected a share of the view in (0, 1]")
     mask = np.ones((h, w), bool)
     if args.object < 1.0:  # an ellipse of that area, the view's aspect: pi s^2 / 4 = share
         s = np.sqrt(4.0 * args.object / np.pi)
