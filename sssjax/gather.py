@@ -38,7 +38,7 @@ import numpy as np
 from jax import lax
 
 from sssjax.lowrank import _spectra, fft_size
-from sssjax.tiles import bucket_count
+from sssjax.tiles import bucket_count, grown_span
 from sssjax.splat import projector_light
 
 
@@ -51,8 +51,8 @@ def _feature_fn(basis: jax.Array, h: int, w: int, *, wrap_rows: bool = False):
 
     The inverse transform is ``irfft2`` in its two passes, the rows' inverse FFT first and the
     columns' real inverse on the kept rows only: the same features (to float rounding) at 2/3 of
-    the second pass's cost for a band's window of ``2 K`` rows and ``K`` rows of halo (a fifth
-    less time for the normal equations at the paper's scale, docs/measurements.md)."""
+    the second pass's cost for a band's window of ``2 K`` rows and ``K`` rows of halo
+    (docs/measurements.md has its timing)."""
     k = basis.shape[1]
     shape = (fft_size(h if wrap_rows else h + k), fft_size(w + k))
     spec = _spectra(basis, shape)  # (R', C, Hp, Wf)
@@ -310,14 +310,8 @@ def _columns(mask: np.ndarray, halo: int) -> slice | None:
     so a view's bands compile few shapes), kept inside the image; None where ``mask`` is empty (the
     band is skipped). Features and light reach ``K // 2`` px, so on these columns (the FFTs pad them
     by ``K``) every masked pixel's equations and light are exact."""
-    hit = np.flatnonzero(np.asarray(mask, bool).any(axis=0))
-    if not len(hit):
-        return None
     w = mask.shape[1]
-    lo, hi = max(int(hit[0]) - halo, 0), min(int(hit[-1]) + 1 + halo, w)
-    size = bucket_count(hi - lo, w)
-    lo = max(min(lo, w - size), 0)
-    return slice(lo, lo + size)
+    return grown_span(np.asarray(mask, bool).any(axis=0), halo, lambda n: bucket_count(n, w))
 
 
 def _window(x: np.ndarray, lo: int, rows: int, axis: int) -> np.ndarray:
@@ -396,13 +390,14 @@ def relight_banded(
     win = band_rows + 2 * halo
     mask = np.asarray(mask, bool)
     corr_all = np.asarray(correspondence, np.float32)
+    ext_all = None if extent is None else np.asarray(extent, np.float32)
     out = np.zeros((patterns.shape[0], h, w, patterns.shape[-1]), np.float32)
     for r0, r1, lo in _bands(h, band_rows, halo):
         m = _window(mask, lo, win, 0)
         cols = _columns(m, halo)
         if cols is not None:
             corr = _window(corr_all[:, cols], lo, win, 0)
-            ext = None if extent is None else jnp.asarray(_window(np.asarray(extent, np.float32)[:, cols], lo, win, 0))
+            ext = None if ext_all is None else jnp.asarray(_window(ext_all[:, cols], lo, win, 0))
             part = relight_rows(
                 jnp.asarray(_window(np.asarray(rows)[:, cols], lo, win, 0)), basis, jnp.asarray(corr),
                 jnp.asarray(m[:, cols]), patterns, ext, crop=halo,

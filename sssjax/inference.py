@@ -627,11 +627,9 @@ def support_box(mask: np.ndarray, *, margin: int = 0, multiple: int = 16) -> tup
     h, w = m.shape
     if not m.any():
         return slice(0, h), slice(0, w)
-    out = []
-    for axis, n in ((1, h), (0, w)):
-        hit = np.flatnonzero(m.any(axis=axis))
-        lo, hi = max(int(hit[0]) - margin, 0), min(int(hit[-1]) + 1 + margin, n)
-        size = min(-(-(hi - lo) // multiple) * multiple, n)
-        lo = max(min(lo, n - size), 0)
-        out.append(slice(lo, lo + size))
-    return out[0], out[1]
+
+    def round_up(n: int) -> int:
+        return -(-n // multiple) * multiple
+
+    rows, cols = (fp_extract.grown_span(m.any(axis=axis), margin, round_up) for axis in (1, 0))
+    return rows, cols

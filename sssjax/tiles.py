@@ -16,6 +16,8 @@ These are NumPy functions on host arrays (crop bookkeeping, not differentiated).
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 
@@ -28,6 +30,20 @@ def bucket_count(n: int, cap: int | None = None) -> int:
     step = max(1, (1 << (int(n).bit_length() - 1)) // 2)
     up = -(-int(n) // step) * step
     return up if cap is None else max(int(n), min(up, int(cap)))
+
+
+def grown_span(any_along: np.ndarray, margin: int, size: Callable[[int], int]) -> slice | None:
+    """The slice of an axis covering its True entries ``any_along`` ``(n,)`` grown by ``margin``
+    on each side, ``size(length)`` long (at most ``n``: how callers round it to few compiled
+    shapes) and moved to stay inside ``[0, n)``; None where nothing is True."""
+    hit = np.flatnonzero(np.asarray(any_along, bool))
+    if not len(hit):
+        return None
+    n = len(any_along)
+    lo, hi = max(int(hit[0]) - margin, 0), min(int(hit[-1]) + 1 + margin, n)
+    length = min(int(size(hi - lo)), n)
+    lo = max(min(lo, n - length), 0)
+    return slice(lo, lo + length)
 
 
 def crop_tiles(image: np.ndarray, centres: np.ndarray, k: int) -> np.ndarray:
