@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import functools
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import jax
@@ -314,6 +315,34 @@ def _columns(mask: np.ndarray, halo: int) -> slice | None:
     return grown_span(np.asarray(mask, bool).any(axis=0), halo, lambda n: bucket_count(n, w))
 
 
+def _each_band(h: int, band_rows: int, halo: int, work: Callable, workers: int, progress) -> None:
+    """``work(r0, r1, lo)`` for every band of :func:`_bands`, ``workers`` bands at a time on as many
+    threads (each band writes its own rows, so the order does not matter). XLA's CPU FFT runs on
+    the thread that calls it, so a second band in flight uses the second core where one band's
+    transforms cannot (docs/measurements.md, "The full method at the paper's scale"); each band in
+    flight holds its own light frames and normal equations. ``progress(rows done, H)`` after each
+    band, in the order they finish."""
+    if workers < 1:
+        raise ValueError(f"workers: expected at least 1 band at a time, got {workers}")
+    lock, done = threading.Lock(), [0]
+
+    def one(band):
+        work(*band)
+        if progress is not None:
+            with lock:
+                done[0] += band[1] - band[0]
+                progress(done[0], h)
+
+    bands = list(_bands(h, band_rows, halo))
+    if workers == 1:
+        for band in bands:
+            one(band)
+        return
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for _ in pool.map(one, bands):  # re-raises a band's error
+            pass
+
+
 def _window(x: np.ndarray, lo: int, rows: int, axis: int) -> np.ndarray:
     """Rows ``[lo, lo + rows)`` of ``x`` along ``axis``, zero where they leave the image."""
     n = x.shape[axis]
@@ -331,6 +360,7 @@ def refine_banded(
     light: Callable[[int, int], tuple[np.ndarray, np.ndarray]],
     *,
     band_rows: int = 128,
+    workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
     **damping,
 ) -> np.ndarray:
@@ -344,6 +374,8 @@ def refine_banded(
     a band without a masked pixel is skipped (``light`` is not called for it) and a band's columns
     are those of its masked pixels and their reach (:func:`_columns`), so the cost follows the
     object's area, not the image's. Every window has one height; its widths are bucketed.
+    ``workers`` bands are computed at a time, on as many threads (:func:`_each_band`; the result
+    does not depend on it).
 
     Returns ``(H, W, R', C)`` float32 gather kernels (``coeffs`` off ``mask``).
     """
@@ -352,21 +384,23 @@ def refine_banded(
     rows = band_rows + 2 * halo
     mask = np.asarray(mask, bool)
     out = np.array(coeffs, np.float32, copy=True)
-    for r0, r1, lo in _bands(h, band_rows, halo):
+
+    def one(r0, r1, lo):
         cols = _columns(mask[r0:r1], halo)
-        if cols is not None:
-            a, b = max(lo, 0), min(lo + rows, h)
-            wt, fr = light(a, b)
-            wt = _window(np.asarray(wt)[:, :, cols], lo - a, rows, 1)
-            fr = _window(np.asarray(fr)[:, :, cols], lo - a, rows, 1)
-            m = _window(mask[:, cols], lo, rows, 0)
-            n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
-            band = slice(halo, halo + band_rows)
-            prior = _window(np.asarray(coeffs)[:, cols], lo, rows, 0)[band]
-            sol = solve_rows(jnp.asarray(prior), n, q, jnp.asarray(m[band]), **damping)
-            out[r0:r1, cols] = np.asarray(sol)[: r1 - r0]
-        if progress is not None:
-            progress(r1, h)
+        if cols is None:
+            return
+        a, b = max(lo, 0), min(lo + rows, h)
+        wt, fr = light(a, b)
+        wt = _window(np.asarray(wt)[:, :, cols], lo - a, rows, 1)
+        fr = _window(np.asarray(fr)[:, :, cols], lo - a, rows, 1)
+        m = _window(mask[:, cols], lo, rows, 0)
+        n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
+        band = slice(halo, halo + band_rows)
+        prior = _window(np.asarray(coeffs)[:, cols], lo, rows, 0)[band]
+        sol = solve_rows(jnp.asarray(prior), n, q, jnp.asarray(m[band]), **damping)
+        out[r0:r1, cols] = np.asarray(sol)[: r1 - r0]
+
+    _each_band(h, band_rows, halo, one, workers, progress)
     return out
 
 
@@ -379,12 +413,14 @@ def relight_banded(
     *,
     band_rows: int = 128,
     extent: np.ndarray | None = None,
+    workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
 ) -> np.ndarray:
     """:func:`relight_rows` band by band (as :func:`refine_banded`: windows of ``K // 2`` more rows
     on each side, one height). Only the light of the mask is relit, so a band whose window holds no
     masked pixel is zero and skipped, and a band's columns are those of its window's masked pixels
-    and the light's reach (:func:`_columns`). Returns ``(P, H, W, C)`` float32."""
+    and the light's reach (:func:`_columns`); ``workers`` bands at a time (:func:`_each_band`).
+    Returns ``(P, H, W, C)`` float32."""
     h, w = mask.shape
     halo = basis.shape[1] // 2
     win = band_rows + 2 * halo
@@ -392,17 +428,19 @@ def relight_banded(
     corr_all = np.asarray(correspondence, np.float32)
     ext_all = None if extent is None else np.asarray(extent, np.float32)
     out = np.zeros((patterns.shape[0], h, w, patterns.shape[-1]), np.float32)
-    for r0, r1, lo in _bands(h, band_rows, halo):
+
+    def one(r0, r1, lo):
         m = _window(mask, lo, win, 0)
         cols = _columns(m, halo)
-        if cols is not None:
-            corr = _window(corr_all[:, cols], lo, win, 0)
-            ext = None if ext_all is None else jnp.asarray(_window(ext_all[:, cols], lo, win, 0))
-            part = relight_rows(
-                jnp.asarray(_window(np.asarray(rows)[:, cols], lo, win, 0)), basis, jnp.asarray(corr),
-                jnp.asarray(m[:, cols]), patterns, ext, crop=halo,
-            )  # fmt: skip
-            out[:, r0:r1, cols] = np.asarray(part)[:, : r1 - r0]
-        if progress is not None:
-            progress(r1, h)
+        if cols is None:
+            return
+        corr = _window(corr_all[:, cols], lo, win, 0)
+        ext = None if ext_all is None else jnp.asarray(_window(ext_all[:, cols], lo, win, 0))
+        part = relight_rows(
+            jnp.asarray(_window(np.asarray(rows)[:, cols], lo, win, 0)), basis, jnp.asarray(corr),
+            jnp.asarray(m[:, cols]), patterns, ext, crop=halo,
+        )  # fmt: skip
+        out[:, r0:r1, cols] = np.asarray(part)[:, : r1 - r0]
+
+    _each_band(h, band_rows, halo, one, workers, progress)
     return out

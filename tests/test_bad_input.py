@@ -1158,3 +1158,16 @@ def test_full_method_benchmark_refuses_an_object_share_outside_zero_to_one(share
     assert res.returncode == 2, res.stderr[-2000:]
     assert f"--object {float(share)}: expected the object's share of the view, in (0, 1]" in res.stderr
     assert "Traceback" not in res.stderr and "device:" not in res.stdout
+
+
+@pytest.mark.parametrize("workers", ["0", "-1"])
+def test_full_method_benchmark_refuses_fewer_than_one_worker(workers) -> None:
+    """experiments/benchmarks/bench_full_method.py --workers below 1 exits with argparse's code 2
+    and an error naming --workers and what it expects, before any work."""
+    script = REPO / "experiments" / "benchmarks" / "bench_full_method.py"
+    res = subprocess.run(
+        [sys.executable, str(script), "--workers", workers], capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert f"--workers {workers}: expected the bands computed at a time, at least 1" in res.stderr
+    assert "Traceback" not in res.stderr and "device:" not in res.stdout

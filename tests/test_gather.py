@@ -165,7 +165,8 @@ def test_bands_compute_only_the_masks_part_and_equal_the_whole_view(scene):
     np.testing.assert_allclose(banded, whole, rtol=1e-3, atol=1e-4)
     np.testing.assert_array_equal(banded[~m], a[~m])  # the prior off the mask
     lit = sorted({int(r) // 4 for r in np.flatnonzero(m.any(axis=1))})  # the bands holding masked rows
-    assert read == [(4 * i - K // 2, 4 * i + 4 + K // 2) for i in lit] and len(lit) <= hh // 8  # of 10 bands
+    want_read = [(4 * i - K // 2, 4 * i + 4 + K // 2) for i in lit]  # two bands at a time: any order
+    assert sorted(read) == want_read and len(read) == len(lit) <= hh // 8  # of 10 bands
     corr = np.full((hh, ww, 2), np.nan, np.float32)
     corr[9:33, 30:58] = scene["corr"]
     pats = jnp.asarray(scene["pats"][:2])
@@ -173,6 +174,30 @@ def test_bands_compute_only_the_masks_part_and_equal_the_whole_view(scene):
     got = gather.relight_banded(whole, b, corr, m, pats, band_rows=4)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
     assert np.abs(want).max() > 0.1 and not got[:, :4].any() and not got[:, 37:].any()  # no light lands there
+
+
+def test_bands_in_flight_at_once_give_the_same_view_as_one_at_a_time(scene):
+    """refine_banded and relight_banded with several bands at a time on threads (``workers``)
+    give bit for bit the view of one band at a time, every band written once, and their progress
+    counts every row once, up to ``(H, H)``. ``workers`` below 1 is refused, naming it."""
+    rng = scene["rng"]
+    b, m = jnp.asarray(scene["basis"]), scene["mask"]
+    frames = rng.random((len(scene["weights"]), H, W, C)).astype(np.float32)
+    a = (rng.random((H, W, R1, C)) * m[..., None, None]).astype(np.float32)
+
+    def light(lo, hi):
+        return scene["weights"][:, lo:hi], frames[:, lo:hi]
+
+    one = gather.refine_banded(a, b, m, light, band_rows=5, workers=1)
+    done = []
+    three = gather.refine_banded(a, b, m, light, band_rows=5, workers=3, progress=lambda i, n: done.append((i, n)))
+    np.testing.assert_array_equal(three, one)
+    assert [i for i, _ in done] == sorted(i for i, _ in done) and done[-1] == (H, H) and len(done) == -(-H // 5)
+    pats = jnp.asarray(scene["pats"][:2])
+    want = gather.relight_banded(one, b, scene["corr"], m, pats, band_rows=5, workers=1)
+    np.testing.assert_array_equal(gather.relight_banded(one, b, scene["corr"], m, pats, band_rows=5, workers=3), want)
+    with pytest.raises(ValueError, match="workers"):
+        gather.refine_banded(a, b, m, light, band_rows=5, workers=0)
 
 
 def test_solve_rows_from_two_threads_at_once_finishes():

@@ -67,14 +67,19 @@ def main() -> None:
         default=1.0,
         help="the object's share of the view, an ellipse in its centre (default 1: every pixel masked)",
     )
+    ap.add_argument(
+        "--workers", type=int, default=2, help="bands at a time, on as many threads (gather.refine_banded's default 2)"
+    )
     ap.add_argument("--peer", action="store_true", help="also time the image-wide solver")
     ap.add_argument("--peer-only", action="store_true", help="time the image-wide solver alone")
     args = ap.parse_args()
     if not 0.0 < args.object <= 1.0:  # before any work
         ap.error(f"--object {args.object}: expected the object's share of the view, in (0, 1]")
+    if args.workers < 1:
+        ap.error(f"--workers {args.workers}: expected the bands computed at a time, at least 1")
     if args.platform:
         os.environ["JAX_PLATFORMS"] = args.platform
-    # One device: two host devices running two bands at once stalled on XLA CPU (docs/measurements.md).
+    # One device; the bands run `--workers` at a time in threads on it (docs/measurements.md).
     configure_host_devices(count=1)
     import jax
     import jax.numpy as jnp
@@ -147,18 +152,22 @@ def main() -> None:
     del coeffs
     rows = timed(
         f"refine: gains + shapes per pixel ({light_pats.shape[0]} rotated frames of {args.frames})",
-        lambda: gather.refine_banded(state.pop("coeffs"), basis, mask, light, band_rows=band, progress=progress),
+        lambda: gather.refine_banded(
+            state.pop("coeffs"), basis, mask, light, band_rows=band, workers=args.workers, progress=progress
+        ),
     )
     gather.relight_banded(rows[:band], basis, corr[:band], mask[:band], test_pats, band_rows=band)  # compile
     timed(
         f"relight {p} patterns",
-        lambda: gather.relight_banded(rows, basis, corr, mask, test_pats, band_rows=band, progress=progress),
+        lambda: gather.relight_banded(
+            rows, basis, corr, mask, test_pats, band_rows=band, workers=args.workers, progress=progress
+        ),
     )
     total = sum(s for n, s, _ in stages)
     print(
         f"\n{h}x{w} camera ({mask.mean():.0%} of it masked), {hp}x{wp} projector, K={k}, rank {r1 - 1}+mean, "
         f"{p} patterns, light frames {args.frames} "
-        f"({light_pats.shape[0]} after the span), bands of {band} rows:\n"
+        f"({light_pats.shape[0]} after the span), bands of {band} rows, {args.workers} at a time:\n"
         "| stage | seconds | peak RSS (GB) |\n|---|---|---|"
     )
     for n, s, m in stages:
