@@ -344,13 +344,21 @@ def _each_band(h: int, band_rows: int, halo: int, work: Callable, workers: int, 
 
 
 def _window(x: np.ndarray, lo: int, rows: int, axis: int) -> np.ndarray:
-    """Rows ``[lo, lo + rows)`` of ``x`` along ``axis``, zero where they leave the image."""
+    """Rows ``[lo, lo + rows)`` of ``x`` along ``axis``, zero where they leave the image (a view
+    of ``x`` where they do not; else one copy)."""
     n = x.shape[axis]
     a, b = max(lo, 0), min(lo + rows, n)
-    part = np.take(x, np.arange(a, b), axis=axis)
-    pad = [(0, 0)] * x.ndim
-    pad[axis] = (a - lo, lo + rows - b)
-    return np.pad(part, pad)
+    src = [slice(None)] * x.ndim
+    src[axis] = slice(a, b)
+    if a == lo and b == lo + rows:
+        return x[tuple(src)]
+    shape = list(x.shape)
+    shape[axis] = rows
+    out = np.zeros(shape, x.dtype)
+    dst = [slice(None)] * x.ndim
+    dst[axis] = slice(a - lo, b - lo)
+    out[tuple(dst)] = x[tuple(src)]
+    return out
 
 
 def refine_banded(
@@ -361,6 +369,7 @@ def refine_banded(
     *,
     band_rows: int = 128,
     workers: int = 2,
+    inplace: bool = False,
     progress: Callable[[int, int], None] | None = None,
     **damping,
 ) -> np.ndarray:
@@ -375,7 +384,8 @@ def refine_banded(
     are those of its masked pixels and their reach (:func:`_columns`), so the cost follows the
     object's area, not the image's. Every window has one height; its widths are bucketed.
     ``workers`` bands are computed at a time, on as many threads (:func:`_each_band`; the result
-    does not depend on it).
+    does not depend on it). ``inplace``: the kernels are written into ``coeffs`` itself (a
+    writable float32 array the caller gives up: at the paper's scale, 2 GB less than a copy).
 
     Returns ``(H, W, R', C)`` float32 gather kernels (``coeffs`` off ``mask``).
     """
@@ -383,7 +393,15 @@ def refine_banded(
     halo = basis.shape[1] // 2
     rows = band_rows + 2 * halo
     mask = np.asarray(mask, bool)
-    out = np.array(coeffs, np.float32, copy=True)
+    if inplace:
+        if not (isinstance(coeffs, np.ndarray) and coeffs.dtype == np.float32 and coeffs.flags.writeable):
+            raise ValueError(
+                f"coeffs: inplace=True needs a writable float32 numpy array, got {type(coeffs).__name__} "
+                f"of {getattr(coeffs, 'dtype', '?')}"
+            )
+        out = coeffs
+    else:
+        out = np.array(coeffs, np.float32, copy=True)
 
     def one(r0, r1, lo):
         cols = _columns(mask[r0:r1], halo)
@@ -395,8 +413,9 @@ def refine_banded(
         fr = _window(np.asarray(fr)[:, :, cols], lo - a, rows, 1)
         m = _window(mask[:, cols], lo, rows, 0)
         n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
+        del wt, fr  # the host's light frames, while this band waits for the solve
         band = slice(halo, halo + band_rows)
-        prior = _window(np.asarray(coeffs)[:, cols], lo, rows, 0)[band]
+        prior = np.array(_window(out[:, cols], r0, band_rows, 0))  # the band's own rows only (threads)
         sol = solve_rows(jnp.asarray(prior), n, q, jnp.asarray(m[band]), **damping)
         out[r0:r1, cols] = np.asarray(sol)[: r1 - r0]
 

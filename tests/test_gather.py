@@ -179,7 +179,9 @@ def test_bands_compute_only_the_masks_part_and_equal_the_whole_view(scene):
 def test_bands_in_flight_at_once_give_the_same_view_as_one_at_a_time(scene):
     """refine_banded and relight_banded with several bands at a time on threads (``workers``)
     give bit for bit the view of one band at a time, every band written once, and their progress
-    counts every row once, up to ``(H, H)``. ``workers`` below 1 is refused, naming it."""
+    counts every row once, up to ``(H, H)``; with ``inplace`` the same view is written into the
+    caller's array. ``workers`` below 1, and ``inplace`` on an array that cannot be written, are
+    refused, naming the argument."""
     rng = scene["rng"]
     b, m = jnp.asarray(scene["basis"]), scene["mask"]
     frames = rng.random((len(scene["weights"]), H, W, C)).astype(np.float32)
@@ -198,6 +200,11 @@ def test_bands_in_flight_at_once_give_the_same_view_as_one_at_a_time(scene):
     np.testing.assert_array_equal(gather.relight_banded(one, b, scene["corr"], m, pats, band_rows=5, workers=3), want)
     with pytest.raises(ValueError, match="workers"):
         gather.refine_banded(a, b, m, light, band_rows=5, workers=0)
+    own = a.copy()
+    assert gather.refine_banded(own, b, m, light, band_rows=5, workers=3, inplace=True) is own
+    np.testing.assert_array_equal(own, one)  # written into the caller's array, the same view
+    with pytest.raises(ValueError, match="coeffs: inplace=True needs a writable float32 numpy array"):
+        gather.refine_banded(jnp.asarray(a), b, m, light, band_rows=5, inplace=True)
 
 
 def test_solve_rows_from_two_threads_at_once_finishes():

@@ -144,7 +144,7 @@ def main() -> None:
     del planar
     coeffs = timed(
         "coefficient map to (H, W, R', C)",
-        lambda: np.ascontiguousarray(np.transpose(state.pop("planar"), (2, 3, 0, 1))),
+        lambda: np.array(jnp.transpose(state.pop("planar"), (2, 3, 0, 1))),  # writable: refined in place
     )
     band = args.band_rows
     gather.refine_banded(coeffs[:band], basis, mask[:band], light, band_rows=band)  # compile
@@ -153,7 +153,14 @@ def main() -> None:
     rows = timed(
         f"refine: gains + shapes per pixel ({light_pats.shape[0]} rotated frames of {args.frames})",
         lambda: gather.refine_banded(
-            state.pop("coeffs"), basis, mask, light, band_rows=band, workers=args.workers, progress=progress
+            state.pop("coeffs"),
+            basis,
+            mask,
+            light,
+            band_rows=band,
+            workers=args.workers,
+            inplace=True,
+            progress=progress,
         ),
     )
     gather.relight_banded(rows[:band], basis, corr[:band], mask[:band], test_pats, band_rows=band)  # compile
