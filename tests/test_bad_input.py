@@ -1171,3 +1171,16 @@ def test_full_method_benchmark_refuses_fewer_than_one_worker(workers) -> None:
     assert res.returncode == 2, res.stderr[-2000:]
     assert f"--workers {workers}: expected the bands computed at a time, at least 1" in res.stderr
     assert "Traceback" not in res.stderr and "device:" not in res.stdout
+
+
+@pytest.mark.parametrize("periods", ["0", "10"])
+def test_full_method_benchmark_refuses_periods_outside_one_to_nine(periods) -> None:
+    """experiments/benchmarks/bench_full_method.py --periods outside 1..9 exits with argparse's code
+    2 and an error naming --periods and what it expects, before any work."""
+    script = REPO / "experiments" / "benchmarks" / "bench_full_method.py"
+    res = subprocess.run(
+        [sys.executable, str(script), "--periods", periods], capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert f"--periods {periods}: expected how many of the 9 PSP periods to fit, 1 to 9" in res.stderr
+    assert "Traceback" not in res.stderr and "device:" not in res.stdout

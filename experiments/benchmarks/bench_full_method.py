@@ -5,6 +5,7 @@ relighting 8 patterns, with the process's peak memory.
     python experiments/benchmarks/bench_full_method.py               # 3000 x 3200, K = 64, 55 frames
     python experiments/benchmarks/bench_full_method.py --quick       # 512 x 512, K = 32
     python experiments/benchmarks/bench_full_method.py --frames hf   # the white + 6 HF frames
+    python experiments/benchmarks/bench_full_method.py --periods 5   # the white + the 5 shortest periods
     python experiments/benchmarks/bench_full_method.py --platform gpu
     python experiments/benchmarks/bench_full_method.py --peer-only   # the image-wide solver alone
     python experiments/benchmarks/bench_full_method.py --object 0.5  # an object on half the pixels
@@ -41,11 +42,13 @@ def _peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def _psp_patterns(hp: int, wp: int, frames: str):
+def _psp_patterns(hp: int, wp: int, periods: int):
+    """The white frame and the 3-step PSP frames of the ``periods`` shortest of the 9 periods
+    (16-24 projector px) in both directions, ``(1 + 6 periods, hp, wp, 3)``."""
     import numpy as np
 
     py, px = np.mgrid[0:hp, 0:wp].astype(np.float32)
-    periods = [16.0] if frames == "hf" else [16.0 + i for i in range(9)]
+    periods = [16.0 + i for i in range(periods)]
     pats = [np.ones((hp, wp), np.float32)]
     for p in periods:
         for coord in (px, py):
@@ -58,6 +61,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="512 x 512, K = 32")
     ap.add_argument("--platform", default=None, help="cpu or gpu (default: JAX's default backend)")
     ap.add_argument("--frames", default="psp", choices=("psp", "hf"), help="psp: 55 light frames; hf: 7")
+    ap.add_argument(
+        "--periods", type=int, default=None, help="the PSP frames of the N shortest of the 9 periods (psp: 9, hf: 1)"
+    )
     ap.add_argument(
         "--band-rows", type=int, default=128, help="the refinement's and relighting's band (128: sssjax relight's)"
     )
@@ -75,6 +81,9 @@ def main() -> None:
     args = ap.parse_args()
     if not 0.0 < args.object <= 1.0:  # before any work
         ap.error(f"--object {args.object}: expected the object's share of the view, in (0, 1]")
+    if args.periods is not None and not 1 <= args.periods <= 9:
+        ap.error(f"--periods {args.periods}: expected how many of the 9 PSP periods to fit, 1 to 9")
+    periods = args.periods or (1 if args.frames == "hf" else 9)
     if args.workers < 1:
         ap.error(f"--workers {args.workers}: expected the bands computed at a time, at least 1")
     if args.platform:
@@ -111,7 +120,7 @@ def main() -> None:
         yy, xx = np.mgrid[0:h, 0:w]
         mask = ((yy - h / 2) / (s * h / 2)) ** 2 + ((xx - w / 2) / (s * w / 2)) ** 2 < 1.0
         print(f"object: an ellipse of {mask.mean():.1%} of the pixels", flush=True)
-    light_pats = jnp.asarray(_psp_patterns(hp, wp, args.frames))
+    light_pats = jnp.asarray(_psp_patterns(hp, wp, periods))
     rot = gather.pattern_span(light_pats)
     light_pats = jnp.einsum("ej,ehwc->jhwc", rot, light_pats)  # the rotated frames' patterns
     test_pats = jax.random.uniform(key, (p, hp, wp, 3), jnp.float32)
@@ -123,7 +132,7 @@ def main() -> None:
 
     stages: list[tuple[str, float, float]] = []
     if args.peer_only:
-        _peer(args.frames, basis, light_pats, corr, mask, args.band_rows, 0.0)
+        _peer(1 + 6 * periods, basis, light_pats, corr, mask, args.band_rows, 0.0)
         return
     t_start = [time.perf_counter()]
 
@@ -151,7 +160,7 @@ def main() -> None:
     state["coeffs"] = coeffs
     del coeffs
     rows = timed(
-        f"refine: gains + shapes per pixel ({light_pats.shape[0]} rotated frames of {args.frames})",
+        f"refine: gains + shapes per pixel ({light_pats.shape[0]} rotated frames of {1 + 6 * periods})",
         lambda: gather.refine_banded(
             state.pop("coeffs"),
             basis,
@@ -173,7 +182,7 @@ def main() -> None:
     total = sum(s for n, s, _ in stages)
     print(
         f"\n{h}x{w} camera ({mask.mean():.0%} of it masked), {hp}x{wp} projector, K={k}, rank {r1 - 1}+mean, "
-        f"{p} patterns, light frames {args.frames} "
+        f"{p} patterns, light frames: the white + {periods} PSP periods, {1 + 6 * periods} "
         f"({light_pats.shape[0]} after the span), bands of {band} rows, {args.workers} at a time:\n"
         "| stage | seconds | peak RSS (GB) |\n|---|---|---|"
     )
@@ -181,11 +190,11 @@ def main() -> None:
         print(f"| {n} | {s:.1f} | {m:.1f} |")
     print(f"| **full method** | **{total:.1f}** | {_peak_rss_gb():.1f} |")
     if args.peer:
-        _peer(args.frames, basis, light_pats, corr, mask, band, total)
+        _peer(1 + 6 * periods, basis, light_pats, corr, mask, band, total)
     sys.stdout.flush()
 
 
-def _peer(frame_set: str, basis, light_pats, corr, mask, band: int, total: float) -> None:
+def _peer(frames: int, basis, light_pats, corr, mask, band: int, total: float) -> None:
     """The image-wide solver's cost at the same scale: its shape refinement at 1 and 3 PCG
     iterations (compiled ahead, timed once each) on a band of ``band`` rows, scaled to the view
     (linear in pixels), so one iteration and the setup follow, then 15 iterations and the gains'
@@ -199,7 +208,6 @@ def _peer(frame_set: str, basis, light_pats, corr, mask, band: int, total: float
     rows = band
     (h, w), r1 = mask.shape, basis.shape[0]
     e = int(light_pats.shape[0])
-    frames = 55 if frame_set == "psp" else 7
     wt = projector_light(light_pats[:1], jnp.asarray(corr[:rows]))[0]
     weights = jnp.broadcast_to(wt, (frames,) + wt.shape)
     coeffs = jnp.ones((rows, w, r1, 3), jnp.float32)
