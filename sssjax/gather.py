@@ -239,7 +239,35 @@ def _solve_rows(
     shape_damping: float,
     shapes: bool,
 ) -> jax.Array:
-    """:func:`solve_rows`' computation (jitted)."""
+    """:func:`solve_rows`' computation (jitted), one row of pixels at a time (``lax.map``): a row's
+    unpacked matrices stay in cache, and the whole band's would be a second copy of its normal
+    equations (a 128-row band at the paper's width: 3.2 s against 5.1 s, docs/measurements.md)."""
+
+    def row(y):
+        def one(x):
+            return lax.dynamic_slice_in_dim(x, y, 1, axis=2)
+
+        return _solve_block(
+            lax.dynamic_slice_in_dim(coeffs, y, 1, axis=0), one(normal), one(rhs),
+            lax.dynamic_slice_in_dim(mask, y, 1, axis=0), gain_damping=gain_damping,
+            shape_damping=shape_damping, shapes=shapes,
+        )[0]  # fmt: skip
+
+    return lax.map(row, jnp.arange(coeffs.shape[0]))
+
+
+def _solve_block(
+    coeffs: jax.Array,
+    normal: jax.Array,
+    rhs: jax.Array,
+    mask: jax.Array,
+    *,
+    gain_damping: float,
+    shape_damping: float,
+    shapes: bool,
+) -> jax.Array:
+    """:func:`solve_rows` on a block of rows: ``coeffs (h, W, R', C)``, ``normal``
+    ``(C, R'(R'+1)/2, h, W)``, ``rhs (C, R', h, W)``, ``mask (h, W)``."""
     tiny = jnp.finfo(normal.dtype).tiny
     r1 = coeffs.shape[2]
     mat = _unpack(normal, r1)  # (H, W, C, R', R')

@@ -212,7 +212,8 @@ def test_solve_rows_from_two_threads_at_once_finishes():
     finish, with each thread's answer equal to the same solve alone. jaxlib's batched CPU
     Cholesky deadlocks when two calls of more than a few thousand systems run at once, so
     :func:`sssjax.gather.solve_rows` runs one call at a time; without that this child process
-    hangs and is killed."""
+    hangs and is killed (checked: its rows of 6144 systems hang without the lock, and rows of 288
+    would not)."""
     import subprocess
     import sys
 
@@ -221,7 +222,7 @@ import threading
 import jax.numpy as jnp, numpy as np
 from sssjax import gather
 rng = np.random.default_rng(0)
-h, w, r1, c = 64, 96, 6, 3
+h, w, r1, c = 2, 2048, 6, 3  # a row of 6144 systems: solve_rows solves a row at a time
 npair = r1 * (r1 + 1) // 2
 a = rng.standard_normal((h, w, r1, c)).astype(np.float32)
 f = rng.standard_normal((c, r1, 8, h, w)).astype(np.float32)
