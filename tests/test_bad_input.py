@@ -1160,16 +1160,23 @@ def test_full_method_benchmark_refuses_an_object_share_outside_zero_to_one(share
     assert "Traceback" not in res.stderr and "device:" not in res.stdout
 
 
-@pytest.mark.parametrize("workers", ["0", "-1"])
-def test_full_method_benchmark_refuses_fewer_than_one_worker(workers) -> None:
-    """experiments/benchmarks/bench_full_method.py --workers below 1 exits with argparse's code 2
-    and an error naming --workers and what it expects, before any work."""
+@pytest.mark.parametrize(
+    "flag, value, expected",
+    [
+        ("--workers", "0", "expected the bands computed at a time, at least 1"),
+        ("--workers", "-1", "expected the bands computed at a time, at least 1"),
+        ("--rows", "0", "expected the camera's rows, at least 1"),
+    ],
+)
+def test_full_method_benchmark_refuses_fewer_than_one_worker_or_row(flag, value, expected) -> None:
+    """experiments/benchmarks/bench_full_method.py --workers or --rows below 1 exits with
+    argparse's code 2 and an error naming the flag and what it expects, before any work."""
     script = REPO / "experiments" / "benchmarks" / "bench_full_method.py"
     res = subprocess.run(
-        [sys.executable, str(script), "--workers", workers], capture_output=True, text=True, timeout=CHILD_TIMEOUT
+        [sys.executable, str(script), flag, value], capture_output=True, text=True, timeout=CHILD_TIMEOUT
     )
     assert res.returncode == 2, res.stderr[-2000:]
-    assert f"--workers {workers}: expected the bands computed at a time, at least 1" in res.stderr
+    assert f"{flag} {value}: {expected}" in res.stderr
     assert "Traceback" not in res.stderr and "device:" not in res.stdout
 
 

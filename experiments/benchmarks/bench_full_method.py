@@ -76,6 +76,7 @@ def main() -> None:
     ap.add_argument(
         "--workers", type=int, default=2, help="bands at a time, on as many threads (gather.refine_banded's default 2)"
     )
+    ap.add_argument("--rows", type=int, default=None, help="the camera's rows (default 3000; a part of the view)")
     ap.add_argument("--peer", action="store_true", help="also time the image-wide solver")
     ap.add_argument("--peer-only", action="store_true", help="time the image-wide solver alone")
     args = ap.parse_args()
@@ -84,6 +85,8 @@ def main() -> None:
     if args.periods is not None and not 1 <= args.periods <= 9:
         ap.error(f"--periods {args.periods}: expected how many of the 9 PSP periods to fit, 1 to 9")
     periods = args.periods or (1 if args.frames == "hf" else 9)
+    if args.rows is not None and args.rows < 1:
+        ap.error(f"--rows {args.rows}: expected the camera's rows, at least 1")
     if args.workers < 1:
         ap.error(f"--workers {args.workers}: expected the bands computed at a time, at least 1")
     if args.platform:
@@ -102,6 +105,7 @@ def main() -> None:
     dev = jax.devices()[0]
     print(f"device: {dev.platform} ({dev.device_kind}) x {len(jax.devices())}; jax {jax.__version__}", flush=True)
     h, w, hp, wp, k, r1, p = (512, 512, 256, 256, 32, 17, 8) if args.quick else (3000, 3200, 1080, 1920, 64, 17, 8)
+    h = args.rows or h
     key = jax.random.key(0)
     spec = {"name": "dense_attention_unet", "features": (16, 32, 64), "norm": "layer", "parameterisation": "raw"}
     model, _ = build_model(spec, basis_size=r1)
