@@ -181,7 +181,7 @@ def test_bands_in_flight_at_once_give_the_same_view_as_one_at_a_time(scene):
     give bit for bit the view of one band at a time, every band written once, and their progress
     counts every row once, up to ``(H, H)``; with ``inplace`` the same view is written into the
     caller's array. ``workers`` below 1, and ``inplace`` on an array that cannot be written, are
-    refused, naming the argument."""
+    refused, naming the argument; a band's error (its light frames unreadable) reaches the caller."""
     rng = scene["rng"]
     b, m = jnp.asarray(scene["basis"]), scene["mask"]
     frames = rng.random((len(scene["weights"]), H, W, C)).astype(np.float32)
@@ -205,6 +205,14 @@ def test_bands_in_flight_at_once_give_the_same_view_as_one_at_a_time(scene):
     np.testing.assert_array_equal(own, one)  # written into the caller's array, the same view
     with pytest.raises(ValueError, match="coeffs: inplace=True needs a writable float32 numpy array"):
         gather.refine_banded(jnp.asarray(a), b, m, light, band_rows=5, inplace=True)
+
+    def broken(lo, hi):
+        if lo > 0:
+            raise OSError(f"frames of rows {lo}-{hi}: unreadable")
+        return light(lo, hi)
+
+    with pytest.raises(OSError, match="unreadable"):  # a band's error reaches the caller, no hang
+        gather.refine_banded(a, b, m, broken, band_rows=5, workers=3)
 
 
 def test_solve_rows_from_two_threads_at_once_finishes():
