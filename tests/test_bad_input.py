@@ -1146,48 +1146,27 @@ def test_workers_flag_below_one_is_refused_naming_it(monkeypatch, capsys, tmp_pa
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("share", ["1.5", "0", "-0.2"])
-def test_full_method_benchmark_refuses_an_object_share_outside_zero_to_one(share) -> None:
-    """experiments/benchmarks/bench_full_method.py --object outside (0, 1] exits with argparse's
-    code 2 and an error naming --object and what it expects, before any work (no traceback, no
-    view built)."""
-    script = REPO / "experiments" / "benchmarks" / "bench_full_method.py"
-    res = subprocess.run(
-        [sys.executable, str(script), "--object", share], capture_output=True, text=True, timeout=CHILD_TIMEOUT
-    )
-    assert res.returncode == 2, res.stderr[-2000:]
-    assert f"--object {float(share)}: expected the object's share of the view, in (0, 1]" in res.stderr
-    assert "Traceback" not in res.stderr and "device:" not in res.stdout
-
-
 @pytest.mark.parametrize(
     "flag, value, expected",
     [
-        ("--workers", "0", "expected the bands computed at a time, at least 1"),
-        ("--workers", "-1", "expected the bands computed at a time, at least 1"),
-        ("--rows", "0", "expected the camera's rows, at least 1"),
+        ("--object", "1.5", "--object 1.5: expected the object's share of the view, in (0, 1]"),
+        ("--object", "0", "--object 0.0: expected the object's share of the view, in (0, 1]"),
+        ("--object", "-0.2", "--object -0.2: expected the object's share of the view, in (0, 1]"),
+        ("--workers", "0", "--workers 0: expected the bands computed at a time, at least 1"),
+        ("--workers", "-1", "--workers -1: expected the bands computed at a time, at least 1"),
+        ("--rows", "0", "--rows 0: expected the camera's rows, at least 1"),
+        ("--periods", "0", "--periods 0: expected how many of the 9 PSP periods to fit, 1 to 9"),
+        ("--periods", "10", "--periods 10: expected how many of the 9 PSP periods to fit, 1 to 9"),
     ],
 )
-def test_full_method_benchmark_refuses_fewer_than_one_worker_or_row(flag, value, expected) -> None:
-    """experiments/benchmarks/bench_full_method.py --workers or --rows below 1 exits with
-    argparse's code 2 and an error naming the flag and what it expects, before any work."""
+def test_full_method_benchmark_refuses_a_bad_flag_before_any_work(flag, value, expected) -> None:
+    """experiments/benchmarks/bench_full_method.py with --object outside (0, 1], --workers or
+    --rows below 1, or --periods outside 1..9 exits with argparse's code 2 and an error naming the
+    flag and what it expects, before any work (no traceback, no view built)."""
     script = REPO / "experiments" / "benchmarks" / "bench_full_method.py"
     res = subprocess.run(
         [sys.executable, str(script), flag, value], capture_output=True, text=True, timeout=CHILD_TIMEOUT
     )
     assert res.returncode == 2, res.stderr[-2000:]
-    assert f"{flag} {value}: {expected}" in res.stderr
-    assert "Traceback" not in res.stderr and "device:" not in res.stdout
-
-
-@pytest.mark.parametrize("periods", ["0", "10"])
-def test_full_method_benchmark_refuses_periods_outside_one_to_nine(periods) -> None:
-    """experiments/benchmarks/bench_full_method.py --periods outside 1..9 exits with argparse's code
-    2 and an error naming --periods and what it expects, before any work."""
-    script = REPO / "experiments" / "benchmarks" / "bench_full_method.py"
-    res = subprocess.run(
-        [sys.executable, str(script), "--periods", periods], capture_output=True, text=True, timeout=CHILD_TIMEOUT
-    )
-    assert res.returncode == 2, res.stderr[-2000:]
-    assert f"--periods {periods}: expected how many of the 9 PSP periods to fit, 1 to 9" in res.stderr
+    assert expected in res.stderr
     assert "Traceback" not in res.stderr and "device:" not in res.stdout
