@@ -472,6 +472,7 @@ def relight_banded(
     halo = basis.shape[1] // 2
     win = band_rows + 2 * halo
     mask = np.asarray(mask, bool)
+    rows_all = np.asarray(rows)
     corr_all = np.asarray(correspondence, np.float32)
     ext_all = None if extent is None else np.asarray(extent, np.float32)
     out = np.zeros((patterns.shape[0], h, w, patterns.shape[-1]), np.float32)
@@ -484,7 +485,7 @@ def relight_banded(
         corr = _window(corr_all[:, cols], lo, win, 0)
         ext = None if ext_all is None else jnp.asarray(_window(ext_all[:, cols], lo, win, 0))
         part = relight_rows(
-            jnp.asarray(_window(np.asarray(rows)[:, cols], lo, win, 0)), basis, jnp.asarray(corr),
+            jnp.asarray(_window(rows_all[:, cols], lo, win, 0)), basis, jnp.asarray(corr),
             jnp.asarray(m[:, cols]), patterns, ext, crop=halo,
         )  # fmt: skip
         out[:, r0:r1, cols] = np.asarray(part)[:, : r1 - r0]
