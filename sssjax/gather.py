@@ -29,6 +29,7 @@ Shapes: ``E`` light frames, ``H x W`` camera pixels, ``R'`` basis terms, ``C`` c
 from __future__ import annotations
 
 import functools
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
@@ -36,6 +37,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.fft
 from jax import lax
 
 from sssjax.lowrank import _spectra, fft_size
@@ -171,6 +173,104 @@ def normal_equations(
     init = (jnp.zeros((c, len(ii), h - 2 * crop, w), frames.dtype), jnp.zeros((c, r1, h - 2 * crop, w), frames.dtype))
     (n, q), _ = lax.scan(add, init, (weights, frames))
     return n, q
+
+
+def _aligned(shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
+    """An uninitialised host array starting on a 64-byte boundary: ``jax.device_put`` on the CPU
+    wraps such an array without copying it (numpy's own allocations are 16-byte aligned, and are
+    copied)."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    raw = np.empty(nbytes + 64, np.uint8)
+    start = (-raw.ctypes.data) % 64
+    return raw[start : start + nbytes].view(dtype).reshape(shape)
+
+
+def host_spectra(basis: jax.Array, h: int, w: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """The basis' spectra for :func:`normal_equations_host` on windows of ``h x w`` (no padding
+    of the rows, as :func:`normal_equations` with ``crop >= K // 2``): ``(C, R', Hp, Wf)``
+    complex64 on the host, channel first, and the FFT grid ``(Hp, Wp)``."""
+    shape = (fft_size(h), fft_size(w + basis.shape[1]))
+    return np.ascontiguousarray(np.swapaxes(np.asarray(_spectra(basis, shape)), 0, 1)), shape
+
+
+def _host_features(
+    out: np.ndarray,
+    spectra: tuple[np.ndarray, tuple[int, int]],
+    weights: np.ndarray,
+    mask: np.ndarray,
+    keep: slice,
+    scratch: np.ndarray,
+    fft_workers: int,
+) -> None:
+    """One pattern's features on the rows ``keep`` of its window, ``B_r (*) (m w)`` as
+    :func:`_feature_fn` computes them (the rows' inverse first, the columns' real inverse on the
+    kept rows), by ``scipy.fft``, written into ``out`` ``(C, R', H', W)``. ``weights (H, W, C)``,
+    ``mask (H, W)`` bool; ``scratch`` a complex64 array of the spectra's shape."""
+    spec, shape = spectra
+    v = np.where(mask[None], np.moveaxis(np.asarray(weights, np.float32), -1, 0), np.float32(0.0))
+    vf = scipy.fft.rfft2(v, s=shape, workers=fft_workers)
+    np.multiply(spec, vf[:, None], out=scratch)
+    z = scipy.fft.ifft(scratch, axis=-2, overwrite_x=True, workers=fft_workers)[..., keep, :]
+    out[...] = scipy.fft.irfft(z, n=shape[1], axis=-1, workers=fft_workers)[..., : mask.shape[1]]
+
+
+@functools.partial(jax.jit, donate_argnums=(0, 1))
+def _accumulate(normal: jax.Array, rhs: jax.Array, feats: jax.Array, frames: jax.Array, mask: jax.Array):
+    """``N += sum_b (m f_b)_i (m f_b)_j`` (packed, :func:`_pairs`) and ``q += sum_b (m f_b) E_b``
+    for a batch of frames' features ``feats (B, C, R', H, W)`` and captures ``frames (B, C, H, W)``,
+    ``mask (H, W)`` float: one pass over ``N`` for the batch (``N`` is the largest array of a band,
+    and its update is bound by memory). ``normal``, ``rhs`` are donated."""
+    ii, jj = (np.asarray(x) for x in zip(*_pairs(feats.shape[2])))
+    f = [feats[b] * mask for b in range(feats.shape[0])]
+    return normal + sum(x[:, ii] * x[:, jj] for x in f), rhs + sum(x * frames[b][:, None] for b, x in enumerate(f))
+
+
+def normal_equations_host(
+    spectra: tuple[np.ndarray, tuple[int, int]],
+    weights: np.ndarray,
+    frames: np.ndarray,
+    mask: np.ndarray,
+    *,
+    crop: int,
+    batch: int = 4,
+    fft_workers: int = 1,
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`normal_equations` (``crop >= K // 2``) with the features' FFTs on the host by
+    ``scipy.fft`` (pocketfft), the same equations to float rounding (tested). On the CPU pocketfft
+    transforms a band's features about twice as fast as XLA's FFT, mostly along the rows, which it
+    vectorises across columns (docs/measurements.md, "The features on the host"). Each frame's
+    features are computed into a 64-byte-aligned batch buffer that the accumulation
+    (:func:`_accumulate`, jitted) reads without a copy, ``batch`` frames per pass over ``N``.
+
+    Args:
+      spectra: :func:`host_spectra` of the basis for this window's ``(H, W)``.
+      weights, frames: ``(E, H, W, C)`` host arrays (as :func:`normal_equations`); mask ``(H, W)``.
+      crop: the equations of rows ``[crop, H - crop)``. fft_workers: scipy.fft's threads.
+
+    Returns ``N (C, R'(R'+1)/2, H', W)`` and ``q (C, R', H', W)`` (device arrays).
+    """
+    spec = spectra[0]
+    c, r1 = spec.shape[:2]
+    h, w = mask.shape
+    mask = np.asarray(mask, bool)
+    keep, hk = slice(crop, h - crop), h - 2 * crop
+    m = jnp.asarray(mask[keep], jnp.float32)
+    normal = jnp.zeros((c, r1 * (r1 + 1) // 2, hk, w), jnp.float32)
+    rhs = jnp.zeros((c, r1, hk, w), jnp.float32)
+    scratch = np.empty(spec.shape, np.complex64)
+    fbuf, ebuf = _aligned((batch, c, r1, hk, w)), _aligned((batch, c, hk, w))
+    n_frames = weights.shape[0]
+    for e0 in range(0, n_frames, batch):
+        for b in range(batch):
+            e = e0 + b
+            if e >= n_frames:  # a short last batch: frames with no features add nothing
+                fbuf[b], ebuf[b] = 0.0, 0.0
+                continue
+            _host_features(fbuf[b], spectra, weights[e], mask, keep, scratch, fft_workers)
+            ebuf[b] = np.moveaxis(np.asarray(frames[e][keep], np.float32), -1, 0)
+        normal, rhs = _accumulate(normal, rhs, jax.device_put(fbuf), jax.device_put(ebuf), m)
+        jax.block_until_ready(normal)  # the buffers are rewritten next
+    return normal, rhs
 
 
 def _unpack(packed: jax.Array, r1: int) -> jax.Array:
@@ -389,6 +489,33 @@ def _window(x: np.ndarray, lo: int, rows: int, axis: int) -> np.ndarray:
     return out
 
 
+def _spectra_of(basis: jax.Array) -> Callable[[int, int], tuple[np.ndarray, tuple[int, int]]]:
+    """``get(h, w)``: :func:`host_spectra` of ``basis`` for windows of ``h x w``, each computed
+    once (a view's bands share a few window widths) and safe to call from the bands' threads."""
+    cache, lock = {}, threading.Lock()
+
+    def get(h: int, w: int):
+        with lock:
+            if (h, w) not in cache:
+                cache[(h, w)] = host_spectra(basis, h, w)
+            return cache[(h, w)]
+
+    return get
+
+
+def _fft_workers(bands: int) -> int:
+    """scipy.fft's threads for each of ``bands`` bands in flight: the process's cores shared."""
+    return max(1, len(os.sched_getaffinity(0)) // max(bands, 1))
+
+
+def _on_host(features: str) -> bool:
+    """Whether ``features`` (``"auto"``, ``"host"`` or ``"xla"``) puts the features' FFTs on the
+    host: ``"auto"`` does where JAX's default backend is the CPU."""
+    if features not in ("auto", "host", "xla"):
+        raise ValueError(f"features: expected 'auto', 'host' or 'xla', got {features!r}")
+    return features == "host" or (features == "auto" and jax.default_backend() == "cpu")
+
+
 def refine_banded(
     coeffs: np.ndarray,
     basis: jax.Array,
@@ -398,6 +525,7 @@ def refine_banded(
     band_rows: int = 128,
     workers: int = 2,
     inplace: bool = False,
+    features: str = "auto",
     progress: Callable[[int, int], None] | None = None,
     **damping,
 ) -> np.ndarray:
@@ -414,6 +542,9 @@ def refine_banded(
     ``workers`` bands are computed at a time, on as many threads (:func:`_each_band`; the result
     does not depend on it). ``inplace``: the kernels are written into ``coeffs`` itself (a
     writable float32 array the caller gives up: at the paper's scale, 2 GB less than a copy).
+    ``features``: where the features' FFTs run, ``"host"`` (:func:`normal_equations_host`,
+    scipy.fft), ``"xla"`` (:func:`normal_equations`) or ``"auto"``: the host when JAX's backend is
+    the CPU, where pocketfft is the faster, else XLA (a GPU's FFT).
 
     Returns ``(H, W, R', C)`` float32 gather kernels (``coeffs`` off ``mask``).
     """
@@ -421,6 +552,8 @@ def refine_banded(
     halo = basis.shape[1] // 2
     rows = band_rows + 2 * halo
     mask = np.asarray(mask, bool)
+    spectra = _on_host(features) and _spectra_of(basis)
+    fft_workers = _fft_workers(workers)
     if inplace:
         if not (isinstance(coeffs, np.ndarray) and coeffs.dtype == np.float32 and coeffs.flags.writeable):
             raise ValueError(
@@ -440,7 +573,10 @@ def refine_banded(
         wt = _window(np.asarray(wt)[:, :, cols], lo - a, rows, 1)
         fr = _window(np.asarray(fr)[:, :, cols], lo - a, rows, 1)
         m = _window(mask[:, cols], lo, rows, 0)
-        n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
+        if spectra:
+            n, q = normal_equations_host(spectra(*m.shape), wt, fr, m, crop=halo, fft_workers=fft_workers)
+        else:
+            n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)
         del wt, fr  # the host's light frames, while this band waits for the solve
         band = slice(halo, halo + band_rows)
         prior = np.array(_window(out[:, cols], r0, band_rows, 0))  # the band's own rows only (threads)

@@ -116,6 +116,32 @@ def test_the_refinement_recovers_footprints_the_captures_fix(scene):
     np.testing.assert_array_equal(np.asarray(refined)[off], prior[off])  # nothing changes off the mask
 
 
+def test_the_host_features_give_the_normal_equations_of_xla(scene):
+    """normal_equations_host (the features' FFTs by scipy.fft on the host, batches of 4 frames with
+    a short last batch of the 13) gives normal_equations' N and q on a band's window (crop K // 2),
+    to float rounding; refine_banded with features="host" and "xla" give the same view, and any
+    other ``features`` is refused, naming the argument."""
+    rng = scene["rng"]
+    b, m, wt = jnp.asarray(scene["basis"]), scene["mask"], scene["weights"]
+    frames = rng.random((len(wt), H, W, C)).astype(np.float32)
+    n, q = gather.normal_equations(b, jnp.asarray(wt), jnp.asarray(frames), jnp.asarray(m), crop=K // 2)
+    nh, qh = gather.normal_equations_host(gather.host_spectra(b, H, W), wt, frames, m, crop=K // 2, batch=4)
+    assert nh.shape == n.shape == (C, R1 * (R1 + 1) // 2, H - K, W) and qh.shape == q.shape
+    np.testing.assert_allclose(np.asarray(nh), np.asarray(n), rtol=1e-5, atol=1e-5 * float(jnp.abs(n).max()))
+    np.testing.assert_allclose(np.asarray(qh), np.asarray(q), rtol=1e-5, atol=1e-5 * float(jnp.abs(q).max()))
+    a = (rng.random((H, W, R1, C)) * m[..., None, None]).astype(np.float32)
+
+    def light(lo, hi):
+        return wt[:, lo:hi], frames[:, lo:hi]
+
+    host = gather.refine_banded(a, b, m, light, band_rows=5, features="host")
+    xla = gather.refine_banded(a, b, m, light, band_rows=5, features="xla")
+    np.testing.assert_allclose(host, xla, rtol=1e-3, atol=1e-4)
+    assert np.abs(host - a).max() > 0.1  # the refinement moved the kernels
+    with pytest.raises(ValueError, match="features: expected 'auto', 'host' or 'xla', got 'gpu'"):
+        gather.refine_banded(a, b, m, light, band_rows=5, features="gpu")
+
+
 def test_bands_equal_the_whole_view(scene):
     """refine_banded and relight_banded (bands of 5 rows, not dividing H) equal refine_rows and
     relight_rows of the whole view: the windows' K // 2 extra rows hold the features' reach."""

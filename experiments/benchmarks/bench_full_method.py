@@ -9,6 +9,7 @@ relighting 8 patterns, with the process's peak memory.
     python experiments/benchmarks/bench_full_method.py --platform gpu
     python experiments/benchmarks/bench_full_method.py --peer-only   # the image-wide solver alone
     python experiments/benchmarks/bench_full_method.py --object 0.5  # an object on half the pixels
+    python experiments/benchmarks/bench_full_method.py --features xla  # the refinement's FFTs in XLA
 
 The view: a 3000 x 3200 camera, a 1080 x 1920 projector, K = 64, a basis of rank 16 + mean, every
 pixel masked (or an elliptical object on a share of them, ``--object``: the refinement and the
@@ -30,6 +31,7 @@ U-Net's default pays).
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import resource
 import sys
@@ -75,6 +77,12 @@ def main() -> None:
     )
     ap.add_argument(
         "--workers", type=int, default=2, help="bands at a time, on as many threads (gather.refine_banded's default 2)"
+    )
+    ap.add_argument(
+        "--features",
+        default="auto",
+        choices=("auto", "host", "xla"),
+        help="where the refinement's feature FFTs run (gather.refine_banded's; auto: the host on a CPU)",
     )
     ap.add_argument("--rows", type=int, default=None, help="the camera's rows (default 3000; a part of the view)")
     ap.add_argument("--peer", action="store_true", help="also time the image-wide solver")
@@ -160,7 +168,7 @@ def main() -> None:
         lambda: np.array(jnp.transpose(state.pop("planar"), (2, 3, 0, 1))),  # writable: refined in place
     )
     band = args.band_rows
-    gather.refine_banded(coeffs[:band], basis, mask[:band], light, band_rows=band)  # compile
+    gather.refine_banded(coeffs[:band], basis, mask[:band], light, band_rows=band, features=args.features)  # compile
     state["coeffs"] = coeffs
     del coeffs
     rows = timed(
@@ -173,15 +181,15 @@ def main() -> None:
             band_rows=band,
             workers=args.workers,
             inplace=True,
+            features=args.features,
             progress=progress,
         ),
     )
-    gather.relight_banded(rows[:band], basis, corr[:band], mask[:band], test_pats, band_rows=band)  # compile
+    relight = functools.partial(gather.relight_banded, band_rows=band)
+    relight(rows[:band], basis, corr[:band], mask[:band], test_pats)  # compile
     timed(
         f"relight {p} patterns",
-        lambda: gather.relight_banded(
-            rows, basis, corr, mask, test_pats, band_rows=band, workers=args.workers, progress=progress
-        ),
+        lambda: relight(rows, basis, corr, mask, test_pats, workers=args.workers, progress=progress),
     )
     total = sum(s for n, s, _ in stages)
     print(
