@@ -317,15 +317,43 @@ def solve_rows(
       normal, rhs: ``(C, R'(R'+1)/2, H, W)``, ``(C, R', H, W)`` (:func:`normal_equations`).
       mask: ``(H, W)`` bool, the object's pixels. shapes: False: the gains only.
 
-    Returns ``(H, W, R', C)`` gather kernels (the prior's coefficients off ``mask``), computed
-    (one call at a time across threads: :data:`_LAPACK`).
+    Returns ``(H, W, R', C)`` gather kernels (the prior's coefficients off ``mask``), computed.
+    Where the native CPU kernels are built (:mod:`sssjax.kernels`) they solve it
+    (:func:`sssjax.kernels.ops.packed_solve`: 16 pixels per vector operation, about 8x the
+    batched LAPACK path on a band, docs/measurements.md), on the calling thread; else XLA's
+    batched Cholesky, one call at a time across threads (:data:`_LAPACK`).
     """
+    if coeffs.shape[2] <= 32 and _native_solve():
+        return jax.block_until_ready(
+            _solve_native(
+                coeffs, normal, rhs, mask, gain_damping=float(gain_damping), shape_damping=float(shape_damping),
+                shapes=bool(shapes),
+            )
+        )  # fmt: skip
     with _LAPACK:
         return jax.block_until_ready(
             _solve_rows(
                 coeffs, normal, rhs, mask, gain_damping=gain_damping, shape_damping=shape_damping, shapes=shapes
             )
         )
+
+
+def _native_solve() -> bool:
+    """Whether :func:`solve_rows` runs in the native kernel (built, registered, the CPU backend)."""
+    from sssjax.kernels import ops
+
+    return ops.available()
+
+
+@functools.partial(jax.jit, static_argnames=("gain_damping", "shape_damping", "shapes"))
+def _solve_native(coeffs, normal, rhs, mask, *, gain_damping: float, shape_damping: float, shapes: bool):
+    """:func:`solve_rows` by :func:`sssjax.kernels.ops.packed_solve` (jitted; the dampings are the
+    kernel's attributes, so static)."""
+    from sssjax.kernels import ops
+
+    return ops.packed_solve(
+        coeffs, normal, rhs, mask, gain_damping=gain_damping, shape_damping=shape_damping, shapes=shapes
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("shapes",))

@@ -247,7 +247,8 @@ def test_solve_rows_from_two_threads_at_once_finishes():
     Cholesky deadlocks when two calls of more than a few thousand systems run at once, so
     :func:`sssjax.gather.solve_rows` runs one call at a time; without that this child process
     hangs and is killed (checked: its rows of 6144 systems hang without the lock, and rows of 288
-    would not)."""
+    would not). The native kernels are switched off: they solve on the calling thread, no lock."""
+    import os
     import subprocess
     import sys
 
@@ -275,7 +276,8 @@ threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
 assert all(np.array_equal(o, alone) for o in out)
 print("finished", npair)
 """
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    env = {**os.environ, "SSSJAX_NATIVE_KERNELS": "0"}  # the LAPACK path (the native solve needs no lock)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env)
     assert res.returncode == 0 and "finished" in res.stdout, res.stderr[-2000:]
 
 

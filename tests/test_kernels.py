@@ -257,6 +257,34 @@ def test_sharded_over_four_host_devices() -> None:
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
 
 
+@pytest.mark.parametrize("shapes", [False, True])
+def test_packed_solve_matches_the_xla_solve(shapes) -> None:
+    """The native per-pixel solve (gains, then the damped Cholesky solve of the packed normal
+    equations) gives sssjax.gather's XLA / LAPACK solve to float rounding, on a row of pixels that
+    is not a multiple of the 16-pixel vector, the prior kept off the mask; and on pixels whose
+    equations are 0 (no light) it keeps the prior's shape scaled by a finite gain."""
+    from sssjax import gather
+
+    rng = np.random.default_rng(0)
+    h, w, r1, c = 3, 37, 7, 3
+    ii, jj = (np.asarray(x) for x in zip(*gather._pairs(r1)))
+    f = rng.standard_normal((c, r1, 12, h, w)).astype(np.float32)
+    normal = np.einsum("crehw,crehw->crhw", f[:, ii], f[:, jj])
+    normal[:, :, 0, :5] = 0.0  # five pixels without light
+    rhs = f.sum(2) * 0.7
+    rhs[:, :, 0, :5] = 0.0
+    a = rng.standard_normal((h, w, r1, c)).astype(np.float32)
+    mask = rng.random((h, w)) > 0.2
+    mask[0, :5] = True
+    args = [jnp.asarray(x) for x in (a, normal, rhs, mask)]
+    kw = dict(gain_damping=0.01, shape_damping=0.1, shapes=shapes)
+    want = np.asarray(gather._solve_rows(*args, **kw))
+    got = np.asarray(jax.jit(lambda *x: ops.packed_solve(*x, **kw))(*args))
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-5 * np.abs(want).max())
+    np.testing.assert_array_equal(got[~mask], a[~mask])
+    assert np.isfinite(got).all() and np.abs(got - a).max() > 0.1
+
+
 def test_switch_values() -> None:
     """SSSJAX_NATIVE_KERNELS accepts on/off spellings and names itself when it gets anything else."""
     assert build.enabled({}) and build.enabled({"SSSJAX_NATIVE_KERNELS": "1"})

@@ -39,6 +39,7 @@ TARGETS = {
     "sssjax_scale_shift_relu_bwd": "SssjaxScaleShiftReluBwd",
     "sssjax_upsample2": "SssjaxUpsample2",
     "sssjax_upsample2_bwd": "SssjaxUpsample2Bwd",
+    "sssjax_packed_solve": "SssjaxPackedSolve",
 }
 CXXFLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w")
 ENV_SWITCH = "SSSJAX_NATIVE_KERNELS"

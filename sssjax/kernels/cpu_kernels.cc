@@ -15,6 +15,13 @@
 //                        i' = clamp(i - 1 + 2a), j' = clamp(j - 1 + 2e); sssjax_upsample2_bwd: its adjoint
 //   sssjax_maxpool2      y[b,i,j,c]  = max_{a,e in {0,1}} x[b,2i+a,2j+e,c]
 //   sssjax_maxpool2_bwd  dx[b,2i+a,2j+e,c] = dy[b,i,j,c] [x == y] / #ties  (jnp.max's gradient)
+//   sssjax_packed_solve  the local refinement's per-pixel solve (sssjax.gather.solve_rows): from
+//                        packed normal equations N (C, R(R+1)/2, n) (upper triangle row by row),
+//                        q (C, R, n), the prior a (n, R, C) and a mask (n), per pixel and channel
+//                        g = clip(1 + (a.q - a.Na) / ((1 + gd) a.Na + tiny), 0, 4), b = g a, then
+//                        b += (N + lam I)^-1 (q - g N a), lam = sd mean(diag N) + tiny (Cholesky);
+//                        out (n, R, C) = mask ? b : a.  16 pixels per vector: every operation of
+//                        the factorisation and both substitutions is one vector operation.
 //
 // with xp the input zero-padded by one pixel on each side.  The conv's input gradient is the
 // forward conv of dy with the flipped, transposed kernel (done by the caller), so fwd and wgrad
@@ -28,6 +35,7 @@
 // cache.  Runs on the calling thread: XLA CPU gives each host device its own thread.
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <type_traits>
@@ -592,6 +600,103 @@ ffi::Error Upsample2BwdImpl(Buf dy, Out dx) {
   return ffi::Error::Success();
 }
 
+
+// The per-pixel solve of sssjax.gather._solve_block, 16 pixels of one channel per vector.
+constexpr int kMaxTerms = 32;
+
+ffi::Error PackedSolveImpl(Buf normal, Buf rhs, Buf coeffs, Buf mask, float gain_damping,
+                           float shape_damping, int32_t shapes, Out out) {
+  auto qd = rhs.dimensions();
+  if (qd.size() != 3) return ffi::Error::InvalidArgument("sssjax_packed_solve: expected rhs (C, R, n)");
+  const int64_t C = qd[0], R = qd[1], n = qd[2], P = R * (R + 1) / 2;
+  auto nd = normal.dimensions();
+  if (R > kMaxTerms || nd.size() != 3 || nd[0] != C || nd[1] != P || nd[2] != n ||
+      coeffs.element_count() != static_cast<size_t>(n * R * C) || mask.element_count() != static_cast<size_t>(n))
+    return ffi::Error::InvalidArgument(
+        "sssjax_packed_solve: expected normal (C, R(R+1)/2, n), rhs (C, R, n), coeffs (n, R, C), mask (n), R <= 32");
+  const float* __restrict__ Np = normal.typed_data();
+  const float* __restrict__ qp = rhs.typed_data();
+  const float* __restrict__ ap = coeffs.typed_data();
+  const float* __restrict__ mp = mask.typed_data();
+  float* __restrict__ op = out->typed_data();
+  const float tiny = 1.17549435e-38f;  // float32's smallest normal, as jnp.finfo(float32).tiny
+  int pos[kMaxTerms][kMaxTerms];  // packed index of (i, j), either order
+  for (int i = 0, t = 0; i < R; ++i)
+    for (int j = i; j < R; ++j, ++t) pos[i][j] = pos[j][i] = t;
+  std::vector<v16> Mv(P), Uv(P);
+  v16 a[kMaxTerms], q[kMaxTerms], na[kMaxTerms], b[kMaxTerms], y[kMaxTerms];
+  alignas(64) float tmp[16];
+  for (int64_t j0 = 0; j0 < n; j0 += 16) {
+    const int lanes = static_cast<int>(std::min<int64_t>(16, n - j0));
+    for (int64_t c = 0; c < C; ++c) {
+      for (int t = 0; t < P; ++t) {
+        const float* src = Np + (c * P + t) * n + j0;
+        if (lanes == 16) Mv[t] = load(src);
+        else {
+          for (int l = 0; l < 16; ++l) tmp[l] = l < lanes ? src[l] : 0.0f;
+          Mv[t] = load(tmp);
+        }
+      }
+      for (int r = 0; r < R; ++r) {
+        const float* src = qp + (c * R + r) * n + j0;
+        for (int l = 0; l < 16; ++l) tmp[l] = l < lanes ? src[l] : 0.0f;
+        q[r] = load(tmp);
+        for (int l = 0; l < 16; ++l) tmp[l] = l < lanes ? ap[((j0 + l) * R + r) * C + c] : 0.0f;
+        a[r] = load(tmp);
+      }
+      v16 ana = v16{}, aq = v16{}, diag = v16{};
+      for (int r = 0; r < R; ++r) {
+        v16 acc = v16{};
+        for (int s2 = 0; s2 < R; ++s2) acc += Mv[pos[r][s2]] * a[s2];
+        na[r] = acc;
+        ana += a[r] * acc;
+        aq += a[r] * q[r];
+        diag += Mv[pos[r][r]];
+      }
+      v16 g = 1.0f + (aq - ana) / ((1.0f + gain_damping) * ana + tiny);
+      g = g < 0.0f ? v16{} : g;
+      g = g > 4.0f ? v16{} + 4.0f : g;
+      for (int r = 0; r < R; ++r) b[r] = g * a[r];
+      if (shapes) {
+        const v16 lam = shape_damping * (diag / static_cast<float>(R)) + tiny;
+        // N + lam I = U^T U, U upper triangular, packed as N
+        for (int i = 0; i < R; ++i) {
+          v16 d = Mv[pos[i][i]] + lam;
+          for (int k = 0; k < i; ++k) d -= Uv[pos[k][i]] * Uv[pos[k][i]];
+          store(tmp, d);
+          for (int l = 0; l < 16; ++l) tmp[l] = std::sqrt(tmp[l]);
+          const v16 u = load(tmp), inv = 1.0f / u;
+          Uv[pos[i][i]] = u;
+          for (int j = i + 1; j < R; ++j) {
+            v16 e = Mv[pos[i][j]];
+            for (int k = 0; k < i; ++k) e -= Uv[pos[k][i]] * Uv[pos[k][j]];
+            Uv[pos[i][j]] = e * inv;
+          }
+        }
+        for (int i = 0; i < R; ++i) {  // U^T y = q - g N a
+          v16 e = q[i] - g * na[i];
+          for (int k = 0; k < i; ++k) e -= Uv[pos[k][i]] * y[k];
+          y[i] = e / Uv[pos[i][i]];
+        }
+        for (int i = R - 1; i >= 0; --i) {  // U x = y
+          v16 e = y[i];
+          for (int j = i + 1; j < R; ++j) e -= Uv[pos[i][j]] * y[j];
+          y[i] = e / Uv[pos[i][i]];
+          b[i] += y[i];
+        }
+      }
+      for (int r = 0; r < R; ++r) {
+        store(tmp, b[r]);
+        for (int l = 0; l < lanes; ++l) {
+          const int64_t o = ((j0 + l) * R + r) * C + c;
+          op[o] = mp[j0 + l] != 0.0f ? tmp[l] : ap[o];
+        }
+      }
+    }
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxUpsample2, Upsample2Impl,
@@ -627,3 +732,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Wgrad2, Conv3x3Wgrad2Impl,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxConv3x3Wgrad, Conv3x3WgradImpl,
                               ffi::Ffi::Bind().Arg<Buf>().Arg<Buf>().Ret<Buf>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SssjaxPackedSolve, PackedSolveImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<Buf>()
+                                  .Arg<Buf>()
+                                  .Arg<Buf>()
+                                  .Arg<Buf>()
+                                  .Attr<float>("gain_damping")
+                                  .Attr<float>("shape_damping")
+                                  .Attr<int32_t>("shapes")
+                                  .Ret<Buf>());

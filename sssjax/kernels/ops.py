@@ -37,6 +37,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.custom_batching import custom_vmap
 from jax.experimental.custom_partitioning import custom_partitioning
 from jax.sharding import NamedSharding, PartitionSpec as P
@@ -405,3 +406,33 @@ def upsample_2x_bilinear(x: Array) -> Array:
 
 
 upsample_2x_bilinear.defvjp(lambda x: (_up(x), None), lambda _, dy: (_up_bwd(dy),))
+
+
+def packed_solve(
+    coeffs: Array,
+    normal: Array,
+    rhs: Array,
+    mask: Array,
+    *,
+    gain_damping: float,
+    shape_damping: float,
+    shapes: bool,
+) -> Array:
+    """The local refinement's per-pixel gains and shapes (:func:`sssjax.gather.solve_rows`'
+    equations: the gains' closed form, then ``(N + lam I)^-1 (q - g N a)`` by Cholesky) in the
+    native kernel, 16 pixels per vector operation, on the calling thread (no LAPACK batch, so no
+    lock between threads). ``coeffs (H, W, R', C)``, ``normal (C, R'(R'+1)/2, H, W)``,
+    ``rhs (C, R', H, W)``, ``mask (H, W)``; ``R' <= 32``. Returns ``(H, W, R', C)``. Not
+    differentiable (the refinement solves, it is not trained through)."""
+    _require()
+    h, w, r1, c = coeffs.shape
+    call = jax.ffi.ffi_call("sssjax_packed_solve", jax.ShapeDtypeStruct(coeffs.shape, jnp.float32))
+    return call(
+        jnp.reshape(normal, (c, -1, h * w)).astype(jnp.float32),
+        jnp.reshape(rhs, (c, r1, h * w)).astype(jnp.float32),
+        coeffs.astype(jnp.float32),
+        jnp.reshape(mask, (h * w,)).astype(jnp.float32),
+        gain_damping=np.float32(gain_damping),
+        shape_damping=np.float32(shape_damping),
+        shapes=np.int32(shapes),
+    )
