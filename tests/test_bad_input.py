@@ -1170,3 +1170,24 @@ def test_full_method_benchmark_refuses_a_bad_flag_before_any_work(flag, value, e
     assert res.returncode == 2, res.stderr[-2000:]
     assert expected in res.stderr
     assert "Traceback" not in res.stderr and "device:" not in res.stdout
+
+
+@pytest.mark.parametrize(
+    "flag, value, expected",
+    [
+        ("--width", "10", "--width 10: expected at least 64"),
+        ("--frames", "0", "--frames 0: expected at least 1"),
+        ("--repeats", "0", "--repeats 0: expected at least 1"),
+    ],
+)
+def test_gather_band_benchmark_refuses_a_bad_flag_before_any_work(flag, value, expected) -> None:
+    """experiments/benchmarks/bench_gather_band.py with a band narrower than 64 columns, no frames
+    or no timed runs exits with argparse's code 2 and an error naming the flag and what it expects,
+    before any work (no traceback, nothing timed)."""
+    script = REPO / "experiments" / "benchmarks" / "bench_gather_band.py"
+    res = subprocess.run(
+        [sys.executable, str(script), flag, value], capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert expected in res.stderr
+    assert "Traceback" not in res.stderr and "band " not in res.stdout
