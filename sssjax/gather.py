@@ -532,8 +532,10 @@ def _spectra_of(basis: jax.Array) -> Callable[[int, int], tuple[np.ndarray, tupl
 
 
 def _fft_workers(bands: int) -> int:
-    """scipy.fft's threads for each of ``bands`` bands in flight: the process's cores shared."""
-    return max(1, len(os.sched_getaffinity(0)) // max(bands, 1))
+    """scipy.fft's threads for each of ``bands`` bands in flight: the process's cores shared (the
+    cores it may run on, where the OS says: Linux)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(bands, 1))
 
 
 def _on_host(features: str) -> bool:
