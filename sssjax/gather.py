@@ -238,7 +238,7 @@ def normal_equations_host(
     """:func:`normal_equations` (``crop >= K // 2``) with the features' FFTs on the host by
     ``scipy.fft`` (pocketfft), the same equations to float rounding (tested). On the CPU pocketfft
     transforms a band's features about twice as fast as XLA's FFT, mostly along the rows, which it
-    vectorises across columns (docs/measurements.md, "The features on the host"). Each frame's
+    vectorises across columns (docs/measurements.md, "The full method at the paper's scale"). Each frame's
     features are computed into a 64-byte-aligned batch buffer that the accumulation
     (:func:`_accumulate`, jitted) reads without a copy, ``batch`` frames per pass over ``N``.
 
@@ -249,9 +249,11 @@ def normal_equations_host(
 
     Returns ``N (C, R'(R'+1)/2, H', W)`` and ``q (C, R', H', W)`` (device arrays).
     """
-    spec = spectra[0]
+    spec, shape = spectra
     c, r1 = spec.shape[:2]
     h, w = mask.shape
+    if shape[0] != fft_size(h) or shape[1] < w:
+        raise ValueError(f"spectra: made for an FFT grid of {shape}, not for this window of {h} x {w} (host_spectra)")
     mask = np.asarray(mask, bool)
     keep, hk = slice(crop, h - crop), h - 2 * crop
     m = jnp.asarray(mask[keep], jnp.float32)
@@ -446,12 +448,15 @@ def relight_rows(
     phi = _feature_fn(basis, *mask.shape, wrap_rows=crop >= basis.shape[1] // 2)
     corr = jnp.where(mask[..., None], correspondence, jnp.nan)
     keep = slice(crop, h - crop)
+    planar = jnp.transpose(rows[keep], (2, 3, 0, 1))  # (R', C, H', W), as the features
 
     def one(pattern):
         wt = projector_light(pattern[None], corr, extent, fill=0.0)[0]
-        return jnp.einsum("rchw,hwrc->hwc", phi(wt, mask, keep), rows[keep])
+        f = phi(wt, mask, keep)
+        # the sum over the terms unrolled: one vectorised pass (an einsum ran 6-10x slower)
+        return functools.reduce(jnp.add, [f[r] * planar[r] for r in range(f.shape[0])])  # (C, H', W)
 
-    return lax.map(one, patterns)
+    return jnp.moveaxis(lax.map(one, patterns), 1, -1)
 
 
 def _bands(h: int, band_rows: int, halo: int):

@@ -119,8 +119,8 @@ def test_the_refinement_recovers_footprints_the_captures_fix(scene):
 def test_the_host_features_give_the_normal_equations_of_xla(scene):
     """normal_equations_host (the features' FFTs by scipy.fft on the host, batches of 4 frames with
     a short last batch of the 13) gives normal_equations' N and q on a band's window (crop K // 2),
-    to float rounding; refine_banded with features="host" and "xla" give the same view, and any
-    other ``features`` is refused, naming the argument."""
+    to float rounding; refine_banded with features="host" and "xla" give the same view; spectra
+    made for another window, and any other ``features``, are refused, naming the argument."""
     rng = scene["rng"]
     b, m, wt = jnp.asarray(scene["basis"]), scene["mask"], scene["weights"]
     frames = rng.random((len(wt), H, W, C)).astype(np.float32)
@@ -138,6 +138,8 @@ def test_the_host_features_give_the_normal_equations_of_xla(scene):
     xla = gather.refine_banded(a, b, m, light, band_rows=5, features="xla")
     np.testing.assert_allclose(host, xla, rtol=1e-3, atol=1e-4)
     assert np.abs(host - a).max() > 0.1  # the refinement moved the kernels
+    with pytest.raises(ValueError, match="spectra: made for an FFT grid"):  # another window's spectra
+        gather.normal_equations_host(gather.host_spectra(b, H + 6, W), wt, frames, m, crop=K // 2)
     with pytest.raises(ValueError, match="features: expected 'auto', 'host' or 'xla', got 'gpu'"):
         gather.refine_banded(a, b, m, light, band_rows=5, features="gpu")
 
