@@ -18,7 +18,7 @@ define install_sssjax
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet --no-compile -e '.$(1)'
 	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true  # as in pip's own compile, a file that does not compile is left
-	$(BIN)/python -m sssjax.kernels || echo "sssjax: native CPU kernels not built; XLA's convolutions will be used"
+	$(BIN)/python -m sssjax.kernels || echo "sssjax: native CPU kernels not built; XLA's convolutions and solves will be used"
 endef
 
 $(STAMP): pyproject.toml

@@ -15,7 +15,7 @@ def main() -> int:
     try:
         path = build.build()
     except build.KernelBuildError as e:
-        print(f"sssjax.kernels: {e}\nThe models will use XLA's convolutions.", file=sys.stderr)
+        print(f"sssjax.kernels: {e}\nXLA's convolutions and solves will be used.", file=sys.stderr)
         return 1
     if not ops.available():
         print("sssjax.kernels: built but not usable here (switched off or not the CPU backend)", file=sys.stderr)

@@ -164,14 +164,14 @@ def load() -> bool:
     if path is None or not path.exists():
         warnings.warn(
             "sssjax native CPU kernels are not built for this jaxlib and CPU (python -m sssjax.kernels "
-            "builds them); using XLA's convolutions",
+            "builds them); using XLA's convolutions and solves",
             stacklevel=2,
         )
         return False
     try:
         lib = ctypes.cdll.LoadLibrary(str(path))
     except OSError as e:
-        warnings.warn(f"sssjax native CPU kernels unavailable, using XLA's convolutions: {e}", stacklevel=2)
+        warnings.warn(f"sssjax native CPU kernels unavailable, using XLA's convolutions and solves: {e}", stacklevel=2)
         return False
     for target, symbol in TARGETS.items():
         jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
