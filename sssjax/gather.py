@@ -136,6 +136,12 @@ def _pairs(r1: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(r1) for j in range(i, r1)]
 
 
+def _pair_index(r1: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_pairs` as two index arrays ``(i, j)``: ``f[ii] * f[jj]`` is the packed products."""
+    ii, jj = (np.asarray(x) for x in zip(*_pairs(r1)))
+    return ii, jj
+
+
 @functools.partial(jax.jit, static_argnames=("crop",))
 def normal_equations(
     basis: jax.Array, weights: jax.Array, frames: jax.Array, mask: jax.Array, *, crop: int = 0
@@ -162,7 +168,7 @@ def normal_equations(
     phi = _feature_fn(basis, h, w, wrap_rows=crop >= basis.shape[1] // 2)
     keep = slice(crop, h - crop)
     m = mask[keep].astype(frames.dtype)
-    ii, jj = (np.asarray(x) for x in zip(*_pairs(r1)))
+    ii, jj = _pair_index(r1)
 
     def add(acc, ef):
         wt, frame = ef
@@ -220,7 +226,7 @@ def _accumulate(normal: jax.Array, rhs: jax.Array, feats: jax.Array, frames: jax
     for a batch of frames' features ``feats (B, C, R', H, W)`` and captures ``frames (B, C, H, W)``,
     ``mask (H, W)`` float: one pass over ``N`` for the batch (``N`` is the largest array of a band,
     and its update is bound by memory). ``normal``, ``rhs`` are donated."""
-    ii, jj = (np.asarray(x) for x in zip(*_pairs(feats.shape[2])))
+    ii, jj = _pair_index(feats.shape[2])
     f = [feats[b] * mask for b in range(feats.shape[0])]
     return normal + sum(x[:, ii] * x[:, jj] for x in f), rhs + sum(x * frames[b][:, None] for b, x in enumerate(f))
 
@@ -587,7 +593,7 @@ def refine_banded(
     halo = basis.shape[1] // 2
     rows = band_rows + 2 * halo
     mask = np.asarray(mask, bool)
-    spectra = _on_host(features) and _spectra_of(basis)
+    spectra = _spectra_of(basis) if _on_host(features) else None
     fft_workers = _fft_workers(workers)
     if inplace:
         if not (isinstance(coeffs, np.ndarray) and coeffs.dtype == np.float32 and coeffs.flags.writeable):
@@ -608,7 +614,7 @@ def refine_banded(
         wt = _window(np.asarray(wt)[:, :, cols], lo - a, rows, 1)
         fr = _window(np.asarray(fr)[:, :, cols], lo - a, rows, 1)
         m = _window(mask[:, cols], lo, rows, 0)
-        if spectra:
+        if spectra is not None:
             n, q = normal_equations_host(spectra(*m.shape), wt, fr, m, crop=halo, fft_workers=fft_workers)
         else:
             n, q = normal_equations(basis, jnp.asarray(wt), jnp.asarray(fr), jnp.asarray(m), crop=halo)

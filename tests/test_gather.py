@@ -263,7 +263,7 @@ h, w, r1, c = 2, 2048, 6, 3  # a row of 6144 systems: solve_rows solves a row at
 npair = r1 * (r1 + 1) // 2
 a = rng.standard_normal((h, w, r1, c)).astype(np.float32)
 f = rng.standard_normal((c, r1, 8, h, w)).astype(np.float32)
-ii, jj = (np.asarray(x) for x in zip(*gather._pairs(r1)))
+ii, jj = gather._pair_index(r1)
 normal = jnp.asarray(np.einsum("crehw,crehw->crhw", f[:, ii], f[:, jj]) + 8.0 * (ii == jj)[None, :, None, None])
 rhs = jnp.asarray(f.sum(2))
 mask = jnp.ones((h, w), bool)

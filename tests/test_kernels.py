@@ -267,7 +267,7 @@ def test_packed_solve_matches_the_xla_solve(shapes) -> None:
 
     rng = np.random.default_rng(0)
     h, w, r1, c = 3, 37, 7, 3
-    ii, jj = (np.asarray(x) for x in zip(*gather._pairs(r1)))
+    ii, jj = gather._pair_index(r1)
     f = rng.standard_normal((c, r1, 12, h, w)).astype(np.float32)
     normal = np.einsum("crehw,crehw->crhw", f[:, ii], f[:, jj])
     normal[:, :, 0, :5] = 0.0  # five pixels without light

@@ -84,9 +84,10 @@ def _pad_channels(a: Array, multiple: int) -> Array:
 # --- the FFI calls, on whatever (local) shapes they are given ------------------------------------
 
 
-def _ffi(target: str, shape: tuple | list[tuple], *args: Array):
-    """Call FFI ``target`` on ``args``; ``shape`` of the result (a list: of each of several results),
-    all in the dtype of the first argument."""
+def _ffi(target: str, shape: tuple | list[tuple], *args: Array, **attrs):
+    """Call FFI ``target`` on ``args`` (and the handler's attributes ``attrs``, numpy scalars of
+    the types it binds); ``shape`` of the result (a list: of each of several results), all in the
+    dtype of the first argument."""
     _require()
     dtype = args[0].dtype
     out = (
@@ -94,7 +95,7 @@ def _ffi(target: str, shape: tuple | list[tuple], *args: Array):
         if isinstance(shape, list)
         else jax.ShapeDtypeStruct(shape, dtype)
     )
-    return jax.ffi.ffi_call(target, out)(*args)
+    return jax.ffi.ffi_call(target, out)(*args, **attrs)
 
 
 def _fwd_call(*xs_and_w: Array) -> Array:
@@ -424,10 +425,10 @@ def packed_solve(
     lock between threads). ``coeffs (H, W, R', C)``, ``normal (C, R'(R'+1)/2, H, W)``,
     ``rhs (C, R', H, W)``, ``mask (H, W)``; ``R' <= 32``. Returns ``(H, W, R', C)``. Not
     differentiable (the refinement solves, it is not trained through)."""
-    _require()
     h, w, r1, c = coeffs.shape
-    call = jax.ffi.ffi_call("sssjax_packed_solve", jax.ShapeDtypeStruct(coeffs.shape, jnp.float32))
-    return call(
+    return _ffi(
+        "sssjax_packed_solve",
+        coeffs.shape,
         jnp.reshape(normal, (c, -1, h * w)).astype(jnp.float32),
         jnp.reshape(rhs, (c, r1, h * w)).astype(jnp.float32),
         coeffs.astype(jnp.float32),
