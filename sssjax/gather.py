@@ -243,7 +243,7 @@ def normal_equations_host(
 ) -> tuple[jax.Array, jax.Array]:
     """:func:`normal_equations` (``crop >= K // 2``) with the features' FFTs on the host by
     ``scipy.fft`` (pocketfft), the same equations to float rounding (tested). On the CPU pocketfft
-    transforms a band's features about twice as fast as XLA's FFT, mostly along the rows, which it
+    transforms a band's features faster than XLA's FFT, mostly along the rows, which it
     vectorises across columns (docs/measurements.md, "The full method at the paper's scale"). Each frame's
     features are computed into a 64-byte-aligned batch buffer that the accumulation
     (:func:`_accumulate`, jitted) reads without a copy, ``batch`` frames per pass over ``N``.
@@ -327,8 +327,8 @@ def solve_rows(
 
     Returns ``(H, W, R', C)`` gather kernels (the prior's coefficients off ``mask``), computed.
     Where the native CPU kernels are built (:mod:`sssjax.kernels`) they solve it
-    (:func:`sssjax.kernels.ops.packed_solve`: 16 pixels per vector operation, about 8x the
-    batched LAPACK path on a band, docs/measurements.md), on the calling thread; else XLA's
+    (:func:`sssjax.kernels.ops.packed_solve`: 16 pixels per vector operation, several times
+    faster than the batched LAPACK path, docs/measurements.md), on the calling thread; else XLA's
     batched Cholesky, one call at a time across threads (:data:`_LAPACK`).
     """
     if coeffs.shape[2] <= 32 and _native_solve():
@@ -377,7 +377,7 @@ def _solve_rows(
 ) -> jax.Array:
     """:func:`solve_rows`' computation (jitted), one row of pixels at a time (``lax.map``): a row's
     unpacked matrices stay in cache, and the whole band's would be a second copy of its normal
-    equations (a 128-row band at the paper's width: 3.2 s against 5.1 s, docs/measurements.md)."""
+    equations (faster than the whole band at once: docs/measurements.md)."""
 
     def row(y):
         def one(x):
@@ -459,7 +459,7 @@ def relight_rows(
     def one(pattern):
         wt = projector_light(pattern[None], corr, extent, fill=0.0)[0]
         f = phi(wt, mask, keep)
-        # the sum over the terms unrolled: one vectorised pass (an einsum ran 6-10x slower)
+        # the sum over the terms unrolled: one vectorised pass (an einsum ran slower: docs/measurements.md)
         return functools.reduce(jnp.add, [f[r] * planar[r] for r in range(f.shape[0])])  # (C, H', W)
 
     return jnp.moveaxis(lax.map(one, patterns), 1, -1)
