@@ -49,6 +49,10 @@ from sssjax.inference import (
     support_box,
 )
 
+# The shape refinement's preconditioned CG steps in the fit (15, within 0.05 dB of 60 plain steps:
+# docs/fidelity.md, "A faster refinement"); the inference runs its own ``relight.iterations``.
+REFINE_STEPS = 15
+
 
 class DotSystem(NamedTuple):
     """Host-side geometry of one view's dot captures (NumPy arrays; see the module docstring).
@@ -1081,10 +1085,12 @@ def _from_light_frames(
         # the returned pixels (sssjax.inference.refine_coefficients_lowrank, what inference does).
         b = jnp.asarray(basis, jnp.float32)
         coeff_map = np.array(coeff_map, np.float32)
+        # Placed as the inference places them (jobs.relight.refined_coefficients), and the step
+        # count passed, not defaulted: a program is keyed by its arguments' placement and by the
+        # arguments given, so the fit and the evaluation share its compile.
+        placed = [on_default_device(x) for x in (coeff_map[box], b, weights, frames, sel_b)]
         coeff_map[box] = np.asarray(
-            refine_coefficients_lowrank(
-                on_default_device(coeff_map[box]), b, weights, frames, sel_b, damping=config.refine_damping
-            )
+            refine_coefficients_lowrank(*placed, damping=config.refine_damping, iterations=REFINE_STEPS)
         )
         out = out.copy()
         out[ok] = np.maximum(np.asarray(basis_lib.reconstruct(jnp.asarray(coeff_map[at][ok]), b)), 0.0)

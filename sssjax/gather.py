@@ -89,6 +89,36 @@ def render(rows: jax.Array, feats: jax.Array) -> jax.Array:
     return jnp.einsum("erchw,hwrc->ehwc", feats, rows)
 
 
+def transport_rows(footprints: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Each pixel's gather kernel of a footprint field: ``G_y[t] = (m F)_{y - t + K//2}[t]`` (the
+    module docstring's re-indexing; zero where the source is off the image or off ``mask``), so
+    ``C[y] = sum_t G_y[t] w[y - t + K//2]`` is the splat of ``m F`` with light ``w``. For measuring
+    how well a basis holds the rows (``experiments/ablate_row_basis.py``), not for the solves.
+
+    Args:
+      footprints: ``(H, W, K, K, C)`` ``F_x``, the footprint sent out by pixel ``x``.
+      mask: ``(H, W)`` bool, the pixels whose light counts.
+
+    Returns ``(H, W, K, K, C)`` float32 ``G_y``.
+    """
+    f = np.asarray(footprints, np.float32)
+    if f.ndim != 5 or f.shape[2] != f.shape[3] or np.shape(mask) != f.shape[:2]:
+        raise ValueError(f"footprints: expected (H, W, K, K, C) with mask (H, W), got {f.shape} and {np.shape(mask)}")
+    f = f * np.asarray(mask, np.float32)[:, :, None, None, None]
+    h, w, k = f.shape[:3]
+    g = np.zeros_like(f)
+
+    def part(d: int, n: int) -> tuple[slice, slice]:  # (source, receiver) index ranges, y = x - d
+        return slice(max(d, 0), n + min(d, 0)), slice(max(-d, 0), n + min(-d, 0))
+
+    for ty in range(k):
+        ys, yr = part(k // 2 - ty, h)
+        for tx in range(k):
+            xs, xr = part(k // 2 - tx, w)
+            g[yr, xr, ty, tx] = f[ys, xs, ty, tx]
+    return g
+
+
 def span_vectors(gram: jax.Array, *, rtol: float = 1e-5) -> jax.Array:
     """The orthonormal eigenvectors ``(E, J)`` of an ``(E, E)`` Gram matrix of the light frames'
     patterns whose eigenvalue exceeds ``rtol`` times the largest (``J`` is data dependent: call

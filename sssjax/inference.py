@@ -317,7 +317,7 @@ def on_default_device(x) -> jax.Array:
     return jax.device_put(x, jax.devices()[0])
 
 
-@functools.partial(jax.jit, static_argnames=("iterations", "solver", "mesh"))
+@functools.partial(jax.jit, static_argnames=("solver", "mesh"))
 def refine_coefficients_lowrank(
     coeffs: jax.Array,
     basis: jax.Array,
@@ -352,7 +352,9 @@ def refine_coefficients_lowrank(
         part (:func:`fringe_preconditioner`): the same minimiser in fewer iterations (15 are within
         0.01 dB of 60 plain ones on the demo's size; docs/fidelity.md, "A faster refinement"), or
         ``"cg"`` plain conjugate gradients (the reference).
-      iterations: (preconditioned) conjugate-gradient steps.
+      iterations: (preconditioned) conjugate-gradient steps; traced, not static, so the target
+        fit's solves (``data.target_fit``, 15 steps) and the inference's (``relight.iterations``)
+        share one compiled program per shape.
       mesh: the captures split over its devices (:func:`frame_mesh`, :func:`over_frames`; the
         arguments placed on it by :func:`on_mesh`), else all on one.
 
@@ -465,14 +467,15 @@ def _adjoint(fwd: Callable, like: jax.Array) -> Callable:
     return lambda r: transpose(r)[0]
 
 
-def _pcg(normal: Callable, rhs: jax.Array, precond: Callable, iterations: int) -> jax.Array:
+def _pcg(normal: Callable, rhs: jax.Array, precond: Callable, iterations: int | jax.Array) -> jax.Array:
     """``iterations`` preconditioned conjugate-gradient steps on ``normal(x) = rhs`` from ``x = 0``
-    (``precond`` symmetric positive definite, an approximate inverse of ``normal``)."""
+    (``precond`` symmetric positive definite, an approximate inverse of ``normal``). ``iterations``
+    may be traced (a ``while`` loop then; a Python int runs the same steps as a ``scan``)."""
     x = jnp.zeros_like(rhs)
     z = precond(rhs)
     rz = jnp.vdot(rhs, z)
 
-    def step(state, _):
+    def step(_, state):
         x, r, p, rz = state
         q = normal(p)
         pq = jnp.vdot(p, q)
@@ -482,13 +485,13 @@ def _pcg(normal: Callable, rhs: jax.Array, precond: Callable, iterations: int) -
         z = precond(r)
         rz_new = jnp.vdot(r, z)
         beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
-        return (x, r, z + beta * p, rz_new), None
+        return x, r, z + beta * p, rz_new
 
-    (x, _, _, _), _ = lax.scan(step, (x, rhs, z, rz), None, length=iterations)
+    x, _, _, _ = lax.fori_loop(0, iterations, step, (x, rhs, z, rz))
     return x
 
 
-def _cg(normal: Callable, rhs: jax.Array, iterations: int) -> jax.Array:
+def _cg(normal: Callable, rhs: jax.Array, iterations: int | jax.Array) -> jax.Array:
     """``iterations`` conjugate-gradient steps on ``normal(x) = rhs`` from ``x = 0``: :func:`_pcg`
     with the identity as preconditioner (the same arithmetic, step for step)."""
     return _pcg(normal, rhs, lambda r: r, iterations)

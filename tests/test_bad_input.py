@@ -1191,3 +1191,17 @@ def test_gather_band_benchmark_refuses_a_bad_flag_before_any_work(flag, value, e
     assert res.returncode == 2, res.stderr[-2000:]
     assert expected in res.stderr
     assert "Traceback" not in res.stderr and "band " not in res.stdout
+
+
+@pytest.mark.parametrize("value", ["a", "0", "17,x"])
+def test_row_basis_ablation_refuses_bad_ranks_before_any_work(value) -> None:
+    """experiments/ablate_row_basis.py with ``ranks=`` not a list of positive integers exits with
+    an error naming the argument and what it expects, before it loads a run (no traceback)."""
+    script = REPO / "experiments" / "ablate_row_basis.py"
+    res = subprocess.run(
+        [sys.executable, str(script), "run=/nonexistent/run", f"ranks={value}"],
+        capture_output=True, text=True, timeout=CHILD_TIMEOUT,
+    )  # fmt: skip
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert f"ranks={value!r}: expected comma-separated principal-component counts >= 1" in res.stderr
+    assert "Traceback" not in res.stderr

@@ -59,6 +59,35 @@ def test_the_gather_of_a_constant_field_is_its_splat(scene):
     assert np.abs(relit - ref)[:, m].max() < 1e-5 * np.abs(ref).max()
 
 
+def test_transport_rows_gather_the_splat_of_the_masked_field(scene):
+    """``transport_rows`` re-indexes a varying footprint field into receivers' rows: the sum
+    ``C[y] = sum_t G_y[t] w[y - t + K//2]`` equals the brute-force splat ``sum_x (m F)_x[y - x +
+    K//2] w[x]`` on every pixel, the image's edge included (no source off the image or the mask)."""
+    rng = np.random.default_rng(3)
+    f = rng.uniform(size=(H, W, K, K, C)).astype(np.float32)
+    w = scene["weights"][1]
+    m = scene["mask"]
+    g = gather.transport_rows(f, m)
+    want = np.zeros((H, W, C))
+    for y in range(H):
+        for x in range(W):
+            if not m[y, x]:
+                continue
+            for ty in range(K):
+                for tx in range(K):
+                    ry, rx = y + ty - K // 2, x + tx - K // 2
+                    if 0 <= ry < H and 0 <= rx < W:
+                        want[ry, rx] += f[y, x, ty, tx] * w[y, x]
+    pad = np.pad(w * m[..., None], ((K, K), (K, K), (0, 0)))
+    got = np.zeros((H, W, C))
+    for ty in range(K):
+        for tx in range(K):
+            got += g[:, :, ty, tx] * pad[K + K // 2 - ty : K + K // 2 - ty + H, K + K // 2 - tx : K + K // 2 - tx + W]
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match=r"footprints: expected \(H, W, K, K, C\)"):
+        gather.transport_rows(f[..., 0], m)
+
+
 def test_the_normal_equations_are_the_sums_over_the_frames(scene):
     """normal_equations' N and q equal sum_e Phi_e Phi_e^T and sum_e Phi_e E_e computed from every
     frame's features at once, brute force."""
