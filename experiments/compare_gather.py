@@ -5,9 +5,13 @@ scored views, every test pattern relit and scored against the noiseless image as
 evaluate`` does (colour-corrected, inside the object mask).
 
     python experiments/compare_gather.py [run=runs/demo/run]
+    python experiments/compare_gather.py report=runs/mitsuba-common/report/report.json [report=...]
 
 Prints a table (and writes ``RUN/../gather_solver.md``): each pattern's PSNR by both, the raw
-prediction's, and each refinement's seconds.
+prediction's, and each refinement's seconds. With ``report=`` (repeatable) it recomputes nothing:
+it reads ``sssjax evaluate``'s ``report.json`` files, which score both refinements
+(``unet_refined``, ``unet_local``), and prints each scored view's local - image-wide per pattern
+against the noiseless image (e.g. the Mitsuba scenes beside the virtual rig's demo).
 """
 
 from __future__ import annotations
@@ -18,7 +22,41 @@ import time
 import common
 
 
+def report_gaps(paths: list[str]) -> str:
+    """The table of ``report=`` mode (module docstring): one row per report and scored view."""
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    lines = ["| report | view | role | local - image-wide per pattern (dB) | mean | range |"]
+    lines.append("|---|---|---|---|---|---|")
+    for path in paths:
+        f = Path(path)
+        if not f.is_file():
+            raise SystemExit(f"report={path!r}: no such report.json (sssjax evaluate writes REPORT/report.json)")
+        rep = json.loads(f.read_text())
+        for view, methods in rep["relit"].items():
+            if "unet_local" not in methods or "unet_refined" not in methods:
+                continue
+            gaps = {
+                p: methods["unet_local"][p]["noiseless"]["psnr"] - methods["unet_refined"][p]["noiseless"]["psnr"]
+                for p in methods["unet_refined"]
+            }
+            cells = ", ".join(f"{p} {d:+.2f}" for p, d in gaps.items())
+            d = list(gaps.values())
+            role = rep.get("roles", {}).get(view, "")
+            lines.append(f"| {f.parent.parent.name} | {view} | {role} | {cells} | {np.mean(d):+.2f} | "
+                         f"{min(d):+.2f} to {max(d):+.2f} |")  # fmt: skip
+    table = "\n".join(lines) + "\n"
+    print(table)
+    return table
+
+
 def main(argv: list[str]) -> str:
+    reports = [a.split("=", 1)[1] for a in argv if a.startswith("report=")]
+    if reports:
+        return report_gaps(reports)
     import jax
     import numpy as np
 

@@ -6,7 +6,9 @@ view and the unseen soap2.
 
 At full scale the paper trains 150 epochs on ~29k tiles (Adam, lr 1e-4); on 2 CPU cores the
 default here is a fixed step budget at lr 1e-3 (see the closing notes for reached numbers).
-Pass ``epochs=150`` for the paper's schedule (hours on a CPU).
+Pass ``epochs=150`` for the paper's schedule (hours on a CPU), ``transport=reciprocal`` for a
+virtual rig whose light transport is reciprocal (``SimConfig.reciprocal``; docs/fidelity.md, "A
+local refinement").
 
 Training targets are the dot-consistent footprints (``data.targets = "consistent"``, docs/fidelity.md).
 The model is the dense predictor (the Attention U-Net over whole views to per-pixel basis
@@ -34,6 +36,8 @@ def get_config(arg=None):
         c.relight.light_frames = "psp"
     elif a.get("fit", "default") != "default":
         raise ValueError(f"paper.py: fit={a.get('fit')!r}, expected 'default' or 'full'")
+    if "transport" in a:  # the virtual rig's light transport (hw.simulate.TRANSPORTS; docs/fidelity.md)
+        c.sim.transport = str(a["transport"])
     c.loss.name = a.get("loss", "mse")
     if "steps" in a:
         c.train.steps = int(a["steps"])

@@ -59,6 +59,8 @@ SIZES: dict[str, dict[str, Any]] = {
 }
 
 DEFAULT_RELIGHT = ("red_white", "green_white", "gradient")
+# The virtual rig's light transports (simulate's ``transport``, config ``sim.transport``).
+TRANSPORTS = ("columns", "reciprocal")
 
 
 def sim_config(size: str = "default", *, cfa: str | None = "RGGB", **overrides: Any) -> tuple[SimConfig, int]:
@@ -162,6 +164,9 @@ def simulate_views(
     dot shift per axis (1: the full m x m grid). ``workers``: sessions simulated at once, in
     threads (each session's frames come from its own key: the same sessions for any count)."""
     workers = check_workers(workers, what="sessions simulated at once")
+    transport = str(config.sim.get("transport", "columns"))
+    if transport not in TRANSPORTS:
+        raise ValueError(f"config sim.transport={transport!r}: expected one of {list(TRANSPORTS)}")
     root = Path(root)
     stride = int(config.sim.dot_stride if dot_stride is None else dot_stride)
     m = int(SIZES[str(config.sim.size)]["dot_spacing"])
@@ -181,6 +186,7 @@ def simulate_views(
             dot_shifts=shifts,
             progress=progress and workers == 1,  # one bar per session, unless they interleave
             noiseless_frames=(v not in config.sim.train_views) if noiseless is None else noiseless,
+            transport=transport,
         )
         if progress and workers > 1:
             print(f"  simulated {path}", flush=True)
@@ -207,14 +213,20 @@ def simulate(
     config: SimConfig | None = None,
     dot_spacing: int | None = None,
     noiseless_frames: bool = False,
+    transport: str = "columns",
 ) -> Path:
     """Acquire a virtual-rig session of ``preset``/``view`` into ``out`` (resumable) plus ``gt/``;
-    ``noiseless_frames`` also writes the noiseless expected PSP and dot frames (module docstring)."""
+    ``noiseless_frames`` also writes the noiseless expected PSP and dot frames (module docstring).
+    ``transport`` (:data:`TRANSPORTS`): ``"columns"``, each pixel's footprint from its own material
+    (the rig's default), or ``"reciprocal"``, their symmetric part (``SimConfig.reciprocal``); a
+    given ``config`` keeps its own."""
     if preset not in sim.PRESETS:
         raise ValueError(f"unknown object preset {preset!r}; choose one of {sorted(sim.PRESETS)}")
     if view not in sim.VIEWS:
         raise ValueError(f"unknown view {view!r}; choose one of {list(sim.VIEWS)}")
-    cfg, spacing = sim_config(size, cfa=cfa)
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport={transport!r}: expected one of {list(TRANSPORTS)}")
+    cfg, spacing = sim_config(size, cfa=cfa, reciprocal=transport == "reciprocal")
     if config is not None:
         cfg = config
     spacing = dot_spacing or spacing
@@ -235,6 +247,7 @@ def simulate(
             "noise": noise,
             "sssjax": __import__("sssjax").__version__,
             **({"silhouette": True} if cfg.silhouette else {}),
+            **({"transport": "reciprocal"} if cfg.reciprocal else {}),
         },
     )
     writer = SessionWriter(out, meta)

@@ -99,11 +99,20 @@ def _add_simulate(sub) -> None:
     p.add_argument("--no-dots", action="store_true", help="leave out the dot grid (an inference-only view)")
     p.add_argument("--noiseless", action="store_true", help="switch the sensor noise off")
     p.add_argument("--relight", nargs="*", default=list(sim_job.DEFAULT_RELIGHT), help="relight patterns to capture")
+    p.add_argument(
+        "--transport",
+        choices=sim_job.TRANSPORTS,
+        default="columns",
+        help="virtual: columns, each pixel's footprint from its own material (what the splat models), or"
+        " reciprocal, their symmetric part, as physical transport is (docs/fidelity.md)",
+    )
 
     def run(a):
         size = "smoke" if a.smoke else a.size
         _, spacing = sim_job.sim_config(size)
         shifts = None if a.dot_stride == 1 else sim_job.strided_shifts(spacing, a.dot_stride)
+        if a.transport != "columns" and a.renderer == "mitsuba":
+            p.error("--transport applies to --renderer virtual only (Mitsuba's transport is physical)")
         if a.renderer == "mitsuba":
             from hw import mitsuba_rig
 
@@ -137,6 +146,7 @@ def _add_simulate(sub) -> None:
             dots=not a.no_dots,
             relight=a.relight,
             noise=not a.noiseless,
+            transport=a.transport,
         )
         print(f"simulated {a.object}/{a.view} -> {out} (ground truth in {out / 'gt'})")
 

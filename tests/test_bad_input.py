@@ -1205,3 +1205,16 @@ def test_row_basis_ablation_refuses_bad_ranks_before_any_work(value) -> None:
     assert res.returncode == 1, res.stderr[-2000:]
     assert f"ranks={value!r}: expected comma-separated principal-component counts >= 1" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_compare_gather_refuses_a_missing_report(tmp_path) -> None:
+    """experiments/compare_gather.py ``report=`` naming no file exits with an error naming the
+    argument and what it expects (no traceback), and writes nothing."""
+    script = REPO / "experiments" / "compare_gather.py"
+    missing = tmp_path / "none" / "report.json"
+    res = subprocess.run(
+        [sys.executable, str(script), f"report={missing}"], capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert f"report={str(missing)!r}: no such report.json" in res.stderr
+    assert "Traceback" not in res.stderr and not (tmp_path / "none").exists()

@@ -78,6 +78,65 @@ def test_silhouette_cuts_the_subsurface_light_outside_the_object():
 
 
 @pytest.mark.slow
+def _dense_transport(fp_om: np.ndarray) -> np.ndarray:
+    """Brute force: the ``(C, H W, H W)`` matrix ``T[y, x]`` of offset-major footprints, entry
+    by entry (``y = x + t - K//2``, dropped past the image)."""
+    k, _, h, w, c = fp_om.shape
+    t = np.zeros((c, h * w, h * w))
+    for ty in range(k):
+        for tx in range(k):
+            for y in range(h):
+                ry = y + ty - k // 2
+                if not 0 <= ry < h:
+                    continue
+                for x in range(w):
+                    rx = x + tx - k // 2
+                    if 0 <= rx < w:
+                        t[:, ry * w + rx, y * w + x] += fp_om[ty, tx, y, x]
+    return t
+
+
+@pytest.mark.slow  # over 10 s: `make test-fast` leaves it out
+def test_the_reciprocal_transport_is_symmetric_per_unit_entering_light():
+    """With ``SimConfig.reciprocal``, the transport per unit entering light, ``S = T D_e^-1``, is
+    symmetric between lit pixels (``S[y, x] = S[x, y]``, the brute-force matrix of the
+    footprints), the view sends out about the light of the default's (``E`` times the albedo,
+    within 25 %), and the default transport (each footprint from its own material) is far from symmetric there."""
+    import dataclasses
+
+    cfg, _ = sim_config("smoke", cfa=None)
+    cfg = dataclasses.replace(cfg, camera_shape=(24, 24), projector_shape=(24, 24))
+    energy = None
+    asym = {}
+    for rec in (False, True):
+        scene = sim.build_scene(jax.random.key(0), "printed", "front", dataclasses.replace(cfg, reciprocal=rec))
+        lit = np.asarray(scene.lit).ravel()
+        energy = np.where(lit, np.asarray(scene.jacobian).ravel(), 0) * cfg.exposure_gain / cfg.projector_density
+        t = _dense_transport(np.asarray(scene.footprints))
+        s = t[:, lit][:, :, lit] / energy[lit][None, None, :]
+        asym[rec] = np.linalg.norm(s - np.swapaxes(s, 1, 2)) / np.linalg.norm(s)
+        if rec:
+            np.testing.assert_allclose(s, np.swapaxes(s, 1, 2), rtol=1e-5, atol=1e-6 * s.max())
+            sent = (energy[:, None] * np.asarray(scene.albedo).reshape(-1, 3)).sum()  # the default's light
+            assert 0.8 < t.sum() / sent < 1.25, t.sum() / sent
+    assert asym[False] > 0.05 and asym[True] < 1e-5
+
+
+def test_an_unknown_transport_is_refused(tmp_path):
+    """``simulate(transport=...)`` and ``config sim.transport`` outside ``TRANSPORTS`` are refused
+    with an error naming the argument and the choices, before a session folder is written."""
+    import ml_collections
+
+    from hw.simulate import simulate_views
+
+    with pytest.raises(ValueError, match=r"transport='rows': expected one of \['columns', 'reciprocal'\]"):
+        simulate(tmp_path / "s", preset="soap", size="smoke", transport="rows")
+    config = ml_collections.ConfigDict({"sim": {"transport": "rows", "dot_stride": 1, "size": "smoke"}})
+    with pytest.raises(ValueError, match=r"config sim.transport='rows': expected one of"):
+        simulate_views(config, tmp_path / "v", views=["soap/front"])
+    assert not (tmp_path / "s").exists() and not (tmp_path / "v").exists()
+
+
 @pytest.mark.parametrize("preset", sorted(sim.PRESETS))
 def test_decoding_recovers_ground_truth_correspondence(preset, tmp_path):
     """For every preset (noisy RGB capture, no dots), decoding recovers the simulator's

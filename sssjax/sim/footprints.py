@@ -87,6 +87,28 @@ def exit_mask(allowed: jax.Array, k: int) -> jax.Array:
     return jnp.stack([jnp.stack([p[i : i + h, j : j + w] for j in d]) for i in d])
 
 
+def reciprocal(kernels_om: jax.Array) -> jax.Array:
+    """The symmetric part ``(S + S^T) / 2`` of the transport ``S[y, x] = kernels[y - x + K//2][x]``
+    of offset-major kernels ``(K, K, H, W, C)`` (each pixel's light per unit entering light), as
+    offset-major kernels: ``S^T``'s kernel of ``x`` at offset ``t`` is ``kernels[2 (K//2) - t][x +
+    t - K//2]``, the light ``x`` receives from ``x + t - K//2``, and zero past the image. Physical
+    subsurface transport is reciprocal (Helmholtz; docs/fidelity.md, "A local refinement"):
+    multiplied by each source's entering light, ``S`` is the transport of a reciprocal medium. For
+    an even ``K`` the tile's offsets ``-K/2 .. K/2 - 1`` are not symmetric: the result's offset
+    ``-K/2`` (row and column 0 of the tile) is zero, so it stays exactly symmetric."""
+    k, _, h, w, _ = kernels_om.shape
+    c = k // 2
+    pad = jnp.pad(kernels_om, ((0, 0), (0, 0), (c, c), (c, c), (0, 0)))
+    lo = 2 * c - (k - 1)  # the first offset whose mirror 2c - t lies in the tile (1 for even K)
+    mirrored = jnp.zeros_like(kernels_om)
+    for ty in range(lo, k):
+        for tx in range(lo, k):
+            src = pad[2 * c - ty, 2 * c - tx, ty : ty + h, tx : tx + w]  # kernels[2c - t][x + t - c]
+            mirrored = mirrored.at[ty, tx].set(src)
+    keep = jnp.zeros((k, k), kernels_om.dtype).at[lo:, lo:].set(1.0)[:, :, None, None, None]
+    return 0.5 * (kernels_om + mirrored) * keep
+
+
 def to_tiles(footprints_om: jax.Array) -> jax.Array:
     """Offset-major ``(K, K, H, W, C)`` -> the public layout ``(H, W, K, K, C)``."""
     return jnp.transpose(footprints_om, (2, 3, 0, 1, 4))

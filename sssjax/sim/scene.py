@@ -54,6 +54,12 @@ class SimConfig:
     # reflection's lens blur keeps its spill). Off by default: the kernels spill onto the table,
     # which makes the rim a soft ramp (docs/fidelity.md, "The light frames' demosaic").
     silhouette: bool = False
+    # The light transport: each pixel's footprint made from its own material (False: by columns,
+    # what the splat models; a pixel receives whatever its neighbours' footprints send it), or the
+    # symmetric part of those kernels times each source's entering light (True: reciprocal, as
+    # physical subsurface transport is; sssjax.sim.footprints.reciprocal, docs/fidelity.md "A
+    # local refinement").
+    reciprocal: bool = False
 
     def geometry(self) -> geometry.RigGeometry:
         h, w = self.camera_shape
@@ -129,9 +135,16 @@ def _scene_of_material(mat: objects.Material, extent: tuple[float, ...], config:
     aspect = jnp.where(obj, _sample_map(mat.aspect, extent, px, py), 1.0)
     energy = jnp.where(hit.lit, jac, 0.0) * config.exposure_gain / config.projector_density
     exits = footprints.exit_mask(_dilate(obj), config.k) if config.silhouette else None
-    fp = footprints.footprints_offset_major(
-        energy, albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma, exits=exits
-    )
+    if config.reciprocal:  # kernels per unit entering light, made symmetric, then times it
+        fp = footprints.footprints_offset_major(
+            jnp.ones_like(energy), albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma,
+            exits=exits,
+        )  # fmt: skip
+        fp = footprints.reciprocal(fp) * energy[None, None, :, :, None]
+    else:
+        fp = footprints.footprints_offset_major(
+            energy, albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma, exits=exits
+        )
     corr = jnp.where(hit.lit[..., None], hit.correspondence, jnp.nan)
     return Scene(fp, corr, hit.lit, hit.lit & obj, jac, albedo, jnp.asarray(config.crosstalk, jnp.float32))
 
