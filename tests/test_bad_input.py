@@ -1218,3 +1218,17 @@ def test_compare_gather_refuses_a_missing_report(tmp_path) -> None:
     assert res.returncode == 1, res.stderr[-2000:]
     assert f"report={str(missing)!r}: no such report.json" in res.stderr
     assert "Traceback" not in res.stderr and not (tmp_path / "none").exists()
+
+
+@pytest.mark.parametrize("value", ["x", "-1", "0,a"])
+def test_source_margin_ablation_refuses_bad_margins_before_any_work(value) -> None:
+    """experiments/ablate_source_margin.py with ``margins=`` not a list of pixel counts >= 0 exits
+    with an error naming the argument and what it expects, before it loads a run (no traceback)."""
+    script = REPO / "experiments" / "ablate_source_margin.py"
+    res = subprocess.run(
+        [sys.executable, str(script), "run=/nonexistent/run", f"margins={value}"],
+        capture_output=True, text=True, timeout=CHILD_TIMEOUT,
+    )  # fmt: skip
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert f"margins={value!r}: expected comma-separated pixel counts >= 0" in res.stderr
+    assert "Traceback" not in res.stderr
