@@ -1232,3 +1232,17 @@ def test_source_margin_ablation_refuses_bad_margins_before_any_work(value) -> No
     assert res.returncode == 1, res.stderr[-2000:]
     assert f"margins={value!r}: expected comma-separated pixel counts >= 0" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_simulate_refuses_a_transport_for_the_mitsuba_renderer(tmp_path) -> None:
+    """``sssjax simulate --renderer mitsuba --transport reciprocal`` exits with argparse's code 2 and
+    an error naming the flag and the renderer it applies to, before anything is rendered."""
+    out = tmp_path / "s"
+    res = subprocess.run(
+        [sys.executable, "-m", "sssjax.cli", "simulate", "--renderer", "mitsuba", "--object", "pair",
+         "--transport", "reciprocal", "--out", str(out)],
+        capture_output=True, text=True, timeout=CHILD_TIMEOUT, cwd=REPO,
+    )  # fmt: skip
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert "--transport applies to --renderer virtual only" in res.stderr
+    assert not out.exists()
