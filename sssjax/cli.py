@@ -64,10 +64,8 @@ def _positive_float(text: str) -> float:
 DEMOSAICS = ("bilinear", "malvar2004", "menon2007")
 
 
-def _add_simulate(sub) -> None:
-    from hw import simulate as sim_job
-
-    p = sub.add_parser("simulate", help="acquire a session on the virtual rig (with ground truth in gt/)")
+def _simulate_arguments(p, sim_job) -> None:
+    """``sssjax simulate``'s flags (:func:`_add_simulate`)."""
     p.add_argument(
         "--renderer",
         choices=("virtual", "mitsuba"),
@@ -106,6 +104,13 @@ def _add_simulate(sub) -> None:
         help="virtual: columns, each pixel's footprint from its own material (what the splat models), or"
         " reciprocal, their symmetric part, as physical transport is (docs/fidelity.md)",
     )
+
+
+def _add_simulate(sub) -> None:
+    from hw import simulate as sim_job
+
+    p = sub.add_parser("simulate", help="acquire a session on the virtual rig (with ground truth in gt/)")
+    _simulate_arguments(p, sim_job)
 
     def run(a):
         size = "smoke" if a.smoke else a.size
