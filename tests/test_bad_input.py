@@ -1246,3 +1246,16 @@ def test_simulate_refuses_a_transport_for_the_mitsuba_renderer(tmp_path) -> None
     assert res.returncode == 2, res.stderr[-2000:]
     assert "--transport applies to --renderer virtual only" in res.stderr
     assert not out.exists()
+
+
+def test_fit_transport_ablation_refuses_a_folder_without_a_dataset(tmp_path) -> None:
+    """experiments/ablate_fit_transport.py with ``demos=`` naming a folder that holds no
+    ``dataset/dataset.json`` exits with an error naming the argument and the folder (no
+    traceback), and writes no table."""
+    script = REPO / "experiments" / "ablate_fit_transport.py"
+    res = subprocess.run(
+        [sys.executable, str(script), f"demos={tmp_path}"], capture_output=True, text=True, timeout=CHILD_TIMEOUT
+    )
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert f"demos: {tmp_path} has no dataset/dataset.json" in res.stderr
+    assert "Traceback" not in res.stderr
