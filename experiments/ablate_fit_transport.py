@@ -17,9 +17,12 @@ colour-corrected, inside the object mask; mean over the test patterns):
 - ``noiseless dots``: the default fit of the simulator's noiseless dot and PSP frames
   (``gt/noiseless_frames.npy``) in place of the captures, where the view has them.
 
-    python experiments/ablate_fit_transport.py [demos=runs/demo,runs/demo-reciprocal] [view=soap/back]
+    python experiments/ablate_fit_transport.py [demos=runs/demo,runs/demo-reciprocal] [view=soap/back] [cut=1]
 
-Prints a table (and writes ``runs/fit_transport.md``).
+``cut=1``: the view simulated again (the demo's seed, size and transport) with the subsurface
+light cut at the object's silhouette (``SimConfig.silhouette``), into
+``runs/fit_transport/DEMO-cut``, and fitted with the demo's dataset. Prints a table (and writes
+``runs/fit_transport.md``, or ``fit_transport_cut.md``).
 """
 
 from __future__ import annotations
@@ -58,6 +61,23 @@ def noiseless_session(session):
     return session
 
 
+def cut_session(session, root: Path, name: str) -> Path:
+    """``session``'s view simulated again into ``root/OBJECT-VIEW`` (resumable) with the same seed,
+    size, sensor, transport and relight patterns, the subsurface light cut at the silhouette."""
+    import dataclasses
+
+    from hw.simulate import sim_config, simulate
+
+    rig = session.meta["rig"]
+    obj, view = name.split("/")
+    cfg = sim_config(rig["size"], cfa=session.cfa, reciprocal=rig.get("transport") == "reciprocal")[0]
+    out = root / f"{obj}-{view}"
+    relight = [Path(r["pattern"]).stem for r in session.select("relight")]
+    simulate(out, preset=obj, view=view, seed=rig["seed"], size=rig["size"], cfa=session.cfa, relight=relight,
+             config=dataclasses.replace(cfg, silhouette=True), noiseless_frames=True, progress=False)  # fmt: skip
+    return out
+
+
 def main(argv: list[str]) -> str:
     import numpy as np
 
@@ -73,6 +93,9 @@ def main(argv: list[str]) -> str:
     demos = [Path(d) if Path(d).is_absolute() else root / d for d in
              args.get("demos", "runs/demo,runs/demo-reciprocal").split(",")]  # fmt: skip
     name = args.get("view", "soap/back")
+    cut = args.get("cut", "0")
+    if cut not in ("0", "1"):
+        raise SystemExit(f"cut={cut!r}: expected 0 (the demo's sessions) or 1 (the view again, cut at its silhouette)")
     for d in demos:
         if not (d / "dataset" / "dataset.json").is_file():
             raise SystemExit(f"demos: {d} has no dataset/dataset.json (a folder `sssjax demo --out` wrote)")
@@ -86,6 +109,8 @@ def main(argv: list[str]) -> str:
         fields = set(dotfit.TargetFitConfig._fields)
         base = {k: v for k, v in ds.meta["target_fit"].items() if k in fields}
         folder = d / "sessions" / name.replace("/", "-")
+        if cut == "1":
+            folder = cut_session(Session(folder), root / "runs" / "fit_transport" / f"{d.name}-cut", name)
         session = Session(folder, pipeline=pipeline)
         dec = decode_session(session)
         part = extract_session(session, k=ds.k, decoded=dec)
@@ -105,7 +130,7 @@ def main(argv: list[str]) -> str:
         lines.append(f"| {d.name} | " + " | ".join(cells) + " |")
         print(lines[-1], flush=True)
     table = "\n".join(lines) + "\n"
-    (root / "runs" / "fit_transport.md").write_text(table)
+    (root / "runs" / ("fit_transport_cut.md" if cut == "1" else "fit_transport.md")).write_text(table)
     print(table)
     return table
 

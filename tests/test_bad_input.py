@@ -1259,3 +1259,16 @@ def test_fit_transport_ablation_refuses_a_folder_without_a_dataset(tmp_path) -> 
     assert res.returncode == 1, res.stderr[-2000:]
     assert f"demos: {tmp_path} has no dataset/dataset.json" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_fit_transport_ablation_refuses_a_bad_cut(tmp_path) -> None:
+    """experiments/ablate_fit_transport.py with ``cut=`` other than 0 or 1 exits with an error naming
+    the argument and its choices before any work (no traceback)."""
+    script = REPO / "experiments" / "ablate_fit_transport.py"
+    res = subprocess.run(
+        [sys.executable, str(script), "cut=yes", f"demos={tmp_path}"], capture_output=True, text=True,
+        timeout=CHILD_TIMEOUT,
+    )  # fmt: skip
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert "cut='yes': expected 0 (the demo's sessions) or 1" in res.stderr
+    assert "Traceback" not in res.stderr
