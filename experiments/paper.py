@@ -8,7 +8,7 @@ At full scale the paper trains 150 epochs on ~29k tiles (Adam, lr 1e-4); on 2 CP
 default here is a fixed step budget at lr 1e-3 (see the closing notes for reached numbers).
 Pass ``epochs=150`` for the paper's schedule (hours on a CPU), ``transport=reciprocal`` for a
 virtual rig whose light transport is reciprocal (``SimConfig.reciprocal``; docs/fidelity.md, "A
-local refinement").
+local refinement"), ``rim=cut`` for its subsurface light cut at the silhouette.
 
 Training targets are the dot-consistent footprints (``data.targets = "consistent"``, docs/fidelity.md).
 The model is the dense predictor (the Attention U-Net over whole views to per-pixel basis
@@ -38,6 +38,9 @@ def get_config(arg=None):
         raise ValueError(f"paper.py: fit={a.get('fit')!r}, expected 'default' or 'full'")
     if "transport" in a:  # the virtual rig's light transport (hw.simulate.TRANSPORTS; docs/fidelity.md)
         c.sim.transport = str(a["transport"])
+    if a.get("rim", "soft") not in ("soft", "cut"):
+        raise ValueError(f"paper.py: rim={a.get('rim')!r}, expected 'soft' (default) or 'cut' (SimConfig.silhouette)")
+    c.sim.silhouette = a.get("rim", "soft") == "cut"
     c.loss.name = a.get("loss", "mse")
     if "steps" in a:
         c.train.steps = int(a["steps"])

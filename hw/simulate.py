@@ -167,6 +167,9 @@ def simulate_views(
     transport = str(config.sim.get("transport", "columns"))
     if transport not in TRANSPORTS:
         raise ValueError(f"config sim.transport={transport!r}: expected one of {list(TRANSPORTS)}")
+    silhouette = config.sim.get("silhouette", False)
+    if not isinstance(silhouette, bool):
+        raise ValueError(f"config sim.silhouette={silhouette!r}: expected true or false")
     root = Path(root)
     stride = int(config.sim.dot_stride if dot_stride is None else dot_stride)
     m = int(SIZES[str(config.sim.size)]["dot_spacing"])
@@ -187,6 +190,7 @@ def simulate_views(
             progress=progress and workers == 1,  # one bar per session, unless they interleave
             noiseless_frames=(v not in config.sim.train_views) if noiseless is None else noiseless,
             transport=transport,
+            silhouette=silhouette,
         )
         if progress and workers > 1:
             print(f"  simulated {path}", flush=True)
@@ -214,19 +218,21 @@ def simulate(
     dot_spacing: int | None = None,
     noiseless_frames: bool = False,
     transport: str = "columns",
+    silhouette: bool = False,
 ) -> Path:
     """Acquire a virtual-rig session of ``preset``/``view`` into ``out`` (resumable) plus ``gt/``;
     ``noiseless_frames`` also writes the noiseless expected PSP and dot frames (module docstring).
     ``transport`` (:data:`TRANSPORTS`): ``"columns"``, each pixel's footprint from its own material
     (the rig's default), or ``"reciprocal"``, their symmetric part (``SimConfig.reciprocal``); a
-    given ``config`` keeps its own."""
+    given ``config`` keeps its own, as it does ``silhouette`` (``SimConfig.silhouette``: the
+    subsurface light cut at the object's silhouette)."""
     if preset not in sim.PRESETS:
         raise ValueError(f"unknown object preset {preset!r}; choose one of {sorted(sim.PRESETS)}")
     if view not in sim.VIEWS:
         raise ValueError(f"unknown view {view!r}; choose one of {list(sim.VIEWS)}")
     if transport not in TRANSPORTS:
         raise ValueError(f"transport={transport!r}: expected one of {list(TRANSPORTS)}")
-    cfg, spacing = sim_config(size, cfa=cfa, reciprocal=transport == "reciprocal")
+    cfg, spacing = sim_config(size, cfa=cfa, reciprocal=transport == "reciprocal", silhouette=bool(silhouette))
     if config is not None:
         cfg = config
     spacing = dot_spacing or spacing

@@ -60,6 +60,9 @@ def _sim(smoke: bool) -> ml_collections.ConfigDict:
     # "columns": each pixel's footprint from its own material (what the splat models); "reciprocal":
     # their symmetric part, as physical transport is (hw.simulate.TRANSPORTS, docs/fidelity.md).
     c.sim.transport = "columns"
+    # The subsurface light cut at the object's silhouette (SimConfig.silhouette; off: it spills onto
+    # the table, a soft rim).
+    c.sim.silhouette = False
     # Training views (with dots); the validation view (held out like a test view: every default is
     # chosen on it, never on the test views); test views (held out, with dots for ground truth);
     # unseen objects: soap2 (the soap family's second member) and printed (another family).

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import os
 import shutil
 import signal
@@ -1272,3 +1273,20 @@ def test_fit_transport_ablation_refuses_a_bad_cut(tmp_path) -> None:
     assert res.returncode == 1, res.stderr[-2000:]
     assert "cut='yes': expected 0 (the demo's sessions) or 1" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize(
+    "spec, expected",
+    [
+        ("paper:rim=hard", "paper.py: rim='hard', expected 'soft' (default) or 'cut'"),
+        ("paper:model=mlp", "paper.py: model='mlp', expected 'dense' (default) or 'tile'"),
+        ("paper:fit=half", "paper.py: fit='half', expected 'default' or 'full'"),
+    ],
+)
+def test_the_paper_config_refuses_an_unknown_choice(spec, expected) -> None:
+    """``experiments/paper.py``'s arguments (``rim``, ``model``, ``fit``) outside their choices are
+    refused when the config is loaded, with an error naming the argument and the choices."""
+    from sssjax.config import load_config
+
+    with pytest.raises(ValueError, match=re.escape(expected)):
+        load_config(spec)

@@ -123,8 +123,9 @@ def test_the_reciprocal_transport_is_symmetric_per_unit_entering_light():
 
 
 def test_an_unknown_transport_is_refused(tmp_path):
-    """``simulate(transport=...)`` and ``config sim.transport`` outside ``TRANSPORTS`` are refused
-    with an error naming the argument and the choices, before a session folder is written."""
+    """``simulate(transport=...)`` and ``config sim.transport`` outside ``TRANSPORTS``, and a
+    ``config sim.silhouette`` that is not a bool, are refused with an error naming the argument and
+    what it expects, before a session folder is written."""
     import ml_collections
 
     from hw.simulate import simulate_views
@@ -133,6 +134,9 @@ def test_an_unknown_transport_is_refused(tmp_path):
         simulate(tmp_path / "s", preset="soap", size="smoke", transport="rows")
     config = ml_collections.ConfigDict({"sim": {"transport": "rows", "dot_stride": 1, "size": "smoke"}})
     with pytest.raises(ValueError, match=r"config sim.transport='rows': expected one of"):
+        simulate_views(config, tmp_path / "v", views=["soap/front"])
+    config.sim.transport, config.sim.silhouette = "columns", "yes"
+    with pytest.raises(ValueError, match=r"config sim.silhouette='yes': expected true or false"):
         simulate_views(config, tmp_path / "v", views=["soap/front"])
     assert not (tmp_path / "s").exists() and not (tmp_path / "v").exists()
 
