@@ -129,10 +129,7 @@ def main(argv: list[str]) -> str:
         cells = [f"{np.mean(list(psnr[c].values())):.2f}" if c in psnr else "-" for c in cols]
         lines.append(f"| {d.name} | " + " | ".join(cells) + " |")
         print(lines[-1], flush=True)
-    table = "\n".join(lines) + "\n"
-    (root / "runs" / ("fit_transport_cut.md" if cut == "1" else "fit_transport.md")).write_text(table)
-    print(table)
-    return table
+    return common.write_table(root / "runs" / ("fit_transport_cut.md" if cut == "1" else "fit_transport.md"), lines)
 
 
 if __name__ == "__main__":

@@ -92,10 +92,7 @@ def main(argv: list[str]) -> str:
         "|---|---|" + "---|" * n,
         *rows_md,
     ]
-    table = "\n".join(lines) + "\n"
-    (r.run.parent / "refine_frames.md").write_text(table)
-    print(table)
-    return table
+    return common.write_table(r.run.parent / "refine_frames.md", lines)
 
 
 if __name__ == "__main__":

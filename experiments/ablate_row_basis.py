@@ -49,14 +49,7 @@ def main(argv: list[str]) -> str:
     from sssjax.jobs import relight as rl
 
     args = dict(a.split("=", 1) for a in argv if "=" in a)
-    try:
-        ranks = [int(x) for x in args.get("ranks", "17,31,53").split(",")]
-    except ValueError:
-        ranks = []
-    if not ranks or min(ranks) < 1:
-        raise SystemExit(
-            f"ranks={args['ranks']!r}: expected comma-separated principal-component counts >= 1, e.g. 17,31"
-        )
+    ranks = common.int_list(args, "ranks", "17,31,53", least=1, what="principal-component counts", example="17,31")
     r = common.scored_run([f"run={args['run']}"] if "run" in args else [])
     root = r.ds.root
     basis = np.load(f"{root}/basis.npy")
@@ -127,10 +120,7 @@ def main(argv: list[str]) -> str:
         cells = [f"{np.mean(list(s[c].values())):.2f}" + ("" if c == "image-wide" else
                  f" ({min(s[c][p] - ref[p] for p in ref):+.2f})") for c in cols]  # fmt: skip
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    table = "\n".join(lines) + "\n"
-    (r.run.parent / "row_basis.md").write_text(table)
-    print(table)
-    return table
+    return common.write_table(r.run.parent / "row_basis.md", lines)
 
 
 if __name__ == "__main__":

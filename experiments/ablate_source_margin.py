@@ -30,12 +30,7 @@ def main(argv: list[str]) -> str:
     from sssjax.jobs import relight as rl
 
     args = dict(a.split("=", 1) for a in argv if "=" in a)
-    try:
-        margins = [int(x) for x in args.get("margins", "0,2,4").split(",")]
-    except ValueError:
-        margins = []
-    if not margins or min(margins) < 0:
-        raise SystemExit(f"margins={args['margins']!r}: expected comma-separated pixel counts >= 0, e.g. 0,2,4")
+    margins = common.int_list(args, "margins", "0,2,4", least=0, what="pixel counts", example="0,2,4")
     r = common.scored_run([f"run={args['run']}"] if "run" in args else [])
     opts, damping = rl.gain_options(r.config), rl.local_options(r.config)["local_damping"]
     cols = [f"{kind}, {n} px" for n in margins for kind in ("image-wide", "local")]
@@ -58,10 +53,7 @@ def main(argv: list[str]) -> str:
         psnr = common.relit_psnr(v["name"], session, view, r.ds, r.scale, methods)
         lines.append(f"| {v['name']} | " + " | ".join(f"{np.mean(list(psnr[c].values())):.2f}" for c in cols) + " |")
         print(lines[-1], flush=True)
-    table = "\n".join(lines) + "\n"
-    (r.run.parent / "source_margin.md").write_text(table)
-    print(table)
-    return table
+    return common.write_table(r.run.parent / "source_margin.md", lines)
 
 
 if __name__ == "__main__":

@@ -65,6 +65,27 @@ def relit_psnr(name: str, session, view: dict, ds, scale: float, methods: dict) 
     return {m: {p: r["noiseless"]["psnr"] for p, r in res[m].items()} for m in methods}
 
 
+def write_table(path: Path, lines: list[str]) -> str:
+    """A comparison script's markdown table: ``lines`` joined, written to ``path``, printed and
+    returned."""
+    table = "\n".join(lines) + "\n"
+    Path(path).write_text(table)
+    print(table)
+    return table
+
+
+def int_list(args: dict, key: str, default: str, *, least: int, what: str, example: str) -> list[int]:
+    """``args[key]`` (default ``default``) as comma-separated integers, each at least ``least``; a
+    ``SystemExit`` naming the argument and ``what`` it expects otherwise, before any work."""
+    try:
+        out = [int(x) for x in args.get(key, default).split(",")]
+    except ValueError:
+        out = []
+    if not out or min(out) < least:
+        raise SystemExit(f"{key}={args[key]!r}: expected comma-separated {what} >= {least}, e.g. {example}")
+    return out
+
+
 def use_tile_model(c: ml_collections.ConfigDict, name: str = "attention_unet") -> ml_collections.ConfigDict:
     """The paper's tile model (``attention_unet`` or ``unet``, GroupNorm over each tile) in place
     of the default dense predictor: the ablations of the paper's losses, parameterisations, target

@@ -108,10 +108,7 @@ def main(argv: list[str]) -> str:
         + ", ".join(f"{s:.1f}" for s in secs["gather"])
         + ".",
     ]
-    table = "\n".join(lines) + "\n"
-    (run.parent / "gather_solver.md").write_text(table)
-    print(table)
-    return table
+    return common.write_table(run.parent / "gather_solver.md", lines)
 
 
 if __name__ == "__main__":

@@ -74,10 +74,7 @@ def main(argv: list[str]) -> str:
         f"Box minus whole image: {min(gaps):+.3f} to {max(gaps):+.3f} dB over {len(gaps)} view-patterns; "
         f"the box is {min(ratios):.1f}-{max(ratios):.1f}x faster.",
     ]
-    table = "\n".join(lines) + "\n"
-    (run.parent / "refine_box.md").write_text(table)
-    print(table)
-    return table
+    return common.write_table(run.parent / "refine_box.md", lines)
 
 
 if __name__ == "__main__":

@@ -67,10 +67,7 @@ def main(argv: list[str]) -> str:
         + ", ".join(f"{s:.0f}" for s in seconds["default"])
         + ".",
     ]
-    table = "\n".join(lines) + "\n"
-    (run.parent / "refine_solver.md").write_text(table)
-    print(table)
-    return table
+    return common.write_table(run.parent / "refine_solver.md", lines)
 
 
 if __name__ == "__main__":

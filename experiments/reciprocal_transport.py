@@ -117,10 +117,7 @@ def main(argv: list[str]) -> str:
                          f"{np.mean(gap):+.2f} ({min(gap):+.2f}) |")  # fmt: skip
             print(lines[-1], flush=True)
     lines += ["", "asymmetry: ||T - T^T|| / ||T|| of the transport on the mask."]
-    table = "\n".join(lines) + "\n"
-    (r.run.parent / "reciprocal_transport.md").write_text(table)
-    print(table)
-    return table
+    return common.write_table(r.run.parent / "reciprocal_transport.md", lines)
 
 
 if __name__ == "__main__":

@@ -1194,17 +1194,24 @@ def test_gather_band_benchmark_refuses_a_bad_flag_before_any_work(flag, value, e
     assert "Traceback" not in res.stderr and "band " not in res.stdout
 
 
-@pytest.mark.parametrize("value", ["a", "0", "17,x"])
-def test_row_basis_ablation_refuses_bad_ranks_before_any_work(value) -> None:
-    """experiments/ablate_row_basis.py with ``ranks=`` not a list of positive integers exits with
-    an error naming the argument and what it expects, before it loads a run (no traceback)."""
-    script = REPO / "experiments" / "ablate_row_basis.py"
+@pytest.mark.parametrize(
+    "script, key, value, expected",
+    [
+        *[("ablate_row_basis.py", "ranks", v, "principal-component counts >= 1") for v in ("a", "0", "17,x")],
+        *[("ablate_source_margin.py", "margins", v, "pixel counts >= 0") for v in ("x", "-1", "0,a")],
+    ],
+)
+def test_an_ablation_refuses_a_bad_list_argument_before_any_work(script, key, value, expected) -> None:
+    """experiments/ablate_row_basis.py ``ranks=`` (principal-component counts >= 1) and
+    experiments/ablate_source_margin.py ``margins=`` (pixel counts >= 0) not a list of such
+    integers exit with an error naming the argument and what it expects, before they load a run
+    (no traceback)."""
     res = subprocess.run(
-        [sys.executable, str(script), "run=/nonexistent/run", f"ranks={value}"],
+        [sys.executable, str(REPO / "experiments" / script), "run=/nonexistent/run", f"{key}={value}"],
         capture_output=True, text=True, timeout=CHILD_TIMEOUT,
     )  # fmt: skip
     assert res.returncode == 1, res.stderr[-2000:]
-    assert f"ranks={value!r}: expected comma-separated principal-component counts >= 1" in res.stderr
+    assert f"{key}={value!r}: expected comma-separated {expected}" in res.stderr
     assert "Traceback" not in res.stderr
 
 
@@ -1219,20 +1226,6 @@ def test_compare_gather_refuses_a_missing_report(tmp_path) -> None:
     assert res.returncode == 1, res.stderr[-2000:]
     assert f"report={str(missing)!r}: no such report.json" in res.stderr
     assert "Traceback" not in res.stderr and not (tmp_path / "none").exists()
-
-
-@pytest.mark.parametrize("value", ["x", "-1", "0,a"])
-def test_source_margin_ablation_refuses_bad_margins_before_any_work(value) -> None:
-    """experiments/ablate_source_margin.py with ``margins=`` not a list of pixel counts >= 0 exits
-    with an error naming the argument and what it expects, before it loads a run (no traceback)."""
-    script = REPO / "experiments" / "ablate_source_margin.py"
-    res = subprocess.run(
-        [sys.executable, str(script), "run=/nonexistent/run", f"margins={value}"],
-        capture_output=True, text=True, timeout=CHILD_TIMEOUT,
-    )  # fmt: skip
-    assert res.returncode == 1, res.stderr[-2000:]
-    assert f"margins={value!r}: expected comma-separated pixel counts >= 0" in res.stderr
-    assert "Traceback" not in res.stderr
 
 
 def test_simulate_refuses_a_transport_for_the_mitsuba_renderer(tmp_path) -> None:

@@ -100,13 +100,14 @@ def reciprocal(kernels_om: jax.Array) -> jax.Array:
     c = k // 2
     pad = jnp.pad(kernels_om, ((0, 0), (0, 0), (c, c), (c, c), (0, 0)))
     lo = 2 * c - (k - 1)  # the first offset whose mirror 2c - t lies in the tile (1 for even K)
-    mirrored = jnp.zeros_like(kernels_om)
-    for ty in range(lo, k):
-        for tx in range(lo, k):
-            src = pad[2 * c - ty, 2 * c - tx, ty : ty + h, tx : tx + w]  # kernels[2c - t][x + t - c]
-            mirrored = mirrored.at[ty, tx].set(src)
-    keep = jnp.zeros((k, k), kernels_om.dtype).at[lo:, lo:].set(1.0)[:, :, None, None, None]
-    return 0.5 * (kernels_om + mirrored) * keep
+    # kernels[2c - t][x + t - c] for every kept offset t
+    mirrored = jnp.stack(
+        [
+            jnp.stack([pad[2 * c - ty, 2 * c - tx, ty : ty + h, tx : tx + w] for tx in range(lo, k)])
+            for ty in range(lo, k)
+        ]
+    )
+    return jnp.pad(0.5 * (kernels_om[lo:, lo:] + mirrored), ((lo, 0), (lo, 0), (0, 0), (0, 0), (0, 0)))
 
 
 def to_tiles(footprints_om: jax.Array) -> jax.Array:

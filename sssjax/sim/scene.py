@@ -135,16 +135,13 @@ def _scene_of_material(mat: objects.Material, extent: tuple[float, ...], config:
     aspect = jnp.where(obj, _sample_map(mat.aspect, extent, px, py), 1.0)
     energy = jnp.where(hit.lit, jac, 0.0) * config.exposure_gain / config.projector_density
     exits = footprints.exit_mask(_dilate(obj), config.k) if config.silhouette else None
-    if config.reciprocal:  # kernels per unit entering light, made symmetric, then times it
-        fp = footprints.footprints_offset_major(
-            jnp.ones_like(energy), albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma,
-            exits=exits,
-        )  # fmt: skip
+    # reciprocal: the kernels per unit entering light, made symmetric, then times it
+    entering = jnp.ones_like(energy) if config.reciprocal else energy
+    fp = footprints.footprints_offset_major(
+        entering, albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma, exits=exits
+    )
+    if config.reciprocal:
         fp = footprints.reciprocal(fp) * energy[None, None, :, :, None]
-    else:
-        fp = footprints.footprints_offset_major(
-            energy, albedo, scatter, length, theta, aspect, k=config.k, psf_sigma=config.psf_sigma, exits=exits
-        )
     corr = jnp.where(hit.lit[..., None], hit.correspondence, jnp.nan)
     return Scene(fp, corr, hit.lit, hit.lit & obj, jac, albedo, jnp.asarray(config.crosstalk, jnp.float32))
 
